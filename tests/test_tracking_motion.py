@@ -11,11 +11,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from tests.tracking_scenes import moves, rms_ratio, scenario, simulate, static_bound, track
+from tests.tracking_scenes import (
+    moves,
+    pose_error,
+    rms_ratio,
+    scenario,
+    simulate,
+    static_bound,
+    track,
+)
+from wmps_acq.geometry import PlaneSet
 from wmps_acq.solvers import PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
 from wmps_acq.solvers.model import rms_radius
-from wmps_acq.tracking import METHOD_TRACK
+from wmps_acq.tracking import METHOD_TRACK, Tracker, TrackerSettings, TrackResult
 
 #: Chi-square(6) 99.9 % quantile: a published pose further out than this is a lie.
 CHI2_6_999 = 22.46
@@ -89,3 +98,41 @@ def test_still_target_gets_the_static_solution() -> None:
         assert s.t_s == float(np.mean(r.planes.time_s))  # the contract's instant for a still solve
         assert r.result.velocity_mm_s is not None
         assert np.all(r.result.velocity_mm_s == 0.0)
+
+
+
+def test_a_still_track_accumulates_information_and_a_start_from_rest_is_a_manoeuvre() -> None:
+    """While still the track is updated with the static poses (not re-solved crossing by
+    crossing): it must still fuse them, so that the move that ends the stillness starts
+    from a tight track and is caught as a manoeuvre with honest, bound-level errors."""
+    run = simulate(scenario(moves(250.0, 1), 1.2), seed=6)
+    p = run.receivers_obj_mm
+    tracker = Tracker(p, TrackerSettings())
+    static_traces: list[float] = []
+    track_traces: list[float] = []
+    records: list[tuple[PlaneSet, TrackResult]] = []
+    for cycle in run.cycles:
+        planes = run.planes(cycle)
+        result = tracker.step(planes, lambda rows, prior: solve_pose(rows, p, prior=prior))
+        records.append((planes, result))
+        if result.still and tracker.state is not None:
+            assert isinstance(result.solution, PoseSolution)
+            static_traces.append(float(np.trace(result.solution.covariance[3:, 3:])))
+            track_traces.append(float(np.trace(tracker.state.cov[3:6, 3:6])))
+    assert len(static_traces) >= 8
+    # after a few still cycles the track knows the position better than one cycle does
+    assert track_traces[-1] < 0.5 * static_traces[-1], (track_traces[-1], static_traces[-1])
+
+    first = next(k for k, (_, r) in enumerate(records) if k > 2 and not r.still)
+    assert run.speed_at(float(np.mean(records[first][0].time_s))) > 0.0  # no false alarm
+    assert records[first][1].manoeuvre
+    nees, error2, bound2 = [], [], []
+    for planes, r in records[first : first + 15]:
+        s = r.solution
+        assert isinstance(s, PoseSolution)
+        error = pose_error(run, s.R_obj2glob, s.T_obj2glob_mm, s.t_s)[2]
+        nees.append(float(error @ np.linalg.solve(s.covariance, error)))
+        error2.append(float(error[3:] @ error[3:]))
+        bound2.append(float(np.trace(static_bound(run, planes, s.t_s)[3:, 3:])))
+    assert np.mean(nees) < 9.0, nees
+    assert np.sqrt(np.mean(error2) / np.mean(bound2)) < 1.5

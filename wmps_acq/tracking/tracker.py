@@ -56,7 +56,15 @@ from wmps_acq.solvers.model import (
 )
 from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose
 from wmps_acq.solvers.seeds import seed_poses
-from wmps_acq.tracking.state import ORDER, POSE, MotionState, cross, motion_slice, predict
+from wmps_acq.tracking.state import (
+    ORDER,
+    POSE,
+    MotionState,
+    cross,
+    log_so3,
+    motion_slice,
+    predict,
+)
 from wmps_acq.tracking.stillness import StillnessTest
 from wmps_acq.tracking.update import (
     Estimate,
@@ -168,6 +176,8 @@ class Tracker:
         self.state: MotionState | None = None
         self._still = StillnessTest(settings.still_cycles, settings.still_alpha)
         self._was_still = False
+        #: The newest static pose published while still (the next still cycle's prior).
+        self._still_pose: PoseSolution | None = None
 
     def step(self, planes: PlaneSet, static_solve: StaticSolve) -> TrackResult:
         """One cycle's crossings in, a result out; ``static_solve(planes, prior)`` is the
@@ -182,8 +192,14 @@ class Tracker:
             self.state = None
         if self.state is None:
             return self._start(planes, np.arange(len(planes)), static_solve)
+        leaving = False
+        if self._was_still:
+            held = self._still_step(planes, static_solve)
+            if held is not None:
+                return held
+            leaving = not self._was_still  # the body started to move: a manoeuvre
         centred = self._centred(planes)
-        pred, lin, keep, scale = self._gate(planes, centred, t)
+        pred, lin, keep, scale = self._gate(planes, centred, t, leaving)
         rows, gated = np.flatnonzero(keep), np.flatnonzero(~keep)
         if gated.size > self.settings.restart_fraction * len(planes):
             return self._start(planes, np.arange(len(planes)), static_solve)
@@ -201,7 +217,7 @@ class Tracker:
 
     # ------------------------------------------------------------------ steps
     def _gate(
-        self, planes: PlaneSet, centred: FloatArray, t: float
+        self, planes: PlaneSet, centred: FloatArray, t: float, leaving_still: bool = False
     ) -> tuple[MotionState, Linearised, NDArray[np.bool_], float]:
         """Prediction, its linearisation, the rows that pass the gate, and the noise scale
         (``centred``: each row's receiver relative to the reference point, object frame).
@@ -213,11 +229,14 @@ class Tracker:
         gate re-run, so the track follows instead of lagging or rejecting good
         crossings. Bad crossings (reflections: a few per hundred) fail their
         own gate at every scale; more than ``manoeuvre_gated`` of a cycle's
-        crossings failing is taken for the prediction's fault, not theirs.
+        crossings failing is taken for the prediction's fault, not theirs. A
+        body that has just left stillness is such a manoeuvre by definition: its
+        gate starts at the second scale.
         """
         s = self.settings
         lin: Linearised | None = None
-        for scale in s.manoeuvre_scales:
+        scales = s.manoeuvre_scales[1:] if leaving_still else s.manoeuvre_scales
+        for scale in scales:
             pred = self._predict(t, scale)
             lin = linearise(pred, planes, centred) if lin is None else lin
             keep = innovation_chi2(lin, pred.cov) <= chi2_gate(1, s.gate_alpha)
@@ -230,6 +249,49 @@ class Tracker:
                 break
         assert lin is not None
         return pred, lin, keep, scale
+
+    def _still_step(self, planes: PlaneSet, static_solve: StaticSolve) -> TrackResult | None:
+        """A cycle of a still body: the static solver's pose, if the body is still still.
+
+        While still, the published pose is the static solver's own and the motion
+        is zero, so the crossing-by-crossing update would re-estimate, at about
+        twice the cost, what the static fit already gives: the track is updated
+        with the static pose instead (`_pose_update`) and the stillness test fed
+        the updated track's pose, as on the general path. None: the general step
+        decides, either because the static solver refused (too few planes: a
+        track-only pose may still be published) or because the pose moved
+        (stillness is then forgotten and the step is a manoeuvre, redone from
+        the track before this cycle).
+        """
+        static = static_solve(planes, self._still_pose)
+        if not isinstance(static, PoseSolution):
+            return None
+        post = self._pose_update(static)
+        if not self._still.add(post.R, post.x_mm, post.cov[POSE, POSE]):
+            self._forget_stillness()
+            return None
+        self.state, self._still_pose = post, static
+        return _still(static, np.arange(len(planes)))
+
+    def _pose_update(self, static: PoseSolution) -> MotionState:
+        """The track updated with a still cycle's static pose as one 6-d measurement.
+
+        For a still body the crossings' times carry nothing (no motion to
+        sample), so the static fit, with its covariance, holds all that they say
+        about the pose; a linear Kalman update with it keeps the track's pose
+        and rate uncertainties what the crossing-by-crossing update would make
+        them (tight after a long stillness), at a fraction of the cost. That is
+        what the first update after the body starts to move builds on.
+        """
+        pred = self._predict(static.t_s)
+        R = static.R_obj2glob
+        arm = R @ self.centre
+        measured = np.concatenate([log_so3(R @ pred.R.T), arm + static.T_obj2glob_mm - pred.x_mm])
+        P = pred.cov
+        S = P[POSE, POSE] + contract_covariance(static.covariance, -arm)
+        gain = np.linalg.solve(S, P[POSE, :]).T  # P H^T S^-1 (S symmetric)
+        cov = P - gain @ P[POSE, :]
+        return replace(pred.boxplus(gain @ measured), cov=0.5 * (cov + cov.T))
 
     def _start(self, planes: PlaneSet, rows: IntArray, static_solve: StaticSolve) -> TrackResult:
         """(Re)start on one cycle (``rows``: its rows in the caller's PlaneSet)."""
@@ -273,6 +335,7 @@ class Tracker:
             self._still.reset(presumed=True)
             self._still.add(R, arm + T, contract_covariance(static.covariance, -arm))
             self._was_still = True
+            self._still_pose = static
             return replace(_still(static, rows), restarted=True)
         out = self._pose(est, np.unique(sub.receiver), rows[used], METHOD_CYCLE, "cycle")
         return replace(out, restarted=True)
@@ -341,6 +404,7 @@ class Tracker:
         if still:  # the track's pose is only the static solver's prior then
             static = static_solve(planes, sol)
             if isinstance(static, PoseSolution):
+                self._still_pose = static
                 return _still(static, np.arange(len(planes)))
         return replace(self._motion_of(sol, "track"), manoeuvre=was_still and not still)
 
