@@ -8,16 +8,16 @@ In the same run a second client measures the bare broker round trip (publish
 -> the same broker -> subscriber). Goal (issue 5): p50 <= 2x the broker RTT,
 p99 < 10 ms.
 
-Run: .venv/bin/python bench/latency.py [--seconds 10] [--qos 0] [--no-tracking]
+Run: .venv/bin/python bench/latency.py [--seconds 10] [--qos 0] [--no-tracking] [--workers N]
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import json
 import sys
 import time
-from collections.abc import Iterable
 from typing import Any
 
 import aiomqtt
@@ -28,10 +28,9 @@ from simulator.scenario import Scenario
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.demo.broker import free_udp_port, local_broker
 from wmps_acq.demo.run import DEMO_PREFIX, default_scenario, demo_config
-from wmps_acq.engine.pose_engine import CycleResult
 from wmps_acq.payloads import PosePayload
-from wmps_acq.service.pipeline import Published
 from wmps_acq.service.runner import Service
+from wmps_acq.service.solving import SolvedBatch
 
 RTT_SAMPLES_PER_S = 20
 
@@ -41,29 +40,25 @@ Stamps = dict[tuple[str, int], tuple[float, float, float]]
 
 
 def instrument(service: Service) -> Stamps:
-    """(object, seq) -> (cycle closed, its solve batch started, pose built), complete cycles."""
+    """(object, seq) -> (cycle closed, its solve batch started, pose built), complete cycles.
+
+    Wraps each solver's `solve` (in this process: the times it returns come from the
+    worker, on the machine's one monotonic clock)."""
     stamps: Stamps = {}
-    cycle_closed: dict[tuple[str, int], tuple[float, bool, float]] = {}
-    pipeline = service.pipeline
-    solve, build = pipeline.solve, pipeline.builder.pose
+    for solver in service.solvers:
+        solve = solver.solve
 
-    def timed_solve(cycles: Iterable[CycleFrame]) -> Published:
-        started = time.monotonic()
-        batch = list(cycles)
-        for c in batch:
-            cycle_closed[(c.object, c.index)] = (c.host_closed_s, c.complete, started)
-        return solve(batch)
+        async def timed(cycles: list[CycleFrame], solve: Any = solve) -> SolvedBatch:
+            closed = {(c.object, c.index): (c.host_closed_s, c.complete) for c in cycles}
+            batch: SolvedBatch = await solve(cycles)
+            for m in batch.messages:
+                host_closed, complete = closed[(m.name, m.cycle)]
+                if m.kind == "pose" and complete:
+                    seq = json.loads(m.payload)["seq"]
+                    stamps[(m.name, seq)] = (host_closed, batch.started_s, m.built_s)
+            return batch
 
-    def timed_pose(result: CycleResult) -> PosePayload | None:
-        pose = build(result)
-        key = (result.name, result.cycle_index)
-        closed, complete, started = cycle_closed.pop(key, (0.0, False, 0.0))
-        if pose is not None and complete:
-            stamps[(pose.object, pose.seq)] = (closed, started, time.monotonic())
-        return pose
-
-    pipeline.solve = timed_solve  # type: ignore[method-assign]
-    pipeline.builder.pose = timed_pose  # type: ignore[method-assign]
+        solver.solve = timed  # type: ignore[method-assign]
     return stamps
 
 
@@ -106,13 +101,18 @@ def percentiles(values: list[float]) -> tuple[float, float]:
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
-async def measure(broker: tuple[str, int], seconds: float, qos: int, tracking: bool) -> None:
+async def measure(
+    broker: tuple[str, int], seconds: float, qos: int, tracking: bool, workers: int | None
+) -> None:
     scenario = Scenario.load(default_scenario())
     udp_port = free_udp_port()
     config = demo_config(scenario, broker, udp_port)
     config = config.model_copy(update={
         "mqtt": config.mqtt.model_copy(update={"qos": qos}),
         "tracking": config.tracking.model_copy(update={"enabled": tracking}),
+        "solver": config.solver.model_copy(
+            update={} if workers is None else {"workers": workers}
+        ),
     })  # fmt: skip
     service = Service(config)
     stamps = instrument(service)
@@ -160,14 +160,17 @@ def main() -> None:
     parser.add_argument(
         "--no-tracking", action="store_true", help="[tracking] enabled = false (its latency share)"
     )
+    parser.add_argument(
+        "--workers", type=int, help="[solver] workers (default: the configuration's; 0: thread)"
+    )
     args = parser.parse_args()
+    options = (args.seconds, args.qos, not args.no_tracking, args.workers)
     if args.broker:
-        broker = parse_host_port(args.broker, default_port=1883)
-        asyncio.run(measure(broker, args.seconds, args.qos, not args.no_tracking))
+        asyncio.run(measure(parse_host_port(args.broker, default_port=1883), *options))
         return
     with local_broker() as (port, description):
         print(f"broker: {description}")
-        asyncio.run(measure(("127.0.0.1", port), args.seconds, args.qos, not args.no_tracking))
+        asyncio.run(measure(("127.0.0.1", port), *options))
 
 
 if __name__ == "__main__":

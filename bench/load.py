@@ -3,8 +3,9 @@
 Two loads (issue 5): 8 transmitters x 64 receivers (8 objects; 25,600 sweeps/s)
 and 16 transmitters x 128 receivers (16 objects; ~100,000 sweeps/s), at distinct
 rates 46-54 rev/s. The emulator's run is computed first, then a sender *process*
-plays it over UDP in real time, so the service (this process: event loop plus
-solver thread) is measured alone: CPU seconds per wall second while the load
+plays it over UDP in real time, so the service (this process: event loop, MQTT
+and ingest; its solver processes, or its solver thread with --workers 0) is
+measured alone: CPU seconds per wall second while the load
 runs, sweeps received against sent, lost frames, queue drops, and the share of
 cycles that gave a pose. Goals: the first within 15 % of one core, the second
 within 50 %, a pose for >= 99 % of cycles, no loss. No broker is needed for the
@@ -12,7 +13,7 @@ measurement: poses go to a local broker if one is given with --broker, else to
 a broker started here.
 
 Run: .venv/bin/python bench/load.py [--seconds 5] [--only small|large] [--repeat 3]
-     [--no-tracking]
+     [--no-tracking] [--workers N]
 """
 
 from __future__ import annotations
@@ -22,9 +23,11 @@ import asyncio
 import contextlib
 import math
 import multiprocessing as mp
+import os
 import resource
 import socket
 import time
+from pathlib import Path
 from typing import Any
 
 from simulator.emulator import Emulator
@@ -99,36 +102,36 @@ def send(datagrams: list[tuple[float, int, bytes]], port: int, start: float) -> 
 
 
 def cpu_s() -> float:
+    """CPU seconds of this process (the service's event loop and its threads)."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
 
 
-def thread_cpu_meter(service: Service) -> list[float]:
-    """CPU seconds the solver thread spends in `Pipeline.solve` (accumulated in [0])."""
-    spent = [0.0]
-    solve = service.pipeline.solve
-
-    def timed(cycles: Any) -> Any:
-        t0 = time.thread_time()
-        try:
-            return solve(cycles)
-        finally:
-            spent[0] += time.thread_time() - t0
-
-    service.pipeline.solve = timed  # type: ignore[method-assign]
-    return spent
+def worker_cpu_s(service: Service) -> float:
+    """CPU seconds of the service's solver processes so far (Linux /proc)."""
+    total = 0.0
+    for solver in service.solvers:
+        pid = getattr(solver, "pid", None)
+        if pid is not None:
+            fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            total += (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+    return total
 
 
 async def drain(service: Service) -> None:
     """Return once every closed cycle is solved and every pose handed to the broker."""
-    # a bench probe of the runner's private state, polled: the runner has no event for it
-    while service._queue or service._solving_since is not None:  # noqa: ASYNC110
+    while service.backlog:  # noqa: ASYNC110 (polled: the service has no event for it)
         await asyncio.sleep(0.01)
     await service.publisher.outbox.wait_empty()
 
 
 async def measure(
-    label: str, scenario: Scenario, seconds: float, broker: tuple[str, int], tracking: bool
+    label: str,
+    scenario: Scenario,
+    seconds: float,
+    broker: tuple[str, int],
+    tracking: bool,
+    workers: int | None,
 ) -> dict[str, float]:
     t0 = time.perf_counter()
     emulator = Emulator(scenario)
@@ -144,8 +147,11 @@ async def measure(
         config = config.model_copy(
             update={"tracking": config.tracking.model_copy(update={"enabled": False})}
         )
+    if workers is not None:
+        config = config.model_copy(
+            update={"solver": config.solver.model_copy(update={"workers": workers})}
+        )
     service = Service(config)
-    solver_cpu = thread_cpu_meter(service)
     stop = asyncio.Event()
     async with asyncio.TaskGroup() as group:
         serving = group.create_task(service.run(stop))
@@ -155,13 +161,14 @@ async def measure(
         sender = mp.get_context("spawn").Process(target=send, args=(datagrams, port, start))
         sender.start()
         await asyncio.sleep(max(start - time.monotonic(), 0.0))
-        cpu0, wall0, loop0, solve0 = cpu_s(), time.monotonic(), time.thread_time(), solver_cpu[0]
+        cpu0, wall0, loop0 = cpu_s(), time.monotonic(), time.thread_time()
+        workers0 = worker_cpu_s(service)
         await asyncio.to_thread(sender.join)
         await asyncio.sleep(0.3)  # the last cycles' deadline and solve
-        cpu, wall = cpu_s() - cpu0, time.monotonic() - wall0
-        loop_cpu, solve_cpu = time.thread_time() - loop0, solver_cpu[0] - solve0
+        main_cpu, wall = cpu_s() - cpu0, time.monotonic() - wall0
+        loop_cpu, solve_cpu = time.thread_time() - loop0, worker_cpu_s(service) - workers0
         health = service.health()
-        engine = service.pipeline.engine.stats
+        engine = service.engine_stats()
         solved_in_time = sum(engine.solved.values()) + sum(engine.insufficient.values())
         drained = time.monotonic()
         with contextlib.suppress(TimeoutError):
@@ -170,23 +177,25 @@ async def measure(
         published = service.publisher.stats().published
         stop.set()
         await serving
-    asm = health.assembler
-    udp = [v for k, v in health.inputs.items() if k.startswith("udp")]
+    asm: dict[str, Any] = dict(health.assembler)
+    udp: list[dict[str, Any]] = [v for k, v in health.inputs.items() if k.startswith("udp")]
     solved = sum(engine.solved.values())
     cycles = solved + sum(engine.insufficient.values())
     closed = asm["cycles_complete"] + asm["cycles_deadline"]
     expected = len(scenario.objects) * seconds * min(t.rev_per_s for t in scenario.transmitters)
     received = sum(health.sweeps_per_transmitter.values())
     out = {
-        "cpu_pct": 100 * cpu / wall, "loop_pct": 100 * loop_cpu / wall,
+        "cpu_pct": 100 * (main_cpu + solve_cpu) / wall, "main_pct": 100 * main_cpu / wall,
+        "loop_pct": 100 * loop_cpu / wall,
         "solve_pct": 100 * solve_cpu / wall, "pose_pct": 100 * solved / max(closed, 1),
         "in_time_pct": 100 * solved_in_time / max(closed, 1),
         "lost": float(max(health.lost_frames, sweeps_sent - received)
                       + sum(health.queue_drops.values())),
     }  # fmt: skip
-    print(f"  service CPU: {cpu:.2f} s over {wall:.2f} s wall = {out['cpu_pct']:.1f} % of one "
-          f"core (event loop {out['loop_pct']:.1f} %, solver thread {out['solve_pct']:.1f} %, "
-          f"solve calls that returned)")  # fmt: skip
+    print(f"  service CPU: {main_cpu + solve_cpu:.2f} s over {wall:.2f} s wall = "
+          f"{out['cpu_pct']:.1f} % of one core: service process {out['main_pct']:.1f} % (event "
+          f"loop thread {out['loop_pct']:.1f} %), solver processes {out['solve_pct']:.1f} % "
+          f"({len(service.solvers)} {type(service.solvers[0]).__name__})")  # fmt: skip
     print(f"  sweeps: sent {sweeps_sent}, received {received}, lost frames {health.lost_frames}, "
           f"queue drops {health.queue_drops}, UDP queue high water "
           f"{max((u.get('queue_high_water', 0) for u in udp), default=0)}")  # fmt: skip
@@ -208,6 +217,9 @@ def main() -> None:
     parser.add_argument(
         "--no-tracking", action="store_true", help="[tracking] enabled = false (its CPU share)"
     )
+    parser.add_argument(
+        "--workers", type=int, help="[solver] workers (default: the configuration's; 0: thread)"
+    )
     args = parser.parse_args()
     loads: list[tuple[str, Any]] = [
         ("small", ("8 tx x 64 rx, 8 objects", cell(8, 8), 15.0)),
@@ -219,15 +231,17 @@ def main() -> None:
                 continue
             runs = [
                 asyncio.run(measure(label, scenario, args.seconds, ("127.0.0.1", port),
-                                    not args.no_tracking))
+                                    not args.no_tracking, args.workers))
                 for _ in range(args.repeat)
             ]  # fmt: skip
             lo = {k: min(r[k] for r in runs) for k in runs[0]}
             hi = {k: max(r[k] for r in runs) for k in runs[0]}
             print(f"{label} over {len(runs)} run(s): CPU {lo['cpu_pct']:.1f}-{hi['cpu_pct']:.1f} "
-                  f"% of one core (goal {goal:.0f} %; loop {lo['loop_pct']:.1f}-"
-                  f"{hi['loop_pct']:.1f} %, solver {lo['solve_pct']:.1f}-{hi['solve_pct']:.1f} "
-                  f"%), poses {lo['pose_pct']:.1f}-{hi['pose_pct']:.1f} % of cycles (goal 99 "
+                  f"% of one core (goal {goal:.0f} %; service process {lo['main_pct']:.1f}-"
+                  f"{hi['main_pct']:.1f} %, of it the loop {lo['loop_pct']:.1f}-"
+                  f"{hi['loop_pct']:.1f} %; solver processes {lo['solve_pct']:.1f}-"
+                  f"{hi['solve_pct']:.1f} %), poses {lo['pose_pct']:.1f}-{hi['pose_pct']:.1f} "
+                  f"% of cycles (goal 99 "
                   f"%; solved in time {lo['in_time_pct']:.1f}-{hi['in_time_pct']:.1f} %), lost "
                   f"{hi['lost']:.0f} (goal 0)")  # fmt: skip
 

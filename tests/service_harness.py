@@ -62,10 +62,12 @@ def service_config(
     inputs: list[dict[str, Any]],
     *,
     method: str = "auto",
+    workers: int | None = None,
     **sections: Any,
 ) -> ServiceConfig:
     """The service configuration that matches ``scenario`` (true calibration).
 
+    ``workers``: solver processes (None: the default; 0: the in-process thread).
     ``sections`` replace whole top-level tables (e.g. ``mqtt={...}``).
     """
     mqtt = {
@@ -77,6 +79,8 @@ def service_config(
     }
     data = tomllib.loads(service_config_toml(scenario, inputs, mqtt))
     data["solver"]["method"] = method
+    if workers is not None:
+        data["solver"]["workers"] = workers
     # Generous: the test shares two cores with the emulator, the broker and the
     # subscriber; a cycle closed at a tight deadline under that load would be
     # incomplete (correctly so) and fail the exact plane counts asserted.

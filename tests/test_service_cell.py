@@ -59,7 +59,11 @@ async def test_cell_with_four_processors_gives_poses_and_points_matching_truth(
     emulator = Emulator(scenario)
     truth = emulator.truth
     port = free_udp_port()
-    config = service_config(scenario, mosquitto, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}])
+    # two solver processes: the objects and points are split between them, and the
+    # poses, points and health counters must come back whole
+    config = service_config(
+        scenario, mosquitto, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}], workers=2
+    )
     service = Service(config)
     topics = ["wmps/objects/+/pose", "wmps/points/+"]
     async with (
@@ -73,6 +77,10 @@ async def test_cell_with_four_processors_gives_poses_and_points_matching_truth(
             sink.close()
         # processor 1 is the car body's reference clock
         poses, points = await _collect(sub, t_end_s=truth.clock(1).seconds(PLAYED_S - 0.2))
+    # the counters of both solver processes, merged: every object and point is in them
+    solved = service.health().poses_per_object
+    assert {n: solved[n] >= len(p) for n, p in poses.items()} == dict.fromkeys(poses, True)
+    assert solved.keys() >= {"car_body", "robot_tool", "fixture", "probe1", "probe2"}
     sync = service.pipeline.assembler.stats.clock_sync["2->1"]
     assert sync.usable
     # processor 2 (+3.5 ppm) mapped onto processor 1 (-8 ppm): the scenario gives -11.5 ppm

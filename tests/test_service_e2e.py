@@ -75,16 +75,17 @@ def _check_against_truth(
 
 
 async def _play_over_udp(
-    broker: MosquittoBroker, method: str
+    broker: MosquittoBroker, method: str, workers: int | None = None
 ) -> tuple[list[dict[str, Any]], Emulator]:
     scenario = _scenario()
     emulator = Emulator(scenario)
     port = free_udp_port()
     config = service_config(
-        scenario, broker, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}], method=method
+        scenario, broker, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}], method=method,
+        workers=workers,
     )
     async with (
-        Subscriber(broker, ["wmps/objects/+/pose"], client_id=f"e2e-{method}") as sub,
+        Subscriber(broker, ["wmps/objects/+/pose"], client_id=f"e2e-{method}-{workers}") as sub,
         running(Service(config)),
     ):
         sink = await UdpSink("127.0.0.1", port).open([p.id for p in scenario.processors])
@@ -97,8 +98,11 @@ async def _play_over_udp(
     return poses, emulator
 
 
-async def test_auto_uses_every_plane_and_matches_truth_over_udp(mosquitto: MosquittoBroker) -> None:
-    poses, emulator = await _play_over_udp(mosquitto, "auto")
+@pytest.mark.parametrize("workers", [None, 0], ids=["process", "thread"])
+async def test_auto_uses_every_plane_and_matches_truth_over_udp(
+    mosquitto: MosquittoBroker, workers: int | None
+) -> None:
+    poses, emulator = await _play_over_udp(mosquitto, "auto", workers)
     _check_against_truth(poses, emulator, {False: "all_planes", True: "all_planes"})
 
 

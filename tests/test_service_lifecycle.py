@@ -90,7 +90,7 @@ async def test_broker_killed_mid_stream_service_recovers_and_every_pose_arrives_
             await mosquitto.start_async()
             await player
             sink.close()
-        total = service.pipeline.engine.stats.solved["target"]
+        total = service.engine_stats().solved["target"]
         poses.expect(total)
         try:
             async with asyncio.timeout(WAIT_S):

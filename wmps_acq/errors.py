@@ -32,5 +32,9 @@ class RecordingError(TransportError):
     """A recording file is not in a format this version can read."""
 
 
+class SolverError(WmpsError):
+    """A solver worker could not be started, died, or its solve raised (the service goes on)."""
+
+
 class CalibrationError(WmpsError):
     """A calibration session cannot determine the extrinsics; the message says what is missing."""

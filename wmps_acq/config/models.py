@@ -163,6 +163,7 @@ class SolverConfig(_Section):
     sigma_theta_arcsec: Positive = 2.0
     period_jitter_ppm: Annotated[Real, Field(ge=0)] = 0.0
     robust: Flag = True
+    workers: Integer = Field(1, ge=0, le=64)
 
 
 class AssemblerConfig(_Section):

@@ -169,6 +169,11 @@ class MqttPublisher:
         """Return once no connection is up (for tests and supervision; no deadline here)."""
         await self._link.wait_down()
 
+    def publish_encoded(self, kind: Literal["pose", "point"], name: str, payload: bytes) -> None:
+        """Queue a pose or point payload already encoded as JSON (by a solver process)."""
+        topic = self.topics.pose(name) if kind == "pose" else self.topics.point(name)
+        self._enqueue(topic, payload)
+
     def publish_pose(self, pose: PosePayload) -> None:
         """Queue a pose for its object's topic at the configured QoS."""
         self._enqueue(self.topics.pose(pose.object), pose.to_json())

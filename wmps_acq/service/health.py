@@ -34,6 +34,7 @@ def compose_health(
     publisher: PublisherStats | None,
     queue_drops: Mapping[str, int],
     stage_errors: int,
+    solver_restarts: int = 0,
 ) -> HealthPayload:
     """One health report from snapshots of every stage's counters."""
     inputs: dict[str, dict[str, Any]] = {}
@@ -70,5 +71,6 @@ def compose_health(
         inputs=inputs,
         processors=processors,
         assembler=assembler_dict,
-        engine=_jsonable(engine) | {"stage_errors": stage_errors},
+        engine=_jsonable(engine)
+        | {"stage_errors": stage_errors, "solver_restarts": solver_restarts},
     )

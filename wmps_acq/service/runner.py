@@ -2,12 +2,14 @@
 
 Task ownership (all children of one `asyncio.TaskGroup`, cancelled together):
 
-* one reader per transport: arrival -> `Pipeline.ingest` (cheap) -> solve queue;
+* one reader per transport: arrival -> `Pipeline.ingest` (cheap) -> the solve
+  queue of the solver that owns the cycle's object;
 * the deadline ticker: `Pipeline.tick` on the host clock, so a lost packet never
   stalls a cycle for longer than the deadline;
-* the solver: takes every queued cycle at once and solves them on one worker
-  thread (the numerical work never blocks the loop; one thread keeps each
-  object's cycles in order and its tracking state single-owner);
+* one feeder per solver (`solving`: a worker process each, or one thread): takes
+  every cycle queued for it at once, has them solved off the loop and publishes
+  the encoded payloads; a solver owns its objects, so each object's cycles stay
+  in order and its tracking state has one owner;
 * health reports and the systemd watchdog.
 
 The MQTT publisher runs its own connection task (`MqttPublisher`). A failure in
@@ -22,23 +24,33 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 from drivers.base import Transport
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig
+from wmps_acq.engine.pose_engine import EngineStats
+from wmps_acq.errors import SolverError
 from wmps_acq.payloads import HealthPayload, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
 from wmps_acq.service.health import compose_health
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.pipeline import Pipeline
+from wmps_acq.service.solving import (
+    ProcessSolver,
+    Solver,
+    ThreadSolver,
+    assign_objects,
+    merge_stats,
+)
 
 log = logging.getLogger(__name__)
 
-#: Cycles waiting for the solver at most; beyond, the oldest are dropped and counted
+#: Cycles waiting for one solver at most; beyond, the oldest are dropped and counted
 #: (a solver that cannot keep up must not eat the machine's memory).
 SOLVE_QUEUE_LIMIT = 4096
+#: Pause before another attempt to replace a solver worker that could not be started.
+RESTART_BACKOFF_S = 1.0
 #: The deadline ticker runs this many times per assembler deadline.
 TICKS_PER_DEADLINE = 4
 
@@ -63,12 +75,22 @@ class Service:
         self._clock = clock
         self._notifier = SdNotifier()
         self._started = clock()
-        self._queue: deque[CycleFrame] = deque()
-        self._queued = asyncio.Event()
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wmps-solver")
+        names = [o.name for o in config.objects] + [p.name for p in config.points]
+        workers = config.solver.workers
+        self.solvers: list[Solver] = (
+            [
+                ProcessSolver(config, self.run_id, f"wmps-solver-{k}")
+                for k in range(min(workers, max(len(names), 1)))
+            ]
+            if workers
+            else [ThreadSolver(self.pipeline)]
+        )
+        owned = assign_objects(names, len(self.solvers))
+        self._owner = {name: k for k, group in enumerate(owned) for name in group}
+        self._queues: list[deque[CycleFrame]] = [deque() for _ in self.solvers]
+        self._queued = [asyncio.Event() for _ in self.solvers]
         self.queue_drops: dict[str, int] = {"solver": 0}
         self.stage_errors = 0
-        self._solving_since: float | None = None
         #: Set once every input is open and the publisher task runs (READY=1 was sent).
         self.ready = asyncio.Event()
 
@@ -79,6 +101,9 @@ class Service:
         """
         try:
             async with contextlib.AsyncExitStack() as stack:
+                for solver in self.solvers:
+                    stack.push_async_callback(solver.stop)
+                    await solver.start()
                 for transport in self.transports:
                     await stack.enter_async_context(transport)
                 self.publisher.start()
@@ -90,7 +115,6 @@ class Service:
                     await self.publisher.stop()
                     log.info("wmps-acq stopped: %s", self.publisher.stats().model_dump_json())
         finally:
-            self._pool.shutdown(wait=True, cancel_futures=True)
             self._notifier.close()
 
     async def _serve(self, stop: asyncio.Event) -> None:
@@ -100,7 +124,10 @@ class Service:
             ]
             tasks += [
                 group.create_task(self._tick(), name="deadline-ticker"),
-                group.create_task(self._solve(), name="solver"),
+                *(
+                    group.create_task(self._feed(k), name=f"solver-{k}")
+                    for k in range(len(self.solvers))
+                ),
                 group.create_task(self._health(), name="health"),
                 group.create_task(self._watchdog(), name="watchdog"),
             ]
@@ -117,14 +144,14 @@ class Service:
 
     # ------------------------------------------------------------------ stages
     def _enqueue(self, cycles: list[CycleFrame]) -> None:
-        if not cycles:
-            return
-        self._queue.extend(cycles)
-        overflow = len(self._queue) - SOLVE_QUEUE_LIMIT
-        for _ in range(max(overflow, 0)):
-            self._queue.popleft()
-            self.queue_drops["solver"] += 1
-        self._queued.set()
+        for cycle in cycles:
+            k = self._owner[cycle.object]
+            queue = self._queues[k]
+            queue.append(cycle)
+            if len(queue) > SOLVE_QUEUE_LIMIT:
+                queue.popleft()
+                self.queue_drops["solver"] += 1
+            self._queued[k].set()
 
     async def _read(self, transport: Transport) -> None:
         async for arrival in transport:
@@ -146,26 +173,47 @@ class Service:
             await asyncio.sleep(0)
             self._enqueue(self.pipeline.tick(now))
 
-    async def _solve(self) -> None:
-        loop = asyncio.get_running_loop()
+    async def _feed(self, k: int) -> None:
+        """Hand solver ``k`` every cycle queued for it, one batch at a time; publish."""
+        solver, queue, queued = self.solvers[k], self._queues[k], self._queued[k]
         while True:
-            await self._queued.wait()
-            self._queued.clear()
-            batch = list(self._queue)
-            self._queue.clear()
-            self._solving_since = self._clock()
+            await queued.wait()
+            queued.clear()
+            batch = list(queue)
+            queue.clear()
             try:
-                published = await loop.run_in_executor(self._pool, self.pipeline.solve, batch)
-            except Exception:  # counted and logged; the next batch is solved as usual
+                solved = await solver.solve(batch)
+            except SolverError:  # counted and logged; the next batch is solved as usual
                 self.stage_errors += 1
                 log.exception("solving %d cycles failed", len(batch))
+                if isinstance(solver, ProcessSolver) and solver.broken:
+                    await self._replace(solver, len(batch))
                 continue
-            finally:
-                self._solving_since = None
-            for pose in published.poses:
-                self.publisher.publish_pose(pose)
-            for point in published.points:
-                self.publisher.publish_point(point)
+            for message in solved.messages:
+                self.publisher.publish_encoded(message.kind, message.name, message.payload)
+
+    async def _replace(self, solver: ProcessSolver, lost_cycles: int) -> None:
+        """A worker died mid-batch: count its batch as dropped and start a new one."""
+        self.queue_drops["solver"] += lost_cycles
+        while True:
+            try:
+                await solver.restart()
+            except SolverError:
+                log.exception("solver worker could not be restarted; retrying")
+                await asyncio.sleep(RESTART_BACKOFF_S)
+                continue
+            log.warning("solver worker %s replaced (tracking restarts)", solver.name)
+            return
+
+    @property
+    def backlog(self) -> int:
+        """Cycles waiting for a solver plus batches being solved (0: all caught up)."""
+        busy = sum(solver.busy_since is not None for solver in self.solvers)
+        return sum(len(queue) for queue in self._queues) + busy
+
+    def engine_stats(self) -> EngineStats:
+        """The pose engine counters of every solver, merged."""
+        return merge_stats([solver.stats() for solver in self.solvers])
 
     async def _health(self) -> None:
         while True:
@@ -179,10 +227,11 @@ class Service:
             uptime_s=self._clock() - self._started,
             transports=self.transports,
             assembler=self.pipeline.assembler.stats,
-            engine=self.pipeline.engine.stats,
+            engine=self.engine_stats(),
             publisher=self.publisher.stats(),
             queue_drops=self.queue_drops,
             stage_errors=self.stage_errors,
+            solver_restarts=sum(solver.restarts for solver in self.solvers),
         )
 
     async def _watchdog(self) -> None:
@@ -196,8 +245,10 @@ class Service:
             stuck_outbox = (
                 stats.connected and stats.outbox_depth > 0 and (stats.published == last_published)
             )
-            since = self._solving_since
-            stuck_solver = since is not None and self._clock() - since > interval
+            now = time.monotonic()
+            stuck_solver = any(
+                s.busy_since is not None and now - s.busy_since > interval for s in self.solvers
+            )
             last_published = stats.published
             if stuck_outbox or stuck_solver:
                 log.warning(

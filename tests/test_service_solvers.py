@@ -1,0 +1,99 @@
+"""Solving off the event loop: object assignment, merged counters, a worker that dies.
+
+The acceptance side (poses against truth through worker processes and through
+the in-process thread) is in test_service_e2e.py and test_service_cell.py.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+from typing import Any
+
+import numpy as np
+
+from simulator.emulator import Emulator
+from simulator.outputs import UdpSink
+from simulator.scenario import Scenario
+from tests.broker import MosquittoBroker, Subscriber
+from tests.service_harness import (
+    SCENARIOS,
+    free_udp_port,
+    play,
+    pose_errors,
+    poses_until,
+    running,
+    service_config,
+)
+from wmps_acq.engine.pose_engine import EngineStats
+from wmps_acq.service.runner import Service
+from wmps_acq.service.solving import ProcessSolver, assign_objects, merge_stats
+
+
+def test_objects_are_dealt_round_robin_and_each_has_one_owner() -> None:
+    names = ["a", "b", "c", "d", "e"]
+    groups = assign_objects(names, 2)
+    assert groups == [frozenset({"a", "c", "e"}), frozenset({"b", "d"})]
+    assert assign_objects(names, 1) == [frozenset(names)]
+    assert sorted(n for g in assign_objects(names, 3) for n in g) == names
+
+
+def test_merged_counters_add_up_per_name() -> None:
+    one = EngineStats(solved={"a": 3}, methods={"track": 2, "all_planes": 1},
+                      unknown_transmitter_planes=1)  # fmt: skip
+    two = EngineStats(solved={"b": 5}, methods={"track": 4}, invalid_angle_planes=2,
+                      still_cycles={"b": 5})  # fmt: skip
+    merged = merge_stats([one, two])
+    assert merged.solved == {"a": 3, "b": 5}
+    assert merged.methods == {"track": 6, "all_planes": 1}
+    assert merged.still_cycles == {"b": 5}
+    assert (merged.unknown_transmitter_planes, merged.invalid_angle_planes) == (1, 2)
+    assert one.methods == {"track": 2, "all_planes": 1}  # the parts are left as they were
+
+
+async def _first_pose(sub: Subscriber) -> dict[str, Any]:
+    return (await poses_until(sub, -np.inf))[0]
+
+
+async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
+    mosquitto: MosquittoBroker,
+) -> None:
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    emulator = Emulator(scenario)
+    truth = emulator.truth
+    port = free_udp_port()
+    config = service_config(scenario, mosquitto, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}])
+    service = Service(config)
+    solver = service.solvers[0]
+    assert isinstance(solver, ProcessSolver)
+    async with (
+        Subscriber(mosquitto, ["wmps/objects/+/pose"], client_id="solver-kill") as sub,
+        running(service),
+    ):
+        first_pid = solver.pid
+        assert first_pid is not None and first_pid != os.getpid()
+        sink = await UdpSink("127.0.0.1", port).open([p.id for p in scenario.processors])
+        playing = asyncio.create_task(play(emulator, [sink], seconds=2.5))
+        try:
+            await _first_pose(sub)
+            os.kill(first_pid, signal.SIGKILL)
+            await playing
+        finally:
+            playing.cancel()
+            sink.close()
+        after = await poses_until(sub, truth.clock(1).seconds(2.4))
+        health = service.health()
+        assert solver.pid not in (None, first_pid)
+    assert solver.restarts == 1
+    assert health.engine["solver_restarts"] == 1
+    assert service.stage_errors >= 1  # the batch the worker died with, logged
+    # the new worker's poses: a new track, still right against the truth
+    late = [p for p in after if truth.clock(1).true_time(p["t"]) > 1.5]
+    assert len(late) >= 10
+    for pose in late:
+        R_true, T_true = truth.pose_at("target", truth.clock(1).true_time(pose["t"]))
+        dpos, _ = pose_errors(pose, R_true, T_true)
+        assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
+    seqs = [p["seq"] for p in after]
+    assert len(set(seqs)) == len(seqs)

@@ -1,0 +1,347 @@
+"""Where the numerical half of the pipeline runs: worker processes, or a thread.
+
+The event loop reads the datagrams, runs the deadlines and writes MQTT; it must
+stay responsive. Solving is numerical Python: on a thread it shares the one
+interpreter lock with the loop, so under load the two take turns on one core,
+the loop is starved and the kernel drops datagrams. A worker *process* solves
+on a core of its own and leaves the loop nothing but ingest and publishing.
+
+Each solver owns a fixed set of objects (round robin in configuration order,
+`assign_objects`): an object's cycles are solved in order by the one engine
+that holds its tracking state. A batch comes back as payloads already encoded
+(the JSON is built in the solver, off the loop), stamped with the time they
+were built, with the solver's engine counters.
+
+`ProcessSolver` is the default (``[solver] workers = N >= 1``); `ThreadSolver`
+(``workers = 0``) is the same interface in the service's own process, for a
+one-core machine or a debugger.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import copy
+import logging
+import multiprocessing
+import signal
+import time
+import traceback
+from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field, fields
+from multiprocessing.connection import Connection
+from typing import Literal, Protocol
+
+from wmps_acq.assembler import CycleFrame
+from wmps_acq.config import ServiceConfig
+from wmps_acq.engine.pose_engine import EngineStats
+from wmps_acq.errors import SolverError
+from wmps_acq.service.pipeline import Pipeline
+
+log = logging.getLogger(__name__)
+
+#: Longest wait for a new worker process to import and build its engine.
+START_TIMEOUT_S = 120.0
+#: Longest wait for a worker to exit after it was told to stop (then it is killed).
+STOP_TIMEOUT_S = 5.0
+
+
+@dataclass(frozen=True, slots=True)
+class Encoded:
+    """One payload ready for MQTT, from cycle ``cycle`` of ``name``; ``built_s`` is
+    `time.monotonic()` when it was made (CLOCK_MONOTONIC: one clock for every process)."""
+
+    kind: Literal["pose", "point"]
+    name: str
+    cycle: int
+    payload: bytes
+    built_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class SolvedBatch:
+    """What one batch of cycles gave, in cycle order, and the engine's counters after it."""
+
+    messages: list[Encoded]
+    stats: EngineStats
+    started_s: float
+
+
+def solve_batch(pipeline: Pipeline, cycles: Sequence[CycleFrame]) -> SolvedBatch:
+    """Solve and encode ``cycles`` in order (the same for a thread and a worker process).
+
+    The stats are the engine's live object: a thread copies them, a process pickles them.
+    """
+    started = time.monotonic()
+    out: list[Encoded] = []
+    for cycle in cycles:
+        published = pipeline.solve((cycle,))
+        built = time.monotonic()
+        i = cycle.index
+        out += [Encoded("pose", p.object, i, p.to_json(), built) for p in published.poses]
+        out += [Encoded("point", p.name, i, p.to_json(), built) for p in published.points]
+    return SolvedBatch(out, pipeline.engine.stats, started)
+
+
+def assign_objects(names: Sequence[str], solvers: int) -> list[frozenset[str]]:
+    """Objects and points per solver, round robin (each solver gets at least one when
+    there are enough names; a solver may own none when there are more solvers)."""
+    return [frozenset(names[k::solvers]) for k in range(solvers)]
+
+
+def merge_stats(parts: Sequence[EngineStats]) -> EngineStats:
+    """One set of engine counters from solvers that own disjoint objects."""
+    out = EngineStats()
+    for part in parts:
+        for f in fields(EngineStats):
+            value = getattr(part, f.name)
+            if isinstance(value, dict):
+                merged: dict[str, int] = getattr(out, f.name)
+                for key, n in value.items():
+                    merged[key] = merged.get(key, 0) + n
+            else:
+                setattr(out, f.name, getattr(out, f.name) + value)
+    return out
+
+
+class Solver(Protocol):
+    """A solver of some objects' cycles; one batch at a time, results in cycle order."""
+
+    @property
+    def busy_since(self) -> float | None:
+        """`time.monotonic()` when the batch in progress was handed over (None: idle)."""
+
+    @property
+    def restarts(self) -> int:
+        """Times the solver had to be replaced (a worker process that died)."""
+
+    async def start(self) -> None:
+        """Get ready to solve; raises `SolverError` when that is impossible."""
+
+    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        """Solve one batch; raises `SolverError` if the solver died (it is then replaced)."""
+
+    def stats(self) -> EngineStats:
+        """The engine counters after the last batch."""
+
+    async def stop(self) -> None:
+        """Release the thread or process."""
+
+
+@dataclass
+class _SolverState:
+    since: float | None = None
+    restarts: int = 0
+    stats: EngineStats = field(default_factory=EngineStats)
+
+
+class ThreadSolver:
+    """Solving on one thread of the service's process (``[solver] workers = 0``)."""
+
+    def __init__(self, pipeline: Pipeline) -> None:
+        self._pipeline = pipeline
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wmps-solver")
+        self._state = _SolverState()
+
+    @property
+    def busy_since(self) -> float | None:
+        return self._state.since
+
+    @property
+    def restarts(self) -> int:
+        return 0
+
+    async def start(self) -> None:
+        return None
+
+    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        self._state.since = time.monotonic()
+        try:
+            loop = asyncio.get_running_loop()
+            batch = await loop.run_in_executor(self._pool, self._solve, cycles)
+        finally:
+            self._state.since = None
+        self._state.stats = batch.stats
+        return batch
+
+    def _solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        batch = solve_batch(self._pipeline, cycles)
+        # a snapshot taken on the solver thread: health reads it from the loop
+        return SolvedBatch(batch.messages, copy.deepcopy(batch.stats), batch.started_s)
+
+    def stats(self) -> EngineStats:
+        return self._state.stats
+
+    async def stop(self) -> None:
+        self._pool.shutdown(wait=True, cancel_futures=True)
+
+
+class ProcessSolver:
+    """Solving in a worker process of its own, talking over a pipe.
+
+    The worker ignores SIGINT and SIGTERM (a Ctrl-C or systemd's stop reaches
+    the whole process group; the service must publish what is solved and its
+    offline status first) and exits when the pipe closes, so it never outlives
+    the service. A worker that dies is replaced by the next `solve` call's
+    caller (`restart`); its batch in progress and its tracking state are lost,
+    which the service counts.
+    """
+
+    def __init__(self, config: ServiceConfig, run_id: str, name: str) -> None:
+        self._config = config
+        self._run_id = run_id
+        self.name = name
+        self._state = _SolverState()
+        self._process: multiprocessing.process.BaseProcess | None = None
+        self._conn: Connection | None = None
+        self._reply: asyncio.Future[object] | None = None
+        self._broken = False
+
+    @property
+    def busy_since(self) -> float | None:
+        return self._state.since
+
+    @property
+    def restarts(self) -> int:
+        return self._state.restarts
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id (None before start)."""
+        return None if self._process is None else self._process.pid
+
+    @property
+    def broken(self) -> bool:
+        """The worker is gone (its pipe closed): `restart` must replace it."""
+        return self._broken
+
+    async def start(self) -> None:
+        ctx = multiprocessing.get_context("spawn")  # fork is unsafe with threads and a loop
+        parent, child = ctx.Pipe(duplex=True)
+        process = ctx.Process(
+            target=serve, args=(child, self._config, self._run_id), name=self.name, daemon=True
+        )
+        process.start()
+        child.close()
+        self._process, self._conn, self._broken = process, parent, False
+        asyncio.get_running_loop().add_reader(parent.fileno(), self._readable)
+        try:
+            async with asyncio.timeout(START_TIMEOUT_S):
+                reply = await self._request(None)
+        except TimeoutError as exc:
+            await self.stop()
+            raise SolverError(f"{self.name}: no answer within {START_TIMEOUT_S:g} s") from exc
+        if reply != _READY:
+            await self.stop()
+            raise SolverError(f"{self.name}: did not start: {reply}")
+
+    async def restart(self) -> None:
+        """Replace a worker that died (or hangs) by a new one."""
+        await self.stop()
+        self._state.restarts += 1
+        await self.start()
+
+    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        self._state.since = time.monotonic()
+        try:
+            reply = await self._request(cycles)
+        finally:
+            self._state.since = None
+        if isinstance(reply, _Failed):
+            raise SolverError(f"{self.name}: solving failed:\n{reply.trace}")
+        assert isinstance(reply, SolvedBatch)
+        self._state.stats = reply.stats
+        return reply
+
+    def stats(self) -> EngineStats:
+        return self._state.stats
+
+    async def stop(self) -> None:
+        conn, process = self._conn, self._process
+        self._conn = self._process = None
+        if conn is not None:
+            asyncio.get_running_loop().remove_reader(conn.fileno())
+            with contextlib.suppress(OSError):
+                conn.send(_STOP)
+            conn.close()
+        self._fail(SolverError(f"{self.name}: stopped"))
+        if process is not None:
+            await asyncio.to_thread(process.join, STOP_TIMEOUT_S)
+            if process.is_alive():
+                log.warning("%s did not exit within %g s: killed", self.name, STOP_TIMEOUT_S)
+                process.kill()
+                await asyncio.to_thread(process.join)
+            process.close()
+
+    async def _request(self, cycles: list[CycleFrame] | None) -> object:
+        """Send ``cycles`` (None: only await the start-up reply) and await the reply."""
+        if self._conn is None:
+            raise SolverError(f"{self.name}: not running")
+        reply = self._reply = asyncio.get_running_loop().create_future()
+        if cycles is not None:
+            try:
+                self._conn.send(cycles)
+            except OSError as exc:  # the worker is gone
+                self._broken = True
+                self._fail(SolverError(f"{self.name}: {self._exit_reason()} ({exc})"))
+        return await reply
+
+    def _readable(self) -> None:
+        assert self._conn is not None
+        try:
+            message = self._conn.recv()
+        except (EOFError, OSError):
+            asyncio.get_running_loop().remove_reader(self._conn.fileno())
+            self._broken = True
+            self._fail(SolverError(f"{self.name}: {self._exit_reason()}"))
+            return
+        if self._reply is not None and not self._reply.done():
+            self._reply.set_result(message)
+
+    def _fail(self, error: SolverError) -> None:
+        if self._reply is not None and not self._reply.done():
+            self._reply.set_exception(error)
+
+    def _exit_reason(self) -> str:
+        process = self._process
+        if process is None:
+            return "worker gone"
+        code = process.exitcode  # None when the pipe closed a moment before the exit
+        if code is None:
+            return "worker closed its pipe"
+        if code < 0:
+            return f"worker killed by signal {-code}"
+        return f"worker exited with status {code}"
+
+
+_READY = "ready"
+_STOP = None
+
+
+@dataclass(frozen=True, slots=True)
+class _Failed:
+    trace: str
+
+
+def serve(conn: Connection, config: ServiceConfig, run_id: str) -> None:
+    """Worker process main: solve each batch received, until the pipe closes or says stop."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    pipeline = Pipeline(config, run_id)
+    conn.send(_READY)
+    while True:
+        try:
+            cycles = conn.recv()
+        except (EOFError, OSError):
+            return
+        if cycles is _STOP:
+            return
+        try:
+            reply: SolvedBatch | _Failed = solve_batch(pipeline, cycles)
+        except Exception:  # reported to the service, which logs it; the worker goes on
+            reply = _Failed(traceback.format_exc())
+        try:
+            conn.send(reply)
+        except OSError:
+            return
