@@ -9,9 +9,11 @@ from __future__ import annotations
 import asyncio
 import os
 import signal
+from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 
 from simulator.emulator import Emulator
 from simulator.outputs import UdpSink
@@ -26,9 +28,13 @@ from tests.service_harness import (
     running,
     service_config,
 )
+from wmps_acq.config import load_config
 from wmps_acq.engine.pose_engine import EngineStats
+from wmps_acq.errors import SolverError
 from wmps_acq.service.runner import Service
 from wmps_acq.service.solving import ProcessSolver, assign_objects, merge_stats
+
+DEPLOY_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "liu2013.toml"
 
 
 def test_objects_are_dealt_round_robin_and_each_has_one_owner() -> None:
@@ -72,7 +78,8 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
         running(service),
     ):
         first_pid = solver.pid
-        assert first_pid is not None and first_pid != os.getpid()
+        assert first_pid is not None
+        assert first_pid != os.getpid()
         sink = await UdpSink("127.0.0.1", port).open([p.id for p in scenario.processors])
         playing = asyncio.create_task(play(emulator, [sink], seconds=2.5))
         try:
@@ -97,3 +104,19 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
         assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
     seqs = [p["seq"] for p in after]
     assert len(set(seqs)) == len(seqs)
+
+
+async def test_a_batch_that_raises_in_the_worker_is_reported_and_the_worker_goes_on() -> None:
+    config = load_config(DEPLOY_CONFIG)
+    solver = ProcessSolver(config, "run-under-test", "solver-under-test")
+    await solver.start()
+    try:
+        with pytest.raises(SolverError, match="solving failed"):
+            await solver.solve(["not a cycle"])  # type: ignore[list-item]
+        assert not solver.broken
+        batch = await solver.solve([])
+        assert batch.messages == []
+        assert solver.restarts == 0
+    finally:
+        await solver.stop()
+    assert solver.pid is None

@@ -20,8 +20,9 @@ if TYPE_CHECKING:
 
 HELP = "run the acquisition service until SIGINT/SIGTERM"
 
-#: Exit status when an input (UDP port, serial device) cannot be opened at start.
-EXIT_INPUT = 1
+#: Exit status when an input (UDP port, serial device) or a solver worker cannot be
+#: started (systemd's Restart=on-failure tries again).
+EXIT_START = 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -45,7 +46,7 @@ def configure_logging(level: str) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from wmps_acq.config import load_config
-    from wmps_acq.errors import TransportError
+    from wmps_acq.errors import SolverError, TransportError
 
     configure_logging(args.log_level)
     config = load_config(args.config)
@@ -53,9 +54,9 @@ def run(args: argparse.Namespace) -> int:
         logging.getLogger("wmps_acq").warning("%s: %s", args.config, warning)
     try:
         asyncio.run(_main(config, args.record))
-    except TransportError as exc:
+    except (TransportError, SolverError) as exc:
         print(f"wmps-acq: {exc}", file=sys.stderr)
-        return EXIT_INPUT
+        return EXIT_START
     return 0
 
 

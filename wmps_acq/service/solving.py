@@ -23,8 +23,9 @@ import asyncio
 import contextlib
 import copy
 import logging
-import multiprocessing
 import signal
+import socket
+import sys
 import time
 import traceback
 from collections.abc import Sequence
@@ -193,7 +194,7 @@ class ProcessSolver:
         self._run_id = run_id
         self.name = name
         self._state = _SolverState()
-        self._process: multiprocessing.process.BaseProcess | None = None
+        self._process: asyncio.subprocess.Process | None = None
         self._conn: Connection | None = None
         self._reply: asyncio.Future[object] | None = None
         self._broken = False
@@ -217,28 +218,31 @@ class ProcessSolver:
         return self._broken
 
     async def start(self) -> None:
-        ctx = multiprocessing.get_context("spawn")  # fork is unsafe with threads and a loop
-        parent, child = ctx.Pipe(duplex=True)
-        process = ctx.Process(
-            target=serve, args=(child, self._config, self._run_id), name=self.name, daemon=True
-        )
-        process.start()
-        child.close()
-        self._process, self._conn, self._broken = process, parent, False
-        asyncio.get_running_loop().add_reader(parent.fileno(), self._readable)
+        # A fresh interpreter (`python -m`), not multiprocessing: nothing of the caller's
+        # state is inherited (threads, the loop, sockets), and the caller's main module is
+        # not re-imported (which would demand an ``if __name__ == "__main__"`` guard of it).
+        parent, child = socket.socketpair()
+        with child:
+            self._process = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "wmps_acq.service.solver_worker", str(child.fileno()),
+                pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
+            )  # fmt: skip
+        self._conn, self._broken = Connection(parent.detach()), False
+        asyncio.get_running_loop().add_reader(self._conn.fileno(), self._readable)
         try:
             async with asyncio.timeout(START_TIMEOUT_S):
-                reply = await self._request(None)
+                reply = await self._request((self._config, self._run_id))
         except TimeoutError as exc:
-            await self.stop()
+            await self._shutdown()
             raise SolverError(f"{self.name}: no answer within {START_TIMEOUT_S:g} s") from exc
         if reply != _READY:
-            await self.stop()
+            await self._shutdown()
             raise SolverError(f"{self.name}: did not start: {reply}")
 
     async def restart(self) -> None:
         """Replace a worker that died (or hangs) by a new one."""
-        await self.stop()
+        code = await self._shutdown()
+        log.warning("%s: the worker ended (%s); starting a new one", self.name, _exit(code))
         self._state.restarts += 1
         await self.start()
 
@@ -258,6 +262,10 @@ class ProcessSolver:
         return self._state.stats
 
     async def stop(self) -> None:
+        await self._shutdown()
+
+    async def _shutdown(self) -> int | None:
+        """Stop the worker (killed after `STOP_TIMEOUT_S`); its exit status, None if none ran."""
         conn, process = self._conn, self._process
         self._conn = self._process = None
         if conn is not None:
@@ -267,24 +275,25 @@ class ProcessSolver:
             conn.close()
         self._fail(SolverError(f"{self.name}: stopped"))
         if process is not None:
-            await asyncio.to_thread(process.join, STOP_TIMEOUT_S)
-            if process.is_alive():
+            try:
+                async with asyncio.timeout(STOP_TIMEOUT_S):
+                    await process.wait()
+            except TimeoutError:
                 log.warning("%s did not exit within %g s: killed", self.name, STOP_TIMEOUT_S)
                 process.kill()
-                await asyncio.to_thread(process.join)
-            process.close()
+                await process.wait()
+        return None if process is None else process.returncode
 
-    async def _request(self, cycles: list[CycleFrame] | None) -> object:
-        """Send ``cycles`` (None: only await the start-up reply) and await the reply."""
+    async def _request(self, message: object) -> object:
+        """Send ``message`` (a batch, or at start the configuration) and await the reply."""
         if self._conn is None:
             raise SolverError(f"{self.name}: not running")
         reply = self._reply = asyncio.get_running_loop().create_future()
-        if cycles is not None:
-            try:
-                self._conn.send(cycles)
-            except OSError as exc:  # the worker is gone
-                self._broken = True
-                self._fail(SolverError(f"{self.name}: {self._exit_reason()} ({exc})"))
+        try:
+            self._conn.send(message)
+        except OSError as exc:  # the worker is gone
+            self._broken = True
+            self._fail(SolverError(f"{self.name}: the worker is gone ({exc})"))
         return await reply
 
     def _readable(self) -> None:
@@ -294,7 +303,7 @@ class ProcessSolver:
         except (EOFError, OSError):
             asyncio.get_running_loop().remove_reader(self._conn.fileno())
             self._broken = True
-            self._fail(SolverError(f"{self.name}: {self._exit_reason()}"))
+            self._fail(SolverError(f"{self.name}: the worker closed its pipe"))
             return
         if self._reply is not None and not self._reply.done():
             self._reply.set_result(message)
@@ -303,16 +312,12 @@ class ProcessSolver:
         if self._reply is not None and not self._reply.done():
             self._reply.set_exception(error)
 
-    def _exit_reason(self) -> str:
-        process = self._process
-        if process is None:
-            return "worker gone"
-        code = process.exitcode  # None when the pipe closed a moment before the exit
-        if code is None:
-            return "worker closed its pipe"
-        if code < 0:
-            return f"worker killed by signal {-code}"
-        return f"worker exited with status {code}"
+
+
+def _exit(code: int | None) -> str:
+    if code is None:
+        return "never started"
+    return f"killed by signal {-code}" if code < 0 else f"exit status {code}"
 
 
 _READY = "ready"
@@ -324,11 +329,19 @@ class _Failed:
     trace: str
 
 
-def serve(conn: Connection, config: ServiceConfig, run_id: str) -> None:
-    """Worker process main: solve each batch received, until the pipe closes or says stop."""
+def serve(conn: Connection) -> None:
+    """Worker process main: the configuration first, then solve each batch received,
+    until the pipe closes or says stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
-    pipeline = Pipeline(config, run_id)
+    try:
+        config, run_id = conn.recv()
+        pipeline = Pipeline(config, run_id)
+    except (EOFError, OSError):
+        return
+    except Exception:  # a configuration this process cannot build: the service says why
+        conn.send(traceback.format_exc())
+        return
     conn.send(_READY)
     while True:
         try:
