@@ -148,10 +148,14 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
                 online = StatusPayload.model_validate_json(_payload(await sub.messages.get()))
                 assert online.state == "online"
                 await _notifications_until(notify, "WATCHDOG=1", seen)
+                workers = _solver_workers(proc.pid)
+                assert len(workers) == 1
                 proc.send_signal(signal.SIGTERM)
                 await _notifications_until(notify, "STOPPING=1", seen)
                 assert await proc.wait() == 0
                 offline = StatusPayload.model_validate_json(_payload(await sub.messages.get()))
+                for worker in workers:  # stopped by the service, not left behind
+                    await _exited(worker)
         finally:
             if proc.returncode is None:
                 proc.kill()
@@ -161,6 +165,66 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
     assert seen.index("READY=1") < seen.index("WATCHDOG=1") < seen.index("STOPPING=1")
     assert proc.stderr is not None
     assert b"Traceback" not in await proc.stderr.read()
+
+
+def _solver_workers(parent: int) -> list[int]:
+    """Pids of the solver worker processes whose parent is ``parent`` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:  # gone meanwhile
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and b"solver_worker" in cmdline:
+            out.append(int(entry.name))
+    return out
+
+
+async def _exited(pid: int) -> None:
+    """Return once process ``pid`` (not our child) has exited: its pidfd turns readable."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return
+    loop = asyncio.get_running_loop()
+    done = loop.create_future()
+    loop.add_reader(fd, done.set_result, None)
+    try:
+        await done
+    finally:
+        loop.remove_reader(fd)
+        os.close(fd)
+
+
+async def test_the_solver_worker_does_not_outlive_a_killed_service(
+    mosquitto: MosquittoBroker, tmp_path: Path
+) -> None:
+    """SIGKILL leaves the service no chance to stop its worker: the closed pipe must."""
+    notify = _notify_socket(tmp_path)
+    env = os.environ | {
+        "WMPS_MQTT__PORT": str(mosquitto.port),
+        "WMPS_INPUTS": json.dumps([{"kind": "udp", "bind": f"127.0.0.1:{free_udp_port()}"}]),
+        "NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
+    }
+    proc = await asyncio.create_subprocess_exec(
+        sys.executable, "-m", "wmps_acq.cli", "run", "--config", str(DEPLOY_CONFIG), env=env,
+    )  # fmt: skip
+    try:
+        async with asyncio.timeout(WAIT_S):
+            await _notifications_until(notify, "READY=1", [])
+            workers = _solver_workers(proc.pid)
+            assert len(workers) == 1  # [solver] workers = 1 by default
+            proc.kill()
+            await proc.wait()
+            await _exited(workers[0])
+    finally:
+        if proc.returncode is None:
+            proc.kill()
+            await proc.wait()
+        notify.close()
 
 
 def _payload(message: object) -> bytes:
