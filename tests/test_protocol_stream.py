@@ -14,17 +14,21 @@ from unittest.mock import patch
 
 import hypothesis.strategies as st
 import pytest
-from hypothesis import HealthCheck, assume, given, settings
+from hypothesis import HealthCheck, assume, example, given, settings
 
 from wmps_acq.protocol import (
     MAX_BUFFER,
     BatchDecoder,
     FrameAccounting,
+    Heartbeat,
+    Hello,
     InputStats,
     Message,
     StreamFramer,
+    Sweep,
     decode_datagrams,
     encode_frame,
+    encode_message,
     frame_datagram,
 )
 from wmps_acq.protocol import batch as batch_module
@@ -247,10 +251,75 @@ def test_datagram_batch_equals_one_by_one(groups: list[list[Piece]]) -> None:
 
 
 def test_clean_datagrams_take_the_vectorised_path() -> None:
-    datagrams = [encode_frame(0x10, bytes(30), s) * 2 for s in range(100)]
+    datagrams = [encode_frame(0x10, bytes(30), s) * 2 for s in range(1000)]
     assert sum(map(len, datagrams)) >= datagram_module.BATCH_MIN_BYTES
     stats = InputStats()
-    with patch.object(datagram_module, "frame_datagram", side_effect=AssertionError):
+    with patch.object(datagram_module, "decode_datagram", side_effect=AssertionError):
         out = decode_datagrams(datagrams, "p", FrameAccounting(), stats)
-    assert [len(f) for f, _ in out] == [2] * 100
-    assert (stats.datagrams, stats.frames_ok, stats.bytes_skipped) == (100, 200, 0)
+    assert [len(f) for f, _ in out] == [2] * 1000
+    assert (stats.datagrams, stats.frames_ok, stats.bytes_skipped) == (1000, 2000, 0)
+
+
+@st.composite
+def sequenced_datagrams(draw: st.DrawFn) -> list[bytes]:
+    """Datagrams as processors send them: mostly in-order SWEEPs of one processor, with
+    gaps, duplicates, reordering, wraps, other types, short, long and damaged frames."""
+    n_proc = draw(st.integers(1, 3))
+    # processors often count alike: a frame of another one must not pass for the next in order
+    seqs = [draw(st.sampled_from([0, 1, 2, 0xFFFE, 0xFFFF])) for _ in range(n_proc)]
+    datagrams: list[bytes] = []
+    for _ in range(draw(st.integers(1, 6))):
+        parts: list[bytes] = []
+        p = draw(st.integers(0, n_proc - 1))
+        for _ in range(draw(st.integers(0, 9))):
+            if draw(st.integers(0, 5)) == 0:
+                p = draw(st.integers(0, n_proc - 1))
+            step = draw(st.sampled_from([1] * 8 + [0, 2, 7, -1, -3, 2000, 40000]))
+            seqs[p] = seq = (seqs[p] + step) & 0xFFFF
+            kind = draw(st.sampled_from(["sweep"] * 8 + ["hello", "hb", "odd", "long", "bad"]))
+            sweep = Sweep(p, 1, 2, seq, seq * 10, 5, 6, 7, 3, 9)
+            if kind == "hello":
+                frame = encode_message(Hello(p, 1, 1000, 4), seq)
+            elif kind == "hb":
+                frame = encode_message(Heartbeat(p, seq, 0, 0), seq)
+            elif kind == "odd":  # an unknown type, or a SWEEP too short for its fields
+                frame = encode_frame(draw(st.sampled_from([0x7F, 0x10])), bytes([p, 0]), seq)
+            elif kind == "long":  # a longer SWEEP payload is decoded from its prefix
+                frame = encode_frame(0x10, encode_message(sweep, seq)[8:-2] + b"xy", seq)
+            else:
+                frame = encode_message(sweep, seq)
+                if kind == "bad":
+                    frame = frame[: draw(st.integers(0, len(frame) - 1))] + b"\x00" * 40
+            parts.append(frame)
+        datagrams.append(b"".join(parts))
+    return datagrams
+
+
+#: Another processor's frame whose seq follows the previous frame's: not an in-order run.
+_TWO_ALIKE = [
+    encode_message(Sweep(0, 1, 2, 3, 4, 5, 6, 7, 3, 9), 1)
+    + encode_message(Sweep(1, 1, 2, 3, 4, 5, 6, 7, 3, 9), 2)
+]
+
+
+@PROPERTY
+@given(sequenced_datagrams(), st.sampled_from([0, 4, 1024]), st.sampled_from([1, 2, 256]))
+@example(_TWO_ALIKE, 1024, 256)
+def test_fused_datagram_path_equals_general_path(
+    datagrams: list[bytes], window: int, max_processors: int
+) -> None:
+    """`decode_datagram`'s fused SWEEP path against `frame_datagram` + `FrameAccounting.decode`
+    (the per-datagram rule and accounting it replaces for valid SWEEPs)."""
+    fused_acc, fused_stats = FrameAccounting(window, max_processors), InputStats()
+    ref_acc, ref_stats = FrameAccounting(window, max_processors), InputStats()
+    for datagram in datagrams:
+        frames = frame_datagram(datagram, ref_stats)
+        messages = [m for f in frames if (m := ref_acc.decode(f, "peer", ref_stats)) is not None]
+        got = datagram_module.decode_datagram(datagram, "peer", fused_acc, fused_stats)
+        assert got == (frames, messages)
+        assert [type(m) for m in got[1]] == [type(m) for m in messages]
+    assert fused_stats == ref_stats
+    assert fused_acc.as_dict() == ref_acc.as_dict()
+    assert fused_acc.untracked_frames == ref_acc.untracked_frames
+    for pid, proc in ref_acc.processors.items():  # the state later frames are judged by
+        assert fused_acc.processors[pid].sequence._missing == proc.sequence._missing

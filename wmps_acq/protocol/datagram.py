@@ -7,24 +7,58 @@ skipped, nothing rejected, nothing left over, and every datagram boundary is a
 frame boundary), both rules give the same frames; then the vectorised batch
 path decodes all of them in one go. Otherwise, and for batches too small to
 repay the batch path's fixed cost, each datagram is decoded alone.
+
+Decoding one datagram alone is the live service's usual case (a sender's
+batch is 1-8 datagrams of ~8 frames), so its common frame, a whole valid
+SWEEP, takes a fused path: one `struct` unpack reads the header and the
+payload, one `binascii.crc_hqx` checks it, and the accounting goes straight to
+the processor's counters. That is what `frame_datagram` + `FrameAccounting.decode`
+do for such a frame, without their dozen calls per frame (the per-frame call
+overhead was most of the service's decoding cost). Every other frame, valid
+or not, goes through those general functions, so there is one definition of
+the receiver rules; the fast path only ever accepts frames they accept.
 """
 
 from __future__ import annotations
 
+import binascii
+import struct
+
 import numpy as np
 
 from wmps_acq.protocol.batch import BatchResult, decode_located, locate_frames
-from wmps_acq.protocol.messages import Message
-from wmps_acq.protocol.stats import FrameAccounting, InputStats
-from wmps_acq.protocol.stream import frame_datagram
+from wmps_acq.protocol.decode import FrameCheck, check_frame
+from wmps_acq.protocol.messages import (
+    CRC_SIZE,
+    HEADER,
+    HEADER_SIZE,
+    MAX_PAYLOAD,
+    SYNC,
+    VERSION,
+    Message,
+    MessageType,
+    Sweep,
+)
+from wmps_acq.protocol.stats import FrameAccounting, InputStats, ProcessorStats
+from wmps_acq.protocol.stream import count_reject
 
 DatagramContent = tuple[list[bytes], list[Message]]
 
-#: The batch path costs ~0.2 ms per call whatever its size and ~2 us per frame, the
-#: per-datagram path ~4 us per frame: below this many bytes (~150 frames) the latter wins.
-BATCH_MIN_BYTES = 6144
+#: The batch path costs ~0.25 ms per call whatever its size and ~1.1 us per frame (mostly
+#: building the `Sweep` objects), the per-datagram path ~1.1 us per frame: below this many
+#: bytes (~1600 frames, a backlog the live service rarely has) the latter wins.
+BATCH_MIN_BYTES = 65536
 
 _CLEAN_FIELDS = ("crc_errors", "bad_length", "bad_version", "bytes_skipped")
+
+#: Header and SWEEP payload of one frame in one unpack: sync, version, type, length, seq,
+#: then `Sweep`'s fields in order (both layouts are little-endian and unpadded).
+_SWEEP_FRAME = struct.Struct(HEADER.format + Sweep.LAYOUT.format.lstrip("<"))
+_SWEEP_FIELDS_AT = len(HEADER.unpack(bytes(HEADER_SIZE)))
+#: The smallest whole SWEEP frame; fewer bytes left cannot hold one.
+_MIN_SWEEP_FRAME = _SWEEP_FRAME.size + CRC_SIZE
+_SWEEP_TYPE = int(MessageType.SWEEP)  # a plain int key in `ProcessorStats.frames`
+_SWEEP_PAYLOAD = Sweep.LAYOUT.size
 
 
 def decode_datagrams(
@@ -35,12 +69,92 @@ def decode_datagrams(
         fast = _decode_clean(datagrams, source, accounting, stats)
         if fast is not None:
             return fast
-    out: list[DatagramContent] = []
-    for datagram in datagrams:
-        frames = frame_datagram(datagram, stats)
-        messages = [m for f in frames if (m := accounting.decode(f, source, stats)) is not None]
-        out.append((frames, messages))
-    return out
+    return [decode_datagram(d, source, accounting, stats) for d in datagrams]
+
+
+def decode_datagram(
+    data: bytes, source: str, accounting: FrameAccounting, stats: InputStats
+) -> DatagramContent:
+    """(valid frames, messages) of one datagram: `frame_datagram`, then
+    `FrameAccounting.decode` of each frame, with whole valid SWEEPs on the fused path."""
+    end = len(data)
+    stats.datagrams += 1
+    stats.bytes_in += end
+    frames: list[bytes] = []
+    messages: list[Message] = []
+    unpack, crc_hqx, at = _SWEEP_FRAME.unpack_from, binascii.crc_hqx, _SWEEP_FIELDS_AT
+    # The processor of the previous fused SWEEP (consecutive frames nearly always share it)
+    # and its in-order run: `run` frames with the seqs after its tracker's newest one, not
+    # yet counted (`_count_run` adds them, as that many in-order `observe` calls would).
+    pid_cached = -1
+    proc: ProcessorStats | None = None
+    run = 0
+    expect = -1
+    pos = 0
+    while pos < end:
+        if end - pos >= _MIN_SWEEP_FRAME:
+            f = unpack(data, pos)
+            stop = pos + HEADER_SIZE + f[3]  # where the CRC starts
+            if (
+                f[2] == _SWEEP_TYPE
+                and f[0] == SYNC
+                and f[1] == VERSION
+                and _SWEEP_PAYLOAD <= f[3] <= MAX_PAYLOAD
+                and stop + CRC_SIZE <= end
+                and crc_hqx(data[pos + 2 : stop], 0xFFFF) == data[stop] | data[stop + 1] << 8
+            ):
+                frames.append(data[pos : stop + CRC_SIZE])
+                messages.append(Sweep(*f[at:]))
+                pos = stop + CRC_SIZE
+                if f[4] == expect and f[at] == pid_cached:
+                    run += 1
+                    expect = (expect + 1) & 0xFFFF
+                    continue
+                if run:
+                    _count_run(proc, run)
+                    run = 0
+                pid = f[at]
+                if pid != pid_cached:
+                    pid_cached = pid
+                    proc = accounting.processor(pid)
+                    if proc is not None:
+                        accounting.note_source(source, pid)
+                if proc is None:
+                    accounting.untracked_frames += 1
+                    expect = -1
+                else:
+                    proc.frames[_SWEEP_TYPE] += 1
+                    tracker = proc.sequence
+                    tracker.observe(f[4])
+                    last = tracker.last_seq
+                    expect = -1 if last is None else (last + 1) & 0xFFFF
+                continue
+        if run:  # the general path may account this processor too: count the run first
+            _count_run(proc, run)
+            run = 0
+        expect = -1
+        check, size = check_frame(data, pos)
+        if check is not FrameCheck.OK:
+            count_reject(stats, check)
+            stats.bytes_skipped += end - pos
+            break
+        frame = data[pos : pos + size]
+        frames.append(frame)
+        pos += size
+        message = accounting.decode(frame, source, stats)
+        if message is not None:
+            messages.append(message)
+    if run:
+        _count_run(proc, run)
+    stats.frames_ok += len(frames)
+    return frames, messages
+
+
+def _count_run(proc: ProcessorStats | None, run: int) -> None:
+    """Account ``run`` in-order SWEEPs of ``proc`` (which `decode_datagram` has seen)."""
+    assert proc is not None
+    proc.frames[_SWEEP_TYPE] += run
+    proc.sequence.skip_in_order(run)
 
 
 def _decode_clean(
