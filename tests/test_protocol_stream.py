@@ -254,7 +254,7 @@ def test_clean_datagrams_take_the_vectorised_path() -> None:
     datagrams = [encode_frame(0x10, bytes(30), s) * 2 for s in range(1000)]
     assert sum(map(len, datagrams)) >= datagram_module.BATCH_MIN_BYTES
     stats = InputStats()
-    with patch.object(datagram_module, "decode_datagram", side_effect=AssertionError):
+    with patch.object(datagram_module, "decode_each", side_effect=AssertionError):
         out = decode_datagrams(datagrams, "p", FrameAccounting(), stats)
     assert [len(f) for f, _ in out] == [2] * 1000
     assert (stats.datagrams, stats.frames_ok, stats.bytes_skipped) == (1000, 2000, 0)
@@ -303,21 +303,29 @@ _TWO_ALIKE = [
 
 
 @PROPERTY
-@given(sequenced_datagrams(), st.sampled_from([0, 4, 1024]), st.sampled_from([1, 2, 256]))
-@example(_TWO_ALIKE, 1024, 256)
+@given(
+    sequenced_datagrams(),
+    st.sampled_from([0, 4, 1024]),
+    st.sampled_from([1, 2, 256]),
+    st.integers(0, 6),
+)
+@example(_TWO_ALIKE, 1024, 256, 1)
 def test_fused_datagram_path_equals_general_path(
-    datagrams: list[bytes], window: int, max_processors: int
+    datagrams: list[bytes], window: int, max_processors: int, split: int
 ) -> None:
-    """`decode_datagram`'s fused SWEEP path against `frame_datagram` + `FrameAccounting.decode`
-    (the per-datagram rule and accounting it replaces for valid SWEEPs)."""
+    """`decode_each`'s fused SWEEP path against `frame_datagram` + `FrameAccounting.decode`
+    (the per-datagram rule and accounting it replaces for valid SWEEPs), over several calls."""
     fused_acc, fused_stats = FrameAccounting(window, max_processors), InputStats()
     ref_acc, ref_stats = FrameAccounting(window, max_processors), InputStats()
-    for datagram in datagrams:
-        frames = frame_datagram(datagram, ref_stats)
-        messages = [m for f in frames if (m := ref_acc.decode(f, "peer", ref_stats)) is not None]
-        got = datagram_module.decode_datagram(datagram, "peer", fused_acc, fused_stats)
-        assert got == (frames, messages)
-        assert [type(m) for m in got[1]] == [type(m) for m in messages]
+    for batch in (datagrams[:split], datagrams[split:]):
+        expected: list[tuple[list[bytes], list[Message]]] = []
+        for datagram in batch:
+            frames = frame_datagram(datagram, ref_stats)
+            decoded = [ref_acc.decode(f, "peer", ref_stats) for f in frames]
+            expected.append((frames, [m for m in decoded if m is not None]))
+        got = datagram_module.decode_each(batch, "peer", fused_acc, fused_stats)
+        assert got == expected
+        assert [type(m) for _, ms in got for m in ms] == [type(m) for _, ms in expected for m in ms]
     assert fused_stats == ref_stats
     assert fused_acc.as_dict() == ref_acc.as_dict()
     assert fused_acc.untracked_frames == ref_acc.untracked_frames

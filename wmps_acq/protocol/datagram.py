@@ -10,8 +10,8 @@ repay the batch path's fixed cost, each datagram is decoded alone.
 
 Decoding one datagram alone is the live service's usual case (a sender's
 batch is 1-8 datagrams of ~8 frames), so its common frame, a whole valid
-SWEEP, takes a fused path: one `struct` unpack reads the header and the
-payload, one `binascii.crc_hqx` checks it, and the accounting goes straight to
+SWEEP of the usual size, takes a fused path: one `struct` unpack reads the
+header, payload and CRC, one `binascii.crc_hqx` checks it, and the accounting goes straight to
 the processor's counters. That is what `frame_datagram` + `FrameAccounting.decode`
 do for such a frame, without their dozen calls per frame (the per-frame call
 overhead was most of the service's decoding cost). Every other frame, valid
@@ -30,9 +30,7 @@ from wmps_acq.protocol.batch import BatchResult, decode_located, locate_frames
 from wmps_acq.protocol.decode import FrameCheck, check_frame
 from wmps_acq.protocol.messages import (
     CRC_SIZE,
-    HEADER,
     HEADER_SIZE,
-    MAX_PAYLOAD,
     SYNC,
     VERSION,
     Message,
@@ -51,14 +49,15 @@ BATCH_MIN_BYTES = 65536
 
 _CLEAN_FIELDS = ("crc_errors", "bad_length", "bad_version", "bytes_skipped")
 
-#: Header and SWEEP payload of one frame in one unpack: sync, version, type, length, seq,
-#: then `Sweep`'s fields in order (both layouts are little-endian and unpadded).
-_SWEEP_FRAME = struct.Struct(HEADER.format + Sweep.LAYOUT.format.lstrip("<"))
-_SWEEP_FIELDS_AT = len(HEADER.unpack(bytes(HEADER_SIZE)))
-#: The smallest whole SWEEP frame; fewer bytes left cannot hold one.
-_MIN_SWEEP_FRAME = _SWEEP_FRAME.size + CRC_SIZE
-_SWEEP_TYPE = int(MessageType.SWEEP)  # a plain int key in `ProcessorStats.frames`
+#: A whole SWEEP frame with the usual 30-byte payload in one unpack: sync + version + type,
+#: length, seq, `Sweep`'s fields in order, CRC (all little-endian and unpadded, as on the wire).
+_SWEEP_FRAME = struct.Struct("<4sHH" + Sweep.LAYOUT.format.lstrip("<") + "H")
+_SWEEP_FRAME_SIZE = _SWEEP_FRAME.size
+_SWEEP_PREFIX = SYNC + bytes([VERSION, MessageType.SWEEP])
 _SWEEP_PAYLOAD = Sweep.LAYOUT.size
+_SWEEP_CRC_END = HEADER_SIZE + _SWEEP_PAYLOAD  # the CRC covers [2, this)
+_SWEEP_TYPE = int(MessageType.SWEEP)  # a plain int key in `ProcessorStats.frames`
+assert _SWEEP_FRAME_SIZE == HEADER_SIZE + _SWEEP_PAYLOAD + CRC_SIZE
 
 
 def decode_datagrams(
@@ -69,89 +68,90 @@ def decode_datagrams(
         fast = _decode_clean(datagrams, source, accounting, stats)
         if fast is not None:
             return fast
-    return [decode_datagram(d, source, accounting, stats) for d in datagrams]
+    return decode_each(datagrams, source, accounting, stats)
 
 
-def decode_datagram(
-    data: bytes, source: str, accounting: FrameAccounting, stats: InputStats
-) -> DatagramContent:
-    """(valid frames, messages) of one datagram: `frame_datagram`, then
-    `FrameAccounting.decode` of each frame, with whole valid SWEEPs on the fused path."""
-    end = len(data)
-    stats.datagrams += 1
-    stats.bytes_in += end
-    frames: list[bytes] = []
-    messages: list[Message] = []
-    unpack, crc_hqx, at = _SWEEP_FRAME.unpack_from, binascii.crc_hqx, _SWEEP_FIELDS_AT
-    # The processor of the previous fused SWEEP (consecutive frames nearly always share it)
-    # and its in-order run: `run` frames with the seqs after its tracker's newest one, not
-    # yet counted (`_count_run` adds them, as that many in-order `observe` calls would).
+def decode_each(
+    datagrams: list[bytes], source: str, accounting: FrameAccounting, stats: InputStats
+) -> list[DatagramContent]:
+    """Each datagram alone: `frame_datagram`, then `FrameAccounting.decode` of each frame,
+    with whole valid SWEEPs on the fused path."""
+    out: list[DatagramContent] = []
+    unpack, crc_hqx = _SWEEP_FRAME.unpack_from, binascii.crc_hqx
+    # The processor of the previous fused SWEEP (consecutive frames nearly always share it,
+    # across datagrams too) and its in-order run: `run` frames with the seqs after its
+    # tracker's newest one, not yet counted (`_count_run` adds them, as that many in-order
+    # `observe` calls would; nothing else reads the counters before it does).
     pid_cached = -1
     proc: ProcessorStats | None = None
     run = 0
     expect = -1
-    pos = 0
-    while pos < end:
-        if end - pos >= _MIN_SWEEP_FRAME:
-            f = unpack(data, pos)
-            stop = pos + HEADER_SIZE + f[3]  # where the CRC starts
-            if (
-                f[2] == _SWEEP_TYPE
-                and f[0] == SYNC
-                and f[1] == VERSION
-                and _SWEEP_PAYLOAD <= f[3] <= MAX_PAYLOAD
-                and stop + CRC_SIZE <= end
-                and crc_hqx(data[pos + 2 : stop], 0xFFFF) == data[stop] | data[stop + 1] << 8
-            ):
-                frames.append(data[pos : stop + CRC_SIZE])
-                messages.append(Sweep(*f[at:]))
-                pos = stop + CRC_SIZE
-                if f[4] == expect and f[at] == pid_cached:
-                    run += 1
-                    expect = (expect + 1) & 0xFFFF
+    for data in datagrams:
+        end = len(data)
+        stats.datagrams += 1
+        stats.bytes_in += end
+        frames: list[bytes] = []
+        messages: list[Message] = []
+        add_frame, add_message = frames.append, messages.append
+        pos = 0
+        while pos < end:
+            if end - pos >= _SWEEP_FRAME_SIZE:
+                f = unpack(data, pos)
+                if (
+                    f[0] == _SWEEP_PREFIX
+                    and f[1] == _SWEEP_PAYLOAD
+                    and crc_hqx(data[pos + 2 : pos + _SWEEP_CRC_END], 0xFFFF) == f[13]
+                ):
+                    add_frame(data[pos : pos + _SWEEP_FRAME_SIZE])
+                    add_message(Sweep(*f[3:13]))
+                    pos += _SWEEP_FRAME_SIZE
+                    if f[2] == expect and f[3] == pid_cached:
+                        run += 1
+                        expect = (expect + 1) & 0xFFFF
+                        continue
+                    if run:
+                        _count_run(proc, run)
+                        run = 0
+                    pid = f[3]
+                    if pid != pid_cached:
+                        pid_cached = pid
+                        proc = accounting.processor(pid)
+                        if proc is not None:
+                            accounting.note_source(source, pid)
+                    if proc is None:
+                        accounting.untracked_frames += 1
+                        expect = -1
+                    else:
+                        proc.frames[_SWEEP_TYPE] += 1
+                        tracker = proc.sequence
+                        tracker.observe(f[2])
+                        last = tracker.last_seq
+                        expect = -1 if last is None else (last + 1) & 0xFFFF
                     continue
-                if run:
-                    _count_run(proc, run)
-                    run = 0
-                pid = f[at]
-                if pid != pid_cached:
-                    pid_cached = pid
-                    proc = accounting.processor(pid)
-                    if proc is not None:
-                        accounting.note_source(source, pid)
-                if proc is None:
-                    accounting.untracked_frames += 1
-                    expect = -1
-                else:
-                    proc.frames[_SWEEP_TYPE] += 1
-                    tracker = proc.sequence
-                    tracker.observe(f[4])
-                    last = tracker.last_seq
-                    expect = -1 if last is None else (last + 1) & 0xFFFF
-                continue
-        if run:  # the general path may account this processor too: count the run first
-            _count_run(proc, run)
-            run = 0
-        expect = -1
-        check, size = check_frame(data, pos)
-        if check is not FrameCheck.OK:
-            count_reject(stats, check)
-            stats.bytes_skipped += end - pos
-            break
-        frame = data[pos : pos + size]
-        frames.append(frame)
-        pos += size
-        message = accounting.decode(frame, source, stats)
-        if message is not None:
-            messages.append(message)
+            if run:  # the general path may account this processor too: count the run first
+                _count_run(proc, run)
+                run = 0
+            expect = -1
+            check, size = check_frame(data, pos)
+            if check is not FrameCheck.OK:
+                count_reject(stats, check)
+                stats.bytes_skipped += end - pos
+                break
+            frame = data[pos : pos + size]
+            add_frame(frame)
+            pos += size
+            message = accounting.decode(frame, source, stats)
+            if message is not None:
+                add_message(message)
+        stats.frames_ok += len(frames)
+        out.append((frames, messages))
     if run:
         _count_run(proc, run)
-    stats.frames_ok += len(frames)
-    return frames, messages
+    return out
 
 
 def _count_run(proc: ProcessorStats | None, run: int) -> None:
-    """Account ``run`` in-order SWEEPs of ``proc`` (which `decode_datagram` has seen)."""
+    """Account ``run`` in-order SWEEPs of ``proc`` (which `decode_each` has seen)."""
     assert proc is not None
     proc.frames[_SWEEP_TYPE] += run
     proc.sequence.skip_in_order(run)
