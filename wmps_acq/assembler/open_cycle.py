@@ -6,6 +6,9 @@ and turned into the frame's arrays once, vectorised, when it is released.
 
 from __future__ import annotations
 
+import struct
+from itertools import chain
+
 import numpy as np
 
 from wmps_acq.assembler.model import CycleFrame, ReceiverId
@@ -13,6 +16,7 @@ from wmps_acq.assembler.model import CycleFrame, ReceiverId
 #: Row layout of one accepted sweep inside an open cycle (converted to arrays on close).
 #: (receiver, transmitter, t_sync_s, dt1_ticks, dt2_ticks, s_per_tick, period_s, flags, quality)
 Row = tuple[int, int, float, int, int, float, float, int, int]
+ROW_FIELDS = 9
 
 
 class OpenCycle:
@@ -59,7 +63,11 @@ class OpenCycle:
         Rows are sorted by (receiver, transmitter, t_sync); a plane whose delay is a full
         period or more is marked invalid (spec 1).
         """
-        a = np.array(self.rows, dtype=np.float64).reshape(-1, 9)
+        # Packing the rows as doubles and viewing the bytes gives the array np.array(rows)
+        # would, at about two thirds of its cost (it converts element by element).
+        rows = self.rows
+        packed = struct.pack(f"{ROW_FIELDS * len(rows)}d", *chain.from_iterable(rows))
+        a = np.frombuffer(packed, dtype=np.float64).reshape(-1, ROW_FIELDS)
         a = a[np.lexsort((a[:, 2], a[:, 1], a[:, 0]))]
         receiver = a[:, 0].astype(np.int64)
         transmitter = a[:, 1].astype(np.int64)
@@ -70,9 +78,11 @@ class OpenCycle:
         known = period > 0.0
         bit1 = (flags & 1) != 0
         bit2 = (flags & 2) != 0
-        valid1 = bit1 & ~(known & (dt1 >= period))
-        valid2 = bit2 & ~(known & (dt2 >= period))
-        n_invalid = int(np.count_nonzero(bit1 & ~valid1)) + int(np.count_nonzero(bit2 & ~valid2))
+        invalid1 = bit1 & known & (dt1 >= period)
+        invalid2 = bit2 & known & (dt2 >= period)
+        valid1 = bit1 & ~invalid1
+        valid2 = bit2 & ~invalid2
+        n_invalid = int(np.count_nonzero(invalid1)) + int(np.count_nonzero(invalid2))
         seen = frozenset((receiver * 256 + transmitter).tolist())
         missing = tuple(sorted((rt >> 8, rt & 255) for rt in self.expected - seen))
         frame = CycleFrame(
