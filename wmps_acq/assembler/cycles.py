@@ -133,8 +133,11 @@ class ObjectCycles:
         if seg is None:
             out += self._warm_up(tx, t, period_s, ph, new_rev)
             return
-        if tx != seg.ref and t >= seg.t_from:  # the common case, inlined
-            k = seg.anchor_k + math.floor((t - seg.anchor_t) / seg.period)
+        # `_index_of` for the newest segment (nearly every sweep), inlined; a reference
+        # strobe is the boundary itself, so it is placed by rounding (half a period on)
+        ts = t if tx != seg.ref else t + 0.5 * seg.period
+        if ts >= seg.t_from:
+            k = seg.anchor_k + math.floor((ts - seg.anchor_t) / seg.period)
         else:
             k_or_none = self._index_of(tx, t)
             if k_or_none is None:
