@@ -190,29 +190,48 @@ def test_lost_sweep_closes_at_the_deadline_and_not_before() -> None:
     assert [g.index for g in released] == list(range(f.index, f.index + len(released)))
 
 
-def test_cycle_rows_convert_as_numpy_would() -> None:
-    """`OpenCycle.to_frame` packs its rows with `struct`; the arrays must be those that
-    ``np.array(rows, dtype=float64)`` gives, for any number type a row may hold."""
+_TYPED_ROWS = [  # as `Row` says: the packed fast path
+    (1, 2, 0.55, 2**40 + 1, 7, 1e-8, 0.02, 3, 200),
+    (0, 2, 0.51, np.int64(5), True, 1 / 3, 0.0, np.uint8(1), 0),
+    (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2, 9),
+    (0, 1, 0.52, 1, 2, 1e-8, 0.02, 3, 9),  # same strobe: stays after its twin (stable sort)
+]
+_ODD_ROWS = [  # a float and an out-of-range int where `Row` has ints: the float fallback
+    (1, 2, 0.55, 2**70, 7.5, 1e-8, 0.02, 3, 200),
+    (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2.0, 9),
+]
+
+
+@pytest.mark.parametrize("rows", [_TYPED_ROWS, _ODD_ROWS])
+def test_cycle_rows_convert_as_numpy_would(rows: list[tuple[object, ...]]) -> None:
+    """`OpenCycle.to_frame` packs its rows with `struct`; the frame must be what converting
+    them with ``np.array(rows, dtype=float64)`` gives, for any number type a row may hold."""
     from wmps_acq.assembler.open_cycle import OpenCycle
 
     cyc = OpenCycle(3, 1, 0.5, 0.6, 10.0)
-    cyc.rows = [
-        (1, 2, 0.55, 2**40 + 1, 7, 1e-8, 0.02, 3, 200),
-        (0, 2, 0.51, np.int64(5), True, 1 / 3, 0.0, np.uint8(1), 0),  # type: ignore[list-item]
-        (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2, 9),
-    ]
+    cyc.rows = rows  # type: ignore[assignment]
     frame, seen, n_invalid = cyc.to_frame("a", "object", ((1, 1), (1, 2)), 1)
-    a = np.array(cyc.rows, dtype=np.float64)
+    a = np.array(rows, dtype=np.float64)
     a = a[np.lexsort((a[:, 2], a[:, 1], a[:, 0]))]
-    assert frame.receiver.tolist() == [0, 0, 1]
-    assert frame.transmitter.tolist() == [1, 2, 2]
-    assert frame.t_sync_s.tobytes() == a[:, 2].tobytes()
-    assert frame.dt1_s.tobytes() == (a[:, 3] * a[:, 5]).tobytes()
-    assert frame.dt2_s.tobytes() == (a[:, 4] * a[:, 5]).tobytes()
-    # dt2 of the first sorted row and dt1 of the last are a period or more: invalid
-    assert frame.valid1.tolist() == [False, True, False]
-    assert frame.valid2.tolist() == [False, False, True]
-    assert n_invalid == 2
-    assert seen == {1, 2, 258}
-    assert frame.quality.tolist() == [9, 0, 200]
-    assert frame.weak.tolist() == [False, False, False]
+    flags = a[:, 7].astype(np.int64)
+    dt1, dt2, period = a[:, 3] * a[:, 5], a[:, 4] * a[:, 5], a[:, 6]
+    invalid1 = ((flags & 1) != 0) & (period > 0) & (dt1 >= period)
+    invalid2 = ((flags & 2) != 0) & (period > 0) & (dt2 >= period)
+    expected = {
+        "receiver": a[:, 0].astype(np.int64),
+        "transmitter": a[:, 1].astype(np.int64),
+        "t_sync_s": a[:, 2].copy(),
+        "dt1_s": dt1,
+        "dt2_s": dt2,
+        "period_s": period.copy(),
+        "valid1": ((flags & 1) != 0) & ~invalid1,
+        "valid2": ((flags & 2) != 0) & ~invalid2,
+        "weak": (flags & 4) != 0,
+        "quality": a[:, 8].astype(np.uint8),
+    }
+    for name, want in expected.items():
+        got = getattr(frame, name)
+        assert got.dtype == want.dtype, name
+        assert got.tobytes() == want.tobytes(), name
+    assert n_invalid == int(np.count_nonzero(invalid1) + np.count_nonzero(invalid2))
+    assert seen == frozenset((expected["receiver"] * 256 + expected["transmitter"]).tolist())

@@ -7,16 +7,39 @@ and turned into the frame's arrays once, vectorised, when it is released.
 from __future__ import annotations
 
 import struct
-from itertools import chain
+from itertools import starmap
 
 import numpy as np
+import numpy.typing as npt
 
 from wmps_acq.assembler.model import CycleFrame, ReceiverId
 
 #: Row layout of one accepted sweep inside an open cycle (converted to arrays on close).
 #: (receiver, transmitter, t_sync_s, dt1_ticks, dt2_ticks, s_per_tick, period_s, flags, quality)
 Row = tuple[int, int, float, int, int, float, float, int, int]
-ROW_FIELDS = 9
+_ROW_NAMES = ("receiver", "transmitter", "t", "dt1", "dt2", "scale", "period", "flags", "quality")
+#: `Row` packed as it is typed (int64 and double) and viewed as a record: ~2.5 times cheaper
+#: than ``np.array(rows)``, which converts element by element.
+_ROW = struct.Struct("<qqdqqddqq")
+_ROW_DTYPE = np.dtype(
+    list(
+        zip(
+            _ROW_NAMES, ["<i8", "<i8", "<f8", "<i8", "<i8", "<f8", "<f8", "<i8", "<i8"], strict=True
+        )
+    )
+)
+#: The same record with every field a double: rows that do not fit `_ROW` (a hand-made
+#: sweep with a float or an out-of-range int) convert as ``np.array(rows, float64)`` does.
+_FLOAT_ROW_DTYPE = np.dtype([(n, "<f8") for n in _ROW_NAMES])
+
+
+def _records(rows: list[Row]) -> npt.NDArray[np.void]:
+    """The rows as a record array (fields named `_ROW_NAMES`)."""
+    try:
+        return np.frombuffer(b"".join(starmap(_ROW.pack, rows)), dtype=_ROW_DTYPE)
+    except struct.error:
+        floats = np.array(rows, dtype=np.float64).reshape(-1, len(_ROW_NAMES))
+        return floats.view(_FLOAT_ROW_DTYPE).reshape(-1)
 
 
 class OpenCycle:
@@ -63,18 +86,14 @@ class OpenCycle:
         Rows are sorted by (receiver, transmitter, t_sync); a plane whose delay is a full
         period or more is marked invalid (spec 1).
         """
-        # Packing the rows as doubles and viewing the bytes gives the array np.array(rows)
-        # would, at about two thirds of its cost (it converts element by element).
-        rows = self.rows
-        packed = struct.pack(f"{ROW_FIELDS * len(rows)}d", *chain.from_iterable(rows))
-        a = np.frombuffer(packed, dtype=np.float64).reshape(-1, ROW_FIELDS)
-        a = a[np.lexsort((a[:, 2], a[:, 1], a[:, 0]))]
-        receiver = a[:, 0].astype(np.int64)
-        transmitter = a[:, 1].astype(np.int64)
-        flags = a[:, 7].astype(np.int64)
-        period = a[:, 6]
-        dt1 = a[:, 3] * a[:, 5]
-        dt2 = a[:, 4] * a[:, 5]
+        a = _records(self.rows)
+        a = a[np.lexsort((a["t"], a["transmitter"], a["receiver"]))]
+        receiver = a["receiver"].astype(np.int64)
+        transmitter = a["transmitter"].astype(np.int64)
+        flags = a["flags"].astype(np.int64)
+        period = a["period"].copy()
+        dt1 = a["dt1"] * a["scale"]
+        dt2 = a["dt2"] * a["scale"]
         known = period > 0.0
         bit1 = (flags & 1) != 0
         bit2 = (flags & 2) != 0
@@ -93,14 +112,14 @@ class OpenCycle:
             t_end_s=self.t_end,
             receiver=receiver,
             transmitter=transmitter,
-            t_sync_s=a[:, 2].copy(),
+            t_sync_s=a["t"].copy(),
             dt1_s=dt1,
             dt2_s=dt2,
-            period_s=period.copy(),
+            period_s=period,
             valid1=valid1,
             valid2=valid2,
             weak=(flags & 4) != 0,
-            quality=a[:, 8].astype(np.uint8),
+            quality=a["quality"].astype(np.uint8),
             complete=self.complete,
             n_expected=self.n_expected,
             missing=missing,
