@@ -323,8 +323,10 @@ def test_fused_datagram_path_equals_general_path(
             frames = frame_datagram(datagram, ref_stats)
             decoded = [ref_acc.decode(f, "peer", ref_stats) for f in frames]
             expected.append((frames, [m for m in decoded if m is not None]))
-        got = datagram_module.decode_each(batch, "peer", fused_acc, fused_stats)
+        buffers = [memoryview(d) if i % 2 else d for i, d in enumerate(batch)]
+        got = datagram_module.decode_each(buffers, "peer", fused_acc, fused_stats)
         assert got == expected
+        assert all(type(f) is bytes for frames, _ in got for f in frames)
         assert [type(m) for _, ms in got for m in ms] == [type(m) for _, ms in expected for m in ms]
     assert fused_stats == ref_stats
     assert fused_acc.as_dict() == ref_acc.as_dict()

@@ -23,11 +23,12 @@ from __future__ import annotations
 
 import binascii
 import struct
+from collections.abc import Sequence
 
 import numpy as np
 
 from wmps_acq.protocol.batch import BatchResult, decode_located, locate_frames
-from wmps_acq.protocol.decode import FrameCheck, check_frame
+from wmps_acq.protocol.decode import Buffer, FrameCheck, check_frame
 from wmps_acq.protocol.messages import (
     CRC_SIZE,
     HEADER_SIZE,
@@ -72,7 +73,7 @@ def decode_datagrams(
 
 
 def decode_each(
-    datagrams: list[bytes], source: str, accounting: FrameAccounting, stats: InputStats
+    datagrams: Sequence[Buffer], source: str, accounting: FrameAccounting, stats: InputStats
 ) -> list[DatagramContent]:
     """Each datagram alone: `frame_datagram`, then `FrameAccounting.decode` of each frame,
     with whole valid SWEEPs on the fused path."""
@@ -87,6 +88,8 @@ def decode_each(
     run = 0
     expect = -1
     for data in datagrams:
+        if not isinstance(data, bytes):  # frames are slices of it, and must be bytes
+            data = bytes(data)
         end = len(data)
         stats.datagrams += 1
         stats.bytes_in += end
