@@ -8,15 +8,16 @@ frame boundary), both rules give the same frames; then the vectorised batch
 path decodes all of them in one go. Otherwise, and for batches too small to
 repay the batch path's fixed cost, each datagram is decoded alone.
 
-Decoding one datagram alone is the live service's usual case (a sender's
-batch is 1-8 datagrams of ~8 frames), so its common frame, a whole valid
-SWEEP of the usual size, takes a fused path: one `struct` unpack reads the
-header, payload and CRC, one `binascii.crc_hqx` checks it, and the accounting goes straight to
-the processor's counters. That is what `frame_datagram` + `FrameAccounting.decode`
-do for such a frame, without their dozen calls per frame (the per-frame call
-overhead was most of the service's decoding cost). Every other frame, valid
-or not, goes through those general functions, so there is one definition of
-the receiver rules; the fast path only ever accepts frames they accept.
+Datagram by datagram is the live service's usual case (a sender's batch is
+1-8 datagrams of ~8 frames), so its common frame, a whole valid SWEEP of the
+usual size, takes a fused path: one `struct` unpack reads header, payload and
+CRC, one `binascii.crc_hqx` checks it, and the accounting goes straight to the
+processor's counters (its lookup kept while frames stay with one processor, an
+in-order run of seqs counted in bulk). That is what `frame_datagram` +
+`FrameAccounting.decode` do for such a frame, without their dozen calls per
+frame, which were most of the service's decoding cost. Every other frame, valid
+or not, goes through those general functions, so there is one definition of the
+receiver rules; the fused path only ever accepts frames they accept.
 """
 
 from __future__ import annotations
