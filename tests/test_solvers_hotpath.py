@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_planes, noisy_planes
 from tests.seed_setup import PATTERNS, load_seed_setup, seed_pose
-from wmps_acq.solvers import PoseSolution, solve_pose
+from wmps_acq.solvers import PoseSolution, lm, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
 from wmps_acq.solvers.model import rms_radius
 from wmps_acq.solvers.reference import reference_fit
@@ -61,6 +61,34 @@ def test_batched_starts_give_the_same_answer_as_single_ones() -> None:
         # sigma is frozen at each start, 3-4 mm apart: the answers agree to << 1 sigma
         np.testing.assert_allclose(batch.T[k], batch.T[0], atol=1e-3)
 
+
+@pytest.mark.parametrize("max_iter", [1, 3, 50])
+@pytest.mark.parametrize("lambda0", [1e-6, 1e-3, 1e2])
+def test_single_start_loop_is_the_batched_loop_bit_for_bit(lambda0: float, max_iter: int) -> None:
+    """One start takes a loop with its bookkeeping in Python scalars; it must give exactly
+    what the batched array loop gives for that start, for starts near and far (the far
+    one has rejected steps), stopped early or run to convergence."""
+    planes = exact_planes(
+        SETUP.array, POINTS, PATTERNS["all_by_both"], sigma_theta_rad=SIGMA,
+        theta_noise_rad=np.random.default_rng(5).normal(0.0, SIGMA, 24),
+    )
+    rows = Rows(planes, SETUP.receivers_obj_mm[planes.receiver])
+    turns = Rotation.from_rotvec([[0.001, 0.0, 0.0], [0.3, -0.2, 0.1]])
+    R0 = turns.as_matrix() @ R_TRUE
+    T0 = T_TRUE + np.array([[0.5, 0.0, 0.0], [150.0, -80.0, 60.0]])
+    sigma = rows.sigma(rows.evaluate(R0, T0)[2])
+    for k in range(2):
+        fits = []
+        for loop in (lm._refine_one, lm._refine_batch):
+            R, T = R0[k : k + 1].copy(), T0[k : k + 1].copy()
+            q, r, lev = rows.evaluate(R, T)
+            s = sigma[k : k + 1]
+            fits.append(loop(rows, R, T, q, r, lev, s, s, 250.0, max_iter, lambda0))
+        one, batch = fits
+        assert one.iterations == batch.iterations
+        for name in ("R", "T", "chi2", "converged", "fan_side_ok", "weight_drift", "q", "r",
+                     "lever"):  # fmt: skip
+            assert np.array_equal(getattr(one, name), getattr(batch, name)), name
 
 METHOD_PATTERNS = [
     ("all_planes", "all_by_both"),

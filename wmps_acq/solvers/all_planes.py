@@ -58,7 +58,7 @@ from wmps_acq.solvers.model import (
     information,
     rms_radius,
 )
-from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose
+from wmps_acq.solvers.result import Insufficient, PoseSolution, distinct_receivers, make_pose
 from wmps_acq.solvers.robust import irls, robust_cost
 from wmps_acq.solvers.seeds import seed_poses, translation_for
 
@@ -95,7 +95,7 @@ def solve_all_planes(
     n = len(planes)
     if n < 6:
         return Insufficient(METHOD, f"{n} plane(s): a pose needs at least 6 independent planes")
-    used = np.unique(planes.receiver)
+    used = distinct_receivers(planes.receiver)
     reason = collinear_reason(receivers_obj_mm, used)
     if reason is not None:
         return Insufficient(METHOD, reason)
@@ -118,7 +118,7 @@ def _from_prior(problem: _Problem, prior: PoseSolution) -> PoseSolution | Insuff
     if fit.weight_drift[0] > WEIGHT_DRIFT:
         fit = problem.refine(fit.R, fit.T, lambda0=1e-6)
     if fit.converged[0] and fit.fan_side_ok[0] and fit.chi2[0] <= problem.gate:
-        return problem.finish(fit.R[0], fit.T[0], fit.iterations)
+        return problem.finish_fit(fit)
     return None
 
 
@@ -149,9 +149,18 @@ class _Problem:
     def refine(self, R0: FloatArray, T0: FloatArray, *, lambda0: float) -> Fit:
         return refine(self.rows, R0, T0, radius_mm=self.radius, lambda0=lambda0)
 
-    def finish(self, R: FloatArray, T: FloatArray, iterations: int) -> PoseSolution | Insufficient:
-        """The PoseSolution at (R, T), or Insufficient when the pose is underdetermined."""
-        Jw, c, r, s = self.rows.weighted_jacobian(R, T)
+    def finish(
+        self,
+        R: FloatArray,
+        T: FloatArray,
+        iterations: int,
+        evaluated: tuple[FloatArray, FloatArray, FloatArray] | None = None,
+    ) -> PoseSolution | Insufficient:
+        """The PoseSolution at (R, T), or Insufficient when the pose is underdetermined.
+
+        ``evaluated``: ``rows.evaluate`` at (R, T) if the caller has it (see `finish_fit`).
+        """
+        Jw, c, r, s = self.rows.weighted_jacobian(R, T, evaluated)
         info = information(Jw, c - T, self.radius)
         if not info.condition <= self.max_condition:
             return Insufficient(
@@ -159,13 +168,18 @@ class _Problem:
                 f"underdetermined: the {len(self.planes)} planes leave a pose direction "
                 f"nearly free (condition {info.condition:.3g} > {self.max_condition:.3g})",
             )
-        self.worst_deleted_z = _worst_deleted_z(Jw, r / s, info.covariance_centred)
+        z = r / s
+        self.worst_deleted_z = _worst_deleted_z(Jw, z, info.covariance_centred)
         rows = np.arange(len(self.planes))
         return make_pose(
             METHOD, R, T, info.covariance, r, self.receivers_used, rows,
-            float(self.planes.time_s.sum()) / len(self.planes), chi2=float(np.sum((r / s) ** 2)),
+            float(self.planes.time_s.sum()) / len(self.planes), chi2=float(np.sum(z**2)),
             iterations=iterations,
         )
+
+    def finish_fit(self, fit: Fit) -> PoseSolution | Insufficient:
+        """`finish` at the end point of a one-start fit, reusing the model evaluated there."""
+        return self.finish(fit.R[0], fit.T[0], fit.iterations, (fit.q, fit.r, fit.lever))
 
 
 @lru_cache(maxsize=1024)
@@ -216,7 +230,7 @@ def _from_located(problem: _Problem) -> PoseSolution | None:
     fit = problem.refine(first.R, first.T, lambda0=1e-6)  # weights at the end point
     if not (fit.converged[0] and fit.fan_side_ok[0] and fit.chi2[0] <= problem.gate):
         return None
-    best = problem.finish(fit.R[0], fit.T[0], fit.iterations)
+    best = problem.finish_fit(fit)
     return best if isinstance(best, PoseSolution) else None
 
 

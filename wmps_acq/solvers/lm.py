@@ -85,6 +85,11 @@ class Fit:
     fan_side_ok: NDArray[np.bool_]  # (S,) every crossing on its fan's side
     weight_drift: FloatArray  # (S,) max |sigma_end / sigma_start - 1| over the rows
     iterations: int
+    #: `Rows.evaluate` at the end points (q (S, N, 3), r and levers (S, N)): what a caller
+    #: evaluating the model there (the covariance) would otherwise compute again.
+    q: FloatArray
+    r: FloatArray
+    lever: FloatArray
 
 
 class Rows:
@@ -135,10 +140,17 @@ class Rows:
         return J, c
 
     def weighted_jacobian(
-        self, R: FloatArray, T: FloatArray
+        self,
+        R: FloatArray,
+        T: FloatArray,
+        evaluated: tuple[FloatArray, FloatArray, FloatArray] | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """At one pose, sigma there: weighted Jacobian (N, 6), centroid (3,), r and sigma (N,)."""
-        q, r, lev = self.evaluate(R[None], T[None])
+        """At one pose, sigma there: weighted Jacobian (N, 6), centroid (3,), r and sigma (N,).
+
+        ``evaluated`` is ``evaluate(R[None], T[None])`` when the caller has it already
+        (a `Fit`'s end point), which saves computing it again.
+        """
+        q, r, lev = self.evaluate(R[None], T[None]) if evaluated is None else evaluated
         s = self.sigma(lev)
         Jw, c = self.jacobian(q, s)
         return Jw[0], c[0], r[0], s[0]
@@ -164,34 +176,47 @@ def refine(
     q, r, lev = rows.evaluate(R, T)
     s_start = rows.sigma(lev)
     s0 = s_start if sigma is None else np.broadcast_to(sigma, s_start.shape)
+    loop = _refine_one if R.shape[0] == 1 else _refine_batch
+    return loop(rows, R, T, q, r, lev, s_start, s0, radius_mm, max_iter, lambda0)
+
+
+def _refine_batch(
+    rows: Rows,
+    R: FloatArray,
+    T: FloatArray,
+    q: FloatArray,
+    r: FloatArray,
+    lev: FloatArray,
+    s_start: FloatArray,
+    s0: FloatArray,
+    radius_mm: float,
+    max_iter: int,
+    lambda0: float,
+) -> Fit:
+    """`refine`'s iteration for S starts from ``(R, T)`` evaluated at ``(q, r, lev)``."""
     rw = r / s0
     chi2 = np.sum(rw * rw, axis=1)
     lam = np.full(R.shape[0], lambda0)
     done = np.zeros(R.shape[0], dtype=bool)
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
-        Jw, c = rows.jacobian(q, s0)
-        JwT = Jw.transpose(0, 2, 1)
-        Hd = (JwT @ Jw) * (1.0 + lam[:, None, None] * _MARQUARDT)
-        dx = -np.linalg.solve(Hd, JwT @ rw[..., None])[..., 0]
+        dx, c = _step(rows, q, rw, s0, lam[:, None, None])
         if done.any():
             dx[done] = 0.0
         w, dt = dx[:, :3], dx[:, 3:]
         step_mm = np.sqrt(np.sum(w * w, axis=1)) * radius_mm + np.sqrt(np.sum(dt * dt, axis=1))
-        E = exp_so3(w)
-        Rn = E @ R
-        Tn = (E @ (T - c)[..., None])[..., 0] + c + dt
+        Rn, Tn = _moved(R, T, c, w, dt)
         qn, rn, levn = rows.evaluate(Rn, Tn)
         rwn = rn / s0
         chi2n = np.sum(rwn * rwn, axis=1)
         accept = (chi2n <= chi2 * (1.0 + 1e-12) + 1e-30) & ~done
-        if accept.all():  # the usual case on the hot path: no masking needed
-            R, T, q, rw, lev, chi2 = Rn, Tn, qn, rwn, levn, chi2n
+        if accept.all():  # no masking needed
+            R, T, q, r, rw, lev, chi2 = Rn, Tn, qn, rn, rwn, levn, chi2n
         else:
             a2, a3 = accept[:, None], accept[:, None, None]
             for old, new, mask in (
-                (R, Rn, a3), (T, Tn, a2), (q, qn, a3), (rw, rwn, a2), (lev, levn, a2),
-                (chi2, chi2n, accept),
+                (R, Rn, a3), (T, Tn, a2), (q, qn, a3), (r, rn, a2), (rw, rwn, a2),
+                (lev, levn, a2), (chi2, chi2n, accept),
             ):
                 np.copyto(old, new, where=mask)
         lam = np.where(accept, np.maximum(lam * 0.1, LAMBDA_MIN), np.minimum(lam * 10, LAMBDA_MAX))
@@ -199,4 +224,73 @@ def refine(
         if done.all():
             break
     drift = np.max(np.abs(rows.sigma(lev) / s_start - 1.0), axis=1)
-    return Fit(R, T, chi2, done, np.all(lev < 0.0, axis=1), drift, it)
+    return Fit(R, T, chi2, done, np.all(lev < 0.0, axis=1), drift, it, q, r, lev)
+
+
+def _refine_one(
+    rows: Rows,
+    R: FloatArray,
+    T: FloatArray,
+    q: FloatArray,
+    r: FloatArray,
+    lev: FloatArray,
+    s_start: FloatArray,
+    s0: FloatArray,
+    radius_mm: float,
+    max_iter: int,
+    lambda0: float,
+) -> Fit:
+    """`refine` for one start (the hot path): the same arrays and array operations, but
+    the per-start bookkeeping (damping, acceptance, step size, convergence) in Python
+    scalars, which saves ~20 tiny numpy calls per iteration. The scalar arithmetic is
+    the same IEEE operations in the same order, so the result is bit-identical to the
+    batched loop's (the tests compare them)."""
+    rw = r / s0
+    chi2 = float(np.sum(rw * rw, axis=1)[0])
+    lam, done, it = lambda0, False, 0
+    for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
+        dx, c = _step(rows, q, rw, s0, lam)
+        w, dt = dx[:, :3], dx[:, 3:]
+        wx, wy, wz, tx, ty, tz = dx[0].tolist()
+        step_mm = math.sqrt(wx * wx + wy * wy + wz * wz) * radius_mm + math.sqrt(
+            tx * tx + ty * ty + tz * tz
+        )
+        Rn, Tn = _moved(R, T, c, w, dt)
+        qn, rn, levn = rows.evaluate(Rn, Tn)
+        rwn = rn / s0
+        chi2n = float(np.sum(rwn * rwn, axis=1)[0])
+        if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
+            R, T, q, r, rw, lev, chi2 = Rn, Tn, qn, rn, rwn, levn, chi2n
+            lam = max(lam * 0.1, LAMBDA_MIN)
+            if step_mm < STEP_TOL_MM:
+                done = True
+                break
+        else:
+            lam = min(lam * 10, LAMBDA_MAX)
+    drift = np.max(np.abs(rows.sigma(lev) / s_start - 1.0), axis=1)
+    return Fit(
+        R, T, np.array([chi2]), np.array([done]), np.all(lev < 0.0, axis=1), drift, it, q, r, lev
+    )
+
+
+def _step(
+    rows: Rows, q: FloatArray, rw: FloatArray, s0: FloatArray, lam: FloatArray | float
+) -> tuple[NDArray[np.floating[Any]], FloatArray]:
+    """The damped Gauss-Newton step dx (S, 6) at the points q, and the centroid c (S, 3)."""
+    Jw, c = rows.jacobian(q, s0)
+    JwT = Jw.transpose(0, 2, 1)
+    Hd = (JwT @ Jw) * (1.0 + lam * _MARQUARDT)
+    return -np.linalg.solve(Hd, JwT @ rw[..., None])[..., 0], c
+
+
+def _moved(
+    R: FloatArray,
+    T: FloatArray,
+    c: FloatArray,
+    w: NDArray[np.floating[Any]],
+    dt: NDArray[np.floating[Any]],
+) -> tuple[FloatArray, FloatArray]:
+    """The poses after the steps (w, dt): rotation w about the centroid c, then dt."""
+    E = exp_so3(w)
+    Tn: FloatArray = (E @ (T - c)[..., None])[..., 0] + c + dt
+    return E @ R, Tn

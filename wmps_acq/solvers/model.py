@@ -81,13 +81,16 @@ def information(Jw: FloatArray, lever_arm: FloatArray, radius_mm: float) -> Info
     H = (Jw.T @ Jw) / scale2
     lam, V = np.linalg.eigh(H)
     lam_max = float(lam[-1])
-    if not lam_max > 0.0 or lam[0] <= lam_max * np.finfo(float).eps * 10:
+    if not lam_max > 0.0 or lam[0] <= lam_max * _EPS * 10:
         inf = np.full((6, 6), np.inf)
         return Information(inf, float("inf"), inf)
     cov_c = ((V / lam) @ V.T) / scale2
     return Information(
         contract_covariance(cov_c, lever_arm), float(np.sqrt(lam_max / lam[0])), cov_c
     )
+
+
+_EPS = float(np.finfo(float).eps)
 
 
 @lru_cache(maxsize=64)
@@ -103,9 +106,15 @@ def contract_covariance(cov_centred: FloatArray, lever_arm: FloatArray) -> Float
 
     ``lever_arm = c - T``; first order ``dT = dt + [c - T]x w``.
     """
-    c = lever_arm
-    A = np.eye(6)
-    A[3:, :3] = np.array([[0.0, -c[2], c[1]], [c[2], 0.0, -c[0]], [-c[1], c[0], 0.0]])
+    x, y, z = lever_arm.tolist()
+    A = np.array([
+        [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
+        [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
+        [0.0, -z, y, 1.0, 0.0, 0.0],
+        [z, 0.0, -x, 0.0, 1.0, 0.0],
+        [-y, x, 0.0, 0.0, 0.0, 1.0],
+    ])  # fmt: skip
     out: FloatArray = A @ cov_centred @ A.T
     return out
 

@@ -71,9 +71,19 @@ class PoseSolution:
     iterations: int = 0
 
 
+def distinct_receivers(receiver_rows: IntArray) -> IntArray:
+    """The distinct receiver indices (>= 0) of some plane rows, ascending.
+
+    ``np.unique``'s result by a count per index: receiver indices are small, and
+    this is a third of its cost at the hot path's ~100 rows.
+    """
+    out: IntArray = np.flatnonzero(np.bincount(receiver_rows))
+    return out
+
+
 def receivers_of(receiver_rows: IntArray) -> tuple[int, ...]:
     """The distinct receiver indices of some plane rows, ascending."""
-    return tuple(np.unique(receiver_rows).tolist())
+    return tuple(distinct_receivers(receiver_rows).tolist())
 
 
 def make_pose(
@@ -92,7 +102,7 @@ def make_pose(
 ) -> PoseSolution:
     """Assemble a PoseSolution, deriving the 1-sigma values and the RMS residual."""
     rms = float(np.sqrt(residuals_mm @ residuals_mm / residuals_mm.size)) if rows.size else 0.0
-    std = np.sqrt(np.clip(np.diag(covariance), 0.0, None))
+    std = np.sqrt(np.maximum(covariance.diagonal(), 0.0))
     return PoseSolution(
         method=method,
         R_obj2glob=R,
