@@ -80,3 +80,22 @@ def test_unknown_ids_map_to_minus_one() -> None:
                      np.zeros(3))
     array = TransmitterArray([tx])
     np.testing.assert_array_equal(array.indices_of([3, 4]), [0, -1])
+
+
+@pytest.mark.parametrize("array_ids", [(3, 0, 255), (3, 1000)])
+def test_indices_of_by_table_and_by_comparison_agree(array_ids: tuple[int, ...]) -> None:
+    """8-bit ids go through a lookup table; any other id (in the array or the query) by
+    comparison. Both give the same rows, -1 for unknown ids, in the query's shape."""
+    array = TransmitterArray([
+        Transmitter(i, np.array([0, 1.0, 1.0]), np.array([1.0, 0, -1.0]), 1.0, np.eye(3),
+                    np.zeros(3))
+        for i in array_ids
+    ])  # fmt: skip
+    expected = {tid: k for k, tid in enumerate(array_ids)}
+    for query in ([3, 4, 255, 0, 3], [3, -1, 1000], [[0, 3], [7, 255]], []):
+        rows = array.indices_of(query)
+        np.testing.assert_array_equal(
+            rows, np.vectorize(lambda t: expected.get(t, -1), otypes=[np.int64])(query)
+        )
+        assert rows.dtype == np.int64
+        assert rows.shape == np.shape(query)

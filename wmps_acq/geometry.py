@@ -222,6 +222,11 @@ class TransmitterArray:
         self.R_tx2glob = np.stack([t.R_tx2glob for t in transmitters])  # (K, 3, 3)
         self.T_tx2glob_mm = np.stack([t.T_tx2glob_mm for t in transmitters])  # (K, 3)
         self.omega_nominal_rad_s = np.array([t.omega_nominal_rad_s for t in transmitters])
+        #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
+        self._row_of_id: IntArray | None = None
+        if all(0 <= tid < 256 for tid in ids):
+            self._row_of_id = np.full(256, -1, dtype=np.int64)
+            self._row_of_id[self.ids] = np.arange(len(ids))
 
     def __len__(self) -> int:
         return len(self.transmitters)
@@ -231,8 +236,17 @@ class TransmitterArray:
         return self._index[transmitter_id]
 
     def indices_of(self, transmitter_ids: ArrayLike) -> IntArray:
-        """Rows of many transmitter ids; unknown ids give -1."""
+        """Rows of many transmitter ids; unknown ids give -1.
+
+        Through the table of 8-bit ids when both the array's and the queried ids
+        are 8-bit (every transmitter on the wire): a gather instead of one
+        comparison per transmitter (this runs on every cycle).
+        """
         ids = np.asarray(transmitter_ids, dtype=np.int64)
+        table = self._row_of_id
+        if table is not None and ids.size and ids.min() >= 0 and ids.max() < 256:
+            rows: IntArray = table[ids]
+            return rows
         out = np.full(ids.shape, -1, dtype=np.int64)
         for k, tid in enumerate(self.ids):
             out[ids == tid] = k

@@ -9,6 +9,7 @@ reference clock, and the angular noise of the crossing.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -72,14 +73,14 @@ def planes_from_cycle(
     period without a nominal speed), are dropped and counted in the returned
     `PlaneDiscards`; the rest are unaffected.
     """
-    tx_row = _rows_of(transmitters, cycle.transmitter)
+    tx_row = transmitters.indices_of(cycle.transmitter)
     known = tx_row >= 0
-    v1, v2 = cycle.valid1 & known, cycle.valid2 & known
-    n_unknown = int(np.count_nonzero(cycle.valid1 & ~known)) + int(
-        np.count_nonzero(cycle.valid2 & ~known)
-    )
     # Candidate crossings, plane 1 rows first, then plane 2 rows, each in sweep order.
-    i1, i2 = np.flatnonzero(v1), np.flatnonzero(v2)
+    i1, i2 = (cycle.valid1 & known).nonzero()[0], (cycle.valid2 & known).nonzero()[0]
+    n_unknown = (
+        int(np.count_nonzero(cycle.valid1)) + int(np.count_nonzero(cycle.valid2))
+        - i1.size - i2.size
+    )  # fmt: skip
     sweep = np.concatenate([i1, i2])
     plane = np.zeros(sweep.size, dtype=np.int64)
     plane[i1.size :] = 1
@@ -104,23 +105,8 @@ def planes_from_cycle(
         time_s=cycle.t_sync_s[sweep] + dt_s,
         sigma_theta_rad=np.hypot(
             np.where(weak, WEAK_SIGNAL_NOISE_FACTOR, 1.0) * sigma_theta_rad,
-            np.sqrt(2.0) * period_jitter * theta,
+            math.sqrt(2.0) * period_jitter * theta,
         ),
     )
     return planes, PlaneDiscards(unknown_transmitter=n_unknown, invalid_angle=n_invalid)
 
-
-def _rows_of(transmitters: TransmitterArray, ids: IntArray) -> IntArray:
-    """`TransmitterArray.indices_of` through a lookup table (ids are 8-bit on the wire,
-    unique in the array): one gather instead of one comparison per transmitter."""
-    ids = np.asarray(ids, dtype=np.int64)
-    known = transmitters.ids
-    if not (ids.size and known.size):
-        return transmitters.indices_of(ids)
-    lo, hi = min(int(ids.min()), int(known.min())), max(int(ids.max()), int(known.max()))
-    if lo < 0 or hi > 255:
-        return transmitters.indices_of(ids)
-    table = np.full(256, -1, dtype=np.int64)
-    table[known] = np.arange(known.size)
-    out: IntArray = table[ids]
-    return out
