@@ -20,6 +20,8 @@ from pydantic import ValidationError
 from scipy.spatial.transform import Rotation
 
 import wmps_acq
+from wmps_acq.engine.cycle_planes import PlaneDiscards
+from wmps_acq.engine.pose_engine import CycleResult
 from wmps_acq.payloads import (
     HealthPayload,
     PointPayload,
@@ -31,6 +33,8 @@ from wmps_acq.payloads import (
     rotation_fields,
     schema_json,
 )
+from wmps_acq.service.payload_builder import PayloadBuilder
+from wmps_acq.solvers.result import make_pose as make_solution
 
 #: The pose fields the contract calls required, copied from its table.
 CONTRACT_POSE_FIELDS = {
@@ -332,3 +336,23 @@ def test_run_ids_are_random_and_short() -> None:
     ids = {new_run_id() for _ in range(100)}
     assert len(ids) == 100
     assert all(len(i) == 16 for i in ids)
+
+
+def test_builder_attaches_visibility_as_validation_would() -> None:
+    """The builder attaches planes_per_receiver without re-validating it (it is valid by
+    construction): the payload must equal, and serialise exactly like, a validated one."""
+    R = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    solution = make_solution(
+        "all_planes", R, np.array([1.0, 2.0, 3.0]), np.eye(6) * 1e-6, np.full(5, 0.01),
+        (0, 2), np.arange(5), 1.5,
+    )
+    visibility = {2: {17: 2, 3: 1}, 0: {300: 1, 3: 2}}
+    result = CycleResult("target", 0, solution, PlaneDiscards(), planes_per_receiver=visibility)
+    payload = PayloadBuilder("run1", {"target": ("1:1", "1:2", "1:3")}).pose(result)
+    assert payload is not None
+    validated = PosePayload.model_validate(payload.model_dump())
+    assert payload == validated
+    assert payload.to_json() == validated.to_json()
+    assert payload.planes_per_receiver == {"1:1": {"3": 2, "300": 1}, "1:3": {"3": 1, "17": 2}}
+    assert json.loads(payload.to_json())["planes_per_receiver"] == payload.planes_per_receiver
+    assert [list(v) for v in payload.planes_per_receiver.values()] == [["3", "300"], ["3", "17"]]

@@ -9,6 +9,14 @@ from wmps_acq.payloads import PointPayload, PosePayload
 from wmps_acq.solvers import PointSolution, PoseSolution
 
 
+class _Names(dict[int, str]):
+    """``str(id)`` of transmitter ids, memoised: a pose names up to ~16 of them."""
+
+    def __missing__(self, key: int) -> str:
+        name = self[key] = str(key)
+        return name
+
+
 class PayloadBuilder:
     """Builds pose and point payloads of one service run.
 
@@ -21,6 +29,7 @@ class PayloadBuilder:
         self.run_id = run_id
         self._receiver_ids = receiver_ids
         self._seq: dict[str, int] = {}
+        self._tx_names = _Names()
 
     def _next_seq(self, name: str) -> int:
         seq = self._seq.get(name, 0)
@@ -33,7 +42,7 @@ class PayloadBuilder:
         if not isinstance(s, PoseSolution):
             return None
         ids = self._receiver_ids[result.name]
-        return PosePayload.from_rotation(
+        payload = PosePayload.from_rotation(
             s.R_obj2glob,
             s.T_obj2glob_mm,
             object=result.name,
@@ -50,15 +59,18 @@ class PayloadBuilder:
             covariance=s.covariance,
             velocity_mm_s=result.velocity_mm_s,
             angular_rate_deg_s=result.angular_rate_deg_s,
-            planes_per_receiver=(
-                None
-                if result.planes_per_receiver is None
-                else {
-                    ids[r]: {str(tx): n for tx, n in sorted(per_tx.items())}
-                    for r, per_tx in sorted(result.planes_per_receiver.items())
-                }
-            ),
         )
+        visibility = result.planes_per_receiver
+        if visibility is None:
+            return payload
+        names = self._tx_names
+        # Valid by construction (receiver names as in `receivers`, decimal transmitter ids,
+        # counts >= 1), so attached without pydantic's validation of its ~70 entries,
+        # which would be a third of the payload's cost; the JSON is the same.
+        return payload.model_copy(update={"planes_per_receiver": {
+            ids[r]: {names[tx]: per_tx[tx] for tx in sorted(per_tx)}
+            for r, per_tx in sorted(visibility.items())
+        }})  # fmt: skip
 
     def point(self, result: CycleResult) -> PointPayload | None:
         """The point payload of a located receiver; None when it was not located."""
