@@ -102,7 +102,7 @@ def solve_all_planes(
     problem = _Problem(planes, receivers_obj_mm, used, max_condition, variance_allowance)
     quick = _from_prior(problem, prior) if prior is not None else _from_located(problem)
     if isinstance(quick, PoseSolution) and (
-        not robust or problem.worst_deleted_z <= outlier_sigma - CLEAN_MARGIN_SIGMA
+        not robust or problem.worst_deleted_z() <= outlier_sigma - CLEAN_MARGIN_SIGMA
     ):
         return quick
     if robust:
@@ -143,8 +143,8 @@ class _Problem:
         self.gate = chi2_gate(self.dof) * (variance_allowance if self.dof > 0 else 1.0)
         self.max_condition = max_condition
         self.variance_allowance = variance_allowance
-        #: Of the last `finish`: the largest leave-one-out residual |r / (s (1 - h))| (sigma).
-        self.worst_deleted_z = float("inf")
+        #: Of the last `finish` that gave a pose: (Jw, r / s, covariance_centred) there.
+        self._finished: tuple[FloatArray, FloatArray, FloatArray] | None = None
 
     def refine(self, R0: FloatArray, T0: FloatArray, *, lambda0: float) -> Fit:
         return refine(self.rows, R0, T0, radius_mm=self.radius, lambda0=lambda0)
@@ -169,17 +169,22 @@ class _Problem:
                 f"nearly free (condition {info.condition:.3g} > {self.max_condition:.3g})",
             )
         z = r / s
-        self.worst_deleted_z = _worst_deleted_z(Jw, z, info.covariance_centred)
+        self._finished = (Jw, z, info.covariance_centred)
         rows = np.arange(len(self.planes))
         return make_pose(
             METHOD, R, T, info.covariance, r, self.receivers_used, rows,
-            float(self.planes.time_s.sum()) / len(self.planes), chi2=float(np.sum(z**2)),
+            float(self.planes.time_s.sum()) / len(self.planes), chi2=float((z * z).sum()),
             iterations=iterations,
         )
 
     def finish_fit(self, fit: Fit) -> PoseSolution | Insufficient:
         """`finish` at the end point of a one-start fit, reusing the model evaluated there."""
         return self.finish(fit.R[0], fit.T[0], fit.iterations, (fit.q, fit.r, fit.lever))
+
+    def worst_deleted_z(self) -> float:
+        """The largest leave-one-out residual |r / (s (1 - h))| (sigma) at the last pose
+        `finish` gave (inf before one); computed on demand: only robust mode asks."""
+        return float("inf") if self._finished is None else _worst_deleted_z(*self._finished)
 
 
 @lru_cache(maxsize=1024)
@@ -195,10 +200,10 @@ def _worst_deleted_z(Jw: FloatArray, z: FloatArray, cov: FloatArray) -> float:
     the fit without row i: what a robust fit that discounts that row would leave
     it at (inf when a row alone fixes a direction, h = 1).
     """
-    free = 1.0 - np.sum((Jw @ cov) * Jw, axis=1)
+    free = 1.0 - ((Jw @ cov) * Jw).sum(axis=1)
     if not free.min() > 1e-9:  # a row without redundancy: its residual says nothing
         return float("inf")
-    worst = float(np.max(np.abs(z) / free))
+    worst = float((np.abs(z) / free).max())
     return worst if np.isfinite(worst) else float("inf")
 
 

@@ -34,6 +34,11 @@ from wmps_acq.geometry import FloatArray, PlaneSet
 STEP_TOL_MM = 1e-5
 LAMBDA_MIN, LAMBDA_MAX = 1e-12, 1e12
 _MARQUARDT = np.eye(6)
+#: `Rows.jac_map` (flattened per row, slot 6 j + i) from the normal's components:
+#: (a x n)_0 = a_1 n_z - a_2 n_y, (a x n)_1 = a_2 n_x - a_0 n_z, (a x n)_2 = a_0 n_y - a_1 n_x.
+_JAC_SLOTS = np.array([6, 12, 13, 1, 2, 8])
+_JAC_SOURCES = np.array([2, 1, 0, 2, 1, 0])
+_JAC_SIGNS = np.array([1.0, -1.0, 1.0, -1.0, 1.0, -1.0])
 
 
 def exp_so3(w: NDArray[np.floating[Any]]) -> FloatArray:
@@ -111,11 +116,8 @@ class Rows:
         self.inv_n = 1.0 / n
         # Jacobian row = [a x n_k, n_k] with a = q - c: one einsum with a constant (N, 3, 6)
         # map (a x n = -[n]x a) and a constant (N, 6) offset.
-        nx, ny, nz = planes.normals.T
-        m = self.jac_map = np.zeros((n, 3, 6))  # [k, j, i]: coefficient of a_j in (a x n_k)_i
-        m[:, 1, 0], m[:, 2, 0] = nz, -ny
-        m[:, 2, 1], m[:, 0, 1] = nx, -nz
-        m[:, 0, 2], m[:, 1, 2] = ny, -nx
+        self.jac_map = np.zeros((n, 3, 6))  # [k, j, i]: coefficient of a_j in (a x n_k)_i
+        self.jac_map.reshape(n, 18)[:, _JAC_SLOTS] = planes.normals[:, _JAC_SOURCES] * _JAC_SIGNS
         self.jac_const = np.zeros((n, 6))
         self.jac_const[:, 3:] = planes.normals
 
@@ -223,7 +225,7 @@ def _refine_batch(
         done |= accept & (step_mm < STEP_TOL_MM)
         if done.all():
             break
-    drift = np.max(np.abs(rows.sigma(lev) / s_start - 1.0), axis=1)
+    drift = np.abs(rows.sigma(lev) / s_start - 1.0).max(axis=1)
     return Fit(R, T, chi2, done, np.all(lev < 0.0, axis=1), drift, it, q, r, lev)
 
 
@@ -246,7 +248,7 @@ def _refine_one(
     the same IEEE operations in the same order, so the result is bit-identical to the
     batched loop's (the tests compare them)."""
     rw = r / s0
-    chi2 = float(np.sum(rw * rw, axis=1)[0])
+    chi2 = float((rw * rw).sum())
     lam, done, it = lambda0, False, 0
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
         dx, c = _step(rows, q, rw, s0, lam)
@@ -258,7 +260,7 @@ def _refine_one(
         Rn, Tn = _moved(R, T, c, w, dt)
         qn, rn, levn = rows.evaluate(Rn, Tn)
         rwn = rn / s0
-        chi2n = float(np.sum(rwn * rwn, axis=1)[0])
+        chi2n = float((rwn * rwn).sum())
         if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
             R, T, q, r, rw, lev, chi2 = Rn, Tn, qn, rn, rwn, levn, chi2n
             lam = max(lam * 0.1, LAMBDA_MIN)
@@ -267,7 +269,7 @@ def _refine_one(
                 break
         else:
             lam = min(lam * 10, LAMBDA_MAX)
-    drift = np.max(np.abs(rows.sigma(lev) / s_start - 1.0), axis=1)
+    drift = np.abs(rows.sigma(lev) / s_start - 1.0).max(axis=1)
     return Fit(
         R, T, np.array([chi2]), np.array([done]), np.all(lev < 0.0, axis=1), drift, it, q, r, lev
     )
