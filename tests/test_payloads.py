@@ -338,9 +338,9 @@ def test_run_ids_are_random_and_short() -> None:
     assert all(len(i) == 16 for i in ids)
 
 
-def test_builder_attaches_visibility_as_validation_would() -> None:
-    """The builder attaches planes_per_receiver without re-validating it (it is valid by
-    construction): the payload must equal, and serialise exactly like, a validated one."""
+def test_builder_names_and_sorts_the_visibility() -> None:
+    """planes_per_receiver by receiver name and decimal transmitter id (memoised by the
+    builder), both in ascending index order, as a validated payload carries it."""
     R = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
     solution = make_solution(
         "all_planes", R, np.array([1.0, 2.0, 3.0]), np.eye(6) * 1e-6, np.full(5, 0.01),
@@ -348,7 +348,9 @@ def test_builder_attaches_visibility_as_validation_would() -> None:
     )
     visibility = {2: {17: 2, 3: 1}, 0: {300: 1, 3: 2}}
     result = CycleResult("target", 0, solution, PlaneDiscards(), planes_per_receiver=visibility)
-    payload = PayloadBuilder("run1", {"target": ("1:1", "1:2", "1:3")}).pose(result)
+    builder = PayloadBuilder("run1", {"target": ("1:1", "1:2", "1:3")})
+    assert builder.pose(result) is not None
+    payload = builder.pose(result)  # the second time with the memoised names
     assert payload is not None
     validated = PosePayload.model_validate(payload.model_dump())
     assert payload == validated

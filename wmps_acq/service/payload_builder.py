@@ -10,7 +10,8 @@ from wmps_acq.solvers import PointSolution, PoseSolution
 
 
 class _Names(dict[int, str]):
-    """``str(id)`` of transmitter ids, memoised: a pose names up to ~16 of them."""
+    """``str(id)`` of transmitter ids, memoised: every pose names each transmitter it saw
+    once per receiver (~64 conversions for 8 receivers x 8 transmitters)."""
 
     def __missing__(self, key: int) -> str:
         name = self[key] = str(key)
@@ -42,7 +43,9 @@ class PayloadBuilder:
         if not isinstance(s, PoseSolution):
             return None
         ids = self._receiver_ids[result.name]
-        payload = PosePayload.from_rotation(
+        names = self._tx_names
+        visibility = result.planes_per_receiver
+        return PosePayload.from_rotation(
             s.R_obj2glob,
             s.T_obj2glob_mm,
             object=result.name,
@@ -59,18 +62,15 @@ class PayloadBuilder:
             covariance=s.covariance,
             velocity_mm_s=result.velocity_mm_s,
             angular_rate_deg_s=result.angular_rate_deg_s,
+            planes_per_receiver=(
+                None
+                if visibility is None
+                else {
+                    ids[r]: {names[tx]: per_tx[tx] for tx in sorted(per_tx)}
+                    for r, per_tx in sorted(visibility.items())
+                }
+            ),
         )
-        visibility = result.planes_per_receiver
-        if visibility is None:
-            return payload
-        names = self._tx_names
-        # Valid by construction (receiver names as in `receivers`, decimal transmitter ids,
-        # counts >= 1), so attached without pydantic's validation of its ~70 entries,
-        # which would be a third of the payload's cost; the JSON is the same.
-        return payload.model_copy(update={"planes_per_receiver": {
-            ids[r]: {names[tx]: per_tx[tx] for tx in sorted(per_tx)}
-            for r, per_tx in sorted(visibility.items())
-        }})  # fmt: skip
 
     def point(self, result: CycleResult) -> PointPayload | None:
         """The point payload of a located receiver; None when it was not located."""
