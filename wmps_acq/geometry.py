@@ -269,12 +269,18 @@ class TransmitterArray:
         k = np.asarray(tx_index, dtype=np.int64)
         p = np.asarray(plane_index, dtype=np.int64)
         t = np.asarray(theta, dtype=np.float64)
-        n = self.normals_tx[k, p]  # (N, 3) at the initial time
+        n0, n1, n2 = self.normals_tx[k, p].T  # (N, 3) at the initial time
         c, s = np.cos(t), np.sin(t)
-        n_rot = np.stack([c * n[:, 0] - s * n[:, 1], s * n[:, 0] + c * n[:, 1], n[:, 2]], -1)
-        dn_rot = np.stack(
-            [-s * n[:, 0] - c * n[:, 1], c * n[:, 0] - s * n[:, 1], np.zeros_like(t)], -1
-        )
+        # Rz(theta) n and its derivative, written into one buffer by the ufuncs (no stack:
+        # this runs once per cycle on ~100 rows, where each numpy call's overhead counts).
+        rot = np.empty((t.size, 2, 3))
+        n_rot, dn_rot = rot[:, 0], rot[:, 1]
+        np.subtract(c * n0, s * n1, out=n_rot[:, 0])
+        np.add(s * n0, c * n1, out=n_rot[:, 1])
+        n_rot[:, 2] = n2
+        np.subtract(-s * n0, c * n1, out=dn_rot[:, 0])
+        dn_rot[:, 1] = n_rot[:, 0]  # c n0 - s n1 again
+        dn_rot[:, 2] = 0.0
         R = self.R_tx2glob[k]
         normals = np.einsum("nij,nj->ni", R, n_rot)
         tangents = np.einsum("nij,nj->ni", R, dn_rot)
