@@ -58,7 +58,7 @@ from wmps_acq.solvers.model import (
     information,
     rms_radius,
 )
-from wmps_acq.solvers.result import Insufficient, PoseSolution, distinct_receivers, make_pose
+from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose
 from wmps_acq.solvers.robust import irls, robust_cost
 from wmps_acq.solvers.seeds import seed_poses, translation_for
 
@@ -95,7 +95,7 @@ def solve_all_planes(
     n = len(planes)
     if n < 6:
         return Insufficient(METHOD, f"{n} plane(s): a pose needs at least 6 independent planes")
-    used = distinct_receivers(planes.receiver)
+    used = _distinct_receivers(planes.receiver)
     reason = collinear_reason(receivers_obj_mm, used)
     if reason is not None:
         return Insufficient(METHOD, reason)
@@ -110,6 +110,13 @@ def solve_all_planes(
     if quick is not None:  # the prior's fit passed the gate but leaves the pose undetermined
         return quick
     return _multi_start(problem) if prior is None else _cold_start(problem)
+
+
+def _distinct_receivers(receiver_rows: IntArray) -> IntArray:
+    """``np.unique`` of receiver indices (>= 0, as `check_inputs` ensures) by a count per
+    index: receiver indices are small, and this is a third of its cost at ~100 rows."""
+    out: IntArray = np.flatnonzero(np.bincount(receiver_rows))
+    return out
 
 
 def _from_prior(problem: _Problem, prior: PoseSolution) -> PoseSolution | Insufficient | None:

@@ -33,6 +33,8 @@ CHI2_ALPHA = 1e-6
 VARIANCE_ALLOWANCE = 4.0
 #: chi2 gate with no redundancy: an exact root fits to rounding, a false minimum does not.
 MINIMAL_GATE = 1e-6
+#: Machine epsilon, looked up once (np.finfo is a call on every use).
+_EPS = float(np.finfo(float).eps)
 
 
 @lru_cache(maxsize=256)
@@ -88,9 +90,6 @@ def information(Jw: FloatArray, lever_arm: FloatArray, radius_mm: float) -> Info
     return Information(
         contract_covariance(cov_c, lever_arm), float(np.sqrt(lam_max / lam[0])), cov_c
     )
-
-
-_EPS = float(np.finfo(float).eps)
 
 
 @lru_cache(maxsize=64)

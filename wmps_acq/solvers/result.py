@@ -71,19 +71,9 @@ class PoseSolution:
     iterations: int = 0
 
 
-def distinct_receivers(receiver_rows: IntArray) -> IntArray:
-    """The distinct receiver indices (>= 0) of some plane rows, ascending.
-
-    ``np.unique``'s result by a count per index: receiver indices are small, and
-    this is a third of its cost at the hot path's ~100 rows.
-    """
-    out: IntArray = np.flatnonzero(np.bincount(receiver_rows))
-    return out
-
-
 def receivers_of(receiver_rows: IntArray) -> tuple[int, ...]:
     """The distinct receiver indices of some plane rows, ascending."""
-    return tuple(distinct_receivers(receiver_rows).tolist())
+    return tuple(np.unique(receiver_rows).tolist())
 
 
 def make_pose(
