@@ -17,6 +17,7 @@ Run: .venv/bin/python bench/stages.py [--load small|large] [--seconds 2] [--repe
 from __future__ import annotations
 
 import argparse
+import gc
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -81,6 +82,10 @@ def measure(scenario: Scenario, seconds: float) -> Stages:
         (d.host_time_s, f"10.0.0.{d.processor_id}:5005", b"".join(d.frames))
         for d in emulator.datagrams(seconds)
     ]
+    # The emulator's objects must not be scanned by the collections the stages trigger
+    # (the service has no such heap); what the stages keep alive themselves still is.
+    gc.collect()
+    gc.freeze()
     batches = st.timed("decode", lambda: _batches(raw))
     pipeline = Pipeline(demo_config(scenario, ("127.0.0.1", 1883), 5005), "bench")
     cycles: list[CycleFrame] = []
