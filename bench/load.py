@@ -107,6 +107,12 @@ def cpu_s() -> float:
     return usage.ru_utime + usage.ru_stime
 
 
+def children_cpu_s() -> float:
+    """CPU seconds of this process's children that have ended and been waited for."""
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
+
+
 def worker_cpu_s(service: Service) -> float:
     """CPU seconds of the service's solver processes so far (Linux /proc)."""
     total = 0.0
@@ -159,11 +165,13 @@ async def measure(
         await service.publisher.wait_connected()
         start = time.monotonic() + 0.5
         sender = mp.get_context("spawn").Process(target=send, args=(datagrams, port, start))
+        sender_cpu0 = children_cpu_s()
         sender.start()
         await asyncio.sleep(max(start - time.monotonic(), 0.0))
         cpu0, wall0, loop0 = cpu_s(), time.monotonic(), time.thread_time()
         workers0 = worker_cpu_s(service)
         await asyncio.to_thread(sender.join)
+        sender_cpu = children_cpu_s() - sender_cpu0
         await asyncio.sleep(0.3)  # the last cycles' deadline and solve
         main_cpu, wall = cpu_s() - cpu0, time.monotonic() - wall0
         loop_cpu, solve_cpu = time.thread_time() - loop0, worker_cpu_s(service) - workers0
@@ -195,7 +203,8 @@ async def measure(
     print(f"  service CPU: {main_cpu + solve_cpu:.2f} s over {wall:.2f} s wall = "
           f"{out['cpu_pct']:.1f} % of one core: service process {out['main_pct']:.1f} % (event "
           f"loop thread {out['loop_pct']:.1f} %), solver processes {out['solve_pct']:.1f} % "
-          f"({len(service.solvers)} {type(service.solvers[0]).__name__})")  # fmt: skip
+          f"({len(service.solvers)} {type(service.solvers[0]).__name__}); the load's sender "
+          f"process {100 * sender_cpu / wall:.1f} % (2 cores in all here)")  # fmt: skip
     print(f"  sweeps: sent {sweeps_sent}, received {received}, lost frames {health.lost_frames}, "
           f"queue drops {health.queue_drops}, UDP queue high water "
           f"{max((u.get('queue_high_water', 0) for u in udp), default=0)}")  # fmt: skip
