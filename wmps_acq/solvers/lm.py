@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from numpy.typing import NDArray
@@ -179,23 +179,26 @@ def refine(
     s_start = rows.sigma(lev)
     s0 = s_start if sigma is None else np.broadcast_to(sigma, s_start.shape)
     loop = _refine_one if R.shape[0] == 1 else _refine_batch
-    return loop(rows, R, T, q, r, lev, s_start, s0, radius_mm, max_iter, lambda0)
+    return loop(Start(rows, R, T, q, r, lev, s_start, s0), radius_mm, max_iter, lambda0)
 
 
-def _refine_batch(
-    rows: Rows,
-    R: FloatArray,
-    T: FloatArray,
-    q: FloatArray,
-    r: FloatArray,
-    lev: FloatArray,
-    s_start: FloatArray,
-    s0: FloatArray,
-    radius_mm: float,
-    max_iter: int,
-    lambda0: float,
-) -> Fit:
-    """`refine`'s iteration for S starts from ``(R, T)`` evaluated at ``(q, r, lev)``."""
+class Start(NamedTuple):
+    """Where `refine`'s iteration starts: the poses (S), the model evaluated there
+    (points q, residuals r, levers), the a-priori sigma there and the fixed sigma."""
+
+    rows: Rows
+    R: FloatArray
+    T: FloatArray
+    q: FloatArray
+    r: FloatArray
+    lev: FloatArray
+    s_start: FloatArray
+    s0: FloatArray
+
+
+def _refine_batch(start: Start, radius_mm: float, max_iter: int, lambda0: float) -> Fit:
+    """`refine`'s iteration for S starts."""
+    rows, R, T, q, r, lev, s_start, s0 = start
     rw = r / s0
     chi2 = np.sum(rw * rw, axis=1)
     lam = np.full(R.shape[0], lambda0)
@@ -229,24 +232,13 @@ def _refine_batch(
     return Fit(R, T, chi2, done, np.all(lev < 0.0, axis=1), drift, it, q, r, lev)
 
 
-def _refine_one(
-    rows: Rows,
-    R: FloatArray,
-    T: FloatArray,
-    q: FloatArray,
-    r: FloatArray,
-    lev: FloatArray,
-    s_start: FloatArray,
-    s0: FloatArray,
-    radius_mm: float,
-    max_iter: int,
-    lambda0: float,
-) -> Fit:
+def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -> Fit:
     """`refine` for one start (the hot path): the same arrays and array operations, but
     the per-start bookkeeping (damping, acceptance, step size, convergence) in Python
     scalars, which saves ~20 tiny numpy calls per iteration. The scalar arithmetic is
     the same IEEE operations in the same order, so the result is bit-identical to the
     batched loop's (the tests compare them)."""
+    rows, R, T, q, r, lev, s_start, s0 = start
     rw = r / s0
     chi2 = float((rw * rw).sum())
     lam, done, it = lambda0, False, 0
