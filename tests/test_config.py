@@ -517,3 +517,15 @@ def test_an_object_that_can_never_have_a_pose_is_warned_about(
     assert fragment in config.warnings()[0]
     assert main(["check-config", str(path)]) == 0
     assert fragment in capsys.readouterr().out
+
+
+def test_more_solver_workers_than_objects_is_warned_about(tmp_path: Path) -> None:
+    config = load_config(write_config(tmp_path, base_text() + "\n[solver]\nworkers = 4\n"))
+    names = len(config.objects) + len(config.points)
+    assert names < 4
+    assert config.warnings() == [
+        f"solver.workers = 4, but {names} object(s) and point(s) to share: "
+        f"{names} worker process(es) will run"
+    ]
+    few = load_config(write_config(tmp_path, base_text() + f"\n[solver]\nworkers = {names}\n"))
+    assert few.warnings() == []

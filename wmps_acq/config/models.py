@@ -350,6 +350,17 @@ class ServiceConfig(SetupConfig):
         check_unique([p.id for p in processors], "processor")
         return processors
 
+    def warnings(self) -> list[str]:
+        """The setup's warnings, and a solver pool larger than there is work to share."""
+        out = super().warnings()
+        names = len(self.objects) + len(self.points)
+        if self.solver.workers > max(names, 1):
+            out.append(
+                f"solver.workers = {self.solver.workers}, but {names} object(s) and point(s) "
+                f"to share: {max(names, 1)} worker process(es) will run"
+            )
+        return out
+
     def tick_hz(self, processor_id: int, announced_hz: float | None = None) -> float:
         """Tick rate of a processor: configured, else announced (HELLO), else 1e8."""
         for p in self.processors:
