@@ -94,6 +94,7 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
         assert solver.pid not in (None, first_pid)
     assert solver.restarts == 1
     assert health.engine["solver_restarts"] == 1
+    assert health.engine["solver_workers"] == 1
     assert service.stage_errors >= 1  # the batch the worker died with, logged
     # the new worker's poses: a new track, still right against the truth
     late = [p for p in after if truth.clock(1).true_time(p["t"]) > 1.5]

@@ -34,9 +34,13 @@ def compose_health(
     publisher: PublisherStats | None,
     queue_drops: Mapping[str, int],
     stage_errors: int,
-    solver_restarts: int = 0,
+    solver: Mapping[str, int] | None = None,
 ) -> HealthPayload:
-    """One health report from snapshots of every stage's counters."""
+    """One health report from snapshots of every stage's counters.
+
+    ``solver``: the live service's solver pool (workers, restarts, backlog), reported
+    with the engine counters.
+    """
     inputs: dict[str, dict[str, Any]] = {}
     processors: dict[str, dict[str, Any]] = {}
     crc_errors = lost = frames = 0
@@ -71,6 +75,5 @@ def compose_health(
         inputs=inputs,
         processors=processors,
         assembler=assembler_dict,
-        engine=_jsonable(engine)
-        | {"stage_errors": stage_errors, "solver_restarts": solver_restarts},
+        engine=_jsonable(engine) | {"stage_errors": stage_errors, **(solver or {})},
     )

@@ -231,7 +231,11 @@ class Service:
             publisher=self.publisher.stats(),
             queue_drops=self.queue_drops,
             stage_errors=self.stage_errors,
-            solver_restarts=sum(solver.restarts for solver in self.solvers),
+            solver={
+                "solver_workers": len(self.solvers) if self.config.solver.workers else 0,
+                "solver_restarts": sum(solver.restarts for solver in self.solvers),
+                "solver_backlog": self.backlog,
+            },
         )
 
     async def _watchdog(self) -> None:
