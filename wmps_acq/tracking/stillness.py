@@ -20,8 +20,6 @@ full first. Any "moving" answer ends the presumption.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 
 from wmps_acq.geometry import FloatArray
@@ -30,20 +28,24 @@ from wmps_acq.tracking.state import log_so3
 
 
 class StillnessTest:
-    """Sliding window of poses ``(R, x, cov)``; `add` answers "still?" after each."""
+    """Sliding window of poses ``(R, x, cov)``; `add` answers "still?" after each.
+
+    The window is kept in two arrays, oldest first (a full window shifts by one), so
+    a test reads slices of them instead of stacking the poses anew every cycle.
+    """
 
     def __init__(self, cycles: int, alpha: float) -> None:
         self.cycles = cycles
         self.gate = chi2_gate(6, alpha)
-        self._errors: deque[FloatArray] = deque(maxlen=cycles)
-        self._covs: deque[FloatArray] = deque(maxlen=cycles)
+        self._errors = np.empty((cycles, 6))
+        self._covs = np.empty((cycles, 6, 6))
+        self._n = 0
         self._reference: tuple[FloatArray, FloatArray] | None = None
         self.presumed = False
 
     def reset(self, *, presumed: bool = False) -> None:
         """Forget every pose (after a manoeuvre, a gap, a restart)."""
-        self._errors.clear()
-        self._covs.clear()
+        self._n = 0
         self._reference = None
         self.presumed = presumed
 
@@ -52,12 +54,18 @@ class StillnessTest:
         if self._reference is None:
             self._reference = (R, x_mm)
         R0, x0 = self._reference
-        self._errors.append(np.concatenate([log_so3(R @ R0.T), x_mm - x0]))
-        self._covs.append(cov)
-        n = len(self._errors)
+        n = self._n
+        if n == self.cycles:  # full: the oldest leaves
+            self._errors[:-1] = self._errors[1:]
+            self._covs[:-1] = self._covs[1:]
+            n -= 1
+        self._errors[n, :3] = log_so3(R @ R0.T)
+        self._errors[n, 3:] = x_mm - x0
+        self._covs[n] = cov
+        self._n = n = n + 1
         if n < (2 if self.presumed else self.cycles):
             return False
-        e, c = np.array(self._errors), np.array(self._covs)
+        e, c = self._errors[:n], self._covs[:n]
         half = n // 2
         still = _shift(e[-1:], c[-1:], e[:-1], c[:-1]) <= self.gate and (
             n < 4 or _shift(e[half:], c[half:], e[:half], c[:half]) <= self.gate
