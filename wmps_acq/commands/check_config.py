@@ -41,7 +41,8 @@ def summary(config: ServiceConfig, env_vars: list[str]) -> str:
         f"points: {points or 'none'}",
         f"mqtt: {mqtt.host}:{mqtt.port} prefix {mqtt.topic_prefix!r} qos {mqtt.qos}"
         + (" tls" if mqtt.tls else ""),
-        f"solver: {config.solver.method}",
+        f"solver: {config.solver.method}, "
+        + (f"{n} worker process(es)" if (n := config.solver_processes) else "on a thread"),
     ]
     if config.calibration:
         lines.append(f"calibration: {config.calibration}")

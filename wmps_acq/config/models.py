@@ -350,14 +350,20 @@ class ServiceConfig(SetupConfig):
         check_unique([p.id for p in processors], "processor")
         return processors
 
+    @property
+    def solver_processes(self) -> int:
+        """Solver worker processes the service runs: ``[solver] workers``, at most one per
+        object or point (0: it solves on a thread)."""
+        return min(self.solver.workers, max(len(self.objects) + len(self.points), 1))
+
     def warnings(self) -> list[str]:
         """The setup's warnings, and a solver pool larger than there is work to share."""
         out = super().warnings()
-        names = len(self.objects) + len(self.points)
-        if self.solver.workers > max(names, 1):
+        if self.solver.workers > self.solver_processes:
             out.append(
-                f"solver.workers = {self.solver.workers}, but {names} object(s) and point(s) "
-                f"to share: {max(names, 1)} worker process(es) will run"
+                f"solver.workers = {self.solver.workers}, but "
+                f"{len(self.objects) + len(self.points)} object(s) and point(s) to share: "
+                f"{self.solver_processes} worker process(es) will run"
             )
         return out
 

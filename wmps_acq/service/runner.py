@@ -76,13 +76,12 @@ class Service:
         self._notifier = SdNotifier()
         self._started = clock()
         names = [o.name for o in config.objects] + [p.name for p in config.points]
-        workers = config.solver.workers
         self.solvers: list[Solver] = (
             [
                 ProcessSolver(config, self.run_id, f"wmps-solver-{k}")
-                for k in range(min(workers, max(len(names), 1)))
+                for k in range(config.solver_processes)
             ]
-            if workers
+            if config.solver_processes
             else [ThreadSolver(self.pipeline)]
         )
         owned = assign_objects(names, len(self.solvers))
@@ -232,7 +231,7 @@ class Service:
             queue_drops=self.queue_drops,
             stage_errors=self.stage_errors,
             solver={
-                "solver_workers": len(self.solvers) if self.config.solver.workers else 0,
+                "solver_workers": self.config.solver_processes,
                 "solver_restarts": sum(solver.restarts for solver in self.solvers),
                 "solver_backlog": self.backlog,
             },
