@@ -10,6 +10,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import tomllib
 from collections.abc import AsyncIterator, Callable
 from dataclasses import replace
@@ -35,6 +36,7 @@ __all__ = [
     "SCENARIOS",
     "HideRule",
     "VisibilityMask",
+    "exited",
     "free_udp_port",
     "play",
     "pose_errors",
@@ -107,6 +109,23 @@ async def running(service: Service) -> AsyncIterator[Service]:
         stop.set()
         async with asyncio.timeout(15):
             await task
+
+
+async def exited(pid: int) -> None:
+    """Return once process ``pid`` (not necessarily our child) has exited: its pidfd
+    turns readable then."""
+    try:
+        fd = os.pidfd_open(pid)
+    except ProcessLookupError:
+        return
+    loop = asyncio.get_running_loop()
+    done = loop.create_future()
+    loop.add_reader(fd, done.set_result, None)
+    try:
+        await done
+    finally:
+        loop.remove_reader(fd)
+        os.close(fd)
 
 
 async def poses_until(

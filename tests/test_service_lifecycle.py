@@ -17,7 +17,14 @@ from simulator.emulator import Emulator
 from simulator.outputs import UdpSink
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
-from tests.service_harness import SCENARIOS, free_udp_port, play, running, service_config
+from tests.service_harness import (
+    SCENARIOS,
+    exited,
+    free_udp_port,
+    play,
+    running,
+    service_config,
+)
 from wmps_acq.cli import main as cli_main
 from wmps_acq.payloads import HealthPayload, PosePayload, StatusPayload
 from wmps_acq.service.runner import Service
@@ -155,7 +162,7 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
                 assert await proc.wait() == 0
                 offline = StatusPayload.model_validate_json(_payload(await sub.messages.get()))
                 for worker in workers:  # stopped by the service, not left behind
-                    await _exited(worker)
+                    await exited(worker)
         finally:
             if proc.returncode is None:
                 proc.kill()
@@ -183,22 +190,6 @@ def _solver_workers(parent: int) -> list[int]:
     return out
 
 
-async def _exited(pid: int) -> None:
-    """Return once process ``pid`` (not our child) has exited: its pidfd turns readable."""
-    try:
-        fd = os.pidfd_open(pid)
-    except ProcessLookupError:
-        return
-    loop = asyncio.get_running_loop()
-    done = loop.create_future()
-    loop.add_reader(fd, done.set_result, None)
-    try:
-        await done
-    finally:
-        loop.remove_reader(fd)
-        os.close(fd)
-
-
 async def test_the_solver_worker_does_not_outlive_a_killed_service(
     mosquitto: MosquittoBroker, tmp_path: Path
 ) -> None:
@@ -219,7 +210,7 @@ async def test_the_solver_worker_does_not_outlive_a_killed_service(
             assert len(workers) == 1  # [solver] workers = 1 by default
             proc.kill()
             await proc.wait()
-            await _exited(workers[0])
+            await exited(workers[0])
     finally:
         if proc.returncode is None:
             proc.kill()

@@ -21,6 +21,7 @@ from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
 from tests.service_harness import (
     SCENARIOS,
+    exited,
     free_udp_port,
     play,
     pose_errors,
@@ -121,3 +122,24 @@ async def test_a_batch_that_raises_in_the_worker_is_reported_and_the_worker_goes
     finally:
         await solver.stop()
     assert solver.pid is None
+
+
+async def test_a_worker_that_dies_while_idle_fails_the_next_batch_instead_of_hanging() -> None:
+    config = load_config(DEPLOY_CONFIG)
+    solver = ProcessSolver(config, "run-under-test", "solver-under-test")
+    await solver.start()
+    try:
+        pid = solver.pid
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        async with asyncio.timeout(10):
+            await exited(pid)
+            with pytest.raises(SolverError, match=r"gone|closed"):
+                await solver.solve([])
+        assert solver.broken
+        await solver.restart()
+        assert solver.restarts == 1
+        assert (await solver.solve([])).messages == []
+    finally:
+        await solver.stop()
+

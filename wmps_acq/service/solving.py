@@ -288,6 +288,8 @@ class ProcessSolver:
         """Send ``message`` (a batch, or at start the configuration) and await the reply."""
         if self._conn is None:
             raise SolverError(f"{self.name}: not running")
+        if self._broken:  # it died while idle: no reply, and no end of file, will come
+            raise SolverError(f"{self.name}: the worker is gone")
         reply = self._reply = asyncio.get_running_loop().create_future()
         try:
             self._conn.send(message)
