@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import time
 from collections import deque
@@ -130,6 +131,9 @@ class Service:
                 group.create_task(self._health(), name="health"),
                 group.create_task(self._watchdog(), name="watchdog"),
             ]
+            # What exists now lives as long as the service: keep it out of the collector's
+            # full scans (they would otherwise walk it every few seconds under load).
+            gc.freeze()
             self._notifier.ready(f"running, run_id {self.run_id}")
             self.ready.set()
             log.info(

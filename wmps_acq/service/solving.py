@@ -22,6 +22,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import copy
+import gc
 import logging
 import signal
 import socket
@@ -344,6 +345,7 @@ def serve(conn: Connection) -> None:
     except Exception:  # a configuration this process cannot build: the service says why
         conn.send(traceback.format_exc())
         return
+    gc.freeze()  # the modules and the engine live as long as the worker (see Service)
     conn.send(_READY)
     while True:
         try:
