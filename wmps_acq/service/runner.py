@@ -1,4 +1,4 @@
-"""The live service: transports, the solver thread, MQTT, health and systemd, wired.
+"""The live service: transports, the solver pool, MQTT, health and systemd, wired.
 
 Task ownership (all children of one `asyncio.TaskGroup`, cancelled together):
 
