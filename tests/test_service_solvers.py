@@ -32,8 +32,9 @@ from tests.service_harness import (
 from wmps_acq.config import load_config
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.errors import SolverError
+from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.runner import Service
-from wmps_acq.service.solving import ProcessSolver, assign_objects, merge_stats
+from wmps_acq.service.solving import ProcessSolver, ThreadSolver, assign_objects, merge_stats
 
 DEPLOY_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "liu2013.toml"
 
@@ -108,20 +109,29 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
     assert len(set(seqs)) == len(seqs)
 
 
-async def test_a_batch_that_raises_in_the_worker_is_reported_and_the_worker_goes_on() -> None:
+@pytest.mark.parametrize("kind", ["process", "thread"])
+async def test_a_batch_that_raises_is_reported_and_the_solver_goes_on(kind: str) -> None:
+    """Either solver turns a failing batch into `SolverError`, the one error the service's
+    feeder catches: a bug in one batch must not end acquisition."""
     config = load_config(DEPLOY_CONFIG)
-    solver = ProcessSolver(config, "run-under-test", "solver-under-test")
+    solver: ProcessSolver | ThreadSolver = (
+        ProcessSolver(config, "run-under-test", "solver-under-test")
+        if kind == "process"
+        else ThreadSolver(Pipeline(config, "run-under-test"))
+    )
     await solver.start()
     try:
         with pytest.raises(SolverError, match="solving failed"):
             await solver.solve(["not a cycle"])  # type: ignore[list-item]
-        assert not solver.broken
+        if isinstance(solver, ProcessSolver):
+            assert not solver.broken
         batch = await solver.solve([])
         assert batch.messages == []
         assert solver.restarts == 0
     finally:
         await solver.stop()
-    assert solver.pid is None
+    if isinstance(solver, ProcessSolver):
+        assert solver.pid is None
 
 
 async def test_a_worker_that_dies_while_idle_fails_the_next_batch_instead_of_hanging() -> None:

@@ -122,7 +122,8 @@ class Solver(Protocol):
         """Get ready to solve; raises `SolverError` when that is impossible."""
 
     async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
-        """Solve one batch; raises `SolverError` if the solver died (it is then replaced)."""
+        """Solve one batch; raises `SolverError` if solving it failed or the solver died
+        (a dead worker is then replaced)."""
 
     def stats(self) -> EngineStats:
         """The engine counters after the last batch."""
@@ -162,6 +163,8 @@ class ThreadSolver:
         try:
             loop = asyncio.get_running_loop()
             batch = await loop.run_in_executor(self._pool, self._solve, cycles)
+        except Exception as exc:  # as a worker process reports it: the caller goes on
+            raise SolverError(f"solving failed: {exc!r}") from exc
         finally:
             self._state.since = None
         self._state.stats = batch.stats
