@@ -11,6 +11,7 @@ import socket
 import subprocess
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
 import pytest
@@ -25,9 +26,9 @@ from wmps_acq.cli import main
 from wmps_acq.config import load_config
 from wmps_acq.errors import RecordingError
 from wmps_acq.service.offline import JsonlSink, Replay
-from wmps_acq.service.pipeline import Published
 from wmps_acq.service.progress import Progress, human_bytes
 from wmps_acq.service.recorder import Recorder
+from wmps_acq.service.solving import Encoded
 
 PLAYED_S = 1.2
 
@@ -158,8 +159,8 @@ async def test_an_interrupted_replay_stops_at_once_and_says_so(
     class StopAtFirstPoses:
         poses = 0
 
-        async def emit(self, published: Published) -> None:
-            self.poses += len(published.poses)
+        async def emit(self, messages: Sequence[Encoded]) -> None:
+            self.poses += sum(m.kind == "pose" for m in messages)
             stop.set()  # as SIGINT would, from the first payloads on
 
     sink = StopAtFirstPoses()

@@ -9,9 +9,10 @@ wall clock ever ticks the assembler here, and at the end of the recording
 
 Task ownership, as in the live service: a reader (arrival -> `ingest`, on the
 event loop) hands closed cycles through a bounded queue (backpressure: a
-replay never drops a cycle) to the solver task, which solves each batch on one
-worker thread and gives the payloads to a `PayloadSink`: `MqttSink` publishes
-as `run` does, `JsonlSink` writes one payload per line.
+replay never drops a cycle) to the solver task, which solves each batch on the
+live service's `ThreadSolver` and gives the encoded payloads to a
+`PayloadSink`: `MqttSink` publishes as `run` does, `JsonlSink` writes one
+payload per line.
 """
 
 from __future__ import annotations
@@ -20,8 +21,7 @@ import asyncio
 import contextlib
 import logging
 import time
-from collections.abc import AsyncIterator, Callable
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import IO, Protocol
@@ -29,12 +29,13 @@ from typing import IO, Protocol
 from drivers.replay import ReplayTransport
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig
-from wmps_acq.errors import RecordingError
+from wmps_acq.errors import RecordingError, SolverError
 from wmps_acq.payloads import HealthPayload, PublisherStats, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.service.health import compose_health
-from wmps_acq.service.pipeline import Pipeline, Published
+from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.progress import Progress
+from wmps_acq.service.solving import Encoded, ThreadSolver
 
 log = logging.getLogger(__name__)
 
@@ -49,7 +50,7 @@ _RECORD_OVERHEAD = 13
 class PayloadSink(Protocol):
     """Where replayed payloads go, in cycle order (may wait: that is the backpressure)."""
 
-    async def emit(self, published: Published) -> None: ...
+    async def emit(self, messages: Sequence[Encoded]) -> None: ...
 
 
 class MqttSink:
@@ -75,17 +76,13 @@ class MqttSink:
         #: set it to 0 after an interruption, when the operator wants out.
         self.drain_timeout_s = DRAIN_TIMEOUT_S
 
-    async def emit(self, published: Published) -> None:
+    async def emit(self, messages: Sequence[Encoded]) -> None:
         outbox = self.publisher.outbox
         limit = max(1, outbox.maxsize // 2)
-        for pose in published.poses:
+        for m in messages:
             if len(outbox) >= limit:
                 await outbox.wait_empty()
-            self.publisher.publish_pose(pose)
-        for point in published.points:
-            if len(outbox) >= limit:
-                await outbox.wait_empty()
-            self.publisher.publish_point(point)
+            self.publisher.publish_encoded(m.kind, m.name, m.payload)
 
     @contextlib.asynccontextmanager
     async def running(self) -> AsyncIterator[MqttSink]:
@@ -130,8 +127,8 @@ class JsonlSink:
         self._file = file
         self.lines = 0
 
-    async def emit(self, published: Published) -> None:
-        lines = [p.to_json() for p in published.poses] + [p.to_json() for p in published.points]
+    async def emit(self, messages: Sequence[Encoded]) -> None:
+        lines = [m.payload for m in messages]
         if lines:
             await asyncio.to_thread(self._write, lines)
 
@@ -179,7 +176,7 @@ class Replay:
         self.sink = sink
         self.progress = progress
         self._queue: asyncio.Queue[list[CycleFrame] | None] = asyncio.Queue(SOLVE_QUEUE_BATCHES)
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wmps-replay-solver")
+        self.solver = ThreadSolver(self.pipeline)
         self._file_bytes = 1
         self._bytes_read = 0
         self._first_s: float | None = None
@@ -212,7 +209,7 @@ class Replay:
                 for task in (reader, solver, stopper):
                     task.cancel()
         finally:
-            self._pool.shutdown(wait=True, cancel_futures=True)
+            await self.solver.stop()
         summary = ReplaySummary(
             run_id=self.run_id,
             arrivals=self.transport.arrivals,
@@ -239,7 +236,7 @@ class Replay:
             uptime_s=time.monotonic() - self._started,
             transports=[self.transport],
             assembler=self.pipeline.assembler.stats,
-            engine=self.pipeline.engine.stats,
+            engine=self.solver.stats(),
             publisher=publisher,
             queue_drops={},
             stage_errors=self.stage_errors,
@@ -267,7 +264,6 @@ class Replay:
         await self._queue.put(None)
 
     async def _solve(self) -> None:
-        loop = asyncio.get_running_loop()
         ended = False
         while not ended:
             batch: list[CycleFrame] = []
@@ -285,14 +281,15 @@ class Replay:
                 continue
             self.cycles += len(batch)
             try:
-                published = await loop.run_in_executor(self._pool, self.pipeline.solve, batch)
-            except Exception:  # as live: counted and logged, the next batch is solved as usual
+                solved = await self.solver.solve(batch)
+            except SolverError:  # as live: counted and logged, the next batch is solved as usual
                 self.stage_errors += 1
                 log.exception("solving %d cycles failed", len(batch))
                 continue
-            self.poses += len(published.poses)
-            self.points += len(published.points)
-            await self.sink.emit(published)
+            poses = sum(m.kind == "pose" for m in solved.messages)
+            self.poses += poses
+            self.points += len(solved.messages) - poses
+            await self.sink.emit(solved.messages)
 
     def _status(self, fraction: float | None) -> str:
         if fraction is None:
