@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.errors import CalibrationError
-from wmps_acq.geometry import FloatArray, IntArray, Transmitter, unit_normal
+from wmps_acq.geometry import FloatArray, IntArray, unit_normal
 
 #: Receivers are defined by ``(processor, channel)`` everywhere in wmps-acq.
 ReceiverKey = tuple[int, int]
@@ -44,16 +44,6 @@ class Intrinsics:
         if len(set(self.ids.tolist())) != len(self.ids):
             raise CalibrationError(f"duplicate transmitter ids in {self.ids.tolist()}")
         object.__setattr__(self, "offsets", plane_offsets(self.normals, self.delta_d_mm))
-
-    @classmethod
-    def from_transmitters(cls, transmitters: Sequence[Transmitter]) -> Intrinsics:
-        """Intrinsics of configured transmitters (their extrinsics are ignored)."""
-        return cls.from_values(
-            [t.id for t in transmitters],
-            [t.n1 for t in transmitters],
-            [t.n2 for t in transmitters],
-            [t.delta_d_mm for t in transmitters],
-        )
 
     @classmethod
     def from_values(

@@ -155,10 +155,6 @@ class MotionState:
             (self.deriv - other.deriv).ravel(),
         ])
 
-    def at_rest(self) -> MotionState:
-        """The same pose with every derivative zero (a motion-blind solver's view)."""
-        return replace(self, deriv=np.zeros_like(self.deriv))
-
 
 @lru_cache(maxsize=8)
 def _noise_exponents(order: int) -> tuple[FloatArray, FloatArray]:
