@@ -33,9 +33,7 @@ import asyncio
 import contextlib
 import os
 import pwd
-import shutil
 import signal
-import socket
 import subprocess
 import time
 from pathlib import Path
@@ -44,39 +42,13 @@ from typing import Self
 
 import aiomqtt
 
-#: Where mosquitto lives when it is not on PATH (Debian puts it in /usr/sbin).
-MOSQUITTO_FALLBACKS = ("/usr/sbin/mosquitto", "/usr/local/sbin/mosquitto")
+from wmps_acq.demo.broker import find_mosquitto, free_tcp_port, port_accepts
 
 #: How long a start may take before the broker counts as broken (s).
 START_TIMEOUT_S = 10.0
 
 #: Pause between two connection probes while waiting for the listener (s).
 PROBE_INTERVAL_S = 0.01
-
-
-def find_mosquitto() -> str | None:
-    """Path of the mosquitto executable, or None when it is not installed."""
-    found = shutil.which("mosquitto")
-    if found:
-        return found
-    return next((p for p in MOSQUITTO_FALLBACKS if os.access(p, os.X_OK)), None)
-
-
-def free_port(host: str = "127.0.0.1") -> int:
-    """A TCP port that nothing listens on right now (the kernel's choice)."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as sock:
-        sock.bind((host, 0))
-        port: int = sock.getsockname()[1]
-        return port
-
-
-def port_accepts(host: str, port: int) -> bool:
-    """True when a TCP connection to (host, port) is accepted now."""
-    try:
-        with socket.create_connection((host, port), timeout=0.5):
-            return True
-    except OSError:
-        return False
 
 
 class MosquittoBroker:
@@ -102,7 +74,7 @@ class MosquittoBroker:
             raise FileNotFoundError(msg)
         self.executable = exe
         self.host = host
-        self.port = port if port is not None else free_port(host)
+        self.port = port if port is not None else free_tcp_port(host)
         self.workdir = workdir
         self.persistence_dir = workdir / "persistence"
         self.persistence_dir.mkdir(parents=True, exist_ok=True)

@@ -11,7 +11,8 @@ from pathlib import Path
 import pytest
 from hypothesis import settings
 
-from tests.broker import MosquittoBroker, find_mosquitto
+from tests.broker import MosquittoBroker
+from wmps_acq.demo.broker import find_mosquitto
 
 # CI runs each property test on a fixed sequence of examples (a red build is then
 # reproducible and never a coin toss); developers' runs keep exploring new ones.

@@ -11,7 +11,8 @@ from pathlib import Path
 import aiomqtt
 import pytest
 
-from tests.broker import MosquittoBroker, Subscriber, find_mosquitto
+from tests.broker import MosquittoBroker, Subscriber
+from wmps_acq.demo.broker import find_mosquitto
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
 INSTALLED_EXE = "/opt/wmps-acq/bin/wmps-acq"

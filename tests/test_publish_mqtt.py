@@ -18,8 +18,9 @@ import aiomqtt
 import numpy as np
 import pytest
 
-from tests.broker import MosquittoBroker, Subscriber, free_port
+from tests.broker import MosquittoBroker, Subscriber
 from wmps_acq.config import MqttConfig
+from wmps_acq.demo.broker import free_tcp_port
 from wmps_acq.payloads import HealthPayload, PosePayload, StatusPayload, new_run_id
 from wmps_acq.publish import MqttPublisher, Topics
 from wmps_acq.publish.connection import paho_log
@@ -263,7 +264,7 @@ def health(pub: MqttPublisher, frames: int) -> HealthPayload:
 async def test_stop_gives_up_in_time_when_no_broker_is_reachable() -> None:
     config = MqttConfig(
         host="127.0.0.1",
-        port=free_port(),
+        port=free_tcp_port(),
         topic_prefix="test/none",
         reconnect_min_s=0.05,
         reconnect_max_s=0.1,

@@ -17,9 +17,10 @@ from typing import Any
 
 import pytest
 
-from tests.broker import MosquittoBroker, Subscriber, find_mosquitto, free_port
+from tests.broker import MosquittoBroker, Subscriber
 from tests.test_publish_mqtt import STOP_S, WAIT_S, status_of
 from wmps_acq.config import MqttConfig
+from wmps_acq.demo.broker import find_mosquitto, free_tcp_port
 from wmps_acq.payloads import new_run_id
 from wmps_acq.publish import MqttPublisher, Topics
 
@@ -75,7 +76,7 @@ def tls_broker(tmp_path: Path) -> Any:
     passwd = pki / "passwd"
     subprocess.run(["mosquitto_passwd", "-b", "-c", str(passwd), USER, PASSWORD], check=True,
                    capture_output=True, timeout=30)  # fmt: skip
-    tls_port = free_port()
+    tls_port = free_tcp_port()
     extra = "\n".join([
         f"password_file {passwd}",
         f"listener {tls_port} 127.0.0.1",

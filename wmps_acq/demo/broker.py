@@ -50,7 +50,8 @@ def find_mosquitto() -> str | None:
     return next((p for p in MOSQUITTO_PATHS if os.access(p, os.X_OK)), None)
 
 
-def _accepts(host: str, port: int) -> bool:
+def port_accepts(host: str, port: int) -> bool:
+    """True when a TCP connection to (host, port) is accepted now."""
     try:
         with socket.create_connection((host, port), timeout=0.2):
             return True
@@ -72,7 +73,7 @@ def _mosquitto(executable: str, host: str, port: int) -> Iterator[str]:
         )
         try:
             deadline = time.monotonic() + START_TIMEOUT_S
-            while not _accepts(host, port):
+            while not port_accepts(host, port):
                 if proc.poll() is not None or time.monotonic() > deadline:
                     err = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
                     raise TransportError(f"mosquitto did not start on {host}:{port}: {err}")
