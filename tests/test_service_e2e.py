@@ -14,8 +14,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from simulator.emulator import Emulator
-from simulator.outputs import PtyPort, UdpSink
+from drivers.base import Arrival
+from simulator.emulator import Datagram, Emulator
+from simulator.outputs import PtyPort, Sink, UdpSink
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
 from tests.service_harness import (
@@ -27,6 +28,11 @@ from tests.service_harness import (
     running,
     service_config,
 )
+from wmps_acq.config import ServiceConfig
+from wmps_acq.demo.run import demo_config
+from wmps_acq.protocol.datagram import decode_datagrams
+from wmps_acq.protocol.stats import FrameAccounting, InputStats
+from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.runner import Service
 
 #: Simulated seconds played: 1 s unoccluded, then 0.6 s behind the board.
@@ -166,23 +172,67 @@ async def test_junk_between_good_datagrams_changes_nothing(
     assert health.crc_errors == crc_errors
 
 
+class _Collected:
+    """A sink that keeps what it is sent."""
+
+    def __init__(self) -> None:
+        self.datagrams: list[Datagram] = []
+
+    def send(self, datagram: Datagram) -> None:
+        self.datagrams.append(datagram)
+
+    def close(self) -> None:
+        return None
+
+
+def _pose_bytes(config: ServiceConfig, datagrams: list[Datagram]) -> tuple[list[bytes], InputStats]:
+    """Every pose payload the service's decoding and pipeline make of ``datagrams``."""
+    pipeline = Pipeline(config, "run-under-test")
+    accounting, stats = FrameAccounting(), InputStats()
+    cycles = []
+    for d in datagrams:
+        peer = f"127.0.0.1:{5000 + d.processor_id}"
+        [(frames, messages)] = decode_datagrams([b"".join(d.frames)], peer, accounting, stats)
+        cycles += pipeline.ingest(Arrival(d.host_time_s, "udp", frames, messages, peer))
+    cycles += pipeline.flush()
+    return [p.to_json() for p in pipeline.solve(cycles).poses], stats
+
+
+def test_junk_and_corrupt_datagrams_leave_every_pose_byte_identical() -> None:
+    """The issue's "change nothing in the poses", to the byte: the same emulator run through
+    the service's datagram decoding and pipeline, without and with the junk (no network
+    timing here, so the two runs close the same cycles)."""
+    scenario = _scenario()
+    config = demo_config(scenario, ("127.0.0.1", 1883), 5005)
+    clean = list(Emulator(scenario).datagrams(PLAYED_S))
+    collected = _Collected()
+    junk = _JunkSink(collected, np.random.default_rng(7), 3)
+    for datagram in clean:
+        junk.send(datagram)
+    assert len(collected.datagrams) == len(clean) + 2 * junk.corrupted
+    expected, clean_stats = _pose_bytes(config, clean)
+    got, junk_stats = _pose_bytes(config, collected.datagrams)
+    assert len(expected) >= 40
+    assert got == expected
+    assert clean_stats.crc_errors == 0
+    assert junk_stats.crc_errors >= junk.corrupted > 0
+
+
 class _JunkSink:
     """Forwards good datagrams, and after every ``every``-th one sends junk and a corrupt copy."""
 
-    def __init__(self, sink: UdpSink, rng: np.random.Generator, every: int) -> None:
+    def __init__(self, sink: Sink, rng: np.random.Generator, every: int) -> None:
         self.sink = sink
         self.rng = rng
         self.every = every
         self.count = 0
         self.corrupted = 0
 
-    def send(self, datagram: Any) -> None:
+    def send(self, datagram: Datagram) -> None:
         self.sink.send(datagram)
         self.count += 1
         if self.count % self.every:
             return
-        from simulator.emulator import Datagram
-
         noise = self.rng.integers(0, 256, size=int(self.rng.integers(1, 200)), dtype=np.uint8)
         self.sink.send(Datagram(datagram.host_time_s, datagram.processor_id, [noise.tobytes()]))
         frame = bytearray(datagram.frames[0])
