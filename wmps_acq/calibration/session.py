@@ -17,6 +17,7 @@ Times are host receive times in seconds (any common clock does); angles rad.
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,7 +25,7 @@ from numpy.typing import NDArray
 
 from wmps_acq.calibration.model import CalibrationProblem, ControlPoints, Crossings, Intrinsics
 from wmps_acq.errors import CalibrationError
-from wmps_acq.geometry import TWO_PI, FloatArray, IntArray
+from wmps_acq.geometry import TWO_PI, FloatArray, IntArray, scan_angle
 
 ARCSEC = np.pi / 180.0 / 3600.0
 #: An averaged angle is never trusted below this sigma (rate jitter, receiver centring).
@@ -51,6 +52,51 @@ class AngleSamples:
         """The rows selected by a boolean mask or an index array."""
         return AngleSamples(self.time_s[mask], self.receiver[mask], self.transmitter[mask],
                             self.plane[mask], self.theta[mask])
+
+    @classmethod
+    def from_sweeps(
+        cls,
+        rows: FloatArray,
+        receivers: Sequence[tuple[int, int]],
+        transmitter_ids: Sequence[int],
+        tick_hz: Mapping[int, float],
+        omega_rad_s: Mapping[int, float],
+    ) -> tuple[AngleSamples, int, int]:
+        """Scan angles (WSP/1 section 1) of the valid planes of known transmitters.
+
+        ``rows`` (N, 8): host time, processor, channel, transmitter id, dt1, dt2,
+        period, flags per sweep; ``receivers`` the (processor, channel) of each
+        receiver index; ``tick_hz`` per processor; ``omega_rad_s`` the nominal speed
+        per transmitter id (for sweeps with an unknown period). Returns the samples,
+        the sweeps of unknown transmitters and the invalid angles (both dropped).
+        """
+        time_s, proc, chan, tx_id, dt1, dt2, period, flags = rows.reshape(-1, 8).T
+        index = {p * 256 + c: i for i, (p, c) in enumerate(receivers)}
+        receiver = _lookup(proc * 256 + chan, index)
+        tx = _lookup(tx_id, {int(t): k for k, t in enumerate(transmitter_ids)})
+        known = np.isfinite(tx)
+        tick = _lookup(proc, dict(tick_hz))
+        omega = _lookup(tx_id, dict(omega_rad_s))
+        parts = []
+        invalid = 0
+        for plane, dt_ticks, bit in ((0, dt1, 1), (1, dt2, 2)):
+            theta = scan_angle(dt_ticks, period, tick, omega)
+            flagged = known & ((flags.astype(np.int64) & bit) > 0)
+            ok = flagged & np.isfinite(theta)
+            invalid += int(np.count_nonzero(flagged & ~ok))
+            parts.append((time_s[ok], receiver[ok], tx[ok], np.full(int(ok.sum()), plane),
+                          theta[ok]))  # fmt: skip
+        t, r, k, p, th = (np.concatenate(col) for col in zip(*parts, strict=True))
+        samples = cls(t, r.astype(np.int64), k.astype(np.int64), p.astype(np.int64), th)
+        return samples, int(np.count_nonzero(~known)), invalid
+
+
+def _lookup(keys: FloatArray, table: Mapping[int, float]) -> FloatArray:
+    """``table[key]`` for an array of integral keys (NaN where absent), one call per key."""
+    uniq, inverse = np.unique(keys, return_inverse=True)
+    values = np.array([table.get(int(u), np.nan) for u in uniq], dtype=np.float64)
+    looked_up: FloatArray = values[inverse]
+    return looked_up
 
 
 @dataclass(frozen=True)

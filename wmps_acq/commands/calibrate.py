@@ -160,43 +160,23 @@ def read_sweeps(path: Path, watched: set[tuple[int, int]]) -> _Collected:
     return out
 
 
-def _lookup(keys: NDArray[np.float64], table: dict[int, float]) -> NDArray[np.float64]:
-    """``table[key]`` for an array of integral keys (NaN where absent), one call per key."""
-    uniq, inverse = np.unique(keys, return_inverse=True)
-    values = np.array([table.get(int(u), np.nan) for u in uniq], dtype=np.float64)
-    looked_up: NDArray[np.float64] = values[inverse]
-    return looked_up
-
-
 def _samples(
     collected: _Collected, receivers: list[tuple[int, int]], config: ServiceConfig,
     intrinsics: Intrinsics,
 ) -> tuple[AngleSamples, int, int]:
-    """Scan angles (WSP/1 section 1) of the valid planes of configured transmitters, the
-    number of sweeps from unconfigured transmitters and of invalid angles (both dropped)."""
+    """`AngleSamples.from_sweeps` of the collected sweeps, with the configuration's tick
+    rates (configured, else announced) and nominal transmitter speeds."""
     from wmps_acq.calibration.session import AngleSamples
-    from wmps_acq.geometry import scan_angle
 
-    a = np.array(collected.rows, dtype=np.float64).reshape(-1, 8)
-    time_s, proc, chan, tx_id, dt1, dt2, period, flags = a.T
-    receiver = _lookup(proc * 256 + chan, {p * 256 + c: i for i, (p, c) in enumerate(receivers)})
-    tx = _lookup(tx_id, {int(t): k for k, t in enumerate(intrinsics.ids)})
-    known = np.isfinite(tx)
-    processors = {int(p) for p in np.unique(proc)}
-    tick = _lookup(proc, {p: config.tick_hz(p, collected.tick_hz.get(p)) for p in processors})
-    omega = _lookup(tx_id, {t.id: 2 * np.pi * t.speed_rpm / 60.0
-                            for t in config.transmitters if t.speed_rpm is not None})
-    parts = []
-    invalid = 0
-    for plane, dt_ticks, bit in ((0, dt1, 1), (1, dt2, 2)):
-        theta = scan_angle(dt_ticks, period, tick, omega)
-        flagged = known & ((flags.astype(np.int64) & bit) > 0)
-        ok = flagged & np.isfinite(theta)
-        invalid += int(np.count_nonzero(flagged & ~ok))
-        parts.append((time_s[ok], receiver[ok], tx[ok], np.full(int(ok.sum()), plane), theta[ok]))
-    t, r, k, p, th = (np.concatenate(col) for col in zip(*parts, strict=True))
-    samples = AngleSamples(t, r.astype(np.int64), k.astype(np.int64), p.astype(np.int64), th)
-    return samples, int(np.count_nonzero(~known)), invalid
+    processors = {p for _, p, *_ in collected.rows}
+    return AngleSamples.from_sweeps(
+        np.array(collected.rows, dtype=np.float64),
+        receivers,
+        intrinsics.ids.tolist(),
+        {p: config.tick_hz(p, collected.tick_hz.get(p)) for p in processors},
+        {t.id: 2 * np.pi * t.speed_rpm / 60.0
+         for t in config.transmitters if t.speed_rpm is not None},
+    )  # fmt: skip
 
 
 def run(args: argparse.Namespace) -> int:
