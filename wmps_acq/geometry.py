@@ -19,6 +19,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -156,6 +157,36 @@ class Transmitter:
 
 
 @dataclass(frozen=True)
+class RevolutionJitter:
+    """The part of each crossing's angular error that its whole revolution shares.
+
+    A transmitter's scan angle divides a delay by the period of the revolution
+    before (WSP/1 section 1), so when the spin rate jitters from one revolution
+    to the next, every crossing of one revolution errs by the same relative
+    amount: ``theta_k * e`` with one ``e`` for all of them, whichever receiver
+    or object saw them. ``revolution[k]`` labels the revolution of crossing k
+    (rows with equal labels share ``e``; labels of different revolutions are
+    independent) and ``sigma_rad[k]`` is that shared error's 1-sigma at crossing k
+    (``sigma_e * theta_k``); it is part of `PlaneSet.sigma_theta_rad`, not added to it.
+    """
+
+    revolution: IntArray  # dense: 0 .. (number of revolutions - 1)
+    sigma_rad: FloatArray
+
+    def select(self, mask: NDArray[np.bool_] | IntArray) -> RevolutionJitter:
+        """The rows selected by a boolean mask or an index array (labels kept dense)."""
+        _, dense = np.unique(self.revolution[mask], return_inverse=True)
+        return RevolutionJitter(dense.astype(np.int64).reshape(-1), self.sigma_rad[mask])
+
+    @cached_property
+    def membership(self) -> FloatArray:
+        """(N, G) one-hot: 1 where row k belongs to revolution g (sums over revolutions)."""
+        n_rev = int(self.revolution.max()) + 1 if self.revolution.size else 0
+        out: FloatArray = (self.revolution[:, None] == np.arange(n_rev)).astype(np.float64)
+        return out
+
+
+@dataclass(frozen=True)
 class PlaneSet:
     """Plane crossings in the global frame, the input of every pose solver.
 
@@ -168,6 +199,9 @@ class PlaneSet:
     transmitter origin in the global frame, so that a solver can turn angular
     noise ``sigma_theta_rad[k]`` into a distance: for a receiver at x,
     ``d residual / d theta = tangents[k] . (x - pivots[k])``.
+    ``sigma_theta_rad[k]`` is the whole angular 1-sigma of the crossing; where
+    part of it is shared with the other crossings of the same transmitter
+    revolution, ``jitter`` says which part (None: every crossing's noise is its own).
     """
 
     normals: FloatArray
@@ -179,6 +213,7 @@ class PlaneSet:
     plane: IntArray
     time_s: FloatArray
     sigma_theta_rad: FloatArray
+    jitter: RevolutionJitter | None = None
 
     def __len__(self) -> int:
         return int(self.offsets.shape[0])
@@ -195,6 +230,7 @@ class PlaneSet:
             plane=self.plane[mask],
             time_s=self.time_s[mask],
             sigma_theta_rad=self.sigma_theta_rad[mask],
+            jitter=None if self.jitter is None else self.jitter.select(mask),
         )
 
     def residuals(self, points_glob: FloatArray) -> FloatArray:

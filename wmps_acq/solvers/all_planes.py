@@ -167,7 +167,7 @@ class _Problem:
 
         ``evaluated``: ``rows.evaluate`` at (R, T) if the caller has it (see `finish_fit`).
         """
-        Jw, c, r, s = self.rows.weighted_jacobian(R, T, evaluated)
+        Jw, c, r, z = self.rows.weighted_jacobian(R, T, evaluated)
         info = information(Jw, c - T, self.radius)
         if not info.condition <= self.max_condition:
             return Insufficient(
@@ -175,7 +175,6 @@ class _Problem:
                 f"underdetermined: the {len(self.planes)} planes leave a pose direction "
                 f"nearly free (condition {info.condition:.3g} > {self.max_condition:.3g})",
             )
-        z = r / s
         self._finished = (Jw, z, info.covariance_centred)
         rows = np.arange(len(self.planes))
         return make_pose(

@@ -27,6 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.solvers.whitening import RowNoise, row_noise
 
 #: Convergence: an accepted step that moves every receiver by less than this (mm) ends the
 #: iteration. Near the solution each step shrinks the last by a factor ~1e-3 (quadratically
@@ -101,6 +102,9 @@ class Rows:
     """Per-row constants of one PlaneSet and its receivers, built once per problem.
 
     ``p_rows`` (N, 3) is the object-frame position of each row's receiver.
+    Where the planes' noise is partly shared by a revolution (``planes.jitter``),
+    residuals and Jacobian are whitened (`whitening`): the weighted problem is
+    then the generalised least-squares one.
     """
 
     def __init__(self, planes: PlaneSet, p_rows: FloatArray) -> None:
@@ -113,6 +117,7 @@ class Rows:
         self.const[:, 0] = planes.offsets
         self.const[:, 1] = -np.einsum("ij,ij->i", planes.pivots, planes.tangents)
         self.sigma_theta = planes.sigma_theta_rad
+        self.jitter = planes.jitter
         self.inv_n = 1.0 / n
         # Jacobian row = [a x n_k, n_k] with a = q - c: one einsum with a constant (N, 3, 6)
         # map (a x n = -[n]x a) and a constant (N, 6) offset.
@@ -130,15 +135,25 @@ class Rows:
         return q, m[..., 0], m[..., 1]
 
     def sigma(self, lever: FloatArray) -> FloatArray:
-        """A-priori 1-sigma of each residual (mm) from its lever."""
+        """A-priori (marginal) 1-sigma of each residual (mm) from its lever."""
         out: FloatArray = self.sigma_theta * np.abs(lever)
         return out
 
-    def jacobian(self, q: FloatArray, s: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Weighted centred Jacobian (S, N, 6) and the centroid c (S, 3)."""
+    def noise(self, s: FloatArray, lever: FloatArray) -> RowNoise | None:
+        """The whitening of rows with sigmas ``s`` at ``lever``; None: rows independent."""
+        return row_noise(s, lever, self.jitter)
+
+    def jacobian(
+        self, q: FloatArray, s: FloatArray, noise: RowNoise | None = None
+    ) -> tuple[FloatArray, FloatArray]:
+        """Weighted (whitened, with ``noise``) centred Jacobian (S, N, 6) and the centroid
+        c (S, 3)."""
         c = q.sum(axis=1) * self.inv_n
         J = np.einsum("snj,njk->snk", q - c[:, None, :], self.jac_map) + self.jac_const
-        J /= s[..., None]
+        if noise is None:
+            J /= s[..., None]
+        else:
+            J = noise.jacobian(J)
         return J, c
 
     def weighted_jacobian(
@@ -147,15 +162,17 @@ class Rows:
         T: FloatArray,
         evaluated: tuple[FloatArray, FloatArray, FloatArray] | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
-        """At one pose, sigma there: weighted Jacobian (N, 6), centroid (3,), r and sigma (N,).
+        """At one pose, sigma there: weighted Jacobian (N, 6), centroid (3,), residuals r
+        (mm) and weighted residuals z (N,) (whitened where the rows share noise).
 
         ``evaluated`` is ``evaluate(R[None], T[None])`` when the caller has it already
         (a `Fit`'s end point), which saves computing it again.
         """
         q, r, lev = self.evaluate(R[None], T[None]) if evaluated is None else evaluated
         s = self.sigma(lev)
-        Jw, c = self.jacobian(q, s)
-        return Jw[0], c[0], r[0], s[0]
+        noise = self.noise(s, lev)
+        Jw, c = self.jacobian(q, s, noise)
+        return Jw[0], c[0], r[0], _weigh(r, s, noise)[0]
 
 
 def refine(
@@ -178,13 +195,15 @@ def refine(
     q, r, lev = rows.evaluate(R, T)
     s_start = rows.sigma(lev)
     s0 = s_start if sigma is None else np.broadcast_to(sigma, s_start.shape)
+    noise = rows.noise(s0, lev)
     loop = _refine_one if R.shape[0] == 1 else _refine_batch
-    return loop(Start(rows, R, T, q, r, lev, s_start, s0), radius_mm, max_iter, lambda0)
+    return loop(Start(rows, R, T, q, r, lev, s_start, s0, noise), radius_mm, max_iter, lambda0)
 
 
 class Start(NamedTuple):
     """Where `refine`'s iteration starts: the poses (S), the model evaluated there
-    (points q, residuals r, levers), the a-priori sigma there and the fixed sigma."""
+    (points q, residuals r, levers), the a-priori sigma there, the fixed sigma and,
+    where rows share noise, their whitening with it."""
 
     rows: Rows
     R: FloatArray
@@ -194,25 +213,26 @@ class Start(NamedTuple):
     lev: FloatArray
     s_start: FloatArray
     s0: FloatArray
+    noise: RowNoise | None
 
 
 def _refine_batch(start: Start, radius_mm: float, max_iter: int, lambda0: float) -> Fit:
     """`refine`'s iteration for S starts."""
-    rows, R, T, q, r, lev, s_start, s0 = start
-    rw = r / s0
+    rows, R, T, q, r, lev, s_start, s0, noise = start
+    rw = _weigh(r, s0, noise)
     chi2 = np.sum(rw * rw, axis=1)
     lam = np.full(R.shape[0], lambda0)
     done = np.zeros(R.shape[0], dtype=bool)
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
-        dx, c = _step(rows, q, rw, s0, lam[:, None, None])
+        dx, c = _step(rows, q, rw, s0, noise, lam[:, None, None])
         if done.any():
             dx[done] = 0.0
         w, dt = dx[:, :3], dx[:, 3:]
         step_mm = np.sqrt(np.sum(w * w, axis=1)) * radius_mm + np.sqrt(np.sum(dt * dt, axis=1))
         Rn, Tn = _moved(R, T, c, w, dt)
         qn, rn, levn = rows.evaluate(Rn, Tn)
-        rwn = rn / s0
+        rwn = _weigh(rn, s0, noise)
         chi2n = np.sum(rwn * rwn, axis=1)
         accept = (chi2n <= chi2 * (1.0 + 1e-12) + 1e-30) & ~done
         if accept.all():  # no masking needed
@@ -238,12 +258,12 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
     scalars, which saves ~20 tiny numpy calls per iteration. The scalar arithmetic is
     the same IEEE operations in the same order, so the result is bit-identical to the
     batched loop's (the tests compare them)."""
-    rows, R, T, q, r, lev, s_start, s0 = start
-    rw = r / s0
+    rows, R, T, q, r, lev, s_start, s0, noise = start
+    rw = _weigh(r, s0, noise)
     chi2 = float((rw * rw).sum())
     lam, done, it = lambda0, False, 0
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
-        dx, c = _step(rows, q, rw, s0, lam)
+        dx, c = _step(rows, q, rw, s0, noise, lam)
         w, dt = dx[:, :3], dx[:, 3:]
         wx, wy, wz, tx, ty, tz = dx[0].tolist()
         step_mm = math.sqrt(wx * wx + wy * wy + wz * wz) * radius_mm + math.sqrt(
@@ -251,7 +271,7 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
         )
         Rn, Tn = _moved(R, T, c, w, dt)
         qn, rn, levn = rows.evaluate(Rn, Tn)
-        rwn = rn / s0
+        rwn = _weigh(rn, s0, noise)
         chi2n = float((rwn * rwn).sum())
         if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
             R, T, q, r, rw, lev, chi2 = Rn, Tn, qn, rn, rwn, levn, chi2n
@@ -267,11 +287,22 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
     )
 
 
+def _weigh(r: FloatArray, s: FloatArray, noise: RowNoise | None) -> FloatArray:
+    """Residuals in units of their sigma, whitened where the rows share noise."""
+    out: FloatArray = r / s if noise is None else noise.residuals(r)
+    return out
+
+
 def _step(
-    rows: Rows, q: FloatArray, rw: FloatArray, s0: FloatArray, lam: FloatArray | float
+    rows: Rows,
+    q: FloatArray,
+    rw: FloatArray,
+    s0: FloatArray,
+    noise: RowNoise | None,
+    lam: FloatArray | float,
 ) -> tuple[NDArray[np.floating[Any]], FloatArray]:
     """The damped Gauss-Newton step dx (S, 6) at the points q, and the centroid c (S, 3)."""
-    Jw, c = rows.jacobian(q, s0)
+    Jw, c = rows.jacobian(q, s0, noise)
     JwT = Jw.transpose(0, 2, 1)
     Hd = (JwT @ Jw) * (1.0 + lam * _MARQUARDT)
     return -np.linalg.solve(Hd, JwT @ rw[..., None])[..., 0], c

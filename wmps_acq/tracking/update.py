@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.solvers.model import lever, residuals
+from wmps_acq.solvers.whitening import RowNoise, row_noise
 from wmps_acq.tracking.state import MotionState, cross, rodrigues, rotate, taylor
 
 #: An update step that moves every receiver by less than this (mm) ends the iteration: the
@@ -49,19 +50,24 @@ class Linearised:
 
     q: FloatArray  # (N, 3) global receiver positions at the crossing times
     r: FloatArray  # (N,) residuals, mm (after a final linear step: updated to first order)
-    s: FloatArray  # (N,) a-priori sigma, mm
+    s: FloatArray  # (N,) a-priori (marginal) sigma, mm
     lever: FloatArray  # (N,) t . (q - o), negative on the fan side
     J: FloatArray  # (N, 18) d r / d error state
+    #: The whitening where the rows share a revolution's noise (None: independent rows).
+    noise: RowNoise | None = None
 
     @property
     def weighted(self) -> FloatArray:
-        """Residuals in units of their sigma."""
-        out: FloatArray = self.r / self.s
+        """Residuals in units of their sigma (whitened where rows share noise)."""
+        out: FloatArray = self.r / self.s if self.noise is None else self.noise.residuals(self.r)
         return out
 
     @cached_property
     def jw(self) -> FloatArray:
-        """Jacobian in units of the sigmas (rows divided by s), computed once per model."""
+        """Jacobian in units of the sigmas (rows divided by s, or whitened), computed once
+        per model."""
+        if self.noise is not None:
+            return self.noise.jacobian(self.J)
         out: FloatArray = self.J / self.s[:, None]
         return out
 
@@ -95,7 +101,8 @@ def linearise(state: MotionState, planes: PlaneSet, p_centred: FloatArray) -> Li
     J[:, 0:3] = rotate(phi, g, rod, -1.0, pg)  # Exp(phi)^T g
     J[:, 3:6] = n
     J[:, 6:] = (coeff[:, :, None] * rate[:, None, :]).reshape(len(q), -1)
-    return Linearised(q, residuals(planes, q), planes.sigma_theta_rad * np.abs(lev), lev, J)
+    s = planes.sigma_theta_rad * np.abs(lev)
+    return Linearised(q, residuals(planes, q), s, lev, J, row_noise(s, lev, planes.jitter))
 
 
 def innovation_chi2(lin: Linearised, cov: FloatArray) -> FloatArray:
@@ -120,7 +127,11 @@ def innovation_nis(lin: Linearised, prior: MotionState, rows: NDArray[np.bool_])
                 return float("inf")
             rw = lin.weighted
             return float(rw @ rw + lin.gradient @ step[0])
-        Jw, rw = lin.jw[rows], lin.weighted[rows]
+        if lin.noise is None:
+            Jw, rw = lin.jw[rows], lin.weighted[rows]
+        else:  # the rows' own whitening: a block loses the rows left out
+            noise = lin.noise.select(np.flatnonzero(rows))
+            Jw, rw = noise.jacobian(lin.J[rows]), noise.residuals(lin.r[rows])
         b = Jw.T @ rw
         return float(rw @ rw - b @ np.linalg.solve(prior.information + Jw.T @ Jw, b))
     except np.linalg.LinAlgError:
