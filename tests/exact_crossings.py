@@ -47,6 +47,28 @@ def crossing_angle(n_p: FloatArray, d_p: float, x_t: FloatArray) -> float | None
     return None
 
 
+def exact_angles(
+    array: TransmitterArray,
+    points_glob_mm: FloatArray,
+    visibility: Sequence[tuple[int, int, int]],
+) -> FloatArray:
+    """The exact scan angle (rad) of each (receiver index, transmitter id, plane 1|2) triple.
+
+    Raises ValueError when a requested plane never crosses its receiver.
+    """
+    thetas = []
+    for receiver, tx_id, plane in visibility:
+        tx = array.transmitters[array.index_of(tx_id)]
+        x_t = tx.R_tx2glob.T @ (points_glob_mm[receiver] - tx.T_tx2glob_mm)
+        n_p = tx.n1 if plane == 1 else tx.n2
+        d_p = 0.0 if plane == 1 else float(tx.n2[2]) * tx.delta_d_mm
+        theta = crossing_angle(n_p, d_p, x_t)
+        if theta is None:
+            raise ValueError(f"plane {plane} of transmitter {tx_id} never crosses {receiver}")
+        thetas.append(theta)
+    return np.array(thetas)
+
+
 def exact_planes(
     array: TransmitterArray,
     points_glob_mm: FloatArray,
@@ -62,20 +84,9 @@ def exact_planes(
     (one per triple) is added to the exact angles, to simulate noise or an outlier.
     Raises ValueError when a requested plane never crosses its receiver.
     """
-    tx_rows, plane_idx, thetas = [], [], []
-    for receiver, tx_id, plane in visibility:
-        k = array.index_of(tx_id)
-        tx = array.transmitters[k]
-        x_t = tx.R_tx2glob.T @ (points_glob_mm[receiver] - tx.T_tx2glob_mm)
-        n_p = tx.n1 if plane == 1 else tx.n2
-        d_p = 0.0 if plane == 1 else float(tx.n2[2]) * tx.delta_d_mm
-        theta = crossing_angle(n_p, d_p, x_t)
-        if theta is None:
-            raise ValueError(f"plane {plane} of transmitter {tx_id} never crosses {receiver}")
-        tx_rows.append(k)
-        plane_idx.append(plane - 1)
-        thetas.append(theta)
-    theta_arr = np.array(thetas)
+    theta_arr = exact_angles(array, points_glob_mm, visibility)
+    tx_rows = [array.index_of(tx_id) for _, tx_id, _ in visibility]
+    plane_idx = [plane - 1 for _, _, plane in visibility]
     if theta_noise_rad is not None:
         theta_arr = theta_arr + theta_noise_rad
     normals, offsets, tangents, pivots = array.planes(

@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from drivers.base import Arrival
 from simulator.emulator import Datagram, Emulator
 from simulator.outputs import Sink
 from simulator.runner import send as send_datagrams
@@ -28,8 +29,12 @@ from simulator.service_config import service_config_toml
 from tests.broker import MosquittoBroker, Subscriber
 from wmps_acq.config import ServiceConfig
 from wmps_acq.demo.broker import free_udp_port
+from wmps_acq.payloads import PosePayload
 from wmps_acq.protocol import Sweep, SweepFlags, encode_message
+from wmps_acq.protocol.datagram import decode_datagrams
 from wmps_acq.protocol.decode import decode_frame
+from wmps_acq.protocol.stats import FrameAccounting, InputStats
+from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.runner import Service
 
 __all__ = [
@@ -38,6 +43,7 @@ __all__ = [
     "VisibilityMask",
     "exited",
     "free_udp_port",
+    "offline_poses",
     "play",
     "pose_errors",
     "poses_until",
@@ -187,3 +193,19 @@ class VisibilityMask:
 
     def close(self) -> None:
         self.sink.close()
+
+
+def offline_poses(
+    config: ServiceConfig, datagrams: list[Datagram]
+) -> tuple[list[PosePayload], InputStats]:
+    """Every pose the service's datagram decoding and pipeline make of ``datagrams``, in
+    one process and without timing (deterministic: the same input closes the same cycles)."""
+    pipeline = Pipeline(config, "run-under-test")
+    accounting, stats = FrameAccounting(), InputStats()
+    cycles = []
+    for d in datagrams:
+        peer = f"127.0.0.1:{5000 + d.processor_id}"
+        [(frames, messages)] = decode_datagrams([b"".join(d.frames)], peer, accounting, stats)
+        cycles += pipeline.ingest(Arrival(d.host_time_s, "udp", frames, messages, peer))
+    cycles += pipeline.flush()
+    return pipeline.solve(cycles).poses, stats

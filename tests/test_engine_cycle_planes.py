@@ -78,3 +78,42 @@ def test_an_empty_cycle_gives_no_rows() -> None:
     planes, discards = planes_from_cycle(cycle, ARRAY, SIGMA)
     assert len(planes) == 0
     assert (discards.unknown_transmitter, discards.invalid_angle) == (0, 0)
+
+
+def test_period_jitter_is_shared_by_the_crossings_of_one_revolution() -> None:
+    """Each revolution's crossings share ``sqrt(2) jitter theta`` of their noise: rows of
+    one transmitter's strobe share a label (also when two processors' aligned clocks put
+    that strobe microseconds apart), another revolution or transmitter gets its own; the
+    marginal sigma is the hypot of the own and the shared part. Without jitter, no labels."""
+    tx1, tx2 = (int(i) for i in ARRAY.ids[:2])
+    period, jitter = 0.02, 3e-6
+    cycle = Cycle(
+        receiver=np.array([0, 1, 2, 0, 1, 2]),
+        # tx1: one revolution, receiver 2's strobe via another processor 4 us off;
+        # tx2: two revolutions (it spins faster than the cycle's reference)
+        transmitter=np.array([tx1, tx1, tx1, tx2, tx2, tx2]),
+        t_sync_s=np.array([10.0, 10.0, 10.000004, 10.003, 10.003, 10.0215]),
+        dt1_s=np.array([0.001, 0.002, 0.003, 0.004, 0.005, 0.006]),
+        dt2_s=np.array([0.011, 0.012, 0.013, 0.014, 0.015, 0.016]),
+        period_s=np.full(6, period),
+        valid1=np.ones(6, dtype=bool),
+        valid2=np.array([True, True, False, True, True, True]),
+        weak=np.array([False, True, False, False, False, False]),
+    )
+    planes, _ = planes_from_cycle(cycle, ARRAY, SIGMA, period_jitter=jitter)
+    assert planes.jitter is not None
+    # rows: plane 1 of sweeps 0..5, then plane 2 of sweeps 0, 1, 3, 4, 5
+    sweeps = [0, 1, 2, 3, 4, 5, 0, 1, 3, 4, 5]
+    revolution_of_sweep = [0, 0, 0, 1, 1, 2]
+    labels = planes.jitter.revolution.tolist()
+    assert len(set(labels)) == 3
+    for a, sa in enumerate(sweeps):
+        for b, sb in enumerate(sweeps):
+            assert (labels[a] == labels[b]) == (revolution_of_sweep[sa] == revolution_of_sweep[sb])
+    dt = np.concatenate([cycle.dt1_s, cycle.dt2_s[[0, 1, 3, 4, 5]]])
+    shared = np.sqrt(2.0) * jitter * 2 * np.pi * dt / period
+    own = SIGMA * np.where(cycle.weak[sweeps], WEAK_SIGNAL_NOISE_FACTOR, 1.0)
+    np.testing.assert_allclose(planes.jitter.shared_rad, shared, rtol=1e-12)
+    np.testing.assert_allclose(planes.jitter.plain_rad, own, rtol=1e-12)
+    np.testing.assert_allclose(planes.sigma_theta_rad, np.hypot(own, shared), rtol=1e-12)
+    assert planes_from_cycle(cycle, ARRAY, SIGMA)[0].jitter is None

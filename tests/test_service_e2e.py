@@ -14,7 +14,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from drivers.base import Arrival
 from simulator.emulator import Datagram, Emulator
 from simulator.outputs import PtyPort, Sink, UdpSink
 from simulator.scenario import Scenario
@@ -22,6 +21,7 @@ from tests.broker import MosquittoBroker, Subscriber
 from tests.service_harness import (
     SCENARIOS,
     free_udp_port,
+    offline_poses,
     play,
     pose_errors,
     poses_until,
@@ -30,9 +30,7 @@ from tests.service_harness import (
 )
 from wmps_acq.config import ServiceConfig
 from wmps_acq.demo.run import demo_config
-from wmps_acq.protocol.datagram import decode_datagrams
-from wmps_acq.protocol.stats import FrameAccounting, InputStats
-from wmps_acq.service.pipeline import Pipeline
+from wmps_acq.protocol.stats import InputStats
 from wmps_acq.service.runner import Service
 
 #: Simulated seconds played: 1 s unoccluded, then 0.6 s behind the board.
@@ -187,15 +185,8 @@ class _Collected:
 
 def _pose_bytes(config: ServiceConfig, datagrams: list[Datagram]) -> tuple[list[bytes], InputStats]:
     """Every pose payload the service's decoding and pipeline make of ``datagrams``."""
-    pipeline = Pipeline(config, "run-under-test")
-    accounting, stats = FrameAccounting(), InputStats()
-    cycles = []
-    for d in datagrams:
-        peer = f"127.0.0.1:{5000 + d.processor_id}"
-        [(frames, messages)] = decode_datagrams([b"".join(d.frames)], peer, accounting, stats)
-        cycles += pipeline.ingest(Arrival(d.host_time_s, "udp", frames, messages, peer))
-    cycles += pipeline.flush()
-    return [p.to_json() for p in pipeline.solve(cycles).poses], stats
+    poses, stats = offline_poses(config, datagrams)
+    return [p.to_json() for p in poses], stats
 
 
 def test_junk_and_corrupt_datagrams_leave_every_pose_byte_identical() -> None:

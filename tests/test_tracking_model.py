@@ -8,12 +8,15 @@ helpers against scipy.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
 from tests.seed_setup import TARGET_CENTRE_MM, load_seed_setup
 from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.tracking.state import (
     MotionState,
     log_so3,
@@ -22,7 +25,7 @@ from wmps_acq.tracking.state import (
     rodrigues,
     rotate,
 )
-from wmps_acq.tracking.update import innovation_chi2, linearise, solve
+from wmps_acq.tracking.update import innovation_chi2, innovation_nis, linearise, solve
 
 RNG = np.random.default_rng(7)
 
@@ -165,3 +168,31 @@ def test_update_recovers_a_moving_pose_from_exact_crossings() -> None:
     assert np.max(np.abs(err[3:6])) < 1e-6
     assert est.chi2 < 1e-12
     assert np.all(innovation_chi2(est.lin, est.state.cov) < 1e-12)
+
+
+def test_joint_innovation_test_uses_the_revolutions_shared_noise() -> None:
+    """`innovation_nis` of some rows is ``r^T (J P J^T + C)^-1 r`` with C the rows' dense
+    covariance (own noise, plus each revolution's shared part fully correlated), for all
+    rows and for a subset that splits revolutions; per-row chi2 keeps the marginal sigma."""
+    st = _state()
+    planes, centred = _planes(st)
+    theta = RNG.uniform(0.5, 6.0, len(planes))
+    shared = 3e-5 * theta
+    revolution = (planes.transmitter - 1).astype(np.int64)
+    planes = dataclasses.replace(
+        planes,
+        sigma_theta_rad=np.hypot(1e-5, shared),
+        jitter=RevolutionJitter(revolution, shared, np.full(len(planes), 1e-5)),
+    )
+    lin = dataclasses.replace(linearise(st, planes, centred), r=RNG.normal(0.0, 0.05, len(planes)))
+    u = lin.lever * shared
+    same = revolution[:, None] == revolution[None, :]
+    C = np.diag(lin.s**2 - u**2) + np.outer(u, u) * same
+    for rows in (np.ones(len(planes), dtype=bool), RNG.random(len(planes)) < 0.6):
+        J, r = lin.J[rows], lin.r[rows]
+        S = J @ st.cov @ J.T + C[np.ix_(rows, rows)]
+        np.testing.assert_allclose(innovation_nis(lin, st, rows), r @ np.linalg.solve(S, r),
+                                   rtol=1e-8)
+    np.testing.assert_allclose(
+        innovation_chi2(lin, st.cov), lin.r**2 / (((lin.J @ st.cov) * lin.J).sum(1) + lin.s**2)
+    )

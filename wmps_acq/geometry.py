@@ -19,12 +19,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from wmps_acq.errors import GeometryError
+from wmps_acq.revolution_noise import RevolutionJitter
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -154,36 +154,6 @@ class Transmitter:
     def omega_nominal_rad_s(self) -> float:
         """Nominal spin rate in rad/s, NaN when no `speed_rpm` is configured."""
         return np.nan if self.speed_rpm is None else TWO_PI * self.speed_rpm / 60.0
-
-
-@dataclass(frozen=True)
-class RevolutionJitter:
-    """The part of each crossing's angular error that its whole revolution shares.
-
-    A transmitter's scan angle divides a delay by the period of the revolution
-    before (WSP/1 section 1), so when the spin rate jitters from one revolution
-    to the next, every crossing of one revolution errs by the same relative
-    amount: ``theta_k * e`` with one ``e`` for all of them, whichever receiver
-    or object saw them. ``revolution[k]`` labels the revolution of crossing k
-    (rows with equal labels share ``e``; labels of different revolutions are
-    independent) and ``sigma_rad[k]`` is that shared error's 1-sigma at crossing k
-    (``sigma_e * theta_k``); it is part of `PlaneSet.sigma_theta_rad`, not added to it.
-    """
-
-    revolution: IntArray  # dense: 0 .. (number of revolutions - 1)
-    sigma_rad: FloatArray
-
-    def select(self, mask: NDArray[np.bool_] | IntArray) -> RevolutionJitter:
-        """The rows selected by a boolean mask or an index array (labels kept dense)."""
-        _, dense = np.unique(self.revolution[mask], return_inverse=True)
-        return RevolutionJitter(dense.astype(np.int64).reshape(-1), self.sigma_rad[mask])
-
-    @cached_property
-    def membership(self) -> FloatArray:
-        """(N, G) one-hot: 1 where row k belongs to revolution g (sums over revolutions)."""
-        n_rev = int(self.revolution.max()) + 1 if self.revolution.size else 0
-        out: FloatArray = (self.revolution[:, None] == np.arange(n_rev)).astype(np.float64)
-        return out
 
 
 @dataclass(frozen=True)

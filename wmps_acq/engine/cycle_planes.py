@@ -20,19 +20,21 @@ from wmps_acq.geometry import (
     FloatArray,
     IntArray,
     PlaneSet,
-    RevolutionJitter,
     TransmitterArray,
     scan_angle,
 )
+from wmps_acq.revolution_noise import RevolutionJitter
 
 #: A crossing flagged weak by the processor is kept, with its noise inflated by this factor:
 #: a weak pulse has a flatter edge, so its timing is worse, but it is not wrong.
 WEAK_SIGNAL_NOISE_FACTOR = 3.0
-#: Strobes of one transmitter closer than this share of its period are one revolution (the
-#: same strobe seen through two processors' aligned clocks differs by microseconds).
-SAME_REVOLUTION_PERIODS = 0.5
-#: The same, in seconds, for a transmitter whose period is unknown (0).
-SAME_REVOLUTION_UNKNOWN_S = 1e-3
+#: Strobes of one transmitter closer than this (s) are one revolution: the same strobe seen
+#: through two processors' aligned clocks differs by microseconds, two revolutions of a
+#: transmitter (below 500 rev/s) by more than 2 ms.
+SAME_REVOLUTION_S = 1e-3
+#: Transmitters' strobe times are told apart in one sort by offsetting them this much (s)
+#: per transmitter row; a cycle's strobes span far less.
+_TX_KEY_S = 1e6
 
 
 class CycleObservations(Protocol):
@@ -81,7 +83,7 @@ def planes_from_cycle(
     period_jitter * theta`` more, which is added to its noise. That error is
     the same relative one for every crossing of the revolution, so the planes
     say which part of their noise each revolution shares (``PlaneSet.jitter``)
-    and the estimators weigh them as correlated (`solvers.whitening`).
+    and the estimators weigh them as correlated (`revolution_noise`).
     Consecutive revolutions of a transmitter share the period between them, so
     their errors are anti-correlated (-1/2); that is left out: a cycle holds
     two revolutions of a transmitter only when it spins faster than the
@@ -113,11 +115,11 @@ def planes_from_cycle(
         dt_s, theta = dt_s[usable], theta[usable]
     normals, offsets, tangents, pivots = transmitters.planes(rows, plane, theta)
     weak = cycle.weak[sweep]
+    own = np.where(weak, WEAK_SIGNAL_NOISE_FACTOR, 1.0) * sigma_theta_rad
     shared = math.sqrt(2.0) * period_jitter * theta
     jitter = None
     if period_jitter > 0.0 and sweep.size:
-        period = cycle.period_s[sweep]
-        jitter = RevolutionJitter(_revolutions(rows, cycle.t_sync_s[sweep], period), shared)
+        jitter = RevolutionJitter(_revolutions(rows, cycle.t_sync_s[sweep]), shared, own)
     planes = PlaneSet(
         normals=normals,
         offsets=offsets,
@@ -127,25 +129,20 @@ def planes_from_cycle(
         transmitter=transmitters.ids[rows],
         plane=plane + 1,
         time_s=cycle.t_sync_s[sweep] + dt_s,
-        sigma_theta_rad=np.hypot(
-            np.where(weak, WEAK_SIGNAL_NOISE_FACTOR, 1.0) * sigma_theta_rad, shared
-        ),
+        sigma_theta_rad=np.hypot(own, shared),
         jitter=jitter,
     )
     return planes, PlaneDiscards(unknown_transmitter=n_unknown, invalid_angle=n_invalid)
 
 
 
-def _revolutions(tx_rows: IntArray, t_sync_s: FloatArray, period_s: FloatArray) -> IntArray:
+def _revolutions(tx_rows: IntArray, t_sync_s: FloatArray) -> IntArray:
     """Dense labels of the transmitter revolutions of some crossings: the same transmitter
-    and strobes within `SAME_REVOLUTION_PERIODS` of its period of each other."""
-    order = np.lexsort((t_sync_s, tx_rows))
-    tx, t = tx_rows[order], t_sync_s[order]
-    near = np.where(
-        period_s[order] > 0.0, SAME_REVOLUTION_PERIODS * period_s[order], SAME_REVOLUTION_UNKNOWN_S
-    )
+    and strobes within `SAME_REVOLUTION_S` of each other."""
+    key = tx_rows * _TX_KEY_S + (t_sync_s - t_sync_s[0])
+    order = np.argsort(key, kind="stable")
     new = np.ones(order.size, dtype=bool)
-    new[1:] = (tx[1:] != tx[:-1]) | (t[1:] - t[:-1] > near[1:])
+    np.greater(np.diff(key[order]), SAME_REVOLUTION_S, out=new[1:])
     labels = np.empty(order.size, dtype=np.int64)
     labels[order] = np.cumsum(new) - 1
     return labels

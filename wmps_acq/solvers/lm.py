@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.solvers.whitening import RowNoise, row_noise
+from wmps_acq.revolution_noise import RowNoise, row_noise
 
 #: Convergence: an accepted step that moves every receiver by less than this (mm) ends the
 #: iteration. Near the solution each step shrinks the last by a factor ~1e-3 (quadratically
@@ -139,9 +139,10 @@ class Rows:
         out: FloatArray = self.sigma_theta * np.abs(lever)
         return out
 
-    def noise(self, s: FloatArray, lever: FloatArray) -> RowNoise | None:
-        """The whitening of rows with sigmas ``s`` at ``lever``; None: rows independent."""
-        return row_noise(s, lever, self.jitter)
+    def noise(self, lever: FloatArray, s: FloatArray | None = None) -> RowNoise | None:
+        """The whitening of the rows at ``lever`` (with sigmas ``s`` raised above the
+        a-priori ones, if given); None: the rows are independent."""
+        return row_noise(self.jitter, lever, s)
 
     def jacobian(
         self, q: FloatArray, s: FloatArray, noise: RowNoise | None = None
@@ -170,7 +171,7 @@ class Rows:
         """
         q, r, lev = self.evaluate(R[None], T[None]) if evaluated is None else evaluated
         s = self.sigma(lev)
-        noise = self.noise(s, lev)
+        noise = self.noise(lev)
         Jw, c = self.jacobian(q, s, noise)
         return Jw[0], c[0], r[0], _weigh(r, s, noise)[0]
 
@@ -195,7 +196,7 @@ def refine(
     q, r, lev = rows.evaluate(R, T)
     s_start = rows.sigma(lev)
     s0 = s_start if sigma is None else np.broadcast_to(sigma, s_start.shape)
-    noise = rows.noise(s0, lev)
+    noise = rows.noise(lev, None if sigma is None else s0)
     loop = _refine_one if R.shape[0] == 1 else _refine_batch
     return loop(Start(rows, R, T, q, r, lev, s_start, s0, noise), radius_mm, max_iter, lambda0)
 

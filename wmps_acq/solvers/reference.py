@@ -3,18 +3,22 @@
 The same weighted problem as one call of the hot path (`lm.refine`): residual
 ``r_k / sigma_k`` with ``sigma_k`` the a-priori sigma at the START pose, held
 fixed, and the pose perturbed as ``R = exp([w]x) R0`` about the centroid ``c0`` of
-the start. With ``loss="soft_l1"`` or ``"cauchy"`` (``f_scale`` in units of sigma)
-it is the robust estimator that down-weights outlier crossings (e.g. reflections).
+the start. Where rows share a revolution's noise (``planes.jitter``) the residuals
+are whitened with the Cholesky factor of their dense covariance instead (the
+generalised least-squares problem). With ``loss="soft_l1"`` or ``"cauchy"``
+(``f_scale`` in units of sigma) it is the robust estimator that down-weights
+outlier crossings (e.g. reflections).
 """
 
 from __future__ import annotations
 
 import numpy as np
+from scipy.linalg import solve_triangular
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.solvers.model import residuals, sigma_mm
+from wmps_acq.solvers.model import lever, residuals, sigma_mm
 
 
 def _pose(x: FloatArray, R0: FloatArray, T0: FloatArray, c0: FloatArray) -> tuple[
@@ -39,10 +43,20 @@ def reference_fit(
     q0 = p_rows @ R0.T + T0
     s0 = sigma_mm(planes, q0)
     c0 = q0.mean(axis=0)
+    # Rows sharing a revolution's noise: whiten by the Cholesky factor of their dense
+    # covariance at the start (own part + lever * shared part, fully correlated within a
+    # revolution), independently of the rank-one whitening of the hot path.
+    L = None
+    if planes.jitter is not None:
+        u = lever(planes, q0) * planes.jitter.shared_rad
+        rev = planes.jitter.revolution
+        cov = np.diag(s0 * s0 - u * u) + np.outer(u, u) * (rev[:, None] == rev[None, :])
+        L = np.linalg.cholesky(cov)
 
     def fun(x: FloatArray) -> FloatArray:
         Rx, Tx = _pose(x, R0, T0, c0)
-        out: FloatArray = residuals(planes, p_rows @ Rx.T + Tx) / s0
+        r = residuals(planes, p_rows @ Rx.T + Tx)
+        out: FloatArray = r / s0 if L is None else solve_triangular(L, r, lower=True)
         return out
 
     fit = least_squares(

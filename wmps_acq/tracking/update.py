@@ -30,8 +30,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.revolution_noise import RevolutionJitter, RowNoise
 from wmps_acq.solvers.model import lever, residuals
-from wmps_acq.solvers.whitening import RowNoise, row_noise
 from wmps_acq.tracking.state import MotionState, cross, rodrigues, rotate, taylor
 
 #: An update step that moves every receiver by less than this (mm) ends the iteration: the
@@ -53,8 +53,13 @@ class Linearised:
     s: FloatArray  # (N,) a-priori (marginal) sigma, mm
     lever: FloatArray  # (N,) t . (q - o), negative on the fan side
     J: FloatArray  # (N, 18) d r / d error state
-    #: The whitening where the rows share a revolution's noise (None: independent rows).
-    noise: RowNoise | None = None
+    #: The rows' revolutions where they share a revolution's noise (None: independent rows).
+    jitter: RevolutionJitter | None = None
+
+    @cached_property
+    def noise(self) -> RowNoise | None:
+        """The rows' whitening (None: plain division by s)."""
+        return None if self.jitter is None else self.jitter.at(self.lever)
 
     @property
     def weighted(self) -> FloatArray:
@@ -102,7 +107,7 @@ def linearise(state: MotionState, planes: PlaneSet, p_centred: FloatArray) -> Li
     J[:, 3:6] = n
     J[:, 6:] = (coeff[:, :, None] * rate[:, None, :]).reshape(len(q), -1)
     s = planes.sigma_theta_rad * np.abs(lev)
-    return Linearised(q, residuals(planes, q), s, lev, J, row_noise(s, lev, planes.jitter))
+    return Linearised(q, residuals(planes, q), s, lev, J, planes.jitter)
 
 
 def innovation_chi2(lin: Linearised, cov: FloatArray) -> FloatArray:
@@ -127,10 +132,10 @@ def innovation_nis(lin: Linearised, prior: MotionState, rows: NDArray[np.bool_])
                 return float("inf")
             rw = lin.weighted
             return float(rw @ rw + lin.gradient @ step[0])
-        if lin.noise is None:
+        if lin.jitter is None:
             Jw, rw = lin.jw[rows], lin.weighted[rows]
-        else:  # the rows' own whitening: a block loses the rows left out
-            noise = lin.noise.select(np.flatnonzero(rows))
+        else:  # the rows' own whitening: a revolution loses the rows left out
+            noise = lin.jitter.select(rows).at(lin.lever[rows])
             Jw, rw = noise.jacobian(lin.J[rows]), noise.residuals(lin.r[rows])
         b = Jw.T @ rw
         return float(rw @ rw - b @ np.linalg.solve(prior.information + Jw.T @ Jw, b))

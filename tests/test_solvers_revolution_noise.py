@@ -1,0 +1,185 @@
+"""Crossings that share a revolution's error: whitening, the fit, honest covariances.
+
+The independent truths: the dense covariance of the rows (own noise on the
+diagonal, ``lever * shared`` fully correlated within a revolution) and its
+inverse or Cholesky factor, against the rank-one whitening of the hot path;
+and Monte Carlo draws of the error model itself on the seed paper's setup.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from simulator.emulator import Emulator
+from simulator.scenario import Scenario
+from tests.exact_crossings import exact_angles, exact_planes
+from tests.seed_setup import PATTERNS, load_seed_setup, seed_pose
+from tests.service_harness import offline_poses
+from tests.tracking_scenes import moves
+from tests.tracking_scenes import scenario as tracking_scenario
+from wmps_acq.demo.run import demo_config
+from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.revolution_noise import RevolutionJitter
+from wmps_acq.solvers import PoseSolution, solve_pose
+from wmps_acq.solvers.lm import Rows, refine
+from wmps_acq.solvers.model import rms_radius
+from wmps_acq.solvers.reference import reference_fit
+
+SETUP = load_seed_setup()
+R_TRUE, T_TRUE = seed_pose()
+POINTS = SETUP.receivers_obj_mm @ R_TRUE.T + T_TRUE
+SIGMA = np.radians(2.0 / 3600.0)
+#: Relative revolution error of the Monte Carlo (1-sigma): at theta ~ 3 rad the shared part
+#: is ~3 times a crossing's own 2 arcsec, the regime where treating it as independent fails.
+SHARED_E = 1e-5
+
+
+def _dense_covariance(jitter: RevolutionJitter, lever: FloatArray, sigma: FloatArray) -> FloatArray:
+    """Rows' covariance (mm^2): marginal sigma on the diagonal, the shared parts
+    ``u = lever * shared`` fully correlated within each revolution."""
+    u = lever * jitter.shared_rad
+    same = jitter.revolution[:, None] == jitter.revolution[None, :]
+    out: FloatArray = np.diag(sigma * sigma - u * u) + np.outer(u, u) * same
+    return out
+
+
+@pytest.mark.parametrize("robust_weights", [False, True])
+def test_whitening_gives_the_generalised_least_squares_quantities(robust_weights: bool) -> None:
+    """|W S r|^2, (W S J)^T (W S J) and (W S J)^T W S r are r^T C^-1 r, J^T C^-1 J and
+    J^T C^-1 r of the dense covariance, for levers of both signs, with the a-priori sigmas
+    and with sigmas raised by robust weights; and so for any subset of the rows."""
+    rng = np.random.default_rng(11)
+    n = 30
+    jitter = RevolutionJitter(
+        rng.integers(0, 5, n).astype(np.int64), rng.uniform(2e-6, 3e-5, n), np.full(n, SIGMA)
+    )
+    _, dense = np.unique(jitter.revolution, return_inverse=True)
+    jitter = dataclasses.replace(jitter, revolution=dense.astype(np.int64))
+    lever = rng.uniform(500.0, 5000.0, n) * rng.choice([-1.0, 1.0], n)
+    marginal = np.hypot(jitter.shared_rad, jitter.plain_rad) * np.abs(lever)
+    sigma = marginal / np.sqrt(rng.uniform(0.2, 1.0, n)) if robust_weights else marginal
+    r, J = rng.normal(0.0, 0.01, n), rng.normal(0.0, 1.0, (n, 6))
+    for rows in (np.arange(n), np.flatnonzero(rng.random(n) < 0.6)):
+        sub = jitter.select(rows)
+        assert set(sub.revolution.tolist()) == set(range(int(sub.revolution.max()) + 1))
+        lev, sig = lever[rows], sigma[rows]
+        noise = sub.inflated(sig, lev) if robust_weights else sub.at(lev)
+        z, Jw = noise.residuals(r[rows]), noise.jacobian(J[rows])
+        C_inv = np.linalg.inv(_dense_covariance(sub, lev, sig))
+        np.testing.assert_allclose(z @ z, r[rows] @ C_inv @ r[rows], rtol=1e-9)
+        np.testing.assert_allclose(Jw.T @ Jw, J[rows].T @ C_inv @ J[rows], rtol=1e-9, atol=1e-6)
+        np.testing.assert_allclose(Jw.T @ z, J[rows].T @ C_inv @ r[rows], rtol=1e-9, atol=1e-9)
+
+
+def test_whitening_of_several_poses_at_once_is_each_pose_alone() -> None:
+    rng = np.random.default_rng(12)
+    n = 20
+    jitter = RevolutionJitter(np.repeat(np.arange(4), 5), rng.uniform(1e-6, 1e-5, n),
+                              np.full(n, SIGMA))
+    levers = -rng.uniform(500.0, 5000.0, (3, n))
+    r, J = rng.normal(size=(3, n)), rng.normal(size=(3, n, 6))
+    both = jitter.at(levers)
+    for k in range(3):
+        one = jitter.at(levers[k])
+        np.testing.assert_allclose(both.residuals(r)[k], one.residuals(r[k]), rtol=1e-13)
+        np.testing.assert_allclose(both.jacobian(J)[k], one.jacobian(J[k]), rtol=1e-13)
+
+
+def _correlated_planes(rng: np.random.Generator, shared_e: float) -> PlaneSet:
+    """The seed setup seen by both transmitters, each revolution's angles off by
+    ``theta * e`` (one e per transmitter) plus each crossing's own noise."""
+    vis = PATTERNS["all_by_both"]
+    theta = exact_angles(SETUP.array, POINTS, vis)
+    tx = np.array([t for _, t, _ in vis])
+    revolution = np.searchsorted(np.unique(tx), tx).astype(np.int64)
+    e = rng.normal(0.0, shared_e, int(revolution.max()) + 1)
+    error = theta * e[revolution] + rng.normal(0.0, SIGMA, len(vis))
+    planes = exact_planes(SETUP.array, POINTS, vis, sigma_theta_rad=SIGMA, theta_noise_rad=error)
+    shared = shared_e * theta
+    return dataclasses.replace(
+        planes,
+        sigma_theta_rad=np.hypot(SIGMA, shared),
+        jitter=RevolutionJitter(revolution, shared, np.full(len(vis), SIGMA)),
+    )
+
+
+def test_hot_path_is_the_generalised_least_squares_fit() -> None:
+    """`lm.refine` on rows sharing a revolution's noise solves the problem scipy's
+    least_squares solves with the rows whitened by the dense covariance's Cholesky factor."""
+    rng = np.random.default_rng(21)
+    radius = rms_radius(SETUP.receivers_obj_mm)
+    for _ in range(3):
+        planes = _correlated_planes(rng, SHARED_E)
+        R0 = Rotation.from_rotvec(rng.normal(0.0, 0.01, 3)).as_matrix() @ R_TRUE
+        T0 = T_TRUE + rng.normal(0.0, 5.0, 3)
+        p_rows = SETUP.receivers_obj_mm[planes.receiver]
+        fit = refine(Rows(planes, p_rows), R0[None], T0[None], radius_mm=radius)
+        assert fit.converged[0]
+        R_ref, T_ref = reference_fit(planes, p_rows, R0, T0, radius_mm=radius)
+        independent = reference_fit(dataclasses.replace(planes, jitter=None), p_rows, R0, T0,
+                                    radius_mm=radius)
+        assert np.linalg.norm(fit.T[0] - T_ref) < 1e-6
+        assert Rotation.from_matrix(fit.R[0] @ R_ref.T).magnitude() < 1e-9
+        # and it is a different problem from the independent one (the test can fail)
+        assert np.linalg.norm(independent[1] - T_ref) > 1e-3
+
+
+def _nees(solution: PoseSolution) -> float:
+    w = Rotation.from_matrix(solution.R_obj2glob @ R_TRUE.T).as_rotvec()
+    x = np.concatenate([w, solution.T_obj2glob_mm - T_TRUE])
+    return float(x @ np.linalg.solve(solution.covariance, x))
+
+
+def test_static_covariance_is_honest_when_revolutions_share_their_error() -> None:
+    """Monte Carlo of the error model: with the shared part modelled, the poses' NEES
+    averages its 6 degrees of freedom and the position errors are smaller than when the
+    same crossings are weighed as independent (which under-states the covariance)."""
+    rng = np.random.default_rng(22)
+    whitened: list[float] = []
+    independent: list[float] = []
+    err_w: list[float] = []
+    err_i: list[float] = []
+    for _ in range(300):
+        planes = _correlated_planes(rng, SHARED_E)
+        for sink, errs, p in ((whitened, err_w, planes),
+                              (independent, err_i, dataclasses.replace(planes, jitter=None))):
+            sol = solve_pose(p, SETUP.receivers_obj_mm)
+            assert isinstance(sol, PoseSolution)
+            sink.append(_nees(sol))
+            errs.append(float(np.linalg.norm(sol.T_obj2glob_mm - T_TRUE)))
+    # 300 draws of chi2(6): the mean is 6 +- 0.2 (1 sigma)
+    assert 5.3 < np.mean(whitened) < 6.7
+    assert np.mean(independent) > 1.3 * np.mean(whitened)
+    assert np.sqrt(np.mean(np.square(err_w))) < np.sqrt(np.mean(np.square(err_i)))
+
+
+def test_a_still_body_under_jittering_transmitters_stays_still_with_honest_poses() -> None:
+    """The seed setup's still target, its transmitters' periods jittering by 10 ppm,
+    through the service's decoding, assembler and tracker: the scatter of the static
+    poses is what their covariance says (NEES ~ 6), so the stillness test keeps calling
+    the body still and its poses come from the static solver, not from a track that
+    believes the body moves."""
+    sc = tracking_scenario(moves(0.0), 4.0)
+    data = sc.model_dump()
+    for tx in data["transmitters"]:
+        tx["rate_jitter"] = 1e-5
+    sc = Scenario.model_validate(data)
+    emulator = Emulator(sc)
+    poses, _ = offline_poses(demo_config(sc, ("127.0.0.1", 1883), 5005),
+                             list(emulator.datagrams(sc.duration_s)))
+    assert len(poses) > 100
+    clock = emulator.truth.clock(sc.processors[0].id)
+    nees = []
+    for pose in poses:
+        R_true, T_true = emulator.truth.pose_at("target", clock.true_time(pose.t))
+        w = Rotation.from_matrix(np.array(pose.rotation) @ R_true.T).as_rotvec()
+        x = np.concatenate([w, np.array(pose.position_mm) - T_true])
+        assert pose.covariance is not None
+        nees.append(float(x @ np.linalg.solve(np.array(pose.covariance), x)))
+    moving = sum(p.source == "track" for p in poses)
+    assert moving <= 0.02 * len(poses)
+    assert 4.5 < np.mean(nees) < 7.5

@@ -1,0 +1,140 @@
+"""Noise that the crossings of one transmitter revolution share, and its whitening.
+
+A transmitter's scan angle divides a delay by the period of the revolution
+before (WSP/1 section 1), so when the spin rate jitters from one revolution
+to the next, every crossing of one revolution errs by the same relative
+amount: ``theta_k * e`` with one ``e`` for all of them, whichever receiver or
+object saw them. A crossing's angular error is then its own noise (1-sigma
+``plain_k``) plus that shared part (1-sigma ``shared_k = sigma_e theta_k``);
+revolutions are independent of each other.
+
+In residual space (mm, ``lever_k = d r_k / d theta``) one revolution's
+covariance is ``P (I + v v^T) P`` with ``P = diag(|lever| plain)`` and
+``v_k = sign(lever_k) rho_k``, ``rho = shared / plain``: the ratio is a property
+of the crossings, not of the pose. Least squares with it is least squares on
+whitened rows ``W P^-1 x``, ``W = I - beta v v^T`` per revolution with
+``beta = (1 - 1 / sqrt(1 + |v|^2)) / |v|^2``: then ``W^T W = (I + v v^T)^-1``
+(the matrix inversion lemma), so ``|W P^-1 r|^2`` is the generalised chi-square
+``r^T C^-1 r`` and ``(W P^-1 J)^T (W P^-1 J)`` the information. A whitened row
+mixes in its revolution's rows by a rank-one term, so every estimator on top
+(the LM loop, the covariance, the tracker's update) stays as it is.
+
+Per-row quantities (a crossing's own gate, a robust weight) keep the
+marginal sigma ``hypot(plain, shared)``, which is ``PlaneSet.sigma_theta_rad``:
+marginally a crossing is as noisy as before, only no longer independent of
+its revolution's others.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import cached_property
+
+import numpy as np
+from numpy.typing import NDArray
+
+_Float = NDArray[np.float64]
+_Int = NDArray[np.int64]
+
+#: The plain part of an inflated sigma is kept above this share of it (all shared noise
+#: would divide by zero).
+_MIN_PLAIN = 1e-3
+
+
+@dataclass(frozen=True)
+class RevolutionJitter:
+    """Which crossings share a revolution's error, and how much of their noise it is.
+
+    ``revolution[k]``: dense label (0 .. G-1) of crossing k's revolution; ``shared_rad``
+    and ``plain_rad``: the shared and the own 1-sigma of its scan angle.
+    """
+
+    revolution: _Int
+    shared_rad: _Float
+    plain_rad: _Float
+
+    def select(self, mask: NDArray[np.bool_] | _Int) -> RevolutionJitter:
+        """The rows selected by a boolean mask or an index array (labels kept dense)."""
+        _, dense = np.unique(self.revolution[mask], return_inverse=True)
+        return RevolutionJitter(
+            dense.astype(np.int64).reshape(-1), self.shared_rad[mask], self.plain_rad[mask]
+        )
+
+    @cached_property
+    def membership(self) -> _Float:
+        """(N, G) one-hot: 1 where row k belongs to revolution g."""
+        n_rev = int(self.revolution.max()) + 1 if self.revolution.size else 0
+        out: _Float = (self.revolution[:, None] == np.arange(n_rev)).astype(np.float64)
+        return out
+
+    @cached_property
+    def _blocks(self) -> tuple[_Float, _Float]:
+        """``beta rho`` spread over the blocks (N, G) and ``rho`` gathered by block (G, N)."""
+        rho = self.shared_rad / self.plain_rad
+        beta = _beta(np.bincount(self.revolution, weights=rho * rho).astype(np.float64))
+        rho_m = rho[:, None] * self.membership
+        return rho_m * beta, rho_m.T.copy()
+
+    def at(self, lever: _Float) -> RowNoise:
+        """The rows' noise at levers ``lever`` (..., N), with the a-priori sigmas.
+
+        The rows are scaled by the *signed* ``1 / (plain lever)``: with
+        ``L = diag(plain lever)`` a revolution's covariance is ``L (I + rho rho^T) L``
+        (the levers' signs, ``v = sign(lever) rho``, move into L), so the rank-one
+        part is the same at every pose and only the scaling is recomputed. A
+        whitened row's sign is then the opposite of ``r / sigma``'s on the fan side;
+        nothing reads it (chi-square, steps and leverages are sign-blind).
+        """
+        spread, gather = self._blocks
+        return RowNoise(1.0 / (self.plain_rad * lever), spread, gather)
+
+    def inflated(self, sigma_mm: _Float, lever: _Float) -> RowNoise:
+        """The rows' noise at ``lever`` with marginal sigmas raised to ``sigma_mm`` (a robust
+        loss's weights): the shared part stays, the own part takes the rest."""
+        u = lever * self.shared_rad
+        inv = 1.0 / np.sqrt(np.maximum(sigma_mm * sigma_mm - u * u, (_MIN_PLAIN * sigma_mm) ** 2))
+        vm = (u * inv)[..., None] * self.membership  # v spread over the blocks
+        spread = vm * _beta((vm * vm).sum(axis=-2))[..., None, :]
+        return RowNoise(inv, spread, vm.swapaxes(-1, -2))
+
+
+def _beta(a: _Float) -> _Float:
+    """``(1 - 1 / sqrt(1 + a)) / a`` per block, ``a = |v|^2``, in the form without
+    cancellation: ``1 / (s (1 + s))``, ``s = sqrt(1 + a)`` (1/2 at a = 0)."""
+    s = np.sqrt(1.0 + a)
+    out: _Float = 1.0 / (s * (1.0 + s))
+    return out
+
+
+@dataclass(frozen=True)
+class RowNoise:
+    """The whitening ``W S`` of N rows at one pose (or S poses): a row scaling ``S``
+    (``1 / sigma``, up to sign) and ``W = I - K A``, with ``K`` (..., N, G) ``beta v``
+    spread over the blocks and ``A`` (..., G, N) ``v`` gathered by block, so that
+    applying it is four numpy calls, however many rows and revolutions."""
+
+    scale: _Float
+    spread: _Float
+    gather: _Float
+
+    def residuals(self, r: _Float) -> _Float:
+        """Whitened residuals ``W S r``, r (..., N)."""
+        x = r * self.scale
+        out: _Float = x - (self.spread @ (self.gather @ x[..., None]))[..., 0]
+        return out
+
+    def jacobian(self, J: _Float) -> _Float:
+        """Whitened Jacobian ``W S J``, J (..., N, K)."""
+        x = J * self.scale[..., None]
+        out: _Float = x - self.spread @ (self.gather @ x)
+        return out
+
+
+def row_noise(
+    jitter: RevolutionJitter | None, lever: _Float, sigma_mm: _Float | None = None
+) -> RowNoise | None:
+    """The whitening of rows at ``lever``; ``sigma_mm``: marginal sigmas raised above the
+    a-priori ones (None: the a-priori ones). None when the rows share no noise."""
+    if jitter is None:
+        return None
+    return jitter.at(lever) if sigma_mm is None else jitter.inflated(sigma_mm, lever)
