@@ -9,9 +9,11 @@ import asyncio
 import logging
 import os
 import signal
+import socket
 import sys
 from collections.abc import AsyncIterator
 from datetime import UTC, datetime
+from pathlib import Path
 from typing import Any
 
 import aiomqtt
@@ -19,11 +21,12 @@ import numpy as np
 import pytest
 
 from tests.broker import MosquittoBroker, Subscriber
+from wmps_acq.client import WmpsClient
 from wmps_acq.config import MqttConfig
 from wmps_acq.demo.broker import free_tcp_port
 from wmps_acq.payloads import HealthPayload, PosePayload, StatusPayload, new_run_id
 from wmps_acq.publish import MqttPublisher, Topics
-from wmps_acq.publish.connection import paho_log
+from wmps_acq.publish.connection import make_client, paho_log
 
 pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
 
@@ -142,6 +145,7 @@ async def test_clean_stop_leaves_offline_retained_and_flushes_the_outbox(
 
 PUBLISHER_PROCESS = """
 import asyncio, sys
+from wmps_acq.client import WmpsClient
 from wmps_acq.config import MqttConfig
 from wmps_acq.publish import MqttPublisher
 
@@ -335,3 +339,21 @@ def test_paho_errors_reach_the_log_as_warnings(caplog: pytest.LogCaptureFixture)
         ("WARNING", logging.WARNING),
         ("INFO", logging.INFO),
     ]
+
+
+async def test_the_service_and_client_sockets_send_small_messages_at_once(
+    mosquitto: MosquittoBroker,
+) -> None:
+    """Nagle's algorithm is off on the service's and the client library's MQTT sockets
+    (paho leaves it on: a pose then waits behind the broker's delayed ACK of the one
+    before), and on the brokers this project ships a configuration for."""
+    config = mqtt_config(mosquitto, "test/nodelay")
+    will = aiomqtt.Will("test/nodelay/status", b"offline", qos=1, retain=True)
+    app = WmpsClient(mosquitto.host, port=mosquitto.port, topic_prefix="test")
+    async with make_client(config, will, None, 8) as service, app._client() as client:
+        for connected in (service, client):
+            sock = connected._client.socket()  # paho's connected socket
+            assert isinstance(sock, socket.socket)
+            assert sock.getsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY) != 0
+    shipped = Path(__file__).parent.parent / "deploy" / "mosquitto" / "wmps-acq.conf"
+    assert "set_tcp_nodelay true" in shipped.read_text().splitlines()

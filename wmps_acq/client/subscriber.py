@@ -58,6 +58,7 @@ from wmps_acq.payloads import (
     StatusPayload,
 )
 from wmps_acq.publish.backoff import Backoff
+from wmps_acq.publish.connection import NO_DELAY
 from wmps_acq.publish.link import LinkStatus
 
 log = logging.getLogger(__name__)
@@ -296,6 +297,7 @@ class WmpsClient:
             keepalive=self.keepalive_s,
             timeout=float(self.keepalive_s),
             logger=log,
+            socket_options=NO_DELAY,  # its acknowledgements are not held back either
         )
 
     async def _subscribe(self, client: aiomqtt.Client) -> None:

@@ -63,7 +63,12 @@ def port_accepts(host: str, port: int) -> bool:
 def _mosquitto(executable: str, host: str, port: int) -> Iterator[str]:
     with tempfile.TemporaryDirectory(prefix="wmps-demo-broker-") as tmp:
         config = Path(tmp) / "mosquitto.conf"
-        config.write_text(f"listener {port} {host}\nallow_anonymous true\n", encoding="utf-8")
+        # set_tcp_nodelay: without it the broker holds small messages back behind its
+        # subscribers' delayed ACKs (as deploy/mosquitto/wmps-acq.conf explains)
+        config.write_text(
+            f"listener {port} {host}\nallow_anonymous true\nset_tcp_nodelay true\n",
+            encoding="utf-8",
+        )
         proc = subprocess.Popen(  # noqa: S603 - our own mosquitto lookup, fixed arguments
             [executable, "-c", str(config)],
             stdin=subprocess.DEVNULL,

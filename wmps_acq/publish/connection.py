@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import socket
 import ssl
 from collections.abc import Callable
 from typing import Any
@@ -19,6 +20,12 @@ from wmps_acq.config import MqttConfig
 
 log = logging.getLogger(__name__)
 
+
+#: Nagle's algorithm off on the MQTT socket. paho leaves it on, and then a small
+#: publish waits whenever an earlier one is unacknowledged (the peer's delayed ACK):
+#: measured here, that put 15-17 ms on the p99 of pose delivery (bench/latency.py);
+#: the broker needs the same (mosquitto: ``set_tcp_nodelay true``).
+NO_DELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 
 class _ErrorsAsWarnings(logging.Filter):
     """paho logs a reset socket ("failed to receive on socket") at ERROR on every
@@ -123,6 +130,7 @@ def make_client(
         max_inflight_messages=window,
         tls_context=tls,
         logger=paho_log,
+        socket_options=NO_DELAY,
     )
     client.pending_calls_threshold = window + 2  # our window, not a leak
     client._loop = _FdRaceGuardedLoop(client._loop)  # type: ignore[assignment]
