@@ -183,3 +183,17 @@ def test_a_still_body_under_jittering_transmitters_stays_still_with_honest_poses
     moving = sum(p.source == "track" for p in poses)
     assert moving <= 0.02 * len(poses)
     assert 4.5 < np.mean(nees) < 7.5
+
+
+def test_the_fit_stops_at_the_rounding_floor_of_chi2() -> None:
+    """Near the minimum a GN step of ~1e-8 mm can raise chi2 by its own rounding (residuals
+    are differences of ~4 m terms); such a step ends the fit as converged instead of being
+    retried with ever more damping (which took up to 16 iterations here, 3 now)."""
+    rng = np.random.default_rng(5)
+    radius = rms_radius(SETUP.receivers_obj_mm)
+    for _ in range(100):
+        planes = _correlated_planes(rng, SHARED_E)
+        rows = Rows(planes, SETUP.receivers_obj_mm[planes.receiver])
+        fit = refine(rows, R_TRUE[None], T_TRUE[None], radius_mm=radius)
+        assert fit.converged[0]
+        assert fit.iterations <= 4

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -88,3 +90,36 @@ def test_irls_fixed_point_is_the_least_squares_robust_optimum(loss: str) -> None
     R_ref, T_ref = reference_fit(planes, p_rows, R, T, radius_mm=radius, loss=loss, f_scale=3.0)
     assert np.linalg.norm(T_ref - T) < 1e-5
     assert Rotation.from_matrix(R_ref @ R.T).magnitude() < 1e-8
+
+
+@pytest.mark.parametrize("loss", ["soft_l1", "cauchy"])
+def test_irls_stopped_for_sorting_rows_has_the_fixed_points_residuals(
+    monkeypatch: pytest.MonkeyPatch, loss: str
+) -> None:
+    """With ``z_tol`` IRLS stops early (it only has to tell outliers from inliers): every
+    residual is then within a few ``z_tol`` of its value at the fixed point, in fewer passes."""
+    from wmps_acq.solvers import robust
+    from wmps_acq.solvers.lm import Fit, Rows, refine
+    from wmps_acq.solvers.model import rms_radius
+
+    passes: list[int] = []
+
+    def counted(*args: Any, **kwargs: Any) -> Fit:
+        passes[-1] += 1
+        return refine(*args, **kwargs)
+
+    monkeypatch.setattr(robust, "refine", counted)
+    rng = np.random.default_rng(10)
+    planes = exact_planes(SETUP.array, POINTS, VIS, sigma_theta_rad=SIGMA,
+                          theta_noise_rad=noisy(rng, 1.0))
+    rows = Rows(planes, SETUP.receivers_obj_mm[planes.receiver])
+    radius = rms_radius(SETUP.receivers_obj_mm)
+    start_R = Rotation.from_rotvec([0.01, 0.0, -0.01]).as_matrix() @ R_TRUE
+    results = []
+    for z_tol in (None, 0.01):
+        passes.append(0)
+        results.append(robust.irls(rows, start_R, T_TRUE + 3.0, radius_mm=radius, loss=loss,
+                                   scale=3.0, z_tol=z_tol)[2])
+    exact, early = results
+    assert np.max(np.abs(early - exact)) < 0.05
+    assert passes[1] < passes[0]

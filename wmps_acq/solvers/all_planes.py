@@ -68,6 +68,10 @@ SAME_ROOT_SIGMA = 5.0
 #: Robust mode: loss scale and the outlier flagging threshold, both in units of sigma.
 ROBUST_SCALE = 3.0
 OUTLIER_SIGMA = 6.0
+#: IRLS only sorts the rows into inliers and outliers here (the pose is re-fitted from the
+#: inliers), so it stops once no residual moves by more than this (sigma) per pass: a row
+#: within that of the threshold is a coin toss either way. 7-9 passes -> 3-4 (~1 ms).
+OUTLIER_Z_TOL = 0.01
 #: Re-run the fit when the weights (sigma ~ range) moved by more than this fraction from
 #: the start: weights 1 % off move the estimate by ~0.01 sigma and cost ~1e-4 efficiency.
 WEIGHT_DRIFT = 1e-2
@@ -311,7 +315,10 @@ def _robust(
         cost[~(fit.fan_side_ok & np.isfinite(cost))] = np.inf
         k = int(np.argmin(cost))
         R0, T0 = fit.R[k], fit.T[k]
-    _, _, z = irls(problem.rows, R0, T0, radius_mm=problem.radius, loss=loss, scale=robust_scale)
+    _, _, z = irls(
+        problem.rows, R0, T0, radius_mm=problem.radius, loss=loss, scale=robust_scale,
+        z_tol=OUTLIER_Z_TOL,
+    )  # fmt: skip
     inliers = np.flatnonzero(np.abs(z) <= outlier_sigma)
     outliers = np.flatnonzero(~(np.abs(z) <= outlier_sigma))
     sol = solve_all_planes(

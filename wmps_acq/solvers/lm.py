@@ -33,6 +33,11 @@ from wmps_acq.revolution_noise import RowNoise, row_noise
 #: iteration. Near the solution each step shrinks the last by a factor ~1e-3 (quadratically
 #: on consistent data), so the error left is ~1e-8 mm, far below any noise.
 STEP_TOL_MM = 1e-5
+#: A step this small (mm) that raises chi2 ends it too: along a descent direction it can
+#: raise chi2 only by the rounding of chi2 itself (~1e-11 of it, residuals being
+#: differences of ~4 m terms), so the point is the minimum to within it. Retrying with ever
+#: more damping found nothing and cost up to a dozen iterations (seen on whitened rows).
+ROUNDING_STEP_MM = 1e-7
 LAMBDA_MIN, LAMBDA_MAX = 1e-12, 1e12
 _MARQUARDT = np.eye(6)
 #: `Rows.jac_map` (flattened per row, slot 6 j + i) from the normal's components:
@@ -246,7 +251,7 @@ def _refine_batch(start: Start, radius_mm: float, max_iter: int, lambda0: float)
             ):
                 np.copyto(old, new, where=mask)
         lam = np.where(accept, np.maximum(lam * 0.1, LAMBDA_MIN), np.minimum(lam * 10, LAMBDA_MAX))
-        done |= accept & (step_mm < STEP_TOL_MM)
+        done |= (step_mm < STEP_TOL_MM) & accept | (step_mm < ROUNDING_STEP_MM)
         if done.all():
             break
     drift = np.abs(rows.sigma(lev) / s_start - 1.0).max(axis=1)
@@ -280,6 +285,9 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
             if step_mm < STEP_TOL_MM:
                 done = True
                 break
+        elif step_mm < ROUNDING_STEP_MM:
+            done = True
+            break
         else:
             lam = min(lam * 10, LAMBDA_MAX)
     drift = np.abs(rows.sigma(lev) / s_start - 1.0).max(axis=1)

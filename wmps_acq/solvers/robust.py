@@ -42,19 +42,37 @@ def robust_cost(z: FloatArray, loss: str, scale: float) -> FloatArray:
 
 
 def irls(
-    rows: Rows, R: FloatArray, T: FloatArray, *, radius_mm: float, loss: str, scale: float
+    rows: Rows,
+    R: FloatArray,
+    T: FloatArray,
+    *,
+    radius_mm: float,
+    loss: str,
+    scale: float,
+    z_tol: float | None = None,
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Robust pose from ``(R, T)``; returns ``(R, T, z)`` with z the residuals in sigma."""
-    for _ in range(_MAX_PASSES):
+    """Robust pose from ``(R, T)``; returns ``(R, T, z)`` with z the residuals in sigma.
+
+    Without ``z_tol`` the passes run to the fixed point (every receiver still by
+    less than 1e-7 mm). With it they stop once a pass moves no receiver by more
+    than ``z_tol`` of the smallest row sigma, so that no z changes by more than
+    ``z_tol`` any more: enough to tell outliers from inliers, which is all a
+    caller that re-fits the inliers needs (IRLS converges linearly: the last
+    passes to 1e-7 mm are most of its cost).
+    """
+    tol = _POSE_TOL_MM
+    for k in range(_MAX_PASSES):
         _, r, lev = rows.evaluate(R[None], T[None])
         s = rows.sigma(lev)[0]
+        if k == 0 and z_tol is not None:
+            tol = max(tol, z_tol * float(s.min()))
         z = r[0] / s
         w = loss_weights(z, loss, scale)
         fit = refine(rows, R[None], T[None], radius_mm=radius_mm, sigma=s / np.sqrt(w))
         c = rows.p @ R.T + T
         moved = float(np.max(np.linalg.norm(rows.p @ fit.R[0].T + fit.T[0] - c, axis=1)))
         R, T = fit.R[0], fit.T[0]
-        if moved < _POSE_TOL_MM:
+        if moved < tol:
             break
     _, r, lev = rows.evaluate(R[None], T[None])
     return R, T, r[0] / rows.sigma(lev)[0]
