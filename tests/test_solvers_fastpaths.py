@@ -2,12 +2,16 @@
 
 Two shortcuts exist for speed (docs/solvers.md): the cold start from located
 receivers (no multi-start when the gate allows one root only) and the robust
-mode's plain fit on clean data (no IRLS when no crossing is suspect). Each is
+mode's plain fit on clean data (no IRLS when no crossing is suspect), and, when a
+crossing is suspect without a prior, IRLS started from the located fit instead of
+the seeds' multi-start. Each is
 switched off here by its constant and the answers compared over clean data,
 near-threshold outliers and gross ones, with and without a prior.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 import pytest
@@ -16,6 +20,8 @@ from scipy.spatial.transform import Rotation
 from tests.exact_crossings import exact_planes, full_visibility
 from tests.seed_setup import load_seed_setup, seed_pose
 from wmps_acq.solvers import PoseSolution, all_planes, solve_pose
+from wmps_acq.solvers.robust import irls
+from wmps_acq.solvers.seeds import seed_poses
 
 SETUP = load_seed_setup()
 R_TRUE, T_TRUE = seed_pose()
@@ -80,3 +86,33 @@ def test_located_cold_start_needs_precise_points(monkeypatch: pytest.MonkeyPatch
     assert isinstance(slow, PoseSolution)
     assert calls == [1]
     np.testing.assert_allclose(quick.T_obj2glob_mm, slow.T_obj2glob_mm, rtol=0, atol=1e-6)
+
+
+def test_robust_cold_start_begins_irls_from_the_located_fit(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Without a prior, a located fit that passes the gate but leaves a suspect crossing is
+    IRLS's start: the seeds' multi-start (tens of ms) is not run, and the answer is the one
+    the multi-start path gives (`test_shortcuts_give_the_full_procedures_answer`)."""
+    rng = np.random.default_rng(3)
+    noise = rng.normal(0.0, SIGMA, len(VIS))
+    noise[5] += 5.5 * SIGMA  # beyond the clean margin, inside the gate
+    planes = exact_planes(SETUP.array, POINTS, VIS, sigma_theta_rad=SIGMA, theta_noise_rad=noise)
+    seeded: list[int] = []
+
+    def counted(*args: Any, **kwargs: Any) -> Any:
+        seeded.append(1)
+        return seed_poses(*args, **kwargs)
+
+    monkeypatch.setattr(all_planes, "seed_poses", counted)
+    irls_starts: list[int] = []
+
+    def started(*args: Any, **kwargs: Any) -> Any:
+        irls_starts.append(1)
+        return irls(*args, **kwargs)
+
+    monkeypatch.setattr(all_planes, "irls", started)
+    sol = solve_pose(planes, SETUP.receivers_obj_mm, robust=True)
+    assert isinstance(sol, PoseSolution)
+    assert irls_starts == [1]  # the suspect row sent it down the robust path
+    assert not seeded

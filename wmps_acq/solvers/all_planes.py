@@ -110,7 +110,8 @@ def solve_all_planes(
     ):
         return quick
     if robust:
-        return _robust(problem, prior, loss, robust_scale, outlier_sigma)
+        start = prior if prior is not None or not isinstance(quick, PoseSolution) else quick
+        return _robust(problem, start, loss, robust_scale, outlier_sigma, prior)
     if quick is not None:  # the prior's fit passed the gate but leaves the pose undetermined
         return quick
     return _multi_start(problem) if prior is None else _cold_start(problem)
@@ -299,14 +300,18 @@ def _distinct_roots(fit: Fit, plausible: list[int], best: PoseSolution) -> list[
 
 def _robust(
     problem: _Problem,
-    prior: PoseSolution | None,
+    start: PoseSolution | None,
     loss: str,
     robust_scale: float,
     outlier_sigma: float,
+    prior: PoseSolution | None,
 ) -> PoseSolution | Insufficient:
+    """IRLS from ``start`` (the prior, or a cold start's fit that passed the gate but left a
+    suspect row: a pose in the right basin either way), else from the best of the seeds;
+    then the plain fit of the inliers (from ``prior``, if any)."""
     planes = problem.planes
-    if prior is not None:
-        R0, T0 = prior.R_obj2glob, prior.T_obj2glob_mm
+    if start is not None:
+        R0, T0 = start.R_obj2glob, start.T_obj2glob_mm
     else:
         Rs, Ts = seed_poses(planes, problem.receivers)
         fit = problem.refine(Rs, Ts, lambda0=1e-3)
