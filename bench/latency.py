@@ -1,14 +1,19 @@
 """Pose latency: last sweep of a cycle in -> pose at a subscriber, against the broker RTT.
 
 The emulator (``wmps-acq sim``, its own process) plays the seed paper's setup
-over UDP; the service runs in this process; a subscriber in this process
-timestamps every pose. For each cycle closed complete, latency is the time
-from the arrival (host receive time) of its last sweep to the pose's delivery.
-In the same run a second client measures the bare broker round trip (publish
--> the same broker -> subscriber). Goal (issue 5): p50 <= 2x the broker RTT,
-p99 < 10 ms.
+over UDP; the service runs in this process; a subscriber in a process of its
+own (as on the shop floor: a subscriber does not share the service's event
+loop) timestamps every pose on the machine's one monotonic clock. For each
+cycle closed complete, latency is the time from the arrival (host receive
+time) of its last sweep to the pose's delivery. In the same run that process
+also measures the bare broker round trip (publish -> the same broker -> back
+to it). Goal (issue 5): p50 <= 2x the broker RTT, p99 < 10 ms.
+``--in-process`` keeps the subscriber and the round trip on the service's
+event loop instead (how this was measured before; their work then competes
+with the service's).
 
 Run: .venv/bin/python bench/latency.py [--seconds 10] [--qos 0] [--no-tracking] [--workers N]
+     [--in-process]
 """
 
 from __future__ import annotations
@@ -63,19 +68,26 @@ def instrument(service: Service) -> Stamps:
 
 
 async def pose_latencies(
-    broker: tuple[str, int], stamps: Stamps, out: list[tuple[float, float, float]]
+    broker: tuple[str, int], qos: int, stamps: Stamps, out: list[tuple[float, float, float]]
 ) -> None:
-    """Per pose: (queued for the solver, solving, built -> delivered) in seconds."""
+    """Per pose: (queued for the solver, solving, built -> delivered) in seconds, with the
+    subscriber on this event loop (``--in-process``)."""
     async with aiomqtt.Client(*broker) as client:
-        await client.subscribe(f"{DEMO_PREFIX}/objects/+/pose", qos=1)
+        await client.subscribe(f"{DEMO_PREFIX}/objects/+/pose", qos=qos)
         async for message in client.messages:
             now = time.monotonic()
             assert isinstance(message.payload, bytes)
             pose = PosePayload.model_validate_json(message.payload)
-            stamp = stamps.pop((pose.object, pose.seq), None)
-            if stamp is not None:
-                closed, started, built = stamp
-                out.append((started - closed, built - started, now - built))
+            _match(stamps, pose.object, pose.seq, now, out)
+
+
+def _match(
+    stamps: Stamps, name: str, seq: int, delivered: float, out: list[tuple[float, float, float]]
+) -> None:
+    stamp = stamps.pop((name, seq), None)
+    if stamp is not None:
+        closed, started, built = stamp
+        out.append((started - closed, built - started, delivered - built))
 
 
 async def broker_rtts(broker: tuple[str, int], qos: int, seconds: float, out: list[float]) -> None:
@@ -96,13 +108,54 @@ async def aiomqtt_messages(client: aiomqtt.Client) -> Any:
         yield message
 
 
+async def subscriber(broker: tuple[str, int], qos: int, seconds: float) -> None:
+    """The subscriber process: ``ready`` once subscribed, then a JSON line per pose
+    ``[object, seq, t]`` (delivery, monotonic s) while measuring the round trip; at the
+    end ``{"rtt": [...]}``."""
+    rtts: list[float] = []
+
+    async def poses(client: aiomqtt.Client) -> None:
+        async for message in client.messages:
+            now = time.monotonic()
+            assert isinstance(message.payload, bytes)
+            pose = PosePayload.model_validate_json(message.payload)
+            sys.stdout.write(json.dumps([pose.object, pose.seq, now]) + "\n")
+            sys.stdout.flush()
+
+    async with aiomqtt.Client(*broker) as client:
+        await client.subscribe(f"{DEMO_PREFIX}/objects/+/pose", qos=qos)
+        print("ready", flush=True)
+        async with asyncio.TaskGroup() as group:
+            listening = group.create_task(poses(client))
+            await broker_rtts(broker, qos, seconds, rtts)
+            listening.cancel()
+    print(json.dumps({"rtt": rtts}), flush=True)
+
+
+async def _read_subscriber(
+    lines: asyncio.StreamReader, stamps: Stamps, out: list[tuple[float, float, float]],
+    rtts: list[float],
+) -> None:
+    while line := await lines.readline():
+        item = json.loads(line)
+        if isinstance(item, dict):
+            rtts += item["rtt"]
+        else:
+            _match(stamps, item[0], item[1], item[2], out)
+
+
 def percentiles(values: list[float]) -> tuple[float, float]:
     a = np.array(values) * 1e3
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
 
 
 async def measure(
-    broker: tuple[str, int], seconds: float, qos: int, tracking: bool, workers: int | None
+    broker: tuple[str, int],
+    seconds: float,
+    qos: int,
+    tracking: bool,
+    workers: int | None,
+    in_process: bool,
 ) -> None:
     scenario = Scenario.load(default_scenario())
     udp_port = free_udp_port()
@@ -123,21 +176,37 @@ async def measure(
         serving = group.create_task(service.run(stop))
         await service.ready.wait()
         await service.publisher.wait_connected()
-        listener = group.create_task(pose_latencies(broker, stamps, latencies))
+        if in_process:
+            listener = group.create_task(pose_latencies(broker, qos, stamps, latencies))
+        else:
+            child = await asyncio.create_subprocess_exec(
+                sys.executable, __file__, "--subscriber", f"{broker[0]}:{broker[1]}",
+                "--seconds", str(seconds), "--qos", str(qos), stdout=asyncio.subprocess.PIPE,
+            )  # fmt: skip
+            assert child.stdout is not None
+            assert (await child.stdout.readline()).strip() == b"ready"
+            listener = group.create_task(_read_subscriber(child.stdout, stamps, latencies, rtts))
         emulator = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "wmps_acq.cli", "sim", str(default_scenario()),
             "--udp", f"127.0.0.1:{udp_port}", "--seconds", str(seconds),
             stdout=asyncio.subprocess.DEVNULL,
         )  # fmt: skip
-        await broker_rtts(broker, qos, seconds, rtts)
-        await emulator.wait()
-        listener.cancel()
+        if in_process:
+            await broker_rtts(broker, qos, seconds, rtts)
+            await emulator.wait()
+            listener.cancel()
+        else:
+            await emulator.wait()
+            await listener  # the subscriber ends after its round trips: every pose is in
+            await child.wait()
         stop.set()
         await serving
     totals = [sum(x) for x in latencies]
     p50, p99 = percentiles(totals)
     r50, r99 = percentiles(rtts)
-    print(f"poses timed: {len(latencies)} (complete cycles), broker RTT samples: {len(rtts)}")
+    where = "on the service's event loop" if in_process else "in its own process"
+    print(f"poses timed: {len(latencies)} (complete cycles), broker RTT samples: {len(rtts)}; "
+          f"subscriber {where}")
     print(f"{'':32}{'p50 ms':>10}{'p99 ms':>10}")
     print(f"{'pose latency':32}{p50:10.3f}{p99:10.3f}")
     for k, part in enumerate(("  closed -> solve starts", "  solving (batch, to this pose)",
@@ -163,8 +232,16 @@ def main() -> None:
     parser.add_argument(
         "--workers", type=int, help="[solver] workers (default: the configuration's; 0: thread)"
     )
+    parser.add_argument(
+        "--in-process", action="store_true",
+        help="the subscriber and the round trip on the service's event loop",
+    )
+    parser.add_argument("--subscriber", metavar="HOST:PORT", help=argparse.SUPPRESS)
     args = parser.parse_args()
-    options = (args.seconds, args.qos, not args.no_tracking, args.workers)
+    if args.subscriber:  # the child process of a measurement
+        asyncio.run(subscriber(parse_host_port(args.subscriber), args.qos, args.seconds))
+        return
+    options = (args.seconds, args.qos, not args.no_tracking, args.workers, args.in_process)
     if args.broker:
         asyncio.run(measure(parse_host_port(args.broker, default_port=1883), *options))
         return
