@@ -13,7 +13,7 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from wmps_acq.geometry import FloatArray, Transmitter, TransmitterArray
+from wmps_acq.geometry import FloatArray, PlaneSet, Transmitter, TransmitterArray
 
 #: The project's shared/ folder: beside the checkout (as CI lays it out), else the
 #: workplace's own copy.
@@ -92,3 +92,25 @@ PATTERNS: dict[str, list[tuple[int, int, int]]] = {
     # single fans only: plane 1 of both transmitters for receivers 1-3, plane 2 for 4-6
     "single_fans_split": [(i, t, 1 if i < 3 else 2) for i in range(6) for t in (1, 2)],
 }
+
+
+def fit_near_truth(
+    planes: PlaneSet, rng: np.random.Generator
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The hot path (`lm.refine`) and the scipy reference (`reference_fit`) from the same
+    start a few mm and ~0.01 rad off the seed pose: ``(R, T, R_ref, T_ref)``; the fit
+    must have converged."""
+    from wmps_acq.solvers.lm import Rows, refine
+    from wmps_acq.solvers.model import rms_radius
+    from wmps_acq.solvers.reference import reference_fit
+
+    receivers = load_seed_setup().receivers_obj_mm
+    R_true, T_true = seed_pose()
+    radius = rms_radius(receivers)
+    R0 = Rotation.from_rotvec(rng.normal(0.0, 0.01, 3)).as_matrix() @ R_true
+    T0 = T_true + rng.normal(0.0, 5.0, 3)
+    p_rows = receivers[planes.receiver]
+    fit = refine(Rows(planes, p_rows), R0[None], T0[None], radius_mm=radius)
+    assert fit.converged[0]
+    R_ref, T_ref = reference_fit(planes, p_rows, R0, T0, radius_mm=radius)
+    return fit.R[0], fit.T[0], R_ref, T_ref

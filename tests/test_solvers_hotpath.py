@@ -9,11 +9,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_planes, noisy_planes
-from tests.seed_setup import PATTERNS, load_seed_setup, seed_pose
+from tests.seed_setup import PATTERNS, fit_near_truth, load_seed_setup, seed_pose
 from wmps_acq.solvers import PoseSolution, lm, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
-from wmps_acq.solvers.model import rms_radius
-from wmps_acq.solvers.reference import reference_fit
 
 SETUP = load_seed_setup()
 R_TRUE, T_TRUE = seed_pose()
@@ -26,19 +24,13 @@ HOT_PATTERNS = ("all_by_both", "paper_occlusion", "all_by_tx1", "four_by_one")
 def test_hot_path_matches_least_squares_reference(pattern: str) -> None:
     rng = np.random.default_rng(3)
     vis = PATTERNS[pattern]
-    radius = rms_radius(SETUP.receivers_obj_mm)
     for _ in range(3):
         planes = noisy_planes(SETUP.array, POINTS, vis, SIGMA, rng, noise_factor=5.0)
-        R0 = Rotation.from_rotvec(rng.normal(0.0, 0.01, 3)).as_matrix() @ R_TRUE
-        T0 = T_TRUE + rng.normal(0.0, 5.0, 3)
-        p_rows = SETUP.receivers_obj_mm[planes.receiver]
-        fit = refine(Rows(planes, p_rows), R0[None], T0[None], radius_mm=radius)
-        assert fit.converged[0]
-        R_ref, T_ref = reference_fit(planes, p_rows, R0, T0, radius_mm=radius)
+        R, T, R_ref, T_ref = fit_near_truth(planes, rng)
         # The same weighted problem: agreement far below the 1-sigma (0.01-0.4 mm, >2e-5 rad)
-        assert np.linalg.norm(fit.T[0] - T_ref) < 1e-6
-        assert Rotation.from_matrix(fit.R[0] @ R_ref.T).magnitude() < 1e-9
-        np.testing.assert_allclose(fit.R[0] @ fit.R[0].T, np.eye(3), atol=1e-13)
+        assert np.linalg.norm(T - T_ref) < 1e-6
+        assert Rotation.from_matrix(R @ R_ref.T).magnitude() < 1e-9
+        np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-13)
 
 
 def test_batched_starts_give_the_same_answer_as_single_ones() -> None:

@@ -17,7 +17,7 @@ from scipy.spatial.transform import Rotation
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
 from tests.exact_crossings import exact_angles, exact_planes
-from tests.seed_setup import PATTERNS, load_seed_setup, seed_pose
+from tests.seed_setup import PATTERNS, fit_near_truth, load_seed_setup, seed_pose
 from tests.service_harness import offline_poses
 from tests.tracking_scenes import moves
 from tests.tracking_scenes import scenario as tracking_scenario
@@ -27,7 +27,6 @@ from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
 from wmps_acq.solvers.model import rms_radius
-from wmps_acq.solvers.reference import reference_fit
 
 SETUP = load_seed_setup()
 R_TRUE, T_TRUE = seed_pose()
@@ -111,21 +110,14 @@ def test_hot_path_is_the_generalised_least_squares_fit() -> None:
     """`lm.refine` on rows sharing a revolution's noise solves the problem scipy's
     least_squares solves with the rows whitened by the dense covariance's Cholesky factor."""
     rng = np.random.default_rng(21)
-    radius = rms_radius(SETUP.receivers_obj_mm)
     for _ in range(3):
         planes = _correlated_planes(rng, SHARED_E)
-        R0 = Rotation.from_rotvec(rng.normal(0.0, 0.01, 3)).as_matrix() @ R_TRUE
-        T0 = T_TRUE + rng.normal(0.0, 5.0, 3)
-        p_rows = SETUP.receivers_obj_mm[planes.receiver]
-        fit = refine(Rows(planes, p_rows), R0[None], T0[None], radius_mm=radius)
-        assert fit.converged[0]
-        R_ref, T_ref = reference_fit(planes, p_rows, R0, T0, radius_mm=radius)
-        independent = reference_fit(dataclasses.replace(planes, jitter=None), p_rows, R0, T0,
-                                    radius_mm=radius)
-        assert np.linalg.norm(fit.T[0] - T_ref) < 1e-6
-        assert Rotation.from_matrix(fit.R[0] @ R_ref.T).magnitude() < 1e-9
+        R, T, R_ref, T_ref = fit_near_truth(planes, rng)
+        assert np.linalg.norm(T - T_ref) < 1e-6
+        assert Rotation.from_matrix(R @ R_ref.T).magnitude() < 1e-9
         # and it is a different problem from the independent one (the test can fail)
-        assert np.linalg.norm(independent[1] - T_ref) > 1e-3
+        _, _, _, T_independent = fit_near_truth(dataclasses.replace(planes, jitter=None), rng)
+        assert np.linalg.norm(T_independent - T_ref) > 1e-3
 
 
 def _nees(solution: PoseSolution) -> float:
