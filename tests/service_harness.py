@@ -27,6 +27,7 @@ from simulator.runner import send as send_datagrams
 from simulator.scenario import Scenario
 from simulator.service_config import service_config_toml
 from tests.broker import MosquittoBroker, Subscriber
+from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig
 from wmps_acq.demo.broker import free_udp_port
 from wmps_acq.payloads import PosePayload
@@ -43,6 +44,7 @@ __all__ = [
     "VisibilityMask",
     "exited",
     "free_udp_port",
+    "offline_pipeline",
     "offline_poses",
     "play",
     "pose_errors",
@@ -195,11 +197,12 @@ class VisibilityMask:
         self.sink.close()
 
 
-def offline_poses(
+def offline_pipeline(
     config: ServiceConfig, datagrams: list[Datagram]
-) -> tuple[list[PosePayload], InputStats]:
-    """Every pose the service's datagram decoding and pipeline make of ``datagrams``, in
-    one process and without timing (deterministic: the same input closes the same cycles)."""
+) -> tuple[Pipeline, list[CycleFrame], InputStats]:
+    """The service's datagram decoding and pipeline fed ``datagrams`` in one process and
+    without timing (deterministic: the same input closes the same cycles): the pipeline,
+    every cycle it closed (flushed at the end) and the input counters."""
     pipeline = Pipeline(config, "run-under-test")
     accounting, stats = FrameAccounting(), InputStats()
     cycles = []
@@ -208,4 +211,12 @@ def offline_poses(
         [(frames, messages)] = decode_datagrams([b"".join(d.frames)], peer, accounting, stats)
         cycles += pipeline.ingest(Arrival(d.host_time_s, "udp", frames, messages, peer))
     cycles += pipeline.flush()
+    return pipeline, cycles, stats
+
+
+def offline_poses(
+    config: ServiceConfig, datagrams: list[Datagram]
+) -> tuple[list[PosePayload], InputStats]:
+    """Every pose `offline_pipeline` makes of ``datagrams``, and the input counters."""
+    pipeline, cycles, stats = offline_pipeline(config, datagrams)
     return pipeline.solve(cycles).poses, stats

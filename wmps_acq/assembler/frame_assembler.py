@@ -272,6 +272,7 @@ class FrameAssembler:
     def stats(self) -> AssemblerStats:
         """A snapshot of the counters (safe to keep; later feeding does not change it)."""
         snap = copy.deepcopy(self._stats)
+        jitter_samples: dict[int, int] = {}
         for proc in self._procs.values():
             snap.tick_hz[proc.id] = (proc.tick_hz, proc.tick_source)
             snap.clock_unlocked[proc.id] = proc.unlocked
@@ -279,6 +280,10 @@ class FrameAssembler:
                 snap.tx_sweeps[tx] = snap.tx_sweeps.get(tx, 0) + trk.sweeps
                 if trk.period_ticks > 0.0:
                     snap.tx_period_s[tx] = trk.period_ticks / proc.tick_hz
+                jitter = trk.jitter_ppm
+                if jitter is not None and jitter_samples.get(tx, 0) < trk.jitter_samples:
+                    snap.tx_period_jitter_ppm[tx] = jitter  # of the processor that saw most
+                    jitter_samples[tx] = trk.jitter_samples
         for (p, q), al in self._sync.aligners.items():
             snap.clock_sync[f"{p}->{q}"] = al.state()
         return snap

@@ -154,6 +154,9 @@ class AssemblerStats:
     #: Sweeps per transmitter from configured receivers (before lock/sync checks).
     tx_sweeps: dict[int, int] = field(default_factory=dict)
     tx_period_s: dict[int, float] = field(default_factory=dict)
+    #: Transmitter -> its measured revolution-to-revolution period jitter (1-sigma, ppm; the
+    #: quantity `[solver] period_jitter_ppm` states), once enough revolutions were seen.
+    tx_period_jitter_ppm: dict[int, float] = field(default_factory=dict)
     #: Processor -> (tick_hz in use, where it came from: "config", "hello" or "default").
     tick_hz: dict[int, tuple[float, str]] = field(default_factory=dict)
     #: Processor -> HELLO tick_hz that disagrees with the configured one.

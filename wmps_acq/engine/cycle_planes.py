@@ -16,13 +16,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from wmps_acq.geometry import (
-    FloatArray,
-    IntArray,
-    PlaneSet,
-    TransmitterArray,
-    scan_angle,
-)
+from wmps_acq.geometry import FloatArray, IntArray, PlaneSet, TransmitterArray, scan_angle
 from wmps_acq.revolution_noise import RevolutionJitter
 
 #: A crossing flagged weak by the processor is kept, with its noise inflated by this factor:
@@ -133,7 +127,6 @@ def planes_from_cycle(
         jitter=jitter,
     )
     return planes, PlaneDiscards(unknown_transmitter=n_unknown, invalid_angle=n_invalid)
-
 
 
 def _revolutions(tx_rows: IntArray, t_sync_s: FloatArray) -> IntArray:

@@ -77,3 +77,37 @@ def compose_health(
         assembler=assembler_dict,
         engine=_jsonable(engine) | {"stage_errors": stage_errors, **(solver or {})},
     )
+
+
+#: The configured period jitter understates the measured one when the measured is more
+#: than this factor above it and by more than the floor (ppm): below that the covariances'
+#: error is a few percent, within a cycle-to-cycle scatter nobody can act on.
+JITTER_UNDERSTATED = 1.5
+JITTER_FLOOR_PPM = 0.5
+
+
+class PeriodJitterCheck:
+    """Warns once per transmitter whose measured revolution-to-revolution period jitter
+    (`AssemblerStats.tx_period_jitter_ppm`) the configured ``[solver] period_jitter_ppm``
+    understates: the poses' covariances would then understate their errors, and the
+    stillness test would take still bodies for moving ones (docs/solvers.md)."""
+
+    def __init__(self, configured_ppm: float) -> None:
+        self.configured_ppm = configured_ppm
+        self._warned: set[int] = set()
+
+    def check(self, measured_ppm: Mapping[int, float]) -> list[str]:
+        """The warnings not given before for these measurements."""
+        out = []
+        for tx, ppm in sorted(measured_ppm.items()):
+            if tx in self._warned:
+                continue
+            if ppm > JITTER_UNDERSTATED * self.configured_ppm + JITTER_FLOOR_PPM:
+                self._warned.add(tx)
+                out.append(
+                    f"transmitter {tx}: its period jitters by {ppm:.1f} ppm from one "
+                    f"revolution to the next (measured), but [solver] period_jitter_ppm is "
+                    f"{self.configured_ppm:g}: the poses' covariances understate their "
+                    f"errors; set period_jitter_ppm to about {ppm:.1f}"
+                )
+        return out

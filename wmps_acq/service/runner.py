@@ -27,14 +27,14 @@ from collections import deque
 from collections.abc import Callable
 
 from drivers.base import Transport
-from wmps_acq.assembler import CycleFrame
+from wmps_acq.assembler import AssemblerStats, CycleFrame
 from wmps_acq.config import ServiceConfig
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.errors import SolverError
 from wmps_acq.payloads import HealthPayload, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
-from wmps_acq.service.health import compose_health
+from wmps_acq.service.health import PeriodJitterCheck, compose_health
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.solving import (
@@ -91,6 +91,7 @@ class Service:
         self._queued = [asyncio.Event() for _ in self.solvers]
         self.queue_drops: dict[str, int] = {"solver": 0}
         self.stage_errors = 0
+        self._jitter_check = PeriodJitterCheck(config.solver.period_jitter_ppm)
         #: Set once every input is open and the publisher task runs (READY=1 was sent).
         self.ready = asyncio.Event()
 
@@ -221,15 +222,18 @@ class Service:
     async def _health(self) -> None:
         while True:
             await asyncio.sleep(self.config.mqtt.health_interval_s)
-            self.publisher.publish_health(self.health())
+            assembler = self.pipeline.assembler.stats
+            for warning in self._jitter_check.check(assembler.tx_period_jitter_ppm):
+                log.warning("%s", warning)
+            self.publisher.publish_health(self.health(assembler))
 
-    def health(self) -> HealthPayload:
-        """The current health report."""
+    def health(self, assembler: AssemblerStats | None = None) -> HealthPayload:
+        """The current health report (``assembler``: a snapshot of its counters just taken)."""
         return compose_health(
             run_id=self.run_id,
             uptime_s=self._clock() - self._started,
             transports=self.transports,
-            assembler=self.pipeline.assembler.stats,
+            assembler=self.pipeline.assembler.stats if assembler is None else assembler,
             engine=self.engine_stats(),
             publisher=self.publisher.stats(),
             queue_drops=self.queue_drops,

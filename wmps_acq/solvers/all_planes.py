@@ -70,7 +70,7 @@ ROBUST_SCALE = 3.0
 OUTLIER_SIGMA = 6.0
 #: IRLS only sorts the rows into inliers and outliers here (the pose is re-fitted from the
 #: inliers), so it stops once no residual moves by more than this (sigma) per pass: a row
-#: within that of the threshold is a coin toss either way. 7-9 passes -> 3-4 (~1 ms).
+#: within that of the threshold is a coin toss either way. 7-9 passes -> 4-5.
 OUTLIER_Z_TOL = 0.01
 #: Re-run the fit when the weights (sigma ~ range) moved by more than this fraction from
 #: the start: weights 1 % off move the estimate by ~0.01 sigma and cost ~1e-4 efficiency.
@@ -155,7 +155,8 @@ class _Problem:
         self.gate = chi2_gate(self.dof) * (variance_allowance if self.dof > 0 else 1.0)
         self.max_condition = max_condition
         self.variance_allowance = variance_allowance
-        #: Of the last `finish` that gave a pose: (Jw, r / s, covariance_centred) there.
+        #: Of the last `finish` that gave a pose: (Jw, z, covariance_centred) there (weighted, or
+        #: whitened where rows share noise).
         self._finished: tuple[FloatArray, FloatArray, FloatArray] | None = None
 
     def refine(self, R0: FloatArray, T0: FloatArray, *, lambda0: float) -> Fit:

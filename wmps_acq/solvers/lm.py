@@ -108,7 +108,7 @@ class Rows:
 
     ``p_rows`` (N, 3) is the object-frame position of each row's receiver.
     Where the planes' noise is partly shared by a revolution (``planes.jitter``),
-    residuals and Jacobian are whitened (`whitening`): the weighted problem is
+    residuals and Jacobian are whitened (`revolution_noise`): the weighted problem is
     then the generalised least-squares one.
     """
 
