@@ -191,14 +191,14 @@ def test_lost_sweep_closes_at_the_deadline_and_not_before() -> None:
 
 
 _TYPED_ROWS = [  # as `Row` says: the packed fast path
-    (1, 2, 0.55, 2**40 + 1, 7, 1e-8, 0.02, 3, 200),
-    (0, 2, 0.51, np.int64(5), True, 1 / 3, 0.0, np.uint8(1), 0),
-    (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2, 9),
-    (0, 1, 0.52, 1, 2, 1e-8, 0.02, 3, 9),  # same strobe: stays after its twin (stable sort)
+    (1, 2, 0.55, 2**40 + 1, 7, 1e-8, 0.02, 3, 200, 3e-6),
+    (0, 2, 0.51, np.int64(5), True, 1 / 3, 0.0, np.uint8(1), 0, 3e-6),
+    (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2, 9, 0.0),
+    (0, 1, 0.52, 1, 2, 1e-8, 0.02, 3, 9, 0.0),  # same strobe: after its twin (stable sort)
 ]
 _ODD_ROWS = [  # a float and an out-of-range int where `Row` has ints: the float fallback
-    (1, 2, 0.55, 2**70, 7.5, 1e-8, 0.02, 3, 200),
-    (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2.0, 9),
+    (1, 2, 0.55, 2**70, 7.5, 1e-8, 0.02, 3, 200, 1e-6),
+    (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2.0, 9, 2),
 ]
 
 
@@ -228,6 +228,7 @@ def test_cycle_rows_convert_as_numpy_would(rows: list[tuple[object, ...]]) -> No
         "valid2": ((flags & 2) != 0) & ~invalid2,
         "weak": (flags & 4) != 0,
         "quality": a[:, 8].astype(np.uint8),
+        "period_change_rms": a[:, 9].copy(),
     }
     for name, want in expected.items():
         got = getattr(frame, name)

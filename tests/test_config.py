@@ -88,6 +88,10 @@ def second_object(positions: list[str], name: str = "tool") -> Edit:
 
 BAD: list[tuple[str, Edit, str, str]] = [
     ("unknown top-level key", prepend("colour = 1"), "colour", "unknown key"),
+    ("negative period jitter", append("[solver]\nperiod_jitter_ppm = -1"),
+     "solver.period_jitter_ppm", 'expected a number >= 0 or "auto", got -1'),
+    ("period jitter neither a number nor auto", append('[solver]\nperiod_jitter_ppm = "ato"'),
+     "solver.period_jitter_ppm", 'expected a number >= 0 or "auto", got \'ato\''),
     ("unknown nested key", append('[mqtt]\nhots = "x"'), "mqtt.hots", "unknown key"),
     (
         "unknown transmitter key",
@@ -430,6 +434,7 @@ def test_contract_defaults(tmp_path: Path) -> None:
     assert (mqtt.host, mqtt.port, mqtt.topic_prefix, mqtt.qos) == ("127.0.0.1", 1883, "wmps", 0)
     assert mqtt.health_interval_s <= 5.0
     assert config.solver.method == "auto"
+    assert config.solver.period_jitter is None  # "auto": as the assembler measures it
     assert config.processors == ()
     serial = SerialInputConfig(kind="serial", port="/dev/ttyUSB0")
     assert serial.baudrate == 921600

@@ -8,7 +8,7 @@ own plane of each crossing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,6 +36,8 @@ class Cycle:
     valid1: NDArray[np.bool_]
     valid2: NDArray[np.bool_]
     weak: NDArray[np.bool_]
+    #: Only read with ``period_jitter=None`` (as measured): the tests that do set it.
+    period_change_rms: FloatArray = field(default_factory=lambda: np.zeros(0))
 
 
 def test_rows_order_angles_and_discards() -> None:
@@ -117,3 +119,14 @@ def test_period_jitter_is_shared_by_the_crossings_of_one_revolution() -> None:
     np.testing.assert_allclose(planes.jitter.plain_rad, own, rtol=1e-12)
     np.testing.assert_allclose(planes.sigma_theta_rad, np.hypot(own, shared), rtol=1e-12)
     assert planes_from_cycle(cycle, ARRAY, SIGMA)[0].jitter is None
+    # "auto": each row's measured relative period change instead (0: not measured yet)
+    change = np.array([2e-6, 2e-6, 2e-6, 0.0, 0.0, 0.0])
+    measured, _ = planes_from_cycle(
+        replace(cycle, period_change_rms=change), ARRAY, SIGMA, period_jitter=None
+    )
+    assert measured.jitter is not None
+    theta = 2 * np.pi * dt / period
+    np.testing.assert_allclose(measured.jitter.shared_rad, change[sweeps] * theta, rtol=1e-12)
+    np.testing.assert_array_equal(measured.jitter.revolution, planes.jitter.revolution)
+    unmeasured = replace(cycle, period_change_rms=np.zeros(6))
+    assert planes_from_cycle(unmeasured, ARRAY, SIGMA, period_jitter=None)[0].jitter is None

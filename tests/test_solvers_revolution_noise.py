@@ -149,31 +149,39 @@ def test_static_covariance_is_honest_when_revolutions_share_their_error() -> Non
     assert np.sqrt(np.mean(np.square(err_w))) < np.sqrt(np.mean(np.square(err_i)))
 
 
-def test_a_still_body_under_jittering_transmitters_stays_still_with_honest_poses() -> None:
+@pytest.mark.parametrize("configured", ["scenario", "auto"])
+def test_a_still_body_under_jittering_transmitters_stays_still_with_honest_poses(
+    configured: str,
+) -> None:
     """The seed setup's still target, its transmitters' periods jittering by 10 ppm,
     through the service's decoding, assembler and tracker: the scatter of the static
     poses is what their covariance says (NEES ~ 6), so the stillness test keeps calling
     the body still and its poses come from the static solver, not from a track that
-    believes the body moves."""
-    sc = tracking_scenario(moves(0.0), 4.0)
+    believes the body moves; with the jitter configured (the scenario's) or measured by
+    the assembler (``"auto"``, from 100 revolutions on: the poses after 4 s)."""
+    sc = tracking_scenario(moves(0.0), 8.0)
     data = sc.model_dump()
     for tx in data["transmitters"]:
         tx["rate_jitter"] = 1e-5
     sc = Scenario.model_validate(data)
     emulator = Emulator(sc)
-    poses, _ = offline_poses(demo_config(sc, ("127.0.0.1", 1883), 5005),
-                             list(emulator.datagrams(sc.duration_s)))
-    assert len(poses) > 100
+    config = demo_config(sc, ("127.0.0.1", 1883), 5005)
+    if configured == "auto":
+        solver = config.solver.model_copy(update={"period_jitter_ppm": "auto"})
+        config = config.model_copy(update={"solver": solver})
+    poses, _ = offline_poses(config, list(emulator.datagrams(sc.duration_s)))
     clock = emulator.truth.clock(sc.processors[0].id)
+    late = [p for p in poses if clock.true_time(p.t) > 4.0]
+    assert len(late) > 100
     nees = []
-    for pose in poses:
+    for pose in late:
         R_true, T_true = emulator.truth.pose_at("target", clock.true_time(pose.t))
         w = Rotation.from_matrix(np.array(pose.rotation) @ R_true.T).as_rotvec()
         x = np.concatenate([w, np.array(pose.position_mm) - T_true])
         assert pose.covariance is not None
         nees.append(float(x @ np.linalg.solve(np.array(pose.covariance), x)))
-    moving = sum(p.source == "track" for p in poses)
-    assert moving <= 0.02 * len(poses)
+    moving = sum(p.source == "track" for p in late)
+    assert moving <= 0.02 * len(late)
     assert 4.5 < np.mean(nees) < 7.5
 
 

@@ -61,6 +61,7 @@ class CycleObs:
     valid2: NDArray[np.bool_]
     weak: NDArray[np.bool_]
     outlier: NDArray[np.bool_]  # (N, 2) a reflection replaced the crossing (truth)
+    period_change_rms: FloatArray  # (N,) the periods are exact here: 0
 
 
 @dataclass(frozen=True)
@@ -183,6 +184,7 @@ def simulate(
             receiver=receiver.astype(np.int64), transmitter=txid.astype(np.int64),
             t_sync_s=t_sync, dt1_s=np.nan_to_num(dt[:, 0]), dt2_s=np.nan_to_num(dt[:, 1]),
             period_s=period, valid1=seen[:, 0], valid2=seen[:, 1], weak=weak, outlier=outlier,
+            period_change_rms=np.zeros(len(receiver)),
         ))
     array = TransmitterArray([
         Transmitter(id=t.id, n1=np.array(t.n1), n2=np.array(t.n2), delta_d_mm=t.delta_d_mm,

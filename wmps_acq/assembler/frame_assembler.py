@@ -231,8 +231,8 @@ class FrameAssembler:
             stats.unsynced_discards += 1
             return
         period_s = (period or trk.period_ticks) * scale
-        obj.add(out, r, tx, t, period_s, (r, tx, t, dt1, dt2, scale, period_s, flags, quality),
-                t_sync, host)  # fmt: skip
+        row = (r, tx, t, dt1, dt2, scale, period_s, flags, quality, trk.change_rms)
+        obj.add(out, r, tx, t, period_s, row, t_sync, host)
         if obj.next_due < self._next_due:
             self._next_due = obj.next_due
 

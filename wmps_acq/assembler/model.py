@@ -87,6 +87,10 @@ class CycleFrame:
     valid2: BoolArray
     weak: BoolArray
     quality: UInt8Array
+    #: Per row: the RMS relative change of its transmitter's period from one revolution to
+    #: the next, as measured when the sweep arrived (0 while unknown): the shared scan-angle
+    #: error of a revolution is this times theta (`revolution_noise`).
+    period_change_rms: FloatArray
     complete: bool
     #: Sweeps this cycle was expected to hold (0 while the object has no history yet).
     n_expected: int

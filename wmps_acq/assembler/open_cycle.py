@@ -15,16 +15,21 @@ import numpy.typing as npt
 from wmps_acq.assembler.model import CycleFrame, ReceiverId
 
 #: Row layout of one accepted sweep inside an open cycle (converted to arrays on close).
-#: (receiver, transmitter, t_sync_s, dt1_ticks, dt2_ticks, s_per_tick, period_s, flags, quality)
-Row = tuple[int, int, float, int, int, float, float, int, int]
-_ROW_NAMES = ("receiver", "transmitter", "t", "dt1", "dt2", "scale", "period", "flags", "quality")
+#: (receiver, transmitter, t_sync_s, dt1_ticks, dt2_ticks, s_per_tick, period_s, flags, quality,
+#: the transmitter's measured relative period change RMS, 0 while unknown)
+Row = tuple[int, int, float, int, int, float, float, int, int, float]
+_ROW_NAMES = (
+    "receiver", "transmitter", "t", "dt1", "dt2", "scale", "period", "flags", "quality", "change",
+)  # fmt: skip
 #: `Row` packed as it is typed (int64 and double) and viewed as a record: ~2.5 times cheaper
 #: than ``np.array(rows)``, which converts element by element.
-_ROW = struct.Struct("<qqdqqddqq")
+_ROW = struct.Struct("<qqdqqddqqd")
 _ROW_DTYPE = np.dtype(
     list(
         zip(
-            _ROW_NAMES, ["<i8", "<i8", "<f8", "<i8", "<i8", "<f8", "<f8", "<i8", "<i8"], strict=True
+            _ROW_NAMES,
+            ["<i8", "<i8", "<f8", "<i8", "<i8", "<f8", "<f8", "<i8", "<i8", "<f8"],
+            strict=True,
         )
     )
 )
@@ -120,6 +125,7 @@ class OpenCycle:
             valid2=valid2,
             weak=(flags & 4) != 0,
             quality=a["quality"].astype(np.uint8),
+            period_change_rms=a["change"].copy(),
             complete=self.complete,
             n_expected=self.n_expected,
             missing=missing,

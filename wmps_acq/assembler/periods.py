@@ -47,8 +47,8 @@ class RevolutionTracker:
     """
 
     __slots__ = (
-        "_change_var", "_last_sample", "jitter_samples", "last_revolution", "last_ticks",
-        "period_ticks", "revolutions", "sweeps",
+        "_change_var", "_last_sample", "change_rms", "jitter_samples", "last_revolution",
+        "last_ticks", "period_ticks", "revolutions", "sweeps",
     )  # fmt: skip
 
     def __init__(self) -> None:
@@ -60,6 +60,9 @@ class RevolutionTracker:
         self._last_sample = 0.0  # the previous revolution's period, 0 when not known
         self._change_var = 0.0  # mean square of the relative period change
         self.jitter_samples = 0
+        #: RMS relative period change from one revolution to the next, 0 before
+        #: `JITTER_MIN_SAMPLES` consecutive revolutions (read for every sweep: kept ready).
+        self.change_rms = 0.0
 
     @property
     def jitter_ppm(self) -> float | None:
@@ -67,7 +70,7 @@ class RevolutionTracker:
         `JITTER_MIN_SAMPLES` consecutive revolutions."""
         if self.jitter_samples < JITTER_MIN_SAMPLES:
             return None
-        return 1e6 * math.sqrt(self._change_var / 2.0)
+        return 1e6 * self.change_rms / math.sqrt(2.0)
 
     def forget(self) -> None:
         """Drop the timing learnt so far (the processor restarted); counts and the jitter
@@ -116,6 +119,8 @@ class RevolutionTracker:
         n = self.jitter_samples = self.jitter_samples + 1
         if n <= JITTER_MIN_SAMPLES:  # plain mean until the exponential one takes over
             self._change_var += (sq - self._change_var) / n
-            return
-        sq = min(sq, JITTER_CLIP_SIGMA**2 * self._change_var)
-        self._change_var += JITTER_ALPHA * (sq - self._change_var)
+        else:
+            sq = min(sq, JITTER_CLIP_SIGMA**2 * self._change_var)
+            self._change_var += JITTER_ALPHA * (sq - self._change_var)
+        if n >= JITTER_MIN_SAMPLES:
+            self.change_rms = math.sqrt(self._change_var)

@@ -246,7 +246,7 @@ def _calibrate(
               f"scan angles)")
     options = StillOptions(
         sigma_single_rad=config.solver.sigma_theta_arcsec * ARCSEC,
-        period_jitter=config.solver.period_jitter_ppm * 1e-6,
+        period_jitter=config.solver.period_jitter or 0.0,  # auto: fitted from the data
         motion_threshold_rad=args.motion_threshold_arcsec * ARCSEC,
         min_still_s=args.min_still_s,
     )

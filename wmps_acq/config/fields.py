@@ -12,7 +12,7 @@ from __future__ import annotations
 import ipaddress
 import re
 from collections.abc import Callable, Sequence
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 from pydantic import (
@@ -121,6 +121,28 @@ def _bool_or_text(value: Any) -> Any:
 Real = Annotated[float, BeforeValidator(_not_bool), Field(allow_inf_nan=False)]
 #: An integer (true/false are not numbers).
 Integer = Annotated[int, BeforeValidator(_not_bool)]
+
+
+def _number_or_auto(value: Any) -> Any:
+    """``"auto"`` as it is, anything else a finite number >= 0 (ppm), with one message."""
+    if value == "auto":
+        return value
+    number = value
+    if isinstance(value, str):  # an environment value
+        try:
+            number = float(value)
+        except ValueError:
+            number = None
+    if isinstance(number, bool) or not isinstance(number, int | float) or not (
+        0.0 <= number < float("inf")
+    ):
+        shown = str(value).lower() if isinstance(value, bool) else repr(value)
+        raise config_error("number_or_auto", f'expected a number >= 0 or "auto", got {shown}')
+    return float(number)
+
+
+#: A finite number >= 0, or "auto" (the service measures it).
+NonNegativeOrAuto = Annotated[float | Literal["auto"], BeforeValidator(_number_or_auto)]
 #: true or false (numbers are not flags).
 Flag = Annotated[bool, BeforeValidator(_bool_or_text)]
 

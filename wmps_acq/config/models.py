@@ -38,6 +38,7 @@ from wmps_acq.config.fields import (
     Id16,
     Integer,
     Name,
+    NonNegativeOrAuto,
     Normal,
     Positive,
     Real,
@@ -161,9 +162,14 @@ class SolverConfig(_Section):
 
     method: Literal["auto", "conventional", "three_point", "six_point", "all_planes"] = "auto"
     sigma_theta_arcsec: Positive = 2.0
-    period_jitter_ppm: Annotated[Real, Field(ge=0)] = 0.0
+    period_jitter_ppm: NonNegativeOrAuto = "auto"
     robust: Flag = True
     workers: Integer = Field(1, ge=0, le=64)
+
+    @property
+    def period_jitter(self) -> float | None:
+        """The relative period jitter the solvers assume, None: as measured ("auto")."""
+        return None if self.period_jitter_ppm == "auto" else self.period_jitter_ppm * 1e-6
 
 
 class AssemblerConfig(_Section):

@@ -52,6 +52,8 @@ class CycleObservations(Protocol):
     def valid2(self) -> NDArray[np.bool_]: ...
     @property
     def weak(self) -> NDArray[np.bool_]: ...
+    @property
+    def period_change_rms(self) -> FloatArray: ...
 
 
 @dataclass(frozen=True)
@@ -66,7 +68,7 @@ def planes_from_cycle(
     cycle: CycleObservations,
     transmitters: TransmitterArray,
     sigma_theta_rad: float,
-    period_jitter: float = 0.0,
+    period_jitter: float | None = 0.0,
 ) -> tuple[PlaneSet, PlaneDiscards]:
     """Global planes of every valid crossing of ``cycle``.
 
@@ -74,7 +76,10 @@ def planes_from_cycle(
     (relative, 1-sigma) is the revolution-to-revolution jitter of a
     transmitter's period: the scan angle divides by the period of the previous
     revolution, so a crossing at angle theta errs by about ``sqrt(2) *
-    period_jitter * theta`` more, which is added to its noise. That error is
+    period_jitter * theta`` more, which is added to its noise; None takes the
+    assembler's measurement of each transmitter instead (``period_change_rms``,
+    the RMS of the relative period change, which is that ``sqrt(2) *
+    period_jitter``; 0 while a transmitter is not measured yet). That error is
     the same relative one for every crossing of the revolution, so the planes
     say which part of their noise each revolution shares (``PlaneSet.jitter``)
     and the estimators weigh them as correlated (`revolution_noise`).
@@ -110,9 +115,14 @@ def planes_from_cycle(
     normals, offsets, tangents, pivots = transmitters.planes(rows, plane, theta)
     weak = cycle.weak[sweep]
     own = np.where(weak, WEAK_SIGNAL_NOISE_FACTOR, 1.0) * sigma_theta_rad
-    shared = math.sqrt(2.0) * period_jitter * theta
+    if period_jitter is None:
+        shared = cycle.period_change_rms[sweep] * theta
+        any_shared = bool(shared.any())
+    else:
+        shared = math.sqrt(2.0) * period_jitter * theta
+        any_shared = period_jitter > 0.0
     jitter = None
-    if period_jitter > 0.0 and sweep.size:
+    if any_shared and sweep.size:
         jitter = RevolutionJitter(_revolutions(rows, cycle.t_sync_s[sweep]), shared, own)
     planes = PlaneSet(
         normals=normals,

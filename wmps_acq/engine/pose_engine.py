@@ -90,7 +90,7 @@ class PoseEngine:
         method: str = "auto",
         sigma_theta_rad: float,
         robust: bool = True,
-        period_jitter: float = 0.0,
+        period_jitter: float | None = 0.0,
         prior_max_age_s: float = 1.0,
         tracking: TrackingConfig | TrackerSettings | None = None,
     ) -> None:

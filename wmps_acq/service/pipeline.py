@@ -69,7 +69,7 @@ class Pipeline:
             method=config.solver.method,
             sigma_theta_rad=config.solver.sigma_theta_arcsec * ARCSEC,
             robust=config.solver.robust,
-            period_jitter=config.solver.period_jitter_ppm * 1e-6,
+            period_jitter=config.solver.period_jitter,
             tracking=config.tracking,
         )
         self.builder = PayloadBuilder(run_id, {o.name: o.receiver_ids for o in objects})

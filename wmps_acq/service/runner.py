@@ -91,7 +91,9 @@ class Service:
         self._queued = [asyncio.Event() for _ in self.solvers]
         self.queue_drops: dict[str, int] = {"solver": 0}
         self.stage_errors = 0
-        self._jitter_check = PeriodJitterCheck(config.solver.period_jitter_ppm)
+        jitter = config.solver.period_jitter
+        #: None with "auto": the solvers take the measured jitter, nothing to check
+        self._jitter_check = None if jitter is None else PeriodJitterCheck(jitter * 1e6)
         #: Set once every input is open and the publisher task runs (READY=1 was sent).
         self.ready = asyncio.Event()
 
@@ -223,8 +225,9 @@ class Service:
         while True:
             await asyncio.sleep(self.config.mqtt.health_interval_s)
             assembler = self.pipeline.assembler.stats
-            for warning in self._jitter_check.check(assembler.tx_period_jitter_ppm):
-                log.warning("%s", warning)
+            if self._jitter_check is not None:
+                for warning in self._jitter_check.check(assembler.tx_period_jitter_ppm):
+                    log.warning("%s", warning)
             self.publisher.publish_health(self.health(assembler))
 
     def health(self, assembler: AssemblerStats | None = None) -> HealthPayload:
