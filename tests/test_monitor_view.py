@@ -6,6 +6,7 @@ import math
 from datetime import UTC, datetime
 
 import pytest
+from pydantic import JsonValue
 
 from tests.test_client_broker import crafted_pose, crafted_status
 from wmps_acq.client import Delivery, Event, Gap
@@ -19,7 +20,12 @@ def deliver(view: LiveView, event: Event, arrived: float) -> None:
     view.update(Delivery(event, TOPIC, arrived))
 
 
-def health(uptime_s: float, sweeps: dict[int, int], run_id: str = "run-a") -> HealthPayload:
+def health(
+    uptime_s: float,
+    sweeps: dict[int, int],
+    run_id: str = "run-a",
+    assembler: dict[str, JsonValue] | None = None,
+) -> HealthPayload:
     return HealthPayload(
         run_id=run_id,
         time=datetime(2026, 1, 1, tzinfo=UTC),
@@ -30,6 +36,7 @@ def health(uptime_s: float, sweeps: dict[int, int], run_id: str = "run-a") -> He
         sweeps_per_transmitter=sweeps,
         poses_per_object={"target": 77},
         insufficient_cycles_per_object={"target": 3},
+        assembler=assembler or {},
     )
 
 
@@ -106,10 +113,11 @@ def test_gaps_are_counted_per_object(view: LiveView) -> None:
 def test_sweep_rates_from_consecutive_health_reports(view: LiveView) -> None:
     deliver(view, health(10.0, {1: 1000, 2: 700}), 1.0)
     assert view.sweep_rates == {}
-    deliver(view, health(12.0, {1: 1300, 2: 900}), 3.0)
+    jitter: dict[str, JsonValue] = {"tx_period_jitter_ppm": {"1": 2.04}}  # T2: not yet
+    deliver(view, health(12.0, {1: 1300, 2: 900}, assembler=jitter), 3.0)
     assert view.sweep_rates == {1: pytest.approx(150.0), 2: pytest.approx(100.0)}
     text = render_screen(view, now=3.0)
-    assert "T1 150.0/s (1300)  T2 100.0/s (900)" in text
+    assert "T1 150.0/s (1300) spin jitter 2.0 ppm  T2 100.0/s (900)\n" in text
     assert "frames 1234  crc errors 5  lost frames 6" in text
     assert "cycles solved 77 insufficient 3" in text
     deliver(view, health(1.0, {1: 10}, run_id="run-b"), 4.0)  # restart: no rate across it

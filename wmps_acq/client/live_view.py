@@ -17,7 +17,8 @@ Visibility: a pose lists the receivers whose planes it used (``receivers``),
 so the monitor shows, per object, how often each receiver took part over the
 window, and from ``planes_per_receiver`` which transmitters each receiver saw
 in the latest pose (T1:2 = both fans of transmitter 1, T1:1 = one fan). Per
-transmitter it also shows the sweep rate from the health counters.
+transmitter it also shows the sweep rate from the health counters, and the
+spin's revolution-to-revolution period jitter the service measured.
 """
 
 from __future__ import annotations
@@ -259,8 +260,11 @@ def _health_lines(view: LiveView) -> list[str]:
     h = view.health
     if h is None:
         return ["health: none received yet"]
+    jitter = h.assembler.get("tx_period_jitter_ppm")
+    jitter_ppm = jitter if isinstance(jitter, dict) else {}
     sweeps = "  ".join(
         f"T{tx} {_opt(view.sweep_rates.get(tx), '.1f')}/s ({n})"
+        + (f" spin jitter {j:.1f} ppm" if isinstance(j := jitter_ppm.get(str(tx)), float) else "")
         for tx, n in sorted(h.sweeps_per_transmitter.items())
     )
     lines = [
