@@ -24,9 +24,10 @@ from tests.tracking_scenes import scenario as tracking_scenario
 from wmps_acq.demo.run import demo_config
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
-from wmps_acq.solvers import PoseSolution, solve_pose
+from wmps_acq.solvers import PointSolution, PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
-from wmps_acq.solvers.model import rms_radius
+from wmps_acq.solvers.locate import locate_point
+from wmps_acq.solvers.model import lever, rms_radius, sigma_mm
 
 SETUP = load_seed_setup()
 R_TRUE, T_TRUE = seed_pose()
@@ -197,3 +198,29 @@ def test_the_fit_stops_at_the_rounding_floor_of_chi2() -> None:
         fit = refine(rows, R_TRUE[None], T_TRUE[None], radius_mm=radius)
         assert fit.converged[0]
         assert fit.iterations <= 4
+
+
+def test_a_located_point_is_the_generalised_least_squares_intersection() -> None:
+    """`locate_point` on planes whose revolution noise is shared: the GLS intersection with
+    the dense covariance at the point (``(A^T C^-1 A)^-1 A^T C^-1 b``) and its covariance;
+    over 400 draws its NEES averages the 3 degrees of freedom."""
+    rng = np.random.default_rng(31)
+    nees = []
+    for k in range(400):
+        planes = _correlated_planes(rng, SHARED_E)
+        planes = planes.select(planes.receiver == 0)  # both transmitters' fans: 4 planes
+        assert planes.jitter is not None
+        sol = locate_point(planes)
+        assert isinstance(sol, PointSolution)
+        x = sol.position_mm
+        if k < 5:
+            q = np.repeat(x[None, :], len(planes), axis=0)
+            C = _dense_covariance(planes.jitter, lever(planes, q), sigma_mm(planes, q))
+            A, b = planes.normals, -planes.offsets
+            info = A.T @ np.linalg.solve(C, A)
+            np.testing.assert_allclose(x, np.linalg.solve(info, A.T @ np.linalg.solve(C, b)),
+                                       rtol=0, atol=1e-9)
+            np.testing.assert_allclose(sol.covariance_mm2, np.linalg.inv(info), rtol=1e-9)
+        d = x - POINTS[0]
+        nees.append(float(d @ np.linalg.solve(sol.covariance_mm2, d)))
+    assert 2.75 < np.mean(nees) < 3.3  # 400 draws of chi2(3): 3 +- 0.12

@@ -15,7 +15,14 @@ from dataclasses import dataclass
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.solvers.model import MAX_CONDITION, VARIANCE_ALLOWANCE, chi2_gate, sigma_mm
+from wmps_acq.revolution_noise import row_noise
+from wmps_acq.solvers.model import (
+    MAX_CONDITION,
+    VARIANCE_ALLOWANCE,
+    chi2_gate,
+    lever,
+    sigma_mm,
+)
 from wmps_acq.solvers.result import Insufficient, PointSolution
 
 METHOD = "locate"
@@ -110,16 +117,22 @@ def _agree(fits: list[_PointFit]) -> bool:
 
 
 def _fit(planes: PlaneSet, max_condition: float) -> _PointFit | Insufficient:
-    """The weighted least-squares intersection of ``planes`` and its chi2."""
+    """The weighted least-squares intersection of ``planes`` and its chi2 (generalised,
+    with the rows whitened, where a revolution's noise is shared: `revolution_noise`)."""
     n = len(planes)
     A, b = planes.normals, -planes.offsets
     x = _lstsq(A, b)
     for _ in range(_REWEIGHT_PASSES):
-        s = sigma_mm(planes, x[None, :].repeat(n, 0))
+        q = x[None, :].repeat(n, 0)
+        s = sigma_mm(planes, q)
         if not np.all(s > 0.0):
             return Insufficient(METHOD, "a plane's transmitter lies on the point (zero lever)")
-        Aw = A / s[:, None]
-        x = _lstsq(Aw, b / s)
+        noise = row_noise(planes.jitter, lever(planes, q))
+        if noise is None:
+            Aw, bw = A / s[:, None], b / s
+        else:
+            Aw, bw = noise.jacobian(A), noise.residuals(b)
+        x = _lstsq(Aw, bw)
     sv = np.linalg.svd(Aw, compute_uv=False)
     if not sv[-1] > sv[0] / max_condition:
         return Insufficient(
@@ -128,11 +141,12 @@ def _fit(planes: PlaneSet, max_condition: float) -> _PointFit | Insufficient:
             f"condition {sv[0] / max(sv[-1], 1e-300):.3g})",
         )
     r = A @ x - b
+    rw = Aw @ x - bw
     return _PointFit(
         planes=planes,
         x=x,
         covariance=np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64),
-        chi2=float(np.sum((r / s) ** 2)),
+        chi2=float(rw @ rw),
         dof=n - 3,
         rms_mm=float(np.sqrt(np.mean(r**2))),
     )
