@@ -354,6 +354,10 @@ def test_check_config_prints_a_summary_and_exits_0(
     assert "valid" in out
     assert "udp 0.0.0.0:5005" in out
     assert "target (6 receivers)" in out
+    assert "solver: auto, 1 worker process(es), period jitter as measured" in out
+    stated = write_config(tmp_path, base_text() + "\n[solver]\nperiod_jitter_ppm = 2\n", "b.toml")
+    assert main(["check-config", str(stated)]) == 0
+    assert "period jitter 2 ppm" in capsys.readouterr().out
 
 
 def test_deploy_example_validates(capsys: pytest.CaptureFixture[str]) -> None:

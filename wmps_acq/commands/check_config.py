@@ -42,7 +42,13 @@ def summary(config: ServiceConfig, env_vars: list[str]) -> str:
         f"mqtt: {mqtt.host}:{mqtt.port} prefix {mqtt.topic_prefix!r} qos {mqtt.qos}"
         + (" tls" if mqtt.tls else ""),
         f"solver: {config.solver.method}, "
-        + (f"{n} worker process(es)" if (n := config.solver_processes) else "on a thread"),
+        + (f"{n} worker process(es)" if (n := config.solver_processes) else "on a thread")
+        + ", period jitter "
+        + (
+            "as measured"
+            if config.solver.period_jitter_ppm == "auto"
+            else f"{config.solver.period_jitter_ppm:g} ppm"
+        ),
     ]
     if config.calibration:
         lines.append(f"calibration: {config.calibration}")
