@@ -159,7 +159,7 @@ def test_a_still_body_under_jittering_transmitters_stays_still_with_honest_poses
     poses is what their covariance says (NEES ~ 6), so the stillness test keeps calling
     the body still and its poses come from the static solver, not from a track that
     believes the body moves; with the jitter configured (the scenario's) or measured by
-    the assembler (``"auto"``, from 100 revolutions on: the poses after 4 s)."""
+    the assembler (``"auto"``, from 30 revolutions on: the poses after 4 s)."""
     sc = tracking_scenario(moves(0.0), 8.0)
     data = sc.model_dump()
     for tx in data["transmitters"]:

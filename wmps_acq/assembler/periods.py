@@ -17,9 +17,11 @@ PERIOD_ALPHA = 0.05
 #: A strobe this many periods before the newest one means the processor restarted.
 RESTART_PERIODS = 8.0
 #: Weight of a new squared period change in the jitter's exponential mean (about a
-#: 200-revolution memory: 4 s at 50 rev/s), and the samples before it is reported.
+#: 200-revolution memory: 4 s at 50 rev/s), and the samples before it is used and reported
+#: (a plain mean until then; from 30 changes its RMS is known to ~13 %, far better than the
+#: 100 % of leaving it out).
 JITTER_ALPHA = 0.005
-JITTER_MIN_SAMPLES = 100
+JITTER_MIN_SAMPLES = 30
 #: Period changes beyond this many of the current sigma count as that many (a strobe seen
 #: late, a glitch): the estimate follows the spin's jitter, not single faults.
 JITTER_CLIP_SIGMA = 5.0
