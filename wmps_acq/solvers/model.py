@@ -17,8 +17,10 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numpy as np
+from numpy.typing import NDArray
 from scipy.stats import chi2 as chi2_dist
 
 from wmps_acq.geometry import FloatArray, PlaneSet
@@ -82,14 +84,27 @@ def information(Jw: FloatArray, lever_arm: FloatArray, radius_mm: float) -> Info
     scale2 = _scale_outer(radius_mm)
     H = (Jw.T @ Jw) / scale2
     lam, V = np.linalg.eigh(H)
+    cond = _condition_of(lam)
+    if cond == float("inf"):
+        inf = np.full((6, 6), np.inf)
+        return Information(inf, cond, inf)
+    cov_c = ((V / lam) @ V.T) / scale2
+    return Information(contract_covariance(cov_c, lever_arm), cond, cov_c)
+
+
+def condition(info: FloatArray, radius_mm: float) -> float:
+    """`information`'s refusal measure alone, from an information block ``Jw^T Jw`` (6, 6)
+    (no covariance: its eigenvalues only)."""
+    return _condition_of(np.linalg.eigvalsh(info / _scale_outer(radius_mm)))
+
+
+def _condition_of(lam: NDArray[np.floating[Any]]) -> float:
+    """Condition number of the scaled sqrt-information from its ascending eigenvalues
+    ``lam``; inf when it is singular to rounding."""
     lam_max = float(lam[-1])
     if not lam_max > 0.0 or lam[0] <= lam_max * _EPS * 10:
-        inf = np.full((6, 6), np.inf)
-        return Information(inf, float("inf"), inf)
-    cov_c = ((V / lam) @ V.T) / scale2
-    return Information(
-        contract_covariance(cov_c, lever_arm), float(np.sqrt(lam_max / lam[0])), cov_c
-    )
+        return float("inf")
+    return float(np.sqrt(lam_max / lam[0]))
 
 
 @lru_cache(maxsize=64)

@@ -51,6 +51,7 @@ from wmps_acq.solvers.model import (
     MAX_CONDITION,
     VARIANCE_ALLOWANCE,
     chi2_gate,
+    condition,
     contract_covariance,
     rms_radius,
 )
@@ -171,8 +172,6 @@ class Tracker:
         self.radius = max(rms_radius(receivers_obj_mm), 1.0)
         self.motion = motion_slice(settings.order)
         self.dim = 6 * (settings.order + 1)
-        scale = np.array([self.radius] * 3 + [1.0] * 3)
-        self._scale2 = np.outer(scale, scale)  # rotation columns in mm at the RMS radius
         self.state: MotionState | None = None
         self._still = StillnessTest(settings.still_cycles, settings.still_alpha)
         self._was_still = False
@@ -460,7 +459,7 @@ class Tracker:
             return False
         if collinear_reason(self.receivers, used) is not None:
             return False
-        return _condition(lin.info[POSE, POSE], self._scale2) <= MAX_CONDITION
+        return condition(lin.info[POSE, POSE], self.radius) <= MAX_CONDITION
 
     def _forget_stillness(self) -> None:
         self._still.reset()
@@ -497,15 +496,6 @@ class Tracker:
             velocity_mm_s=st.v - cross(st.omega, arm),
             angular_rate_deg_s=np.degrees(st.omega),
         )
-
-
-def _condition(info: FloatArray, scale2: FloatArray) -> float:
-    """Condition number of the scaled sqrt-information of a pose block ``Jw^T Jw`` (6, 6):
-    `solvers.model.information`'s refusal measure, without its covariance (unused here)."""
-    lam = np.linalg.eigvalsh(info / scale2)
-    if not lam[-1] > 0.0 or lam[0] <= lam[-1] * np.finfo(float).eps * 10:
-        return float("inf")
-    return float(np.sqrt(lam[-1] / lam[0]))
 
 
 def _distinct_planes(planes: PlaneSet) -> int:
