@@ -75,7 +75,7 @@ def test_single_start_loop_is_the_batched_loop_bit_for_bit(lambda0: float, max_i
             R, T = R0[k : k + 1].copy(), T0[k : k + 1].copy()
             q, r, lev = rows.evaluate(R, T)
             s = sigma[k : k + 1]
-            start = lm.Start(rows, R, T, q, r, lev, s, s, rows.noise(lev))
+            start = lm.Start(rows, R, T, q, r, lev, s, rows.weights(lev, s))
             fits.append(loop(start, 250.0, max_iter, lambda0))
         one, batch = fits
         assert one.iterations == batch.iterations

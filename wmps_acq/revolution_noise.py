@@ -130,11 +130,33 @@ class RowNoise:
         return out
 
 
+@dataclass(frozen=True)
+class IndependentNoise:
+    """The weighting of rows whose noise is each its own: division by their sigmas."""
+
+    sigma: _Float
+
+    def residuals(self, r: _Float) -> _Float:
+        """Residuals in sigma units, r (..., N)."""
+        out: _Float = r / self.sigma
+        return out
+
+    def jacobian(self, J: _Float) -> _Float:
+        """Jacobian rows in sigma units, J (..., N, K)."""
+        out: _Float = J / self.sigma[..., None]
+        return out
+
+
+#: How a least-squares problem weighs its rows: whitened where a revolution's noise is
+#: shared, else divided by each row's sigma (both turn residuals and Jacobian alike).
+RowWeights = RowNoise | IndependentNoise
+
+
 def row_noise(
-    jitter: RevolutionJitter | None, lever: _Float, sigma_mm: _Float | None = None
-) -> RowNoise | None:
-    """The whitening of rows at ``lever``; ``sigma_mm``: marginal sigmas raised above the
-    a-priori ones (None: the a-priori ones). None when the rows share no noise."""
+    jitter: RevolutionJitter | None, lever: _Float, sigma_mm: _Float, *, raised: bool = False
+) -> RowWeights:
+    """The weighting of rows at ``lever`` whose marginal sigmas are ``sigma_mm`` (..., N)
+    (``raised``: above the a-priori ones, by a robust loss's weights)."""
     if jitter is None:
-        return None
-    return jitter.at(lever) if sigma_mm is None else jitter.inflated(sigma_mm, lever)
+        return IndependentNoise(sigma_mm)
+    return jitter.inflated(sigma_mm, lever) if raised else jitter.at(lever)

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.revolution_noise import RowNoise, row_noise
+from wmps_acq.revolution_noise import RowWeights, row_noise
 
 #: Convergence: an accepted step that moves every receiver by less than this (mm) ends the
 #: iteration. Near the solution each step shrinks the last by a factor ~1e-3 (quadratically
@@ -144,23 +144,16 @@ class Rows:
         out: FloatArray = self.sigma_theta * np.abs(lever)
         return out
 
-    def noise(self, lever: FloatArray, s: FloatArray | None = None) -> RowNoise | None:
-        """The whitening of the rows at ``lever`` (with sigmas ``s`` raised above the
-        a-priori ones, if given); None: the rows are independent."""
-        return row_noise(self.jitter, lever, s)
+    def weights(self, lever: FloatArray, s: FloatArray, *, raised: bool = False) -> RowWeights:
+        """How the rows at ``lever`` with sigmas ``s`` are weighed (``raised``: above the
+        a-priori ones): whitened where they share a revolution's noise, else by s."""
+        return row_noise(self.jitter, lever, s, raised=raised)
 
-    def jacobian(
-        self, q: FloatArray, s: FloatArray, noise: RowNoise | None = None
-    ) -> tuple[FloatArray, FloatArray]:
-        """Weighted (whitened, with ``noise``) centred Jacobian (S, N, 6) and the centroid
-        c (S, 3)."""
+    def jacobian(self, q: FloatArray, weights: RowWeights) -> tuple[FloatArray, FloatArray]:
+        """Weighted centred Jacobian (S, N, 6) and the centroid c (S, 3)."""
         c = q.sum(axis=1) * self.inv_n
         J = np.einsum("snj,njk->snk", q - c[:, None, :], self.jac_map) + self.jac_const
-        if noise is None:
-            J /= s[..., None]
-        else:
-            J = noise.jacobian(J)
-        return J, c
+        return weights.jacobian(J), c
 
     def weighted_jacobian(
         self,
@@ -175,10 +168,9 @@ class Rows:
         (a `Fit`'s end point), which saves computing it again.
         """
         q, r, lev = self.evaluate(R[None], T[None]) if evaluated is None else evaluated
-        s = self.sigma(lev)
-        noise = self.noise(lev)
-        Jw, c = self.jacobian(q, s, noise)
-        return Jw[0], c[0], r[0], _weigh(r, s, noise)[0]
+        weights = self.weights(lev, self.sigma(lev))
+        Jw, c = self.jacobian(q, weights)
+        return Jw[0], c[0], r[0], weights.residuals(r)[0]
 
 
 def refine(
@@ -201,15 +193,15 @@ def refine(
     q, r, lev = rows.evaluate(R, T)
     s_start = rows.sigma(lev)
     s0 = s_start if sigma is None else np.broadcast_to(sigma, s_start.shape)
-    noise = rows.noise(lev, None if sigma is None else s0)
+    weights = rows.weights(lev, s0, raised=sigma is not None)
     loop = _refine_one if R.shape[0] == 1 else _refine_batch
-    return loop(Start(rows, R, T, q, r, lev, s_start, s0, noise), radius_mm, max_iter, lambda0)
+    return loop(Start(rows, R, T, q, r, lev, s_start, weights), radius_mm, max_iter, lambda0)
 
 
 class Start(NamedTuple):
     """Where `refine`'s iteration starts: the poses (S), the model evaluated there
-    (points q, residuals r, levers), the a-priori sigma there, the fixed sigma and,
-    where rows share noise, their whitening with it."""
+    (points q, residuals r, levers), the a-priori sigma there and the weighting of the
+    rows, fixed at the starts."""
 
     rows: Rows
     R: FloatArray
@@ -218,27 +210,26 @@ class Start(NamedTuple):
     r: FloatArray
     lev: FloatArray
     s_start: FloatArray
-    s0: FloatArray
-    noise: RowNoise | None
+    weights: RowWeights
 
 
 def _refine_batch(start: Start, radius_mm: float, max_iter: int, lambda0: float) -> Fit:
     """`refine`'s iteration for S starts."""
-    rows, R, T, q, r, lev, s_start, s0, noise = start
-    rw = _weigh(r, s0, noise)
+    rows, R, T, q, r, lev, s_start, weights = start
+    rw = weights.residuals(r)
     chi2 = np.sum(rw * rw, axis=1)
     lam = np.full(R.shape[0], lambda0)
     done = np.zeros(R.shape[0], dtype=bool)
     it = 0
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
-        dx, c = _step(rows, q, rw, s0, noise, lam[:, None, None])
+        dx, c = _step(rows, q, rw, weights, lam[:, None, None])
         if done.any():
             dx[done] = 0.0
         w, dt = dx[:, :3], dx[:, 3:]
         step_mm = np.sqrt(np.sum(w * w, axis=1)) * radius_mm + np.sqrt(np.sum(dt * dt, axis=1))
         Rn, Tn = _moved(R, T, c, w, dt)
         qn, rn, levn = rows.evaluate(Rn, Tn)
-        rwn = _weigh(rn, s0, noise)
+        rwn = weights.residuals(rn)
         chi2n = np.sum(rwn * rwn, axis=1)
         accept = (chi2n <= chi2 * (1.0 + 1e-12) + 1e-30) & ~done
         if accept.all():  # no masking needed
@@ -264,12 +255,12 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
     scalars, which saves ~20 tiny numpy calls per iteration. The scalar arithmetic is
     the same IEEE operations in the same order, so the result is bit-identical to the
     batched loop's (the tests compare them)."""
-    rows, R, T, q, r, lev, s_start, s0, noise = start
-    rw = _weigh(r, s0, noise)
+    rows, R, T, q, r, lev, s_start, weights = start
+    rw = weights.residuals(r)
     chi2 = float((rw * rw).sum())
     lam, done, it = lambda0, False, 0
     for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
-        dx, c = _step(rows, q, rw, s0, noise, lam)
+        dx, c = _step(rows, q, rw, weights, lam)
         w, dt = dx[:, :3], dx[:, 3:]
         wx, wy, wz, tx, ty, tz = dx[0].tolist()
         step_mm = math.sqrt(wx * wx + wy * wy + wz * wz) * radius_mm + math.sqrt(
@@ -277,7 +268,7 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
         )
         Rn, Tn = _moved(R, T, c, w, dt)
         qn, rn, levn = rows.evaluate(Rn, Tn)
-        rwn = _weigh(rn, s0, noise)
+        rwn = weights.residuals(rn)
         chi2n = float((rwn * rwn).sum())
         if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
             R, T, q, r, rw, lev, chi2 = Rn, Tn, qn, rn, rwn, levn, chi2n
@@ -296,22 +287,15 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
     )
 
 
-def _weigh(r: FloatArray, s: FloatArray, noise: RowNoise | None) -> FloatArray:
-    """Residuals in units of their sigma, whitened where the rows share noise."""
-    out: FloatArray = r / s if noise is None else noise.residuals(r)
-    return out
-
-
 def _step(
     rows: Rows,
     q: FloatArray,
     rw: FloatArray,
-    s0: FloatArray,
-    noise: RowNoise | None,
+    weights: RowWeights,
     lam: FloatArray | float,
 ) -> tuple[NDArray[np.floating[Any]], FloatArray]:
     """The damped Gauss-Newton step dx (S, 6) at the points q, and the centroid c (S, 3)."""
-    Jw, c = rows.jacobian(q, s0, noise)
+    Jw, c = rows.jacobian(q, weights)
     JwT = Jw.transpose(0, 2, 1)
     Hd = (JwT @ Jw) * (1.0 + lam * _MARQUARDT)
     return -np.linalg.solve(Hd, JwT @ rw[..., None])[..., 0], c

@@ -127,11 +127,8 @@ def _fit(planes: PlaneSet, max_condition: float) -> _PointFit | Insufficient:
         s = sigma_mm(planes, q)
         if not np.all(s > 0.0):
             return Insufficient(METHOD, "a plane's transmitter lies on the point (zero lever)")
-        noise = row_noise(planes.jitter, lever(planes, q))
-        if noise is None:
-            Aw, bw = A / s[:, None], b / s
-        else:
-            Aw, bw = noise.jacobian(A), noise.residuals(b)
+        weights = row_noise(planes.jitter, lever(planes, q), s)
+        Aw, bw = weights.jacobian(A), weights.residuals(b)
         x = _lstsq(Aw, bw)
     sv = np.linalg.svd(Aw, compute_uv=False)
     if not sv[-1] > sv[0] / max_condition:

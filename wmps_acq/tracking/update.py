@@ -30,7 +30,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.revolution_noise import RevolutionJitter, RowNoise
+from wmps_acq.revolution_noise import RevolutionJitter, RowWeights, row_noise
 from wmps_acq.solvers.model import lever, residuals
 from wmps_acq.tracking.state import MotionState, cross, rodrigues, rotate, taylor
 
@@ -57,24 +57,27 @@ class Linearised:
     jitter: RevolutionJitter | None = None
 
     @cached_property
-    def noise(self) -> RowNoise | None:
-        """The rows' whitening (None: plain division by s)."""
-        return None if self.jitter is None else self.jitter.at(self.lever)
+    def weights(self) -> RowWeights:
+        """How the rows are weighed: whitened where they share a revolution's noise."""
+        return self.weights_of(None)
+
+    def weights_of(self, rows: NDArray[np.bool_] | None) -> RowWeights:
+        """The weighting of some rows alone (None: all; a revolution loses the rows left out)."""
+        if rows is None:
+            return row_noise(self.jitter, self.lever, self.s)
+        jitter = None if self.jitter is None else self.jitter.select(rows)
+        return row_noise(jitter, self.lever[rows], self.s[rows])
 
     @property
     def weighted(self) -> FloatArray:
         """Residuals in units of their sigma (whitened where rows share noise)."""
-        out: FloatArray = self.r / self.s if self.noise is None else self.noise.residuals(self.r)
-        return out
+        return self.weights.residuals(self.r)
 
     @cached_property
     def jw(self) -> FloatArray:
-        """Jacobian in units of the sigmas (rows divided by s, or whitened), computed once
+        """Jacobian in units of the sigmas (whitened where rows share noise), computed once
         per model."""
-        if self.noise is not None:
-            return self.noise.jacobian(self.J)
-        out: FloatArray = self.J / self.s[:, None]
-        return out
+        return self.weights.jacobian(self.J)
 
     @cached_property
     def gradient(self) -> FloatArray:
@@ -132,11 +135,8 @@ def innovation_nis(lin: Linearised, prior: MotionState, rows: NDArray[np.bool_])
                 return float("inf")
             rw = lin.weighted
             return float(rw @ rw + lin.gradient @ step[0])
-        if lin.jitter is None:
-            Jw, rw = lin.jw[rows], lin.weighted[rows]
-        else:  # the rows' own whitening: a revolution loses the rows left out
-            noise = lin.jitter.select(rows).at(lin.lever[rows])
-            Jw, rw = noise.jacobian(lin.J[rows]), noise.residuals(lin.r[rows])
+        weights = lin.weights_of(rows)
+        Jw, rw = weights.jacobian(lin.J[rows]), weights.residuals(lin.r[rows])
         b = Jw.T @ rw
         return float(rw @ rw - b @ np.linalg.solve(prior.information + Jw.T @ Jw, b))
     except np.linalg.LinAlgError:
