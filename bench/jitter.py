@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import sys
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -27,23 +28,18 @@ import numpy as np
 from load import cell  # bench/load.py: the small load's cell
 from scipy.spatial.transform import Rotation
 
-from drivers.base import Arrival
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # the tests' harness
+
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
-from wmps_acq.assembler import CycleFrame
+from tests.service_harness import SCENARIOS, offline_pipeline
 from wmps_acq.demo.run import demo_config
 from wmps_acq.engine.cycle_planes import planes_from_cycle
-from wmps_acq.protocol.datagram import decode_datagrams
-from wmps_acq.protocol.stats import FrameAccounting, InputStats
-from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.solvers import PoseSolution, solve_pose
-
-SEED_SCENARIO = Path(__file__).resolve().parents[1] / "simulator" / "scenarios" / "liu2013.toml"
-
 
 def seed_target() -> dict[str, Any]:
     """The seed paper's scenario with its target held still at the first location."""
-    data = tomllib.loads(SEED_SCENARIO.read_text(encoding="utf-8"))
+    data = tomllib.loads((SCENARIOS / "liu2013.toml").read_text(encoding="utf-8"))
     first = data["objects"][0]["motion"]["waypoints"][0]
     data["objects"][0]["motion"] = {
         "type": "static", "position_mm": first["position_mm"],
@@ -59,23 +55,13 @@ def with_jitter(data: dict[str, Any], jitter: float, seconds: float) -> Scenario
     return Scenario.from_dict(out)
 
 
-def closed_cycles(sc: Scenario, pipeline: Pipeline) -> list[CycleFrame]:
-    """The emulator's datagrams decoded and assembled as the service does."""
-    accounting, stats = FrameAccounting(), InputStats()
-    cycles: list[CycleFrame] = []
-    for d in Emulator(sc).datagrams(sc.duration_s):
-        peer = f"10.0.0.{d.processor_id}:5005"
-        [(frames, messages)] = decode_datagrams([b"".join(d.frames)], peer, accounting, stats)
-        cycles += pipeline.ingest(Arrival(d.host_time_s, "udp", frames, messages, peer))
-    return cycles + pipeline.flush()
-
-
 def judge(sc: Scenario) -> dict[str, float]:
     """NEES and RMS error of the static poses of still objects, both weighings, and the
     tracked service's poses by source."""
     emulator = Emulator(sc)
-    pipeline = Pipeline(demo_config(sc, ("127.0.0.1", 1883), 5005), "bench")
-    cycles = closed_cycles(sc, pipeline)
+    pipeline, cycles, _ = offline_pipeline(
+        demo_config(sc, ("127.0.0.1", 1883), 5005), list(emulator.datagrams(sc.duration_s))
+    )
     engine = pipeline.engine
     nees: dict[str, list[float]] = {"correlated": [], "independent": []}
     err: dict[str, list[float]] = {"correlated": [], "independent": []}

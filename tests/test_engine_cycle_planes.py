@@ -8,7 +8,7 @@ own plane of each crossing.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -36,8 +36,7 @@ class Cycle:
     valid1: NDArray[np.bool_]
     valid2: NDArray[np.bool_]
     weak: NDArray[np.bool_]
-    #: Only read with ``period_jitter=None`` (as measured): the tests that do set it.
-    period_change_rms: FloatArray = field(default_factory=lambda: np.zeros(0))
+    period_change_rms: FloatArray
 
 
 def test_rows_order_angles_and_discards() -> None:
@@ -53,6 +52,7 @@ def test_rows_order_angles_and_discards() -> None:
         valid1=np.array([True, True, True, True, False]),
         valid2=np.array([True, False, True, True, True]),
         weak=np.array([False, True, False, False, False]),
+        period_change_rms=np.zeros(5),
     )
     planes, discards = planes_from_cycle(cycle, ARRAY, SIGMA)
     assert (discards.unknown_transmitter, discards.invalid_angle) == (2, 1)
@@ -76,7 +76,9 @@ def test_rows_order_angles_and_discards() -> None:
 def test_an_empty_cycle_gives_no_rows() -> None:
     empty_i, empty_f = np.zeros(0, dtype=np.int64), np.zeros(0)
     empty_b = np.zeros(0, dtype=bool)
-    cycle = Cycle(empty_i, empty_i, empty_f, empty_f, empty_f, empty_f, empty_b, empty_b, empty_b)
+    cycle = Cycle(
+        empty_i, empty_i, empty_f, empty_f, empty_f, empty_f, empty_b, empty_b, empty_b, empty_f
+    )
     planes, discards = planes_from_cycle(cycle, ARRAY, SIGMA)
     assert len(planes) == 0
     assert (discards.unknown_transmitter, discards.invalid_angle) == (0, 0)
@@ -101,6 +103,7 @@ def test_period_jitter_is_shared_by_the_crossings_of_one_revolution() -> None:
         valid1=np.ones(6, dtype=bool),
         valid2=np.array([True, True, False, True, True, True]),
         weak=np.array([False, True, False, False, False, False]),
+        period_change_rms=np.zeros(6),  # not measured: only period_jitter=None reads it
     )
     planes, _ = planes_from_cycle(cycle, ARRAY, SIGMA, period_jitter=jitter)
     assert planes.jitter is not None
@@ -128,5 +131,4 @@ def test_period_jitter_is_shared_by_the_crossings_of_one_revolution() -> None:
     theta = 2 * np.pi * dt / period
     np.testing.assert_allclose(measured.jitter.shared_rad, change[sweeps] * theta, rtol=1e-12)
     np.testing.assert_array_equal(measured.jitter.revolution, planes.jitter.revolution)
-    unmeasured = replace(cycle, period_change_rms=np.zeros(6))
-    assert planes_from_cycle(unmeasured, ARRAY, SIGMA, period_jitter=None)[0].jitter is None
+    assert planes_from_cycle(cycle, ARRAY, SIGMA, period_jitter=None)[0].jitter is None
