@@ -37,6 +37,7 @@ from wmps_acq.demo.run import demo_config
 from wmps_acq.engine.cycle_planes import planes_from_cycle
 from wmps_acq.solvers import PoseSolution, solve_pose
 
+
 def seed_target() -> dict[str, Any]:
     """The seed paper's scenario with its target held still at the first location."""
     data = tomllib.loads((SCENARIOS / "liu2013.toml").read_text(encoding="utf-8"))
