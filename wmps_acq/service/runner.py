@@ -91,9 +91,9 @@ class Service:
         self._queued = [asyncio.Event() for _ in self.solvers]
         self.queue_drops: dict[str, int] = {"solver": 0}
         self.stage_errors = 0
-        jitter = config.solver.period_jitter
+        stated = config.solver.period_jitter_ppm
         #: None with "auto": the solvers take the measured jitter, nothing to check
-        self._jitter_check = None if jitter is None else PeriodJitterCheck(jitter * 1e6)
+        self._jitter_check = None if stated == "auto" else PeriodJitterCheck(stated)
         #: Set once every input is open and the publisher task runs (READY=1 was sent).
         self.ready = asyncio.Event()
 
