@@ -22,12 +22,13 @@ from tests.service_harness import offline_poses
 from tests.tracking_scenes import moves
 from tests.tracking_scenes import scenario as tracking_scenario
 from wmps_acq.demo.run import demo_config
-from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.geometry import PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PointSolution, PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
 from wmps_acq.solvers.locate import locate_point
 from wmps_acq.solvers.model import lever, rms_radius, sigma_mm
+from wmps_acq.solvers.reference import dense_covariance
 
 SETUP = load_seed_setup()
 R_TRUE, T_TRUE = seed_pose()
@@ -36,15 +37,6 @@ SIGMA = np.radians(2.0 / 3600.0)
 #: Relative revolution error of the Monte Carlo (1-sigma): at theta ~ 3 rad the shared part
 #: is ~3 times a crossing's own 2 arcsec, the regime where treating it as independent fails.
 SHARED_E = 1e-5
-
-
-def _dense_covariance(jitter: RevolutionJitter, lever: FloatArray, sigma: FloatArray) -> FloatArray:
-    """Rows' covariance (mm^2): marginal sigma on the diagonal, the shared parts
-    ``u = lever * shared`` fully correlated within each revolution."""
-    u = lever * jitter.shared_rad
-    same = jitter.revolution[:, None] == jitter.revolution[None, :]
-    out: FloatArray = np.diag(sigma * sigma - u * u) + np.outer(u, u) * same
-    return out
 
 
 @pytest.mark.parametrize("robust_weights", [False, True])
@@ -69,7 +61,7 @@ def test_whitening_gives_the_generalised_least_squares_quantities(robust_weights
         lev, sig = lever[rows], sigma[rows]
         noise = sub.inflated(sig, lev) if robust_weights else sub.at(lev)
         z, Jw = noise.residuals(r[rows]), noise.jacobian(J[rows])
-        C_inv = np.linalg.inv(_dense_covariance(sub, lev, sig))
+        C_inv = np.linalg.inv(dense_covariance(sub, lev, sig))
         np.testing.assert_allclose(z @ z, r[rows] @ C_inv @ r[rows], rtol=1e-9)
         np.testing.assert_allclose(Jw.T @ Jw, J[rows].T @ C_inv @ J[rows], rtol=1e-9, atol=1e-6)
         np.testing.assert_allclose(Jw.T @ z, J[rows].T @ C_inv @ r[rows], rtol=1e-9, atol=1e-9)
@@ -215,7 +207,7 @@ def test_a_located_point_is_the_generalised_least_squares_intersection() -> None
         x = sol.position_mm
         if k < 5:
             q = np.repeat(x[None, :], len(planes), axis=0)
-            C = _dense_covariance(planes.jitter, lever(planes, q), sigma_mm(planes, q))
+            C = dense_covariance(planes.jitter, lever(planes, q), sigma_mm(planes, q))
             A, b = planes.normals, -planes.offsets
             info = A.T @ np.linalg.solve(C, A)
             np.testing.assert_allclose(x, np.linalg.solve(info, A.T @ np.linalg.solve(C, b)),

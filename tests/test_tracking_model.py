@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 from tests.seed_setup import TARGET_CENTRE_MM, load_seed_setup
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
+from wmps_acq.solvers.reference import dense_covariance
 from wmps_acq.tracking.state import (
     MotionState,
     log_so3,
@@ -185,9 +186,8 @@ def test_joint_innovation_test_uses_the_revolutions_shared_noise() -> None:
         jitter=RevolutionJitter(revolution, shared, np.full(len(planes), 1e-5)),
     )
     lin = dataclasses.replace(linearise(st, planes, centred), r=RNG.normal(0.0, 0.05, len(planes)))
-    u = lin.lever * shared
-    same = revolution[:, None] == revolution[None, :]
-    C = np.diag(lin.s**2 - u**2) + np.outer(u, u) * same
+    assert planes.jitter is not None
+    C = dense_covariance(planes.jitter, lin.lever, lin.s)
     for rows in (np.ones(len(planes), dtype=bool), RNG.random(len(planes)) < 0.6):
         J, r = lin.J[rows], lin.r[rows]
         S = J @ st.cov @ J.T + C[np.ix_(rows, rows)]

@@ -18,6 +18,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers.model import lever, residuals, sigma_mm
 
 
@@ -48,10 +49,7 @@ def reference_fit(
     # revolution), independently of the rank-one whitening of the hot path.
     L = None
     if planes.jitter is not None:
-        u = lever(planes, q0) * planes.jitter.shared_rad
-        rev = planes.jitter.revolution
-        cov = np.diag(s0 * s0 - u * u) + np.outer(u, u) * (rev[:, None] == rev[None, :])
-        L = np.linalg.cholesky(cov)
+        L = np.linalg.cholesky(dense_covariance(planes.jitter, lever(planes, q0), s0))
 
     def fun(x: FloatArray) -> FloatArray:
         Rx, Tx = _pose(x, R0, T0, c0)
@@ -64,3 +62,15 @@ def reference_fit(
         x_scale=scale, xtol=1e-15, ftol=1e-15, gtol=1e-15, max_nfev=500,
     )
     return _pose(fit.x, R0, T0, c0)
+
+
+def dense_covariance(
+    jitter: RevolutionJitter, lever_mm: FloatArray, sigma_mm: FloatArray
+) -> FloatArray:
+    """The rows' covariance (N, N), mm^2, built entry by entry: the marginal sigmas
+    ``sigma_mm`` on the diagonal, the shared parts ``u = lever * shared`` fully correlated
+    within each revolution (what `revolution_noise` whitens in rank-one form)."""
+    u = lever_mm * jitter.shared_rad
+    same = jitter.revolution[:, None] == jitter.revolution[None, :]
+    out: FloatArray = np.diag(sigma_mm * sigma_mm - u * u) + np.outer(u, u) * same
+    return out
