@@ -60,8 +60,11 @@ def test_merged_counters_add_up_per_name() -> None:
     assert one.methods == {"track": 2, "all_planes": 1}  # the parts are left as they were
 
 
-async def _first_pose(sub: Subscriber) -> dict[str, Any]:
-    return (await poses_until(sub, -np.inf))[0]
+async def _first_poses(sub: Subscriber, n: int) -> list[dict[str, Any]]:
+    poses: list[dict[str, Any]] = []
+    while len(poses) < n:
+        poses += await poses_until(sub, -np.inf)
+    return poses
 
 
 async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
@@ -85,7 +88,7 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
         sink = await UdpSink("127.0.0.1", port).open([p.id for p in scenario.processors])
         playing = asyncio.create_task(play(emulator, [sink], seconds=2.5))
         try:
-            await _first_pose(sub)
+            before = await _first_poses(sub, 5)  # numbered 0-4 by the first worker
             os.kill(first_pid, signal.SIGKILL)
             await playing
         finally:
@@ -105,8 +108,9 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
         R_true, T_true = truth.pose_at("target", truth.clock(1).true_time(pose["t"]))
         dpos, _ = pose_errors(pose, R_true, T_true)
         assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
-    seqs = [p["seq"] for p in after]
-    assert len(set(seqs)) == len(seqs)
+    # the new worker numbers on: every seq of the run once, in order (QoS 0, one session)
+    seqs = [p["seq"] for p in before + after]
+    assert seqs == sorted(set(seqs))
 
 
 @pytest.mark.parametrize("kind", ["process", "thread"])

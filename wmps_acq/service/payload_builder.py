@@ -23,13 +23,20 @@ class PayloadBuilder:
 
     ``seq`` counts, per object or point, the payloads published since start, so
     that with ``run_id`` a subscriber can drop duplicates and see gaps; a cycle
-    without a determined result takes no number.
+    without a determined result takes no number. ``first_seq`` continues a run's
+    numbering where another builder of it stopped (a solver worker that replaces one
+    that died: numbers already published must not come again).
     """
 
-    def __init__(self, run_id: str, receiver_ids: Mapping[str, tuple[str, ...]]) -> None:
+    def __init__(
+        self,
+        run_id: str,
+        receiver_ids: Mapping[str, tuple[str, ...]],
+        first_seq: Mapping[str, int] | None = None,
+    ) -> None:
         self.run_id = run_id
         self._receiver_ids = receiver_ids
-        self._seq: dict[str, int] = {}
+        self._seq: dict[str, int] = dict(first_seq or {})
         self._tx_names = _Names()
 
     def _next_seq(self, name: str) -> int:

@@ -11,7 +11,7 @@ the `CycleFrame` values handed over.
 
 from __future__ import annotations
 
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 
 import numpy as np
@@ -60,7 +60,10 @@ def object_models(config: ServiceConfig) -> list[ObjectModel]:
 class Pipeline:
     """Arrivals -> cycles (`ingest`, `tick`) and cycles -> payloads (`solve`)."""
 
-    def __init__(self, config: ServiceConfig, run_id: str) -> None:
+    def __init__(
+        self, config: ServiceConfig, run_id: str, first_seq: Mapping[str, int] | None = None
+    ) -> None:
+        """``first_seq``: where the payloads' numbering starts (`PayloadBuilder`)."""
         self.assembler = FrameAssembler(assembler_config(config))
         objects = object_models(config)
         self.engine = PoseEngine(
@@ -72,7 +75,9 @@ class Pipeline:
             period_jitter=config.solver.period_jitter,
             tracking=config.tracking,
         )
-        self.builder = PayloadBuilder(run_id, {o.name: o.receiver_ids for o in objects})
+        self.builder = PayloadBuilder(
+            run_id, {o.name: o.receiver_ids for o in objects}, first_seq
+        )
         self.sweeps = 0
 
     # ------------------------------------------------------------ event-loop half

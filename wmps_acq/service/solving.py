@@ -51,12 +51,14 @@ STOP_TIMEOUT_S = 5.0
 
 @dataclass(frozen=True, slots=True)
 class Encoded:
-    """One payload ready for MQTT, from cycle ``cycle`` of ``name``; ``built_s`` is
-    `time.monotonic()` when it was made (CLOCK_MONOTONIC: one clock for every process)."""
+    """One payload ready for MQTT, from cycle ``cycle`` of ``name``, numbered ``seq``;
+    ``built_s`` is `time.monotonic()` when it was made (CLOCK_MONOTONIC: one clock for
+    every process)."""
 
     kind: Literal["pose", "point"]
     name: str
     cycle: int
+    seq: int
     payload: bytes
     built_s: float
 
@@ -81,8 +83,12 @@ def solve_batch(pipeline: Pipeline, cycles: Sequence[CycleFrame]) -> SolvedBatch
         published = pipeline.solve((cycle,))
         built = time.monotonic()
         i = cycle.index
-        out += [Encoded("pose", p.object, i, p.to_json(), built) for p in published.poses]
-        out += [Encoded("point", p.name, i, p.to_json(), built) for p in published.points]
+        out += [
+            Encoded("pose", p.object, i, p.seq, p.to_json(), built) for p in published.poses
+        ]
+        out += [
+            Encoded("point", p.name, i, p.seq, p.to_json(), built) for p in published.points
+        ]
     return SolvedBatch(out, pipeline.engine.stats, started)
 
 
@@ -190,7 +196,9 @@ class ProcessSolver:
     offline status first) and exits when the pipe closes, so it never outlives
     the service. A worker that dies is replaced by the next `solve` call's
     caller (`restart`); its batch in progress and its tracking state are lost,
-    which the service counts.
+    which the service counts. The new worker numbers its payloads on from the last
+    one received (`seq` is the run's, not the worker's: a subscriber dropping
+    duplicates by ``run_id``/``seq`` would otherwise drop its poses).
     """
 
     def __init__(self, config: ServiceConfig, run_id: str, name: str) -> None:
@@ -202,6 +210,8 @@ class ProcessSolver:
         self._conn: Connection | None = None
         self._reply: asyncio.Future[object] | None = None
         self._broken = False
+        #: Per object or point, the seq of the next payload (one past the last received).
+        self._next_seq: dict[str, int] = {}
 
     @property
     def busy_since(self) -> float | None:
@@ -235,7 +245,7 @@ class ProcessSolver:
         asyncio.get_running_loop().add_reader(self._conn.fileno(), self._readable)
         try:
             async with asyncio.timeout(START_TIMEOUT_S):
-                reply = await self._request((self._config, self._run_id))
+                reply = await self._request((self._config, self._run_id, dict(self._next_seq)))
         except TimeoutError as exc:
             await self._shutdown()
             raise SolverError(f"{self.name}: no answer within {START_TIMEOUT_S:g} s") from exc
@@ -260,6 +270,8 @@ class ProcessSolver:
             raise SolverError(f"{self.name}: solving failed:\n{reply.trace}")
         assert isinstance(reply, SolvedBatch)
         self._state.stats = reply.stats
+        for message in reply.messages:
+            self._next_seq[message.name] = message.seq + 1
         return reply
 
     def stats(self) -> EngineStats:
@@ -336,13 +348,13 @@ class _Failed:
 
 
 def serve(conn: Connection) -> None:
-    """Worker process main: the configuration first, then solve each batch received,
-    until the pipe closes or says stop."""
+    """Worker process main: the configuration (with the run's id and where its numbering
+    stands) first, then solve each batch received, until the pipe closes or says stop."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
     try:
-        config, run_id = conn.recv()
-        pipeline = Pipeline(config, run_id)
+        config, run_id, first_seq = conn.recv()
+        pipeline = Pipeline(config, run_id, first_seq)
     except (EOFError, OSError):
         return
     except Exception:  # a configuration this process cannot build: the service says why
