@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_planes, noisy_planes
 from tests.seed_setup import PATTERNS, fit_near_truth, load_seed_setup, seed_pose
+from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PoseSolution, lm, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
 
@@ -54,16 +55,29 @@ def test_batched_starts_give_the_same_answer_as_single_ones() -> None:
         np.testing.assert_allclose(batch.T[k], batch.T[0], atol=1e-3)
 
 
-@pytest.mark.parametrize("max_iter", [1, 3, 50])
+@pytest.mark.parametrize("weighing", ["independent", "shared revolution noise", "raised"])
+@pytest.mark.parametrize("max_iter", [1, 2, 50])
 @pytest.mark.parametrize("lambda0", [1e-6, 1e-3, 1e2])
-def test_single_start_loop_is_the_batched_loop_bit_for_bit(lambda0: float, max_iter: int) -> None:
-    """One start takes a loop with its bookkeeping in Python scalars; it must give exactly
-    what the batched array loop gives for that start, for starts near and far (the far
-    one has rejected steps), stopped early or run to convergence."""
+def test_single_start_loop_is_the_batched_loop(
+    lambda0: float, max_iter: int, weighing: str
+) -> None:
+    """One start takes the compiled loop; it must take the batched numpy loop's steps for
+    that start, to rounding, for starts near and far (the far one has rejected steps),
+    stopped early or run to convergence. At convergence a last step of a few 1e-8 mm
+    sits on chi2's rounding floor, where rounding alone decides whether it is taken: the
+    two may then differ by that step and one iteration. Each way of weighing the rows
+    (`revolution_noise`) is passed: independent, whitened by the revolutions, and
+    whitened with sigmas raised by robust weights."""
+    rng = np.random.default_rng(5)
     planes = exact_planes(
         SETUP.array, POINTS, PATTERNS["all_by_both"], sigma_theta_rad=SIGMA,
-        theta_noise_rad=np.random.default_rng(5).normal(0.0, SIGMA, 24),
+        theta_noise_rad=rng.normal(0.0, SIGMA, 24),
     )
+    if weighing != "independent":
+        shared = rng.uniform(0.2, 2.0, 24) * SIGMA
+        planes = dataclasses.replace(planes, sigma_theta_rad=np.hypot(SIGMA, shared), jitter=(
+            RevolutionJitter(np.repeat(np.arange(4), 6), shared, np.full(24, SIGMA))
+        ))  # fmt: skip
     rows = Rows(planes, SETUP.receivers_obj_mm[planes.receiver])
     turns = Rotation.from_rotvec([[0.001, 0.0, 0.0], [0.3, -0.2, 0.1]])
     R0 = turns.as_matrix() @ R_TRUE
@@ -78,10 +92,17 @@ def test_single_start_loop_is_the_batched_loop_bit_for_bit(lambda0: float, max_i
             start = lm.Start(rows, R, T, q, r, lev, s, rows.weights(lev, s))
             fits.append(loop(start, 250.0, max_iter, lambda0))
         one, batch = fits
-        assert one.iterations == batch.iterations
-        for name in ("R", "T", "chi2", "converged", "fan_side_ok", "weight_drift", "q", "r",
-                     "lever"):  # fmt: skip
+        converged = bool(batch.converged[0])
+        assert abs(one.iterations - batch.iterations) <= (1 if converged else 0)
+        for name in ("converged", "fan_side_ok"):
             assert np.array_equal(getattr(one, name), getattr(batch, name)), name
+        tol_mm = 1e-7 if converged else 1e-9  # (mm, ~4 m from the transmitters)
+        np.testing.assert_allclose(one.R, batch.R, rtol=0, atol=tol_mm / 250.0)
+        for name in ("T", "q", "r", "lever"):
+            np.testing.assert_allclose(getattr(one, name), getattr(batch, name), rtol=0,
+                                       atol=tol_mm, err_msg=name)  # fmt: skip
+        np.testing.assert_allclose(one.chi2, batch.chi2, rtol=1e-9)
+        np.testing.assert_allclose(one.weight_drift, batch.weight_drift, rtol=0, atol=1e-9)
 
 METHOD_PATTERNS = [
     ("all_planes", "all_by_both"),

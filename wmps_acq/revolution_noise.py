@@ -129,6 +129,14 @@ class RowNoise:
         out: _Float = x - self.spread @ (self.gather @ x)
         return out
 
+    def factors(self) -> tuple[_Float, _Float, _Float]:
+        """The whitening of one pose as the compiled LM loop takes it: ``S`` (N,),
+        ``K`` (N, G), ``A`` (G, N)."""
+        n, n_rev = self.spread.shape[-2:]
+        return (
+            self.scale.reshape(n), self.spread.reshape(n, n_rev), self.gather.reshape(n_rev, n)
+        )
+
 
 @dataclass(frozen=True)
 class IndependentNoise:
@@ -145,6 +153,11 @@ class IndependentNoise:
         """Jacobian rows in sigma units, J (..., N, K)."""
         out: _Float = J / self.sigma[..., None]
         return out
+
+    def factors(self) -> tuple[_Float, _Float, _Float]:
+        """`RowNoise.factors` of one pose: ``1 / sigma`` and no revolution (G = 0)."""
+        n = self.sigma.shape[-1]
+        return 1.0 / self.sigma.reshape(n), np.zeros((n, 0)), np.zeros((0, n))
 
 
 #: How a least-squares problem weighs its rows: whitened where a revolution's noise is

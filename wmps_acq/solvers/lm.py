@@ -28,6 +28,7 @@ from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RowWeights, row_noise
+from wmps_acq.solvers._lm_kernel import refine_one
 
 #: Convergence: an accepted step that moves every receiver by less than this (mm) ends the
 #: iteration. Near the solution each step shrinks the last by a factor ~1e-3 (quadratically
@@ -121,6 +122,7 @@ class Rows:
         self.const = np.empty((n, 2))  # n.q + d and t.q - t.o
         self.const[:, 0] = planes.offsets
         self.const[:, 1] = -np.einsum("ij,ij->i", planes.pivots, planes.tangents)
+        self.planes = planes
         self.sigma_theta = planes.sigma_theta_rad
         self.jitter = planes.jitter
         self.inv_n = 1.0 / n
@@ -250,41 +252,22 @@ def _refine_batch(start: Start, radius_mm: float, max_iter: int, lambda0: float)
 
 
 def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -> Fit:
-    """`refine` for one start (the hot path): the same arrays and array operations, but
-    the per-start bookkeeping (damping, acceptance, step size, convergence) in Python
-    scalars, which saves ~20 tiny numpy calls per iteration. The scalar arithmetic is
-    the same IEEE operations in the same order, so the result is bit-identical to the
-    batched loop's (the tests compare them)."""
-    rows, R, T, q, r, lev, s_start, weights = start
-    rw = weights.residuals(r)
-    chi2 = float((rw * rw).sum())
-    lam, done, it = lambda0, False, 0
-    for it in range(1, max_iter + 1):  # noqa: B007 (the count is reported)
-        dx, c = _step(rows, q, rw, weights, lam)
-        w, dt = dx[:, :3], dx[:, 3:]
-        wx, wy, wz, tx, ty, tz = dx[0].tolist()
-        step_mm = math.sqrt(wx * wx + wy * wy + wz * wz) * radius_mm + math.sqrt(
-            tx * tx + ty * ty + tz * tz
-        )
-        Rn, Tn = _moved(R, T, c, w, dt)
-        qn, rn, levn = rows.evaluate(Rn, Tn)
-        rwn = weights.residuals(rn)
-        chi2n = float((rwn * rwn).sum())
-        if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
-            R, T, q, r, rw, lev, chi2 = Rn, Tn, qn, rn, rwn, levn, chi2n
-            lam = max(lam * 0.1, LAMBDA_MIN)
-            if step_mm < STEP_TOL_MM:
-                done = True
-                break
-        elif step_mm < ROUNDING_STEP_MM:
-            done = True
-            break
-        else:
-            lam = min(lam * 10, LAMBDA_MAX)
-    drift = np.abs(rows.sigma(lev) / s_start - 1.0).max(axis=1)
+    """`refine` for one start (the hot path): the batched loop's iteration for that start,
+    compiled (`_lm_kernel.refine_one`), the same to rounding (the tests compare them)."""
+    rows = start.rows
+    planes, n = rows.planes, rows.p.shape[0]
+    R, T = start.R[0].copy(), start.T[0].copy()
+    q, r, lev = np.empty((1, n, 3)), np.empty((1, n)), np.empty((1, n))
+    chi2, done, it = refine_one(
+        rows.p, planes.normals, planes.offsets, planes.tangents, rows.const[:, 1],
+        *start.weights.factors(), R, T, q[0], r[0], lev[0], radius_mm, max_iter, lambda0,
+        np.empty((n, 15)), STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
+    )  # fmt: skip
+    drift = np.abs(rows.sigma(lev) / start.s_start - 1.0).max(axis=1)
     return Fit(
-        R, T, np.array([chi2]), np.array([done]), np.all(lev < 0.0, axis=1), drift, it, q, r, lev
-    )
+        R[None], T[None], np.array([chi2]), np.array([done]), np.all(lev < 0.0, axis=1), drift,
+        it, q, r, lev,
+    )  # fmt: skip
 
 
 def _step(

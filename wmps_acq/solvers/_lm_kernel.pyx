@@ -1,0 +1,255 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
+"""The one-start Levenberg-Marquardt loop of `lm.refine`, compiled.
+
+The same iteration as `lm._refine_batch` for one start (the same model, step,
+damping, acceptance and stopping rules; see lm.py for why each is what it is),
+in C loops over the rows: on the hot path a still cycle's fit is ~100 rows and
+2-3 iterations, where numpy's per-call overhead, not the arithmetic, took the
+time (140 us per call in numpy, ~15 us here).
+
+Rows are weighed as `revolution_noise.RowNoise` says: ``W S r`` with the row
+scaling ``scale`` (N,) and ``W = I - spread @ gather`` (``spread`` (N, G),
+``gather`` (G, N)); rows weighed independently pass G = 0.
+"""
+
+from libc.math cimport cos, fabs, sin, sqrt
+
+cdef void _evaluate(
+    const double[:, :] p, const double[:, :] normals, const double[:] offsets,
+    const double[:, :] tangents, const double[:] tangent_offsets,
+    const double* R, const double* T,
+    double[:, :] q, double[:] r, double[:] lev,
+) noexcept nogil:
+    """Global points q = R p + T (R row-major), residuals n.q + d and levers t.q - t.o."""
+    cdef Py_ssize_t k, i
+    for k in range(p.shape[0]):
+        for i in range(3):
+            q[k, i] = R[3 * i] * p[k, 0] + R[3 * i + 1] * p[k, 1] + R[3 * i + 2] * p[k, 2] + T[i]
+        r[k] = normals[k, 0] * q[k, 0] + normals[k, 1] * q[k, 1] + normals[k, 2] * q[k, 2] + offsets[k]
+        lev[k] = (
+            tangents[k, 0] * q[k, 0] + tangents[k, 1] * q[k, 1] + tangents[k, 2] * q[k, 2]
+            + tangent_offsets[k]
+        )
+
+
+cdef double _whitened_chi2(
+    const double[:] r, const double[:] scale, const double[:, :] spread,
+    const double[:, :] gather, double[:] x, double[:] y,
+) noexcept nogil:
+    """Whitened residuals ``x = W S r`` (written to x; y holds G sums) and their chi2."""
+    cdef Py_ssize_t n = r.shape[0], n_rev = gather.shape[0], k, g
+    cdef double chi2 = 0.0, acc
+    for k in range(n):
+        x[k] = r[k] * scale[k]
+    for g in range(n_rev):
+        acc = 0.0
+        for k in range(n):
+            acc = acc + gather[g, k] * x[k]
+        y[g] = acc
+    for k in range(n):
+        acc = x[k]
+        for g in range(n_rev):
+            acc = acc - spread[k, g] * y[g]
+        x[k] = acc
+        chi2 = chi2 + acc * acc
+    return chi2
+
+
+cdef bint _solve6(double* A, double* b) noexcept nogil:
+    """Solve A x = b (6 x 6, row-major) in place (x in b) by Gaussian elimination with
+    partial pivoting, as numpy's LU solve; False when A is exactly singular."""
+    cdef Py_ssize_t i, j, k, piv
+    cdef double m, t
+    for k in range(6):
+        piv = k
+        for i in range(k + 1, 6):
+            if fabs(A[6 * i + k]) > fabs(A[6 * piv + k]):
+                piv = i
+        if A[6 * piv + k] == 0.0:
+            return False
+        if piv != k:
+            for j in range(6):
+                t = A[6 * k + j]
+                A[6 * k + j] = A[6 * piv + j]
+                A[6 * piv + j] = t
+            t = b[k]
+            b[k] = b[piv]
+            b[piv] = t
+        for i in range(k + 1, 6):
+            m = A[6 * i + k] / A[6 * k + k]
+            for j in range(k, 6):
+                A[6 * i + j] = A[6 * i + j] - m * A[6 * k + j]
+            b[i] = b[i] - m * b[k]
+    for k in range(5, -1, -1):
+        t = b[k]
+        for j in range(k + 1, 6):
+            t = t - A[6 * k + j] * b[j]
+        b[k] = t / A[6 * k + k]
+    return True
+
+
+cdef void _exp_so3(double wx, double wy, double wz, double* E) noexcept nogil:
+    """``exp([w]x)`` by Rodrigues (the series below 1e-4 rad), as `lm.exp_so3`."""
+    cdef double a2 = wx * wx + wy * wy + wz * wz, a, A, B
+    if a2 < 1e-8:
+        A = 1.0 - a2 / 6.0
+        B = 0.5 - a2 / 24.0
+    else:
+        a = sqrt(a2)
+        A = sin(a) / a
+        B = (1.0 - cos(a)) / a2
+    E[0] = 1.0 - B * (wy * wy + wz * wz)
+    E[1] = B * wx * wy - A * wz
+    E[2] = B * wx * wz + A * wy
+    E[3] = B * wx * wy + A * wz
+    E[4] = 1.0 - B * (wx * wx + wz * wz)
+    E[5] = B * wy * wz - A * wx
+    E[6] = B * wx * wz - A * wy
+    E[7] = B * wy * wz + A * wx
+    E[8] = 1.0 - B * (wx * wx + wy * wy)
+
+
+cdef void _normal_equations(
+    const double[:, :] q, const double[:, :] normals, const double[:] scale,
+    const double[:, :] spread, const double[:, :] gather, const double[:] rw,
+    double[:, :] Jw, double[:] Y, double* c, double* H, double* g0,
+) noexcept nogil:
+    """At the points q: the centroid c, the weighted centred Jacobian Jw (rows
+    ``[(q - c) x n, n]``, scaled, then whitened column by column), ``H = Jw^T Jw``
+    (row-major) and ``g0 = -Jw^T rw``."""
+    cdef Py_ssize_t n = q.shape[0], n_rev = gather.shape[0], k, i, j, g
+    cdef double acc
+    for i in range(3):
+        acc = 0.0
+        for k in range(n):
+            acc = acc + q[k, i]
+        c[i] = acc / n
+    for k in range(n):
+        Jw[k, 0] = ((q[k, 1] - c[1]) * normals[k, 2] - (q[k, 2] - c[2]) * normals[k, 1]) * scale[k]
+        Jw[k, 1] = ((q[k, 2] - c[2]) * normals[k, 0] - (q[k, 0] - c[0]) * normals[k, 2]) * scale[k]
+        Jw[k, 2] = ((q[k, 0] - c[0]) * normals[k, 1] - (q[k, 1] - c[1]) * normals[k, 0]) * scale[k]
+        Jw[k, 3] = normals[k, 0] * scale[k]
+        Jw[k, 4] = normals[k, 1] * scale[k]
+        Jw[k, 5] = normals[k, 2] * scale[k]
+    if n_rev:
+        for j in range(6):
+            for g in range(n_rev):
+                acc = 0.0
+                for k in range(n):
+                    acc = acc + gather[g, k] * Jw[k, j]
+                Y[g] = acc
+            for k in range(n):
+                acc = Jw[k, j]
+                for g in range(n_rev):
+                    acc = acc - spread[k, g] * Y[g]
+                Jw[k, j] = acc
+    for i in range(6):
+        for j in range(i, 6):
+            acc = 0.0
+            for k in range(n):
+                acc = acc + Jw[k, i] * Jw[k, j]
+            H[6 * i + j] = acc
+            H[6 * j + i] = acc
+        acc = 0.0
+        for k in range(n):
+            acc = acc + Jw[k, i] * rw[k]
+        g0[i] = -acc
+
+
+def refine_one(
+    const double[:, :] p, const double[:, :] normals, const double[:] offsets,
+    const double[:, :] tangents, const double[:] tangent_offsets,
+    const double[:] scale, const double[:, :] spread, const double[:, :] gather,
+    double[:, :] R, double[:] T, double[:, :] q, double[:] r, double[:] lev,
+    double radius_mm, int max_iter, double lambda0, double[:, :] work,
+    double step_tol_mm, double rounding_step_mm, double lambda_min, double lambda_max,
+):
+    """Refine the pose (R, T) in place; q, r and lev receive the model at the end point.
+
+    ``work`` is scratch of shape (N, 15) (G <= N always: revolutions are labels of
+    rows); the stopping and damping limits are `lm`'s. Returns ``(chi2, converged, iterations)``, chi2 with the fixed weights
+    passed.
+    """
+    cdef Py_ssize_t i, j
+    cdef int it = 0
+    cdef bint done = False
+    cdef double lam = lambda0, chi2, chi2n, step_mm
+    cdef double c[3]
+    cdef double Rc[9]
+    cdef double Tc[3]
+    cdef double Rn[9]
+    cdef double Tn[3]
+    cdef double E[9]
+    cdef double H[36]
+    cdef double Hd[36]
+    cdef double g0[6]
+    cdef double b[6]
+    cdef bint fresh = True
+    cdef double[:, :] Jw = work[:, 0:6]
+    cdef double[:] rw = work[:, 6]
+    cdef double[:] rwn = work[:, 7]
+    cdef double[:] y = work[:, 8]
+    cdef double[:] rn = work[:, 9]
+    cdef double[:] levn = work[:, 10]
+    cdef double[:, :] qn = work[:, 11:14]
+    cdef double[:] Y = work[:, 14]
+    with nogil:
+        for i in range(3):
+            Tc[i] = T[i]
+            for j in range(3):
+                Rc[3 * i + j] = R[i, j]
+        _evaluate(p, normals, offsets, tangents, tangent_offsets, Rc, Tc, q, r, lev)
+        chi2 = _whitened_chi2(r, scale, spread, gather, rw, y)
+        for it in range(1, max_iter + 1):
+            if fresh:  # a rejected step leaves the point, so its normal equations, unchanged
+                _normal_equations(q, normals, scale, spread, gather, rw, Jw, Y, c, H, g0)
+                fresh = False
+            for i in range(6):
+                b[i] = g0[i]
+            for i in range(36):
+                Hd[i] = H[i]
+            for i in range(6):
+                Hd[7 * i] = H[7 * i] * (1.0 + lam)
+            if not _solve6(Hd, b):
+                break
+            step_mm = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2]) * radius_mm + sqrt(
+                b[3] * b[3] + b[4] * b[4] + b[5] * b[5]
+            )
+            # The move: rotation w about the centroid c, then dt.
+            _exp_so3(b[0], b[1], b[2], E)
+            for i in range(3):
+                for j in range(3):
+                    Rn[3 * i + j] = (
+                        E[3 * i] * Rc[j] + E[3 * i + 1] * Rc[3 + j] + E[3 * i + 2] * Rc[6 + j]
+                    )
+                Tn[i] = (
+                    E[3 * i] * (Tc[0] - c[0]) + E[3 * i + 1] * (Tc[1] - c[1])
+                    + E[3 * i + 2] * (Tc[2] - c[2]) + c[i] + b[3 + i]
+                )
+            _evaluate(p, normals, offsets, tangents, tangent_offsets, Rn, Tn, qn, rn, levn)
+            chi2n = _whitened_chi2(rn, scale, spread, gather, rwn, y)
+            if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
+                for i in range(9):
+                    Rc[i] = Rn[i]
+                for i in range(3):
+                    Tc[i] = Tn[i]
+                q[:, :] = qn
+                r[:] = rn
+                lev[:] = levn
+                rw[:] = rwn
+                chi2 = chi2n
+                fresh = True
+                lam = max(lam * 0.1, lambda_min)
+                if step_mm < step_tol_mm:
+                    done = True
+                    break
+            elif step_mm < rounding_step_mm:
+                done = True
+                break
+            else:
+                lam = min(lam * 10.0, lambda_max)
+        for i in range(3):
+            T[i] = Tc[i]
+            for j in range(3):
+                R[i, j] = Rc[3 * i + j]
+    return chi2, done, it
