@@ -17,7 +17,8 @@ whitened rows ``W P^-1 x``, ``W = I - beta v v^T`` per revolution with
 (the matrix inversion lemma), so ``|W P^-1 r|^2`` is the generalised chi-square
 ``r^T C^-1 r`` and ``(W P^-1 J)^T (W P^-1 J)`` the information. A whitened row
 mixes in its revolution's rows by a rank-one term, so every estimator on top
-(the LM loop, the covariance, the tracker's update) stays as it is.
+(the LM loop, the covariance, the tracker's update) stays as it is. Applying it is
+O(N): a sum per revolution and one multiply-add per row.
 
 Per-row quantities (a crossing's own gate, a robust weight) keep the
 marginal sigma ``hypot(plain, shared)``, which is ``PlaneSet.sigma_theta_rad``:
@@ -68,12 +69,11 @@ class RevolutionJitter:
         return out
 
     @cached_property
-    def _blocks(self) -> tuple[_Float, _Float]:
-        """``beta rho`` spread over the blocks (N, G) and ``rho`` gathered by block (G, N)."""
+    def _rank_one(self) -> tuple[_Float, _Float]:
+        """``rho`` and ``beta rho`` per row (beta of the row's revolution): pose-independent."""
         rho = self.shared_rad / self.plain_rad
         beta = _beta(np.bincount(self.revolution, weights=rho * rho).astype(np.float64))
-        rho_m = rho[:, None] * self.membership
-        return rho_m * beta, rho_m.T.copy()
+        return rho, beta[self.revolution] * rho
 
     def at(self, lever: _Float) -> RowNoise:
         """The rows' noise at levers ``lever`` (..., N), with the a-priori sigmas.
@@ -85,17 +85,17 @@ class RevolutionJitter:
         whitened row's sign is then the opposite of ``r / sigma``'s on the fan side;
         nothing reads it (chi-square, steps and leverages are sign-blind).
         """
-        spread, gather = self._blocks
-        return RowNoise(1.0 / (self.plain_rad * lever), spread, gather)
+        rho, beta_rho = self._rank_one
+        return RowNoise(1.0 / (self.plain_rad * lever), rho, beta_rho, self)
 
     def inflated(self, sigma_mm: _Float, lever: _Float) -> RowNoise:
         """The rows' noise at ``lever`` with marginal sigmas raised to ``sigma_mm`` (a robust
         loss's weights): the shared part stays, the own part takes the rest."""
         u = lever * self.shared_rad
         inv = 1.0 / np.sqrt(np.maximum(sigma_mm * sigma_mm - u * u, (_MIN_PLAIN * sigma_mm) ** 2))
-        vm = (u * inv)[..., None] * self.membership  # v spread over the blocks
-        spread = vm * _beta((vm * vm).sum(axis=-2))[..., None, :]
-        return RowNoise(inv, spread, vm.swapaxes(-1, -2))
+        v = u * inv
+        beta = _beta((v * v) @ self.membership)  # (..., G)
+        return RowNoise(inv, v, beta[..., self.revolution] * v, self)
 
 
 def _beta(a: _Float) -> _Float:
@@ -109,33 +109,37 @@ def _beta(a: _Float) -> _Float:
 @dataclass(frozen=True)
 class RowNoise:
     """The whitening ``W S`` of N rows at one pose (or S poses): a row scaling ``S``
-    (``1 / sigma``, up to sign) and ``W = I - K A``, with ``K`` (..., N, G) ``beta v``
-    spread over the blocks and ``A`` (..., G, N) ``v`` gathered by block, so that
-    applying it is four numpy calls, however many rows and revolutions."""
+    (``1 / sigma``, up to sign) and ``W = I - beta v v^T`` per revolution, held as
+    ``v`` and ``beta v`` per row (``beta`` of the row's revolution, `jitter`'s labels)."""
 
     scale: _Float
-    spread: _Float
-    gather: _Float
+    v: _Float
+    beta_v: _Float
+    jitter: RevolutionJitter
 
     def residuals(self, r: _Float) -> _Float:
         """Whitened residuals ``W S r``, r (..., N)."""
         x = r * self.scale
-        out: _Float = x - (self.spread @ (self.gather @ x[..., None]))[..., 0]
+        per_rev = (self.v * x) @ self.jitter.membership  # (..., G)
+        out: _Float = x - self.beta_v * per_rev[..., self.jitter.revolution]
         return out
 
     def jacobian(self, J: _Float) -> _Float:
         """Whitened Jacobian ``W S J``, J (..., N, K)."""
         x = J * self.scale[..., None]
-        out: _Float = x - self.spread @ (self.gather @ x)
+        per_rev = self.jitter.membership.T @ (self.v[..., None] * x)  # (..., G, K)
+        out: _Float = x - self.beta_v[..., None] * per_rev[..., self.jitter.revolution, :]
         return out
 
-    def factors(self) -> tuple[_Float, _Float, _Float]:
-        """The whitening of one pose as the compiled LM loop takes it: ``S`` (N,),
-        ``K`` (N, G), ``A`` (G, N)."""
-        n, n_rev = self.spread.shape[-2:]
+    def factors(self) -> tuple[_Float, _Int, _Float, _Float]:
+        """The whitening of one pose as the compiled LM loop takes it, per row (N,): the
+        scaling, the revolution label, ``v`` and ``beta v``."""
+        n = self.scale.shape[-1]
         return (
-            self.scale.reshape(n), self.spread.reshape(n, n_rev), self.gather.reshape(n_rev, n)
-        )
+            self.scale.reshape(n), self.jitter.revolution,
+            np.broadcast_to(self.v, self.scale.shape).reshape(n),
+            np.broadcast_to(self.beta_v, self.scale.shape).reshape(n),
+        )  # fmt: skip
 
 
 @dataclass(frozen=True)
@@ -154,10 +158,11 @@ class IndependentNoise:
         out: _Float = J / self.sigma[..., None]
         return out
 
-    def factors(self) -> tuple[_Float, _Float, _Float]:
-        """`RowNoise.factors` of one pose: ``1 / sigma`` and no revolution (G = 0)."""
+    def factors(self) -> tuple[_Float, _Int, _Float, _Float]:
+        """`RowNoise.factors` of one pose: ``1 / sigma``, and no shared part (v = 0)."""
         n = self.sigma.shape[-1]
-        return 1.0 / self.sigma.reshape(n), np.zeros((n, 0)), np.zeros((0, n))
+        zero = np.zeros(n)
+        return 1.0 / self.sigma.reshape(n), np.zeros(n, dtype=np.int64), zero, zero
 
 
 #: How a least-squares problem weighs its rows: whitened where a revolution's noise is

@@ -1,6 +1,6 @@
 """Type stub of the compiled one-start LM loop (`_lm_kernel.pyx`)."""
 
-from wmps_acq.geometry import FloatArray
+from wmps_acq.geometry import FloatArray, IntArray
 
 def refine_one(
     p: FloatArray,
@@ -9,8 +9,9 @@ def refine_one(
     tangents: FloatArray,
     tangent_offsets: FloatArray,
     scale: FloatArray,
-    spread: FloatArray,
-    gather: FloatArray,
+    revolution: IntArray,
+    v: FloatArray,
+    beta_v: FloatArray,
     R: FloatArray,
     T: FloatArray,
     q: FloatArray,

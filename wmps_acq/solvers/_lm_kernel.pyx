@@ -8,8 +8,9 @@ in C loops over the rows: on the hot path a still cycle's fit is ~100 rows and
 time (140 us per call in numpy, ~15 us here).
 
 Rows are weighed as `revolution_noise.RowNoise` says: ``W S r`` with the row
-scaling ``scale`` (N,) and ``W = I - spread @ gather`` (``spread`` (N, G),
-``gather`` (G, N)); rows weighed independently pass G = 0.
+scaling ``scale`` (N,) and ``W = I - beta v v^T`` per revolution, given per row
+as its revolution's label, ``v`` and ``beta v``; rows weighed independently pass
+v = 0.
 """
 
 from libc.math cimport cos, fabs, sin, sqrt
@@ -32,26 +33,33 @@ cdef void _evaluate(
         )
 
 
-cdef double _whitened_chi2(
-    const double[:] r, const double[:] scale, const double[:, :] spread,
-    const double[:, :] gather, double[:] x, double[:] y,
+cdef void _whiten(
+    double[:] x, const long long[:] revolution, const double[:] v, const double[:] beta_v,
+    double[:] y,
 ) noexcept nogil:
-    """Whitened residuals ``x = W S r`` (written to x; y holds G sums) and their chi2."""
-    cdef Py_ssize_t n = r.shape[0], n_rev = gather.shape[0], k, g
-    cdef double chi2 = 0.0, acc
+    """``x <- W x`` in place: per revolution g, ``x_k -= (beta v)_k sum_{j in g} v_j x_j``
+    (y: scratch of N sums; labels are < N)."""
+    cdef Py_ssize_t n = x.shape[0], k
+    for k in range(n):
+        y[k] = 0.0
+    for k in range(n):
+        y[revolution[k]] = y[revolution[k]] + v[k] * x[k]
+    for k in range(n):
+        x[k] = x[k] - beta_v[k] * y[revolution[k]]
+
+
+cdef double _whitened_chi2(
+    const double[:] r, const double[:] scale, const long long[:] revolution,
+    const double[:] v, const double[:] beta_v, double[:] x, double[:] y,
+) noexcept nogil:
+    """Whitened residuals ``x = W S r`` (written to x) and their chi2."""
+    cdef Py_ssize_t n = r.shape[0], k
+    cdef double chi2 = 0.0
     for k in range(n):
         x[k] = r[k] * scale[k]
-    for g in range(n_rev):
-        acc = 0.0
-        for k in range(n):
-            acc = acc + gather[g, k] * x[k]
-        y[g] = acc
+    _whiten(x, revolution, v, beta_v, y)
     for k in range(n):
-        acc = x[k]
-        for g in range(n_rev):
-            acc = acc - spread[k, g] * y[g]
-        x[k] = acc
-        chi2 = chi2 + acc * acc
+        chi2 = chi2 + x[k] * x[k]
     return chi2
 
 
@@ -111,13 +119,13 @@ cdef void _exp_so3(double wx, double wy, double wz, double* E) noexcept nogil:
 
 cdef void _normal_equations(
     const double[:, :] q, const double[:, :] normals, const double[:] scale,
-    const double[:, :] spread, const double[:, :] gather, const double[:] rw,
-    double[:, :] Jw, double[:] Y, double* c, double* H, double* g0,
+    const long long[:] revolution, const double[:] v, const double[:] beta_v,
+    const double[:] rw, double[:, :] Jw, double[:] y, double* c, double* H, double* g0,
 ) noexcept nogil:
     """At the points q: the centroid c, the weighted centred Jacobian Jw (rows
     ``[(q - c) x n, n]``, scaled, then whitened column by column), ``H = Jw^T Jw``
     (row-major) and ``g0 = -Jw^T rw``."""
-    cdef Py_ssize_t n = q.shape[0], n_rev = gather.shape[0], k, i, j, g
+    cdef Py_ssize_t n = q.shape[0], k, i, j
     cdef double acc
     for i in range(3):
         acc = 0.0
@@ -131,18 +139,8 @@ cdef void _normal_equations(
         Jw[k, 3] = normals[k, 0] * scale[k]
         Jw[k, 4] = normals[k, 1] * scale[k]
         Jw[k, 5] = normals[k, 2] * scale[k]
-    if n_rev:
-        for j in range(6):
-            for g in range(n_rev):
-                acc = 0.0
-                for k in range(n):
-                    acc = acc + gather[g, k] * Jw[k, j]
-                Y[g] = acc
-            for k in range(n):
-                acc = Jw[k, j]
-                for g in range(n_rev):
-                    acc = acc - spread[k, g] * Y[g]
-                Jw[k, j] = acc
+    for j in range(6):
+        _whiten(Jw[:, j], revolution, v, beta_v, y)
     for i in range(6):
         for j in range(i, 6):
             acc = 0.0
@@ -159,15 +157,14 @@ cdef void _normal_equations(
 def refine_one(
     const double[:, :] p, const double[:, :] normals, const double[:] offsets,
     const double[:, :] tangents, const double[:] tangent_offsets,
-    const double[:] scale, const double[:, :] spread, const double[:, :] gather,
-    double[:, :] R, double[:] T, double[:, :] q, double[:] r, double[:] lev,
+    const double[:] scale, const long long[:] revolution, const double[:] v,
+    const double[:] beta_v, double[:, :] R, double[:] T, double[:, :] q, double[:] r, double[:] lev,
     double radius_mm, int max_iter, double lambda0, double[:, :] work,
     double step_tol_mm, double rounding_step_mm, double lambda_min, double lambda_max,
 ):
     """Refine the pose (R, T) in place; q, r and lev receive the model at the end point.
 
-    ``work`` is scratch of shape (N, 15) (G <= N always: revolutions are labels of
-    rows); the stopping and damping limits are `lm`'s. Returns ``(chi2, converged, iterations)``, chi2 with the fixed weights
+    ``work`` is scratch of shape (N, 14); the stopping and damping limits are `lm`'s. Returns ``(chi2, converged, iterations)``, chi2 with the fixed weights
     passed.
     """
     cdef Py_ssize_t i, j
@@ -192,17 +189,16 @@ def refine_one(
     cdef double[:] rn = work[:, 9]
     cdef double[:] levn = work[:, 10]
     cdef double[:, :] qn = work[:, 11:14]
-    cdef double[:] Y = work[:, 14]
     with nogil:
         for i in range(3):
             Tc[i] = T[i]
             for j in range(3):
                 Rc[3 * i + j] = R[i, j]
         _evaluate(p, normals, offsets, tangents, tangent_offsets, Rc, Tc, q, r, lev)
-        chi2 = _whitened_chi2(r, scale, spread, gather, rw, y)
+        chi2 = _whitened_chi2(r, scale, revolution, v, beta_v, rw, y)
         for it in range(1, max_iter + 1):
             if fresh:  # a rejected step leaves the point, so its normal equations, unchanged
-                _normal_equations(q, normals, scale, spread, gather, rw, Jw, Y, c, H, g0)
+                _normal_equations(q, normals, scale, revolution, v, beta_v, rw, Jw, y, c, H, g0)
                 fresh = False
             for i in range(6):
                 b[i] = g0[i]
@@ -227,7 +223,7 @@ def refine_one(
                     + E[3 * i + 2] * (Tc[2] - c[2]) + c[i] + b[3 + i]
                 )
             _evaluate(p, normals, offsets, tangents, tangent_offsets, Rn, Tn, qn, rn, levn)
-            chi2n = _whitened_chi2(rn, scale, spread, gather, rwn, y)
+            chi2n = _whitened_chi2(rn, scale, revolution, v, beta_v, rwn, y)
             if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
                 for i in range(9):
                     Rc[i] = Rn[i]

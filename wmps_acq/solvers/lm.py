@@ -261,7 +261,7 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
     chi2, done, it = refine_one(
         rows.p, planes.normals, planes.offsets, planes.tangents, rows.const[:, 1],
         *start.weights.factors(), R, T, q[0], r[0], lev[0], radius_mm, max_iter, lambda0,
-        np.empty((n, 15)), STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
+        np.empty((n, 14)), STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
     )  # fmt: skip
     drift = np.abs(rows.sigma(lev) / start.s_start - 1.0).max(axis=1)
     return Fit(
