@@ -65,9 +65,11 @@ def test_rows_order_angles_and_discards() -> None:
     omega = ARRAY.omega_nominal_rad_s[ARRAY.index_of(tx2)]
     theta = np.append(2 * np.pi * dt[:4] / period, omega * dt[4])
     rows = ARRAY.indices_of(planes.transmitter)
-    normals, offsets, _, _ = ARRAY.planes(rows, planes.plane - 1, theta)
+    normals, offsets, tangents, pivots = ARRAY.planes(rows, planes.plane - 1, theta)
     np.testing.assert_allclose(planes.normals, normals, rtol=0, atol=1e-12)
     np.testing.assert_allclose(planes.offsets, offsets, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(planes.tangents, tangents, rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(planes.pivots, pivots)
     np.testing.assert_allclose(planes.time_s, cycle.t_sync_s[sweeps] + dt, rtol=0, atol=1e-12)
     expected_sigma = [SIGMA, SIGMA * WEAK_SIGNAL_NOISE_FACTOR, SIGMA, SIGMA, SIGMA]
     np.testing.assert_allclose(planes.sigma_theta_rad, expected_sigma, rtol=1e-12)
@@ -111,7 +113,7 @@ def test_period_jitter_is_shared_by_the_crossings_of_one_revolution() -> None:
     sweeps = [0, 1, 2, 3, 4, 5, 0, 1, 3, 4, 5]
     revolution_of_sweep = [0, 0, 0, 1, 1, 2]
     labels = planes.jitter.revolution.tolist()
-    assert len(set(labels)) == 3
+    assert set(labels) == {0, 1, 2}  # dense
     for a, sa in enumerate(sweeps):
         for b, sb in enumerate(sweeps):
             assert (labels[a] == labels[b]) == (revolution_of_sweep[sa] == revolution_of_sweep[sb])

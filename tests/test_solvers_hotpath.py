@@ -55,6 +55,38 @@ def test_batched_starts_give_the_same_answer_as_single_ones() -> None:
         np.testing.assert_allclose(batch.T[k], batch.T[0], atol=1e-3)
 
 
+def _weighed_rows(shared_noise: bool) -> Rows:
+    """The seed setup seen by both transmitters, its 24 rows independent or sharing the
+    noise of 4 revolutions."""
+    rng = np.random.default_rng(5)
+    planes = exact_planes(
+        SETUP.array, POINTS, PATTERNS["all_by_both"], sigma_theta_rad=SIGMA,
+        theta_noise_rad=rng.normal(0.0, SIGMA, 24),
+    )
+    if shared_noise:
+        shared = rng.uniform(0.2, 2.0, 24) * SIGMA
+        planes = dataclasses.replace(planes, sigma_theta_rad=np.hypot(SIGMA, shared), jitter=(
+            RevolutionJitter(np.repeat(np.arange(4), 6), shared, np.full(24, SIGMA))
+        ))  # fmt: skip
+    return Rows(planes, SETUP.receivers_obj_mm[planes.receiver])
+
+
+@pytest.mark.parametrize("shared_noise", [False, True])
+def test_compiled_weighted_system_is_the_numpy_one(shared_noise: bool) -> None:
+    """The compiled weighted Jacobian and residuals at one pose (`Rows.weighted_jacobian`)
+    against the numpy ones (`Rows.jacobian`, `RowWeights.residuals`)."""
+    rows = _weighed_rows(shared_noise)
+    R, T = Rotation.from_rotvec([0.01, -0.02, 0.005]).as_matrix() @ R_TRUE, T_TRUE + 2.0
+    q, r, lev = rows.evaluate(R[None], T[None])
+    weights = rows.weights(lev, rows.sigma(lev))
+    Jw_ref, c_ref = rows.jacobian(q, weights)
+    Jw, c, r_out, z = rows.weighted_jacobian(R, T)
+    np.testing.assert_allclose(Jw, Jw_ref[0], rtol=1e-12, atol=1e-9 * np.abs(Jw_ref).max())
+    np.testing.assert_allclose(c, c_ref[0], rtol=1e-15)
+    np.testing.assert_array_equal(r_out, r[0])
+    np.testing.assert_allclose(z, weights.residuals(r)[0], rtol=1e-12, atol=1e-12)
+
+
 @pytest.mark.parametrize("weighing", ["independent", "shared revolution noise", "raised"])
 @pytest.mark.parametrize("max_iter", [1, 2, 50])
 @pytest.mark.parametrize("lambda0", [1e-6, 1e-3, 1e2])
@@ -68,17 +100,7 @@ def test_single_start_loop_is_the_batched_loop(
     two may then differ by that step and one iteration. Each way of weighing the rows
     (`revolution_noise`) is passed: independent, whitened by the revolutions, and
     whitened with sigmas raised by robust weights."""
-    rng = np.random.default_rng(5)
-    planes = exact_planes(
-        SETUP.array, POINTS, PATTERNS["all_by_both"], sigma_theta_rad=SIGMA,
-        theta_noise_rad=rng.normal(0.0, SIGMA, 24),
-    )
-    if weighing != "independent":
-        shared = rng.uniform(0.2, 2.0, 24) * SIGMA
-        planes = dataclasses.replace(planes, sigma_theta_rad=np.hypot(SIGMA, shared), jitter=(
-            RevolutionJitter(np.repeat(np.arange(4), 6), shared, np.full(24, SIGMA))
-        ))  # fmt: skip
-    rows = Rows(planes, SETUP.receivers_obj_mm[planes.receiver])
+    rows = _weighed_rows(weighing != "independent")
     turns = Rotation.from_rotvec([[0.001, 0.0, 0.0], [0.3, -0.2, 0.1]])
     R0 = turns.as_matrix() @ R_TRUE
     T0 = T_TRUE + np.array([[0.5, 0.0, 0.0], [150.0, -80.0, 60.0]])

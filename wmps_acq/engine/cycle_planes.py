@@ -16,7 +16,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from wmps_acq.geometry import FloatArray, IntArray, PlaneSet, TransmitterArray, scan_angle
+from wmps_acq.engine._planes_kernel import crossing_planes
+from wmps_acq.geometry import FloatArray, IntArray, PlaneSet, TransmitterArray
 from wmps_acq.revolution_noise import RevolutionJitter
 
 #: A crossing flagged weak by the processor is kept, with its noise inflated by this factor:
@@ -26,9 +27,6 @@ WEAK_SIGNAL_NOISE_FACTOR = 3.0
 #: through two processors' aligned clocks differs by microseconds, two revolutions of a
 #: transmitter (below 500 rev/s) by more than 2 ms.
 SAME_REVOLUTION_S = 1e-3
-#: Transmitters' strobe times are told apart in one sort by offsetting them this much (s)
-#: per transmitter row; a cycle's strobes span far less.
-_TX_KEY_S = 1e6
 
 
 class CycleObservations(Protocol):
@@ -93,59 +91,42 @@ def planes_from_cycle(
     period without a nominal speed), are dropped and counted in the returned
     `PlaneDiscards`; the rest are unaffected.
     """
-    tx_row = transmitters.indices_of(cycle.transmitter)
-    known = tx_row >= 0
-    # Candidate crossings, plane 1 rows first, then plane 2 rows, each in sweep order.
-    i1, i2 = (cycle.valid1 & known).nonzero()[0], (cycle.valid2 & known).nonzero()[0]
-    n_unknown = (
-        int(np.count_nonzero(cycle.valid1)) + int(np.count_nonzero(cycle.valid2))
-        - i1.size - i2.size
+    n = 2 * cycle.receiver.shape[0]  # room for both crossings of every sweep
+    normals, tangents, pivots = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
+    receiver, tx_row, plane, revolution, order = np.empty((5, n), dtype=np.int64)
+    offsets, time_s, sigma, shared, own, strobe = np.empty((6, n))
+    m, n_unknown, n_invalid, any_shared = crossing_planes(
+        transmitters.indices_of(cycle.transmitter), _int64(cycle.receiver),
+        cycle.t_sync_s, cycle.dt1_s, cycle.dt2_s, cycle.period_s,
+        _flags(cycle.valid1), _flags(cycle.valid2), _flags(cycle.weak), cycle.period_change_rms,
+        transmitters.normals_tx, transmitters.offsets_tx, transmitters.R_tx2glob,
+        transmitters.T_tx2glob_mm, transmitters.omega_nominal_rad_s,
+        sigma_theta_rad, WEAK_SIGNAL_NOISE_FACTOR,
+        0.0 if period_jitter is None else math.sqrt(2.0) * period_jitter,
+        period_jitter is None, SAME_REVOLUTION_S,
+        normals, offsets, tangents, pivots, receiver, tx_row, plane, time_s, sigma, shared, own,
+        revolution, order, strobe,
     )  # fmt: skip
-    sweep = np.concatenate([i1, i2])
-    plane = np.zeros(sweep.size, dtype=np.int64)
-    plane[i1.size :] = 1
-    dt_s = np.concatenate([cycle.dt1_s[i1], cycle.dt2_s[i2]])
-    rows = tx_row[sweep]
-    theta = scan_angle(dt_s, cycle.period_s[sweep], 1.0, transmitters.omega_nominal_rad_s[rows])
-    usable = np.isfinite(theta)
-    n_invalid = int(usable.size - np.count_nonzero(usable))
-    if n_invalid:
-        sweep, plane, rows = sweep[usable], plane[usable], rows[usable]
-        dt_s, theta = dt_s[usable], theta[usable]
-    normals, offsets, tangents, pivots = transmitters.planes(rows, plane, theta)
-    weak = cycle.weak[sweep]
-    own = np.where(weak, WEAK_SIGNAL_NOISE_FACTOR, 1.0) * sigma_theta_rad
-    if period_jitter is None:
-        shared = cycle.period_change_rms[sweep] * theta
-        any_shared = bool(shared.any())
-    else:
-        shared = math.sqrt(2.0) * period_jitter * theta
-        any_shared = period_jitter > 0.0
-    jitter = None
-    if any_shared and sweep.size:
-        jitter = RevolutionJitter(_revolutions(rows, cycle.t_sync_s[sweep]), shared, own)
     planes = PlaneSet(
-        normals=normals,
-        offsets=offsets,
-        tangents=tangents,
-        pivots=pivots,
-        receiver=cycle.receiver[sweep].astype(np.int64),
-        transmitter=transmitters.ids[rows],
-        plane=plane + 1,
-        time_s=cycle.t_sync_s[sweep] + dt_s,
-        sigma_theta_rad=np.hypot(own, shared),
-        jitter=jitter,
+        normals=normals[:m],
+        offsets=offsets[:m],
+        tangents=tangents[:m],
+        pivots=pivots[:m],
+        receiver=receiver[:m],
+        transmitter=transmitters.ids[tx_row[:m]],
+        plane=plane[:m],
+        time_s=time_s[:m],
+        sigma_theta_rad=sigma[:m],
+        jitter=RevolutionJitter(revolution[:m], shared[:m], own[:m]) if any_shared else None,
     )
     return planes, PlaneDiscards(unknown_transmitter=n_unknown, invalid_angle=n_invalid)
 
 
-def _revolutions(tx_rows: IntArray, t_sync_s: FloatArray) -> IntArray:
-    """Dense labels of the transmitter revolutions of some crossings: the same transmitter
-    and strobes within `SAME_REVOLUTION_S` of each other."""
-    key = tx_rows * _TX_KEY_S + (t_sync_s - t_sync_s[0])
-    order = np.argsort(key, kind="stable")
-    new = np.ones(order.size, dtype=bool)
-    np.greater(np.diff(key[order]), SAME_REVOLUTION_S, out=new[1:])
-    labels = np.empty(order.size, dtype=np.int64)
-    labels[order] = np.cumsum(new) - 1
-    return labels
+def _int64(values: IntArray) -> IntArray:
+    out: IntArray = np.asarray(values, dtype=np.int64)
+    return out
+
+
+def _flags(values: NDArray[np.bool_]) -> NDArray[np.uint8]:
+    """A boolean array as the bytes the compiled loop reads (a view where it can be)."""
+    return values.view(np.uint8) if values.dtype == np.bool_ else values.astype(np.uint8)

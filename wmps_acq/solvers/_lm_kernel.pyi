@@ -26,3 +26,14 @@ def refine_one(
     lambda_min: float,
     lambda_max: float,
 ) -> tuple[float, bool, int]: ...
+def weighted_system(
+    q: FloatArray,
+    normals: FloatArray,
+    r: FloatArray,
+    scale: FloatArray,
+    revolution: IntArray,
+    v: FloatArray,
+    beta_v: FloatArray,
+    work: FloatArray,
+    c: FloatArray,
+) -> None: ...

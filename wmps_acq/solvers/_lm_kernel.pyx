@@ -249,3 +249,21 @@ def refine_one(
             for j in range(3):
                 R[i, j] = Rc[3 * i + j]
     return chi2, done, it
+
+
+def weighted_system(
+    const double[:, :] q, const double[:, :] normals, const double[:] r,
+    const double[:] scale, const long long[:] revolution, const double[:] v,
+    const double[:] beta_v, double[:, :] work, double[:] c,
+):
+    """At the points q with residuals r: the weighted centred Jacobian (``work[:, :6]``),
+    the weighted residuals (``work[:, 6]``) and the centroid c, as `lm.Rows` defines
+    them; ``work`` is scratch of shape (N, 8)."""
+    cdef double H[36]
+    cdef double g0[6]
+    cdef double[:, :] Jw = work[:, 0:6]
+    cdef double[:] z = work[:, 6]
+    cdef double[:] y = work[:, 7]
+    with nogil:
+        _whitened_chi2(r, scale, revolution, v, beta_v, z, y)
+        _normal_equations(q, normals, scale, revolution, v, beta_v, z, Jw, y, &c[0], H, g0)

@@ -28,7 +28,7 @@ from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RowWeights, row_noise
-from wmps_acq.solvers._lm_kernel import refine_one
+from wmps_acq.solvers._lm_kernel import refine_one, weighted_system
 
 #: Convergence: an accepted step that moves every receiver by less than this (mm) ends the
 #: iteration. Near the solution each step shrinks the last by a factor ~1e-3 (quadratically
@@ -164,15 +164,19 @@ class Rows:
         evaluated: tuple[FloatArray, FloatArray, FloatArray] | None = None,
     ) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
         """At one pose, sigma there: weighted Jacobian (N, 6), centroid (3,), residuals r
-        (mm) and weighted residuals z (N,) (whitened where the rows share noise).
+        (mm) and weighted residuals z (N,) (whitened where the rows share noise); compiled
+        (`_lm_kernel.weighted_system`), as `jacobian` and `RowWeights.residuals` give them.
 
         ``evaluated`` is ``evaluate(R[None], T[None])`` when the caller has it already
         (a `Fit`'s end point), which saves computing it again.
         """
         q, r, lev = self.evaluate(R[None], T[None]) if evaluated is None else evaluated
-        weights = self.weights(lev, self.sigma(lev))
-        Jw, c = self.jacobian(q, weights)
-        return Jw[0], c[0], r[0], weights.residuals(r)[0]
+        work, c = np.empty((q.shape[1], 8)), np.empty(3)
+        weighted_system(
+            q[0], self.planes.normals, r[0], *self.weights(lev, self.sigma(lev)).factors(),
+            work, c,
+        )  # fmt: skip
+        return work[:, :6], c, r[0], work[:, 6]
 
 
 def refine(
