@@ -135,11 +135,8 @@ class RowNoise:
         """The whitening of one pose as the compiled LM loop takes it, per row (N,): the
         scaling, the revolution label, ``v`` and ``beta v``."""
         n = self.scale.shape[-1]
-        return (
-            self.scale.reshape(n), self.jitter.revolution,
-            np.broadcast_to(self.v, self.scale.shape).reshape(n),
-            np.broadcast_to(self.beta_v, self.scale.shape).reshape(n),
-        )  # fmt: skip
+        v, beta_v = self.v.reshape(n), self.beta_v.reshape(n)  # (N,) or (1, N): one pose
+        return self.scale.reshape(n), self.jitter.revolution, v, beta_v
 
 
 @dataclass(frozen=True)
