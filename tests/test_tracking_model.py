@@ -17,10 +17,13 @@ from scipy.spatial.transform import Rotation
 from tests.seed_setup import TARGET_CENTRE_MM, load_seed_setup
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
+from wmps_acq.solvers.model import contract_covariance
 from wmps_acq.solvers.reference import dense_covariance
 from wmps_acq.tracking.state import (
+    POSE,
     MotionState,
     log_so3,
+    pose_update,
     predict,
     process_noise,
     rodrigues,
@@ -109,6 +112,36 @@ def test_process_noise_is_the_textbook_one() -> None:
     assert Q[0, 3] == 0.0
     # constant acceleration (white jerk): position variance q dt^5 / 20
     np.testing.assert_allclose(process_noise(dt, 2, q, q)[3, 3], q * dt**5 / 20)
+
+
+@pytest.mark.parametrize("order", [1, 3])
+def test_pose_update_is_the_kalman_update_of_the_pose_block(order: int) -> None:
+    """A measured pose (origin and rotation, covariance in the contract's parametrisation)
+    updates the state as the textbook linear Kalman update with H = [I_6 0] on the
+    reference point's pose, written out here with numpy and scipy."""
+    st = _state(order)
+    centre = np.array([40.0, -25.0, 60.0])  # the reference point, object frame
+    R_m = Rotation.from_rotvec([1e-3, -2e-3, 5e-4]).as_matrix() @ st.R
+    T_m = st.x_mm - R_m @ centre + np.array([0.1, -0.05, 0.2])
+    A = RNG.standard_normal((6, 6))
+    cov_m = A @ A.T * 1e-4 + np.eye(6) * 1e-6
+    post = pose_update(st, R_m, T_m, cov_m, centre)
+    arm = R_m @ centre
+    innovation = np.concatenate([
+        Rotation.from_matrix(R_m @ st.R.T).as_rotvec(), arm + T_m - st.x_mm
+    ])
+    P = st.cov
+    S = P[POSE, POSE] + contract_covariance(cov_m, -arm)
+    gain = P[:, POSE] @ np.linalg.inv(S)
+    delta = gain @ innovation
+    np.testing.assert_allclose(post.cov, P - gain @ P[POSE, :], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(post.cov, post.cov.T, rtol=0, atol=0)
+    np.testing.assert_allclose(
+        post.R, Rotation.from_rotvec(delta[:3]).as_matrix() @ st.R, rtol=0, atol=1e-14
+    )
+    np.testing.assert_allclose(post.x_mm, st.x_mm + delta[3:6], rtol=0, atol=1e-10)
+    np.testing.assert_allclose(post.deriv, st.deriv + delta[6:].reshape(order, 6), rtol=1e-12)
+    assert post.t_s == st.t_s
 
 
 def _planes(st: MotionState) -> tuple[PlaneSet, FloatArray]:

@@ -13,7 +13,9 @@ as its revolution's label, ``v`` and ``beta v``; rows weighed independently pass
 v = 0.
 """
 
-from libc.math cimport cos, fabs, sin, sqrt
+from libc.math cimport sqrt
+
+from wmps_acq._small_linalg cimport exp_so3, lu_solve
 
 cdef void _evaluate(
     const double[:, :] p, const double[:, :] normals, const double[:] offsets,
@@ -61,60 +63,6 @@ cdef double _whitened_chi2(
     for k in range(n):
         chi2 = chi2 + x[k] * x[k]
     return chi2
-
-
-cdef bint _solve6(double* A, double* b) noexcept nogil:
-    """Solve A x = b (6 x 6, row-major) in place (x in b) by Gaussian elimination with
-    partial pivoting, as numpy's LU solve; False when A is exactly singular."""
-    cdef Py_ssize_t i, j, k, piv
-    cdef double m, t
-    for k in range(6):
-        piv = k
-        for i in range(k + 1, 6):
-            if fabs(A[6 * i + k]) > fabs(A[6 * piv + k]):
-                piv = i
-        if A[6 * piv + k] == 0.0:
-            return False
-        if piv != k:
-            for j in range(6):
-                t = A[6 * k + j]
-                A[6 * k + j] = A[6 * piv + j]
-                A[6 * piv + j] = t
-            t = b[k]
-            b[k] = b[piv]
-            b[piv] = t
-        for i in range(k + 1, 6):
-            m = A[6 * i + k] / A[6 * k + k]
-            for j in range(k, 6):
-                A[6 * i + j] = A[6 * i + j] - m * A[6 * k + j]
-            b[i] = b[i] - m * b[k]
-    for k in range(5, -1, -1):
-        t = b[k]
-        for j in range(k + 1, 6):
-            t = t - A[6 * k + j] * b[j]
-        b[k] = t / A[6 * k + k]
-    return True
-
-
-cdef void _exp_so3(double wx, double wy, double wz, double* E) noexcept nogil:
-    """``exp([w]x)`` by Rodrigues (the series below 1e-4 rad), as `lm.exp_so3`."""
-    cdef double a2 = wx * wx + wy * wy + wz * wz, a, A, B
-    if a2 < 1e-8:
-        A = 1.0 - a2 / 6.0
-        B = 0.5 - a2 / 24.0
-    else:
-        a = sqrt(a2)
-        A = sin(a) / a
-        B = (1.0 - cos(a)) / a2
-    E[0] = 1.0 - B * (wy * wy + wz * wz)
-    E[1] = B * wx * wy - A * wz
-    E[2] = B * wx * wz + A * wy
-    E[3] = B * wx * wy + A * wz
-    E[4] = 1.0 - B * (wx * wx + wz * wz)
-    E[5] = B * wy * wz - A * wx
-    E[6] = B * wx * wz - A * wy
-    E[7] = B * wy * wz + A * wx
-    E[8] = 1.0 - B * (wx * wx + wy * wy)
 
 
 cdef void _normal_equations(
@@ -206,13 +154,13 @@ def refine_one(
                 Hd[i] = H[i]
             for i in range(6):
                 Hd[7 * i] = H[7 * i] * (1.0 + lam)
-            if not _solve6(Hd, b):
+            if not lu_solve(Hd, b, 6, 1):
                 break
             step_mm = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2]) * radius_mm + sqrt(
                 b[3] * b[3] + b[4] * b[4] + b[5] * b[5]
             )
             # The move: rotation w about the centroid c, then dt.
-            _exp_so3(b[0], b[1], b[2], E)
+            exp_so3(b[0], b[1], b[2], E)
             for i in range(3):
                 for j in range(3):
                     Rn[3 * i + j] = (

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Any, NamedTuple
 
 import numpy as np
@@ -41,7 +42,7 @@ STEP_TOL_MM = 1e-5
 ROUNDING_STEP_MM = 1e-7
 LAMBDA_MIN, LAMBDA_MAX = 1e-12, 1e12
 _MARQUARDT = np.eye(6)
-#: `Rows.jac_map` (flattened per row, slot 6 j + i) from the normal's components:
+#: `Rows._jacobian_map` (flattened per row, slot 6 j + i) from the normal's components:
 #: (a x n)_0 = a_1 n_z - a_2 n_y, (a x n)_1 = a_2 n_x - a_0 n_z, (a x n)_2 = a_0 n_y - a_1 n_x.
 _JAC_SLOTS = np.array([6, 12, 13, 1, 2, 8])
 _JAC_SOURCES = np.array([2, 1, 0, 2, 1, 0])
@@ -126,12 +127,19 @@ class Rows:
         self.sigma_theta = planes.sigma_theta_rad
         self.jitter = planes.jitter
         self.inv_n = 1.0 / n
-        # Jacobian row = [a x n_k, n_k] with a = q - c: one einsum with a constant (N, 3, 6)
-        # map (a x n = -[n]x a) and a constant (N, 6) offset.
-        self.jac_map = np.zeros((n, 3, 6))  # [k, j, i]: coefficient of a_j in (a x n_k)_i
-        self.jac_map.reshape(n, 18)[:, _JAC_SLOTS] = planes.normals[:, _JAC_SOURCES] * _JAC_SIGNS
-        self.jac_const = np.zeros((n, 6))
-        self.jac_const[:, 3:] = planes.normals
+
+    @cached_property
+    def _jacobian_map(self) -> tuple[FloatArray, FloatArray]:
+        """Jacobian row = [a x n_k, n_k] with a = q - c: one einsum with a constant (N, 3, 6)
+        map (a x n = -[n]x a) and a constant (N, 6) offset; built when a numpy Jacobian is
+        first asked for (the compiled one-start loop has its own)."""
+        normals = self.planes.normals
+        n = normals.shape[0]
+        jac_map = np.zeros((n, 3, 6))  # [k, j, i]: coefficient of a_j in (a x n_k)_i
+        jac_map.reshape(n, 18)[:, _JAC_SLOTS] = normals[:, _JAC_SOURCES] * _JAC_SIGNS
+        jac_const = np.zeros((n, 6))
+        jac_const[:, 3:] = normals
+        return jac_map, jac_const
 
     def evaluate(
         self, R: FloatArray, T: FloatArray
@@ -154,7 +162,8 @@ class Rows:
     def jacobian(self, q: FloatArray, weights: RowWeights) -> tuple[FloatArray, FloatArray]:
         """Weighted centred Jacobian (S, N, 6) and the centroid c (S, 3)."""
         c = q.sum(axis=1) * self.inv_n
-        J = np.einsum("snj,njk->snk", q - c[:, None, :], self.jac_map) + self.jac_const
+        jac_map, jac_const = self._jacobian_map
+        J = np.einsum("snj,njk->snk", q - c[:, None, :], jac_map) + jac_const
         return weights.jacobian(J), c
 
     def weighted_jacobian(

@@ -33,12 +33,13 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, replace
-from functools import cached_property, lru_cache
+from functools import cached_property
 
 import numpy as np
 
-from wmps_acq.geometry import FloatArray, IntArray
+from wmps_acq.geometry import FloatArray
 from wmps_acq.solvers.lm import exp_so3
+from wmps_acq.tracking._motion_kernel import pose_update_into, predict_into, process_noise_into
 
 #: Slices of the error state: the pose (rotation, position), then every derivative.
 THETA, X = slice(0, 3), slice(3, 6)
@@ -156,90 +157,42 @@ class MotionState:
         ])
 
 
-@lru_cache(maxsize=8)
-def _noise_exponents(order: int) -> tuple[FloatArray, FloatArray]:
-    """Powers of dt and denominators of the white-noise Q blocks of one axis."""
-    levels = np.arange(order + 1)
-    p = (2 * order + 1 - levels[:, None] - levels[None, :]).astype(np.float64)
-    fact = np.array([math.factorial(order - int(k)) for k in levels], dtype=np.float64)
-    return p, p * np.outer(fact, fact)
-
-
-@lru_cache(maxsize=8)
-def _shift_layout(order: int) -> tuple[IntArray, ...]:
-    """Flat indices, in the (6 (K+1))^2 transition matrix, of the identity blocks that
-    carry ``dt^k / k!`` (k = 1..K): ``kron(Toeplitz shift, I_6)`` without the kron."""
-    dim = 6 * (order + 1)
-    out = []
-    for k in range(1, order + 1):
-        rows = np.arange(6 * (order + 1 - k))
-        out.append(rows * dim + rows + 6 * k)
-    return tuple(out)
-
-
 def process_noise(dt: float, order: int, q_lin: float, q_rot: float) -> FloatArray:
-    """Discrete process noise over ``dt`` s: white (order+1)-th derivative, PSD q per axis."""
-    p, denominator = _noise_exponents(order)
-    block = np.power(abs(dt), p) / denominator
-    expand, rot_mask, lin_mask = _noise_layout(order)
-    # kron(block, diag(q)): the 0/1 expansion copies each entry into its 6x6 block exactly.
-    full: FloatArray = expand @ block @ expand.T
-    return full * (q_rot * rot_mask + q_lin * lin_mask)
-
-
-@lru_cache(maxsize=8)
-def _noise_layout(order: int) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """0/1 matrices of `process_noise`: the level-to-state expansion (6 (K+1), K+1) and
-    the diagonals of the 6x6 blocks that carry the rotation and the position noise."""
-    def kron(a: FloatArray, b: FloatArray) -> FloatArray:
-        return np.asarray(np.kron(a, b), dtype=np.float64)
-
-    expand = kron(np.eye(order + 1), np.ones((6, 1)))
-    rot = kron(np.ones((order + 1, order + 1)), np.diag([1.0] * 3 + [0.0] * 3))
-    return expand, rot, kron(np.ones((order + 1, order + 1)), np.eye(6)) - rot
-
-
-def _left_jacobian(w: FloatArray) -> FloatArray:
-    """`so3.left_jacobian` of one rotation vector (3,) in scalar arithmetic (hot path)."""
-    x, y, z = w.tolist()
-    a2 = x * x + y * y + z * z
-    theta = math.sqrt(a2)
-    if theta < 1e-6:
-        a, b = 0.5, 1.0 / 6.0
-    else:
-        a, b = (1 - math.cos(theta)) / theta**2, (theta - math.sin(theta)) / theta**3
-    # I + a U + b U^2 with U = [w]x, U^2 = w w^T - |w|^2 I
-    return np.array([
-        [1.0 + b * (x * x - a2), -a * z + b * x * y, a * y + b * x * z],
-        [a * z + b * x * y, 1.0 + b * (y * y - a2), -a * x + b * y * z],
-        [-a * y + b * x * z, a * x + b * y * z, 1.0 + b * (z * z - a2)],
-    ])  # fmt: skip
+    """Discrete process noise over ``dt`` s: white (order+1)-th derivative, PSD q per axis
+    (compiled with the prediction that adds it, `_motion_kernel`)."""
+    dim = 6 * (order + 1)
+    out = np.empty((dim, dim))
+    process_noise_into(dt, q_lin, q_rot, out)
+    return out
 
 
 def predict(state: MotionState, t_s: float, q_lin: float, q_rot: float) -> MotionState:
-    """The state propagated to ``t_s`` (polynomial motion), covariance grown by Q."""
-    dt = t_s - state.t_s
-    K = state.order
-    coeff = [dt ** (k + 1) / math.factorial(k + 1) for k in range(K)]  # dt^(k+1) / (k+1)!
-    # Levels move with the higher ones: d_k' = sum_{m >= k} d_m dt^(m-k) / (m-k)! (Toeplitz).
-    ones = [1.0, *coeff]
-    shift = np.array([[ones[j - i] if j >= i else 0.0 for j in range(1, K + 1)]
-                      for i in range(1, K + 1)])  # fmt: skip
-    step = np.asarray(coeff) @ state.deriv
-    E = exp_so3(step[None, :3])[0]
-    dim = 6 * (K + 1)
-    F = np.eye(dim)
-    for idx, c in zip(_shift_layout(K), coeff, strict=True):
-        F.flat[idx] = c
-    F[THETA, THETA] = E  # the rotation error turns with the step; its rate terms by J_l
-    Jl = _left_jacobian(step[:3])
-    for k, c in enumerate(coeff):
-        F[THETA, 6 * (k + 1): 6 * (k + 1) + 3] = Jl * c
-    cov = F @ state.cov @ F.T + process_noise(dt, K, q_lin, q_rot)
-    return MotionState(
-        t_s=t_s,
-        R=E @ state.R,
-        x_mm=state.x_mm + step[3:],
-        deriv=shift @ state.deriv,
-        cov=0.5 * (cov + cov.T),
+    """The state propagated to ``t_s`` (polynomial motion), covariance grown by Q.
+
+    Levels move with the higher ones, ``d_k' = sum_{m >= k} d_m dt^(m-k) / (m-k)!``;
+    the rotation error turns with the step and picks up its rate terms through the
+    left Jacobian (`_motion_kernel.predict_into`, compiled: ~30 numpy calls on
+    24 x 24 matrices otherwise).
+    """
+    R, x, deriv, cov = (
+        np.empty((3, 3)), np.empty(3), np.empty_like(state.deriv), np.empty_like(state.cov)
     )
+    predict_into(state.R, state.x_mm, state.deriv, state.cov, t_s - state.t_s, q_lin, q_rot,
+                 R, x, deriv, cov)  # fmt: skip
+    return MotionState(t_s=t_s, R=R, x_mm=x, deriv=deriv, cov=cov)
+
+
+def pose_update(state: MotionState, R_m: FloatArray, T_m: FloatArray, cov_m: FloatArray,
+                centre: FloatArray) -> MotionState:  # fmt: skip
+    """``state`` updated with a measured pose: rotation ``R_m``, object origin ``T_m`` and
+    their 6 x 6 covariance in the contract's parametrisation (`result.PoseSolution`);
+    ``centre`` is the reference point in the object frame. A linear Kalman update of
+    the pose block, the gain carrying it into the derivatives (compiled,
+    `_motion_kernel.pose_update_into`)."""
+    R, x, deriv, cov = (
+        np.empty((3, 3)), np.empty(3), np.empty_like(state.deriv), np.empty_like(state.cov)
+    )
+    if not pose_update_into(state.R, state.x_mm, state.deriv, state.cov, R_m, T_m, cov_m,
+                            centre, R, x, deriv, cov):  # fmt: skip
+        raise np.linalg.LinAlgError("singular innovation covariance of a pose update")
+    return MotionState(t_s=state.t_s, R=R, x_mm=x, deriv=deriv, cov=cov)

@@ -24,6 +24,7 @@ import numpy as np
 
 from wmps_acq.geometry import FloatArray
 from wmps_acq.solvers.model import chi2_gate
+from wmps_acq.tracking._motion_kernel import shift_chi2
 from wmps_acq.tracking.state import log_so3
 
 
@@ -66,19 +67,8 @@ class StillnessTest:
         if n < (2 if self.presumed else self.cycles):
             return False
         e, c = self._errors[:n], self._covs[:n]
-        half = n // 2
-        still = _shift(e[-1:], c[-1:], e[:-1], c[:-1]) <= self.gate and (
-            n < 4 or _shift(e[half:], c[half:], e[:half], c[:half]) <= self.gate
+        still = shift_chi2(e, c, n - 1) <= self.gate and (
+            n < 4 or shift_chi2(e, c, n // 2) <= self.gate
         )
         self.presumed &= still
         return still
-
-
-def _shift(a: FloatArray, ca: FloatArray, b: FloatArray, cb: FloatArray) -> float:
-    """Chi-square of the difference of the means of error vectors ``a`` and ``b`` (k, 6)."""
-    d = a.sum(axis=0) / len(a) - b.sum(axis=0) / len(b)  # the means (np.mean, fewer calls)
-    C = ca.sum(axis=0) / len(a) ** 2 + cb.sum(axis=0) / len(b) ** 2
-    try:
-        return float(d @ np.linalg.solve(C, d))
-    except np.linalg.LinAlgError:
-        return float("inf")

@@ -62,8 +62,8 @@ from wmps_acq.tracking.state import (
     POSE,
     MotionState,
     cross,
-    log_so3,
     motion_slice,
+    pose_update,
     predict,
 )
 from wmps_acq.tracking.stillness import StillnessTest
@@ -283,14 +283,9 @@ class Tracker:
         what the first update after the body starts to move builds on.
         """
         pred = self._predict(static.t_s)
-        R = static.R_obj2glob
-        arm = R @ self.centre
-        measured = np.concatenate([log_so3(R @ pred.R.T), arm + static.T_obj2glob_mm - pred.x_mm])
-        P = pred.cov
-        S = P[POSE, POSE] + contract_covariance(static.covariance, -arm)
-        gain = np.linalg.solve(S, P[POSE, :]).T  # P H^T S^-1 (S symmetric)
-        cov = P - gain @ P[POSE, :]
-        return replace(pred.boxplus(gain @ measured), cov=0.5 * (cov + cov.T))
+        return pose_update(
+            pred, static.R_obj2glob, static.T_obj2glob_mm, static.covariance, self.centre
+        )
 
     def _start(self, planes: PlaneSet, rows: IntArray, static_solve: StaticSolve) -> TrackResult:
         """(Re)start on one cycle (``rows``: its rows in the caller's PlaneSet)."""

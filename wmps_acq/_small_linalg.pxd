@@ -1,0 +1,65 @@
+# cython: language_level=3
+"""Small dense linear algebra in C for the compiled kernels (`*_kernel.pyx`), inline.
+
+The kernels work on 3x3 rotations and 6x6 systems per cycle, where calling LAPACK
+through numpy costs more than the arithmetic. Matrices are row-major C arrays.
+"""
+
+from libc.math cimport cos, fabs, sin, sqrt
+
+
+cdef inline bint lu_solve(double* A, double* B, Py_ssize_t n, Py_ssize_t m) noexcept nogil:
+    """``B <- A^-1 B`` in place (A n x n, B n x m) by Gaussian elimination with partial
+    pivoting, as numpy's LU solve; A is overwritten. False when A is exactly singular."""
+    cdef Py_ssize_t i, j, k, piv
+    cdef double f, t
+    for k in range(n):
+        piv = k
+        for i in range(k + 1, n):
+            if fabs(A[n * i + k]) > fabs(A[n * piv + k]):
+                piv = i
+        if A[n * piv + k] == 0.0:
+            return False
+        if piv != k:
+            for j in range(n):
+                t = A[n * k + j]
+                A[n * k + j] = A[n * piv + j]
+                A[n * piv + j] = t
+            for j in range(m):
+                t = B[m * k + j]
+                B[m * k + j] = B[m * piv + j]
+                B[m * piv + j] = t
+        for i in range(k + 1, n):
+            f = A[n * i + k] / A[n * k + k]
+            for j in range(k, n):
+                A[n * i + j] = A[n * i + j] - f * A[n * k + j]
+            for j in range(m):
+                B[m * i + j] = B[m * i + j] - f * B[m * k + j]
+    for k in range(n - 1, -1, -1):
+        for j in range(m):
+            t = B[m * k + j]
+            for i in range(k + 1, n):
+                t = t - A[n * k + i] * B[m * i + j]
+            B[m * k + j] = t / A[n * k + k]
+    return True
+
+
+cdef inline void exp_so3(double wx, double wy, double wz, double* E) noexcept nogil:
+    """``E = exp([w]x)`` (3 x 3) by Rodrigues, the series below 1e-4 rad (`lm.exp_so3`)."""
+    cdef double a2 = wx * wx + wy * wy + wz * wz, a, A, B
+    if a2 < 1e-8:
+        A = 1.0 - a2 / 6.0
+        B = 0.5 - a2 / 24.0
+    else:
+        a = sqrt(a2)
+        A = sin(a) / a
+        B = (1.0 - cos(a)) / a2
+    E[0] = 1.0 - B * (wy * wy + wz * wz)
+    E[1] = B * wx * wy - A * wz
+    E[2] = B * wx * wz + A * wy
+    E[3] = B * wx * wy + A * wz
+    E[4] = 1.0 - B * (wx * wx + wz * wz)
+    E[5] = B * wy * wz - A * wx
+    E[6] = B * wx * wz - A * wy
+    E[7] = B * wy * wz + A * wx
+    E[8] = 1.0 - B * (wx * wx + wy * wy)
