@@ -87,6 +87,34 @@ def test_compiled_weighted_system_is_the_numpy_one(shared_noise: bool) -> None:
     np.testing.assert_allclose(z, weights.residuals(r)[0], rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("shared_noise", [False, True])
+def test_compiled_fit_with_a_priori_weights_is_the_batched_loop(shared_noise: bool) -> None:
+    """`refine` of one start with the a-priori weights (the compiled fit, weighing the rows
+    itself) against the batched numpy loop from the same start, near and far; and the
+    weighted system it leaves at its end point against `Rows.weighted_jacobian` there."""
+    rows = _weighed_rows(shared_noise)
+    turns = Rotation.from_rotvec([[0.001, 0.0, 0.0], [0.3, -0.2, 0.1]])
+    R0 = turns.as_matrix() @ R_TRUE
+    T0 = T_TRUE + np.array([[0.5, 0.0, 0.0], [150.0, -80.0, 60.0]])
+    batch = refine(rows, R0, T0, radius_mm=250.0)
+    for k in range(2):
+        one = refine(rows, R0[k : k + 1], T0[k : k + 1], radius_mm=250.0)
+        assert one.converged[0]
+        assert batch.converged[k]
+        np.testing.assert_allclose(one.T[0], batch.T[k], rtol=0, atol=1e-7)
+        np.testing.assert_allclose(one.R[0], batch.R[k], rtol=0, atol=1e-10)
+        np.testing.assert_allclose(one.chi2[0], batch.chi2[k], rtol=1e-9)
+        np.testing.assert_allclose(one.weight_drift[0], batch.weight_drift[k], rtol=1e-6)
+        assert one.fan_side_ok[0] == batch.fan_side_ok[k]
+        assert one.end_system is not None
+        Jw, c, z = one.end_system
+        Jw_ref, c_ref, _, z_ref = rows.weighted_jacobian(one.R[0], one.T[0])
+        np.testing.assert_allclose(Jw, Jw_ref, rtol=1e-12, atol=1e-12 * np.abs(Jw_ref).max())
+        np.testing.assert_allclose(c, c_ref, rtol=1e-15)
+        # residuals are differences of ~4 m terms, evaluated twice: equal to ~1e-9 sigma
+        np.testing.assert_allclose(z, z_ref, rtol=0, atol=1e-9)
+
+
 @pytest.mark.parametrize("weighing", ["independent", "shared revolution noise", "raised"])
 @pytest.mark.parametrize("max_iter", [1, 2, 50])
 @pytest.mark.parametrize("lambda0", [1e-6, 1e-3, 1e2])

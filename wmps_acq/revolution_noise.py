@@ -69,7 +69,7 @@ class RevolutionJitter:
         return out
 
     @cached_property
-    def _rank_one(self) -> tuple[_Float, _Float]:
+    def rank_one(self) -> tuple[_Float, _Float]:
         """``rho`` and ``beta rho`` per row (beta of the row's revolution): pose-independent."""
         rho = self.shared_rad / self.plain_rad
         beta = _beta(np.bincount(self.revolution, weights=rho * rho).astype(np.float64))
@@ -85,7 +85,7 @@ class RevolutionJitter:
         whitened row's sign is then the opposite of ``r / sigma``'s on the fan side;
         nothing reads it (chi-square, steps and leverages are sign-blind).
         """
-        rho, beta_rho = self._rank_one
+        rho, beta_rho = self.rank_one
         return RowNoise(1.0 / (self.plain_rad * lever), rho, beta_rho, self)
 
     def inflated(self, sigma_mm: _Float, lever: _Float) -> RowNoise:
@@ -175,3 +175,16 @@ def row_noise(
     if jitter is None:
         return IndependentNoise(sigma_mm)
     return jitter.inflated(sigma_mm, lever) if raised else jitter.at(lever)
+
+
+def apriori_weighing(
+    jitter: RevolutionJitter | None, sigma_theta_rad: _Float
+) -> tuple[_Float, bool, _Int, _Float, _Float]:
+    """The a-priori weighing of rows at any pose, as the compiled fit computes it from the
+    levers: the angular sigma a lever multiplies, whether the scaling is signed
+    (`RevolutionJitter.at`: the shared part's signs move into it), the revolution labels,
+    ``v`` and ``beta v`` (pose-independent; zero where no noise is shared)."""
+    if jitter is None:
+        zero = np.zeros(sigma_theta_rad.shape[0])
+        return sigma_theta_rad, False, np.zeros(zero.shape[0], dtype=np.int64), zero, zero
+    return (jitter.plain_rad, True, jitter.revolution, *jitter.rank_one)

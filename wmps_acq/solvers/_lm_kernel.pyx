@@ -13,7 +13,7 @@ as its revolution's label, ``v`` and ``beta v``; rows weighed independently pass
 v = 0.
 """
 
-from libc.math cimport sqrt
+from libc.math cimport fabs, sqrt
 
 from wmps_acq._small_linalg cimport exp_so3, lu_solve
 
@@ -102,23 +102,26 @@ cdef void _normal_equations(
         g0[i] = -acc
 
 
-def refine_one(
+cdef struct Outcome:
+    double chi2  # with the loop's (fixed) weights, at the end point
+    bint converged
+    int iterations
+
+
+cdef Outcome _lm_loop(
     const double[:, :] p, const double[:, :] normals, const double[:] offsets,
     const double[:, :] tangents, const double[:] tangent_offsets,
     const double[:] scale, const long long[:] revolution, const double[:] v,
-    const double[:] beta_v, double[:, :] R, double[:] T, double[:, :] q, double[:] r, double[:] lev,
-    double radius_mm, int max_iter, double lambda0, double[:, :] work,
+    const double[:] beta_v, double[:, :] R, double[:] T, double[:, :] q, double[:] r,
+    double[:] lev, double radius_mm, int max_iter, double lambda0, double[:, :] work,
     double step_tol_mm, double rounding_step_mm, double lambda_min, double lambda_max,
-):
-    """Refine the pose (R, T) in place; q, r and lev receive the model at the end point.
-
-    ``work`` is scratch of shape (N, 14); the stopping and damping limits are `lm`'s. Returns ``(chi2, converged, iterations)``, chi2 with the fixed weights
-    passed.
-    """
+) noexcept nogil:
+    """The iteration from (R, T), where q, r and lev hold the model already; all updated
+    in place to the end point. ``work`` (N, 14): scratch."""
     cdef Py_ssize_t i, j
-    cdef int it = 0
-    cdef bint done = False
-    cdef double lam = lambda0, chi2, chi2n, step_mm
+    cdef int it
+    cdef Outcome out
+    cdef double lam = lambda0, chi2n, step_mm
     cdef double c[3]
     cdef double Rc[9]
     cdef double Tc[3]
@@ -137,66 +140,161 @@ def refine_one(
     cdef double[:] rn = work[:, 9]
     cdef double[:] levn = work[:, 10]
     cdef double[:, :] qn = work[:, 11:14]
+    out.converged = False
+    out.iterations = 0
+    for i in range(3):
+        Tc[i] = T[i]
+        for j in range(3):
+            Rc[3 * i + j] = R[i, j]
+    out.chi2 = _whitened_chi2(r, scale, revolution, v, beta_v, rw, y)
+    for it in range(1, max_iter + 1):
+        out.iterations = it
+        if fresh:  # a rejected step leaves the point, so its normal equations, unchanged
+            _normal_equations(q, normals, scale, revolution, v, beta_v, rw, Jw, y, c, H, g0)
+            fresh = False
+        for i in range(6):
+            b[i] = g0[i]
+        for i in range(36):
+            Hd[i] = H[i]
+        for i in range(6):
+            Hd[7 * i] = H[7 * i] * (1.0 + lam)
+        if not lu_solve(Hd, b, 6, 1):
+            break
+        step_mm = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2]) * radius_mm + sqrt(
+            b[3] * b[3] + b[4] * b[4] + b[5] * b[5]
+        )
+        # The move: rotation w about the centroid c, then dt.
+        exp_so3(b[0], b[1], b[2], E)
+        for i in range(3):
+            for j in range(3):
+                Rn[3 * i + j] = (
+                    E[3 * i] * Rc[j] + E[3 * i + 1] * Rc[3 + j] + E[3 * i + 2] * Rc[6 + j]
+                )
+            Tn[i] = (
+                E[3 * i] * (Tc[0] - c[0]) + E[3 * i + 1] * (Tc[1] - c[1])
+                + E[3 * i + 2] * (Tc[2] - c[2]) + c[i] + b[3 + i]
+            )
+        _evaluate(p, normals, offsets, tangents, tangent_offsets, Rn, Tn, qn, rn, levn)
+        chi2n = _whitened_chi2(rn, scale, revolution, v, beta_v, rwn, y)
+        if chi2n <= out.chi2 * (1.0 + 1e-12) + 1e-30:
+            for i in range(9):
+                Rc[i] = Rn[i]
+            for i in range(3):
+                Tc[i] = Tn[i]
+            q[:, :] = qn
+            r[:] = rn
+            lev[:] = levn
+            rw[:] = rwn
+            out.chi2 = chi2n
+            fresh = True
+            lam = max(lam * 0.1, lambda_min)
+            if step_mm < step_tol_mm:
+                out.converged = True
+                break
+        elif step_mm < rounding_step_mm:
+            out.converged = True
+            break
+        else:
+            lam = min(lam * 10.0, lambda_max)
+    for i in range(3):
+        T[i] = Tc[i]
+        for j in range(3):
+            R[i, j] = Rc[3 * i + j]
+    return out
+
+
+cdef void _apriori_scale(
+    const double[:] lev, const double[:] own, bint signed, double[:] scale
+) noexcept nogil:
+    """The a-priori row scaling at levers lev: ``1 / (own lev)`` where the rows share
+    revolution noise (`RevolutionJitter.at`, signed), else ``1 / (sigma |lev|)``."""
+    cdef Py_ssize_t k
+    for k in range(lev.shape[0]):
+        scale[k] = 1.0 / (own[k] * (lev[k] if signed else fabs(lev[k])))
+
+
+def refine_one(
+    const double[:, :] p, const double[:, :] normals, const double[:] offsets,
+    const double[:, :] tangents, const double[:] tangent_offsets,
+    const double[:] scale, const long long[:] revolution, const double[:] v,
+    const double[:] beta_v, double[:, :] R, double[:] T, double[:, :] q, double[:] r,
+    double[:] lev, double radius_mm, int max_iter, double lambda0, double[:, :] work,
+    double step_tol_mm, double rounding_step_mm, double lambda_min, double lambda_max,
+):
+    """Refine the pose (R, T) in place with the rows weighed as given (scale, v, beta v);
+    q, r and lev receive the model at the end point.
+
+    ``work`` is scratch of shape (N, 14); the stopping and damping limits are `lm`'s.
+    Returns ``(chi2, converged, iterations)``, chi2 with the fixed weights passed.
+    """
+    cdef Outcome out
+    cdef double Rc[9]
+    cdef double Tc[3]
+    cdef Py_ssize_t i, j
     with nogil:
         for i in range(3):
             Tc[i] = T[i]
             for j in range(3):
                 Rc[3 * i + j] = R[i, j]
         _evaluate(p, normals, offsets, tangents, tangent_offsets, Rc, Tc, q, r, lev)
-        chi2 = _whitened_chi2(r, scale, revolution, v, beta_v, rw, y)
-        for it in range(1, max_iter + 1):
-            if fresh:  # a rejected step leaves the point, so its normal equations, unchanged
-                _normal_equations(q, normals, scale, revolution, v, beta_v, rw, Jw, y, c, H, g0)
-                fresh = False
-            for i in range(6):
-                b[i] = g0[i]
-            for i in range(36):
-                Hd[i] = H[i]
-            for i in range(6):
-                Hd[7 * i] = H[7 * i] * (1.0 + lam)
-            if not lu_solve(Hd, b, 6, 1):
-                break
-            step_mm = sqrt(b[0] * b[0] + b[1] * b[1] + b[2] * b[2]) * radius_mm + sqrt(
-                b[3] * b[3] + b[4] * b[4] + b[5] * b[5]
-            )
-            # The move: rotation w about the centroid c, then dt.
-            exp_so3(b[0], b[1], b[2], E)
-            for i in range(3):
-                for j in range(3):
-                    Rn[3 * i + j] = (
-                        E[3 * i] * Rc[j] + E[3 * i + 1] * Rc[3 + j] + E[3 * i + 2] * Rc[6 + j]
-                    )
-                Tn[i] = (
-                    E[3 * i] * (Tc[0] - c[0]) + E[3 * i + 1] * (Tc[1] - c[1])
-                    + E[3 * i + 2] * (Tc[2] - c[2]) + c[i] + b[3 + i]
-                )
-            _evaluate(p, normals, offsets, tangents, tangent_offsets, Rn, Tn, qn, rn, levn)
-            chi2n = _whitened_chi2(rn, scale, revolution, v, beta_v, rwn, y)
-            if chi2n <= chi2 * (1.0 + 1e-12) + 1e-30:
-                for i in range(9):
-                    Rc[i] = Rn[i]
-                for i in range(3):
-                    Tc[i] = Tn[i]
-                q[:, :] = qn
-                r[:] = rn
-                lev[:] = levn
-                rw[:] = rwn
-                chi2 = chi2n
-                fresh = True
-                lam = max(lam * 0.1, lambda_min)
-                if step_mm < step_tol_mm:
-                    done = True
-                    break
-            elif step_mm < rounding_step_mm:
-                done = True
-                break
-            else:
-                lam = min(lam * 10.0, lambda_max)
+        out = _lm_loop(
+            p, normals, offsets, tangents, tangent_offsets, scale, revolution, v, beta_v,
+            R, T, q, r, lev, radius_mm, max_iter, lambda0, work,
+            step_tol_mm, rounding_step_mm, lambda_min, lambda_max,
+        )
+    return out.chi2, out.converged, out.iterations
+
+
+def fit_one(
+    const double[:, :] p, const double[:, :] normals, const double[:] offsets,
+    const double[:, :] tangents, const double[:] tangent_offsets,
+    const double[:] own, bint signed, const long long[:] revolution, const double[:] v,
+    const double[:] beta_v, double[:, :] R, double[:] T, double[:, :] q, double[:] r,
+    double[:] lev, double radius_mm, int max_iter, double lambda0, double[:, :] work,
+    double[:] c, double step_tol_mm, double rounding_step_mm, double lambda_min,
+    double lambda_max,
+):
+    """`refine_one` with the a-priori weights, which it computes itself: fixed at the start
+    for the iteration (``own``, ``signed``: `_apriori_scale`; v and beta v are
+    pose-independent), and at the end point for the weighted system there, which it
+    leaves in ``work[:, :6]`` (Jacobian), ``work[:, 6]`` (residuals) and c (centroid).
+
+    ``work``: (N, 16). Returns ``(chi2, converged, iterations, weight drift (max |sigma_end
+    / sigma_start - 1|), every crossing on its fan's side)``.
+    """
+    cdef Py_ssize_t n = p.shape[0], i, j, k
+    cdef Outcome out
+    cdef double Rc[9]
+    cdef double Tc[3]
+    cdef double H[36]
+    cdef double g0[6]
+    cdef double drift = 0.0
+    cdef bint fan_side = True
+    cdef double[:] scale = work[:, 14]
+    cdef double[:] lev_start = work[:, 15]
+    with nogil:
         for i in range(3):
-            T[i] = Tc[i]
+            Tc[i] = T[i]
             for j in range(3):
-                R[i, j] = Rc[3 * i + j]
-    return chi2, done, it
+                Rc[3 * i + j] = R[i, j]
+        _evaluate(p, normals, offsets, tangents, tangent_offsets, Rc, Tc, q, r, lev)
+        _apriori_scale(lev, own, signed, scale)
+        lev_start[:] = lev
+        out = _lm_loop(
+            p, normals, offsets, tangents, tangent_offsets, scale, revolution, v, beta_v,
+            R, T, q, r, lev, radius_mm, max_iter, lambda0, work[:, 0:14],
+            step_tol_mm, rounding_step_mm, lambda_min, lambda_max,
+        )
+        for k in range(n):
+            drift = max(drift, fabs(fabs(lev[k]) / fabs(lev_start[k]) - 1.0))
+            fan_side = fan_side and lev[k] < 0.0
+        _apriori_scale(lev, own, signed, scale)
+        _whitened_chi2(r, scale, revolution, v, beta_v, work[:, 6], work[:, 7])
+        _normal_equations(
+            q, normals, scale, revolution, v, beta_v, work[:, 6], work[:, 0:6], work[:, 7],
+            &c[0], H, g0,
+        )
+    return out.chi2, out.converged, out.iterations, drift, fan_side
 
 
 def weighted_system(

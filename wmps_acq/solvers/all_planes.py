@@ -167,13 +167,19 @@ class _Problem:
         R: FloatArray,
         T: FloatArray,
         iterations: int,
-        evaluated: tuple[FloatArray, FloatArray, FloatArray] | None = None,
+        fit: Fit | None = None,
     ) -> PoseSolution | Insufficient:
         """The PoseSolution at (R, T), or Insufficient when the pose is underdetermined.
 
-        ``evaluated``: ``rows.evaluate`` at (R, T) if the caller has it (see `finish_fit`).
+        ``fit``: the one-start fit that ended at (R, T), whose model and weighted system
+        there are reused (see `finish_fit`).
         """
-        Jw, c, r, z = self.rows.weighted_jacobian(R, T, evaluated)
+        if fit is not None and fit.end_system is not None:
+            Jw, c, z = fit.end_system
+            r = fit.r[0]
+        else:
+            evaluated = None if fit is None else (fit.q, fit.r, fit.lever)
+            Jw, c, r, z = self.rows.weighted_jacobian(R, T, evaluated)
         info = information(Jw, c - T, self.radius)
         if not info.condition <= self.max_condition:
             return Insufficient(
@@ -190,8 +196,8 @@ class _Problem:
         )
 
     def finish_fit(self, fit: Fit) -> PoseSolution | Insufficient:
-        """`finish` at the end point of a one-start fit, reusing the model evaluated there."""
-        return self.finish(fit.R[0], fit.T[0], fit.iterations, (fit.q, fit.r, fit.lever))
+        """`finish` at the end point of a one-start fit, reusing what it computed there."""
+        return self.finish(fit.R[0], fit.T[0], fit.iterations, fit)
 
     def worst_deleted_z(self) -> float:
         """The largest leave-one-out residual |r / (s (1 - h))| (sigma) at the last pose

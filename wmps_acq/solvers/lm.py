@@ -28,8 +28,8 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.revolution_noise import RowWeights, row_noise
-from wmps_acq.solvers._lm_kernel import refine_one, weighted_system
+from wmps_acq.revolution_noise import RowWeights, apriori_weighing, row_noise
+from wmps_acq.solvers._lm_kernel import fit_one, refine_one, weighted_system
 
 #: Convergence: an accepted step that moves every receiver by less than this (mm) ends the
 #: iteration. Near the solution each step shrinks the last by a factor ~1e-3 (quadratically
@@ -103,6 +103,10 @@ class Fit:
     q: FloatArray
     r: FloatArray
     lever: FloatArray
+    #: One start with the a-priori weights (the hot path): the weighted centred Jacobian
+    #: (N, 6), the centroid (3,) and the weighted residuals (N,) at the end point, weighed
+    #: there (`Rows.weighted_jacobian`'s), which the covariance takes.
+    end_system: tuple[FloatArray, FloatArray, FloatArray] | None = None
 
 
 class Rows:
@@ -154,6 +158,12 @@ class Rows:
         out: FloatArray = self.sigma_theta * np.abs(lever)
         return out
 
+    @cached_property
+    def apriori(self) -> tuple[FloatArray, bool, NDArray[np.int64], FloatArray, FloatArray]:
+        """The rows' a-priori weighing at any pose, for the compiled fit
+        (`revolution_noise.apriori_weighing`)."""
+        return apriori_weighing(self.jitter, self.sigma_theta)
+
     def weights(self, lever: FloatArray, s: FloatArray, *, raised: bool = False) -> RowWeights:
         """How the rows at ``lever`` with sigmas ``s`` are weighed (``raised``: above the
         a-priori ones): whitened where they share a revolution's noise, else by s."""
@@ -204,6 +214,8 @@ def refine(
     ``sigma`` (N,) or (S, N) replaces the a-priori sigma at the starts (the robust
     path passes sigma inflated by its loss weights).
     """
+    if R0.shape[0] == 1 and sigma is None:
+        return _fit_one(rows, R0[0], T0[0], radius_mm, max_iter, lambda0)
     R, T = R0.copy(), T0.copy()
     q, r, lev = rows.evaluate(R, T)
     s_start = rows.sigma(lev)
@@ -264,9 +276,31 @@ def _refine_batch(start: Start, radius_mm: float, max_iter: int, lambda0: float)
     return Fit(R, T, chi2, done, np.all(lev < 0.0, axis=1), drift, it, q, r, lev)
 
 
+def _fit_one(
+    rows: Rows, R0: FloatArray, T0: FloatArray, radius_mm: float, max_iter: int, lambda0: float
+) -> Fit:
+    """`refine` for one start with the a-priori weights (the hot path): the batched loop's
+    iteration for that start, compiled with its weights and the weighted system at the
+    end point (`_lm_kernel.fit_one`), the same to rounding (the tests compare them)."""
+    planes, n = rows.planes, rows.p.shape[0]
+    R, T = R0.copy(), T0.copy()
+    q, r, lev = np.empty((1, n, 3)), np.empty((1, n)), np.empty((1, n))
+    work, c = np.empty((n, 16)), np.empty(3)
+    chi2, done, it, drift, fan_side = fit_one(
+        rows.p, planes.normals, planes.offsets, planes.tangents, rows.const[:, 1],
+        *rows.apriori, R, T, q[0], r[0], lev[0], radius_mm, max_iter, lambda0, work, c,
+        STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
+    )  # fmt: skip
+    return Fit(
+        R[None], T[None], np.array([chi2]), np.array([done]), np.array([fan_side]),
+        np.array([drift]), it, q, r, lev, (work[:, :6], c, work[:, 6]),
+    )  # fmt: skip
+
+
 def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -> Fit:
-    """`refine` for one start (the hot path): the batched loop's iteration for that start,
-    compiled (`_lm_kernel.refine_one`), the same to rounding (the tests compare them)."""
+    """`refine` for one start with given weights (robust IRLS's): the batched loop's
+    iteration for that start, compiled (`_lm_kernel.refine_one`), the same to rounding
+    (the tests compare them)."""
     rows = start.rows
     planes, n = rows.planes, rows.p.shape[0]
     R, T = start.R[0].copy(), start.T[0].copy()
