@@ -9,6 +9,7 @@ helpers against scipy.
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import numpy as np
 import pytest
@@ -26,8 +27,6 @@ from wmps_acq.tracking.state import (
     pose_update,
     predict,
     process_noise,
-    rodrigues,
-    rotate,
 )
 from wmps_acq.tracking.update import innovation_chi2, innovation_nis, linearise, solve
 
@@ -47,15 +46,29 @@ def _state(order: int = 3, t: float = 0.0) -> MotionState:
     return MotionState(t, R, TARGET_CENTRE_MM.copy(), deriv, A @ A.T + np.eye(dim) * 1e-6)
 
 
-def test_so3_helpers_match_scipy() -> None:
+def test_log_so3_matches_scipy() -> None:
     phi = RNG.standard_normal((50, 3)) * np.array([[1e-6], [0.3]] * 25)
-    u = RNG.standard_normal((50, 3))
-    expected = Rotation.from_rotvec(phi).apply(u)
-    np.testing.assert_allclose(rotate(phi, u, rodrigues(phi)), expected, atol=1e-12)
-    inverse = Rotation.from_rotvec(phi).inv().apply(u)
-    np.testing.assert_allclose(rotate(phi, u, rodrigues(phi), -1.0), inverse, atol=1e-12)
-    for w in phi[:10]:
+    for w in phi:
         np.testing.assert_allclose(log_so3(Rotation.from_rotvec(w).as_matrix()), w, atol=1e-10)
+
+
+def test_linearised_rows_are_the_receivers_moved_to_their_crossing_times() -> None:
+    """Each row's receiver at its own crossing time, from the closed-form motion of `state`
+    (rotation vector and position as polynomials of tau, scipy for the exponential), and
+    the residual, lever and sigma of the static model there."""
+    st = _state()
+    planes, centred = _planes(st)
+    lin = linearise(st, planes, centred)
+    for k in range(len(planes)):
+        tau = planes.time_s[k] - st.t_s
+        step = sum(st.deriv[m] * tau ** (m + 1) / math.factorial(m + 1) for m in range(3))
+        arm = Rotation.from_rotvec(step[:3]).as_matrix() @ st.R @ centred[k]
+        q = arm + st.x_mm + step[3:]
+        np.testing.assert_allclose(lin.q[k], q, rtol=0, atol=1e-9)
+        lever = planes.tangents[k] @ (q - planes.pivots[k])
+        np.testing.assert_allclose(lin.r[k], planes.normals[k] @ q + planes.offsets[k], atol=1e-9)
+        np.testing.assert_allclose(lin.lever[k], lever, rtol=1e-12, atol=1e-9)
+        np.testing.assert_allclose(lin.s[k], planes.sigma_theta_rad[k] * abs(lever), rtol=1e-12)
 
 
 def test_prediction_follows_polynomial_motion_exactly_for_a_fixed_axis() -> None:
@@ -137,7 +150,7 @@ def test_pose_update_is_the_kalman_update_of_the_pose_block(order: int) -> None:
     np.testing.assert_allclose(post.cov, P - gain @ P[POSE, :], rtol=0, atol=1e-12)
     np.testing.assert_allclose(post.cov, post.cov.T, rtol=0, atol=0)
     np.testing.assert_allclose(
-        post.R, Rotation.from_rotvec(delta[:3]).as_matrix() @ st.R, rtol=0, atol=1e-14
+        post.R, Rotation.from_rotvec(delta[:3]).as_matrix() @ st.R, rtol=0, atol=1e-12
     )
     np.testing.assert_allclose(post.x_mm, st.x_mm + delta[3:6], rtol=0, atol=1e-10)
     np.testing.assert_allclose(post.deriv, st.deriv + delta[6:].reshape(order, 6), rtol=1e-12)

@@ -31,3 +31,21 @@ def pose_update_into(
     cov_out: FloatArray,
 ) -> bool: ...
 def shift_chi2(errors: FloatArray, covs: FloatArray, split: int) -> float: ...
+def linearise_into(
+    time_s: FloatArray,
+    t_s: float,
+    deriv: FloatArray,
+    R: FloatArray,
+    x: FloatArray,
+    p_centred: FloatArray,
+    normals: FloatArray,
+    offsets: FloatArray,
+    tangents: FloatArray,
+    pivots: FloatArray,
+    sigma_theta_rad: FloatArray,
+    q: FloatArray,
+    r: FloatArray,
+    s: FloatArray,
+    lev: FloatArray,
+    J: FloatArray,
+) -> None: ...

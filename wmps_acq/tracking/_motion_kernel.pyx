@@ -296,3 +296,83 @@ def shift_chi2(const double[:, :] errors, const double[:, :, :] covs, Py_ssize_t
         for i in range(6):
             chi2 = chi2 + d[i] * x[i]
     return chi2 if ok else float("inf")
+
+
+def linearise_into(
+    const double[:] time_s, double t_s, const double[:, :] deriv, const double[:, :] R,
+    const double[:] x, const double[:, :] p_centred, const double[:, :] normals,
+    const double[:] offsets, const double[:, :] tangents, const double[:, :] pivots,
+    const double[:] sigma_theta_rad,
+    double[:, :] q, double[:] r, double[:] s, double[:] lev, double[:, :] J,
+):
+    """`update.linearise`: every row's receiver at its crossing time (the state's
+    polynomial motion from ``t_s``), its residual, a-priori sigma and lever, and its
+    Jacobian row over the error state (the formulas of `update`'s module docstring)."""
+    cdef Py_ssize_t n = time_s.shape[0], K = deriv.shape[0], k, m, i
+    cdef double coeff[MAX_ORDER]
+    cdef double step[6]
+    cdef double u[3]
+    cdef double pu[3]
+    cdef double ppu[3]
+    cdef double arm[3]
+    cdef double g[3]
+    cdef double pg[3]
+    cdef double ppg[3]
+    cdef double rate[6]
+    cdef double nk[3]
+    cdef double tau, acc, a2, a, c1, c2
+    if K > MAX_ORDER:
+        raise ValueError(f"at most {MAX_ORDER} derivative levels, not {K}")
+    with nogil:
+        for k in range(n):
+            tau = time_s[k] - t_s
+            acc = 1.0
+            for m in range(K):
+                acc = acc * tau / (m + 1)  # tau^(m+1) / (m+1)!
+                coeff[m] = acc
+            for i in range(6):
+                acc = 0.0
+                for m in range(K):
+                    acc = acc + coeff[m] * deriv[m, i]
+                step[i] = acc
+            # Rodrigues coefficients of phi = step[:3] (the series below 1e-4 rad).
+            a2 = step[0] * step[0] + step[1] * step[1] + step[2] * step[2]
+            a = sqrt(a2)
+            if a < 1e-4:
+                c1 = 1.0 - a2 / 6.0
+                c2 = 0.5 - a2 / 24.0
+            else:
+                c1 = sin(a) / a
+                c2 = (1.0 - cos(a)) / a2
+            for i in range(3):
+                u[i] = R[i, 0] * p_centred[k, 0] + R[i, 1] * p_centred[k, 1] + R[i, 2] * p_centred[k, 2]
+            _cross(step, u, pu)
+            _cross(step, pu, ppu)
+            for i in range(3):
+                arm[i] = u[i] + c1 * pu[i] + c2 * ppu[i]  # Exp(phi) R (p - c)
+                q[k, i] = arm[i] + x[i] + step[3 + i]
+            r[k] = normals[k, 0] * q[k, 0] + normals[k, 1] * q[k, 1] + normals[k, 2] * q[k, 2] + offsets[k]
+            lev[k] = (
+                tangents[k, 0] * (q[k, 0] - pivots[k, 0]) + tangents[k, 1] * (q[k, 1] - pivots[k, 1])
+                + tangents[k, 2] * (q[k, 2] - pivots[k, 2])
+            )
+            s[k] = sigma_theta_rad[k] * fabs(lev[k])
+            for i in range(3):
+                nk[i] = normals[k, i]
+            _cross(arm, nk, g)
+            _cross(step, g, pg)
+            _cross(step, pg, ppg)
+            for i in range(3):
+                J[k, i] = g[i] - c1 * pg[i] + c2 * ppg[i]  # Exp(phi)^T g
+                J[k, 3 + i] = normals[k, i]
+                rate[i] = g[i] - 0.5 * pg[i]  # J_l(phi)^T g to first order
+                rate[3 + i] = normals[k, i]
+            for m in range(K):
+                for i in range(6):
+                    J[k, 6 + 6 * m + i] = coeff[m] * rate[i]
+
+
+cdef inline void _cross(const double* a, const double* b, double* out) noexcept nogil:
+    out[0] = a[1] * b[2] - a[2] * b[1]
+    out[1] = a[2] * b[0] - a[0] * b[2]
+    out[2] = a[0] * b[1] - a[1] * b[0]

@@ -61,37 +61,6 @@ def cross(a: FloatArray, b: FloatArray) -> FloatArray:
     return out
 
 
-def rodrigues(phi: FloatArray) -> tuple[FloatArray, FloatArray]:
-    """``sin(a)/a`` and ``(1 - cos(a))/a^2`` of the angles ``a = |phi|`` (any leading shape)."""
-    a2 = np.sum(phi * phi, axis=-1)
-    a = np.sqrt(a2)
-    small = a < 1e-4
-    if small.all():  # a body at rest: the series only (the same values, fewer numpy calls)
-        return 1.0 - a2 / 6.0, 0.5 - a2 / 24.0
-    safe = np.where(small, 1.0, a)
-    c1 = np.where(small, 1.0 - a2 / 6.0, np.sin(safe) / safe)
-    c2 = np.where(small, 0.5 - a2 / 24.0, (1.0 - np.cos(safe)) / (safe * safe))
-    return c1, c2
-
-
-def rotate(
-    phi: FloatArray,
-    u: FloatArray,
-    coefficients: tuple[FloatArray, FloatArray],
-    sign: float = 1.0,
-    pu: FloatArray | None = None,
-) -> FloatArray:
-    """``Exp(sign phi) u`` row by row (Rodrigues on vectors): phi, u (N, 3).
-
-    ``coefficients`` is ``rodrigues(phi)``, shared by both signs; ``pu`` is
-    ``cross(phi, u)`` if the caller has it.
-    """
-    c1, c2 = coefficients
-    pu = cross(phi, u) if pu is None else pu
-    out: FloatArray = u + (sign * c1)[:, None] * pu + c2[:, None] * cross(phi, pu)
-    return out
-
-
 def log_so3(R: FloatArray) -> FloatArray:
     """Rotation vector of a rotation matrix with angle below pi (3,)."""
     wx, wy, wz = 0.5 * (R[2, 1] - R[1, 2]), 0.5 * (R[0, 2] - R[2, 0]), 0.5 * (R[1, 0] - R[0, 1])
@@ -99,13 +68,6 @@ def log_so3(R: FloatArray) -> FloatArray:
     angle = math.atan2(s, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0))
     k = angle / s if s > 1e-12 else 1.0
     return np.array([k * wx, k * wy, k * wz])
-
-
-def taylor(tau: FloatArray, order: int) -> FloatArray:
-    """Coefficients ``tau^(k+1) / (k+1)!`` (N, order) of the derivatives at offsets tau."""
-    steps = tau[:, None] / np.arange(1, order + 1, dtype=np.float64)
-    out: FloatArray = np.cumprod(steps, axis=1, dtype=np.float64)
-    return out
 
 
 @dataclass(frozen=True)

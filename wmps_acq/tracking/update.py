@@ -31,8 +31,8 @@ from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter, RowWeights, row_noise
-from wmps_acq.solvers.model import lever, residuals
-from wmps_acq.tracking.state import MotionState, cross, rodrigues, rotate, taylor
+from wmps_acq.tracking._motion_kernel import linearise_into
+from wmps_acq.tracking.state import MotionState
 
 #: An update step that moves every receiver by less than this (mm) ends the iteration: the
 #: next would be ~1e-3 of it (Gauss-Newton near a nearly linear optimum), far below noise.
@@ -93,24 +93,16 @@ class Linearised:
 
 
 def linearise(state: MotionState, planes: PlaneSet, p_centred: FloatArray) -> Linearised:
-    """The rows of ``planes`` at ``state``; ``p_centred`` (N, 3) is each row's ``p - c``."""
-    coeff = taylor(planes.time_s - state.t_s, state.order)  # (N, K)
-    step = coeff @ state.deriv  # (N, 6): rotation vector and displacement since t
-    phi = step[:, :3]
-    rod = rodrigues(phi)
-    arm = rotate(phi, p_centred @ state.R.T, rod)
-    q = arm + state.x_mm + step[:, 3:]
-    lev = lever(planes, q)
-    n = planes.normals
-    g = cross(arm, n)
-    pg = cross(phi, g)
-    rate = np.concatenate([g - 0.5 * pg, n], axis=1)  # [J_l(phi)^T g, n]
-    J = np.empty((len(q), 6 * (state.order + 1)))
-    J[:, 0:3] = rotate(phi, g, rod, -1.0, pg)  # Exp(phi)^T g
-    J[:, 3:6] = n
-    J[:, 6:] = (coeff[:, :, None] * rate[:, None, :]).reshape(len(q), -1)
-    s = planes.sigma_theta_rad * np.abs(lev)
-    return Linearised(q, residuals(planes, q), s, lev, J, planes.jitter)
+    """The rows of ``planes`` at ``state``; ``p_centred`` (N, 3) is each row's ``p - c``
+    (compiled, `_motion_kernel.linearise_into`: ~20 numpy calls per cycle otherwise)."""
+    n = len(planes)
+    q, J = np.empty((n, 3)), np.empty((n, state.cov.shape[0]))
+    r, s, lev = np.empty((3, n))
+    linearise_into(
+        planes.time_s, state.t_s, state.deriv, state.R, state.x_mm, p_centred, planes.normals,
+        planes.offsets, planes.tangents, planes.pivots, planes.sigma_theta_rad, q, r, s, lev, J,
+    )  # fmt: skip
+    return Linearised(q, r, s, lev, J, planes.jitter)
 
 
 def innovation_chi2(lin: Linearised, cov: FloatArray) -> FloatArray:
