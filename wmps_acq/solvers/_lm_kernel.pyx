@@ -35,6 +35,23 @@ cdef void _evaluate(
         )
 
 
+cdef void _evaluate_pose(
+    const double[:, :] p, const double[:, :] normals, const double[:] offsets,
+    const double[:, :] tangents, const double[:] tangent_offsets,
+    const double[:, :] R, const double[:] T,
+    double[:, :] q, double[:] r, double[:] lev,
+) noexcept nogil:
+    """`_evaluate` at a pose given as arrays."""
+    cdef double Rc[9]
+    cdef double Tc[3]
+    cdef Py_ssize_t i, j
+    for i in range(3):
+        Tc[i] = T[i]
+        for j in range(3):
+            Rc[3 * i + j] = R[i, j]
+    _evaluate(p, normals, offsets, tangents, tangent_offsets, Rc, Tc, q, r, lev)
+
+
 cdef void _whiten(
     double[:] x, const long long[:] revolution, const double[:] v, const double[:] beta_v,
     double[:] y,
@@ -228,15 +245,8 @@ def refine_one(
     Returns ``(chi2, converged, iterations)``, chi2 with the fixed weights passed.
     """
     cdef Outcome out
-    cdef double Rc[9]
-    cdef double Tc[3]
-    cdef Py_ssize_t i, j
     with nogil:
-        for i in range(3):
-            Tc[i] = T[i]
-            for j in range(3):
-                Rc[3 * i + j] = R[i, j]
-        _evaluate(p, normals, offsets, tangents, tangent_offsets, Rc, Tc, q, r, lev)
+        _evaluate_pose(p, normals, offsets, tangents, tangent_offsets, R, T, q, r, lev)
         out = _lm_loop(
             p, normals, offsets, tangents, tangent_offsets, scale, revolution, v, beta_v,
             R, T, q, r, lev, radius_mm, max_iter, lambda0, work,
@@ -262,10 +272,8 @@ def fit_one(
     ``work``: (N, 16). Returns ``(chi2, converged, iterations, weight drift (max |sigma_end
     / sigma_start - 1|), every crossing on its fan's side)``.
     """
-    cdef Py_ssize_t n = p.shape[0], i, j, k
+    cdef Py_ssize_t n = p.shape[0], k
     cdef Outcome out
-    cdef double Rc[9]
-    cdef double Tc[3]
     cdef double H[36]
     cdef double g0[6]
     cdef double drift = 0.0
@@ -273,11 +281,7 @@ def fit_one(
     cdef double[:] scale = work[:, 14]
     cdef double[:] lev_start = work[:, 15]
     with nogil:
-        for i in range(3):
-            Tc[i] = T[i]
-            for j in range(3):
-                Rc[3 * i + j] = R[i, j]
-        _evaluate(p, normals, offsets, tangents, tangent_offsets, Rc, Tc, q, r, lev)
+        _evaluate_pose(p, normals, offsets, tangents, tangent_offsets, R, T, q, r, lev)
         _apriori_scale(lev, own, signed, scale)
         lev_start[:] = lev
         out = _lm_loop(

@@ -134,16 +134,25 @@ def predict_into(
                         acc = acc + FP[D * i + c] * f
                 cov_out[i, j] = cov_out[i, j] + acc
         _symmetrise(cov_out)
-        for i in range(3):
-            for j in range(3):
-                R_out[i, j] = E[3 * i] * R[0, j] + E[3 * i + 1] * R[1, j] + E[3 * i + 2] * R[2, j]
-            x_out[i] = x[i] + step[3 + i]
+        _turned_and_moved(E, R, x, &step[3], R_out, x_out)
         for i in range(K):
             for j in range(6):
                 acc = 0.0
                 for k in range(i, K):
                     acc = acc + ones[k - i] * deriv[k, j]
                 deriv_out[i, j] = acc
+
+
+cdef void _turned_and_moved(
+    const double* E, const double[:, :] R, const double[:] x, const double* dx,
+    double[:, :] R_out, double[:] x_out,
+) noexcept nogil:
+    """``R_out = E R``, ``x_out = x + dx``: a pose moved by a step."""
+    cdef Py_ssize_t i, j
+    for i in range(3):
+        for j in range(3):
+            R_out[i, j] = E[3 * i] * R[0, j] + E[3 * i + 1] * R[1, j] + E[3 * i + 2] * R[2, j]
+        x_out[i] = x[i] + dx[i]
 
 
 cdef void _symmetrise(double[:, :] M) noexcept nogil:
@@ -258,10 +267,7 @@ cdef bint _pose_update(
             cov_out[i, j] = acc
     _symmetrise(cov_out)
     exp_so3(delta[0], delta[1], delta[2], E)
-    for i in range(3):
-        for j in range(3):
-            R_out[i, j] = E[3 * i] * R[0, j] + E[3 * i + 1] * R[1, j] + E[3 * i + 2] * R[2, j]
-        x_out[i] = x[i] + delta[3 + i]
+    _turned_and_moved(E, R, x, &delta[3], R_out, x_out)
     for i in range(K):
         for j in range(6):
             deriv_out[i, j] = deriv[i, j] + delta[6 + 6 * i + j]
