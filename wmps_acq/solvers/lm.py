@@ -1,9 +1,11 @@
-"""Vectorised Levenberg–Marquardt on SO(3) x R^3: the hot path of the all-planes estimator.
+"""Levenberg–Marquardt on SO(3) x R^3: the hot path of the all-planes estimator.
 
-It refines S starting poses at once (S = 1 on the hot path, ~60 in the cold-start
-multi-start) with numpy calls over arrays of shape (S, N, ...). The rotation is
-updated multiplicatively, ``R <- exp([w]x) R``, about the receivers' centroid:
-there are no penalty terms and R stays orthonormal.
+It refines S starting poses at once (~60 in the cold-start multi-start) with numpy
+calls over arrays of shape (S, N, ...); one start (the hot path) runs the same
+iteration compiled (`_lm_kernel.pyx`), where numpy's per-call overhead on ~100
+rows was most of the cost. The rotation is updated multiplicatively,
+``R <- exp([w]x) R``, about the receivers' centroid: there are no penalty terms
+and R stays orthonormal.
 
 Weights: each residual is divided by its a-priori sigma evaluated at the START
 pose and held fixed, so one call solves a plain weighted least-squares problem
@@ -120,7 +122,7 @@ class Rows:
 
     def __init__(self, planes: PlaneSet, p_rows: FloatArray) -> None:
         n = p_rows.shape[0]
-        self.p = p_rows
+        self.p = np.asarray(p_rows, dtype=np.float64)  # the compiled loop reads doubles
         self.nt = np.empty((n, 3, 2))  # both dot products of a row in one einsum
         self.nt[..., 0] = planes.normals
         self.nt[..., 1] = planes.tangents

@@ -166,7 +166,7 @@ class Tracker:
     """Track of one rigid body; see the module docstring."""
 
     def __init__(self, receivers_obj_mm: FloatArray, settings: TrackerSettings) -> None:
-        self.receivers = receivers_obj_mm
+        self.receivers = receivers_obj_mm = np.asarray(receivers_obj_mm, dtype=np.float64)
         self.settings = settings
         self.centre = receivers_obj_mm.mean(axis=0)  # the reference point c_obj
         self.radius = max(rms_radius(receivers_obj_mm), 1.0)
