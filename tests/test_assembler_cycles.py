@@ -196,7 +196,7 @@ _TYPED_ROWS = [  # as `Row` says: the packed fast path
     (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2, 9, 0.0),
     (0, 1, 0.52, 1, 2, 1e-8, 0.02, 3, 9, 0.0),  # same strobe: after its twin (stable sort)
 ]
-_ODD_ROWS = [  # a float and an out-of-range int where `Row` has ints: the float fallback
+_ODD_ROWS = [  # a float and an out-of-range int where `Row` has ints: read as doubles
     (1, 2, 0.55, 2**70, 7.5, 1e-8, 0.02, 3, 200, 1e-6),
     (0, 1, 0.52, 2_000_001, 2_000_000, 1e-8, 0.02, 2.0, 9, 2),
 ]
@@ -204,8 +204,9 @@ _ODD_ROWS = [  # a float and an out-of-range int where `Row` has ints: the float
 
 @pytest.mark.parametrize("rows", [_TYPED_ROWS, _ODD_ROWS])
 def test_cycle_rows_convert_as_numpy_would(rows: list[tuple[object, ...]]) -> None:
-    """`OpenCycle.to_frame` packs its rows with `struct`; the frame must be what converting
-    them with ``np.array(rows, dtype=float64)`` gives, for any number type a row may hold."""
+    """`OpenCycle.to_frame` converts its rows in one compiled loop; the frame must be what
+    converting them with ``np.array(rows, dtype=float64)`` gives, for any number type a row
+    may hold."""
     from wmps_acq.assembler.open_cycle import OpenCycle
 
     cyc = OpenCycle(3, 1, 0.5, 0.6, 10.0)

@@ -1,50 +1,24 @@
 """One open measurement cycle: the sweeps it holds, and its conversion to a `CycleFrame`.
 
 Sweeps are kept as plain tuples while the cycle is open (an append per sweep)
-and turned into the frame's arrays once, vectorised, when it is released.
+and turned into the frame's arrays once, in one compiled loop, when it is
+released (`_frame_kernel.frame_arrays`).
 """
 
 from __future__ import annotations
 
-import struct
-from itertools import starmap
+from typing import get_args
 
 import numpy as np
-import numpy.typing as npt
 
+from wmps_acq.assembler._frame_kernel import frame_arrays
 from wmps_acq.assembler.model import CycleFrame, ReceiverId
 
 #: Row layout of one accepted sweep inside an open cycle (converted to arrays on close).
 #: (receiver, transmitter, t_sync_s, dt1_ticks, dt2_ticks, s_per_tick, period_s, flags, quality,
 #: the transmitter's measured relative period change RMS, 0 while unknown)
 Row = tuple[int, int, float, int, int, float, float, int, int, float]
-_ROW_NAMES = (
-    "receiver", "transmitter", "t", "dt1", "dt2", "scale", "period", "flags", "quality", "change",
-)  # fmt: skip
-#: `Row` packed as it is typed (int64 and double) and viewed as a record: ~2.5 times cheaper
-#: than ``np.array(rows)``, which converts element by element.
-_ROW = struct.Struct("<qqdqqddqqd")
-_ROW_DTYPE = np.dtype(
-    list(
-        zip(
-            _ROW_NAMES,
-            ["<i8", "<i8", "<f8", "<i8", "<i8", "<f8", "<f8", "<i8", "<i8", "<f8"],
-            strict=True,
-        )
-    )
-)
-#: The same record with every field a double: rows that do not fit `_ROW` (a hand-made
-#: sweep with a float or an out-of-range int) convert as ``np.array(rows, float64)`` does.
-_FLOAT_ROW_DTYPE = np.dtype([(n, "<f8") for n in _ROW_NAMES])
-
-
-def _records(rows: list[Row]) -> npt.NDArray[np.void]:
-    """The rows as a record array (fields named `_ROW_NAMES`)."""
-    try:
-        return np.frombuffer(b"".join(starmap(_ROW.pack, rows)), dtype=_ROW_DTYPE)
-    except struct.error:
-        floats = np.array(rows, dtype=np.float64).reshape(-1, len(_ROW_NAMES))
-        return floats.view(_FLOAT_ROW_DTYPE).reshape(-1)
+_ROW_FIELDS = len(get_args(Row))
 
 
 class OpenCycle:
@@ -91,22 +65,16 @@ class OpenCycle:
         Rows are sorted by (receiver, transmitter, t_sync); a plane whose delay is a full
         period or more is marked invalid (spec 1).
         """
-        a = _records(self.rows)
-        a = a[np.lexsort((a["t"], a["transmitter"], a["receiver"]))]
-        receiver = a["receiver"].astype(np.int64)
-        transmitter = a["transmitter"].astype(np.int64)
-        flags = a["flags"].astype(np.int64)
-        period = a["period"].copy()
-        dt1 = a["dt1"] * a["scale"]
-        dt2 = a["dt2"] * a["scale"]
-        known = period > 0.0
-        bit1 = (flags & 1) != 0
-        bit2 = (flags & 2) != 0
-        invalid1 = bit1 & known & (dt1 >= period)
-        invalid2 = bit2 & known & (dt2 >= period)
-        valid1 = bit1 & ~invalid1
-        valid2 = bit2 & ~invalid2
-        n_invalid = int(np.count_nonzero(invalid1)) + int(np.count_nonzero(invalid2))
+        n = len(self.rows)
+        receiver, transmitter = np.empty((2, n), dtype=np.int64)
+        t_sync, dt1, dt2, period, change = np.empty((5, n))
+        valid1, valid2, weak = np.empty((3, n), dtype=np.bool_)
+        quality = np.empty(n, dtype=np.uint8)
+        n_invalid = frame_arrays(
+            self.rows, np.empty((n, _ROW_FIELDS)), receiver, transmitter, t_sync, dt1,
+            dt2, period, valid1.view(np.uint8), valid2.view(np.uint8), weak.view(np.uint8),
+            quality, change,
+        )  # fmt: skip
         seen = frozenset((receiver * 256 + transmitter).tolist())
         missing = tuple(sorted((rt >> 8, rt & 255) for rt in self.expected - seen))
         frame = CycleFrame(
@@ -117,15 +85,15 @@ class OpenCycle:
             t_end_s=self.t_end,
             receiver=receiver,
             transmitter=transmitter,
-            t_sync_s=a["t"].copy(),
+            t_sync_s=t_sync,
             dt1_s=dt1,
             dt2_s=dt2,
             period_s=period,
             valid1=valid1,
             valid2=valid2,
-            weak=(flags & 4) != 0,
-            quality=a["quality"].astype(np.uint8),
-            period_change_rms=a["change"].copy(),
+            weak=weak,
+            quality=quality,
+            period_change_rms=change,
             complete=self.complete,
             n_expected=self.n_expected,
             missing=missing,
