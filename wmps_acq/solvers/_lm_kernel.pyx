@@ -1,11 +1,13 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
-"""The one-start Levenberg-Marquardt loop of `lm.refine`, compiled.
+"""The one-start Levenberg-Marquardt fit of `lm.refine`, compiled.
 
 The same iteration as `lm._refine_batch` for one start (the same model, step,
 damping, acceptance and stopping rules; see lm.py for why each is what it is),
 in C loops over the rows: on the hot path a still cycle's fit is ~100 rows and
 2-3 iterations, where numpy's per-call overhead, not the arithmetic, took the
-time (140 us per call in numpy, ~15 us here).
+time (140 us per call in numpy, ~15 us here). `fit_one` also weighs the rows
+a priori and leaves the weighted system at its end point; `refine_one` takes
+given weights (robust IRLS's); `weighted_system` is that system at any pose.
 
 Rows are weighed as `revolution_noise.RowNoise` says: ``W S r`` with the row
 scaling ``scale`` (N,) and ``W = I - beta v v^T`` per revolution, given per row

@@ -1,10 +1,12 @@
 # cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
-"""The tracker's per-cycle state arithmetic, compiled: prediction and the pose update.
+"""The tracker's per-cycle arithmetic, compiled: prediction, the pose update, the
+stillness chi-square and the rows' linearisation.
 
-Both are a few dozen numpy calls on 24 x 24 matrices in Python (`state.predict`
-~55 us, the still cycle's pose update ~55 us more), where the calls, not the
-arithmetic, took the time. The model is `state`'s (its module docstring):
-error state ``[dtheta, dx, d deriv[0], ...]``, D = 6 (K + 1), matrices row-major.
+Each was a few dozen numpy calls on 24 x 24 matrices or ~100 rows (`state.predict`
+~55 us, the still cycle's pose update ~55 us more, `update.linearise` ~80 us),
+where the calls, not the arithmetic, took the time. The model is `state`'s and
+`update`'s (their module docstrings): error state ``[dtheta, dx, d deriv[0], ...]``,
+D = 6 (K + 1), small matrices as row-major C arrays.
 """
 
 from libc.math cimport atan2, cos, fabs, pow, sin, sqrt
