@@ -37,17 +37,16 @@ import numpy as np  # noqa: E402
 from scipy.spatial.transform import Rotation  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(ROOT / "tests"))
+sys.path.insert(0, str(ROOT))  # the tests' helpers, as `tests.<module>`
 
-from test_calibration_command import calibrate_cli, file_errors, write_config  # noqa: E402
-from test_calibration_generator import (  # noqa: E402
+from tests.test_calibration_command import calibrate_cli, file_errors, write_config  # noqa: E402
+from tests.test_calibration_generator import (  # noqa: E402
     bar_scenario,
     make_scene,
     record,
     seed_intrinsics,
     volume_rms_mm,
 )
-
 from wmps_acq.calibration import calibrate  # noqa: E402
 
 N_TX = 4
