@@ -14,6 +14,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from tests.seed_setup import load_seed_setup
+from wmps_acq.engine._planes_kernel import planes_per_receiver
 from wmps_acq.engine.cycle_planes import WEAK_SIGNAL_NOISE_FACTOR, planes_from_cycle
 from wmps_acq.geometry import FloatArray, IntArray, TransmitterArray
 
@@ -134,3 +135,23 @@ def test_period_jitter_is_shared_by_the_crossings_of_one_revolution() -> None:
     np.testing.assert_allclose(measured.jitter.shared_rad, change[sweeps] * theta, rtol=1e-12)
     np.testing.assert_array_equal(measured.jitter.revolution, planes.jitter.revolution)
     assert planes_from_cycle(cycle, ARRAY, SIGMA, period_jitter=None)[0].jitter is None
+
+
+def test_planes_per_receiver_counts_the_rows_used_in_ascending_order() -> None:
+    """A pose's visibility against a count by hand, for the 8-bit ids of the wire (a dense
+    table) and for ids no table holds (negative, huge), over a subset of the rows."""
+    rng = np.random.default_rng(9)
+    for tx_ids in ([3, 1, 200, 17], [-5, 1, 10**12, 7]):
+        receiver = rng.integers(0, 6, 60).astype(np.int64)
+        transmitter = rng.choice(np.array(tx_ids, dtype=np.int64), 60)
+        rows = np.flatnonzero(rng.random(60) < 0.7).astype(np.int64)
+        got = planes_per_receiver(receiver, transmitter, rows)
+        expected: dict[int, dict[int, int]] = {}
+        for k in rows.tolist():
+            per_tx = expected.setdefault(int(receiver[k]), {})
+            per_tx[int(transmitter[k])] = per_tx.get(int(transmitter[k]), 0) + 1
+        assert got == expected
+        assert list(got) == sorted(got)
+        assert all(list(per_tx) == sorted(per_tx) for per_tx in got.values())
+    empty = np.zeros(0, dtype=np.int64)
+    assert planes_per_receiver(empty, empty, empty) == {}

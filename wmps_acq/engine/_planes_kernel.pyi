@@ -41,3 +41,6 @@ def crossing_planes(
     order: IntArray,
     strobe_s: FloatArray,
 ) -> tuple[int, int, int, bool]: ...
+def planes_per_receiver(
+    receiver: IntArray, transmitter: IntArray, rows: IntArray
+) -> dict[int, dict[int, int]]: ...

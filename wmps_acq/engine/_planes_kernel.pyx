@@ -12,6 +12,11 @@ crossings, where numpy's per-call overhead, not the arithmetic, took the time
 
 from libc.math cimport M_PI, cos, hypot, sin
 
+import numpy as np
+
+#: Largest (receivers x transmitter ids) table `planes_per_receiver` counts in.
+cdef long long DENSE_MAX = 1 << 16
+
 
 def crossing_planes(
     const long long[:] tx_row, const long long[:] receiver, const double[:] t_sync_s,
@@ -112,3 +117,43 @@ def crossing_planes(
             else:
                 revolution[k] = revolution[order[i - 1]]
     return m, n_unknown, n_invalid, any_shared
+
+
+def planes_per_receiver(const long long[:] receiver, const long long[:] transmitter,
+                        const long long[:] rows):
+    """``{receiver index: {transmitter id: planes}}`` of the rows ``rows``, both levels in
+    ascending order (a pose's visibility, `CycleResult.planes_per_receiver`): counted in
+    a dense table when the indices and ids are small and non-negative (always, for
+    the wire's 8-bit transmitter ids), else in dictionaries."""
+    cdef Py_ssize_t n = rows.shape[0], i, k
+    cdef long long r, t, r_max = 0, t_max = 0, width
+    cdef bint dense = True
+    cdef dict out = {}
+    cdef dict per_tx
+    cdef long long[:] counts
+    for i in range(n):
+        k = rows[i]
+        r, t = receiver[k], transmitter[k]
+        if r < 0 or t < 0:
+            dense = False
+        r_max = max(r_max, r)
+        t_max = max(t_max, t)
+    if not dense or (r_max + 1) * (t_max + 1) > DENSE_MAX:
+        for i in range(n):
+            k = rows[i]
+            per_tx = out.setdefault(receiver[k], {})
+            per_tx[transmitter[k]] = per_tx.get(transmitter[k], 0) + 1
+        return {key: dict(sorted(value.items())) for key, value in sorted(out.items())}
+    width = t_max + 1
+    counts = np.zeros((r_max + 1) * width, dtype=np.int64)
+    for i in range(n):
+        k = rows[i]
+        counts[receiver[k] * width + transmitter[k]] += 1
+    for r in range(r_max + 1):
+        per_tx = None
+        for t in range(width):
+            if counts[r * width + t]:
+                if per_tx is None:
+                    per_tx = out[r] = {}
+                per_tx[t] = counts[r * width + t]
+    return out

@@ -21,6 +21,7 @@ from typing import Literal
 import numpy as np
 
 from wmps_acq.config.models import TrackingConfig
+from wmps_acq.engine._planes_kernel import planes_per_receiver
 from wmps_acq.engine.cycle_planes import CycleObservations, PlaneDiscards, planes_from_cycle
 from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
 from wmps_acq.solvers import Insufficient, PointSolution, PoseSolution, locate_point, solve_pose
@@ -51,7 +52,8 @@ class CycleResult:
     source: Literal["cycle", "track"] = "cycle"
     velocity_mm_s: FloatArray | None = None  # of the object origin, global frame
     angular_rate_deg_s: FloatArray | None = None  # about the global axes
-    #: Planes used per receiver index and transmitter id (a pose's visibility).
+    #: Planes used per receiver index and transmitter id (a pose's visibility), both levels
+    #: in ascending order.
     planes_per_receiver: dict[int, dict[int, int]] | None = None
 
 
@@ -227,14 +229,8 @@ class PoseEngine:
 def _visibility(
     planes: PlaneSet, solution: PoseSolution | Insufficient
 ) -> dict[int, dict[int, int]] | None:
-    """Planes a pose used, per receiver index and transmitter id (None without a pose)."""
+    """Planes a pose used, per receiver index and transmitter id, both ascending (None
+    without a pose)."""
     if not isinstance(solution, PoseSolution):
         return None
-    rows = solution.plane_rows
-    out: dict[int, dict[int, int]] = {}
-    for receiver, transmitter in zip(
-        planes.receiver[rows].tolist(), planes.transmitter[rows].tolist(), strict=True
-    ):
-        per_tx = out.setdefault(receiver, {})
-        per_tx[transmitter] = per_tx.get(transmitter, 0) + 1
-    return out
+    return planes_per_receiver(planes.receiver, planes.transmitter, solution.plane_rows)
