@@ -156,10 +156,9 @@ class IndependentNoise:
         return out
 
     def factors(self) -> tuple[_Float, _Int, _Float, _Float]:
-        """`RowNoise.factors` of one pose: ``1 / sigma``, and no shared part (v = 0)."""
+        """`RowNoise.factors` of one pose: ``1 / sigma``, and no shared part."""
         n = self.sigma.shape[-1]
-        zero = np.zeros(n)
-        return 1.0 / self.sigma.reshape(n), np.zeros(n, dtype=np.int64), zero, zero
+        return (1.0 / self.sigma.reshape(n), *_unshared(n))
 
 
 #: How a least-squares problem weighs its rows: whitened where a revolution's noise is
@@ -185,6 +184,12 @@ def apriori_weighing(
     (`RevolutionJitter.at`: the shared part's signs move into it), the revolution labels,
     ``v`` and ``beta v`` (pose-independent; zero where no noise is shared)."""
     if jitter is None:
-        zero = np.zeros(sigma_theta_rad.shape[0])
-        return sigma_theta_rad, False, np.zeros(zero.shape[0], dtype=np.int64), zero, zero
+        return (sigma_theta_rad, False, *_unshared(sigma_theta_rad.shape[0]))
     return (jitter.plain_rad, True, jitter.revolution, *jitter.rank_one)
+
+
+def _unshared(n: int) -> tuple[_Int, _Float, _Float]:
+    """Revolution labels, ``v`` and ``beta v`` of n rows that share no noise: one label,
+    v = 0 (the whitening is the identity)."""
+    zero = np.zeros(n)
+    return np.zeros(n, dtype=np.int64), zero, zero

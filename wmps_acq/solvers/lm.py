@@ -130,8 +130,6 @@ class Rows:
         self.const[:, 0] = planes.offsets
         self.const[:, 1] = -np.einsum("ij,ij->i", planes.pivots, planes.tangents)
         self.planes = planes
-        self.sigma_theta = planes.sigma_theta_rad
-        self.jitter = planes.jitter
         self.inv_n = 1.0 / n
 
     @cached_property
@@ -157,19 +155,19 @@ class Rows:
 
     def sigma(self, lever: FloatArray) -> FloatArray:
         """A-priori (marginal) 1-sigma of each residual (mm) from its lever."""
-        out: FloatArray = self.sigma_theta * np.abs(lever)
+        out: FloatArray = self.planes.sigma_theta_rad * np.abs(lever)
         return out
 
     @cached_property
     def apriori(self) -> tuple[FloatArray, bool, NDArray[np.int64], FloatArray, FloatArray]:
         """The rows' a-priori weighing at any pose, for the compiled fit
         (`revolution_noise.apriori_weighing`)."""
-        return apriori_weighing(self.jitter, self.sigma_theta)
+        return apriori_weighing(self.planes.jitter, self.planes.sigma_theta_rad)
 
     def weights(self, lever: FloatArray, s: FloatArray, *, raised: bool = False) -> RowWeights:
         """How the rows at ``lever`` with sigmas ``s`` are weighed (``raised``: above the
         a-priori ones): whitened where they share a revolution's noise, else by s."""
-        return row_noise(self.jitter, lever, s, raised=raised)
+        return row_noise(self.planes.jitter, lever, s, raised=raised)
 
     def jacobian(self, q: FloatArray, weights: RowWeights) -> tuple[FloatArray, FloatArray]:
         """Weighted centred Jacobian (S, N, 6) and the centroid c (S, 3)."""
