@@ -9,7 +9,6 @@ from wmps_acq.geometry import FloatArray, IntArray
 
 def frame_arrays(
     rows: list[tuple[Any, ...]],
-    values: FloatArray,
     receiver: IntArray,
     transmitter: IntArray,
     t_sync_s: FloatArray,

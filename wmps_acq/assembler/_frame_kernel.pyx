@@ -10,6 +10,10 @@ them, so a hand-made row with a float or a huge int converts as ``float(x)`` doe
 from libc.stdlib cimport free, malloc, qsort
 
 
+cdef enum:
+    FIELDS = 10  # of `open_cycle.Row`
+
+
 cdef struct Key:
     double receiver
     double transmitter
@@ -31,49 +35,49 @@ cdef int _compare(const void* a, const void* b) noexcept nogil:
 
 
 def frame_arrays(
-    list rows, double[:, :] values, long long[:] receiver, long long[:] transmitter,
+    list rows, long long[:] receiver, long long[:] transmitter,
     double[:] t_sync_s, double[:] dt1_s, double[:] dt2_s, double[:] period_s,
     unsigned char[:] valid1, unsigned char[:] valid2, unsigned char[:] weak,
     unsigned char[:] quality, double[:] period_change_rms,
 ):
     """Fill the arrays with ``rows`` sorted by (receiver, transmitter, t_sync): delays in
     seconds (``dt * scale``), the validity of each plane (its flag bit, and a delay below
-    a known period: spec 1) and the weak flag. ``values`` (N, 10) is scratch. Returns the
-    number of planes made invalid by their delay."""
+    a known period: spec 1) and the weak flag. Returns the number of planes made invalid
+    by their delay."""
     cdef Py_ssize_t n = len(rows), i, k, j
     cdef tuple row
     cdef long long flags
     cdef int n_invalid = 0
     cdef double period
     cdef bint bit
-    cdef Key* order
-    for i in range(n):
-        row = <tuple?> rows[i]
-        if len(row) != 10:
-            raise ValueError(f"a cycle row has {len(row)} fields, not 10")
-        for j in range(10):
-            values[i, j] = row[j]
-    order = <Key*> malloc(max(n, 1) * sizeof(Key))
-    if order == NULL:
-        raise MemoryError()
+    cdef Key* order = <Key*> malloc(max(n, 1) * sizeof(Key))
+    cdef double* values = <double*> malloc(max(n, 1) * FIELDS * sizeof(double))
     try:
+        if order == NULL or values == NULL:
+            raise MemoryError()
+        for i in range(n):
+            row = <tuple?> rows[i]
+            if len(row) != FIELDS:
+                raise ValueError(f"a cycle row has {len(row)} fields, not {FIELDS}")
+            for j in range(FIELDS):
+                values[FIELDS * i + j] = row[j]
         with nogil:
             for i in range(n):
-                order[i].receiver = values[i, 0]
-                order[i].transmitter = values[i, 1]
-                order[i].t = values[i, 2]
+                order[i].receiver = values[FIELDS * i + 0]
+                order[i].transmitter = values[FIELDS * i + 1]
+                order[i].t = values[FIELDS * i + 2]
                 order[i].row = i
             qsort(order, n, sizeof(Key), _compare)
             for i in range(n):
                 k = order[i].row
-                receiver[i] = <long long> values[k, 0]
-                transmitter[i] = <long long> values[k, 1]
-                t_sync_s[i] = values[k, 2]
-                dt1_s[i] = values[k, 3] * values[k, 5]
-                dt2_s[i] = values[k, 4] * values[k, 5]
-                period = values[k, 6]
+                receiver[i] = <long long> values[FIELDS * k + 0]
+                transmitter[i] = <long long> values[FIELDS * k + 1]
+                t_sync_s[i] = values[FIELDS * k + 2]
+                dt1_s[i] = values[FIELDS * k + 3] * values[FIELDS * k + 5]
+                dt2_s[i] = values[FIELDS * k + 4] * values[FIELDS * k + 5]
+                period = values[FIELDS * k + 6]
                 period_s[i] = period
-                flags = <long long> values[k, 7]
+                flags = <long long> values[FIELDS * k + 7]
                 bit = (flags & 1) != 0
                 valid1[i] = bit and not (period > 0.0 and dt1_s[i] >= period)
                 n_invalid += bit and not valid1[i]
@@ -81,8 +85,9 @@ def frame_arrays(
                 valid2[i] = bit and not (period > 0.0 and dt2_s[i] >= period)
                 n_invalid += bit and not valid2[i]
                 weak[i] = (flags & 4) != 0
-                quality[i] = <unsigned char> (<long long> values[k, 8])
-                period_change_rms[i] = values[k, 9]
+                quality[i] = <unsigned char> (<long long> values[FIELDS * k + 8])
+                period_change_rms[i] = values[FIELDS * k + 9]
     finally:
         free(order)
+        free(values)
     return n_invalid

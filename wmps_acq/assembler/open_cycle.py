@@ -7,8 +7,6 @@ released (`_frame_kernel.frame_arrays`).
 
 from __future__ import annotations
 
-from typing import get_args
-
 import numpy as np
 
 from wmps_acq.assembler._frame_kernel import frame_arrays
@@ -18,9 +16,6 @@ from wmps_acq.assembler.model import CycleFrame, ReceiverId
 #: (receiver, transmitter, t_sync_s, dt1_ticks, dt2_ticks, s_per_tick, period_s, flags, quality,
 #: the transmitter's measured relative period change RMS, 0 while unknown)
 Row = tuple[int, int, float, int, int, float, float, int, int, float]
-_ROW_FIELDS = len(get_args(Row))
-
-
 class OpenCycle:
     """State of one cycle until it is released (times: reference s; host: host s)."""
 
@@ -71,9 +66,8 @@ class OpenCycle:
         valid1, valid2, weak = np.empty((3, n), dtype=np.bool_)
         quality = np.empty(n, dtype=np.uint8)
         n_invalid = frame_arrays(
-            self.rows, np.empty((n, _ROW_FIELDS)), receiver, transmitter, t_sync, dt1,
-            dt2, period, valid1.view(np.uint8), valid2.view(np.uint8), weak.view(np.uint8),
-            quality, change,
+            self.rows, receiver, transmitter, t_sync, dt1, dt2, period, valid1.view(np.uint8),
+            valid2.view(np.uint8), weak.view(np.uint8), quality, change,
         )  # fmt: skip
         seen = frozenset((receiver * 256 + transmitter).tolist())
         missing = tuple(sorted((rt >> 8, rt & 255) for rt in self.expected - seen))

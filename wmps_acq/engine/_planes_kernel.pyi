@@ -38,8 +38,6 @@ def crossing_planes(
     shared: FloatArray,
     own: FloatArray,
     revolution: IntArray,
-    order: IntArray,
-    strobe_s: FloatArray,
 ) -> tuple[int, int, int, bool]: ...
 def planes_per_receiver(
     receiver: IntArray, transmitter: IntArray, rows: IntArray

@@ -11,6 +11,7 @@ crossings, where numpy's per-call overhead, not the arithmetic, took the time
 """
 
 from libc.math cimport M_PI, cos, hypot, sin
+from libc.stdlib cimport free, malloc
 
 import numpy as np
 
@@ -31,7 +32,7 @@ def crossing_planes(
     double[:, :] normals, double[:] offsets, double[:, :] tangents, double[:, :] pivots,
     long long[:] out_receiver, long long[:] out_tx_row, long long[:] out_plane,
     double[:] time_s, double[:] sigma, double[:] shared, double[:] own,
-    long long[:] revolution, long long[:] order, double[:] strobe_s,
+    long long[:] revolution,
 ):
     """Fill the output rows (room for two per sweep); returns ``(rows, unknown
     transmitter crossings, invalid angles, any shared noise)``.
@@ -40,82 +41,91 @@ def crossing_planes(
     ``measured_jitter`` its sweep's ``period_change_rms * theta``. Revolutions
     are labelled densely in the order of (transmitter row, strobe time); strobes
     of one transmitter within ``same_revolution_s`` of the one before are one
-    revolution. ``order`` and ``strobe_s`` are scratch.
+    revolution.
     """
     cdef Py_ssize_t n_sweeps = tx_row.shape[0], m = 0, k, i, j, plane
     cdef long long row
     cdef int n_unknown = 0, n_invalid = 0
     cdef bint any_shared = False, valid
     cdef double dt, period, theta, c, s, n0, n1, n2, r0, r1, d0, d1
-    with nogil:
-        for plane in range(2):
-            for k in range(n_sweeps):
-                valid = valid1[k] if plane == 0 else valid2[k]
-                if not valid:
-                    continue
-                row = tx_row[k]
-                if row < 0:
-                    n_unknown += 1
-                    continue
-                dt = dt1_s[k] if plane == 0 else dt2_s[k]
-                period = period_s[k]
-                if period > 0.0:
-                    theta = 2.0 * M_PI * dt / period
+    # Scratch for the revolution labels: the rows' sort order and strobe times.
+    cdef Py_ssize_t* order = <Py_ssize_t*> malloc(max(2 * n_sweeps, 1) * sizeof(Py_ssize_t))
+    cdef double* strobe_s = <double*> malloc(max(2 * n_sweeps, 1) * sizeof(double))
+    try:
+        if order == NULL or strobe_s == NULL:
+            raise MemoryError()
+        with nogil:
+            for plane in range(2):
+                for k in range(n_sweeps):
+                    valid = valid1[k] if plane == 0 else valid2[k]
+                    if not valid:
+                        continue
+                    row = tx_row[k]
+                    if row < 0:
+                        n_unknown += 1
+                        continue
+                    dt = dt1_s[k] if plane == 0 else dt2_s[k]
+                    period = period_s[k]
+                    if period > 0.0:
+                        theta = 2.0 * M_PI * dt / period
+                    else:
+                        theta = omega_nominal_rad_s[row] * dt
+                    if not (dt >= 0.0 and theta >= 0.0 and theta < 2.0 * M_PI):  # NaN too
+                        n_invalid += 1
+                        continue
+                    c = cos(theta)
+                    s = sin(theta)
+                    n0 = normals_tx[row, plane, 0]
+                    n1 = normals_tx[row, plane, 1]
+                    n2 = normals_tx[row, plane, 2]
+                    # Rz(theta) n and its derivative d/dtheta, then into the global frame.
+                    r0 = c * n0 - s * n1
+                    r1 = s * n0 + c * n1
+                    d0 = -s * n0 - c * n1
+                    d1 = r0
+                    offsets[m] = offsets_tx[row, plane]
+                    for i in range(3):
+                        normals[m, i] = R_tx2glob[row, i, 0] * r0 + R_tx2glob[row, i, 1] * r1 + R_tx2glob[row, i, 2] * n2
+                        tangents[m, i] = R_tx2glob[row, i, 0] * d0 + R_tx2glob[row, i, 1] * d1
+                        pivots[m, i] = T_tx2glob_mm[row, i]
+                        offsets[m] = offsets[m] - normals[m, i] * pivots[m, i]
+                    out_receiver[m] = receiver[k]
+                    out_tx_row[m] = row
+                    out_plane[m] = plane + 1
+                    time_s[m] = t_sync_s[k] + dt
+                    own[m] = (weak_factor if weak[k] else 1.0) * sigma_theta_rad
+                    shared[m] = (period_change_rms[k] if measured_jitter else shared_per_theta) * theta
+                    any_shared = any_shared or shared[m] != 0.0
+                    sigma[m] = hypot(own[m], shared[m])
+                    order[m] = m
+                    strobe_s[m] = t_sync_s[k]
+                    m += 1
+            # Revolutions: a stable insertion sort of the rows by (transmitter row, strobe),
+            # then a new label wherever the transmitter changes or the strobe jumps.
+            for i in range(1, m):
+                k = order[i]
+                j = i - 1
+                while j >= 0 and (
+                    out_tx_row[order[j]] > out_tx_row[k]
+                    or (out_tx_row[order[j]] == out_tx_row[k] and strobe_s[order[j]] > strobe_s[k])
+                ):
+                    order[j + 1] = order[j]
+                    j -= 1
+                order[j + 1] = k
+            for i in range(m):
+                k = order[i]
+                if i == 0:
+                    revolution[k] = 0
+                elif (
+                    out_tx_row[k] != out_tx_row[order[i - 1]]
+                    or strobe_s[k] - strobe_s[order[i - 1]] > same_revolution_s
+                ):
+                    revolution[k] = revolution[order[i - 1]] + 1
                 else:
-                    theta = omega_nominal_rad_s[row] * dt
-                if not (dt >= 0.0 and theta >= 0.0 and theta < 2.0 * M_PI):  # NaN too
-                    n_invalid += 1
-                    continue
-                c = cos(theta)
-                s = sin(theta)
-                n0 = normals_tx[row, plane, 0]
-                n1 = normals_tx[row, plane, 1]
-                n2 = normals_tx[row, plane, 2]
-                # Rz(theta) n and its derivative d/dtheta, then into the global frame.
-                r0 = c * n0 - s * n1
-                r1 = s * n0 + c * n1
-                d0 = -s * n0 - c * n1
-                d1 = r0
-                offsets[m] = offsets_tx[row, plane]
-                for i in range(3):
-                    normals[m, i] = R_tx2glob[row, i, 0] * r0 + R_tx2glob[row, i, 1] * r1 + R_tx2glob[row, i, 2] * n2
-                    tangents[m, i] = R_tx2glob[row, i, 0] * d0 + R_tx2glob[row, i, 1] * d1
-                    pivots[m, i] = T_tx2glob_mm[row, i]
-                    offsets[m] = offsets[m] - normals[m, i] * pivots[m, i]
-                out_receiver[m] = receiver[k]
-                out_tx_row[m] = row
-                out_plane[m] = plane + 1
-                time_s[m] = t_sync_s[k] + dt
-                own[m] = (weak_factor if weak[k] else 1.0) * sigma_theta_rad
-                shared[m] = (period_change_rms[k] if measured_jitter else shared_per_theta) * theta
-                any_shared = any_shared or shared[m] != 0.0
-                sigma[m] = hypot(own[m], shared[m])
-                order[m] = m
-                strobe_s[m] = t_sync_s[k]
-                m += 1
-        # Revolutions: a stable insertion sort of the rows by (transmitter row, strobe),
-        # then a new label wherever the transmitter changes or the strobe jumps.
-        for i in range(1, m):
-            k = order[i]
-            j = i - 1
-            while j >= 0 and (
-                out_tx_row[order[j]] > out_tx_row[k]
-                or (out_tx_row[order[j]] == out_tx_row[k] and strobe_s[order[j]] > strobe_s[k])
-            ):
-                order[j + 1] = order[j]
-                j -= 1
-            order[j + 1] = k
-        for i in range(m):
-            k = order[i]
-            if i == 0:
-                revolution[k] = 0
-            elif (
-                out_tx_row[k] != out_tx_row[order[i - 1]]
-                or strobe_s[k] - strobe_s[order[i - 1]] > same_revolution_s
-            ):
-                revolution[k] = revolution[order[i - 1]] + 1
-            else:
-                revolution[k] = revolution[order[i - 1]]
+                    revolution[k] = revolution[order[i - 1]]
+    finally:
+        free(order)
+        free(strobe_s)
     return m, n_unknown, n_invalid, any_shared
 
 

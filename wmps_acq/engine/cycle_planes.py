@@ -93,8 +93,8 @@ def planes_from_cycle(
     """
     n = 2 * cycle.receiver.shape[0]  # room for both crossings of every sweep
     normals, tangents, pivots = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
-    receiver, tx_row, plane, revolution, order = np.empty((5, n), dtype=np.int64)
-    offsets, time_s, sigma, shared, own, strobe = np.empty((6, n))
+    receiver, tx_row, plane, revolution = np.empty((4, n), dtype=np.int64)
+    offsets, time_s, sigma, shared, own = np.empty((5, n))
     m, n_unknown, n_invalid, any_shared = crossing_planes(
         transmitters.indices_of(cycle.transmitter), _int64(cycle.receiver),
         cycle.t_sync_s, cycle.dt1_s, cycle.dt2_s, cycle.period_s,
@@ -105,7 +105,7 @@ def planes_from_cycle(
         0.0 if period_jitter is None else math.sqrt(2.0) * period_jitter,
         period_jitter is None, SAME_REVOLUTION_S,
         normals, offsets, tangents, pivots, receiver, tx_row, plane, time_s, sigma, shared, own,
-        revolution, order, strobe,
+        revolution,
     )  # fmt: skip
     planes = PlaneSet(
         normals=normals[:m],

@@ -4,9 +4,8 @@ from collections.abc import Sequence
 
 from wmps_acq.protocol.decode import Buffer
 from wmps_acq.protocol.messages import Message
-from wmps_acq.protocol.stats import FrameAccounting, InputStats, ProcessorStats
+from wmps_acq.protocol.stats import FrameAccounting, InputStats
 
 def decode_each(
     datagrams: Sequence[Buffer], source: str, accounting: FrameAccounting, stats: InputStats
 ) -> list[tuple[list[bytes], list[Message]]]: ...
-def count_run(proc: ProcessorStats | None, run: int) -> None: ...

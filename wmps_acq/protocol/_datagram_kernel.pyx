@@ -142,7 +142,7 @@ def decode_each(datagrams, str source, accounting, stats):
     return out
 
 
-def count_run(proc, long long run):
+cdef count_run(proc, long long run):
     """Account ``run`` in-order SWEEPs of ``proc`` (which `decode_each` has seen)."""
     assert proc is not None
     proc.frames[SWEEP_TYPE] += run
