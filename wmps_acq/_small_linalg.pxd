@@ -5,7 +5,7 @@ The kernels work on 3x3 rotations and 6x6 systems per cycle, where calling LAPAC
 through numpy costs more than the arithmetic. Matrices are row-major C arrays.
 """
 
-from libc.math cimport cos, fabs, sin, sqrt
+from libc.math cimport atan2, cos, fabs, sin, sqrt
 
 
 cdef inline bint lu_solve(double* A, double* B, Py_ssize_t n, Py_ssize_t m) noexcept nogil:
@@ -63,3 +63,14 @@ cdef inline void exp_so3(double wx, double wy, double wz, double* E) noexcept no
     E[6] = B * wx * wz - A * wy
     E[7] = B * wy * wz + A * wx
     E[8] = 1.0 - B * (wx * wx + wy * wy)
+
+
+cdef inline void log_so3(const double* R, double* w) noexcept nogil:
+    """``w = log(R)`` (3,), the rotation vector of R (3 x 3, angle below pi)."""
+    cdef double wx = 0.5 * (R[7] - R[5]), wy = 0.5 * (R[2] - R[6]), wz = 0.5 * (R[3] - R[1])
+    cdef double s = sqrt(wx * wx + wy * wy + wz * wz)  # sin(angle)
+    cdef double angle = atan2(s, 0.5 * (R[0] + R[4] + R[8] - 1.0))
+    cdef double k = angle / s if s > 1e-12 else 1.0
+    w[0] = k * wx
+    w[1] = k * wy
+    w[2] = k * wz

@@ -9,9 +9,9 @@ where the calls, not the arithmetic, took the time. The model is `state`'s and
 D = 6 (K + 1), small matrices as row-major C arrays.
 """
 
-from libc.math cimport atan2, cos, fabs, pow, sin, sqrt
+from libc.math cimport cos, fabs, pow, sin, sqrt
 
-from wmps_acq._small_linalg cimport exp_so3, lu_solve
+from wmps_acq._small_linalg cimport exp_so3, log_so3, lu_solve
 
 cdef enum:
     # Derivative levels the fixed-size scratch below holds (the tracker uses 1-3).
@@ -203,22 +203,14 @@ cdef bint _pose_update(
     cdef double delta[MAX_DIM]
     cdef double E[9]
     cdef double Rd[9]
-    cdef double wx, wy, wz, s, angle, scale, acc
+    cdef double acc
     for i in range(3):
         arm[i] = R_m[i, 0] * centre[0] + R_m[i, 1] * centre[1] + R_m[i, 2] * centre[2]
     # Innovation: the rotation error log(R_m R^T), the reference point's offset.
     for i in range(3):
         for j in range(3):
             Rd[3 * i + j] = R_m[i, 0] * R[j, 0] + R_m[i, 1] * R[j, 1] + R_m[i, 2] * R[j, 2]
-    wx = 0.5 * (Rd[7] - Rd[5])
-    wy = 0.5 * (Rd[2] - Rd[6])
-    wz = 0.5 * (Rd[3] - Rd[1])
-    s = sqrt(wx * wx + wy * wy + wz * wz)
-    angle = atan2(s, 0.5 * (Rd[0] + Rd[4] + Rd[8] - 1.0))
-    scale = angle / s if s > 1e-12 else 1.0
-    meas[0] = scale * wx
-    meas[1] = scale * wy
-    meas[2] = scale * wz
+    log_so3(Rd, meas)
     for i in range(3):
         meas[3 + i] = arm[i] + T_m[i] - x[i]
     # The measurement's covariance about the reference point: A cov_m A^T with
@@ -384,3 +376,15 @@ cdef inline void _cross(const double* a, const double* b, double* out) noexcept 
     out[0] = a[1] * b[2] - a[2] * b[1]
     out[1] = a[2] * b[0] - a[0] * b[2]
     out[2] = a[0] * b[1] - a[1] * b[0]
+
+
+def rotation_vector(const double[:, :] R):
+    """The rotation vector of R (angle below pi), as a 3-tuple (`state.log_so3`)."""
+    cdef double Rc[9]
+    cdef double w[3]
+    cdef Py_ssize_t i, j
+    for i in range(3):
+        for j in range(3):
+            Rc[3 * i + j] = R[i, j]
+    log_so3(Rc, w)
+    return w[0], w[1], w[2]

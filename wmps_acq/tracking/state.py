@@ -31,7 +31,6 @@ acceleration follows smooth moves closely at a low bandwidth.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, replace
 from functools import cached_property
 
@@ -39,7 +38,12 @@ import numpy as np
 
 from wmps_acq.geometry import FloatArray
 from wmps_acq.solvers.lm import exp_so3
-from wmps_acq.tracking._motion_kernel import pose_update_into, predict_into, process_noise_into
+from wmps_acq.tracking._motion_kernel import (
+    pose_update_into,
+    predict_into,
+    process_noise_into,
+    rotation_vector,
+)
 
 #: Slices of the error state: the pose (rotation, position), then every derivative.
 THETA, X = slice(0, 3), slice(3, 6)
@@ -63,11 +67,7 @@ def cross(a: FloatArray, b: FloatArray) -> FloatArray:
 
 def log_so3(R: FloatArray) -> FloatArray:
     """Rotation vector of a rotation matrix with angle below pi (3,)."""
-    wx, wy, wz = 0.5 * (R[2, 1] - R[1, 2]), 0.5 * (R[0, 2] - R[2, 0]), 0.5 * (R[1, 0] - R[0, 1])
-    s = math.sqrt(wx * wx + wy * wy + wz * wz)  # sin(angle)
-    angle = math.atan2(s, 0.5 * (R[0, 0] + R[1, 1] + R[2, 2] - 1.0))
-    k = angle / s if s > 1e-12 else 1.0
-    return np.array([k * wx, k * wy, k * wz])
+    return np.array(rotation_vector(R))
 
 
 @dataclass(frozen=True)
