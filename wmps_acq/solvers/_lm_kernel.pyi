@@ -25,7 +25,7 @@ def refine_one(
     rounding_step_mm: float,
     lambda_min: float,
     lambda_max: float,
-) -> tuple[float, bool, int]: ...
+) -> tuple[float, bool, int, float, bool]: ...
 def weighted_system(
     q: FloatArray,
     normals: FloatArray,

@@ -125,6 +125,8 @@ cdef struct Outcome:
     double chi2  # with the loop's (fixed) weights, at the end point
     bint converged
     int iterations
+    double weight_drift  # max |sigma_end / sigma_start - 1| over the rows
+    bint fan_side  # every crossing on its fan's side at the end point
 
 
 cdef Outcome _lm_loop(
@@ -136,7 +138,7 @@ cdef Outcome _lm_loop(
     double step_tol_mm, double rounding_step_mm, double lambda_min, double lambda_max,
 ) noexcept nogil:
     """The iteration from (R, T), where q, r and lev hold the model already; all updated
-    in place to the end point. ``work`` (N, 14): scratch."""
+    in place to the end point. ``work`` (N, 15): scratch."""
     cdef Py_ssize_t i, j
     cdef int it
     cdef Outcome out
@@ -159,6 +161,8 @@ cdef Outcome _lm_loop(
     cdef double[:] rn = work[:, 9]
     cdef double[:] levn = work[:, 10]
     cdef double[:, :] qn = work[:, 11:14]
+    cdef double[:] lev_start = work[:, 14]
+    lev_start[:] = lev
     out.converged = False
     out.iterations = 0
     for i in range(3):
@@ -219,6 +223,12 @@ cdef Outcome _lm_loop(
         T[i] = Tc[i]
         for j in range(3):
             R[i, j] = Rc[3 * i + j]
+    # sigma is sigma_theta |lever|: its drift is the levers'
+    out.weight_drift = 0.0
+    out.fan_side = True
+    for i in range(lev.shape[0]):
+        out.weight_drift = max(out.weight_drift, fabs(fabs(lev[i]) / fabs(lev_start[i]) - 1.0))
+        out.fan_side = out.fan_side and lev[i] < 0.0
     return out
 
 
@@ -243,8 +253,9 @@ def refine_one(
     """Refine the pose (R, T) in place with the rows weighed as given (scale, v, beta v);
     q, r and lev receive the model at the end point.
 
-    ``work`` is scratch of shape (N, 14); the stopping and damping limits are `lm`'s.
-    Returns ``(chi2, converged, iterations)``, chi2 with the fixed weights passed.
+    ``work`` is scratch of shape (N, 15); the stopping and damping limits are `lm`'s.
+    Returns ``(chi2, converged, iterations, weight drift (max |sigma_end / sigma_start -
+    1|), every crossing on its fan's side)``, chi2 with the fixed weights passed.
     """
     cdef Outcome out
     with nogil:
@@ -254,7 +265,7 @@ def refine_one(
             R, T, q, r, lev, radius_mm, max_iter, lambda0, work,
             step_tol_mm, rounding_step_mm, lambda_min, lambda_max,
         )
-    return out.chi2, out.converged, out.iterations
+    return out.chi2, out.converged, out.iterations, out.weight_drift, out.fan_side
 
 
 def fit_one(
@@ -271,36 +282,27 @@ def fit_one(
     pose-independent), and at the end point for the weighted system there, which it
     leaves in ``work[:, :6]`` (Jacobian), ``work[:, 6]`` (residuals) and c (centroid).
 
-    ``work``: (N, 16). Returns ``(chi2, converged, iterations, weight drift (max |sigma_end
-    / sigma_start - 1|), every crossing on its fan's side)``.
+    ``work``: (N, 16). Returns what `refine_one` does.
     """
-    cdef Py_ssize_t n = p.shape[0], k
     cdef Outcome out
     cdef double H[36]
     cdef double g0[6]
-    cdef double drift = 0.0
-    cdef bint fan_side = True
-    cdef double[:] scale = work[:, 14]
-    cdef double[:] lev_start = work[:, 15]
+    cdef double[:] scale = work[:, 15]
     with nogil:
         _evaluate_pose(p, normals, offsets, tangents, tangent_offsets, R, T, q, r, lev)
         _apriori_scale(lev, own, signed, scale)
-        lev_start[:] = lev
         out = _lm_loop(
             p, normals, offsets, tangents, tangent_offsets, scale, revolution, v, beta_v,
-            R, T, q, r, lev, radius_mm, max_iter, lambda0, work[:, 0:14],
+            R, T, q, r, lev, radius_mm, max_iter, lambda0, work[:, 0:15],
             step_tol_mm, rounding_step_mm, lambda_min, lambda_max,
         )
-        for k in range(n):
-            drift = max(drift, fabs(fabs(lev[k]) / fabs(lev_start[k]) - 1.0))
-            fan_side = fan_side and lev[k] < 0.0
         _apriori_scale(lev, own, signed, scale)
         _whitened_chi2(r, scale, revolution, v, beta_v, work[:, 6], work[:, 7])
         _normal_equations(
             q, normals, scale, revolution, v, beta_v, work[:, 6], work[:, 0:6], work[:, 7],
             &c[0], H, g0,
         )
-    return out.chi2, out.converged, out.iterations, drift, fan_side
+    return out.chi2, out.converged, out.iterations, out.weight_drift, out.fan_side
 
 
 def weighted_system(

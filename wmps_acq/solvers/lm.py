@@ -282,19 +282,15 @@ def _fit_one(
     """`refine` for one start with the a-priori weights (the hot path): the batched loop's
     iteration for that start, compiled with its weights and the weighted system at the
     end point (`_lm_kernel.fit_one`), the same to rounding (the tests compare them)."""
+    R, T, q, r, lev = _one_start(rows, R0, T0)
     planes, n = rows.planes, rows.p.shape[0]
-    R, T = R0.copy(), T0.copy()
-    q, r, lev = np.empty((1, n, 3)), np.empty((1, n)), np.empty((1, n))
     work, c = np.empty((n, 16)), np.empty(3)
-    chi2, done, it, drift, fan_side = fit_one(
+    outcome = fit_one(
         rows.p, planes.normals, planes.offsets, planes.tangents, rows.const[:, 1],
         *rows.apriori, R, T, q[0], r[0], lev[0], radius_mm, max_iter, lambda0, work, c,
         STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
     )  # fmt: skip
-    return Fit(
-        R[None], T[None], np.array([chi2]), np.array([done]), np.array([fan_side]),
-        np.array([drift]), it, q, r, lev, (work[:, :6], c, work[:, 6]),
-    )  # fmt: skip
+    return _one_fit(R, T, q, r, lev, outcome, (work[:, :6], c, work[:, 6]))
 
 
 def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -> Fit:
@@ -302,18 +298,39 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
     iteration for that start, compiled (`_lm_kernel.refine_one`), the same to rounding
     (the tests compare them)."""
     rows = start.rows
+    R, T, q, r, lev = _one_start(rows, start.R[0], start.T[0])
     planes, n = rows.planes, rows.p.shape[0]
-    R, T = start.R[0].copy(), start.T[0].copy()
-    q, r, lev = np.empty((1, n, 3)), np.empty((1, n)), np.empty((1, n))
-    chi2, done, it = refine_one(
+    outcome = refine_one(
         rows.p, planes.normals, planes.offsets, planes.tangents, rows.const[:, 1],
         *start.weights.factors(), R, T, q[0], r[0], lev[0], radius_mm, max_iter, lambda0,
-        np.empty((n, 14)), STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
+        np.empty((n, 15)), STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
     )  # fmt: skip
-    drift = np.abs(rows.sigma(lev) / start.s_start - 1.0).max(axis=1)
+    return _one_fit(R, T, q, r, lev, outcome)
+
+
+def _one_start(
+    rows: Rows, R0: FloatArray, T0: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+    """The pose the compiled loop refines in place, and room for the model it leaves at
+    the end point (q (1, N, 3), r and levers (1, N))."""
+    n = rows.p.shape[0]
+    return R0.copy(), T0.copy(), np.empty((1, n, 3)), np.empty((1, n)), np.empty((1, n))
+
+
+def _one_fit(
+    R: FloatArray,
+    T: FloatArray,
+    q: FloatArray,
+    r: FloatArray,
+    lev: FloatArray,
+    outcome: tuple[float, bool, int, float, bool],
+    end_system: tuple[FloatArray, FloatArray, FloatArray] | None = None,
+) -> Fit:
+    """The `Fit` of one start from what the compiled loop returned."""
+    chi2, done, it, drift, fan_side = outcome
     return Fit(
-        R[None], T[None], np.array([chi2]), np.array([done]), np.all(lev < 0.0, axis=1), drift,
-        it, q, r, lev,
+        R[None], T[None], np.array([chi2]), np.array([done]), np.array([fan_side]),
+        np.array([drift]), it, q, r, lev, end_system,
     )  # fmt: skip
 
 
