@@ -8,8 +8,9 @@ clock (the processor of its first receiver), after clock alignment.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -108,6 +109,52 @@ class CycleFrame:
     @property
     def n_sweeps(self) -> int:
         return int(self.receiver.shape[0])
+
+    def __reduce__(self) -> tuple[Callable[..., CycleFrame], tuple[Any, ...]]:
+        """Pickle the per-row arrays as one buffer (a cycle goes to a solver process).
+
+        The default pickle reduces each of the eleven arrays on its own (~80 us per
+        cycle on the event loop, ~40 us to load in the worker). A frame whose arrays
+        have the documented dtypes and one length (every frame the assembler makes)
+        is sent as its other fields and one buffer instead; any other frame is
+        pickled field by field, as it is. Arrays come back writable, as an ordinary
+        unpickled array is.
+        """
+        arrays = [getattr(self, name) for name in _ROW_ARRAYS]
+        n = len(self.receiver)
+        layout = zip(arrays, _ROW_DTYPES, strict=True)
+        if all(a.dtype is dtype and a.shape == (n,) for a, dtype in layout):
+            scalars = [getattr(self, name) for name in _SCALARS]
+            return _rebuild_packed, (scalars, n, b"".join([a.tobytes() for a in arrays]))
+        return _rebuild_fields, (tuple(getattr(self, f.name) for f in fields(self)),)
+
+
+#: `CycleFrame`'s per-row arrays, their documented dtypes, and its other fields: the
+#: order in which `CycleFrame.__reduce__` packs them.
+_ROW_ARRAYS = (
+    "receiver", "transmitter", "t_sync_s", "dt1_s", "dt2_s", "period_s", "period_change_rms",
+    "valid1", "valid2", "weak", "quality",
+)  # fmt: skip
+_ROW_DTYPES = tuple(
+    np.dtype(t) for t in [np.int64] * 2 + [np.float64] * 5 + [np.bool_] * 3 + [np.uint8]
+)
+_SCALARS = tuple(f.name for f in fields(CycleFrame) if f.name not in _ROW_ARRAYS)
+
+
+def _rebuild_packed(scalars: list[object], n: int, rows: bytes) -> CycleFrame:
+    """`CycleFrame.__reduce__`'s inverse for one buffer: views of one writable copy."""
+    buffer = bytearray(rows)
+    values: dict[str, object] = dict(zip(_SCALARS, scalars, strict=True))
+    offset = 0
+    for name, dtype in zip(_ROW_ARRAYS, _ROW_DTYPES, strict=True):
+        values[name] = np.frombuffer(buffer, dtype, n, offset)
+        offset += n * dtype.itemsize
+    return CycleFrame(**values)  # type: ignore[arg-type]
+
+
+def _rebuild_fields(values: tuple[object, ...]) -> CycleFrame:
+    """`CycleFrame.__reduce__`'s inverse for a frame pickled field by field."""
+    return CycleFrame(*values)  # type: ignore[arg-type]
 
 
 @dataclass(slots=True)
