@@ -74,3 +74,57 @@ cdef inline void log_so3(const double* R, double* w) noexcept nogil:
     w[0] = k * wx
     w[1] = k * wy
     w[2] = k * wz
+
+
+cdef inline void symmetric_eigen(double* A, double* V, Py_ssize_t n) noexcept nogil:
+    """Eigen-decomposition of the symmetric A (n x n) by cyclic Jacobi rotations: on return
+    A's diagonal holds the eigenvalues (unordered) and V's columns the eigenvectors.
+
+    For the 6 x 6 information matrices here Jacobi converges in a handful of sweeps,
+    with eigenvalues as accurate as LAPACK's (absolute error ~eps * |A|), at a small
+    fraction of the cost of `numpy.linalg.eigh`'s call on such a matrix.
+    """
+    cdef Py_ssize_t p, q, k, sweep
+    cdef double off, diag, apq, theta, t, c, s, akp, akq, app, aqq
+    for p in range(n):
+        for q in range(n):
+            V[n * p + q] = 1.0 if p == q else 0.0
+    for sweep in range(64):
+        off = 0.0
+        diag = 0.0
+        for p in range(n):
+            diag += A[n * p + p] * A[n * p + p]
+            for q in range(p + 1, n):
+                off += A[n * p + q] * A[n * p + q]
+        if off <= 1e-36 * diag or off == 0.0:
+            return
+        for p in range(n - 1):
+            for q in range(p + 1, n):
+                apq = A[n * p + q]
+                if apq == 0.0:
+                    continue
+                app = A[n * p + p]
+                aqq = A[n * q + q]
+                theta = (aqq - app) / (2.0 * apq)
+                t = 1.0 / (fabs(theta) + sqrt(theta * theta + 1.0))
+                if theta < 0.0:
+                    t = -t
+                c = 1.0 / sqrt(t * t + 1.0)
+                s = t * c
+                for k in range(n):  # A <- A J (columns p, q)
+                    akp = A[n * k + p]
+                    akq = A[n * k + q]
+                    A[n * k + p] = c * akp - s * akq
+                    A[n * k + q] = s * akp + c * akq
+                for k in range(n):  # A <- J^T A (rows p, q)
+                    akp = A[n * p + k]
+                    akq = A[n * q + k]
+                    A[n * p + k] = c * akp - s * akq
+                    A[n * q + k] = s * akp + c * akq
+                A[n * p + q] = 0.0
+                A[n * q + p] = 0.0
+                for k in range(n):  # V <- V J
+                    akp = V[n * k + p]
+                    akq = V[n * k + q]
+                    V[n * k + p] = c * akp - s * akq
+                    V[n * k + q] = s * akp + c * akq

@@ -47,6 +47,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
+from wmps_acq.solvers._information_kernel import worst_deleted_z
 from wmps_acq.solvers.common import collinear_reason
 from wmps_acq.solvers.horn import horn
 from wmps_acq.solvers.lm import Fit, Rows, refine
@@ -200,29 +201,20 @@ class _Problem:
         return self.finish(fit.R[0], fit.T[0], fit.iterations, fit)
 
     def worst_deleted_z(self) -> float:
-        """The largest leave-one-out residual |r / (s (1 - h))| (sigma) at the last pose
-        `finish` gave (inf before one); computed on demand: only robust mode asks."""
-        return float("inf") if self._finished is None else _worst_deleted_z(*self._finished)
+        """The largest leave-one-out residual ``|z_i| / (1 - h_i)`` (sigma), h the leverages
+        of the weighted Jacobian, at the last pose `finish` gave (inf before one, and when a
+        row alone fixes a direction, h = 1); computed on demand: only robust mode asks.
+
+        For a linear model this is row i's residual from the fit without row i: what a
+        robust fit that discounts that row would leave it at (compiled:
+        `_information_kernel.worst_deleted_z`)."""
+        return float("inf") if self._finished is None else worst_deleted_z(*self._finished)
 
 
 @lru_cache(maxsize=1024)
 def _radius(points_bytes: bytes) -> float:
     """RMS radius (mm, at least 1) of a receiver layout, cached: layouts recur every cycle."""
     return max(rms_radius(np.frombuffer(points_bytes, dtype=np.float64).reshape(-1, 3)), 1.0)
-
-
-def _worst_deleted_z(Jw: FloatArray, z: FloatArray, cov: FloatArray) -> float:
-    """Largest leave-one-out residual ``|z_i| / (1 - h_i)`` (sigma), h the leverages of Jw.
-
-    ``cov`` is ``(Jw^T Jw)^-1``. For a linear model this is row i's residual from
-    the fit without row i: what a robust fit that discounts that row would leave
-    it at (inf when a row alone fixes a direction, h = 1).
-    """
-    free = 1.0 - ((Jw @ cov) * Jw).sum(axis=1)
-    if not free.min() > 1e-9:  # a row without redundancy: its residual says nothing
-        return float("inf")
-    worst = float((np.abs(z) / free).max())
-    return worst if np.isfinite(worst) else float("inf")
 
 
 def _cold_start(problem: _Problem) -> PoseSolution | Insufficient:

@@ -17,13 +17,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 from scipy.stats import chi2 as chi2_dist
 
 from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.solvers._information_kernel import contract_into, information_into, scaled_condition
 
 #: Default refusal threshold on the condition number of the scaled information matrix's
 #: square root (rotation scaled by the receivers' RMS radius): beyond it one combination
@@ -35,8 +34,6 @@ CHI2_ALPHA = 1e-6
 VARIANCE_ALLOWANCE = 4.0
 #: chi2 gate with no redundancy: an exact root fits to rounding, a false minimum does not.
 MINIMAL_GATE = 1e-6
-#: Machine epsilon, looked up once (np.finfo is a call on every use).
-_EPS = float(np.finfo(float).eps)
 
 
 @lru_cache(maxsize=256)
@@ -79,57 +76,40 @@ def information(Jw: FloatArray, lever_arm: FloatArray, radius_mm: float) -> Info
     ``lever_arm`` is ``c - T``: the perturbation centre relative to the object origin.
     Rotation columns are scaled by ``radius_mm`` (the receivers' RMS distance from
     their centroid) so that all six columns are mm of receiver motion; the
-    condition number of that scaled matrix is the refusal test's measure.
+    condition number of that scaled matrix's square root is the refusal test's
+    measure, inf when its smallest eigenvalue is within 10 eps of zero relative to
+    the largest. The covariance is the scaled matrix's inverse from its
+    eigen-decomposition, unscaled, then mapped by `contract_covariance`; all of it
+    is one compiled call (`_information_kernel`: numpy's dozen calls on 6 x 6 matrices
+    cost more than the arithmetic).
     """
-    scale2 = _scale_outer(radius_mm)
-    H = (Jw.T @ Jw) / scale2
-    lam, V = np.linalg.eigh(H)
-    cond = _condition_of(lam)
-    if cond == float("inf"):
-        inf = np.full((6, 6), np.inf)
-        return Information(inf, cond, inf)
-    cov_c = ((V / lam) @ V.T) / scale2
-    return Information(contract_covariance(cov_c, lever_arm), cond, cov_c)
+    covariance = np.empty((6, 6))
+    covariance_centred = np.empty((6, 6))
+    cond = information_into(
+        Jw, np.asarray(lever_arm, dtype=np.float64), float(radius_mm), covariance,
+        covariance_centred,
+    )  # fmt: skip
+    return Information(covariance, cond, covariance_centred)
 
 
 def condition(info: FloatArray, radius_mm: float) -> float:
     """`information`'s refusal measure alone, from an information block ``Jw^T Jw`` (6, 6)
     (no covariance: its eigenvalues only)."""
-    return _condition_of(np.linalg.eigvalsh(info / _scale_outer(radius_mm)))
-
-
-def _condition_of(lam: NDArray[np.floating[Any]]) -> float:
-    """Condition number of the scaled sqrt-information from its ascending eigenvalues
-    ``lam``; inf when it is singular to rounding."""
-    lam_max = float(lam[-1])
-    if not lam_max > 0.0 or lam[0] <= lam_max * _EPS * 10:
-        return float("inf")
-    return float(np.sqrt(lam_max / lam[0]))
-
-
-@lru_cache(maxsize=64)
-def _scale_outer(radius_mm: float) -> FloatArray:
-    scale = np.array([radius_mm] * 3 + [1.0] * 3)
-    out: FloatArray = np.outer(scale, scale)
-    out.flags.writeable = False
-    return out
+    return scaled_condition(np.ascontiguousarray(info, dtype=np.float64), float(radius_mm))
 
 
 def contract_covariance(cov_centred: FloatArray, lever_arm: FloatArray) -> FloatArray:
     """Map a covariance of (w, dt) about the centre c to the contract's (w, T).
 
-    ``lever_arm = c - T``; first order ``dT = dt + [c - T]x w``.
+    ``lever_arm = c - T``; first order ``dT = dt + [c - T]x w``, i.e. ``A C A^T`` with
+    ``A = [[I, 0], [[c - T]x, I]]``.
     """
-    x, y, z = lever_arm.tolist()
-    A = np.array([
-        [1.0, 0.0, 0.0, 0.0, 0.0, 0.0],
-        [0.0, 1.0, 0.0, 0.0, 0.0, 0.0],
-        [0.0, 0.0, 1.0, 0.0, 0.0, 0.0],
-        [0.0, -z, y, 1.0, 0.0, 0.0],
-        [z, 0.0, -x, 0.0, 1.0, 0.0],
-        [-y, x, 0.0, 0.0, 0.0, 1.0],
-    ])  # fmt: skip
-    out: FloatArray = A @ cov_centred @ A.T
+    out = np.empty((6, 6))
+    contract_into(
+        np.ascontiguousarray(cov_centred, dtype=np.float64),
+        np.asarray(lever_arm, dtype=np.float64),
+        out,
+    )
     return out
 
 
