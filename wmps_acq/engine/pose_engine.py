@@ -18,8 +18,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
 
-import numpy as np
-
 from wmps_acq.config.models import TrackingConfig
 from wmps_acq.engine._planes_kernel import planes_per_receiver
 from wmps_acq.engine.cycle_planes import CycleObservations, PlaneDiscards, planes_from_cycle
@@ -124,7 +122,8 @@ class PoseEngine:
         if (
             prior is not None
             and len(planes)
-            and (abs(float(np.mean(planes.time_s)) - prior.t_s) > self.prior_max_age_s)
+            # the mean time, as np.mean computes it (sum / n), in fewer calls
+            and abs(float(planes.time_s.sum()) / len(planes) - prior.t_s) > self.prior_max_age_s
         ):
             prior = None
         if name in self._trackers:

@@ -7,6 +7,7 @@ from functools import lru_cache
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
+from wmps_acq.solvers._checks_kernel import NOT_FINITE, RECEIVER_OUT_OF_RANGE, rows_defect
 from wmps_acq.solvers.model import residuals
 from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose, receivers_of
 
@@ -18,20 +19,30 @@ COLLINEAR_RATIO = 1e-3
 def check_inputs(
     method: str, planes: PlaneSet, receivers_obj_mm: FloatArray
 ) -> Insufficient | None:
-    """Refuse input no pose method can use: bad shapes, unknown receivers, non-finite rows."""
+    """Refuse input no pose method can use: bad shapes, unknown receivers, non-finite rows.
+
+    The rows are scanned in one compiled pass (`_checks_kernel`); arrays of another
+    dtype are converted for it first.
+    """
     if receivers_obj_mm.ndim != 2 or receivers_obj_mm.shape[1] != 3:
         return Insufficient(method, f"receivers must be (M, 3), got {receivers_obj_mm.shape}")
-    m = len(receivers_obj_mm)
-    if len(planes) and (planes.receiver.min() < 0 or planes.receiver.max() >= m):
+    try:
+        defect = rows_defect(
+            _doubles(planes.normals), _doubles(planes.offsets), _doubles(planes.tangents),
+            _doubles(planes.pivots), _doubles(planes.sigma_theta_rad),
+            np.asarray(planes.receiver, dtype=np.int64), len(receivers_obj_mm),
+        )  # fmt: skip
+    except (ValueError, TypeError) as exc:  # wrong dimensions, lengths or types
+        return Insufficient(method, f"malformed plane data: {exc}")
+    if defect == RECEIVER_OUT_OF_RANGE:
         return Insufficient(method, "a plane names a receiver outside the object's receiver list")
-    # One sum per array: a NaN or inf anywhere makes it non-finite (cheap on the hot path).
-    total = (
-        planes.normals.sum() + planes.offsets.sum() + planes.tangents.sum()
-        + planes.pivots.sum() + planes.sigma_theta_rad.sum()
-    )
-    if not (np.isfinite(total) and (len(planes) == 0 or planes.sigma_theta_rad.min() > 0)):
+    if defect == NOT_FINITE:
         return Insufficient(method, "non-finite plane data or sigma <= 0")
     return None
+
+
+def _doubles(a: FloatArray) -> FloatArray:
+    return np.asarray(a, dtype=np.float64)
 
 
 def collinear_reason(receivers_obj_mm: FloatArray, used: IntArray) -> str | None:
