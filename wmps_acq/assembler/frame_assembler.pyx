@@ -1,12 +1,18 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
 """The frame assembler: WSP/1 sweeps in arrival order -> per-object measurement cycles.
 
 Pure logic with an injected clock: every input carries the host receive time
 (live or recorded), nothing here reads a clock or does I/O, so replay gives the
 same cycles as the live run did. Routing, processor state and clock alignment
 live here; the cycle grid of each object is `cycles.ObjectCycles`.
-"""
 
-from __future__ import annotations
+Compiled, with the cycle grid, the open cycle and the revolution tracker (their
+`.pxd`): per sweep, `feed_messages` reads a `Sweep`'s fields into C values and the
+route, processor, tracker and cycle grid are reached without a Python call; only
+the clock alignment (per new revolution of a multi-processor object, and its fit's
+three attributes per sweep), HEARTBEAT, HELLO, restarts and the health snapshot
+remain Python-level work. The sweep counter is a C counter, put into the snapshot.
+"""
 
 import copy
 import math
@@ -15,8 +21,10 @@ from collections.abc import Sequence
 import numpy as np
 import numpy.typing as npt
 
-from wmps_acq.assembler.clock_sync import ClockAligner, ClockSync
-from wmps_acq.assembler.cycles import ObjectCycles
+from wmps_acq.assembler.cycles cimport ObjectCycles
+from wmps_acq.assembler.periods cimport REV_OLD, REV_RESTARTED, RevolutionTracker
+
+from wmps_acq.assembler.clock_sync import ClockSync
 from wmps_acq.assembler.model import (
     DEFAULT_TICK_HZ,
     AssemblerConfig,
@@ -24,7 +32,6 @@ from wmps_acq.assembler.model import (
     CycleFrame,
     ReceiverId,
 )
-from wmps_acq.assembler.periods import OLD, RESTARTED, RevolutionTracker
 from wmps_acq.errors import ConfigError
 from wmps_acq.protocol.messages import Heartbeat, Hello, Message, Sweep
 
@@ -43,10 +50,14 @@ SWEEP_FIELDS = (
 )
 
 
-class _Processor:
+cdef class _Processor:
     """State of one configured processor: timer frequency, lock, per-transmitter revolutions."""
 
-    __slots__ = ("id", "revs", "tick_hz", "tick_source", "unlocked")
+    cdef long long id
+    cdef double tick_hz
+    cdef str tick_source
+    cdef bint unlocked
+    cdef dict revs
 
     def __init__(self, pid: int, tick_hz: float | None) -> None:
         self.id = pid
@@ -56,17 +67,34 @@ class _Processor:
         self.revs: dict[int, RevolutionTracker] = {}
 
 
-#: Where a receiver's sweeps go: (object, receiver index, processor, clock map or None).
-_Route = tuple[ObjectCycles, int, _Processor, ClockAligner | None]
+cdef class _Route:
+    """Where a receiver's sweeps go: object, receiver index, processor, clock map or None."""
+
+    cdef ObjectCycles obj
+    cdef long long r
+    cdef _Processor proc
+    cdef object al
+
+    def __init__(self, ObjectCycles obj, long long r, _Processor proc, object al) -> None:
+        self.obj = obj
+        self.r = r
+        self.proc = proc
+        self.al = al
 
 
-class FrameAssembler:
+cdef class FrameAssembler:
     """Groups sweeps into cycles per object by processor time (docs/assembler.md).
 
     `feed_*` return the cycles that closed because they became complete (and
     any held behind them); `poll(host_time_s)` closes cycles whose deadline
     passed. Frames of one object come out in index order.
     """
+
+    cdef object _cfg, _stats, _sync
+    cdef double _next_due
+    cdef dict _procs, _routes
+    cdef list _objects
+    cdef long long _sweeps_in
 
     def __init__(self, config: AssemblerConfig) -> None:
         self._cfg = config
@@ -84,11 +112,14 @@ class FrameAssembler:
             ref = receivers[0][0]
             pairs += [(p, ref) for p, _ in receivers if p != ref]
         self._sync = ClockSync(pairs)
+        self._sweeps_in = 0
         #: No object has a deadline before this host time (may be early, never late).
         self._next_due = math.inf
         self._procs: dict[int, _Processor] = {}
         self._objects: list[ObjectCycles] = []
         self._routes: dict[int, _Route] = {}  # key: processor << 8 | channel
+        cdef ObjectCycles obj
+        cdef _Processor proc
         for name, kind, receivers in groups:
             obj = ObjectCycles(name, kind, receivers, config, self._stats)
             self._objects.append(obj)
@@ -99,17 +130,13 @@ class FrameAssembler:
                 if proc is None:
                     proc = self._procs[p] = _Processor(p, config.tick_hz.get(p))
                 aligner = self._sync.aligners.get((p, obj.reference_processor))
-                self._routes[(p << 8) | ch] = (obj, r, proc, aligner)
+                self._routes[(p << 8) | ch] = _Route(obj, r, proc, aligner)
 
     # ------------------------------------------------------------------ inputs
     def feed_sweep(self, sweep: Sweep, host_time_s: float) -> list[CycleFrame]:
         """One decoded SWEEP and its host receive time (s)."""
-        s = sweep
-        out: list[CycleFrame] = []
-        self._feed(
-            out, s.processor_id, s.channel, s.transmitter_id, s.revolution, s.t_sync,
-            s.dt1, s.dt2, s.period, s.flags, s.quality, host_time_s,
-        )  # fmt: skip
+        cdef list out = []
+        self._feed_one(out, sweep, host_time_s)
         return out
 
     def feed_messages(self, messages: Sequence[Message], host_time_s: float) -> list[CycleFrame]:
@@ -118,16 +145,11 @@ class FrameAssembler:
         The same as calling `feed_sweep` / `feed_heartbeat` / `feed_hello` for each, in
         one call: per sweep the dispatch and result-list overhead is what it saves.
         """
-        out: list[CycleFrame] = []
-        feed = self._feed
+        cdef list out = []
+        cdef double host = host_time_s
         for m in messages:
-            if type(m) is Sweep:
-                feed(
-                    out, m.processor_id, m.channel, m.transmitter_id, m.revolution, m.t_sync,
-                    m.dt1, m.dt2, m.period, m.flags, m.quality, host_time_s,
-                )  # fmt: skip
-            elif isinstance(m, Sweep):  # a subclass: same fields
-                out += self.feed_sweep(m, host_time_s)
+            if isinstance(m, Sweep):  # (a subclass has the same fields)
+                self._feed_one(out, m, host)
             elif isinstance(m, Heartbeat):
                 out += self.feed_heartbeat(m, host_time_s)
             elif isinstance(m, Hello):
@@ -141,13 +163,13 @@ class FrameAssembler:
 
         host_time_s: one time for the whole batch, or one per row.
         """
-        rows: list[tuple[int, int, int, int, int, int, int, int, int, int]]
+        cdef list out = []
+        cdef tuple row
         rows = sweeps[list(SWEEP_FIELDS)].tolist()
         hosts = np.broadcast_to(np.asarray(host_time_s, dtype=np.float64), (len(rows),)).tolist()
-        out: list[CycleFrame] = []
-        feed = self._feed
         for row, host in zip(rows, hosts, strict=True):
-            feed(out, *row, host)
+            self._feed(out, row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7],
+                       row[8], row[9], host)  # fmt: skip
         return out
 
     def feed_heartbeat(self, hb: Heartbeat, host_time_s: float) -> list[CycleFrame]:
@@ -155,7 +177,7 @@ class FrameAssembler:
 
         Returns no frames (deadlines are `poll`'s job); the list keeps the feed API uniform.
         """
-        proc = self._procs.get(hb.processor_id)
+        cdef _Processor proc = self._procs.get(hb.processor_id)
         if proc is None:
             self._stats.heartbeats_unknown += 1
         else:
@@ -168,8 +190,9 @@ class FrameAssembler:
         A tick_hz different from the one in use rescales that processor's seconds, so its
         timing state starts over as after a restart; the frames this closes are returned.
         """
-        out: list[CycleFrame] = []
-        proc = self._procs.get(hello.processor_id)
+        cdef list out = []
+        cdef _Processor proc = self._procs.get(hello.processor_id)
+        cdef RevolutionTracker trk
         if proc is None or hello.tick_hz <= 0:
             return out
         tick_hz = float(hello.tick_hz)
@@ -180,68 +203,93 @@ class FrameAssembler:
             changed = tick_hz != proc.tick_hz
             proc.tick_hz = tick_hz
             proc.tick_source = "hello"
-            if changed and any(trk.revolutions for trk in proc.revs.values()):
+            if changed and any((<RevolutionTracker> trk).revolutions for trk in proc.revs.values()):
                 self._restarted(out, proc, None)
         return out
 
     def poll(self, host_time_s: float) -> list[CycleFrame]:
         """Close every cycle whose deadline (host clock, s) has passed."""
-        out: list[CycleFrame] = []
+        cdef list out = []
+        cdef ObjectCycles obj
+        cdef double due = math.inf
         if host_time_s < self._next_due:
             return out
         for obj in self._objects:
             out += obj.poll(host_time_s)
-        self._next_due = min(obj.next_due for obj in self._objects)
+        for obj in self._objects:
+            if obj.next_due < due:
+                due = obj.next_due
+        self._next_due = due
         return out
 
     # ------------------------------------------------------------------ hot path
-    def _feed(
-        self, out: list[CycleFrame], p: int, ch: int, tx: int, rev: int, t_sync: int,
-        dt1: int, dt2: int, period: int, flags: int, quality: int, host: float,
-    ) -> None:  # fmt: skip
-        stats = self._stats
-        stats.sweeps_in += 1
+    cdef int _feed_one(self, list out, object s, double host) except -1:
+        """`_feed` with a `Sweep`'s fields."""
+        return self._feed(
+            out, s.processor_id, s.channel, s.transmitter_id, s.revolution, s.t_sync,
+            s.dt1, s.dt2, s.period, s.flags, s.quality, host,
+        )  # fmt: skip
+
+    cdef int _feed(
+        self, list out, long long p, long long ch, long long tx, long long rev,
+        unsigned long long t_sync, double dt1, double dt2, double period, double flags,
+        double quality, double host,
+    ) except -1:  # fmt: skip
+        """One sweep (integer fields as on the wire; the ones a row holds as doubles)."""
+        cdef _Route route
+        cdef _Processor proc
+        cdef RevolutionTracker trk
+        cdef ObjectCycles obj
+        cdef double tick_hz, t, scale, period_s, rate
+        cdef int status
+        self._sweeps_in += 1
         route = self._routes.get((p << 8) | ch)
         if route is None:
             self._unknown(p)
-            return
-        obj, r, proc, al = route
+            return 0
+        obj = route.obj
+        proc = route.proc
         if proc.unlocked:
-            stats.unlocked_discards += 1
-            return
+            self._stats.unlocked_discards += 1
+            return 0
         trk = proc.revs.get(tx)
         if trk is None:
             trk = proc.revs[tx] = RevolutionTracker()
         trk.sweeps += 1
         tick_hz = proc.tick_hz
-        t = t_sync / tick_hz
+        t = <double> t_sync / tick_hz
         # Most sweeps repeat the revolution another channel of this processor just reported.
         if rev != trk.last_revolution:
             status = trk.observe(rev, t_sync, period)
-            if status == RESTARTED:
+            if status == REV_RESTARTED:
                 self._restarted(out, proc, trk)
-            if status != OLD and self._sync.involves(p):
+            if status != REV_OLD and self._sync.involves(p):
                 self._sync.on_strobe(p, tx, t, trk.period_ticks / tick_hz, host)
+        al = route.al
         if al is None:
             scale = 1.0 / tick_hz
         elif al.usable:
-            t = al.rate * t + al.intercept
-            scale = al.rate / tick_hz
+            rate = al.rate
+            t = rate * t + <double> al.intercept
+            scale = rate / tick_hz
         else:
-            stats.unsynced_discards += 1
-            return
-        period_s = (period or trk.period_ticks) * scale
-        row = (r, tx, t, dt1, dt2, scale, period_s, flags, quality, trk.change_rms)
-        obj.add(out, r, tx, t, period_s, row, t_sync, host)
+            self._stats.unsynced_discards += 1
+            return 0
+        period_s = (period if period != 0.0 else trk.period_ticks) * scale
+        obj.add(
+            out, route.r, tx, t, period_s, dt1, dt2, scale, flags, quality, trk.change_rms,
+            t_sync, host,
+        )  # fmt: skip
         if obj.next_due < self._next_due:
             self._next_due = obj.next_due
+        return 0
 
-    def _restarted(
-        self, out: list[CycleFrame], proc: _Processor, current: RevolutionTracker | None
-    ) -> None:
+    cdef void _restarted(self, list out, _Processor proc, RevolutionTracker current) except *:
         """`proc`'s ticks jumped back (a restart): its strobe history, clock fits and the
         cycle grids it is the reference of are void."""
         self._stats.processor_restarts += 1
+        cdef RevolutionTracker trk
+        cdef ObjectCycles obj
         for trk in proc.revs.values():
             if trk is not current:  # it holds the first strobe after the restart
                 trk.forget()
@@ -251,7 +299,7 @@ class FrameAssembler:
             if obj.reference_processor == proc.id:
                 out += obj.reset()
 
-    def _unknown(self, p: int) -> None:
+    cdef void _unknown(self, long long p) except *:
         counts = self._stats.unknown_receivers
         if p in counts or len(counts) < self._cfg.max_unknown_processors:
             counts[p] = counts.get(p, 0) + 1
@@ -261,17 +309,21 @@ class FrameAssembler:
     # ------------------------------------------------------------------ health
     def open_cycles(self) -> dict[str, int]:
         """Cycles held per object or point (bounded by `max_open_cycles`)."""
-        return {obj.name: obj.n_open for obj in self._objects}
+        return {(<ObjectCycles> obj).name: obj.n_open for obj in self._objects}
 
     @property
     def sweeps_in(self) -> int:
         """SWEEPs fed so far (the `stats` counter, without the snapshot's copy)."""
-        return self._stats.sweeps_in
+        return self._sweeps_in
 
     @property
     def stats(self) -> AssemblerStats:
         """A snapshot of the counters (safe to keep; later feeding does not change it)."""
+        cdef _Processor proc
+        cdef RevolutionTracker trk
         snap = copy.deepcopy(self._stats)
+        snap.sweeps_in = self._sweeps_in
+        snap.sweeps_accepted = sum((<ObjectCycles> obj).sweeps_accepted for obj in self._objects)
         jitter_samples: dict[int, int] = {}
         for proc in self._procs.values():
             snap.tick_hz[proc.id] = (proc.tick_hz, proc.tick_source)

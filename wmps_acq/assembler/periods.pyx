@@ -1,38 +1,54 @@
+# cython: language_level=3, boundscheck=False, wraparound=False, cdivision=True, initializedcheck=False
 """Per-(processor, transmitter) revolution tracking: which sweep starts a new revolution,
 and the transmitter's rotation period measured from the data.
 
 A processor reports one SWEEP per receiver channel for the same strobe, so the
 first sweep of a revolution (a new revolution counter and a later t_sync) is the
 one that feeds period tracking and clock alignment; the rest are O(1) no-ops.
+
+Compiled (a `cdef class`, `periods.pxd`): the frame assembler's compiled hot path
+reads and updates the tracker of every sweep's (processor, transmitter) without a
+Python call. Ticks are unsigned 64-bit as on the wire (spec 3); "no strobe yet" is a
+flag, not the -1 it was, and the restart test compares the tick difference with the
+period bound exactly, as Python's int/float comparison does.
 """
 
-from __future__ import annotations
-
-import math
+from libc.math cimport floor, sqrt
 
 #: The revolution counter is 32-bit and wraps (spec 3, SWEEP).
-REVOLUTION_MASK = 0xFFFF_FFFF
+cdef long long REVOLUTION_MASK = 0xFFFF_FFFF
 #: Weight of a new period sample in the exponential mean (about a 20-revolution memory).
-PERIOD_ALPHA = 0.05
+cdef double PERIOD_ALPHA = 0.05
 #: A strobe this many periods before the newest one means the processor restarted.
-RESTART_PERIODS = 8.0
+cdef double RESTART_PERIODS = 8.0
 #: Weight of a new squared period change in the jitter's exponential mean (about a
 #: 200-revolution memory: 4 s at 50 rev/s), and the samples before it is used and reported
 #: (a plain mean until then; from 30 changes its RMS is known to ~13 %, far better than the
 #: 100 % of leaving it out).
-JITTER_ALPHA = 0.005
-JITTER_MIN_SAMPLES = 30
+cdef double JITTER_ALPHA = 0.005
+cdef long long _JITTER_MIN_SAMPLES = 30
 #: Period changes beyond this many of the current sigma count as that many (a strobe seen
-#: late, a glitch): the estimate follows the spin's jitter, not single faults.
-JITTER_CLIP_SIGMA = 5.0
+#: late, a glitch; squared): the estimate follows the spin's jitter, not single faults.
+cdef double JITTER_CLIP_SIGMA_SQ = 5.0 * 5.0
 #: A relative change beyond this is no spin jitter but a missed or spurious strobe (a
 #: doubled or split period): left out.
-JITTER_MAX_CHANGE = 1e-3
+cdef double JITTER_MAX_CHANGE = 1e-3
 #: `RevolutionTracker.observe` results.
-OLD, NEW, RESTARTED = 0, 1, 2
+OLD, NEW, RESTARTED = REV_OLD, REV_NEW, REV_RESTARTED
+#: For Python callers (tests: when a jitter is reported).
+JITTER_MIN_SAMPLES = _JITTER_MIN_SAMPLES
+#: 2**64 as a double: a bound at or above it exceeds every tick difference.
+cdef double TWO_64 = 18446744073709551616.0
 
 
-class RevolutionTracker:
+cdef inline bint _within(unsigned long long ticks, double bound) noexcept:
+    """ticks <= bound, exactly (bound > 0)."""
+    if bound >= TWO_64:
+        return True
+    return ticks <= <unsigned long long> floor(bound)
+
+
+cdef class RevolutionTracker:
     """Newest strobe and mean period, in processor ticks, of one transmitter on one processor,
     and how much the period changes from one revolution to the next.
 
@@ -48,14 +64,10 @@ class RevolutionTracker:
     measured, so that the configured value can be checked against the transmitter.
     """
 
-    __slots__ = (
-        "_change_var", "_last_sample", "change_rms", "jitter_samples", "last_revolution",
-        "last_ticks", "period_ticks", "revolutions", "sweeps",
-    )  # fmt: skip
-
     def __init__(self) -> None:
         self.last_revolution = -1
-        self.last_ticks = -1
+        self._last_ticks = 0
+        self._has_ticks = False
         self.period_ticks = 0.0
         self.revolutions = 0
         self.sweeps = 0  # every sweep of this pair from a configured receiver
@@ -67,39 +79,49 @@ class RevolutionTracker:
         self.change_rms = 0.0
 
     @property
+    def last_ticks(self) -> int:
+        """The newest strobe (ticks), -1 before the first."""
+        return self._last_ticks if self._has_ticks else -1
+
+    @property
     def jitter_ppm(self) -> float | None:
         """Measured revolution-to-revolution period jitter (1-sigma, ppm), None before
         `JITTER_MIN_SAMPLES` consecutive revolutions."""
-        if self.jitter_samples < JITTER_MIN_SAMPLES:
+        if self.jitter_samples < _JITTER_MIN_SAMPLES:
             return None
-        return 1e6 * self.change_rms / math.sqrt(2.0)
+        return 1e6 * self.change_rms / sqrt(2.0)
 
-    def forget(self) -> None:
+    cpdef void forget(self):
         """Drop the timing learnt so far (the processor restarted); counts and the jitter
         estimate (a property of the transmitter) stay."""
         self.last_revolution = -1
-        self.last_ticks = -1
+        self._last_ticks = 0
+        self._has_ticks = False
         self.period_ticks = 0.0
         self._last_sample = 0.0
 
-    def observe(self, revolution: int, t_sync: int, period: int) -> int:
+    cpdef int observe(self, long long revolution, unsigned long long t_sync, double period) except -1:
         """Account one sweep: OLD, NEW (first of a newer revolution) or RESTARTED."""
-        status = NEW
-        if revolution == self.last_revolution or t_sync <= self.last_ticks:
+        cdef int status = REV_NEW
+        cdef double sample
+        cdef bint consecutive
+        if revolution == self.last_revolution or (self._has_ticks and t_sync <= self._last_ticks):
             if (
                 self.period_ticks <= 0.0
-                or self.last_ticks - t_sync <= RESTART_PERIODS * self.period_ticks
+                or not self._has_ticks
+                or t_sync > self._last_ticks  # a later strobe of the same revolution
+                or _within(self._last_ticks - t_sync, RESTART_PERIODS * self.period_ticks)
             ):
-                return OLD
+                return REV_OLD
             # Ticks jumped far back: the processor restarted. Start over.
-            status = RESTARTED
+            status = REV_RESTARTED
             self.forget()
-        sample = float(period)
+        sample = period
         consecutive = (
-            self.last_ticks >= 0 and (revolution - self.last_revolution) & REVOLUTION_MASK == 1
+            self._has_ticks and ((revolution - self.last_revolution) & REVOLUTION_MASK) == 1
         )
         if sample <= 0.0 and consecutive:
-            sample = float(t_sync - self.last_ticks)
+            sample = <double> (t_sync - self._last_ticks)  # t_sync is later here
         if sample > 0.0:
             if self.period_ticks <= 0.0:
                 self.period_ticks = sample
@@ -109,20 +131,25 @@ class RevolutionTracker:
                 self._add_change(sample / self._last_sample - 1.0)
         self._last_sample = sample
         self.last_revolution = revolution
-        self.last_ticks = t_sync
+        self._last_ticks = t_sync
+        self._has_ticks = True
         self.revolutions += 1
         return status
 
-    def _add_change(self, change: float) -> None:
+    cdef void _add_change(self, double change):
         """One relative period change into the jitter's running mean square (clipped)."""
+        cdef double sq, bound
+        cdef long long n
         if abs(change) > JITTER_MAX_CHANGE:
             return
         sq = change * change
         n = self.jitter_samples = self.jitter_samples + 1
-        if n <= JITTER_MIN_SAMPLES:  # plain mean until the exponential one takes over
+        if n <= _JITTER_MIN_SAMPLES:  # plain mean until the exponential one takes over
             self._change_var += (sq - self._change_var) / n
         else:
-            sq = min(sq, JITTER_CLIP_SIGMA**2 * self._change_var)
+            bound = JITTER_CLIP_SIGMA_SQ * self._change_var
+            if bound < sq:
+                sq = bound
             self._change_var += JITTER_ALPHA * (sq - self._change_var)
-        if n >= JITTER_MIN_SAMPLES:
-            self.change_rms = math.sqrt(self._change_var)
+        if n >= _JITTER_MIN_SAMPLES:
+            self.change_rms = sqrt(self._change_var)
