@@ -11,6 +11,7 @@ take them, so a hand-made row with a float or a huge int converts as ``float(x)`
 does.
 """
 
+from cpython.buffer cimport PyBUF_WRITABLE, PyBuffer_Release, PyObject_GetBuffer
 from libc.stdlib cimport free, malloc, qsort, realloc
 from libc.string cimport memset
 
@@ -184,15 +185,28 @@ cdef class OpenCycle:
         period or more is marked invalid (spec 1).
         """
         cdef Py_ssize_t n = self.n_rows
-        receiver_a, transmitter_a = np.empty((2, n), dtype=np.int64)
-        t_sync_a, dt1_a, dt2_a, period_a, change_a = np.empty((5, n))
-        valid1_a, valid2_a, weak_a = np.empty((3, n), dtype=np.bool_)
+        # One block per dtype (its rows are the frame's arrays), written through raw buffers:
+        # typed memoryviews of eleven arrays cost more than the loop below.
+        ints = np.empty((2, n), dtype=np.int64)
+        floats = np.empty((5, n))
+        bools = np.empty((3, n), dtype=np.bool_)
         quality_a = np.empty(n, dtype=np.uint8)
-        cdef long long[:] receiver = receiver_a, transmitter = transmitter_a
-        cdef double[:] t_sync_s = t_sync_a, dt1_s = dt1_a, dt2_s = dt2_a
-        cdef double[:] period_s = period_a, period_change_rms = change_a
-        cdef unsigned char[:] valid1 = valid1_a.view(np.uint8), valid2 = valid2_a.view(np.uint8)
-        cdef unsigned char[:] weak = weak_a.view(np.uint8), quality = quality_a
+        cdef Py_buffer ints_buf, floats_buf, bools_buf, quality_buf
+        PyObject_GetBuffer(ints, &ints_buf, PyBUF_WRITABLE)
+        PyObject_GetBuffer(floats, &floats_buf, PyBUF_WRITABLE)
+        PyObject_GetBuffer(bools, &bools_buf, PyBUF_WRITABLE)
+        PyObject_GetBuffer(quality_a, &quality_buf, PyBUF_WRITABLE)
+        cdef long long* receiver = <long long*> ints_buf.buf
+        cdef long long* transmitter = receiver + n
+        cdef double* t_sync_s = <double*> floats_buf.buf
+        cdef double* dt1_s = t_sync_s + n
+        cdef double* dt2_s = dt1_s + n
+        cdef double* period_s = dt2_s + n
+        cdef double* period_change_rms = period_s + n
+        cdef unsigned char* valid1 = <unsigned char*> bools_buf.buf
+        cdef unsigned char* valid2 = valid1 + n
+        cdef unsigned char* weak = valid2 + n
+        cdef unsigned char* quality = <unsigned char*> quality_buf.buf
         cdef int n_invalid = 0
         cdef Py_ssize_t i, k
         cdef long long flags, rt, last_rt = -1
@@ -200,10 +214,10 @@ cdef class OpenCycle:
         cdef bint bit
         cdef double* values = self._rows
         cdef Order* order = <Order*> malloc(max(n, 1) * sizeof(Order))
-        cdef set seen_rt = set()
-        if order == NULL:
-            raise MemoryError()
+        cdef list seen_rt = []
         try:
+            if order == NULL:
+                raise MemoryError()
             with nogil:
                 for i in range(n):
                     order[i].receiver = values[FIELDS * i + 0]
@@ -233,12 +247,20 @@ cdef class OpenCycle:
             for i in range(n):  # sorted: a pair's rows are adjacent
                 rt = receiver[i] * 256 + transmitter[i]
                 if rt != last_rt:
-                    seen_rt.add(rt)
+                    seen_rt.append(rt)
                     last_rt = rt
         finally:
             free(order)
+            PyBuffer_Release(&ints_buf)
+            PyBuffer_Release(&floats_buf)
+            PyBuffer_Release(&bools_buf)
+            PyBuffer_Release(&quality_buf)
+        receiver_a, transmitter_a = ints
+        t_sync_a, dt1_a, dt2_a, period_a, change_a = floats
+        valid1_a, valid2_a, weak_a = bools
         seen = frozenset(seen_rt)
-        missing = tuple(sorted((rt >> 8, rt & 255) for rt in self.expected - seen))
+        unseen = self.expected - seen
+        missing = tuple(sorted([(rt >> 8, rt & 255) for rt in unseen])) if unseen else ()
         frame = CycleFrame(
             object=name,
             index=self.index,
