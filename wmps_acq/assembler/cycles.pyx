@@ -459,8 +459,12 @@ cdef class ObjectCycles:
         if self._late_rts:
             seen = seen | self._late_rts
             self._late_rts = set()
-        self._history.append(seen)
-        expected = frozenset().union(*self._history)
+        history = self._history
+        if 0 < len(history) == history.maxlen and seen == history[0]:
+            history.append(seen)  # drops the one equal to it: the union stays as it was
+            return
+        history.append(seen)
+        expected = frozenset().union(*history)
         if expected != self._expected:
             self._expected = expected
             per_tx = {}
