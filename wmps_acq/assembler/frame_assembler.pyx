@@ -18,8 +18,6 @@ import copy
 import math
 from collections.abc import Sequence
 
-from cpython.object cimport PyObject
-
 import numpy as np
 import numpy.typing as npt
 
@@ -50,51 +48,6 @@ SWEEP_FIELDS = (
     "flags",
     "quality",
 )
-
-
-cdef extern from "structmember.h":
-    ctypedef struct PyMemberDef:
-        int type
-        Py_ssize_t offset
-    enum:
-        T_OBJECT_EX
-
-cdef extern from "Python.h":
-    ctypedef struct PyMemberDescrObject:
-        PyMemberDef* d_member
-
-
-#: Where each of `SWEEP_FIELDS` is stored in a `Sweep` (a slots dataclass: one object
-#: pointer per field at a fixed offset). Reading them there costs a load each, where a
-#: getattr costs a type lookup and a descriptor call (~25 ns, ten per sweep).
-cdef Py_ssize_t _SWEEP_OFFSETS[10]
-
-
-cdef bint _sweep_offsets() except -1:
-    """Fill `_SWEEP_OFFSETS`; False (getattr is used) unless every field is a plain slot."""
-    cdef Py_ssize_t i
-    cdef PyMemberDescrObject* descr
-    member_descriptor = type(Hello.processor_id)
-    for i, name in enumerate(SWEEP_FIELDS):
-        attr = Sweep.__dict__.get(name)
-        if type(attr) is not member_descriptor:
-            return False
-        descr = <PyMemberDescrObject*> attr
-        if descr.d_member.type != T_OBJECT_EX:
-            return False
-        _SWEEP_OFFSETS[i] = descr.d_member.offset
-    return True
-
-
-cdef bint _SWEEP_SLOTS = _sweep_offsets()
-
-
-cdef inline object _slot(object s, Py_ssize_t i):
-    """Field i of a `Sweep` (an unset slot raises AttributeError, as getattr would)."""
-    cdef PyObject* v = (<PyObject**> ((<char*> <PyObject*> s) + _SWEEP_OFFSETS[i]))[0]
-    if v == NULL:
-        return getattr(s, SWEEP_FIELDS[i])
-    return <object> v
 
 
 cdef class _Processor:
@@ -272,11 +225,6 @@ cdef class FrameAssembler:
     # ------------------------------------------------------------------ hot path
     cdef int _feed_one(self, list out, object s, double host) except -1:
         """`_feed` with a `Sweep`'s fields."""
-        if _SWEEP_SLOTS and type(s) is Sweep:
-            return self._feed(
-                out, _slot(s, 0), _slot(s, 1), _slot(s, 2), _slot(s, 3), _slot(s, 4),
-                _slot(s, 5), _slot(s, 6), _slot(s, 7), _slot(s, 8), _slot(s, 9), host,
-            )  # fmt: skip
         return self._feed(
             out, s.processor_id, s.channel, s.transmitter_id, s.revolution, s.t_sync,
             s.dt1, s.dt2, s.period, s.flags, s.quality, host,
