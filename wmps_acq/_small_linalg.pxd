@@ -44,6 +44,20 @@ cdef inline bint lu_solve(double* A, double* B, Py_ssize_t n, Py_ssize_t m) noex
     return True
 
 
+cdef inline void gram6(const double[:, :] J, double* H) noexcept nogil:
+    """``H = J^T J`` (6 x 6, row-major) of J (N x 6): the normal matrix of a weighted
+    Jacobian (each element summed over the rows in order)."""
+    cdef Py_ssize_t n = J.shape[0], i, j, k
+    cdef double acc
+    for i in range(6):
+        for j in range(i, 6):
+            acc = 0.0
+            for k in range(n):
+                acc = acc + J[k, i] * J[k, j]
+            H[6 * i + j] = acc
+            H[6 * j + i] = acc
+
+
 cdef inline void exp_so3(double wx, double wy, double wz, double* E) noexcept nogil:
     """``E = exp([w]x)`` (3 x 3) by Rodrigues, the series below 1e-4 rad (`lm.exp_so3`)."""
     cdef double a2 = wx * wx + wy * wy + wz * wz, a, A, B

@@ -12,7 +12,7 @@ documents.
 
 from libc.math cimport INFINITY, fabs, sqrt
 
-from wmps_acq._small_linalg cimport symmetric_eigen
+from wmps_acq._small_linalg cimport gram6, symmetric_eigen
 
 cdef double EPS = 2.220446049250313e-16
 
@@ -41,24 +41,23 @@ cdef double _scaled_eigen(const double* H, double radius, double* lam, double* V
     return sqrt(hi / lo)
 
 
-cdef void _normal_matrix(const double[:, :] Jw, double* H) noexcept nogil:
-    cdef Py_ssize_t n = Jw.shape[0], i, j, k
+cdef void _product(const double* X, const double* Y, bint y_transposed, double* out) noexcept nogil:
+    """``out = X Y`` or ``X Y^T`` (6 x 6, row-major)."""
+    cdef Py_ssize_t i, j, k
     cdef double acc
     for i in range(6):
-        for j in range(i, 6):
+        for j in range(6):
             acc = 0.0
-            for k in range(n):
-                acc = acc + Jw[k, i] * Jw[k, j]
-            H[6 * i + j] = acc
-            H[6 * j + i] = acc
+            for k in range(6):
+                acc = acc + X[6 * i + k] * (Y[6 * j + k] if y_transposed else Y[6 * k + j])
+            out[6 * i + j] = acc
 
 
 cdef void _contract(const double* C, double x, double y, double z, double* out) noexcept nogil:
     """``out = A C A^T`` with ``A = [[I, 0], [[c - T]x, I]]`` (`model.contract_covariance`)."""
     cdef double A[36]
     cdef double AC[36]
-    cdef Py_ssize_t i, j, k
-    cdef double acc
+    cdef Py_ssize_t i
     for i in range(36):
         A[i] = 0.0
     for i in range(6):
@@ -69,18 +68,8 @@ cdef void _contract(const double* C, double x, double y, double z, double* out) 
     A[6 * 4 + 2] = -x
     A[6 * 5 + 0] = -y
     A[6 * 5 + 1] = x
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc = acc + A[6 * i + k] * C[6 * k + j]
-            AC[6 * i + j] = acc
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc = acc + AC[6 * i + k] * A[6 * j + k]
-            out[6 * i + j] = acc
+    _product(A, C, False, AC)
+    _product(AC, A, True, out)
 
 
 def information_into(
@@ -98,7 +87,7 @@ def information_into(
     if Jw.shape[1] != 6 or lever_arm.shape[0] != 3:
         raise ValueError("information_into needs Jw (N, 6) and a lever arm (3,)")
     with nogil:
-        _normal_matrix(Jw, H)
+        gram6(Jw, H)
         cond = _scaled_eigen(H, radius_mm, lam, V)
         if cond == INFINITY:
             for i in range(6):

@@ -17,7 +17,7 @@ v = 0.
 
 from libc.math cimport fabs, sqrt
 
-from wmps_acq._small_linalg cimport exp_so3, lu_solve
+from wmps_acq._small_linalg cimport exp_so3, gram6, lu_solve
 
 cdef void _evaluate(
     const double[:, :] p, const double[:, :] normals, const double[:] offsets,
@@ -108,13 +108,8 @@ cdef void _normal_equations(
         Jw[k, 5] = normals[k, 2] * scale[k]
     for j in range(6):
         _whiten(Jw[:, j], revolution, v, beta_v, y)
+    gram6(Jw, H)
     for i in range(6):
-        for j in range(i, 6):
-            acc = 0.0
-            for k in range(n):
-                acc = acc + Jw[k, i] * Jw[k, j]
-            H[6 * i + j] = acc
-            H[6 * j + i] = acc
         acc = 0.0
         for k in range(n):
             acc = acc + Jw[k, i] * rw[k]
