@@ -358,3 +358,27 @@ def test_builder_names_and_sorts_the_visibility() -> None:
     assert payload.planes_per_receiver == {"1:1": {"3": 2, "300": 1}, "1:3": {"3": 1, "17": 2}}
     assert json.loads(payload.to_json())["planes_per_receiver"] == payload.planes_per_receiver
     assert [list(v) for v in payload.planes_per_receiver.values()] == [["3", "300"], ["3", "17"]]
+
+
+def test_builder_renders_a_changed_visibility_anew() -> None:
+    """The rendering is reused only while an object's visibility stays the same: a changed
+    one (a receiver occluded, a fan lost) must never carry the last cycle's counts."""
+    R = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
+    solution = make_solution(
+        "all_planes", R, np.array([1.0, 2.0, 3.0]), np.eye(6) * 1e-6, np.full(5, 0.01),
+        (0, 2), np.arange(5), 1.5,
+    )
+    builder = PayloadBuilder("run1", {"a": ("1:1", "1:2", "1:3"), "b": ("2:1", "2:2", "2:3")})
+    seen = [
+        ("a", {0: {3: 2}, 2: {17: 2}}, {"1:1": {"3": 2}, "1:3": {"17": 2}}),
+        ("a", {0: {3: 2}, 2: {17: 2}}, {"1:1": {"3": 2}, "1:3": {"17": 2}}),  # the same again
+        ("b", {0: {3: 2}, 2: {17: 2}}, {"2:1": {"3": 2}, "2:3": {"17": 2}}),  # another object
+        ("a", {0: {3: 2}, 2: {17: 1}}, {"1:1": {"3": 2}, "1:3": {"17": 1}}),  # one fan lost
+        ("a", {0: {3: 2}}, {"1:1": {"3": 2}}),  # a receiver occluded
+        ("a", {0: {3: 2}, 2: {17: 2}}, {"1:1": {"3": 2}, "1:3": {"17": 2}}),  # back
+    ]
+    for name, visibility, expected in seen:
+        result = CycleResult(name, 0, solution, PlaneDiscards(), planes_per_receiver=visibility)
+        payload = builder.pose(result)
+        assert payload is not None
+        assert payload.planes_per_receiver == expected
