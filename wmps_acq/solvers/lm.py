@@ -123,14 +123,24 @@ class Rows:
     def __init__(self, planes: PlaneSet, p_rows: FloatArray) -> None:
         n = p_rows.shape[0]
         self.p = np.asarray(p_rows, dtype=np.float64)  # the compiled loop reads doubles
-        self.nt = np.empty((n, 3, 2))  # both dot products of a row in one einsum
-        self.nt[..., 0] = planes.normals
-        self.nt[..., 1] = planes.tangents
-        self.const = np.empty((n, 2))  # n.q + d and t.q - t.o
-        self.const[:, 0] = planes.offsets
-        self.const[:, 1] = -np.einsum("ij,ij->i", planes.pivots, planes.tangents)
+        #: ``-t . o`` per row: a lever is ``t . q`` plus this.
+        self.tangent_offsets: FloatArray = -np.einsum("ij,ij->i", planes.pivots, planes.tangents)
         self.planes = planes
         self.inv_n = 1.0 / n
+
+    @cached_property
+    def _model(self) -> tuple[FloatArray, FloatArray]:
+        """Normals and tangents stacked (N, 3, 2), so that `evaluate` takes both dot products
+        of a row in one einsum, and their constants (N, 2): ``d`` and ``-t . o``; built when
+        a numpy evaluation is first asked for (the compiled one-start loop has its own)."""
+        n = self.p.shape[0]
+        nt = np.empty((n, 3, 2))
+        nt[..., 0] = self.planes.normals
+        nt[..., 1] = self.planes.tangents
+        const = np.empty((n, 2))
+        const[:, 0] = self.planes.offsets
+        const[:, 1] = self.tangent_offsets
+        return nt, const
 
     @cached_property
     def _jacobian_map(self) -> tuple[FloatArray, FloatArray]:
@@ -149,8 +159,9 @@ class Rows:
         self, R: FloatArray, T: FloatArray
     ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """Global points q, residuals r (mm) and levers t.(q - o) (mm/rad), for S poses."""
+        nt, const = self._model
         q = self.p @ R.transpose(0, 2, 1) + T[:, None, :]
-        m = np.einsum("sni,nik->snk", q, self.nt) + self.const
+        m = np.einsum("sni,nik->snk", q, nt) + const
         return q, m[..., 0], m[..., 1]
 
     def sigma(self, lever: FloatArray) -> FloatArray:
@@ -286,7 +297,7 @@ def _fit_one(
     planes, n = rows.planes, rows.p.shape[0]
     work, c = np.empty((n, 16)), np.empty(3)
     outcome = fit_one(
-        rows.p, planes.normals, planes.offsets, planes.tangents, rows.const[:, 1],
+        rows.p, planes.normals, planes.offsets, planes.tangents, rows.tangent_offsets,
         *rows.apriori, R, T, q[0], r[0], lev[0], radius_mm, max_iter, lambda0, work, c,
         STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
     )  # fmt: skip
@@ -301,7 +312,7 @@ def _refine_one(start: Start, radius_mm: float, max_iter: int, lambda0: float) -
     R, T, q, r, lev = _one_start(rows, start.R[0], start.T[0])
     planes, n = rows.planes, rows.p.shape[0]
     outcome = refine_one(
-        rows.p, planes.normals, planes.offsets, planes.tangents, rows.const[:, 1],
+        rows.p, planes.normals, planes.offsets, planes.tangents, rows.tangent_offsets,
         *start.weights.factors(), R, T, q[0], r[0], lev[0], radius_mm, max_iter, lambda0,
         np.empty((n, 15)), STEP_TOL_MM, ROUNDING_STEP_MM, LAMBDA_MIN, LAMBDA_MAX,
     )  # fmt: skip

@@ -270,7 +270,7 @@ class Tracker:
             self._forget_stillness()
             return None
         self.state, self._still_pose = post, static
-        return _still(static, np.arange(len(planes)))
+        return _still(static)
 
     def _pose_update(self, static: PoseSolution) -> MotionState:
         """The track updated with a still cycle's static pose as one 6-d measurement.
@@ -399,7 +399,7 @@ class Tracker:
             static = static_solve(planes, sol)
             if isinstance(static, PoseSolution):
                 self._still_pose = static
-                return _still(static, np.arange(len(planes)))
+                return _still(static)
         return replace(self._motion_of(sol, "track"), manoeuvre=was_still and not still)
 
     def _within_bounds(self, out: TrackResult, n_planes: int) -> TrackResult:
@@ -500,10 +500,15 @@ def _distinct_planes(planes: PlaneSet) -> int:
     return int(np.count_nonzero(identity[1:] != identity[:-1])) + int(identity.size > 0)
 
 
-def _still(static: PoseSolution, rows: IntArray) -> TrackResult:
-    """The static solver's pose of a still body: its model is zero motion, so is its report."""
+def _still(static: PoseSolution, rows: IntArray | None = None) -> TrackResult:
+    """The static solver's pose of a still body: its model is zero motion, so is its report.
+
+    ``rows``: the cycle's rows the static solver was given, None when it had them all
+    (its row indices are the cycle's then: nothing to map, on every still cycle).
+    """
     zero = np.zeros(3)
-    return TrackResult(_reindex(static, rows), "cycle", zero, zero.copy(), still=True)
+    sol = static if rows is None else _reindex(static, rows)
+    return TrackResult(sol, "cycle", zero, zero.copy(), still=True)
 
 
 def _reindex(sol: PoseSolution, rows: IntArray) -> PoseSolution:
