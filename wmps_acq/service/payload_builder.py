@@ -8,11 +8,6 @@ from wmps_acq.engine.pose_engine import CycleResult
 from wmps_acq.payloads import PointPayload, PosePayload
 from wmps_acq.solvers import PointSolution, PoseSolution
 
-#: Planes per receiver index and transmitter id (the engine's), and as the payload names
-#: them ("processor:channel" and the id as text).
-_Visibility = dict[int, dict[int, int]]
-_Rendered = dict[str, dict[str, int]]
-
 
 class _Names(dict[int, str]):
     """``str(id)`` of transmitter ids, memoised: every pose names each transmitter it saw
@@ -43,8 +38,6 @@ class PayloadBuilder:
         self._receiver_ids = receiver_ids
         self._seq: dict[str, int] = dict(first_seq or {})
         self._tx_names = _Names()
-        #: Per object, the last visibility given and its rendering (`_visibility`).
-        self._last_visibility: dict[str, tuple[_Visibility, _Rendered]] = {}
 
     def _next_seq(self, name: str) -> int:
         seq = self._seq.get(name, 0)
@@ -57,6 +50,8 @@ class PayloadBuilder:
         if not isinstance(s, PoseSolution):
             return None
         ids = self._receiver_ids[result.name]
+        names = self._tx_names
+        visibility = result.planes_per_receiver
         return PosePayload.from_rotation(
             s.R_obj2glob,
             s.T_obj2glob_mm,
@@ -74,26 +69,15 @@ class PayloadBuilder:
             covariance=s.covariance,
             velocity_mm_s=result.velocity_mm_s,
             angular_rate_deg_s=result.angular_rate_deg_s,
-            planes_per_receiver=self._visibility(result.name, result.planes_per_receiver),
+            planes_per_receiver=(
+                None
+                if visibility is None
+                else {
+                    ids[r]: {names[tx]: per_tx[tx] for tx in sorted(per_tx)}
+                    for r, per_tx in sorted(visibility.items())
+                }
+            ),
         )
-
-    def _visibility(self, name: str, visibility: _Visibility | None) -> _Rendered | None:
-        """The payload's planes per receiver ("processor:channel") and transmitter id, in
-        order; reused while an object's visibility stays what it was (cycle after cycle
-        for a body at rest: comparing the two dicts costs a fraction of building ~64
-        entries again)."""
-        if visibility is None:
-            return None
-        last = self._last_visibility.get(name)
-        if last is not None and last[0] == visibility:
-            return last[1]
-        ids, names = self._receiver_ids[name], self._tx_names
-        rendered = {
-            ids[r]: {names[tx]: per_tx[tx] for tx in sorted(per_tx)}
-            for r, per_tx in sorted(visibility.items())
-        }
-        self._last_visibility[name] = (visibility, rendered)
-        return rendered
 
     def point(self, result: CycleResult) -> PointPayload | None:
         """The point payload of a located receiver; None when it was not located."""
