@@ -5,11 +5,14 @@ the UDP driver does (`QueuedTransport`'s batch path, one drain per millisecond
 of host time), fed to a `Pipeline`, and every closed cycle is solved and its
 pose serialised; each stage is timed with ``time.process_time`` around the same
 calls the service makes. Printed: CPU per sweep (decode, assemble), per cycle
-(planes, solve: the pose engine incl. tracking and the static solver), per pose
-(payload: ``PosePayload.from_rotation``, publish: ``to_json``), the first
-(cold-start) cycles apart from the rest, and the CPU share of one core this
-would take in real time. ``--repeat`` re-runs the whole measurement (the machine
-is shared: report ranges, not one number).
+(planes, solve: the pose engine incl. tracking and the static solver; ipc: the
+cycle pickled to the solver worker and loaded there, and the worker's reply with
+its pose pickled back and loaded, one batch per cycle, both sides of the process
+boundary), per pose (payload: ``PosePayload.from_rotation``, publish:
+``to_json``), the first (cold-start) cycles apart from the rest, and the CPU
+share of one core this would take in real time; MQTT is not in it (it needs a
+broker: ``bench/load.py`` measures the live service). ``--repeat`` re-runs the
+whole measurement (the machine is shared: report ranges, not one number).
 
 Run: .venv/bin/python bench/stages.py [--load small|large] [--seconds 2] [--repeat 3]
 """
@@ -18,9 +21,11 @@ from __future__ import annotations
 
 import argparse
 import gc
+import pickle
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from multiprocessing.reduction import ForkingPickler
 from typing import TypeVar
 
 import numpy as np
@@ -35,6 +40,7 @@ from wmps_acq.demo.run import demo_config
 from wmps_acq.engine.cycle_planes import planes_from_cycle
 from wmps_acq.payloads import PosePayload
 from wmps_acq.service.pipeline import Pipeline
+from wmps_acq.service.solving import Encoded, SolvedBatch
 
 T = TypeVar("T")
 #: Host-time window of datagrams decoded together (the reader drains what queued meanwhile).
@@ -107,9 +113,15 @@ def measure(scenario: Scenario, seconds: float) -> Stages:
         result = engine.solve_object(cycle.object, cycle.index, cycle)
         st.cycles.append((cycle.object, time.process_time() - t1))
         pose = st.timed("payload", lambda r=result: builder.pose(r))  # type: ignore[misc]
+        encoded: list[Encoded] = []
         if isinstance(pose, PosePayload):
             st.poses += 1
-            st.timed("publish", pose.to_json)
+            payload = st.timed("publish", pose.to_json)
+            encoded.append(Encoded("pose", pose.object, cycle.index, pose.seq, payload, 0.0))
+        reply = SolvedBatch(encoded, engine.stats, 0.0)
+        st.timed("ipc", lambda c=cycle, b=reply: (  # type: ignore[misc]
+            pickle.loads(ForkingPickler.dumps([c])), pickle.loads(ForkingPickler.dumps(b))
+        ))
     # solve_object computes the planes itself: report the solve net of them
     st.cpu["solve"] = sum(c for _, c in st.cycles) - st.cpu.get("planes", 0.0)
     return st
@@ -131,6 +143,7 @@ def report(st: Stages, seconds: float) -> None:
         "solve": (st.cpu["solve"], n_cyc, "cycle"),
         "payload": (st.cpu.get("payload", 0.0), st.poses, "pose"),
         "publish": (st.cpu.get("publish", 0.0), st.poses, "pose"),
+        "ipc": (st.cpu.get("ipc", 0.0), n_cyc, "cycle"),
     }
     total = sum(v[0] for v in per.values())
     print(f"  {st.sweeps} sweeps, {n_cyc} cycles, {st.poses} poses "
