@@ -58,6 +58,43 @@ cdef inline void gram6(const double[:, :] J, double* H) noexcept nogil:
             H[6 * j + i] = acc
 
 
+cdef inline void product6(
+    const double* X, const double* Y, bint y_transposed, double* out
+) noexcept nogil:
+    """``out = X Y`` or ``X Y^T`` (6 x 6, row-major)."""
+    cdef Py_ssize_t i, j, k
+    cdef double acc
+    for i in range(6):
+        for j in range(6):
+            acc = 0.0
+            for k in range(6):
+                acc = acc + X[6 * i + k] * (Y[6 * j + k] if y_transposed else Y[6 * k + j])
+            out[6 * i + j] = acc
+
+
+cdef inline void contract6(
+    const double* C, double x, double y, double z, double* out
+) noexcept nogil:
+    """``out = A C A^T`` with ``A = [[I, 0], [[l]x, I]]``, l = (x, y, z): a pose covariance
+    (rotation, then translation) of a point moved to one ``l`` away from it, to first
+    order ``dT = dt + [l]x w`` (`solvers.model.contract_covariance`)."""
+    cdef double A[36]
+    cdef double AC[36]
+    cdef Py_ssize_t i
+    for i in range(36):
+        A[i] = 0.0
+    for i in range(6):
+        A[7 * i] = 1.0
+    A[6 * 3 + 1] = -z
+    A[6 * 3 + 2] = y
+    A[6 * 4 + 0] = z
+    A[6 * 4 + 2] = -x
+    A[6 * 5 + 0] = -y
+    A[6 * 5 + 1] = x
+    product6(A, C, False, AC)
+    product6(AC, A, True, out)
+
+
 cdef inline void exp_so3(double wx, double wy, double wz, double* E) noexcept nogil:
     """``E = exp([w]x)`` (3 x 3) by Rodrigues, the series below 1e-4 rad (`lm.exp_so3`)."""
     cdef double a2 = wx * wx + wy * wy + wz * wz, a, A, B

@@ -12,7 +12,7 @@ documents.
 
 from libc.math cimport INFINITY, fabs, sqrt
 
-from wmps_acq._small_linalg cimport gram6, symmetric_eigen
+from wmps_acq._small_linalg cimport contract6, gram6, symmetric_eigen
 
 cdef double EPS = 2.220446049250313e-16
 
@@ -39,37 +39,6 @@ cdef double _scaled_eigen(const double* H, double radius, double* lam, double* V
     if not hi > 0.0 or lo <= hi * EPS * 10.0:
         return INFINITY
     return sqrt(hi / lo)
-
-
-cdef void _product(const double* X, const double* Y, bint y_transposed, double* out) noexcept nogil:
-    """``out = X Y`` or ``X Y^T`` (6 x 6, row-major)."""
-    cdef Py_ssize_t i, j, k
-    cdef double acc
-    for i in range(6):
-        for j in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc = acc + X[6 * i + k] * (Y[6 * j + k] if y_transposed else Y[6 * k + j])
-            out[6 * i + j] = acc
-
-
-cdef void _contract(const double* C, double x, double y, double z, double* out) noexcept nogil:
-    """``out = A C A^T`` with ``A = [[I, 0], [[c - T]x, I]]`` (`model.contract_covariance`)."""
-    cdef double A[36]
-    cdef double AC[36]
-    cdef Py_ssize_t i
-    for i in range(36):
-        A[i] = 0.0
-    for i in range(6):
-        A[7 * i] = 1.0
-    A[6 * 3 + 1] = -z
-    A[6 * 3 + 2] = y
-    A[6 * 4 + 0] = z
-    A[6 * 4 + 2] = -x
-    A[6 * 5 + 0] = -y
-    A[6 * 5 + 1] = x
-    _product(A, C, False, AC)
-    _product(AC, A, True, out)
 
 
 def information_into(
@@ -103,7 +72,7 @@ def information_into(
                     for k in range(6):
                         acc = acc + V[6 * i + k] * V[6 * j + k] / lam[k]
                     covariance_centred[i, j] = acc / (s[i] * s[j])
-            _contract(&covariance_centred[0, 0], lever_arm[0], lever_arm[1], lever_arm[2],
+            contract6(&covariance_centred[0, 0], lever_arm[0], lever_arm[1], lever_arm[2],
                       &covariance[0, 0])
     return cond
 
@@ -124,7 +93,7 @@ def contract_into(const double[:, ::1] covariance_centred, const double[:] lever
         lever_arm.shape[0] != 3
     ):
         raise ValueError("contract_into needs a (6, 6) covariance and a lever arm (3,)")
-    _contract(&covariance_centred[0, 0], lever_arm[0], lever_arm[1], lever_arm[2], &out[0, 0])
+    contract6(&covariance_centred[0, 0], lever_arm[0], lever_arm[1], lever_arm[2], &out[0, 0])
 
 
 def worst_deleted_z(const double[:, :] Jw, const double[:] z, const double[:, ::1] cov):

@@ -11,7 +11,7 @@ D = 6 (K + 1), small matrices as row-major C arrays.
 
 from libc.math cimport cos, fabs, pow, sin, sqrt
 
-from wmps_acq._small_linalg cimport exp_so3, log_so3, lu_solve
+from wmps_acq._small_linalg cimport contract6, exp_so3, log_so3, lu_solve
 
 cdef enum:
     # Derivative levels the fixed-size scratch below holds (the tracker uses 1-3).
@@ -195,9 +195,7 @@ cdef bint _pose_update(
     cdef Py_ssize_t K = deriv.shape[0], D = 6 * (K + 1), i, j, k
     cdef double arm[3]
     cdef double meas[6]
-    cdef double L[9]
-    cdef double A[36]
-    cdef double AC[36]
+    cdef double C[36]
     cdef double S[36]
     cdef double G[6 * MAX_DIM]  # (6, D): S^-1 P[pose, :], the gain's transpose
     cdef double delta[MAX_DIM]
@@ -213,36 +211,15 @@ cdef bint _pose_update(
     log_so3(Rd, meas)
     for i in range(3):
         meas[3 + i] = arm[i] + T_m[i] - x[i]
-    # The measurement's covariance about the reference point: A cov_m A^T with
-    # A = [[I, 0], [[-arm]x, I]] (`model.contract_covariance`, lever -arm).
-    L[0] = 0.0
-    L[1] = arm[2]
-    L[2] = -arm[1]
-    L[3] = -arm[2]
-    L[4] = 0.0
-    L[5] = arm[0]
-    L[6] = arm[1]
-    L[7] = -arm[0]
-    L[8] = 0.0
-    for i in range(36):
-        A[i] = 0.0
-    for i in range(6):
-        A[7 * i] = 1.0
-    for i in range(3):
-        for j in range(3):
-            A[6 * (3 + i) + j] = L[3 * i + j]
+    # The measurement's covariance about the reference point (lever -arm), plus the
+    # prediction's: the innovation covariance S.
     for i in range(6):
         for j in range(6):
-            acc = 0.0
-            for k in range(6):
-                acc = acc + A[6 * i + k] * cov_m[k, j]
-            AC[6 * i + j] = acc
+            C[6 * i + j] = cov_m[i, j]
+    contract6(C, -arm[0], -arm[1], -arm[2], S)
     for i in range(6):
         for j in range(6):
-            acc = cov[i, j]
-            for k in range(6):
-                acc = acc + AC[6 * i + k] * A[6 * j + k]
-            S[6 * i + j] = acc
+            S[6 * i + j] = cov[i, j] + S[6 * i + j]
     # Gain: G = S^-1 P[pose, :] (P symmetric, so the gain is G^T).
     for i in range(6):
         for j in range(D):
