@@ -280,8 +280,6 @@ def fit_one(
     ``work``: (N, 16). Returns what `refine_one` does.
     """
     cdef Outcome out
-    cdef double H[36]
-    cdef double g0[6]
     cdef double[:] scale = work[:, 15]
     with nogil:
         _evaluate_pose(p, normals, offsets, tangents, tangent_offsets, R, T, q, r, lev)
@@ -292,11 +290,7 @@ def fit_one(
             step_tol_mm, rounding_step_mm, lambda_min, lambda_max,
         )
         _apriori_scale(lev, own, signed, scale)
-        _whitened_chi2(r, scale, revolution, v, beta_v, work[:, 6], work[:, 7])
-        _normal_equations(
-            q, normals, scale, revolution, v, beta_v, work[:, 6], work[:, 0:6], work[:, 7],
-            &c[0], H, g0,
-        )
+        _weighted_system(q, normals, r, scale, revolution, v, beta_v, work[:, 0:8], &c[0])
     return out.chi2, out.converged, out.iterations, out.weight_drift, out.fan_side
 
 
@@ -308,11 +302,19 @@ def weighted_system(
     """At the points q with residuals r: the weighted centred Jacobian (``work[:, :6]``),
     the weighted residuals (``work[:, 6]``) and the centroid c, as `lm.Rows` defines
     them; ``work`` is scratch of shape (N, 8)."""
+    with nogil:
+        _weighted_system(q, normals, r, scale, revolution, v, beta_v, work, &c[0])
+
+
+cdef void _weighted_system(
+    const double[:, :] q, const double[:, :] normals, const double[:] r,
+    const double[:] scale, const long long[:] revolution, const double[:] v,
+    const double[:] beta_v, double[:, :] work, double* c,
+) noexcept nogil:
+    """`weighted_system`'s work (and `fit_one`'s at its end point)."""
     cdef double H[36]
     cdef double g0[6]
-    cdef double[:, :] Jw = work[:, 0:6]
-    cdef double[:] z = work[:, 6]
-    cdef double[:] y = work[:, 7]
-    with nogil:
-        _whitened_chi2(r, scale, revolution, v, beta_v, z, y)
-        _normal_equations(q, normals, scale, revolution, v, beta_v, z, Jw, y, &c[0], H, g0)
+    _whitened_chi2(r, scale, revolution, v, beta_v, work[:, 6], work[:, 7])
+    _normal_equations(
+        q, normals, scale, revolution, v, beta_v, work[:, 6], work[:, 0:6], work[:, 7], c, H, g0
+    )
