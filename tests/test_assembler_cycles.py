@@ -210,7 +210,7 @@ def test_cycle_rows_convert_as_numpy_would(rows: list[tuple[object, ...]]) -> No
     from wmps_acq.assembler.open_cycle import OpenCycle
 
     cyc = OpenCycle(3, 1, 0.5, 0.6, 10.0)
-    cyc.rows = rows
+    cyc.set_rows(rows)
     frame, seen, n_invalid = cyc.to_frame("a", "object", ((1, 1), (1, 2)), 1)
     a = np.array(rows, dtype=np.float64)
     a = a[np.lexsort((a[:, 2], a[:, 1], a[:, 0]))]

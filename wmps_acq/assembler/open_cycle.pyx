@@ -155,17 +155,9 @@ cdef class OpenCycle:
         self.n_rows += 1
         return 0
 
-    @property
-    def rows(self) -> list[tuple[float, ...]]:
-        """The rows held (`Row`'s fields, as doubles), in arrival order."""
-        cdef Py_ssize_t i
-        return [
-            tuple([self._rows[FIELDS * i + j] for j in range(FIELDS)]) for i in range(self.n_rows)
-        ]
-
-    @rows.setter
-    def rows(self, rows: list[tuple[object, ...]]) -> None:
-        """Replace the rows (each field as ``float(x)``; for tests of the conversion). The
+    def set_rows(self, rows: list[tuple[object, ...]]) -> None:
+        """Replace the rows by ``rows`` (`Row`'s fields, each taken as ``float(x)``, as the
+        sweep path stores them): how a test hands `to_frame` rows of its own. The
         duplicate keys are not rebuilt: only `add_key` makes them."""
         cdef tuple row
         cdef list v
