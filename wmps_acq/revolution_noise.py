@@ -17,8 +17,10 @@ whitened rows ``W P^-1 x``, ``W = I - beta v v^T`` per revolution with
 (the matrix inversion lemma), so ``|W P^-1 r|^2`` is the generalised chi-square
 ``r^T C^-1 r`` and ``(W P^-1 J)^T (W P^-1 J)`` the information. A whitened row
 mixes in its revolution's rows by a rank-one term, so every estimator on top
-(the LM loop, the covariance, the tracker's update) stays as it is. Applying it is
-O(N): a sum per revolution and one multiply-add per row.
+(the LM loop, the covariance, the tracker's update) stays as it is. Applying it is a
+sum per revolution and one multiply-add per row (the compiled LM loop does exactly
+that; `RowNoise` sums through the (N, G) membership matrix, which also serves S poses
+at once).
 
 Per-row quantities (a crossing's own gate, a robust weight) keep the
 marginal sigma ``hypot(plain, shared)``, which is ``PlaneSet.sigma_theta_rad``:
