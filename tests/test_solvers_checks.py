@@ -1,5 +1,6 @@
 """`check_inputs` (a compiled scan of the rows) refuses exactly the rows no solver can
-use, whatever array, row and value is bad, and whatever dtype the caller's arrays have."""
+use, whatever array, row and value is bad, and whatever dtype the caller's arrays have;
+rows of another dtype are solved as their float64 values."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ import pytest
 from tests.exact_crossings import exact_planes, full_visibility
 from tests.seed_setup import load_seed_setup, seed_pose
 from wmps_acq.geometry import PlaneSet
-from wmps_acq.solvers import Insufficient
+from wmps_acq.solvers import Insufficient, PoseSolution, solve_pose
 from wmps_acq.solvers.common import check_inputs
 
 SETUP = load_seed_setup()
@@ -69,3 +70,25 @@ def test_malformed_rows_are_refused_not_raised() -> None:
         assert reason is not None
         assert reason.startswith("malformed plane data")
     assert isinstance(check_inputs("m", PLANES, SETUP.receivers_obj_mm[:, :2]), Insufficient)
+
+
+@pytest.mark.parametrize("method", ["all_planes", "conventional", "auto"])
+def test_rows_of_other_dtypes_solve_as_their_float64_values(method: str) -> None:
+    """A caller's float32 / int32 arrays reach the compiled loops converted by `PlaneSet`:
+    the pose is the one of the same values in the documented dtypes, to the last bit."""
+    narrow = dataclasses.replace(
+        PLANES, **{name: getattr(PLANES, name).astype(np.float32) for name in FLOAT_FIELDS},
+        receiver=PLANES.receiver.astype(np.int32),
+    )  # fmt: skip
+    assert narrow.normals.dtype == np.float64
+    assert narrow.receiver.dtype == np.int64
+    widened = dataclasses.replace(
+        PLANES, **{name: getattr(narrow, name).copy() for name in FLOAT_FIELDS}
+    )
+    got = solve_pose(narrow, SETUP.receivers_obj_mm, method=method)
+    want = solve_pose(widened, SETUP.receivers_obj_mm, method=method)
+    assert isinstance(got, PoseSolution)
+    assert isinstance(want, PoseSolution)
+    assert np.array_equal(got.R_obj2glob, want.R_obj2glob)
+    assert np.array_equal(got.T_obj2glob_mm, want.T_obj2glob_mm)
+    assert np.allclose(got.T_obj2glob_mm, T_TRUE, atol=0.05)  # float32 planes: ~um rounding

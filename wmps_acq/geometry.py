@@ -185,6 +185,15 @@ class PlaneSet:
     sigma_theta_rad: FloatArray
     jitter: RevolutionJitter | None = None
 
+    def __post_init__(self) -> None:
+        """Every array in its documented dtype (float64, or int64 for the indices and ids),
+        converted where a caller's differs: the compiled solver loops read these buffers
+        as they are. The planes the service makes have them already (nothing is copied)."""
+        for name, dtype in _PLANE_DTYPES:
+            value = getattr(self, name)
+            if not (isinstance(value, np.ndarray) and value.dtype == dtype):
+                object.__setattr__(self, name, np.asarray(value, dtype=dtype))
+
     def __len__(self) -> int:
         return int(self.offsets.shape[0])
 
@@ -209,6 +218,15 @@ class PlaneSet:
             np.einsum("ij,ij->i", self.normals, points_glob[self.receiver]) + self.offsets
         )
         return distances
+
+
+#: `PlaneSet`'s arrays and the dtype each holds.
+_PLANE_DTYPES = (
+    *((name, np.dtype(np.float64)) for name in (
+        "normals", "offsets", "tangents", "pivots", "time_s", "sigma_theta_rad"
+    )),
+    *((name, np.dtype(np.int64)) for name in ("receiver", "transmitter", "plane")),
+)
 
 
 class TransmitterArray:

@@ -21,28 +21,23 @@ def check_inputs(
 ) -> Insufficient | None:
     """Refuse input no pose method can use: bad shapes, unknown receivers, non-finite rows.
 
-    The rows are scanned in one compiled pass (`_checks_kernel`); arrays of another
-    dtype are converted for it first.
+    The rows are scanned in one compiled pass (`_checks_kernel`; `PlaneSet` holds its
+    arrays in the dtypes that reads).
     """
     if receivers_obj_mm.ndim != 2 or receivers_obj_mm.shape[1] != 3:
         return Insufficient(method, f"receivers must be (M, 3), got {receivers_obj_mm.shape}")
     try:
         defect = rows_defect(
-            _doubles(planes.normals), _doubles(planes.offsets), _doubles(planes.tangents),
-            _doubles(planes.pivots), _doubles(planes.sigma_theta_rad),
-            np.asarray(planes.receiver, dtype=np.int64), len(receivers_obj_mm),
+            planes.normals, planes.offsets, planes.tangents, planes.pivots,
+            planes.sigma_theta_rad, planes.receiver, len(receivers_obj_mm),
         )  # fmt: skip
-    except (ValueError, TypeError) as exc:  # wrong dimensions, lengths or types
+    except ValueError as exc:  # wrong dimensions or lengths
         return Insufficient(method, f"malformed plane data: {exc}")
     if defect == RECEIVER_OUT_OF_RANGE:
         return Insufficient(method, "a plane names a receiver outside the object's receiver list")
     if defect == NOT_FINITE:
         return Insufficient(method, "non-finite plane data or sigma <= 0")
     return None
-
-
-def _doubles(a: FloatArray) -> FloatArray:
-    return np.asarray(a, dtype=np.float64)
 
 
 def collinear_reason(receivers_obj_mm: FloatArray, used: IntArray) -> str | None:
