@@ -9,6 +9,7 @@ own plane of each crossing.
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -74,6 +75,40 @@ def test_rows_order_angles_and_discards() -> None:
     np.testing.assert_allclose(planes.time_s, cycle.t_sync_s[sweeps] + dt, rtol=0, atol=1e-12)
     expected_sigma = [SIGMA, SIGMA * WEAK_SIGNAL_NOISE_FACTOR, SIGMA, SIGMA, SIGMA]
     np.testing.assert_allclose(planes.sigma_theta_rad, expected_sigma, rtol=1e-12)
+
+
+def test_a_cycle_of_other_dtypes_gives_the_planes_of_its_float64_values() -> None:
+    """A caller's own cycle (float32 times, int32 ids, 0/1 flags) is read converted, as
+    the same values in the assembler's dtypes would be."""
+    tx1, tx2 = (int(i) for i in ARRAY.ids[:2])
+    floats = {
+        "t_sync_s": np.array([10.0, 10.1, 10.3]), "dt1_s": np.array([0.001, 0.002, 0.004]),
+        "dt2_s": np.array([0.011, 0.012, 0.015]), "period_s": np.array([0.02, 0.02, 0.0]),
+        "period_change_rms": np.array([1e-6, 0.0, 2e-6]),
+    }  # fmt: skip
+    flags = {"valid1": [1, 1, 0], "valid2": [1, 0, 1], "weak": [0, 1, 0]}
+    narrow_fields: dict[str, Any] = {
+        "receiver": np.array([0, 1, 2], dtype=np.int32),
+        "transmitter": np.array([tx1, tx2, tx2], dtype=np.int32),
+        **{k: v.astype(np.float32) for k, v in floats.items()},
+        **{k: np.array(v, dtype=np.uint8) for k, v in flags.items()},
+    }
+    wide_fields: dict[str, Any] = {
+        "receiver": np.array([0, 1, 2]), "transmitter": np.array([tx1, tx2, tx2]),
+        **{k: narrow_fields[k].astype(np.float64) for k in floats},
+        **{k: np.array(v, dtype=bool) for k, v in flags.items()},
+    }  # fmt: skip
+    narrow, wide = Cycle(**narrow_fields), Cycle(**wide_fields)
+    got, got_discards = planes_from_cycle(narrow, ARRAY, SIGMA, None)
+    want, want_discards = planes_from_cycle(wide, ARRAY, SIGMA, None)
+    assert len(want) == 4
+    assert got_discards == want_discards
+    for name in ("normals", "offsets", "tangents", "pivots", "time_s", "sigma_theta_rad",
+                 "receiver", "transmitter", "plane"):  # fmt: skip
+        assert np.array_equal(getattr(got, name), getattr(want, name)), name
+    assert got.jitter is not None
+    assert want.jitter is not None
+    assert np.array_equal(got.jitter.shared_rad, want.jitter.shared_rad)
 
 
 def test_an_empty_cycle_gives_no_rows() -> None:

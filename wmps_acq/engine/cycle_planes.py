@@ -97,8 +97,9 @@ def planes_from_cycle(
     offsets, time_s, sigma, shared, own = np.empty((5, n))
     m, n_unknown, n_invalid, any_shared = crossing_planes(
         transmitters.indices_of(cycle.transmitter), _int64(cycle.receiver),
-        cycle.t_sync_s, cycle.dt1_s, cycle.dt2_s, cycle.period_s,
-        _flags(cycle.valid1), _flags(cycle.valid2), _flags(cycle.weak), cycle.period_change_rms,
+        _float64(cycle.t_sync_s), _float64(cycle.dt1_s), _float64(cycle.dt2_s),
+        _float64(cycle.period_s), _flags(cycle.valid1), _flags(cycle.valid2),
+        _flags(cycle.weak), _float64(cycle.period_change_rms),
         transmitters.normals_tx, transmitters.offsets_tx, transmitters.R_tx2glob,
         transmitters.T_tx2glob_mm, transmitters.omega_nominal_rad_s,
         sigma_theta_rad, WEAK_SIGNAL_NOISE_FACTOR,
@@ -123,7 +124,15 @@ def planes_from_cycle(
 
 
 def _int64(values: IntArray) -> IntArray:
+    """An index array as the compiled loop reads it (itself when it is int64 already)."""
     out: IntArray = np.asarray(values, dtype=np.int64)
+    return out
+
+
+def _float64(values: FloatArray) -> FloatArray:
+    """A float array as the compiled loop reads it (itself when it is float64 already:
+    an assembled cycle's are; a caller's own cycle may hold float32)."""
+    out: FloatArray = np.asarray(values, dtype=np.float64)
     return out
 
 
