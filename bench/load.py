@@ -5,8 +5,9 @@ and 16 transmitters x 128 receivers (16 objects; ~100,000 sweeps/s), at distinct
 rates 46-54 rev/s. The emulator's run is computed first, then a sender *process*
 plays it over UDP in real time, so the service (this process: event loop, MQTT
 and ingest; its solver processes, or its solver thread with --workers 0) is
-measured alone: CPU seconds per wall second while the load
-runs, sweeps received against sent, lost frames, queue drops, and the share of
+measured alone: CPU seconds per wall second of the load (the CPU of the last
+cycles' deadline and solve after it included), the sender's lag behind real
+time, sweeps received against sent, lost frames, queue drops, and the share of
 cycles that gave a pose. Goals: the first within 15 % of one core, the second
 within 50 %, a pose for >= 99 % of cycles, no loss. No broker is needed for the
 measurement: poses go to a local broker if one is given with --broker, else to
@@ -44,6 +45,9 @@ RING_RADIUS_MM = 5000.0
 RECEIVERS_PER_OBJECT = 8
 #: Longest wait for the MQTT outbox to drain after the load (its backlog is reported).
 DRAIN_TIMEOUT_S = 10.0
+#: How far ahead of "ready" the sender sets its start: time for this process to wake up.
+SENDER_LEAD_S = 0.1
+SENDER_START_TIMEOUT_S = 60.0
 
 
 def cell(n_transmitters: int, n_objects: int) -> Scenario:
@@ -85,18 +89,36 @@ def cell(n_transmitters: int, n_objects: int) -> Scenario:
     })  # fmt: skip
 
 
-def send(datagrams: list[tuple[float, int, bytes]], port: int, start: float) -> None:
-    """The sender process: each processor's datagrams from its own socket, in real time."""
+def send(
+    datagrams: list[tuple[float, int, bytes]], port: int, start: Any, ready: Any, lag: Any
+) -> None:
+    """The sender process: each processor's datagrams from its own socket, in real time.
+
+    Its clock starts when it is ready to send (``start``, a shared double, then
+    ``ready`` set): the parent cannot know when that is, because unpickling the load
+    and importing this module take ~0.5 s here, and a start fixed by the parent
+    sent the load's first half second in one burst, which overflowed the service's
+    receive buffer (4 MB here) and was counted as the service's loss. ``lag`` gets
+    the sender's largest delay behind real time (a saturated machine sends late, in
+    bursts, which no processor would).
+    """
     sockets: dict[int, socket.socket] = {}
     for _, pid, _ in datagrams:
         if pid not in sockets:
             sockets[pid] = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
             sockets[pid].connect(("127.0.0.1", port))
+    t0 = time.monotonic() + SENDER_LEAD_S
+    start.value = t0
+    ready.set()
+    worst = 0.0
     for t, pid, data in datagrams:
-        delay = start + t - time.monotonic()
+        delay = t0 + t - time.monotonic()
         if delay > 0:
             time.sleep(delay)
+        else:
+            worst = max(worst, -delay)
         sockets[pid].send(data)
+    lag.value = worst
     for s in sockets.values():
         s.close()
 
@@ -163,17 +185,22 @@ async def measure(
         serving = group.create_task(service.run(stop))
         await service.ready.wait()
         await service.publisher.wait_connected()
-        start = time.monotonic() + 0.5
-        sender = mp.get_context("spawn").Process(target=send, args=(datagrams, port, start))
+        spawn = mp.get_context("spawn")
+        start, ready, lag = spawn.Value("d", 0.0), spawn.Event(), spawn.Value("d", 0.0)
+        sender = spawn.Process(target=send, args=(datagrams, port, start, ready, lag))
         sender_cpu0 = children_cpu_s()
         sender.start()
-        await asyncio.sleep(max(start - time.monotonic(), 0.0))
+        if not await asyncio.to_thread(ready.wait, SENDER_START_TIMEOUT_S):
+            sender.kill()
+            raise RuntimeError(f"the sender process was not ready in {SENDER_START_TIMEOUT_S} s")
+        await asyncio.sleep(max(start.value - time.monotonic(), 0.0))
         cpu0, wall0, loop0 = cpu_s(), time.monotonic(), time.thread_time()
         workers0 = worker_cpu_s(service)
         await asyncio.to_thread(sender.join)
+        wall = time.monotonic() - wall0  # the load's span: its CPU is counted per second of it
         sender_cpu = children_cpu_s() - sender_cpu0
         await asyncio.sleep(0.3)  # the last cycles' deadline and solve
-        main_cpu, wall = cpu_s() - cpu0, time.monotonic() - wall0
+        main_cpu = cpu_s() - cpu0
         loop_cpu, solve_cpu = time.thread_time() - loop0, worker_cpu_s(service) - workers0
         health = service.health()
         engine = service.engine_stats()
@@ -199,12 +226,14 @@ async def measure(
         "in_time_pct": 100 * solved_in_time / max(closed, 1),
         "lost": float(max(health.lost_frames, sweeps_sent - received)
                       + sum(health.queue_drops.values())),
+        "lag_ms": 1000 * lag.value,
     }  # fmt: skip
-    print(f"  service CPU: {main_cpu + solve_cpu:.2f} s over {wall:.2f} s wall = "
+    print(f"  service CPU: {main_cpu + solve_cpu:.2f} s for a load of {wall:.2f} s = "
           f"{out['cpu_pct']:.1f} % of one core: service process {out['main_pct']:.1f} % (event "
           f"loop thread {out['loop_pct']:.1f} %), solver processes {out['solve_pct']:.1f} % "
           f"({len(service.solvers)} {type(service.solvers[0]).__name__}); the load's sender "
-          f"process {100 * sender_cpu / wall:.1f} % (2 cores in all here)")  # fmt: skip
+          f"process {100 * sender_cpu / wall:.1f} % (2 cores in all here), at most "
+          f"{1000 * lag.value:.1f} ms behind real time")  # fmt: skip
     print(f"  sweeps: sent {sweeps_sent}, received {received}, lost frames {health.lost_frames}, "
           f"queue drops {health.queue_drops}, UDP queue high water "
           f"{max((u.get('queue_high_water', 0) for u in udp), default=0)}")  # fmt: skip
@@ -252,7 +281,8 @@ def main() -> None:
                   f"{hi['solve_pct']:.1f} %), poses {lo['pose_pct']:.1f}-{hi['pose_pct']:.1f} "
                   f"% of cycles (goal 99 "
                   f"%; solved in time {lo['in_time_pct']:.1f}-{hi['in_time_pct']:.1f} %), lost "
-                  f"{hi['lost']:.0f} (goal 0)")  # fmt: skip
+                  f"{hi['lost']:.0f} (goal 0; the sender at most {hi['lag_ms']:.1f} ms behind "
+                  f"real time)")  # fmt: skip
 
 
 if __name__ == "__main__":
