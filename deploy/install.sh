@@ -2,8 +2,9 @@
 # Install wmps-acq as a systemd service on a cell PC (run as root from a checkout).
 #   deploy/install.sh [CONFIG.toml]
 # Puts the software in /opt/wmps-acq (a venv), the configuration in
-# /etc/wmps-acq/config.toml (kept if present), a system user `wmps-acq`, and the
-# unit in /etc/systemd/system; logs go to the journal (journalctl -u wmps-acq).
+# /etc/wmps-acq/config.toml (kept if present), a system user `wmps-acq`, the
+# receive-buffer limit in /etc/sysctl.d, and the unit in /etc/systemd/system;
+# logs go to the journal (journalctl -u wmps-acq).
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 src="$(dirname "$here")"
@@ -18,6 +19,8 @@ if [ ! -e /etc/wmps-acq/config.toml ]; then
   install -m 0640 -g wmps-acq "$config" /etc/wmps-acq/config.toml
 fi
 /opt/wmps-acq/bin/wmps-acq check-config /etc/wmps-acq/config.toml
+install -m 0644 "$here/sysctl.d/60-wmps-acq.conf" /etc/sysctl.d/60-wmps-acq.conf
+sysctl --quiet --load=/etc/sysctl.d/60-wmps-acq.conf   # the UDP receive buffer's limit, now
 install -m 0644 "$here/wmps-acq.service" /etc/systemd/system/wmps-acq.service
 systemctl daemon-reload
 systemctl enable --now wmps-acq.service

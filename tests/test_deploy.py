@@ -12,6 +12,7 @@ import aiomqtt
 import pytest
 
 from tests.broker import MosquittoBroker, Subscriber
+from wmps_acq.config.models import UdpInputConfig
 from wmps_acq.demo.broker import find_mosquitto
 
 DEPLOY = Path(__file__).resolve().parent.parent / "deploy"
@@ -47,6 +48,18 @@ def test_unit_is_notify_watchdog_restart_unprivileged_and_hardened() -> None:
     assert settings["NoNewPrivileges"] == "yes"
     assert settings["ProtectSystem"] == "strict"
     assert settings["RestartPreventExitStatus"] == "2"  # a bad config is not retried
+
+
+def test_shipped_receive_buffer_limit_covers_the_default_request_and_is_installed() -> None:
+    lines = (DEPLOY / "sysctl.d" / "60-wmps-acq.conf").read_text().splitlines()
+    settings = {
+        key.strip(): value.strip()
+        for key, _, value in (line.partition("=") for line in lines)
+        if value and not key.lstrip().startswith("#")
+    }
+    default_request = UdpInputConfig.model_fields["rcvbuf_bytes"].default
+    assert int(settings["net.core.rmem_max"]) >= default_request
+    assert "/etc/sysctl.d/60-wmps-acq.conf" in (DEPLOY / "install.sh").read_text()
 
 
 class _BrokerWithPersistence(MosquittoBroker):

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import platform
 import socket
 import sys
 from collections.abc import AsyncIterator, Iterator
@@ -143,14 +144,28 @@ def _rmem_max() -> int:
     return int(Path("/proc/sys/net/core/rmem_max").read_text())
 
 
+def _may_force_rcvbuf() -> bool:
+    """The process holds CAP_NET_ADMIN (bit 12 of its effective capabilities)."""
+    status = Path("/proc/self/status").read_text()
+    effective = next(line for line in status.splitlines() if line.startswith("CapEff:"))
+    return bool(int(effective.split()[1], 16) >> 12 & 1)
+
+
 @pytest.mark.skipif(sys.platform != "linux", reason="Linux socket buffer accounting")
-async def test_clamped_receive_buffer_is_logged(caplog: pytest.LogCaptureFixture) -> None:
+async def test_receive_buffer_beyond_the_limit_is_forced_or_clamped_and_logged(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
     request = 2 * _rmem_max()
     udp = UdpTransport(bind="127.0.0.1:0", rcvbuf=request)
     async with udp:
         pass
-    # granted in full (CAP_NET_ADMIN: SO_RCVBUFFORCE), or clamped and said so
-    assert udp.rcvbuf_effective == 2 * request or "raise net.core.rmem_max" in caplog.text
+    if _may_force_rcvbuf() and platform.machine() in ("x86_64", "aarch64"):
+        # granted in full (SO_RCVBUFFORCE, which Linux has on these), reported doubled
+        assert udp.rcvbuf_effective == 2 * request
+        assert "raise net.core.rmem_max" not in caplog.text
+    else:
+        assert udp.rcvbuf_effective == 2 * _rmem_max()
+        assert "raise net.core.rmem_max" in caplog.text
 
 
 @pytest.mark.skipif(sys.platform != "linux", reason="Linux socket buffer accounting")
