@@ -8,6 +8,9 @@ cycle closed complete, latency is the time from the arrival (host receive
 time) of its last sweep to the pose's delivery. In the same run that process
 also measures the bare broker round trip (publish -> the same broker -> back
 to it). Goal (issue 5): p50 <= 2x the broker RTT, p99 < 10 ms.
+A third process, doing nothing but sleeping 1 ms at a time, measures how
+late the machine itself wakes a process up (a virtual machine's vCPUs are
+preempted by its host): its stalls bound what p99 can show.
 ``--in-process`` keeps the subscriber and the round trip on the service's
 event loop instead (how this was measured before; their work then competes
 with the service's).
@@ -38,6 +41,9 @@ from wmps_acq.service.runner import Service
 from wmps_acq.service.solving import SolvedBatch
 
 RTT_SAMPLES_PER_S = 20
+#: The stall probe's sleep, and the lateness beyond it that counts as a stall.
+PROBE_SLEEP_S = 1e-3
+STALL_S = 5e-3
 
 
 #: Per timed pose: host times of cycle closed, solve batch started, pose built (monotonic s).
@@ -144,6 +150,17 @@ async def _read_subscriber(
             _match(stamps, item[0], item[1], item[2], out)
 
 
+def stall_probe(seconds: float) -> None:
+    """The stall probe's process: sleep `PROBE_SLEEP_S` at a time for ``seconds``, then
+    print ``{"late": [...]}``, each wake-up's lateness (s)."""
+    late: list[float] = []
+    end = time.monotonic() + seconds
+    while (now := time.monotonic()) < end:
+        time.sleep(PROBE_SLEEP_S)
+        late.append(time.monotonic() - now - PROBE_SLEEP_S)
+    print(json.dumps({"late": late}), flush=True)
+
+
 def percentiles(values: list[float]) -> tuple[float, float]:
     a = np.array(values) * 1e3
     return float(np.percentile(a, 50)), float(np.percentile(a, 99))
@@ -186,6 +203,10 @@ async def measure(
             assert child.stdout is not None
             assert (await child.stdout.readline()).strip() == b"ready"
             listener = group.create_task(_read_subscriber(child.stdout, stamps, latencies, rtts))
+        probe = await asyncio.create_subprocess_exec(
+            sys.executable, __file__, "--stall-probe", "--seconds", str(seconds),
+            stdout=asyncio.subprocess.PIPE,
+        )  # fmt: skip
         emulator = await asyncio.create_subprocess_exec(
             sys.executable, "-m", "wmps_acq.cli", "sim", str(default_scenario()),
             "--udp", f"127.0.0.1:{udp_port}", "--seconds", str(seconds),
@@ -201,6 +222,8 @@ async def measure(
             await child.wait()
         stop.set()
         await serving
+    probed, _ = await probe.communicate()
+    late: list[float] = json.loads(probed)["late"]
     totals = [sum(x) for x in latencies]
     p50, p99 = percentiles(totals)
     r50, r99 = percentiles(rtts)
@@ -215,6 +238,10 @@ async def measure(
         print(f"{part:32}{q50:10.3f}{q99:10.3f}")
     print(f"{'broker round trip':32}{r50:10.3f}{r99:10.3f}")
     print(f"p50 ratio to broker RTT: {p50 / r50:.2f} (goal <= 2); p99 {p99:.2f} ms (goal < 10)")
+    stalls = sorted(v for v in late if v > STALL_S)
+    print(f"machine: a process sleeping {1e3 * PROBE_SLEEP_S:g} ms at a time woke "
+          f"{len(stalls)} times of {len(late)} more than {1e3 * STALL_S:g} ms late"
+          + (f", at worst {1e3 * stalls[-1]:.1f} ms" if stalls else ""))  # fmt: skip
     worst = sorted(range(len(totals)), key=totals.__getitem__)[-3:]
     print("slowest: " + ", ".join(
         "/".join(f"{1e3 * v:.1f}" for v in latencies[i]) + " ms" for i in reversed(worst)
@@ -237,7 +264,11 @@ def main() -> None:
         help="the subscriber and the round trip on the service's event loop",
     )
     parser.add_argument("--subscriber", metavar="HOST:PORT", help=argparse.SUPPRESS)
+    parser.add_argument("--stall-probe", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
+    if args.stall_probe:  # the child process of a measurement
+        stall_probe(args.seconds)
+        return
     if args.subscriber:  # the child process of a measurement
         asyncio.run(subscriber(parse_host_port(args.subscriber), args.qos, args.seconds))
         return
