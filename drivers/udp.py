@@ -51,29 +51,33 @@ def parse_host_port(text: str, default_port: int = 5005) -> tuple[str, int]:
     return host or "0.0.0.0", port  # noqa: S104 - listening on all interfaces is the default
 
 
-def rcvbuf_force_option() -> int | None:
-    """Linux's ``SO_RCVBUFFORCE``, None where there is none.
-
-    Python's socket module does not export it (3.11), so looking it up there alone
-    left a privileged service clamped like any other. 33 is its value in Linux's
-    generic socket header, which these architectures use (alpha, MIPS, PA-RISC
-    and SPARC number their options differently and are left out).
-    """
-    option: int | None = getattr(socket, "SO_RCVBUFFORCE", None)
-    if option is None and sys.platform == "linux" and platform.machine() in _GENERIC_SOCKOPTS:
-        option = 33
-    return option
-
-
-_GENERIC_SOCKOPTS = frozenset(
+#: Machines whose Linux numbers socket options as its generic header does (alpha, MIPS,
+#: PA-RISC and SPARC number them otherwise).
+_GENERIC_SOCKOPT_MACHINES = frozenset(
     {"x86_64", "i686", "i386", "aarch64", "armv7l", "armv6l", "riscv64", "ppc64le", "s390x"}
 )
+#: ``SO_RCVBUFFORCE`` in Linux's generic socket header.
+_LINUX_SO_RCVBUFFORCE = 33
+
+
+def _rcvbuf_force_option() -> int | None:
+    """Linux's ``SO_RCVBUFFORCE``, None where there is none: Python's socket module does
+    not export it (3.11), and looking it up there alone left a privileged service
+    clamped like any other."""
+    option: int | None = getattr(socket, "SO_RCVBUFFORCE", None)
+    if (
+        option is None
+        and sys.platform == "linux"
+        and platform.machine() in _GENERIC_SOCKOPT_MACHINES
+    ):
+        option = _LINUX_SO_RCVBUFFORCE
+    return option
 
 
 def _request_rcvbuf(sock: socket.socket, size: int) -> None:
     """Ask for a ``size``-byte receive buffer: beyond ``net.core.rmem_max`` if the process
     may (Linux ``SO_RCVBUFFORCE`` needs CAP_NET_ADMIN), else as much as the limit allows."""
-    force = rcvbuf_force_option()
+    force = _rcvbuf_force_option()
     if force is not None:
         try:
             sock.setsockopt(socket.SOL_SOCKET, force, size)
