@@ -251,3 +251,65 @@ def test_revolution_counter_wrap_keeps_the_strobe_period() -> None:
     for f in late:
         assert np.allclose(f.period_s, 1 / sched.rates[1] * (f.transmitter == 1)
                            + 1 / sched.rates[2] * (f.transmitter == 2), rtol=1e-5)  # fmt: skip
+
+
+def _out_of_wire_range(s: Sweep) -> list[Sweep]:
+    """Copies of ``s`` with one field the wire cannot carry, each a distinct sweep."""
+    return [
+        # channel + 256 of the processor before: the same route key as (processor, channel)
+        replace(s, processor_id=s.processor_id - 1, channel=s.channel + 256, dt1=s.dt1 + 999),
+        replace(s, transmitter_id=s.transmitter_id + 256, dt1=s.dt1 + 999),
+        replace(s, t_sync=-s.t_sync),
+        replace(s, t_sync=s.t_sync + (1 << 64)),
+        replace(s, revolution=s.revolution + (1 << 32)),
+        replace(s, dt1=-s.dt1),
+        replace(s, period=float("nan")),  # type: ignore[arg-type]  # a caller ignoring types
+        replace(s, flags=256 + s.flags),
+    ]
+
+
+def test_sweeps_the_wire_cannot_carry_are_counted_and_change_nothing() -> None:
+    """A library caller's sweeps with a field out of the wire's range, each fed before
+    the good sweep it copies (in one `feed_messages`, as the service feeds an arrival),
+    are dropped and counted, and every cycle is the same as without them: none of them
+    is taken for another receiver's or transmitter's sweep, none raises."""
+    sched = schedule()
+    arrivals = sched.arrivals(1.0)
+    reference = make()
+    ref = run(reference, arrivals)
+    asm = make()
+    frames: list[CycleFrame] = []
+    n_bad = 0
+    for k, a in enumerate(arrivals):
+        frames += asm.poll(a.host_s)
+        bad = _out_of_wire_range(a.sweep) if k % 5 == 0 else []
+        n_bad += len(bad)
+        frames += asm.feed_messages([*bad, a.sweep], a.host_s)
+    frames += asm.poll(math.inf)
+    st, st_ref = asm.stats, reference.stats
+    assert n_bad > 0
+    assert st.invalid_sweeps == n_bad
+    assert st.sweeps_in == st_ref.sweeps_in + n_bad
+    assert (st.sweeps_accepted, st.duplicates, st.unknown_receivers) == (
+        st_ref.sweeps_accepted, st_ref.duplicates, st_ref.unknown_receivers
+    )
+    assert [(f.object, f.index, f.complete) for f in frames] == [
+        (f.object, f.index, f.complete) for f in ref
+    ]
+    for f, g in zip(frames, ref, strict=True):
+        for name in ("receiver", "transmitter", "t_sync_s", "dt1_s", "dt2_s", "period_s"):
+            assert np.array_equal(getattr(f, name), getattr(g, name)), name
+
+
+def test_batch_rows_the_wire_cannot_carry_are_counted() -> None:
+    """The structured-array form drops the same rows (a signed dtype lets a caller pass a
+    negative t_sync or channel)."""
+    sched = schedule()
+    arrivals = sched.arrivals(0.3)
+    dtype = np.dtype([(f, "<i8") for f in SWEEP_FIELDS])
+    good = [tuple(getattr(a.sweep, f) for f in SWEEP_FIELDS) for a in arrivals]
+    rows = [*good, (1, -1, 1, 0, 5, 1, 2, 3, 3, 0), (1, 1, 1, 0, -5, 1, 2, 3, 3, 0)]
+    asm = make()
+    asm.feed_sweeps(np.array(rows, dtype), arrivals[-1].host_s)
+    assert asm.stats.invalid_sweeps == 2
+    assert asm.stats.unknown_receivers == {}

@@ -36,6 +36,10 @@ from wmps_acq.errors import ConfigError
 from wmps_acq.protocol.messages import Heartbeat, Hello, Message, Sweep
 
 #: Field order of `Sweep` (and of a batch array's fields), the argument order of `_feed`.
+#: The wire's field ranges (SWEEP: u16 processor, u8 channel and transmitter, u32
+#: revolution, delays and period, u8 flags and quality).
+cdef long long U8_MAX = 0xFF, U16_MAX = 0xFFFF, U32_MAX = 0xFFFFFFFF
+
 SWEEP_FIELDS = (
     "processor_id",
     "channel",
@@ -168,8 +172,8 @@ cdef class FrameAssembler:
         rows = sweeps[list(SWEEP_FIELDS)].tolist()
         hosts = np.broadcast_to(np.asarray(host_time_s, dtype=np.float64), (len(rows),)).tolist()
         for row, host in zip(rows, hosts, strict=True):
-            self._feed(out, row[0], row[1], row[2], row[3], row[4], row[5], row[6], row[7],
-                       row[8], row[9], host)  # fmt: skip
+            self._feed_fields(out, row[0], row[1], row[2], row[3], row[4], row[5], row[6],
+                              row[7], row[8], row[9], host)  # fmt: skip
         return out
 
     def feed_heartbeat(self, hb: Heartbeat, host_time_s: float) -> list[CycleFrame]:
@@ -225,17 +229,41 @@ cdef class FrameAssembler:
     # ------------------------------------------------------------------ hot path
     cdef int _feed_one(self, list out, object s, double host) except -1:
         """`_feed` with a `Sweep`'s fields."""
-        return self._feed(
+        return self._feed_fields(
             out, s.processor_id, s.channel, s.transmitter_id, s.revolution, s.t_sync,
             s.dt1, s.dt2, s.period, s.flags, s.quality, host,
         )  # fmt: skip
+
+    cdef int _feed_fields(
+        self, list out, object p, object ch, object tx, object rev, object t_sync,
+        object dt1, object dt2, object period, object flags, object quality, double host,
+    ) except -1:  # fmt: skip
+        """`_feed` with fields as Python numbers: one that no C field can hold (a
+        negative t_sync, a value past 64 bits, not a number) is a library caller's
+        invalid sweep, counted and dropped like one out of the wire's ranges."""
+        cdef long long cp, cch, ctx, crev
+        cdef unsigned long long ct
+        cdef double d1, d2, per, fl, q
+        try:
+            cp, cch, ctx, crev, ct = p, ch, tx, rev, t_sync
+            d1, d2, per, fl, q = dt1, dt2, period, flags, quality
+        except (OverflowError, TypeError, ValueError):
+            self._sweeps_in += 1
+            self._stats.invalid_sweeps += 1
+            return 0
+        return self._feed(out, cp, cch, ctx, crev, ct, d1, d2, per, fl, q, host)
 
     cdef int _feed(
         self, list out, long long p, long long ch, long long tx, long long rev,
         unsigned long long t_sync, double dt1, double dt2, double period, double flags,
         double quality, double host,
     ) except -1:  # fmt: skip
-        """One sweep (integer fields as on the wire; the ones a row holds as doubles)."""
+        """One sweep (integer fields as on the wire; the ones a row holds as doubles).
+
+        Fields outside the wire's ranges (only a library caller can make them) are
+        counted and dropped: a channel of 256 would route the sweep to channel 0 of
+        the next processor, a negative delay give a plane on the wrong side.
+        """
         cdef _Route route
         cdef _Processor proc
         cdef RevolutionTracker trk
@@ -243,6 +271,14 @@ cdef class FrameAssembler:
         cdef double tick_hz, t, scale, period_s, rate
         cdef int status
         self._sweeps_in += 1
+        if not (
+            0 <= p <= U16_MAX and 0 <= ch <= U8_MAX and 0 <= tx <= U8_MAX
+            and 0 <= rev <= U32_MAX and 0.0 <= dt1 <= U32_MAX and 0.0 <= dt2 <= U32_MAX
+            and 0.0 <= period <= U32_MAX and 0.0 <= flags <= U8_MAX
+            and 0.0 <= quality <= U8_MAX
+        ):  # fmt: skip
+            self._stats.invalid_sweeps += 1
+            return 0
         route = self._routes.get((p << 8) | ch)
         if route is None:
             self._unknown(p)
