@@ -10,7 +10,8 @@ split into datagrams of at most ``max_frames_per_datagram`` frames.
 A run is a pure function of (scenario, seed): every call of `datagrams`
 starts again from t = 0 with fresh generators, so the same seed gives the
 same bytes. Truth (`simulator.truth.Truth`) is analytic and always available;
-per-sweep truth is collected when ``keep_sweep_truth`` is set.
+per-sweep truth is collected when ``keep_sweep_truth`` is set (it grows with the
+run; nothing else does: a run of any length holds a few chunks' worth of state).
 """
 
 from __future__ import annotations
@@ -33,6 +34,8 @@ from simulator.truth import SweepTruth, Truth
 
 #: Simulated seconds handled per vectorised step (a few revolutions per transmitter).
 CHUNK_S = 0.25
+#: Forgotten strobes are dropped once this many have piled up (`_Schedule.forget_before`).
+FORGET_BATCH = 1024
 #: Extra delay of a duplicated frame after its original (s).
 DUPLICATE_DELAY_S = 1e-4
 
@@ -69,21 +72,53 @@ class _Emission(NamedTuple):
 
 
 class _Schedule:
-    """Strobe times of one transmitter, extended on demand, with per-revolution jitter."""
+    """Strobe times of one transmitter by revolution number, extended on demand, with
+    per-revolution jitter.
+
+    The strobes before the ones a chunk needs are forgotten (`forget_before`): an
+    emulator left running (a demo, a soak test) would otherwise keep every strobe
+    since its start, ~46 MB an hour for 8 transmitters at 50 rev/s.
+    """
 
     def __init__(self, tx: TransmitterModel, rng: np.random.Generator) -> None:
         self.tx = tx
         self.rng = rng
-        self.strobes: list[float] = [tx.phase_s]
+        self._times: list[float] = [tx.phase_s]
+        self._first = 0  # the revolution number of _times[0]
 
     def extend(self, until: float) -> None:
-        while self.strobes[-1] < until:
-            n = max(8, int((until - self.strobes[-1]) / self.tx.period_s) + 2)
+        times = self._times
+        while times[-1] < until:
+            n = max(8, int((until - times[-1]) / self.tx.period_s) + 2)
             periods = self.tx.period_s * (1.0 + self.tx.rate_jitter * self.rng.standard_normal(n))
-            self.strobes.extend((self.strobes[-1] + np.cumsum(periods)).tolist())
+            times.extend((times[-1] + np.cumsum(periods)).tolist())
+
+    def at(self, k: int) -> float:
+        """Strobe ``k`` (within what `extend` made)."""
+        i = k - self._first
+        if i < 0:  # a negative index would silently read from the end
+            raise IndexError(f"strobe {k} was forgotten (kept from {self._first} on)")
+        return self._times[i]
+
+    def span(self, k0: int, k1: int) -> list[float]:
+        """Strobes ``k0`` to ``k1``, both included."""
+        return self._times[k0 - self._first : k1 + 1 - self._first]
 
     def previous(self, k: int) -> float:
-        return self.strobes[k - 1] if k > 0 else self.strobes[0] - self.tx.period_s
+        return self.at(k - 1) if k > 0 else self.at(0) - self.tx.period_s
+
+    def forget_before(self, k: int) -> None:
+        """Strobes before ``k`` will not be asked for again (dropped in batches of
+        `FORGET_BATCH`: deleting a list's head costs its length)."""
+        drop = k - self._first
+        if drop >= FORGET_BATCH:
+            del self._times[:drop]
+            self._first = k
+
+    @property
+    def retained(self) -> int:
+        """Strobes held (bounded by `forget_before`'s batch plus what a chunk needs)."""
+        return len(self._times)
 
 
 class Emulator:
@@ -191,14 +226,15 @@ class _Run:
         """Sweep emissions of the revolutions of transmitter i that end in [start, end)."""
         sched.extend(end + sched.tx.period_s)
         k0 = self.next_rev[i]
+        sched.forget_before(max(k0 - 1, 0))  # this chunk's first revolution needs k0 - 1
         k1 = k0
-        while sched.strobes[k1 + 1] < end:
+        while sched.at(k1 + 1) < end:
             k1 += 1
         self.next_rev[i] = k1
         if k1 == k0:
             return []
         revs = np.arange(k0, k1)
-        strobes = np.array(sched.strobes[k0 : k1 + 1])
+        strobes = np.array(sched.span(k0, k1))
         rx = self.scene.receivers
         booted = {pid for pid, p in self.processors.items() if p.spec.boot_s <= strobes[-2]}
         rows = np.flatnonzero(np.isin(rx.processor, list(booted)))

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import select
 import tomllib
@@ -13,6 +14,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+import simulator.emulator as emulator_module
 from drivers.recording import RecordingReader
 from drivers.virtual import VirtualTransport
 from simulator import Datagram, Emulator, Scenario
@@ -267,3 +269,25 @@ def test_written_service_config_is_valid_and_matches(name: str, tmp_path: Path) 
         )
     assert config.inputs[0].kind == "udp"
     assert config.solver.period_jitter_ppm == pytest.approx(1e6 * sc.transmitters[0].rate_jitter)
+
+
+def test_a_long_emulation_forgets_its_old_strobes_and_sends_the_same(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The strobe schedules keep only what the next chunk needs (a demo left running must
+    not grow), and forgetting changes no frame: 60 s of the seed setup forgetting at every
+    chunk give the datagrams of a run that forgets nothing."""
+    scenario = Scenario.load(SEED_SCENARIO)
+    monkeypatch.setattr(emulator_module, "FORGET_BATCH", 1 << 62)
+    kept_all = [(d.host_time_s, d.processor_id, d.frames) for d in Emulator(scenario).datagrams(60)]
+    monkeypatch.setattr(emulator_module, "FORGET_BATCH", 1)
+    retained: list[int] = []
+    run_forgetting = emulator_module._Run(Emulator(scenario), 60.0)
+    forgetting = []
+    for d in run_forgetting.iterate():
+        forgetting.append((d.host_time_s, d.processor_id, d.frames))
+        retained.append(max(s.retained for s in run_forgetting.schedules))
+    assert forgetting == kept_all
+    # 60 s at up to ~30 rev/s is ~1,800 strobes per transmitter; a chunk (0.25 s) needs ~10
+    rate = max(t.rev_per_s for t in scenario.transmitters)
+    assert max(retained) <= 2 + math.ceil(rate * (emulator_module.CHUNK_S + 0.1)) + 8
