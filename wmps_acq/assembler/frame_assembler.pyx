@@ -35,11 +35,11 @@ from wmps_acq.assembler.model import (
 from wmps_acq.errors import ConfigError
 from wmps_acq.protocol.messages import Heartbeat, Hello, Message, Sweep
 
-#: Field order of `Sweep` (and of a batch array's fields), the argument order of `_feed`.
 #: The wire's field ranges (SWEEP: u16 processor, u8 channel and transmitter, u32
 #: revolution, delays and period, u8 flags and quality).
 cdef long long U8_MAX = 0xFF, U16_MAX = 0xFFFF, U32_MAX = 0xFFFFFFFF
 
+#: Field order of `Sweep` (and of a batch array's fields), the argument order of `_feed`.
 SWEEP_FIELDS = (
     "processor_id",
     "channel",
