@@ -238,17 +238,28 @@ cdef class FrameAssembler:
         self, list out, object p, object ch, object tx, object rev, object t_sync,
         object dt1, object dt2, object period, object flags, object quality, double host,
     ) except -1:  # fmt: skip
-        """`_feed` with fields as Python numbers: one that no C field can hold (a
-        negative t_sync, a value past 64 bits, not a number) is a library caller's
-        invalid sweep, counted and dropped like one out of the wire's ranges."""
+        """One sweep's fields as Python numbers, checked against the wire's ranges, then
+        `_feed`. Only a library caller can make a sweep that fails (the decoder reads the
+        wire's own fields): it is counted and dropped, because a channel of 256 would
+        route it to channel 0 of the next processor, a negative delay give a plane on
+        the wrong side, and a value no C field holds (a negative t_sync, one past 64
+        bits, not a number) would raise and lose the rest of its arrival."""
         cdef long long cp, cch, ctx, crev
         cdef unsigned long long ct
         cdef double d1, d2, per, fl, q
+        cdef bint valid
+        self._sweeps_in += 1
         try:
             cp, cch, ctx, crev, ct = p, ch, tx, rev, t_sync
             d1, d2, per, fl, q = dt1, dt2, period, flags, quality
+            valid = (
+                0 <= cp <= U16_MAX and 0 <= cch <= U8_MAX and 0 <= ctx <= U8_MAX
+                and 0 <= crev <= U32_MAX and 0.0 <= d1 <= U32_MAX and 0.0 <= d2 <= U32_MAX
+                and 0.0 <= per <= U32_MAX and 0.0 <= fl <= U8_MAX and 0.0 <= q <= U8_MAX
+            )  # fmt: skip
         except (OverflowError, TypeError, ValueError):
-            self._sweeps_in += 1
+            valid = False
+        if not valid:
             self._stats.invalid_sweeps += 1
             return 0
         return self._feed(out, cp, cch, ctx, crev, ct, d1, d2, per, fl, q, host)
@@ -258,27 +269,14 @@ cdef class FrameAssembler:
         unsigned long long t_sync, double dt1, double dt2, double period, double flags,
         double quality, double host,
     ) except -1:  # fmt: skip
-        """One sweep (integer fields as on the wire; the ones a row holds as doubles).
-
-        Fields outside the wire's ranges (only a library caller can make them) are
-        counted and dropped: a channel of 256 would route the sweep to channel 0 of
-        the next processor, a negative delay give a plane on the wrong side.
-        """
+        """One sweep within the wire's ranges (integer fields as on the wire; the ones a
+        row holds as doubles)."""
         cdef _Route route
         cdef _Processor proc
         cdef RevolutionTracker trk
         cdef ObjectCycles obj
         cdef double tick_hz, t, scale, period_s, rate
         cdef int status
-        self._sweeps_in += 1
-        if not (
-            0 <= p <= U16_MAX and 0 <= ch <= U8_MAX and 0 <= tx <= U8_MAX
-            and 0 <= rev <= U32_MAX and 0.0 <= dt1 <= U32_MAX and 0.0 <= dt2 <= U32_MAX
-            and 0.0 <= period <= U32_MAX and 0.0 <= flags <= U8_MAX
-            and 0.0 <= quality <= U8_MAX
-        ):  # fmt: skip
-            self._stats.invalid_sweeps += 1
-            return 0
         route = self._routes.get((p << 8) | ch)
         if route is None:
             self._unknown(p)
