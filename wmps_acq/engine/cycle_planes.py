@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -96,10 +96,11 @@ def planes_from_cycle(
     receiver, tx_row, plane, revolution = np.empty((4, n), dtype=np.int64)
     offsets, time_s, sigma, shared, own = np.empty((5, n))
     m, n_unknown, n_invalid, any_shared = crossing_planes(
-        transmitters.indices_of(cycle.transmitter), _int64(cycle.receiver),
-        _float64(cycle.t_sync_s), _float64(cycle.dt1_s), _float64(cycle.dt2_s),
-        _float64(cycle.period_s), _flags(cycle.valid1), _flags(cycle.valid2),
-        _flags(cycle.weak), _float64(cycle.period_change_rms),
+        transmitters.indices_of(cycle.transmitter), _as(cycle.receiver, np.int64),
+        _as(cycle.t_sync_s, np.float64), _as(cycle.dt1_s, np.float64),
+        _as(cycle.dt2_s, np.float64), _as(cycle.period_s, np.float64),
+        _flags(cycle.valid1), _flags(cycle.valid2), _flags(cycle.weak),
+        _as(cycle.period_change_rms, np.float64),
         transmitters.normals_tx, transmitters.offsets_tx, transmitters.R_tx2glob,
         transmitters.T_tx2glob_mm, transmitters.omega_nominal_rad_s,
         sigma_theta_rad, WEAK_SIGNAL_NOISE_FACTOR,
@@ -123,17 +124,10 @@ def planes_from_cycle(
     return planes, PlaneDiscards(unknown_transmitter=n_unknown, invalid_angle=n_invalid)
 
 
-def _int64(values: IntArray) -> IntArray:
-    """An index array as the compiled loop reads it (itself when it is int64 already)."""
-    out: IntArray = np.asarray(values, dtype=np.int64)
-    return out
-
-
-def _float64(values: FloatArray) -> FloatArray:
-    """A float array as the compiled loop reads it (itself when it is float64 already:
-    an assembled cycle's are; a caller's own cycle may hold float32)."""
-    out: FloatArray = np.asarray(values, dtype=np.float64)
-    return out
+def _as(values: NDArray[Any], dtype: type[np.generic]) -> NDArray[Any]:
+    """An array in the dtype the compiled loop reads (itself when it has that dtype
+    already, as an assembled cycle's arrays do; a caller's own may hold float32 or int32)."""
+    return np.asarray(values, dtype=dtype)
 
 
 def _flags(values: NDArray[np.bool_]) -> NDArray[np.uint8]:
