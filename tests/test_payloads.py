@@ -361,8 +361,9 @@ def test_builder_names_and_sorts_the_visibility() -> None:
 
 
 def test_builder_renders_a_changed_visibility_anew() -> None:
-    """The rendering is reused only while an object's visibility stays the same: a changed
-    one (a receiver occluded, a fan lost) must never carry the last cycle's counts."""
+    """Each pose renders its own cycle's visibility: after the same one again, another
+    object's, a fan lost or a receiver occluded, no payload carries an earlier cycle's
+    counts (what any reuse of a rendering across cycles would have to keep true)."""
     R = Rotation.from_rotvec([0.1, -0.2, 0.3]).as_matrix()
     solution = make_solution(
         "all_planes", R, np.array([1.0, 2.0, 3.0]), np.eye(6) * 1e-6, np.full(5, 0.01),
