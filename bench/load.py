@@ -28,6 +28,8 @@ import os
 import resource
 import socket
 import time
+from multiprocessing.sharedctypes import Synchronized
+from multiprocessing.synchronize import Event as ProcessEvent
 from pathlib import Path
 from typing import Any
 
@@ -90,7 +92,11 @@ def cell(n_transmitters: int, n_objects: int) -> Scenario:
 
 
 def send(
-    datagrams: list[tuple[float, int, bytes]], port: int, start: Any, ready: Any, lag: Any
+    datagrams: list[tuple[float, int, bytes]],
+    port: int,
+    start: Synchronized[float],
+    ready: ProcessEvent,
+    lag: Synchronized[float],
 ) -> None:
     """The sender process: each processor's datagrams from its own socket, in real time.
 
