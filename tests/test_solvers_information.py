@@ -43,11 +43,13 @@ def test_covariance_and_condition_match_numpy(seed: int) -> None:
     arm = rng.normal(scale=500.0, size=3)
     info = information(Jw, arm, radius)
     cond, cov = reference(Jw, arm, radius)
-    # Both form Jw^T Jw: its smallest eigenvalue is known to ~eps cond^2 (relative).
+    # Both form Jw^T Jw: its smallest eigenvalue, and so its inverse, are known to
+    # ~eps cond^2 (relative, norm-wise; an element's own relative error is unbounded).
     rel = 100 * EPS * cond**2
+    scale = np.abs(cov).max()
     assert info.condition == pytest.approx(cond, rel=rel)
-    assert np.allclose(info.covariance, cov, rtol=1e-8 * cond**2, atol=0.0)
-    assert np.allclose(info.covariance, info.covariance.T, rtol=1e-12 * cond**2, atol=0.0)
+    assert np.abs(info.covariance - cov).max() <= rel * scale
+    assert np.abs(info.covariance - info.covariance.T).max() <= rel * scale
     assert condition(Jw.T @ Jw, radius) == pytest.approx(info.condition, rel=rel)
     cov_c = info.covariance_centred
     assert np.allclose(contract_covariance(cov_c, arm), info.covariance, rtol=1e-13, atol=0.0)
