@@ -8,6 +8,7 @@ import random
 from dataclasses import replace
 
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -253,38 +254,51 @@ def test_revolution_counter_wrap_keeps_the_strobe_period() -> None:
                            + 1 / sched.rates[2] * (f.transmitter == 2), rtol=1e-5)  # fmt: skip
 
 
-def _out_of_wire_range(s: Sweep) -> list[Sweep]:
-    """Copies of ``s`` with one field the wire cannot carry, each a distinct sweep."""
+def _out_of_wire_range(s: Sweep) -> list[dict[str, float]]:
+    """Changes of ``s`` that give one field the wire cannot carry, each a distinct sweep."""
     return [
         # channel + 256 of the processor before: the same route key as (processor, channel)
-        replace(s, processor_id=s.processor_id - 1, channel=s.channel + 256, dt1=s.dt1 + 999),
-        replace(s, transmitter_id=s.transmitter_id + 256, dt1=s.dt1 + 999),
-        replace(s, t_sync=-s.t_sync),
-        replace(s, t_sync=s.t_sync + (1 << 64)),
-        replace(s, revolution=s.revolution + (1 << 32)),
-        replace(s, dt1=-s.dt1),
-        replace(s, period=float("nan")),  # type: ignore[arg-type]  # a caller ignoring types
-        replace(s, flags=256 + s.flags),
+        {"processor_id": s.processor_id - 1, "channel": s.channel + 256, "dt1": s.dt1 + 999},
+        {"transmitter_id": s.transmitter_id + 256, "dt1": s.dt1 + 999},
+        {"t_sync": -s.t_sync},
+        {"t_sync": s.t_sync + 2.0**64},
+        {"revolution": s.revolution + (1 << 32)},
+        {"dt1": -s.dt1},
+        {"period": float("nan")},
+        {"flags": 256 + s.flags},
     ]
 
 
-def test_sweeps_the_wire_cannot_carry_are_counted_and_change_nothing() -> None:
-    """A library caller's sweeps with a field out of the wire's range, each fed before
-    the good sweep it copies (in one `feed_messages`, as the service feeds an arrival),
-    are dropped and counted, and every cycle is the same as without them: none of them
-    is taken for another receiver's or transmitter's sweep, none raises."""
+def test_a_sweep_the_wire_cannot_carry_cannot_be_built() -> None:
+    """`Sweep`'s fields have the wire's widths: each change that leaves them raises where
+    the caller builds it, before any assembler sees it."""
+    good = schedule().arrivals(0.1)[0].sweep
+    for change in _out_of_wire_range(good):
+        with pytest.raises((OverflowError, ValueError)):
+            replace(good, **change)  # type: ignore[arg-type]
+
+
+def test_rows_the_wire_cannot_carry_are_counted_and_change_nothing() -> None:
+    """A library caller's rows with a field out of the wire's range (a float array holds
+    any of them), each fed in one `feed_sweeps` before the good sweep it copies, are
+    dropped and counted, and every cycle is the same as without them: none of them is
+    taken for another receiver's or transmitter's sweep, none raises and loses the good
+    row after it."""
     sched = schedule()
     arrivals = sched.arrivals(1.0)
     reference = make()
     ref = run(reference, arrivals)
     asm = make()
+    dtype = np.dtype([(f, "<f8") for f in SWEEP_FIELDS])
     frames: list[CycleFrame] = []
     n_bad = 0
     for k, a in enumerate(arrivals):
         frames += asm.poll(a.host_s)
-        bad = _out_of_wire_range(a.sweep) if k % 5 == 0 else []
+        row = {f: float(getattr(a.sweep, f)) for f in SWEEP_FIELDS}
+        bad = [{**row, **change} for change in _out_of_wire_range(a.sweep)] if k % 5 == 0 else []
         n_bad += len(bad)
-        frames += asm.feed_messages([*bad, a.sweep], a.host_s)
+        rows = [tuple(r[f] for f in SWEEP_FIELDS) for r in [*bad, row]]
+        frames += asm.feed_sweeps(np.array(rows, dtype), a.host_s)
     frames += asm.poll(math.inf)
     st, st_ref = asm.stats, reference.stats
     assert n_bad > 0

@@ -88,6 +88,8 @@ class Schedule:
                     if visible and tx in visible and not (visible[tx][0] <= t < visible[tx][1]):
                         continue
                     t_sync = clock.ticks(t)
+                    if t_sync < 0:
+                        continue  # before this clock's zero: no processor reports it
                     period = (
                         0 if n == 0 or zero_period else t_sync - clock.ticks(self.strobe(tx, n - 1))
                     )

@@ -7,7 +7,7 @@ same cycles as the live run did. Routing, processor state and clock alignment
 live here; the cycle grid of each object is `cycles.ObjectCycles`.
 
 Compiled, with the cycle grid, the open cycle and the revolution tracker (their
-`.pxd`): per sweep, `feed_messages` reads a `Sweep`'s fields into C values and the
+`.pxd`): per sweep, `feed_messages` reads a `Sweep`'s C fields (`sweep.pxd`) and the
 route, processor, tracker and cycle grid are reached without a Python call; only
 the clock alignment (per new revolution of a multi-processor object, and its fit's
 three attributes per sweep), HEARTBEAT, HELLO, restarts and the health snapshot
@@ -23,6 +23,7 @@ import numpy.typing as npt
 
 from wmps_acq.assembler.cycles cimport ObjectCycles
 from wmps_acq.assembler.periods cimport REV_OLD, REV_RESTARTED, RevolutionTracker
+from wmps_acq.protocol.sweep cimport Sweep
 
 from wmps_acq.assembler.clock_sync import ClockSync
 from wmps_acq.assembler.model import (
@@ -33,7 +34,7 @@ from wmps_acq.assembler.model import (
     ReceiverId,
 )
 from wmps_acq.errors import ConfigError
-from wmps_acq.protocol.messages import Heartbeat, Hello, Message, Sweep
+from wmps_acq.protocol.messages import Heartbeat, Hello, Message
 
 #: The wire's field ranges (SWEEP: u16 processor, u8 channel and transmitter, u32
 #: revolution, delays and period, u8 flags and quality).
@@ -227,9 +228,11 @@ cdef class FrameAssembler:
         return out
 
     # ------------------------------------------------------------------ hot path
-    cdef int _feed_one(self, list out, object s, double host) except -1:
-        """`_feed` with a `Sweep`'s fields."""
-        return self._feed_fields(
+    cdef int _feed_one(self, list out, Sweep s, double host) except -1:
+        """`_feed` with a `Sweep`'s fields: C integers of the wire's widths, so within its
+        ranges by their type (a SWEEP the wire cannot carry cannot be built)."""
+        self._sweeps_in += 1
+        return self._feed(
             out, s.processor_id, s.channel, s.transmitter_id, s.revolution, s.t_sync,
             s.dt1, s.dt2, s.period, s.flags, s.quality, host,
         )  # fmt: skip
@@ -238,12 +241,13 @@ cdef class FrameAssembler:
         self, list out, object p, object ch, object tx, object rev, object t_sync,
         object dt1, object dt2, object period, object flags, object quality, double host,
     ) except -1:  # fmt: skip
-        """One sweep's fields as Python numbers, checked against the wire's ranges, then
-        `_feed`. Only a library caller can make a sweep that fails (the decoder reads the
-        wire's own fields): it is counted and dropped, because a channel of 256 would
-        route it to channel 0 of the next processor, a negative delay give a plane on
-        the wrong side, and a value no C field holds (a negative t_sync, one past 64
-        bits, not a number) would raise and lose the rest of its arrival."""
+        """One structured-array row's fields as Python numbers (`feed_sweeps`), checked
+        against the wire's ranges, then `_feed`. Only a library caller's array can hold a
+        row that fails (a `Sweep` cannot: its fields have the wire's widths): it is
+        counted and dropped, because a channel of 256 would route it to channel 0 of the
+        next processor, a negative delay give a plane on the wrong side, and a value no C
+        field holds (a negative t_sync, one past 64 bits, not a number) would raise and
+        lose the rest of its batch."""
         cdef long long cp, cch, ctx, crev
         cdef unsigned long long ct
         cdef double d1, d2, per, fl, q

@@ -193,8 +193,8 @@ class AssemblerStats:
     #: Sweeps dropped because their cycle already held `max_sweeps_per_receiver` per receiver.
     cycle_overflow: int = 0
     invalid_planes: int = 0
-    #: Sweeps with a field the wire cannot carry (a library caller's: a channel of 256,
-    #: a negative t_sync or delay), dropped.
+    #: Structured-array rows with a field the wire cannot carry (a library caller's: a
+    #: channel of 256, a negative t_sync or delay), dropped; a `Sweep` cannot hold one.
     invalid_sweeps: int = 0
     cycles_complete: int = 0
     cycles_deadline: int = 0

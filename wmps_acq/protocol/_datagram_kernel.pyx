@@ -3,16 +3,18 @@
 
 The live service's usual frame is a whole valid SWEEP of the usual size. Its
 header, fields and CRC are read here straight from the bytes (CRC-16/CCITT-FALSE
-by a 256-entry table, as ``binascii.crc_hqx(data, 0xFFFF)``), and its accounting
-goes straight to the processor's counters, with in-order runs of seqs counted
-in bulk. Every other frame, valid or not, goes through `frame_datagram`'s and
+by a 256-entry table, as ``binascii.crc_hqx(data, 0xFFFF)``), its `Sweep` is
+filled from them field by field in C (`sweep.pxd`), and its accounting goes
+straight to the processor's counters, with in-order runs of seqs counted in bulk. Every other frame, valid or not, goes through `frame_datagram`'s and
 `FrameAccounting.decode`'s own functions (`check_frame`, `count_reject`,
 ``accounting.decode``), so there is one definition of the receiver rules; the
 fused path only ever accepts frames they accept (the tests compare the two).
 """
 
+from wmps_acq.protocol.sweep cimport Sweep
+
 from wmps_acq.protocol.decode import FrameCheck, check_frame
-from wmps_acq.protocol.messages import CRC_SIZE, HEADER_SIZE, SYNC, VERSION, MessageType, Sweep
+from wmps_acq.protocol.messages import CRC_SIZE, HEADER_SIZE, SYNC, VERSION, MessageType
 from wmps_acq.protocol.stream import count_reject
 
 cdef unsigned short CRC_TABLE[256]
@@ -93,10 +95,7 @@ def decode_each(datagrams, str source, accounting, stats):
                 seq = _u16(f + 6)
                 pid = _u16(f + 8)
                 frames.append(data[pos : pos + SWEEP_FRAME_SIZE])
-                messages.append(Sweep(
-                    pid, f[10], f[11], _u32(f + 12), _u64(f + 16), _u32(f + 24),
-                    _u32(f + 28), _u32(f + 32), f[36], f[37],
-                ))  # fmt: skip
+                messages.append(_sweep(f))
                 pos += SWEEP_FRAME_SIZE
                 if seq == expect and pid == pid_cached:
                     run += 1
@@ -140,6 +139,23 @@ def decode_each(datagrams, str source, accounting, stats):
     if run:
         count_run(proc, run)
     return out
+
+
+cdef Sweep _sweep(const unsigned char* f):
+    """The `Sweep` of a whole valid SWEEP frame at ``f``, its C fields filled from the bytes
+    (``Sweep.LAYOUT`` after the 8-byte header) without a Python int for any of them."""
+    cdef Sweep s = Sweep.__new__(Sweep)
+    s.processor_id = _u16(f + 8)
+    s.channel = f[10]
+    s.transmitter_id = f[11]
+    s.revolution = <unsigned int> _u32(f + 12)
+    s.t_sync = _u64(f + 16)
+    s.dt1 = <unsigned int> _u32(f + 24)
+    s.dt2 = <unsigned int> _u32(f + 28)
+    s.period = <unsigned int> _u32(f + 32)
+    s.flags = f[36]
+    s.quality = f[37]
+    return s
 
 
 cdef count_run(proc, long long run):

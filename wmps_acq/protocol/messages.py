@@ -1,19 +1,26 @@
 """Typed WSP/1 messages and their fixed payload layouts (spec sections 2 and 3).
 
-The `struct` formats here are the single definition of each layout; the
-encoder, the scalar decoder and the numpy batch decoder all derive from them.
+The `struct` formats here (SWEEP's in `sweep.pyx`) are the single definition of
+each layout; the encoder, the scalar decoder and the numpy batch decoder all
+derive from them.
 
-The messages are plain slotted dataclasses, not frozen ones: a SWEEP is built
-for every decoded frame (~100,000 per second on a large cell) and a frozen
-dataclass costs ten times more to construct (about 1.8 us against 0.2 us).
-Treat them as values all the same: nothing in the pipeline mutates one.
+HELLO and HEARTBEAT are plain slotted dataclasses. SWEEP, built for every decoded
+frame (~100,000 per second on a large cell), is compiled (`sweep.pyx`): a
+dataclass to its callers, with the wire's C integers as fields. None is frozen (a
+frozen dataclass costs ten times more to construct); treat them as values all
+the same: nothing in the pipeline mutates one.
 """
 
 from __future__ import annotations
 
 import struct
 from dataclasses import dataclass
-from enum import IntEnum, IntFlag
+
+# re-exported: the messages' module is where callers find every message type and code
+from wmps_acq.protocol.codes import HeartbeatStatus as HeartbeatStatus
+from wmps_acq.protocol.codes import MessageType as MessageType
+from wmps_acq.protocol.codes import SweepFlags as SweepFlags
+from wmps_acq.protocol.sweep import Sweep as Sweep
 
 SYNC = b"\xa5\x5a"
 VERSION = 0x01
@@ -24,29 +31,6 @@ CRC_SIZE = 2
 #: Largest payload the spec allows; a bigger length field is corruption.
 MAX_PAYLOAD = 1024
 MAX_FRAME = HEADER_SIZE + MAX_PAYLOAD + CRC_SIZE
-
-
-class MessageType(IntEnum):
-    """WSP/1 message types (spec section 3)."""
-
-    HELLO = 0x01
-    SWEEP = 0x10
-    HEARTBEAT = 0x20
-
-
-class SweepFlags(IntFlag):
-    """Bits of SWEEP ``flags``; bits 3-7 are reserved and ignored."""
-
-    DT1_VALID = 0x01
-    DT2_VALID = 0x02
-    WEAK = 0x04
-
-
-class HeartbeatStatus(IntFlag):
-    """Bits of HEARTBEAT ``status``."""
-
-    CLOCK_UNLOCKED = 0x01
-    BUFFER_OVERFLOW = 0x02
 
 
 @dataclass(slots=True)
@@ -61,37 +45,6 @@ class Hello:
 
     TYPE = MessageType.HELLO
     LAYOUT = struct.Struct("<HHIBB")
-
-
-@dataclass(slots=True)
-class Sweep:
-    """0x10 SWEEP: one transmitter revolution seen by one receiver channel."""
-
-    processor_id: int
-    channel: int
-    transmitter_id: int
-    revolution: int
-    t_sync: int
-    dt1: int
-    dt2: int
-    period: int
-    flags: int
-    quality: int = 0
-
-    TYPE = MessageType.SWEEP
-    LAYOUT = struct.Struct("<HBBIQIIIBB")
-
-    @property
-    def dt1_valid(self) -> bool:
-        return bool(self.flags & SweepFlags.DT1_VALID)
-
-    @property
-    def dt2_valid(self) -> bool:
-        return bool(self.flags & SweepFlags.DT2_VALID)
-
-    @property
-    def weak(self) -> bool:
-        return bool(self.flags & SweepFlags.WEAK)
 
 
 @dataclass(slots=True)
