@@ -45,7 +45,8 @@ def test_keywords_default_equality_replace_repr_and_copies_behave_as_a_dataclass
     )
     assert (s.dt1_valid, s.dt2_valid, s.weak) == (True, False, True)
     for other in (pickle.loads(pickle.dumps(WIDEST)), copy.deepcopy(WIDEST)):
-        assert other == WIDEST and other is not WIDEST
+        assert other == WIDEST
+        assert other is not WIDEST
     with pytest.raises(TypeError):
         hash(s)  # a mutable dataclass with equality, as the slotted one was
 
