@@ -271,10 +271,10 @@ def _out_of_wire_range(s: Sweep) -> list[dict[str, float]]:
 
 def test_a_sweep_the_wire_cannot_carry_cannot_be_built() -> None:
     """`Sweep`'s fields have the wire's widths: each change that leaves them raises where
-    the caller builds it, before any assembler sees it."""
+    the caller builds it, before any assembler sees it (NaN, not an integer: TypeError)."""
     good = schedule().arrivals(0.1)[0].sweep
     for change in _out_of_wire_range(good):
-        with pytest.raises((OverflowError, ValueError)):
+        with pytest.raises((OverflowError, TypeError)):
             replace(good, **change)  # type: ignore[arg-type]
 
 

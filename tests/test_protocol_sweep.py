@@ -6,6 +6,7 @@ import copy
 import dataclasses
 import pickle
 
+import numpy as np
 import pytest
 
 from wmps_acq.protocol import Sweep, decode_frame, encode_message
@@ -63,6 +64,22 @@ def test_a_value_past_its_wire_width_or_negative_raises(field: str) -> None:
     with pytest.raises(OverflowError):
         dataclasses.replace(WIDEST, **{field: -1})
     assert getattr(dataclasses.replace(WIDEST, **{field: 0}), field) == 0
+
+
+@pytest.mark.parametrize("value", [1.5, 2.0, float("nan"), "3"])
+def test_a_value_that_is_not_an_integer_raises(value: object) -> None:
+    """A float is refused, not cut to an integer (1.5 ticks is no wire value), even a
+    whole one: the fields are the wire's integers."""
+    with pytest.raises(TypeError):
+        dataclasses.replace(WIDEST, dt1=value)  # type: ignore[arg-type]  # a caller ignoring types
+
+
+def test_numpy_integers_are_integers() -> None:
+    """A structured array's values (numpy integers, as `batch` rows give them) build the
+    same sweep, with plain ints read back."""
+    s = Sweep(*(np.uint64(v) for v in dataclasses.astuple(WIDEST)))
+    assert s == WIDEST
+    assert type(s.t_sync) is int
 
 
 def test_the_fused_decoder_builds_the_same_sweep_as_the_constructor() -> None:

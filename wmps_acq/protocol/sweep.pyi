@@ -2,11 +2,11 @@
 
 from dataclasses import dataclass
 from struct import Struct
-from typing import ClassVar
+from typing import ClassVar, SupportsIndex
 
 from wmps_acq.protocol.codes import MessageType
 
-@dataclass
+@dataclass(init=False)
 class Sweep:
     processor_id: int
     channel: int
@@ -21,6 +21,20 @@ class Sweep:
 
     TYPE: ClassVar[MessageType]
     LAYOUT: ClassVar[Struct]
+
+    def __init__(
+        self,
+        processor_id: SupportsIndex,
+        channel: SupportsIndex,
+        transmitter_id: SupportsIndex,
+        revolution: SupportsIndex,
+        t_sync: SupportsIndex,
+        dt1: SupportsIndex,
+        dt2: SupportsIndex,
+        period: SupportsIndex,
+        flags: SupportsIndex,
+        quality: SupportsIndex = 0,
+    ) -> None: ...
 
     @property
     def dt1_valid(self) -> bool: ...
