@@ -16,7 +16,11 @@ from numpy.typing import NDArray
 
 from tests.seed_setup import load_seed_setup
 from wmps_acq.engine._planes_kernel import planes_per_receiver
-from wmps_acq.engine.cycle_planes import WEAK_SIGNAL_NOISE_FACTOR, planes_from_cycle
+from wmps_acq.engine.cycle_planes import (
+    SAME_REVOLUTION_S,
+    WEAK_SIGNAL_NOISE_FACTOR,
+    planes_from_cycle,
+)
 from wmps_acq.geometry import FloatArray, IntArray, TransmitterArray
 
 SETUP = load_seed_setup()
@@ -170,6 +174,54 @@ def test_period_jitter_is_shared_by_the_crossings_of_one_revolution() -> None:
     np.testing.assert_allclose(measured.jitter.shared_rad, change[sweeps] * theta, rtol=1e-12)
     np.testing.assert_array_equal(measured.jitter.revolution, planes.jitter.revolution)
     assert planes_from_cycle(cycle, ARRAY, SIGMA, period_jitter=None)[0].jitter is None
+
+
+def test_revolution_labels_follow_transmitter_then_strobe_on_a_large_cycle() -> None:
+    """Labels are dense in the order of (transmitter, strobe time), a new one wherever the
+    transmitter changes or the strobe moves on by more than `SAME_REVOLUTION_S`: checked
+    against numpy's stable sort of the same keys, on cycles of the large load's shape
+    (rows receiver by receiver, as the assembler orders them; 16 transmitters, some with
+    two revolutions in the cycle; each strobe seen through aligned clocks microseconds
+    apart; a few sweeps missing)."""
+    array = TransmitterArray(
+        [replace(SETUP.array.transmitters[k % 2], id=10 + k) for k in range(16)]
+    )
+    rng = np.random.default_rng(7)
+    for _ in range(20):
+        revolutions = [
+            10.0 + rng.uniform(0.0, 0.02) + 0.021 * np.arange(rng.integers(1, 3))
+            for _ in range(16)
+        ]
+        rows = [
+            (r, k, strobe + rng.uniform(-4e-6, 4e-6))
+            for r in range(8)
+            for k in range(16)
+            for strobe in revolutions[k]
+            if rng.random() < 0.9
+        ]
+        receiver, tx_row, t_sync = (np.array(column) for column in zip(*rows, strict=True))
+        n = len(rows)
+        cycle = Cycle(
+            receiver=receiver, transmitter=array.ids[tx_row], t_sync_s=t_sync,
+            dt1_s=np.full(n, 0.004), dt2_s=np.full(n, 0.012), period_s=np.full(n, 0.02),
+            valid1=np.ones(n, dtype=bool), valid2=np.ones(n, dtype=bool),
+            weak=np.zeros(n, dtype=bool), period_change_rms=np.zeros(n),
+        )  # fmt: skip
+        planes, _ = planes_from_cycle(cycle, array, SIGMA, period_jitter=3e-6)
+        assert planes.jitter is not None
+        tx_rows, strobes = np.tile(tx_row, 2), np.tile(t_sync, 2)  # plane 1 rows, then 2
+        order = np.lexsort((strobes, tx_rows))  # stable: by transmitter, then strobe
+        expected = np.empty(2 * n, dtype=np.int64)
+        label = 0
+        for i, k in enumerate(order):
+            if i and (
+                tx_rows[k] != tx_rows[order[i - 1]]
+                or strobes[k] - strobes[order[i - 1]] > SAME_REVOLUTION_S
+            ):
+                label += 1
+            expected[k] = label
+        np.testing.assert_array_equal(planes.jitter.revolution, expected)
+        assert label + 1 == sum(len(v) for v in revolutions)  # every revolution seen
 
 
 def test_planes_per_receiver_counts_the_rows_used_in_ascending_order() -> None:

@@ -51,8 +51,11 @@ def crossing_planes(
     # Scratch for the revolution labels: the rows' sort order and strobe times.
     cdef Py_ssize_t* order = <Py_ssize_t*> malloc(max(2 * n_sweeps, 1) * sizeof(Py_ssize_t))
     cdef double* strobe_s = <double*> malloc(max(2 * n_sweeps, 1) * sizeof(double))
+    # Per transmitter row: where its run of rows ends in `order` (a counting sort's offsets).
+    cdef Py_ssize_t n_tx = normals_tx.shape[0], lo
+    cdef Py_ssize_t* bucket_end = <Py_ssize_t*> malloc((n_tx + 1) * sizeof(Py_ssize_t))
     try:
-        if order == NULL or strobe_s == NULL:
+        if order == NULL or strobe_s == NULL or bucket_end == NULL:
             raise MemoryError()
         with nogil:
             for plane in range(2):
@@ -100,18 +103,31 @@ def crossing_planes(
                     order[m] = m
                     strobe_s[m] = t_sync_s[k]
                     m += 1
-            # Revolutions: a stable insertion sort of the rows by (transmitter row, strobe),
-            # then a new label wherever the transmitter changes or the strobe jumps.
-            for i in range(1, m):
-                k = order[i]
-                j = i - 1
-                while j >= 0 and (
-                    out_tx_row[order[j]] > out_tx_row[k]
-                    or (out_tx_row[order[j]] == out_tx_row[k] and strobe_s[order[j]] > strobe_s[k])
-                ):
-                    order[j + 1] = order[j]
-                    j -= 1
-                order[j + 1] = k
+            # Revolutions: the rows in a stable order by (transmitter row, strobe), then a
+            # new label wherever the transmitter changes or the strobe jumps. The rows come
+            # receiver by receiver, so one insertion sort of all of them moves each row past
+            # ~m/2 others (~40 us at 256 rows); a stable counting sort by transmitter row,
+            # then an insertion sort by strobe within each transmitter's few rows, gives the
+            # same order in O(m + rows per transmitter squared).
+            for i in range(n_tx + 1):
+                bucket_end[i] = 0
+            for i in range(m):
+                bucket_end[out_tx_row[i] + 1] += 1
+            for i in range(n_tx):
+                bucket_end[i + 1] += bucket_end[i]
+            for i in range(m):  # rows in index order: stable
+                order[bucket_end[out_tx_row[i]]] = i
+                bucket_end[out_tx_row[i]] += 1
+            lo = 0
+            for row in range(n_tx):  # bucket_end[row] is now the end of row's run
+                for i in range(lo + 1, bucket_end[row]):
+                    k = order[i]
+                    j = i - 1
+                    while j >= lo and strobe_s[order[j]] > strobe_s[k]:
+                        order[j + 1] = order[j]
+                        j -= 1
+                    order[j + 1] = k
+                lo = bucket_end[row]
             for i in range(m):
                 k = order[i]
                 if i == 0:
@@ -126,6 +142,7 @@ def crossing_planes(
     finally:
         free(order)
         free(strobe_s)
+        free(bucket_end)
     return m, n_unknown, n_invalid, any_shared
 
 
