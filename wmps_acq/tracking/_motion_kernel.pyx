@@ -86,6 +86,8 @@ def predict_into(
     cdef double Jl[9]
     cdef double F[MAX_DIM * MAX_DIM]
     cdef double FP[MAX_DIM * MAX_DIM]
+    cdef Py_ssize_t nonzeros[MAX_DIM]
+    cdef Py_ssize_t nonzero_cols[MAX_DIM * MAX_DIM]
     cdef double acc, f
     if K > MAX_ORDER:
         raise ValueError(f"at most {MAX_ORDER} derivative levels, not {K}")
@@ -117,23 +119,30 @@ def predict_into(
                 F[D * i + j] = E[3 * i + j]
                 for k in range(K):
                     F[D * i + 6 * (k + 1) + j] = Jl[3 * i + j] * coeff[k]
-        # F P F^T + Q, F's zeros skipped (it is the identity plus a few blocks).
+        # F P F^T + Q over F's nonzeros only (it is the identity plus a few blocks: about
+        # half of each row is zero), listed once per row in ascending column order, so
+        # every sum adds the same terms in the same order as the dense product would.
+        for i in range(D):
+            nonzeros[i] = 0
+            for c in range(D):
+                if F[D * i + c] != 0.0:
+                    nonzero_cols[D * i + nonzeros[i]] = c
+                    nonzeros[i] += 1
         for i in range(D):
             for j in range(D):
                 FP[D * i + j] = 0.0
-            for c in range(D):
+            for k in range(nonzeros[i]):
+                c = nonzero_cols[D * i + k]
                 f = F[D * i + c]
-                if f != 0.0:
-                    for j in range(D):
-                        FP[D * i + j] = FP[D * i + j] + f * cov[c, j]
+                for j in range(D):
+                    FP[D * i + j] = FP[D * i + j] + f * cov[c, j]
         _process_noise(dt, K, q_lin, q_rot, cov_out)
         for i in range(D):
             for j in range(D):
                 acc = 0.0
-                for c in range(D):
-                    f = F[D * j + c]
-                    if f != 0.0:
-                        acc = acc + FP[D * i + c] * f
+                for k in range(nonzeros[j]):
+                    c = nonzero_cols[D * j + k]
+                    acc = acc + FP[D * i + c] * F[D * j + c]
                 cov_out[i, j] = cov_out[i, j] + acc
         _symmetrise(cov_out)
         _turned_and_moved(E, R, x, &step[3], R_out, x_out)
