@@ -29,10 +29,10 @@ def crossing_planes(
     const double[:] omega_nominal_rad_s,
     double sigma_theta_rad, double weak_factor, double shared_per_theta,
     bint measured_jitter, double same_revolution_s,
-    double[:, :] normals, double[:] offsets, double[:, :] tangents, double[:, :] pivots,
-    long long[:] out_receiver, long long[:] out_tx_row, long long[:] out_plane,
-    double[:] time_s, double[:] sigma, double[:] shared, double[:] own,
-    long long[:] revolution,
+    double[:, ::1] normals, double[::1] offsets, double[:, ::1] tangents,
+    double[:, ::1] pivots, long long[::1] out_receiver, long long[::1] out_tx_row,
+    long long[::1] out_plane, double[::1] time_s, double[::1] sigma, double[::1] shared,
+    double[::1] own, long long[::1] revolution,
 ):
     """Fill the output rows (room for two per sweep); returns ``(rows, unknown
     transmitter crossings, invalid angles, any shared noise)``.
