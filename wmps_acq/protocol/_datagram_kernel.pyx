@@ -5,7 +5,8 @@ The live service's usual frame is a whole valid SWEEP of the usual size. Its
 header, fields and CRC are read here straight from the bytes (CRC-16/CCITT-FALSE
 by a 256-entry table, as ``binascii.crc_hqx(data, 0xFFFF)``), its `Sweep` is
 filled from them field by field in C (`sweep.pxd`), and its accounting goes
-straight to the processor's counters, with in-order runs of seqs counted in bulk. Every other frame, valid or not, goes through `frame_datagram`'s and
+straight to the processor's counters, with in-order runs of seqs counted in
+bulk. Every other frame, valid or not, goes through `frame_datagram`'s and
 `FrameAccounting.decode`'s own functions (`check_frame`, `count_reject`,
 ``accounting.decode``), so there is one definition of the receiver rules; the
 fused path only ever accepts frames they accept (the tests compare the two).

@@ -15,8 +15,7 @@ The fields have the widths of the wire's layout (``Sweep.LAYOUT``), so a SWEEP
 the wire cannot carry cannot be built: a negative value or one too wide for its
 field raises OverflowError, and a value that is not an integer (a float, NaN)
 TypeError, at construction, where a caller sees it, instead of reaching the
-assembler. Treat a SWEEP as a value: nothing in the pipeline
-mutates one.
+assembler. Treat a SWEEP as a value: nothing in the pipeline mutates one.
 """
 
 import struct
