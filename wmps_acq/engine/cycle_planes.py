@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -95,12 +95,15 @@ def planes_from_cycle(
     normals, tangents, pivots = np.empty((n, 3)), np.empty((n, 3)), np.empty((n, 3))
     receiver, tx_row, plane, revolution = np.empty((4, n), dtype=np.int64)
     offsets, time_s, sigma, shared, own = np.empty((5, n))
+    # The dtypes the compiled loop reads: np.asarray returns an assembled cycle's arrays
+    # as they are, and converts a caller's own (float32, int32).
+    f64 = np.float64
     m, n_unknown, n_invalid, any_shared = crossing_planes(
-        transmitters.indices_of(cycle.transmitter), _as(cycle.receiver, np.int64),
-        _as(cycle.t_sync_s, np.float64), _as(cycle.dt1_s, np.float64),
-        _as(cycle.dt2_s, np.float64), _as(cycle.period_s, np.float64),
+        transmitters.indices_of(cycle.transmitter), np.asarray(cycle.receiver, np.int64),
+        np.asarray(cycle.t_sync_s, f64), np.asarray(cycle.dt1_s, f64),
+        np.asarray(cycle.dt2_s, f64), np.asarray(cycle.period_s, f64),
         _flags(cycle.valid1), _flags(cycle.valid2), _flags(cycle.weak),
-        _as(cycle.period_change_rms, np.float64),
+        np.asarray(cycle.period_change_rms, f64),
         transmitters.normals_tx, transmitters.offsets_tx, transmitters.R_tx2glob,
         transmitters.T_tx2glob_mm, transmitters.omega_nominal_rad_s,
         sigma_theta_rad, WEAK_SIGNAL_NOISE_FACTOR,
@@ -122,12 +125,6 @@ def planes_from_cycle(
         jitter=RevolutionJitter(revolution[:m], shared[:m], own[:m]) if any_shared else None,
     )
     return planes, PlaneDiscards(unknown_transmitter=n_unknown, invalid_angle=n_invalid)
-
-
-def _as(values: NDArray[Any], dtype: type[np.generic]) -> NDArray[Any]:
-    """An array in the dtype the compiled loop reads (itself when it has that dtype
-    already, as an assembled cycle's arrays do; a caller's own may hold float32 or int32)."""
-    return np.asarray(values, dtype=dtype)
 
 
 def _flags(values: NDArray[np.bool_]) -> NDArray[np.uint8]:
