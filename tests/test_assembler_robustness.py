@@ -316,8 +316,8 @@ def test_rows_the_wire_cannot_carry_are_counted_and_change_nothing() -> None:
 
 
 def test_batch_rows_the_wire_cannot_carry_are_counted() -> None:
-    """The structured-array form drops the same rows (a signed dtype lets a caller pass a
-    negative t_sync or channel)."""
+    """A signed integer dtype lets a caller pass a negative t_sync or channel too: those
+    rows are dropped and counted, and none is taken for an unknown receiver."""
     sched = schedule()
     arrivals = sched.arrivals(0.3)
     dtype = np.dtype([(f, "<i8") for f in SWEEP_FIELDS])

@@ -106,7 +106,7 @@ def crossing_planes(
             # Revolutions: the rows in a stable order by (transmitter row, strobe), then a
             # new label wherever the transmitter changes or the strobe jumps. The rows come
             # receiver by receiver, so one insertion sort of all of them moves each row past
-            # ~m/2 others (~40 us at 256 rows); a stable counting sort by transmitter row,
+            # ~m/2 others (~25 us at 256 rows); a stable counting sort by transmitter row,
             # then an insertion sort by strobe within each transmitter's few rows, gives the
             # same order in O(m + rows per transmitter squared).
             for i in range(n_tx + 1):
