@@ -7,8 +7,9 @@ plays it over UDP in real time, so the service (this process: event loop, MQTT
 and ingest; its solver processes, or its solver thread with --workers 0) is
 measured alone: CPU seconds per wall second of the load (the CPU of the last
 cycles' deadline and solve after it included), the sender's lag behind real
-time, sweeps received against sent, lost frames, queue drops, and the share of
-cycles that gave a pose. Goals: the first within 15 % of one core, the second
+time, how late the event loop wakes up (a probe on it sleeping 10 ms at a time),
+sweeps received against sent, lost frames, queue drops, and the share of cycles
+that gave a pose. Goals: the first within 15 % of one core, the second
 within 50 %, a pose for >= 99 % of cycles, no loss. No broker is needed for the
 measurement: poses go to a local broker if one is given with --broker, else to
 a broker started here.
@@ -33,6 +34,8 @@ from multiprocessing.synchronize import Event as ProcessEvent
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
 from wmps_acq.demo.broker import free_udp_port, local_broker
@@ -50,6 +53,8 @@ DRAIN_TIMEOUT_S = 10.0
 #: How far ahead of "ready" the sender sets its start: time for this process to wake up.
 SENDER_LEAD_S = 0.1
 SENDER_START_TIMEOUT_S = 60.0
+#: The loop-lag probe's sleep: ~100 wake-ups/s, a negligible share of the CPU measured.
+LAG_PROBE_S = 0.01
 
 
 def cell(n_transmitters: int, n_objects: int) -> Scenario:
@@ -152,6 +157,16 @@ def worker_cpu_s(service: Service) -> float:
     return total
 
 
+async def loop_lag(late: list[float]) -> None:
+    """Sleep `LAG_PROBE_S` at a time on the service's loop, appending how late each wake-up
+    was: the longest time the loop could not run (a blocking call, or its process losing
+    the CPU)."""
+    while True:
+        t0 = time.monotonic()
+        await asyncio.sleep(LAG_PROBE_S)
+        late.append(time.monotonic() - t0 - LAG_PROBE_S)
+
+
 async def drain(service: Service) -> None:
     """Return once every closed cycle is solved and every pose handed to the broker."""
     while service.backlog:  # noqa: ASYNC110 (polled: the service has no event for it)
@@ -202,7 +217,10 @@ async def measure(
         await asyncio.sleep(max(start.value - time.monotonic(), 0.0))
         cpu0, wall0, loop0 = cpu_s(), time.monotonic(), time.thread_time()
         workers0 = worker_cpu_s(service)
+        late: list[float] = []
+        probe = group.create_task(loop_lag(late))
         await asyncio.to_thread(sender.join)
+        probe.cancel()
         wall = time.monotonic() - wall0  # the load's span: its CPU is counted per second of it
         sender_cpu = children_cpu_s() - sender_cpu0
         await asyncio.sleep(0.3)  # the last cycles' deadline and solve
@@ -233,6 +251,8 @@ async def measure(
         "lost": float(max(health.lost_frames, sweeps_sent - received)
                       + sum(health.queue_drops.values())),
         "lag_ms": 1000 * lag.value,
+        "loop_late_p99_ms": 1000 * float(np.percentile(late, 99)),
+        "loop_late_max_ms": 1000 * max(late),
     }  # fmt: skip
     print(f"  service CPU: {main_cpu + solve_cpu:.2f} s for a load of {wall:.2f} s = "
           f"{out['cpu_pct']:.1f} % of one core: service process {out['main_pct']:.1f} % (event "
@@ -240,6 +260,9 @@ async def measure(
           f"({len(service.solvers)} {type(service.solvers[0]).__name__}); the load's sender "
           f"process {100 * sender_cpu / wall:.1f} % (2 cores in all here), at most "
           f"{1000 * lag.value:.1f} ms behind real time")  # fmt: skip
+    print(f"  the event loop woke up late by {1000 * float(np.median(late)):.2f} ms at the "
+          f"median, {out['loop_late_p99_ms']:.2f} ms at p99, {out['loop_late_max_ms']:.2f} ms "
+          f"at worst ({len(late)} sleeps of {1000 * LAG_PROBE_S:g} ms)")  # fmt: skip
     print(f"  sweeps: sent {sweeps_sent}, received {received}, lost frames {health.lost_frames}, "
           f"queue drops {health.queue_drops}, UDP queue high water "
           f"{max((u.get('queue_high_water', 0) for u in udp), default=0)}")  # fmt: skip
@@ -288,7 +311,9 @@ def main() -> None:
                   f"% of cycles (goal 99 "
                   f"%; solved in time {lo['in_time_pct']:.1f}-{hi['in_time_pct']:.1f} %), lost "
                   f"{hi['lost']:.0f} (goal 0; the sender at most {hi['lag_ms']:.1f} ms behind "
-                  f"real time)")  # fmt: skip
+                  f"real time); the loop late by {lo['loop_late_p99_ms']:.2f}-"
+                  f"{hi['loop_late_p99_ms']:.2f} ms at p99, {lo['loop_late_max_ms']:.2f}-"
+                  f"{hi['loop_late_max_ms']:.2f} ms at worst")  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -157,3 +157,18 @@ async def test_a_worker_that_dies_while_idle_fails_the_next_batch_instead_of_han
     finally:
         await solver.stop()
 
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policy")
+async def test_a_worker_never_preempts_the_event_loop_on_wake_up() -> None:
+    """The worker runs under SCHED_BATCH (`yield_to_event_loop`), the service under the
+    default policy: the batch the loop writes must not take the loop's CPU from it."""
+    config = load_config(DEPLOY_CONFIG)
+    solver = ProcessSolver(config, "run-under-test", "solver-under-test")
+    await solver.start()
+    try:
+        assert solver.pid is not None
+        assert os.sched_getscheduler(solver.pid) == os.SCHED_BATCH
+        assert os.sched_getscheduler(0) == os.SCHED_OTHER
+    finally:
+        await solver.stop()

@@ -24,6 +24,7 @@ import contextlib
 import copy
 import gc
 import logging
+import os
 import signal
 import socket
 import sys
@@ -347,11 +348,35 @@ class _Failed:
     trace: str
 
 
+def yield_to_event_loop() -> None:
+    """Put this process under Linux's ``SCHED_BATCH`` policy (where there is one).
+
+    The service's write of a batch to the pipe wakes this worker, and Linux places a
+    task woken that way on the writer's CPU and lets it preempt the writer at once
+    (a synchronous wake-up: it assumes the writer is about to wait). The writer is the
+    event loop, which does not wait: measured at the small load, it lost its CPU inside
+    that write for the whole of the batch's solve, 2.3-2.4 ms at the median, 8 % of the
+    time in all, while the other core idled or ran something else. A ``SCHED_BATCH``
+    task is never allowed to preempt on wake-up, so the worker takes a free core (or
+    waits for the loop's slice to end) instead: the write took 0.22-0.24 ms at the
+    median. The worker's share of the CPU is unchanged (same nice value), and no
+    privilege is needed to choose this policy.
+    """
+    policy = getattr(os, "SCHED_BATCH", None)
+    if policy is not None:
+        # a kernel or sandbox that refuses it leaves the default policy, which still works
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(0, policy, os.sched_param(0))
+
+
 def serve(conn: Connection) -> None:
     """Worker process main: the configuration (with the run's id and where its numbering
-    stands) first, then solve each batch received, until the pipe closes or says stop."""
+    stands) first, then solve each batch received, until the pipe closes or says stop.
+
+    The worker yields its CPU to the event loop on wake-ups (`yield_to_event_loop`)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    yield_to_event_loop()
     try:
         config, run_id, first_seq = conn.recv()
         pipeline = Pipeline(config, run_id, first_seq)
