@@ -23,18 +23,27 @@ from tests.service_harness import (
     SCENARIOS,
     exited,
     free_udp_port,
+    offline_pipeline,
     play,
     pose_errors,
     poses_until,
     running,
     service_config,
 )
-from wmps_acq.config import load_config
+from wmps_acq.assembler import CycleFrame
+from wmps_acq.config import ServiceConfig, load_config
+from wmps_acq.demo.run import demo_config
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.errors import SolverError
 from wmps_acq.service.pipeline import Pipeline
-from wmps_acq.service.runner import Service
-from wmps_acq.service.solving import ProcessSolver, ThreadSolver, assign_objects, merge_stats
+from wmps_acq.service.runner import SOLVE_BATCH_LIMIT, SOLVE_QUEUE_LIMIT, Service
+from wmps_acq.service.solving import (
+    ProcessSolver,
+    SolvedBatch,
+    ThreadSolver,
+    assign_objects,
+    merge_stats,
+)
 
 DEPLOY_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "liu2013.toml"
 
@@ -172,3 +181,95 @@ async def test_a_worker_never_preempts_the_event_loop_on_wake_up() -> None:
         assert os.sched_getscheduler(0) == os.SCHED_OTHER
     finally:
         await solver.stop()
+
+
+class _StalledSolver:
+    """A solver whose first batch waits for ``resume`` (a worker busy, or restarting, while
+    cycles queue up); it records the cycles of every batch it is handed."""
+
+    busy_since: float | None = None
+    restarts = 0
+
+    def __init__(self, expected: int) -> None:
+        self.resume = asyncio.Event()
+        self.batches: list[list[tuple[str, int]]] = []
+        self.first_batch = asyncio.Event()
+        self.all_batches = asyncio.Event()
+        self._expected = expected
+
+    async def start(self) -> None:
+        return None
+
+    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        self.batches.append([(c.object, c.index) for c in cycles])
+        self.first_batch.set()
+        if sum(len(b) for b in self.batches) >= self._expected:
+            self.all_batches.set()
+        await self.resume.wait()
+        return SolvedBatch([], EngineStats(), 0.0)
+
+    def stats(self) -> EngineStats:
+        return EngineStats()
+
+    async def stop(self) -> None:
+        return None
+
+
+def _liu2013(seconds: float) -> tuple[ServiceConfig, list[CycleFrame]]:
+    """The seed setup's configuration (solving on a thread) and ``seconds`` of its cycles."""
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    config = demo_config(scenario, ("127.0.0.1", 1883), 5005)
+    config = config.model_copy(
+        update={"solver": config.solver.model_copy(update={"workers": 0})}
+    )
+    _, cycles, _ = offline_pipeline(config, list(Emulator(scenario).datagrams(seconds)))
+    return config, cycles
+
+
+async def _backlog(
+    config: ServiceConfig, cycles: list[CycleFrame], delivered: int
+) -> tuple[Service, _StalledSolver]:
+    """A service whose solver is stalled on ``cycles[0]`` while the rest queue up; returned
+    once ``delivered`` cycles in all reached the solver."""
+    service = Service(config)
+    stalled = _StalledSolver(delivered)
+    service.solvers[0] = stalled
+    feeder = asyncio.create_task(service._feed(0))
+    try:
+        async with asyncio.timeout(10):
+            service._enqueue(cycles[:1])
+            await stalled.first_batch.wait()
+            service._enqueue(cycles[1:])  # the backlog, while the first batch is solved
+            stalled.resume.set()
+            await stalled.all_batches.wait()
+    finally:
+        feeder.cancel()
+    return service, stalled
+
+
+async def test_a_backlog_reaches_the_solver_in_bounded_batches_in_order() -> None:
+    """Cycles that queued while the solver was busy go on in batches of at most
+    `SOLVE_BATCH_LIMIT` (each is pickled on the event loop), every one once, in order."""
+    config, cycles = _liu2013(6.0)
+    assert len(cycles) > 2 * SOLVE_BATCH_LIMIT + 1
+    service, stalled = await _backlog(config, cycles, len(cycles))
+    sizes = [len(b) for b in stalled.batches]
+    assert sizes[0] == 1
+    assert max(sizes[1:]) == SOLVE_BATCH_LIMIT
+    assert sum(sizes) == len(cycles)
+    assert [c for b in stalled.batches for c in b] == [(c.object, c.index) for c in cycles]
+    assert service.queue_drops["solver"] == 0
+
+
+async def test_a_backlog_beyond_the_queue_limit_drops_the_oldest_and_counts_them() -> None:
+    """Memory stays bounded whatever the solver's delay: past `SOLVE_QUEUE_LIMIT` queued
+    cycles the oldest go first, each counted; the newest are solved, in order."""
+    config, once = _liu2013(2.0)
+    cycles = once * (SOLVE_QUEUE_LIMIT // len(once) + 2)  # the same frames queued again
+    backlog = cycles[1:]
+    dropped = len(backlog) - SOLVE_QUEUE_LIMIT
+    assert dropped > 0
+    service, stalled = await _backlog(config, cycles, 1 + SOLVE_QUEUE_LIMIT)
+    solved = [c for b in stalled.batches[1:] for c in b]
+    assert solved == [(c.object, c.index) for c in backlog[dropped:]]
+    assert service.queue_drops["solver"] == dropped

@@ -7,9 +7,10 @@ Task ownership (all children of one `asyncio.TaskGroup`, cancelled together):
 * the deadline ticker: `Pipeline.tick` on the host clock, so a lost packet never
   stalls a cycle for longer than the deadline;
 * one feeder per solver (`solving`: a worker process each, or one thread): takes
-  every cycle queued for it at once, has them solved off the loop and publishes
-  the encoded payloads; a solver owns its objects, so each object's cycles stay
-  in order and its tracking state has one owner;
+  the cycles queued for it (all of them, up to `SOLVE_BATCH_LIMIT`), has them
+  solved off the loop and publishes the encoded payloads; a solver owns its
+  objects, so each object's cycles stay in order and its tracking state has one
+  owner;
 * health reports and the systemd watchdog.
 
 The MQTT publisher runs its own connection task (`MqttPublisher`). A failure in
@@ -50,6 +51,12 @@ log = logging.getLogger(__name__)
 #: Cycles waiting for one solver at most; beyond, the oldest are dropped and counted
 #: (a solver that cannot keep up must not eat the machine's memory).
 SOLVE_QUEUE_LIMIT = 4096
+#: Cycles handed to a solver at once at most. The batch is pickled and written to the
+#: worker on the event loop: a backlog of 1,376 large-load cycles (a worker's restart, two
+#: seconds of the large load) took 27 ms to pickle alone (11.6 MB). 64 of them take ~1.3 ms,
+#: and each batch's own cost (a round trip, a first cycle solved with cold caches) is then
+#: shared by enough cycles not to matter.
+SOLVE_BATCH_LIMIT = 64
 #: Pause before another attempt to replace a solver worker that could not be started.
 RESTART_BACKOFF_S = 1.0
 #: The deadline ticker runs this many times per assembler deadline.
@@ -180,13 +187,14 @@ class Service:
             self._enqueue(self.pipeline.tick(now))
 
     async def _feed(self, k: int) -> None:
-        """Hand solver ``k`` every cycle queued for it, one batch at a time; publish."""
+        """Hand solver ``k`` the cycles queued for it, in order, one batch (of at most
+        `SOLVE_BATCH_LIMIT`) at a time; publish."""
         solver, queue, queued = self.solvers[k], self._queues[k], self._queued[k]
         while True:
             await queued.wait()
-            queued.clear()
-            batch = list(queue)
-            queue.clear()
+            batch = [queue.popleft() for _ in range(min(len(queue), SOLVE_BATCH_LIMIT))]
+            if not queue:
+                queued.clear()
             try:
                 solved = await solver.solve(batch)
             except SolverError:  # counted and logged; the next batch is solved as usual
