@@ -199,7 +199,9 @@ class ProcessSolver:
     caller (`restart`); its batch in progress and its tracking state are lost,
     which the service counts. The new worker numbers its payloads on from the last
     one received (`seq` is the run's, not the worker's: a subscriber dropping
-    duplicates by ``run_id``/``seq`` would otherwise drop its poses).
+    duplicates by ``run_id``/``seq`` would otherwise drop its poses), and its
+    counters add to those its predecessors reported (health counts the run: a
+    counter that fell back to zero would read as a reset, or as negative rates).
     """
 
     def __init__(self, config: ServiceConfig, run_id: str, name: str) -> None:
@@ -213,6 +215,8 @@ class ProcessSolver:
         self._broken = False
         #: Per object or point, the seq of the next payload (one past the last received).
         self._next_seq: dict[str, int] = {}
+        #: The counters the workers that ended had reported.
+        self._ended_stats = EngineStats()
 
     @property
     def busy_since(self) -> float | None:
@@ -259,6 +263,7 @@ class ProcessSolver:
         code = await self._shutdown()
         log.warning("%s: the worker ended (%s); starting a new one", self.name, _exit(code))
         self._state.restarts += 1
+        self._ended_stats, self._state.stats = self.stats(), EngineStats()
         await self.start()
 
     async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
@@ -276,7 +281,7 @@ class ProcessSolver:
         return reply
 
     def stats(self) -> EngineStats:
-        return self._state.stats
+        return merge_stats([self._ended_stats, self._state.stats])
 
     async def stop(self) -> None:
         await self._shutdown()
