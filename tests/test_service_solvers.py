@@ -169,7 +169,6 @@ async def test_a_worker_that_dies_while_idle_fails_the_next_batch_instead_of_han
         await solver.stop()
 
 
-
 @pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policy")
 async def test_a_worker_never_preempts_the_event_loop_on_wake_up() -> None:
     """The worker runs under SCHED_BATCH (`yield_to_event_loop`), the service under the

@@ -360,7 +360,7 @@ def yield_to_event_loop() -> None:
     task woken that way on the writer's CPU and lets it preempt the writer at once
     (a synchronous wake-up: it assumes the writer is about to wait). The writer is the
     event loop, which does not wait: measured at the small load, it lost its CPU inside
-    that write for the whole of the batch's solve, 2.3-2.4 ms at the median, 8 % of the
+    that write for the whole of the batch's solve, 2.3-2.5 ms at the median, 8 % of the
     time in all, while the other core idled or ran something else. A ``SCHED_BATCH``
     task is never allowed to preempt on wake-up, so the worker takes a free core (or
     waits for the loop's slice to end) instead: the write took 0.22-0.24 ms at the
