@@ -76,14 +76,26 @@ async def _first_poses(sub: Subscriber, n: int) -> list[dict[str, Any]]:
     return poses
 
 
-async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
-    mosquitto: MosquittoBroker,
+@pytest.mark.parametrize(
+    "fault",
+    [
+        pytest.param(signal.SIGKILL, id="killed"),
+        # stopped: a worker that no longer answers, as one caught in a solve that never ends
+        pytest.param(signal.SIGSTOP, id="hung"),
+    ],
+)
+async def test_a_dead_or_hung_solver_worker_is_replaced_and_poses_go_on(
+    mosquitto: MosquittoBroker, fault: signal.Signals
 ) -> None:
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
     emulator = Emulator(scenario)
     truth = emulator.truth
     port = free_udp_port()
     config = service_config(scenario, mosquitto, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}])
+    # a hung worker is replaced after this (a batch of the seed setup takes ~1 ms)
+    config = config.model_copy(
+        update={"solver": config.solver.model_copy(update={"batch_timeout_s": 0.5})}
+    )
     service = Service(config)
     solver = service.solvers[0]
     assert isinstance(solver, ProcessSolver)
@@ -98,7 +110,7 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
         playing = asyncio.create_task(play(emulator, [sink], seconds=2.5))
         try:
             before = await _first_poses(sub, 5)  # numbered 0-4 by the first worker
-            os.kill(first_pid, signal.SIGKILL)
+            os.kill(first_pid, fault)
             await playing
         finally:
             playing.cancel()
@@ -106,6 +118,8 @@ async def test_a_killed_solver_worker_is_replaced_and_poses_go_on(
         after = await poses_until(sub, truth.clock(1).seconds(2.4))
         health = service.health()
         assert solver.pid not in (None, first_pid)
+    async with asyncio.timeout(10):
+        await exited(first_pid)  # a hung worker is killed, not left behind
     assert solver.restarts == 1
     assert health.engine["solver_restarts"] == 1
     assert health.engine["solver_workers"] == 1

@@ -165,6 +165,7 @@ class SolverConfig(_Section):
     period_jitter_ppm: NonNegativeOrAuto = "auto"
     robust: Flag = True
     workers: Integer = Field(1, ge=0, le=64)
+    batch_timeout_s: Positive = 10.0
 
     @property
     def period_jitter(self) -> float | None:

@@ -257,9 +257,18 @@ class Service:
         )
 
     async def _watchdog(self) -> None:
+        """WATCHDOG=1 every half ``WATCHDOG_USEC`` while the pipeline makes progress.
+
+        It is withheld while the outbox is stuck (connected, messages waiting, none
+        delivered), or while a batch has been solving for longer than ``[solver]
+        batch_timeout_s`` plus one interval: a worker process that long over a batch is
+        replaced by the service itself (`ProcessSolver.solve`), so only a solver thread,
+        or a replacement that failed, makes systemd restart the service.
+        """
         interval = watchdog_interval_s()
         if interval is None:
             return
+        hung_after_s = self.config.solver.batch_timeout_s + interval
         last_published = self.publisher.stats().published
         while True:
             await asyncio.sleep(interval)
@@ -269,7 +278,8 @@ class Service:
             )
             now = time.monotonic()
             stuck_solver = any(
-                s.busy_since is not None and now - s.busy_since > interval for s in self.solvers
+                s.busy_since is not None and now - s.busy_since > hung_after_s
+                for s in self.solvers
             )
             last_published = stats.published
             if stuck_outbox or stuck_solver:

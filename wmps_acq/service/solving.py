@@ -196,9 +196,10 @@ class ProcessSolver:
     the whole process group; the service must publish what is solved and its
     offline status first) and exits when the pipe closes, so it never outlives
     the service. A worker that dies is replaced by the next `solve` call's
-    caller (`restart`); its batch in progress and its tracking state are lost,
-    which the service counts. The new worker numbers its payloads on from the last
-    one received (`seq` is the run's, not the worker's: a subscriber dropping
+    caller (`restart`), and so is one that does not answer a batch in time
+    (`solve`); its batch in progress and its tracking state are lost, which the
+    service counts. The new worker numbers its payloads on from the last one
+    received (`seq` is the run's, not the worker's: a subscriber dropping
     duplicates by ``run_id``/``seq`` would otherwise drop its poses), and its
     counters add to those its predecessors reported (health counts the run: a
     counter that fell back to zero would read as a reset, or as negative rates).
@@ -259,17 +260,29 @@ class ProcessSolver:
             raise SolverError(f"{self.name}: did not start: {reply}")
 
     async def restart(self) -> None:
-        """Replace a worker that died (or hangs) by a new one."""
-        code = await self._shutdown()
+        """Replace a worker that died, or hangs, by a new one. It is killed first: a hung
+        worker would not read a stop message, nor exit by itself."""
+        code = await self._shutdown(kill=True)
         log.warning("%s: the worker ended (%s); starting a new one", self.name, _exit(code))
         self._state.restarts += 1
         self._ended_stats, self._state.stats = self.stats(), EngineStats()
         await self.start()
 
     async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        """Solve one batch; a worker that has not answered within ``[solver]
+        batch_timeout_s`` is taken for hung (a solve that never ends, a stopped process):
+        the batch fails and the worker is `broken`, so the caller replaces it."""
         self._state.since = time.monotonic()
+        timeout_s = self._config.solver.batch_timeout_s
         try:
-            reply = await self._request(cycles)
+            async with asyncio.timeout(timeout_s):
+                reply = await self._request(cycles)
+        except TimeoutError:
+            self._broken = True
+            raise SolverError(
+                f"{self.name}: no answer to a batch of {len(cycles)} cycle(s) within "
+                f"{timeout_s:g} s ([solver] batch_timeout_s): the worker is taken for hung"
+            ) from None
         finally:
             self._state.since = None
         if isinstance(reply, _Failed):
@@ -286,17 +299,23 @@ class ProcessSolver:
     async def stop(self) -> None:
         await self._shutdown()
 
-    async def _shutdown(self) -> int | None:
-        """Stop the worker (killed after `STOP_TIMEOUT_S`); its exit status, None if none ran."""
+    async def _shutdown(self, *, kill: bool = False) -> int | None:
+        """Stop the worker (killed after `STOP_TIMEOUT_S`, or at once with ``kill``); its
+        exit status, None if none ran."""
         conn, process = self._conn, self._process
         self._conn = self._process = None
         if conn is not None:
             asyncio.get_running_loop().remove_reader(conn.fileno())
-            with contextlib.suppress(OSError):
-                conn.send(_STOP)
+            if not kill:
+                with contextlib.suppress(OSError):
+                    conn.send(_STOP)
             conn.close()
         self._fail(SolverError(f"{self.name}: stopped"))
-        if process is not None:
+        if process is not None and kill:
+            with contextlib.suppress(ProcessLookupError):  # it has exited already
+                process.kill()
+            await process.wait()
+        elif process is not None:
             try:
                 async with asyncio.timeout(STOP_TIMEOUT_S):
                     await process.wait()
