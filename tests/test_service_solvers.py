@@ -7,6 +7,7 @@ the in-process thread) is in test_service_e2e.py and test_service_cell.py.
 from __future__ import annotations
 
 import asyncio
+import copy
 import os
 import signal
 from pathlib import Path
@@ -288,3 +289,43 @@ async def test_a_backlog_beyond_the_queue_limit_drops_the_oldest_and_counts_them
     solved = [c for b in stalled.batches[1:] for c in b]
     assert solved == [(c.object, c.index) for c in backlog[dropped:]]
     assert service.queue_drops["solver"] == dropped
+
+
+async def test_a_stopped_worker_never_blocks_the_event_loop() -> None:
+    """A batch far larger than the pipe's buffers, to a worker that does not read it (a
+    stopped process): the loop goes on running, the batch fails after `batch_timeout_s`,
+    and the worker is replaced."""
+    config, once = _liu2013(2.0)
+    config = config.model_copy(
+        update={"solver": config.solver.model_copy(update={"batch_timeout_s": 0.5})}
+    )
+    # ~1 MB pickled (copies: pickle writes a repeated object once), where the socket
+    # pair buffers a few hundred kB
+    batch = [copy.deepcopy(c) for c in once * 20]
+    solver = ProcessSolver(config, "run-under-test", "solver-under-test")
+    await solver.start()
+    late: list[float] = []
+
+    async def ticking() -> None:
+        while True:
+            t0 = asyncio.get_running_loop().time()
+            await asyncio.sleep(0.01)
+            late.append(asyncio.get_running_loop().time() - t0 - 0.01)
+
+    ticker = asyncio.create_task(ticking())
+    try:
+        first_pid = solver.pid
+        assert first_pid is not None
+        os.kill(first_pid, signal.SIGSTOP)
+        async with asyncio.timeout(10):
+            with pytest.raises(SolverError, match="hung"):
+                await solver.solve(batch)
+        assert solver.broken
+        assert len(late) >= 20  # the loop ran all along
+        assert max(late) < 0.25
+        await solver.restart()
+        await exited(first_pid)
+        assert (await solver.solve(once[:3])).stats.solved
+    finally:
+        ticker.cancel()
+        await solver.stop()

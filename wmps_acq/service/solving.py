@@ -41,6 +41,7 @@ from wmps_acq.config import ServiceConfig
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.errors import SolverError
 from wmps_acq.service.pipeline import Pipeline
+from wmps_acq.service.worker_pipe import read_message, write_message
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,9 @@ log = logging.getLogger(__name__)
 START_TIMEOUT_S = 120.0
 #: Longest wait for a worker to exit after it was told to stop (then it is killed).
 STOP_TIMEOUT_S = 5.0
+#: Bytes of the worker's replies buffered before the pipe is read on: a batch's reply
+#: (64 encoded poses at most) fits, so it is taken in one go.
+PIPE_LIMIT = 1 << 20
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,7 +194,8 @@ class ThreadSolver:
 
 
 class ProcessSolver:
-    """Solving in a worker process of its own, talking over a pipe.
+    """Solving in a worker process of its own, talking over a pipe (`worker_pipe`: on the
+    event loop, nothing waits for the worker to read or write).
 
     The worker ignores SIGINT and SIGTERM (a Ctrl-C or systemd's stop reaches
     the whole process group; the service must publish what is solved and its
@@ -211,7 +216,9 @@ class ProcessSolver:
         self.name = name
         self._state = _SolverState()
         self._process: asyncio.subprocess.Process | None = None
-        self._conn: Connection | None = None
+        self._writer: asyncio.StreamWriter | None = None
+        #: Reads the worker's replies, each to the request waiting for it.
+        self._receiver: asyncio.Task[None] | None = None
         self._reply: asyncio.Future[object] | None = None
         self._broken = False
         #: Per object or point, the seq of the next payload (one past the last received).
@@ -247,8 +254,9 @@ class ProcessSolver:
                 sys.executable, "-m", "wmps_acq.service.solver_worker", str(child.fileno()),
                 pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
             )  # fmt: skip
-        self._conn, self._broken = Connection(parent.detach()), False
-        asyncio.get_running_loop().add_reader(self._conn.fileno(), self._readable)
+        reader, self._writer = await asyncio.open_unix_connection(sock=parent, limit=PIPE_LIMIT)
+        self._broken = False
+        self._receiver = asyncio.create_task(self._receive(reader), name=f"{self.name}-replies")
         try:
             async with asyncio.timeout(START_TIMEOUT_S):
                 reply = await self._request((self._config, self._run_id, dict(self._next_seq)))
@@ -302,14 +310,16 @@ class ProcessSolver:
     async def _shutdown(self, *, kill: bool = False) -> int | None:
         """Stop the worker (killed after `STOP_TIMEOUT_S`, or at once with ``kill``); its
         exit status, None if none ran."""
-        conn, process = self._conn, self._process
-        self._conn = self._process = None
-        if conn is not None:
-            asyncio.get_running_loop().remove_reader(conn.fileno())
-            if not kill:
-                with contextlib.suppress(OSError):
-                    conn.send(_STOP)
-            conn.close()
+        writer, receiver, process = self._writer, self._receiver, self._process
+        self._writer = self._receiver = self._process = None
+        if receiver is not None:
+            receiver.cancel()
+        if writer is not None:
+            if kill:
+                writer.transport.abort()  # a hung worker would never take what is queued
+            else:
+                write_message(writer, _STOP)
+                writer.close()  # after what is queued has gone out
         self._fail(SolverError(f"{self.name}: stopped"))
         if process is not None and kill:
             with contextlib.suppress(ProcessLookupError):  # it has exited already
@@ -327,29 +337,30 @@ class ProcessSolver:
 
     async def _request(self, message: object) -> object:
         """Send ``message`` (a batch, or at start the configuration) and await the reply."""
-        if self._conn is None:
+        writer = self._writer
+        if writer is None:
             raise SolverError(f"{self.name}: not running")
         if self._broken:  # it died while idle: no reply, and no end of file, will come
             raise SolverError(f"{self.name}: the worker is gone")
         reply = self._reply = asyncio.get_running_loop().create_future()
         try:
-            self._conn.send(message)
-        except OSError as exc:  # the worker is gone
+            write_message(writer, message)
+            await writer.drain()  # a worker that stopped reading holds this, not the loop
+        except (ConnectionError, OSError) as exc:  # the worker is gone
             self._broken = True
             self._fail(SolverError(f"{self.name}: the worker is gone ({exc})"))
         return await reply
 
-    def _readable(self) -> None:
-        assert self._conn is not None
+    async def _receive(self, reader: asyncio.StreamReader) -> None:
+        """Hand each reply to the request waiting for it, until the worker closes its end."""
         try:
-            message = self._conn.recv()
-        except (EOFError, OSError):
-            asyncio.get_running_loop().remove_reader(self._conn.fileno())
+            while True:
+                message = await read_message(reader)
+                if self._reply is not None and not self._reply.done():
+                    self._reply.set_result(message)
+        except (asyncio.IncompleteReadError, ConnectionError, OSError):
             self._broken = True
             self._fail(SolverError(f"{self.name}: the worker closed its pipe"))
-            return
-        if self._reply is not None and not self._reply.done():
-            self._reply.set_result(message)
 
     def _fail(self, error: SolverError) -> None:
         if self._reply is not None and not self._reply.done():
