@@ -249,11 +249,15 @@ class ProcessSolver:
         # state is inherited (threads, the loop, sockets), and the caller's main module is
         # not re-imported (which would demand an ``if __name__ == "__main__"`` guard of it).
         parent, child = socket.socketpair()
-        with child:
-            self._process = await asyncio.create_subprocess_exec(
-                sys.executable, "-m", "wmps_acq.service.solver_worker", str(child.fileno()),
-                pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
-            )  # fmt: skip
+        try:
+            with child:
+                self._process = await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", "wmps_acq.service.solver_worker", str(child.fileno()),
+                    pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
+                )  # fmt: skip
+        except BaseException:
+            parent.close()
+            raise
         reader, self._writer = await asyncio.open_unix_connection(sock=parent, limit=PIPE_LIMIT)
         self._broken = False
         self._receiver = asyncio.create_task(self._receive(reader), name=f"{self.name}-replies")
@@ -342,14 +346,18 @@ class ProcessSolver:
             raise SolverError(f"{self.name}: not running")
         if self._broken:  # it died while idle: no reply, and no end of file, will come
             raise SolverError(f"{self.name}: the worker is gone")
+        # made before the write: the reply may be read before `drain` returns
         reply = self._reply = asyncio.get_running_loop().create_future()
         try:
             write_message(writer, message)
             await writer.drain()  # a worker that stopped reading holds this, not the loop
+            return await reply
         except (ConnectionError, OSError) as exc:  # the worker is gone
             self._broken = True
-            self._fail(SolverError(f"{self.name}: the worker is gone ({exc})"))
-        return await reply
+            raise SolverError(f"{self.name}: the worker is gone ({exc})") from exc
+        finally:
+            if not reply.done():  # cancelled (a timeout) before the reply came
+                reply.cancel()
 
     async def _receive(self, reader: asyncio.StreamReader) -> None:
         """Hand each reply to the request waiting for it, until the worker closes its end."""
