@@ -344,7 +344,7 @@ class ProcessSolver:
         writer = self._writer
         if writer is None:
             raise SolverError(f"{self.name}: not running")
-        if self._broken:  # it died while idle: no reply, and no end of file, will come
+        if self._broken:  # its end of the pipe closed (`_receive`): no reply will come
             raise SolverError(f"{self.name}: the worker is gone")
         # made before the write: the reply may be read before `drain` returns
         reply = self._reply = asyncio.get_running_loop().create_future()
@@ -352,7 +352,7 @@ class ProcessSolver:
             write_message(writer, message)
             await writer.drain()  # a worker that stopped reading holds this, not the loop
             return await reply
-        except (ConnectionError, OSError) as exc:  # the worker is gone
+        except OSError as exc:  # the worker is gone (a broken pipe, a reset)
             self._broken = True
             raise SolverError(f"{self.name}: the worker is gone ({exc})") from exc
         finally:
@@ -366,7 +366,7 @@ class ProcessSolver:
                 message = await read_message(reader)
                 if self._reply is not None and not self._reply.done():
                     self._reply.set_result(message)
-        except (asyncio.IncompleteReadError, ConnectionError, OSError):
+        except (asyncio.IncompleteReadError, OSError):
             self._broken = True
             self._fail(SolverError(f"{self.name}: the worker closed its pipe"))
 
