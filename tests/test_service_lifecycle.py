@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import os
 import signal
 import socket
 import sys
+import time
 from collections import Counter
 from pathlib import Path
 
@@ -25,9 +27,13 @@ from tests.service_harness import (
     running,
     service_config,
 )
+from wmps_acq.assembler import CycleFrame
 from wmps_acq.cli import main as cli_main
+from wmps_acq.config import load_config
+from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.payloads import HealthPayload, PosePayload, StatusPayload
 from wmps_acq.service.runner import Service
+from wmps_acq.service.solving import SolvedBatch
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY_CONFIG = ROOT / "deploy" / "liu2013.toml"
@@ -172,6 +178,69 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
     assert seen.index("READY=1") < seen.index("WATCHDOG=1") < seen.index("STOPPING=1")
     assert proc.stderr is not None
     assert b"Traceback" not in await proc.stderr.read()
+
+
+class _BusySolver:
+    """A solver whose batch in progress is the test's to set (`busy_since`); it is never
+    handed one."""
+
+    restarts = 0
+
+    def __init__(self) -> None:
+        self.busy_since: float | None = None
+
+    async def start(self) -> None:
+        return None
+
+    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        raise AssertionError("the watchdog test hands no batch over")
+
+    def stats(self) -> EngineStats:
+        return EngineStats()
+
+    async def stop(self) -> None:
+        return None
+
+
+async def _pings_within(sock: socket.socket, seconds: float) -> int:
+    """WATCHDOG=1 notifications received on ``sock`` within the next ``seconds``."""
+    seen: list[str] = []
+    with contextlib.suppress(TimeoutError):
+        async with asyncio.timeout(seconds):
+            await _notifications_until(sock, "never sent", seen)
+    return seen.count("WATCHDOG=1")
+
+
+async def test_the_watchdog_waits_out_the_batch_timeout_before_it_is_withheld(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """A solver busy with one batch keeps the watchdog fed while the service can still
+    replace it itself (`batch_timeout_s`), and starves it once that time and one more
+    watchdog interval have passed: then only systemd can help."""
+    notify = _notify_socket(tmp_path)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    config = load_config(DEPLOY_CONFIG)
+    config = config.model_copy(update={"solver": config.solver.model_copy(
+        update={"workers": 0, "batch_timeout_s": 0.6}
+    )})  # fmt: skip
+    service = Service(config)
+    busy = _BusySolver()
+    service.solvers[0] = busy
+    watchdog = asyncio.create_task(service._watchdog())
+    try:
+        assert await _pings_within(notify, 0.5) >= 2  # idle: fed
+        busy.busy_since = time.monotonic()
+        assert await _pings_within(notify, 0.5) >= 2  # within the batch timeout: fed
+        await _pings_within(notify, 0.5)  # the timeout and one interval pass
+        assert await _pings_within(notify, 0.5) == 0  # then withheld
+        busy.busy_since = None
+        assert await _pings_within(notify, 0.5) >= 2  # the batch ended: fed again
+    finally:
+        watchdog.cancel()
+        service._notifier.close()
+        notify.close()
 
 
 def _solver_workers(parent: int) -> list[int]:
