@@ -325,19 +325,19 @@ class ProcessSolver:
                 write_message(writer, _STOP)
                 writer.close()  # after what is queued has gone out
         self._fail(SolverError(f"{self.name}: stopped"))
-        if process is not None and kill:
+        if process is None:
+            return None
+        if kill:
             with contextlib.suppress(ProcessLookupError):  # it has exited already
                 process.kill()
-            await process.wait()
-        elif process is not None:
-            try:
-                async with asyncio.timeout(STOP_TIMEOUT_S):
-                    await process.wait()
-            except TimeoutError:
-                log.warning("%s did not exit within %g s: killed", self.name, STOP_TIMEOUT_S)
-                process.kill()
+        try:
+            async with asyncio.timeout(STOP_TIMEOUT_S):
                 await process.wait()
-        return None if process is None else process.returncode
+        except TimeoutError:
+            log.warning("%s did not exit within %g s: killed", self.name, STOP_TIMEOUT_S)
+            process.kill()
+            await process.wait()
+        return process.returncode
 
     async def _request(self, message: object) -> object:
         """Send ``message`` (a batch, or at start the configuration) and await the reply."""
