@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import os
+import time
 import tomllib
 from collections.abc import AsyncIterator, Callable
 from dataclasses import replace
@@ -30,6 +31,7 @@ from tests.broker import MosquittoBroker, Subscriber
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig
 from wmps_acq.demo.broker import free_udp_port
+from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.payloads import PosePayload
 from wmps_acq.protocol import Sweep, SweepFlags, encode_message
 from wmps_acq.protocol.datagram import decode_datagrams
@@ -37,10 +39,12 @@ from wmps_acq.protocol.decode import decode_frame
 from wmps_acq.protocol.stats import FrameAccounting, InputStats
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.runner import Service
+from wmps_acq.service.solving import SolvedBatch
 
 __all__ = [
     "SCENARIOS",
     "HideRule",
+    "StalledSolver",
     "VisibilityMask",
     "exited",
     "free_udp_port",
@@ -220,3 +224,41 @@ def offline_poses(
     """Every pose `offline_pipeline` makes of ``datagrams``, and the input counters."""
     pipeline, cycles, stats = offline_pipeline(config, datagrams)
     return pipeline.solve(cycles).poses, stats
+
+
+class StalledSolver:
+    """A stand-in `Solver` whose batches wait until ``resume`` is set (a worker busy, hung
+    or restarting, while cycles queue up); it records the cycles of every batch it is
+    handed and, as a real solver does, since when its batch is in progress."""
+
+    restarts = 0
+
+    def __init__(self, expected: int = 1) -> None:
+        """``expected``: the cycles in all after which `all_batches` is set."""
+        self.resume = asyncio.Event()
+        self.batches: list[list[tuple[str, int]]] = []
+        self.first_batch = asyncio.Event()
+        self.all_batches = asyncio.Event()
+        self.busy_since: float | None = None
+        self._expected = expected
+
+    async def start(self) -> None:
+        return None
+
+    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        self.busy_since = time.monotonic()
+        try:
+            self.batches.append([(c.object, c.index) for c in cycles])
+            self.first_batch.set()
+            if sum(len(b) for b in self.batches) >= self._expected:
+                self.all_batches.set()
+            await self.resume.wait()
+        finally:
+            self.busy_since = None
+        return SolvedBatch([], EngineStats(), 0.0)
+
+    def stats(self) -> EngineStats:
+        return EngineStats()
+
+    async def stop(self) -> None:
+        return None

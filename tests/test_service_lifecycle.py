@@ -9,7 +9,6 @@ import os
 import signal
 import socket
 import sys
-import time
 from collections import Counter
 from pathlib import Path
 
@@ -21,19 +20,17 @@ from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
 from tests.service_harness import (
     SCENARIOS,
+    StalledSolver,
     exited,
     free_udp_port,
     play,
     running,
     service_config,
 )
-from wmps_acq.assembler import CycleFrame
 from wmps_acq.cli import main as cli_main
 from wmps_acq.config import load_config
-from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.payloads import HealthPayload, PosePayload, StatusPayload
 from wmps_acq.service.runner import Service
-from wmps_acq.service.solving import SolvedBatch
 
 ROOT = Path(__file__).resolve().parent.parent
 DEPLOY_CONFIG = ROOT / "deploy" / "liu2013.toml"
@@ -180,28 +177,6 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
     assert b"Traceback" not in await proc.stderr.read()
 
 
-class _BusySolver:
-    """A solver whose batch in progress is the test's to set (`busy_since`); it is never
-    handed one."""
-
-    restarts = 0
-
-    def __init__(self) -> None:
-        self.busy_since: float | None = None
-
-    async def start(self) -> None:
-        return None
-
-    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
-        raise AssertionError("the watchdog test hands no batch over")
-
-    def stats(self) -> EngineStats:
-        return EngineStats()
-
-    async def stop(self) -> None:
-        return None
-
-
 async def _pings_within(sock: socket.socket, seconds: float) -> int:
     """WATCHDOG=1 notifications received on ``sock`` within the next ``seconds``."""
     seen: list[str] = []
@@ -226,18 +201,23 @@ async def test_the_watchdog_waits_out_the_batch_timeout_before_it_is_withheld(
         update={"workers": 0, "batch_timeout_s": 0.6}
     )})  # fmt: skip
     service = Service(config)
-    busy = _BusySolver()
-    service.solvers[0] = busy
+    stalled = StalledSolver()
+    service.solvers[0] = stalled
     watchdog = asyncio.create_task(service._watchdog())
+    solving = None
     try:
         assert await _pings_within(notify, 0.5) >= 2  # idle: fed
-        busy.busy_since = time.monotonic()
+        solving = asyncio.create_task(stalled.solve([]))
+        await stalled.first_batch.wait()
         assert await _pings_within(notify, 0.5) >= 2  # within the batch timeout: fed
         await _pings_within(notify, 0.5)  # the timeout and one interval pass
         assert await _pings_within(notify, 0.5) == 0  # then withheld
-        busy.busy_since = None
+        stalled.resume.set()
+        await solving
         assert await _pings_within(notify, 0.5) >= 2  # the batch ended: fed again
     finally:
+        if solving is not None:
+            solving.cancel()
         watchdog.cancel()
         service._notifier.close()
         notify.close()

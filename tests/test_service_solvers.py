@@ -22,6 +22,7 @@ from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
 from tests.service_harness import (
     SCENARIOS,
+    StalledSolver,
     exited,
     free_udp_port,
     offline_pipeline,
@@ -40,7 +41,6 @@ from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.runner import SOLVE_BATCH_LIMIT, SOLVE_QUEUE_LIMIT, Service
 from wmps_acq.service.solving import (
     ProcessSolver,
-    SolvedBatch,
     ThreadSolver,
     assign_objects,
     merge_stats,
@@ -199,38 +199,6 @@ async def test_a_worker_never_preempts_the_event_loop_on_wake_up() -> None:
         await solver.stop()
 
 
-class _StalledSolver:
-    """A solver whose first batch waits for ``resume`` (a worker busy, or restarting, while
-    cycles queue up); it records the cycles of every batch it is handed."""
-
-    busy_since: float | None = None
-    restarts = 0
-
-    def __init__(self, expected: int) -> None:
-        self.resume = asyncio.Event()
-        self.batches: list[list[tuple[str, int]]] = []
-        self.first_batch = asyncio.Event()
-        self.all_batches = asyncio.Event()
-        self._expected = expected
-
-    async def start(self) -> None:
-        return None
-
-    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
-        self.batches.append([(c.object, c.index) for c in cycles])
-        self.first_batch.set()
-        if sum(len(b) for b in self.batches) >= self._expected:
-            self.all_batches.set()
-        await self.resume.wait()
-        return SolvedBatch([], EngineStats(), 0.0)
-
-    def stats(self) -> EngineStats:
-        return EngineStats()
-
-    async def stop(self) -> None:
-        return None
-
-
 def _liu2013(seconds: float) -> tuple[ServiceConfig, list[CycleFrame]]:
     """The seed setup's configuration (solving on a thread) and ``seconds`` of its cycles."""
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
@@ -244,11 +212,11 @@ def _liu2013(seconds: float) -> tuple[ServiceConfig, list[CycleFrame]]:
 
 async def _backlog(
     config: ServiceConfig, cycles: list[CycleFrame], delivered: int
-) -> tuple[Service, _StalledSolver]:
+) -> tuple[Service, StalledSolver]:
     """A service whose solver is stalled on ``cycles[0]`` while the rest queue up; returned
     once ``delivered`` cycles in all reached the solver."""
     service = Service(config)
-    stalled = _StalledSolver(delivered)
+    stalled = StalledSolver(delivered)
     service.solvers[0] = stalled
     feeder = asyncio.create_task(service._feed(0))
     try:
