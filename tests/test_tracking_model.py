@@ -61,7 +61,8 @@ def test_linearised_rows_are_the_receivers_moved_to_their_crossing_times() -> No
     lin = linearise(st, planes, centred)
     for k in range(len(planes)):
         tau = planes.time_s[k] - st.t_s
-        step = sum(st.deriv[m] * tau ** (m + 1) / math.factorial(m + 1) for m in range(3))
+        terms = (st.deriv[m] * tau ** (m + 1) / math.factorial(m + 1) for m in range(3))
+        step = sum(terms, np.zeros(6))
         arm = Rotation.from_rotvec(step[:3]).as_matrix() @ st.R @ centred[k]
         q = arm + st.x_mm + step[3:]
         np.testing.assert_allclose(lin.q[k], q, rtol=0, atol=1e-9)
