@@ -30,6 +30,7 @@ from typing import Any
 
 import aiomqtt
 import numpy as np
+from host_speed import describe as host_speed
 
 from drivers.udp import parse_host_port
 from simulator.scenario import Scenario
@@ -273,12 +274,14 @@ def main() -> None:
         asyncio.run(subscriber(parse_host_port(args.subscriber), args.qos, args.seconds))
         return
     options = (args.seconds, args.qos, not args.no_tracking, args.workers, args.in_process)
+    print(host_speed())
     if args.broker:
         asyncio.run(measure(parse_host_port(args.broker, default_port=1883), *options))
-        return
-    with local_broker() as (port, description):
-        print(f"broker: {description}")
-        asyncio.run(measure(("127.0.0.1", port), *options))
+    else:
+        with local_broker() as (port, description):
+            print(f"broker: {description}")
+            asyncio.run(measure(("127.0.0.1", port), *options))
+    print(host_speed())
 
 
 if __name__ == "__main__":

@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from host_speed import describe as host_speed
 
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
@@ -293,6 +294,7 @@ def main() -> None:
         ("large", ("16 tx x 128 rx, 16 objects", cell(16, 16), 50.0)),
     ]
     with local_broker() as (port, _):
+        print(host_speed())
         for name, (label, scenario, goal) in loads:
             if args.only not in (None, name):
                 continue
@@ -314,6 +316,7 @@ def main() -> None:
                   f"real time); the loop late by {lo['loop_late_p99_ms']:.2f}-"
                   f"{hi['loop_late_p99_ms']:.2f} ms at p99, {lo['loop_late_max_ms']:.2f}-"
                   f"{hi['loop_late_max_ms']:.2f} ms at worst")  # fmt: skip
+            print(host_speed())
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from multiprocessing.reduction import ForkingPickler
 from typing import TypeVar
 
 import numpy as np
+from host_speed import describe as host_speed
 from load import cell  # bench/load.py: the same loads
 
 from drivers.base import Arrival
@@ -169,6 +170,7 @@ def main() -> None:
     parser.add_argument("--profile", action="store_true", help="cProfile the solve stage")
     args = parser.parse_args()
     scenario = cell(*LOADS[args.load])
+    print(host_speed())
     for k in range(args.repeat):
         print(f"{args.load} load, run {k + 1}:")
         if args.profile:
@@ -181,6 +183,7 @@ def main() -> None:
         else:
             st = measure(scenario, args.seconds)
         report(st, args.seconds)
+    print(host_speed())
 
 
 if __name__ == "__main__":
