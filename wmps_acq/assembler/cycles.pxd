@@ -34,9 +34,9 @@ cdef class ObjectCycles:
     cdef set _late_rts
 
     cdef int add(
-        self, list out, long long r, long long tx, double t, double period_s, double dt1,
-        double dt2, double scale, double flags, double quality, double change,
-        unsigned long long t_sync, double host,
+        self, list out, long long r, long long tx, double t, double period_s,
+        double sweep_period_s, double dt1, double dt2, double scale, double flags,
+        double quality, double change, unsigned long long t_sync, double host,
     ) except -1
     cdef list _warm_up(self, long long tx, double t, double period_s, _TxPhase ph, bint new_rev)
     cdef list _before_grid(self, double t)

@@ -152,12 +152,14 @@ cdef class ObjectCycles:
 
     # ------------------------------------------------------------------ hot path
     cdef int add(
-        self, list out, long long r, long long tx, double t, double period_s, double dt1,
-        double dt2, double scale, double flags, double quality, double change,
-        unsigned long long t_sync, double host,
+        self, list out, long long r, long long tx, double t, double period_s,
+        double sweep_period_s, double dt1, double dt2, double scale, double flags,
+        double quality, double change, unsigned long long t_sync, double host,
     ) except -1:
         """Place one sweep (strobe `t` on the reference clock) with its row's fields; append
-        released cycles to out."""
+        released cycles to out. ``period_s`` (the transmitter's period as best known: the
+        sweep's, else the measured one) schedules the cycles; ``sweep_period_s`` (the
+        sweep's own, 0 when it carried none) goes into the row, for the scan angle."""
         cdef _TxPhase ph = self._phase.get(tx)
         cdef bint new_rev = ph is None or t > ph.next_t
         cdef _Segment seg = self._seg
@@ -200,7 +202,7 @@ cdef class ObjectCycles:
         if cyc.n_rows >= self._max_rows:
             self._stats.cycle_overflow += 1
             return 0
-        cyc.append(r, tx, t, dt1, dt2, scale, period_s, flags, quality, change)
+        cyc.append(r, tx, t, dt1, dt2, scale, sweep_period_s, flags, quality, change)
         self.sweeps_accepted += 1
         if rt in cyc.expected:
             cyc.hits += 1

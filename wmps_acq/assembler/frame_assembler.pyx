@@ -279,7 +279,7 @@ cdef class FrameAssembler:
         cdef _Processor proc
         cdef RevolutionTracker trk
         cdef ObjectCycles obj
-        cdef double tick_hz, t, scale, period_s, rate
+        cdef double tick_hz, t, scale, rate
         cdef int status
         route = self._routes.get((p << 8) | ch)
         if route is None:
@@ -313,10 +313,14 @@ cdef class FrameAssembler:
         else:
             self._stats.unsynced_discards += 1
             return 0
-        period_s = (period if period != 0.0 else trk.period_ticks) * scale
+        # The cycles are scheduled by the best period known, but a sweep's row keeps its own:
+        # a period of 0 is unknown (WSP/1 section 1), its scan angle comes from the
+        # transmitter's configured speed, or the plane is discarded without one, even where
+        # the period has been measured here: the protocol and the contract define that
+        # angle so, and calibration computes it the same way.
         obj.add(
-            out, route.r, tx, t, period_s, dt1, dt2, scale, flags, quality, trk.change_rms,
-            t_sync, host,
+            out, route.r, tx, t, (period if period != 0.0 else trk.period_ticks) * scale,
+            period * scale, dt1, dt2, scale, flags, quality, trk.change_rms, t_sync, host,
         )  # fmt: skip
         if obj.next_due < self._next_due:
             self._next_due = obj.next_due
