@@ -19,6 +19,7 @@ from wmps_acq.protocol import (
     encode_frame,
     encode_message,
 )
+from wmps_acq.protocol.datagram import decode_datagrams
 
 
 def observe_all(tracker: SequenceTracker, seqs: list[int]) -> list[SeqEvent]:
@@ -74,6 +75,60 @@ def test_hello_after_restart_resets_and_periodic_hello_does_not() -> None:
     assert observe_all(t, [1, 2]) == [SeqEvent.IN_ORDER, SeqEvent.IN_ORDER]
     assert (t.restarts, t.lost, t.duplicates) == (1, 1, 0)
     assert t.observe(2, is_hello=True) is SeqEvent.DUPLICATE  # a duplicated HELLO
+
+
+#: A restart whose old sequence ended near the wrap: its HELLO (seq 0) is within the
+#: reordering window ahead of the old newest frame, and in the second case seq 0 of the
+#: old start-up is missing too, so the HELLO could pass for that late frame. WSP/1: a
+#: HELLO resets the processor's tracking; seq 0 is a start-up's first frame.
+NEAR_WRAP_RESTARTS = {
+    "gap-ahead": (list(range(65000, 65500)), 0),
+    "fills-an-old-gap": ([*range(65530, 65535), *range(1, 300)], 2),  # 65535 and 0 lost
+}
+
+
+def _near_wrap_run(old: list[int]) -> list[tuple[int, bool]]:
+    """(seq, is HELLO) of ``old`` SWEEPs, then the restarted processor's HELLO and 9 SWEEPs."""
+    return [(s, False) for s in old] + [(0, True)] + [(s, False) for s in range(1, 10)]
+
+
+def test_a_start_up_hello_resets_even_near_the_wrap() -> None:
+    for name, (old, lost_before) in NEAR_WRAP_RESTARTS.items():
+        t = SequenceTracker()
+        events = [t.observe(seq, hello) for seq, hello in _near_wrap_run(old)]
+        assert events[len(old)] is SeqEvent.RESTART, name
+        assert set(events[len(old) + 1 :]) == {SeqEvent.IN_ORDER}, name
+        assert (t.restarts, t.lost, t.late, t.duplicates, t.last_seq) == (
+            1, lost_before, 0, 0, 9
+        ), name  # fmt: skip
+
+
+def test_a_start_up_hello_resets_on_every_decoding_path() -> None:
+    """The stream framer, the batch decoder and the UDP datagram decoder agree."""
+    for name, (old, lost_before) in NEAR_WRAP_RESTARTS.items():
+        hello, sweep = Hello(5, 1, 100, 2), Sweep(5, 1, 1, 0, 0, 1, 2, 3, 3, 0)
+        frames = [encode_message(hello if h else sweep, seq) for seq, h in _near_wrap_run(old)]
+        stream, framer = FrameAccounting(), StreamFramer()
+        for f in framer.feed(b"".join(frames)):
+            stream.decode(f, "in", framer.stats)
+        batch = BatchDecoder("in")
+        batch.feed(b"".join(frames))
+        udp = FrameAccounting()
+        decode_datagrams(frames, "udp:a", udp, InputStats())  # one frame per datagram
+        for accounting in (stream, batch.accounting, udp):
+            p5 = accounting.as_dict()["5"]
+            assert (p5["restarts"], p5["lost"], p5["late"], p5["duplicates"]) == (
+                1, lost_before, 0, 0
+            ), name  # fmt: skip
+
+
+def test_a_repeated_start_up_hello_is_a_duplicate_not_a_restart() -> None:
+    t = SequenceTracker()
+    assert t.observe(0, is_hello=True) is SeqEvent.FIRST
+    assert [t.observe(s) for s in range(1, 6)] == [SeqEvent.IN_ORDER] * 5
+    assert t.observe(0, is_hello=True) is SeqEvent.DUPLICATE  # the network repeated it
+    assert t.observe(6) is SeqEvent.IN_ORDER
+    assert (t.restarts, t.lost, t.duplicates) == (0, 0, 1)
 
 
 @settings(max_examples=200, deadline=None)

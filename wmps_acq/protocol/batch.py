@@ -311,7 +311,8 @@ def _account_vectorised(
         last = tracker.last_seq
         assert last is not None
         steps = np.diff(own, prepend=last) % _SEQ_MOD
-        if bool(np.all((steps >= 1) & (steps <= tracker.window))):
+        start_up = (own_types == MessageType.HELLO) & (own == 0)  # may be a restart
+        if bool(np.all((steps >= 1) & (steps <= tracker.window)) and not start_up.any()):
             # only forward steps (a HELLO among them is no restart): bulk-skip the
             # in-order runs, observe just the frames after a gap
             done = 0

@@ -74,7 +74,12 @@ class SequenceTracker:
     fills its gap (``lost`` goes down again). A HELLO resets tracking unless it
     is the in-order continuation (processors also send HELLO every 10 s), a
     duplicate, or a late frame; a delayed *duplicate* of an old HELLO is
-    therefore taken for a restart (a documented limit). Memory is O(window).
+    therefore taken for a restart (a documented limit). A HELLO with seq 0 is a
+    start-up's first frame (WSP/1) and resets tracking wherever it falls: after
+    the restart of a processor whose seq was near the wrap it would otherwise
+    look like a gap or a late frame. Not when it repeats this start-up's own
+    first frame, nor when it merely continues an unbroken sequence (nothing is
+    lost either way). Memory is O(window).
     """
 
     def __init__(self, window: int = 1024) -> None:
@@ -85,6 +90,7 @@ class SequenceTracker:
         self.stale = 0
         self.restarts = 0
         self._last: int | None = None  # unwrapped
+        self._start = 0  # unwrapped seq of this start-up's first frame
         self._missing: dict[int, None] = {}  # unwrapped seqs, ascending (an ordered set)
 
     @property
@@ -96,7 +102,7 @@ class SequenceTracker:
         """Account one valid frame with sequence number ``seq`` (0..65535)."""
         last = self._last
         if last is None:
-            self._last = seq
+            self._last = self._start = seq
             return SeqEvent.FIRST
         if seq == (last + 1) & 0xFFFF and not self._missing and self.window > 0:  # usual case
             self._last = last + 1
@@ -108,13 +114,18 @@ class SequenceTracker:
             self.duplicates += 1
             return SeqEvent.DUPLICATE
         absolute = last + delta
-        if delta < 0 and absolute in self._missing:
+        # WSP/1 section 3: a start-up's first frame is its HELLO, with seq 0 (section 4)
+        start_up = is_hello and seq == 0
+        if start_up and absolute == self._start:  # this start-up's own HELLO, repeated
+            self.duplicates += 1
+            return SeqEvent.DUPLICATE
+        if delta < 0 and absolute in self._missing and not start_up:
             del self._missing[absolute]
             self.lost -= 1
             self.late += 1
             return SeqEvent.LATE
-        if is_hello and not 0 < delta <= self.window:
-            self._last = seq
+        if start_up or (is_hello and not 0 < delta <= self.window):
+            self._last = self._start = seq
             self._missing.clear()
             self.restarts += 1
             return SeqEvent.RESTART
