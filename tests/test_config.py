@@ -91,7 +91,7 @@ BAD: list[tuple[str, Edit, str, str]] = [
     ("negative period jitter", append("[solver]\nperiod_jitter_ppm = -1"),
      "solver.period_jitter_ppm", 'expected a number >= 0 or "auto", got -1'),
     ("period jitter neither a number nor auto", append('[solver]\nperiod_jitter_ppm = "ato"'),
-     "solver.period_jitter_ppm", 'expected a number >= 0 or "auto", got \'ato\''),
+     "solver.period_jitter_ppm", 'expected a number >= 0 or "auto", got the string \'ato\''),
     ("unknown nested key", append('[mqtt]\nhots = "x"'), "mqtt.hots", "unknown key"),
     (
         "unknown transmitter key",
@@ -103,10 +103,10 @@ BAD: list[tuple[str, Edit, str, str]] = [
         "wrong type",
         replace("delta_d_mm = 1.1920", 'delta_d_mm = "1.19 mm"'),
         "transmitters[1].delta_d_mm",
-        "valid number",
+        "expected a number, got the string '1.19 mm'",
     ),
-    ("wrong type of port", append('[mqtt]\nport = "a"'), "mqtt.port", "valid integer"),
-    ("true as a port", append("[mqtt]\nport = true"), "mqtt.port", "expected a number"),
+    ("wrong type of port", append('[mqtt]\nport = "a"'), "mqtt.port", "expected an integer"),
+    ("true as a port", append("[mqtt]\nport = true"), "mqtt.port", "an integer, got true"),
     ("number as a flag", append("[tracking]\nenabled = 1"), "tracking.enabled", "true or false"),
     (
         "true in a vector",
@@ -291,7 +291,11 @@ def test_bad_configuration_names_key_and_problem(
     key: str,
     fragment: str,
 ) -> None:
-    path = write_config(tmp_path, edit(base_text()))
+    assert_refused(write_config(tmp_path, edit(base_text())), key, fragment, capsys)
+
+
+def assert_refused(path: Path, key: str, fragment: str, capsys: pytest.CaptureFixture[str]) -> None:
+    """`load_config` names `key` with a message containing `fragment`; check-config exits 2."""
     problems = problems_of(path)
     assert any(k == key and fragment in message for k, message in problems), problems
     assert main(["check-config", str(path)]) == 2

@@ -10,6 +10,7 @@ accepts exactly what the transmitter model accepts.
 from __future__ import annotations
 
 import ipaddress
+import numbers
 import re
 from collections.abc import Callable, Sequence
 from typing import Annotated, Any, Literal
@@ -19,11 +20,11 @@ from pydantic import (
     AfterValidator,
     BeforeValidator,
     Field,
-    StringConstraints,
     ValidationError,
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
+from wmps_acq import payloads
 from wmps_acq.errors import GeometryError
 from wmps_acq.geometry import FloatArray, nearest_rotation, unit_normal
 
@@ -32,7 +33,6 @@ from wmps_acq.geometry import FloatArray, nearest_rotation, unit_normal
 #: only add rounding noise, and a calibration file must read back exactly.
 EXACT_TOLERANCE = 1e-12
 
-NAME_PATTERN = r"^[A-Za-z0-9_-]+$"
 _HOSTNAME_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
 
 
@@ -103,24 +103,60 @@ def raise_at(title: str, problems: Sequence[tuple[str, str]]) -> None:
         )
 
 
-def _not_bool(value: Any) -> Any:
-    # pydantic's lax mode takes true for 1; in a TOML file that is a typo, not a number.
+class EnvText(str):
+    """The text of a ``WMPS_`` environment variable, to be parsed as the key's type.
+
+    A TOML file (and a JSON value in the environment) has typed values, so a
+    quoted number there is a mistake and is refused. An environment variable
+    has only text: `load_config` marks each variable's value with this type,
+    and the scalar types below parse it (``"1883"``, ``"false"``) as pydantic's
+    lax mode does. pydantic turns it into a plain `str` in `str` fields.
+    """
+
+    __slots__ = ()
+
+
+def _shown(value: Any) -> str:
+    """A value as the operator wrote it: TOML's true/false, strings said to be strings."""
     if isinstance(value, bool):
-        raise config_error("number_type", f"expected a number, got {str(value).lower()}")
-    return value
+        return str(value).lower()
+    if isinstance(value, str):
+        return f"the string {value!r}"
+    return repr(value)
 
 
-def _bool_or_text(value: Any) -> Any:
-    # Text stays allowed: environment values are strings ("true", "false").
-    if not isinstance(value, bool | str):
-        raise config_error("bool_type", f"expected true or false, got {value!r}")
-    return value
+def _typed(kind: str, what: str, accepts: Callable[[Any], bool]) -> BeforeValidator:
+    """Refuse a value that is not of the key's type, unless it is environment text.
+
+    pydantic's lax mode (kept for `EnvText`) would take ``"1883"`` or
+    ``1883.0`` for an integer and ``"no"`` for a flag; in a file each is a
+    wrong type (service contract section 1), so it is refused here first.
+    """
+
+    def check(value: Any) -> Any:
+        if isinstance(value, EnvText) or accepts(value):
+            return value
+        raise config_error(kind, f"expected {what}, got {_shown(value)}")
+
+    return BeforeValidator(check)
 
 
-#: A finite number (an int is taken as a float; true/false are not numbers).
-Real = Annotated[float, BeforeValidator(_not_bool), Field(allow_inf_nan=False)]
-#: An integer (true/false are not numbers).
-Integer = Annotated[int, BeforeValidator(_not_bool)]
+def _is_integer(value: Any) -> bool:
+    # bool is an int to Python, never to TOML; numbers.Integral also admits numpy ints.
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool)
+
+
+def _is_number(value: Any) -> bool:
+    # An integer is a number (delta_d_mm = 2); true/false and strings are not.
+    return isinstance(value, numbers.Real) and not isinstance(value, bool)
+
+
+#: A finite number (an int is taken as a float; true/false and strings are not numbers).
+Real = Annotated[float, _typed("number_type", "a number", _is_number), Field(allow_inf_nan=False)]
+#: An integer (not a float, even 1.0; not true/false or a string).
+Integer = Annotated[int, _typed("int_type", "an integer", _is_integer)]
+#: true or false (not a number or a string; environment text such as "false" is parsed).
+Flag = Annotated[bool, _typed("bool_type", "true or false", lambda v: isinstance(v, bool))]
 
 
 def _number_or_auto(value: Any) -> Any:
@@ -128,23 +164,20 @@ def _number_or_auto(value: Any) -> Any:
     if value == "auto":
         return value
     number = value
-    if isinstance(value, str):  # an environment value
+    if isinstance(value, EnvText):
         try:
             number = float(value)
         except ValueError:
             number = None
-    if isinstance(number, bool) or not isinstance(number, int | float) or not (
-        0.0 <= number < float("inf")
-    ):
-        shown = str(value).lower() if isinstance(value, bool) else repr(value)
-        raise config_error("number_or_auto", f'expected a number >= 0 or "auto", got {shown}')
+    if not _is_number(number) or not 0.0 <= number < float("inf"):
+        raise config_error(
+            "number_or_auto", f'expected a number >= 0 or "auto", got {_shown(value)}'
+        )
     return float(number)
 
 
 #: A finite number >= 0, or "auto" (the service measures it).
 NonNegativeOrAuto = Annotated[float | Literal["auto"], BeforeValidator(_number_or_auto)]
-#: true or false (numbers are not flags).
-Flag = Annotated[bool, BeforeValidator(_bool_or_text)]
 
 #: Three finite numbers (a position, translation or normal before normalisation).
 Vector3 = Annotated[tuple[Real, Real, Real], _sequence_of(3, "numbers")]
@@ -166,8 +199,10 @@ Std3 = Annotated[
     ],
     _sequence_of(3, "numbers"),
 ]
-#: An object or point name: also a topic level, so only [A-Za-z0-9_-].
-Name = Annotated[str, StringConstraints(pattern=NAME_PATTERN)]
+#: An object or point name: the very type the pose and point payloads carry it as
+#: ([A-Za-z0-9_-], at most 128 characters; it is also a topic level), so that a name
+#: the configuration accepts can always be published.
+Name = payloads.Name
 #: An 8-bit id as WSP/1 carries it (transmitter id, channel).
 Id8 = Annotated[Integer, Field(ge=0, le=255)]
 #: A 16-bit processor id as WSP/1 carries it.

@@ -7,13 +7,18 @@ or table set whole as JSON: ``WMPS_INPUTS='[{"kind": "udp", ...}]'``); then
 the calibration file named by ``calibration`` supplies the transmitters'
 rotation and translation. Every problem found is reported at once, each with
 the key path and, when the value came from the environment, the variable.
+
+Types: the file's values (and those inside a JSON value) must be of the key's
+type, as TOML and JSON write them (``port = "1883"`` is an error); a variable
+that sets one key is text, marked `EnvText` and parsed as that key's type.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import re
-from collections.abc import Mapping
+from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, cast, get_origin
 
@@ -21,6 +26,7 @@ from pydantic import ValidationError
 from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsError
 
 from wmps_acq.config.calibration_file import read_calibration
+from wmps_acq.config.fields import EnvText
 from wmps_acq.config.models import REQUIRE_EXTRINSICS, ServiceConfig, SetupConfig
 from wmps_acq.config.problems import ConfigFileError, Loc, Problem, format_loc, located_messages
 from wmps_acq.config.toml_file import read_toml
@@ -81,7 +87,11 @@ def load_setup(path: str | Path) -> SetupConfig:
 
 
 def _environment() -> tuple[dict[str, Any], dict[str, Loc], list[Problem]]:
-    """(values as nested dict, variable -> key path, problems) from ``WMPS_*``."""
+    """(values as nested dict, variable -> key path, problems) from ``WMPS_*``.
+
+    A variable's own text is marked `EnvText` (parsed as its key's type); a
+    JSON value keeps JSON's types. A list key takes a JSON array only.
+    """
     env_vars: dict[str, Loc] = {}
     problems: list[Problem] = []
     fields = ServiceConfig.model_fields
@@ -111,11 +121,39 @@ def _environment() -> tuple[dict[str, Any], dict[str, Loc], list[Problem]]:
         key = field.group(1) if field else ""
         var = ENV_PREFIX + key.upper()
         problems.append((key, f"environment variable {var} is not valid JSON"))
-        values = {}
-    for key in _LISTS:  # the by-element variables reported above, not validated again
-        if isinstance(values.get(key), dict):
+        return {}, {}, problems  # nothing applied: no file problem is the environment's
+    for key in _LISTS:  # set by element (reported above) or not to an array (below)
+        if key in values and not isinstance(values[key], list):
             del values[key]
+    for name, loc in list(env_vars.items()):
+        if loc[0] in _LISTS and loc[0] not in values:  # a JSON null is dropped, so absent
+            del env_vars[name]  # it set nothing: no problem of the file's list is its
+            if len(loc) == 1:
+                got = _json_kind(name)
+                message = f"{name}: expected a list, as a JSON array [...], got {got}"
+                problems.append((str(loc[0]), message))
+    _mark_text(values, env_vars.values())
     return values, env_vars, problems
+
+
+def _json_kind(name: str) -> str:
+    """What the JSON in environment variable `name` is, in JSON's words."""
+    value = json.loads(os.environ[name])  # pydantic-settings decoded it already
+    if isinstance(value, dict):
+        return "a JSON object {...}"
+    if isinstance(value, str):
+        return f"the JSON string {value!r}"
+    return json.dumps(value)  # null, true, false, a number
+
+
+def _mark_text(values: dict[str, Any], locs: Iterable[Loc]) -> None:
+    """Mark each variable's own text (not strings inside its JSON) as `EnvText`."""
+    for loc in locs:
+        table: Any = values
+        for part in loc[:-1]:
+            table = table.get(part) if isinstance(table, dict) else None
+        if isinstance(table, dict) and isinstance(table.get(loc[-1]), str):
+            table[loc[-1]] = EnvText(table[loc[-1]])
 
 
 def _key(loc: Loc, env_vars: Mapping[str, Loc]) -> str:
