@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import heapq
 import itertools
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 from functools import partial
 from typing import NamedTuple
@@ -38,6 +38,21 @@ CHUNK_S = 0.25
 FORGET_BATCH = 1024
 #: Extra delay of a duplicated frame after its original (s).
 DUPLICATE_DELAY_S = 1e-4
+#: HEARTBEAT bit 0 is held past a clock-unlocked window for the longest revolution
+#: period stretched by this many sigmas of its jitter (`unlocked_hold_s`) ...
+UNLOCKED_HOLD_SIGMAS = 8.0
+#: ... plus this much for the rounding of the strobe times (s).
+UNLOCKED_HOLD_SLACK_S = 1e-6
+
+
+def unlocked_hold_s(transmitters: Sequence[TransmitterModel]) -> float:
+    """How long after a clock-unlocked window's end a processor may still send a
+    revolution it timestamped inside the window: a revolution's sweeps go out at its
+    next strobe, one (jittered) period after the strobe that timestamps them."""
+    longest = max(
+        tx.period_s * (1.0 + UNLOCKED_HOLD_SIGMAS * tx.rate_jitter) for tx in transmitters
+    )
+    return longest + UNLOCKED_HOLD_SLACK_S
 
 
 @dataclass(frozen=True)
@@ -165,11 +180,13 @@ class _Run:
             for i, tx in enumerate(self.scene.transmitters)
         ]
         rx = self.scene.receivers
+        hold = unlocked_hold_s(self.scene.transmitters)
         self.processors = {
             p.id: ProcessorEmu(
                 p,
                 p.channels or int(np.count_nonzero(rx.processor == p.id)),
                 np.random.default_rng(streams[2 + len(sc.transmitters) + i]),
+                unlocked_hold_s=hold,
             )
             for i, p in enumerate(sc.processors)
         }

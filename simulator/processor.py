@@ -12,8 +12,12 @@ invalid, as the spec requires of a receiver.
 It also owns the frame sequence number, the count of sweeps it failed to send
 (``drop_probability``, reported in HEARTBEAT.dropped with the overflow bit),
 restarts (``restarts_s``: a new clock from 0, sequence and counters from the
-start, a HELLO at once) and clock-unlocked windows (HEARTBEAT bit 0, sweep
-timestamps off by ``unlocked_sigma_ns``). Pure logic: frames go out as bytes.
+start, a HELLO at once) and clock-unlocked windows ``[t0, t1)``: the timestamps
+of a revolution whose strobe lies in a window are off by ``unlocked_sigma_ns``,
+and HEARTBEAT bit 0 is set from t0 until every such revolution has been sent
+(one period after its strobe: up to t1 + ``unlocked_hold_s``, which the
+emulator derives from the transmitters' periods). Pure logic: frames go out as
+bytes.
 """
 
 from __future__ import annotations
@@ -67,11 +71,22 @@ def clocks_of(spec: ProcessorSpec) -> list[Clock]:
 class ProcessorEmu:
     """State of one emulated processor during a run (create a fresh one per run)."""
 
-    def __init__(self, spec: ProcessorSpec, channels: int, rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        spec: ProcessorSpec,
+        channels: int,
+        rng: np.random.Generator,
+        *,
+        unlocked_hold_s: float,
+    ) -> None:
+        """``unlocked_hold_s``: how long after a clock-unlocked window's end a revolution
+        timestamped inside it may still be sent (the longest revolution period, with a
+        margin); HEARTBEAT bit 0 stays set that long."""
         self.spec = spec
         self.id = spec.id
         self.channels = channels
         self.rng = rng
+        self.unlocked_hold_s = unlocked_hold_s
         self.starts = [spec.boot_s, *spec.restarts_s]
         self._clocks = clocks_of(spec)
         self._reset(0)
@@ -94,7 +109,21 @@ class ProcessorEmu:
         return []
 
     def _unlocked(self, t: float) -> bool:
+        """Whether the clock is unlocked at true time t (timestamps taken then are noisy)."""
         return any(a <= t < b for a, b in self.spec.clock_unlocked_s)
+
+    def _reports_unlocked(self, t: float) -> bool:
+        """HEARTBEAT bit 0 at true time t: set from a window's start until the
+        revolutions this start-up timestamped in it have all been sent.
+
+        Their sweeps go out when the revolution ends, up to ``unlocked_hold_s``
+        after the window's end. A window that ended before the running start-up
+        began holds nothing: the revolutions of the previous start-up are lost
+        with the reboot. Overlapping or touching windows give one span.
+        """
+        up = self.starts[max(self.start_index(t), 0)]
+        hold = self.unlocked_hold_s
+        return any(a <= t < b + hold and b > up for a, b in self.spec.clock_unlocked_s)
 
     def _next_seq(self) -> int:
         seq = self.seq
@@ -109,7 +138,7 @@ class ProcessorEmu:
     def heartbeat(self, t: float) -> list[bytes]:
         """The HEARTBEAT frame at true time t; clears the overflow bit it reports."""
         status = HeartbeatStatus.BUFFER_OVERFLOW if self.overflow else 0
-        if self._unlocked(t):
+        if self._reports_unlocked(t):
             status |= HeartbeatStatus.CLOCK_UNLOCKED
         self.overflow = False
         msg = Heartbeat(self.id, int(self.ticks(np.array([t]))[0]), int(status), self.dropped % U32)

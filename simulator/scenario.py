@@ -102,7 +102,13 @@ class ProcessorSpec(_Strict):
         [], description="reboots: clock, sequence, counters start again; HELLO at once"
     )
     clock_unlocked_s: list[Window] = Field(
-        [], description="windows with HEARTBEAT bit 0 set and timestamps off by unlocked_sigma_ns"
+        [],
+        description=(
+            "windows [t0, t1): revolutions whose strobe is in one get timestamps off by"
+            " unlocked_sigma_ns; HEARTBEAT bit 0 is set from t0 until they have all been"
+            " sent, i.e. before t1 + the longest revolution period (+ a jitter margin);"
+            " a restart at or after t1 loses them, and the bit clears with it"
+        ),
     )
     unlocked_sigma_ns: NonNegative = 2000.0
 

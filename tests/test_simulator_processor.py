@@ -215,7 +215,9 @@ def test_restart_and_clock_unlocked() -> None:
     assert [seq for _, seq in hellos] == [0, 0]
     beats = [(t - latency, m) for t, kind, _, m in msgs if kind == 0x20]
     np.testing.assert_allclose([t for t, _ in beats], [1.0, 2.0, 3.51, 4.51], atol=1e-9)
-    assert [bool(m.clock_unlocked) for _, m in beats] == [True, False, False, False]
+    # the window ends at 2.0 s, but revolutions strobed just before it are sent up to
+    # one period later: the heartbeat at 2.0 s still reports the clock unlocked
+    assert [bool(m.clock_unlocked) for _, m in beats] == [True, True, False, False]
     assert abs(beats[2][1].ticks - 1e8 * 1.0) <= 1  # the new clock counts from the restart
     after = [(t, seq, m) for t, kind, seq, m in msgs if t - latency > 2.51 - 1e-9]
     assert isinstance(after[0][2], Hello)
