@@ -12,6 +12,7 @@ import sys
 from collections import Counter
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from simulator.emulator import Emulator
@@ -317,6 +318,9 @@ def test_run_with_an_input_that_cannot_open_exits_1(
     assert "Traceback" not in err
 
 
+HEALTH_S = 0.5
+
+
 async def test_health_reports_what_the_emulator_sent(mosquitto: MosquittoBroker) -> None:
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
     emulator = Emulator(scenario)
@@ -325,9 +329,10 @@ async def test_health_reports_what_the_emulator_sent(mosquitto: MosquittoBroker)
         scenario,
         mosquitto,
         [{"kind": "udp", "bind": f"127.0.0.1:{port}"}],
-        mqtt={"host": mosquitto.host, "port": mosquitto.port, "health_interval_s": 0.5},
+        mqtt={"host": mosquitto.host, "port": mosquitto.port, "health_interval_s": HEALTH_S},
     )
     service = Service(config)
+    uptimes: list[float] = []
     async with (
         Subscriber(mosquitto, ["wmps/health"], client_id="health-sub") as sub,
         running(service),
@@ -342,8 +347,12 @@ async def test_health_reports_what_the_emulator_sent(mosquitto: MosquittoBroker)
                 message = await sub.messages.get()
                 assert isinstance(message.payload, bytes)
                 health = HealthPayload.model_validate_json(message.payload)
-                if health.frames >= emulator.stats.frames_sent:
+                uptimes.append(health.uptime_s)
+                if health.frames >= emulator.stats.frames_sent and len(uptimes) >= 5:
                     break
+    # the contract's "at least every 5 s": the interval bounds the gap between reports
+    # (a sleep of the whole interval made every gap a little longer)
+    assert 0.9 * HEALTH_S < float(np.median(np.diff(uptimes))) < HEALTH_S, uptimes
     assert health.run_id == service.run_id
     assert health.frames == emulator.stats.frames_sent
     assert health.crc_errors == 0

@@ -12,6 +12,19 @@ from wmps_acq.assembler import AssemblerStats
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.payloads import HealthPayload, PublisherStats
 
+#: A health report is scheduled this share of `[mqtt] health_interval_s` early. The
+#: interval is the longest gap between two reports (the contract: health "at least every
+#: 5 s", and 5 s is the longest interval allowed); a sleep of the whole interval after a
+#: report would make every gap a little longer (by the loop's wake-up lateness and the
+#: next report's composition: 5.001 s was measured).
+HEALTH_LEAD = 0.02
+
+
+def health_sleep_s(interval_s: float) -> float:
+    """How long to sleep after a health report so that the next comes within
+    ``interval_s`` (unless the event loop is held up for more than `HEALTH_LEAD` of it)."""
+    return interval_s * (1.0 - HEALTH_LEAD)
+
 
 def _jsonable(value: Any) -> Any:
     """Plain JSON values (dict keys as strings) from nested stats."""

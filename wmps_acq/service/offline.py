@@ -32,7 +32,7 @@ from wmps_acq.config import ServiceConfig
 from wmps_acq.errors import RecordingError, SolverError
 from wmps_acq.payloads import HealthPayload, PublisherStats, new_run_id
 from wmps_acq.publish import MqttPublisher
-from wmps_acq.service.health import compose_health
+from wmps_acq.service.health import compose_health, health_sleep_s
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.progress import Progress
 from wmps_acq.service.solving import Encoded, ThreadSolver
@@ -111,7 +111,7 @@ class MqttSink:
         if self.health is None:
             return
         while True:
-            await asyncio.sleep(self.health_interval_s)  # the reporting period itself
+            await asyncio.sleep(health_sleep_s(self.health_interval_s))
             self.publisher.publish_health(self.health(self.publisher.stats()))
 
 

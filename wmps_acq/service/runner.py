@@ -35,7 +35,7 @@ from wmps_acq.errors import SolverError
 from wmps_acq.payloads import HealthPayload, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
-from wmps_acq.service.health import PeriodJitterCheck, compose_health
+from wmps_acq.service.health import PeriodJitterCheck, compose_health, health_sleep_s
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.solving import (
@@ -231,7 +231,7 @@ class Service:
 
     async def _health(self) -> None:
         while True:
-            await asyncio.sleep(self.config.mqtt.health_interval_s)
+            await asyncio.sleep(health_sleep_s(self.config.mqtt.health_interval_s))
             assembler = self.pipeline.assembler.stats
             if self._jitter_check is not None:
                 for warning in self._jitter_check.check(assembler.tx_period_jitter_ppm):
