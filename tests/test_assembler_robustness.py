@@ -249,9 +249,11 @@ def test_revolution_counter_wrap_keeps_the_strobe_period() -> None:
     assert abs(asm.stats.tx_period_s[1] - 1 / 30) < 1e-7
     late = [f for f in frames if f.object == "a" and f.t_start_s > 1.0]
     assert all(f.complete for f in late[:-1])
+    # the measured period schedules the cycles; each sweep's own period, unknown (0),
+    # stays unknown in its row, so its angle comes from the configured speed
+    assert late
     for f in late:
-        assert np.allclose(f.period_s, 1 / sched.rates[1] * (f.transmitter == 1)
-                           + 1 / sched.rates[2] * (f.transmitter == 2), rtol=1e-5)  # fmt: skip
+        assert np.all(f.period_s == 0.0)
 
 
 def _out_of_wire_range(s: Sweep) -> list[dict[str, float]]:

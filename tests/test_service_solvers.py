@@ -124,7 +124,7 @@ async def test_a_dead_or_hung_solver_worker_is_replaced_and_poses_go_on(
     assert solver.restarts == 1
     assert health.engine["solver_restarts"] == 1
     assert health.engine["solver_workers"] == 1
-    assert service.stage_errors >= 1  # the batch the worker died with, logged
+    assert service.faults.by_stage["solver-0"] >= 1  # the batch the worker died with, logged
     assert health.queue_drops["solver"] >= 1  # and its cycles counted, not silently lost
     # the counters are the run's: the first worker's poses still count after it died
     assert health.poses_per_object["target"] >= len(before) + len(after)

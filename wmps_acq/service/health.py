@@ -46,10 +46,13 @@ def compose_health(
     engine: EngineStats,
     publisher: PublisherStats | None,
     queue_drops: Mapping[str, int],
-    stage_errors: int,
+    stage_errors: Mapping[str, int],
     solver: Mapping[str, int] | None = None,
 ) -> HealthPayload:
     """One health report from snapshots of every stage's counters.
+
+    ``stage_errors``: failures by stage (`StageFaults.by_stage`), reported with the
+    engine counters as their total and by stage.
 
     ``solver``: the live service's solver pool (workers, restarts, backlog), reported
     with the engine counters.
@@ -88,7 +91,12 @@ def compose_health(
         inputs=inputs,
         processors=processors,
         assembler=assembler_dict,
-        engine=_jsonable(engine) | {"stage_errors": stage_errors, **(solver or {})},
+        engine=_jsonable(engine)
+        | {
+            "stage_errors": sum(stage_errors.values()),
+            "stage_errors_by_stage": dict(stage_errors),
+            **(solver or {}),
+        },
     )
 
 

@@ -32,6 +32,7 @@ from wmps_acq.config import ServiceConfig
 from wmps_acq.errors import RecordingError, SolverError
 from wmps_acq.payloads import HealthPayload, PublisherStats, new_run_id
 from wmps_acq.publish import MqttPublisher
+from wmps_acq.service.faults import StageFaults
 from wmps_acq.service.health import compose_health, health_sleep_s
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.progress import Progress
@@ -184,7 +185,7 @@ class Replay:
         self.cycles = 0
         self.poses = 0
         self.points = 0
-        self.stage_errors = 0
+        self.faults = StageFaults()
         self._started = time.monotonic()
 
     async def run(self, stop: asyncio.Event | None = None) -> ReplaySummary:
@@ -222,7 +223,7 @@ class Replay:
             truncated=self.transport.truncated,
             damage=self.transport.error,
             interrupted=interrupted,
-            stage_errors=self.stage_errors,
+            stage_errors=self.faults.total,
         )
         if self.progress is not None:
             self.progress.done(self._status(1.0 if not interrupted else None) + " - "
@@ -239,7 +240,7 @@ class Replay:
             engine=self.solver.stats(),
             publisher=publisher,
             queue_drops={},
-            stage_errors=self.stage_errors,
+            stage_errors=self.faults.by_stage,
         )
 
     def _recorded_s(self) -> float:
@@ -255,7 +256,11 @@ class Replay:
                 self._first_s = arrival.host_time_s
             self._last_s = arrival.host_time_s
             self._bytes_read += sum(_RECORD_OVERHEAD + len(f) for f in arrival.frames)
-            cycles = self.pipeline.ingest(arrival)
+            try:
+                cycles = self.pipeline.ingest(arrival)
+            except Exception as exc:  # as live: one arrival's bug does not end the replay
+                self.faults.record("replay input", "an arrival could not be processed", exc)
+                continue
             if cycles:
                 await self._queue.put(cycles)
             if self.progress is not None:
@@ -282,9 +287,8 @@ class Replay:
             self.cycles += len(batch)
             try:
                 solved = await self.solver.solve(batch)
-            except SolverError:  # as live: counted and logged, the next batch is solved as usual
-                self.stage_errors += 1
-                log.exception("solving %d cycles failed", len(batch))
+            except SolverError as exc:  # as live: counted, the next batch is solved as usual
+                self.faults.record("solver", f"solving a batch of {len(batch)} cycles failed", exc)
                 continue
             poses = sum(m.kind == "pose" for m in solved.messages)
             self.poses += poses

@@ -14,7 +14,9 @@ Task ownership (all children of one `asyncio.TaskGroup`, cancelled together):
 * health reports and the systemd watchdog.
 
 The MQTT publisher runs its own connection task (`MqttPublisher`). A failure in
-one stage is counted and logged, never allowed to stop acquisition.
+one stage (one arrival, one tick, one batch, one report) is counted and logged
+once per kind (`StageFaults`), never allowed to stop acquisition; an input whose
+transport ended withholds the watchdog.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ from wmps_acq.errors import SolverError
 from wmps_acq.payloads import HealthPayload, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
+from wmps_acq.service.faults import StageFaults
 from wmps_acq.service.health import PeriodJitterCheck, compose_health, health_sleep_s
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.pipeline import Pipeline
@@ -97,7 +100,9 @@ class Service:
         self._queues: list[deque[CycleFrame]] = [deque() for _ in self.solvers]
         self._queued = [asyncio.Event() for _ in self.solvers]
         self.queue_drops: dict[str, int] = {"solver": 0}
-        self.stage_errors = 0
+        self.faults = StageFaults()
+        #: Names of the inputs whose transport stopped delivering (ended or failed).
+        self.ended_inputs: set[str] = set()
         stated = config.solver.period_jitter_ppm
         #: None with "auto": the solvers take the measured jitter, nothing to check
         self._jitter_check = None if stated == "auto" else PeriodJitterCheck(stated)
@@ -167,13 +172,17 @@ class Service:
             self._queued[k].set()
 
     async def _read(self, transport: Transport) -> None:
-        async for arrival in transport:
-            try:
-                self._enqueue(self.pipeline.ingest(arrival))
-            except Exception:  # a bug in one arrival must not stop acquisition
-                self.stage_errors += 1
-                log.exception("arrival from %s could not be processed", transport.name)
-        log.warning("input %s ended", transport.name)
+        stage = f"input {transport.name}"
+        try:
+            async for arrival in transport:
+                try:
+                    self._enqueue(self.pipeline.ingest(arrival))
+                except Exception as exc:  # a bug in one arrival must not stop acquisition
+                    self.faults.record(stage, "an arrival could not be processed", exc)
+        except Exception as exc:  # the transport itself failed: the other inputs go on
+            self.faults.record(stage, "the transport failed", exc)
+        self.ended_inputs.add(transport.name)
+        log.error("input %s ended: it receives nothing more (watchdog withheld)", transport.name)
 
     async def _tick(self) -> None:
         interval = self.config.assembler.deadline_ms / 1000.0 / TICKS_PER_DEADLINE
@@ -184,12 +193,16 @@ class Service:
             # arrivals were stamped before `now`, so they must reach the assembler before
             # it closes a cycle at `now` (or a sweep in time would count as late).
             await asyncio.sleep(0)
-            self._enqueue(self.pipeline.tick(now))
+            try:
+                self._enqueue(self.pipeline.tick(now))
+            except Exception as exc:  # the next tick closes what this one could not
+                self.faults.record("deadline", "closing cycles at their deadline failed", exc)
 
     async def _feed(self, k: int) -> None:
         """Hand solver ``k`` the cycles queued for it, in order, one batch (of at most
         `SOLVE_BATCH_LIMIT`) at a time; publish."""
         solver, queue, queued = self.solvers[k], self._queues[k], self._queued[k]
+        stage = f"solver-{k}"
         while True:
             await queued.wait()
             batch = [queue.popleft() for _ in range(min(len(queue), SOLVE_BATCH_LIMIT))]
@@ -197,14 +210,20 @@ class Service:
                 queued.clear()
             try:
                 solved = await solver.solve(batch)
-            except SolverError:  # counted and logged; the next batch is solved as usual
-                self.stage_errors += 1
-                log.exception("solving %d cycles failed", len(batch))
+            except SolverError as exc:  # counted and logged; the next batch is solved as usual
+                self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
                 if isinstance(solver, ProcessSolver) and solver.broken:
                     await self._replace(solver, len(batch))
                 continue
-            for message in solved.messages:
-                self.publisher.publish_encoded(message.kind, message.name, message.payload)
+            except Exception as exc:  # a bug: the batch is lost (and counted), not the service
+                self.queue_drops["solver"] += len(batch)
+                self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
+                continue
+            try:
+                for message in solved.messages:
+                    self.publisher.publish_encoded(message.kind, message.name, message.payload)
+            except Exception as exc:
+                self.faults.record("publish", "queueing a batch's payloads failed", exc)
 
     async def _replace(self, solver: ProcessSolver, lost_cycles: int) -> None:
         """A worker died mid-batch: count its batch as dropped and start a new one."""
@@ -236,7 +255,10 @@ class Service:
             if self._jitter_check is not None:
                 for warning in self._jitter_check.check(assembler.tx_period_jitter_ppm):
                     log.warning("%s", warning)
-            self.publisher.publish_health(self.health(assembler))
+            try:
+                self.publisher.publish_health(self.health(assembler))
+            except Exception as exc:  # the next report is due in one interval
+                self.faults.record("health", "the health report could not be composed", exc)
 
     def health(self, assembler: AssemblerStats | None = None) -> HealthPayload:
         """The current health report (``assembler``: a snapshot of its counters just taken)."""
@@ -248,7 +270,7 @@ class Service:
             engine=self.engine_stats(),
             publisher=self.publisher.stats(),
             queue_drops=self.queue_drops,
-            stage_errors=self.stage_errors,
+            stage_errors=self.faults.by_stage,
             solver={
                 "solver_workers": self.config.solver_processes,
                 "solver_restarts": sum(solver.restarts for solver in self.solvers),
@@ -259,8 +281,10 @@ class Service:
     async def _watchdog(self) -> None:
         """WATCHDOG=1 every half ``WATCHDOG_USEC`` while the pipeline makes progress.
 
-        It is withheld while the outbox is stuck (connected, messages waiting, none
-        delivered), or while a batch has been solving for longer than ``[solver]
+        It is withheld once an input has ended (its transport delivers nothing more,
+        which only a restart repairs; an input that is merely silent, its processor
+        off, keeps it fed), while the outbox is stuck (connected, messages waiting,
+        none delivered), or while a batch has been solving for longer than ``[solver]
         batch_timeout_s`` plus one interval: a worker process that long over a batch is
         replaced by the service itself (`ProcessSolver.solve`), so only a solver thread,
         or a replacement that failed, makes systemd restart the service.
@@ -282,9 +306,12 @@ class Service:
                 for s in self.solvers
             )
             last_published = stats.published
-            if stuck_outbox or stuck_solver:
+            if stuck_outbox or stuck_solver or self.ended_inputs:
                 log.warning(
-                    "watchdog withheld: outbox stuck=%s solver stuck=%s", stuck_outbox, stuck_solver
+                    "watchdog withheld: outbox stuck=%s solver stuck=%s inputs ended=%s",
+                    stuck_outbox,
+                    stuck_solver,
+                    sorted(self.ended_inputs),
                 )
                 continue
             self._notifier.watchdog()
