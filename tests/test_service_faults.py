@@ -10,10 +10,8 @@ in the log exactly once.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import logging
-import socket
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -27,6 +25,7 @@ from simulator.emulator import Emulator
 from simulator.outputs import VirtualSink
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
+from tests.notify_socket import notify_socket, watchdog_pings_within
 from tests.service_harness import (
     SCENARIOS,
     play,
@@ -201,31 +200,13 @@ class BreakingTransport(VirtualTransport):
         raise InjectedError("the driver broke")
 
 
-def _notify_socket(tmp_path: Path) -> socket.socket:
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(tmp_path / "notify.sock"))
-    sock.setblocking(False)
-    return sock
-
-
-async def _pings_within(sock: socket.socket, seconds: float) -> int:
-    """WATCHDOG=1 notifications received on ``sock`` within the next ``seconds``."""
-    loop = asyncio.get_running_loop()
-    pings = 0
-    with contextlib.suppress(TimeoutError):
-        async with asyncio.timeout(seconds):
-            while True:
-                pings += (await loop.sock_recv(sock, 4096)) == b"WATCHDOG=1"
-    return pings
-
-
 async def test_an_input_that_fails_withholds_the_watchdog_and_the_others_go_on(
     mosquitto: MosquittoBroker, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A transport that raised receives nothing more, which only a restart repairs:
     the watchdog is withheld (systemd restarts the service), while the poses from the
     other input keep coming until then."""
-    notify = _notify_socket(tmp_path)
+    notify = notify_socket(tmp_path)
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
     monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
@@ -243,11 +224,11 @@ async def test_an_input_that_fails_withholds_the_watchdog_and_the_others_go_on(
                 play(emulator, [VirtualSink("faults-good")], seconds=PLAYED_S)
             )
             try:
-                assert await _pings_within(notify, 0.4) >= 2  # both inputs open: fed
+                assert await watchdog_pings_within(notify, 0.4) >= 2  # both inputs open: fed
                 breaking.broken.set()
-                await _pings_within(notify, 0.2)  # the failure is met
+                await watchdog_pings_within(notify, 0.2)  # the failure is met
                 assert service.ended_inputs == {breaking.name}
-                assert await _pings_within(notify, 0.5) == 0  # withheld
+                assert await watchdog_pings_within(notify, 0.5) == 0  # withheld
                 await playing
             finally:
                 playing.cancel()

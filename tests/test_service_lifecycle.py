@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import os
 import signal
@@ -19,6 +18,12 @@ from simulator.emulator import Emulator
 from simulator.outputs import UdpSink
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
+from tests.notify_socket import (
+    notifications_until,
+    notify_socket,
+    pending,
+    watchdog_pings_within,
+)
 from tests.service_harness import (
     SCENARIOS,
     StalledSolver,
@@ -119,26 +124,12 @@ async def test_broker_killed_mid_stream_service_recovers_and_every_pose_arrives_
     assert (stats.reconnects, stats.dropped) == (1, 0)
 
 
-def _notify_socket(tmp_path: Path) -> socket.socket:
-    sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
-    sock.bind(str(tmp_path / "notify.sock"))
-    sock.setblocking(False)
-    return sock
-
-
-async def _notifications_until(sock: socket.socket, wanted: str, seen: list[str]) -> None:
-    loop = asyncio.get_running_loop()
-    while wanted not in seen:
-        data = await loop.sock_recv(sock, 4096)
-        seen.extend(data.decode().splitlines())
-
-
 async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
     mosquitto: MosquittoBroker, tmp_path: Path
 ) -> None:
     """The real command in a subprocess, as systemd runs it (Type=notify, WatchdogSec)."""
     port = free_udp_port()
-    notify = _notify_socket(tmp_path)
+    notify = notify_socket(tmp_path)
     env = os.environ | {
         "WMPS_MQTT__PORT": str(mosquitto.port),
         "WMPS_MQTT__TOPIC_PREFIX": "cell7",
@@ -155,14 +146,14 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
         )  # fmt: skip
         try:
             async with asyncio.timeout(WAIT_S):
-                await _notifications_until(notify, "READY=1", seen)
+                await notifications_until(notify, "READY=1", seen)
                 online = StatusPayload.model_validate_json(_payload(await sub.messages.get()))
                 assert online.state == "online"
-                await _notifications_until(notify, "WATCHDOG=1", seen)
+                await notifications_until(notify, "WATCHDOG=1", seen)
                 workers = _solver_workers(proc.pid)
                 assert len(workers) == 1
                 proc.send_signal(signal.SIGTERM)
-                await _notifications_until(notify, "STOPPING=1", seen)
+                await notifications_until(notify, "STOPPING=1", seen)
                 assert await proc.wait() == 0
                 offline = StatusPayload.model_validate_json(_payload(await sub.messages.get()))
                 for worker in workers:  # stopped by the service, not left behind
@@ -178,22 +169,13 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
     assert b"Traceback" not in await proc.stderr.read()
 
 
-async def _pings_within(sock: socket.socket, seconds: float) -> int:
-    """WATCHDOG=1 notifications received on ``sock`` within the next ``seconds``."""
-    seen: list[str] = []
-    with contextlib.suppress(TimeoutError):
-        async with asyncio.timeout(seconds):
-            await _notifications_until(sock, "never sent", seen)
-    return seen.count("WATCHDOG=1")
-
-
 async def test_the_watchdog_waits_out_the_batch_timeout_before_it_is_withheld(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     """A solver busy with one batch keeps the watchdog fed while the service can still
     replace it itself (`batch_timeout_s`), and starves it once that time and one more
     watchdog interval have passed: then only systemd can help."""
-    notify = _notify_socket(tmp_path)
+    notify = notify_socket(tmp_path)
     monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
     monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
     monkeypatch.delenv("WATCHDOG_PID", raising=False)
@@ -207,15 +189,15 @@ async def test_the_watchdog_waits_out_the_batch_timeout_before_it_is_withheld(
     watchdog = asyncio.create_task(service._watchdog())
     solving = None
     try:
-        assert await _pings_within(notify, 0.5) >= 2  # idle: fed
+        assert await watchdog_pings_within(notify, 0.5) >= 2  # idle: fed
         solving = asyncio.create_task(stalled.solve([]))
         await stalled.first_batch.wait()
-        assert await _pings_within(notify, 0.5) >= 2  # within the batch timeout: fed
-        await _pings_within(notify, 0.5)  # the timeout and one interval pass
-        assert await _pings_within(notify, 0.5) == 0  # then withheld
+        assert await watchdog_pings_within(notify, 0.5) >= 2  # within the batch timeout: fed
+        await watchdog_pings_within(notify, 0.5)  # the timeout and one interval pass
+        assert await watchdog_pings_within(notify, 0.5) == 0  # then withheld
         stalled.resume.set()
         await solving
-        assert await _pings_within(notify, 0.5) >= 2  # the batch ended: fed again
+        assert await watchdog_pings_within(notify, 0.5) >= 2  # the batch ended: fed again
     finally:
         if solving is not None:
             solving.cancel()
@@ -244,7 +226,7 @@ async def test_the_solver_worker_does_not_outlive_a_killed_service(
     mosquitto: MosquittoBroker, tmp_path: Path
 ) -> None:
     """SIGKILL leaves the service no chance to stop its worker: the closed pipe must."""
-    notify = _notify_socket(tmp_path)
+    notify = notify_socket(tmp_path)
     env = os.environ | {
         "WMPS_MQTT__PORT": str(mosquitto.port),
         "WMPS_INPUTS": json.dumps([{"kind": "udp", "bind": f"127.0.0.1:{free_udp_port()}"}]),
@@ -255,7 +237,7 @@ async def test_the_solver_worker_does_not_outlive_a_killed_service(
     )  # fmt: skip
     try:
         async with asyncio.timeout(WAIT_S):
-            await _notifications_until(notify, "READY=1", [])
+            await notifications_until(notify, "READY=1", [])
             workers = _solver_workers(proc.pid)
             assert len(workers) == 1  # [solver] workers = 1 by default
             proc.kill()
@@ -282,8 +264,13 @@ def _payload(message: object) -> bytes:
     ],
 )
 def test_run_with_a_bad_configuration_exits_2_naming_the_key(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str], patch: str, key_path: str
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+    patch: str,
+    key_path: str,
 ) -> None:
+    notify = _systemd_listening(tmp_path, monkeypatch)
     text = DEPLOY_CONFIG.read_text()
     if patch.startswith("[mqtt]"):
         text = text.replace("qos = 1 ", "qos = 3 ")
@@ -296,26 +283,44 @@ def test_run_with_a_bad_configuration_exits_2_naming_the_key(
     assert str(bad) in err
     assert key_path in err
     assert "Traceback" not in err
+    assert pending(notify) == []  # exited before READY=1: systemd sees a failed start
+    notify.close()
 
 
-def test_run_with_an_input_that_cannot_open_exits_1(
-    tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
+def _systemd_listening(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> socket.socket:
+    """Run under a stand-in systemd: its notification socket bound, the watchdog set."""
+    notify = notify_socket(tmp_path)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    return notify
+
+
+@pytest.mark.parametrize("kind", ["udp port taken", "serial device missing"])
+def test_run_with_an_input_that_cannot_open_exits_1_before_ready(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+    kind: str,
+) -> None:  # fmt: skip
+    notify = _systemd_listening(tmp_path, monkeypatch)
     taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     taken.bind(("127.0.0.1", 0))
     try:
         port = taken.getsockname()[1]
-        text = DEPLOY_CONFIG.read_text().replace(
-            'bind = "0.0.0.0:5005"', f'bind = "127.0.0.1:{port}"'
-        )
-        config = tmp_path / "taken.toml"
-        config.write_text(text)
-        assert cli_main(["run", "--config", str(config)]) == 1
+        if kind == "udp port taken":
+            inputs, named = [{"kind": "udp", "bind": f"127.0.0.1:{port}"}], str(port)
+        else:
+            device = str(tmp_path / "ttyUSB7")  # no such device
+            inputs, named = [{"kind": "serial", "port": device}], device
+        monkeypatch.setenv("WMPS_INPUTS", json.dumps(inputs))
+        assert cli_main(["run", "--config", str(DEPLOY_CONFIG)]) == 1
     finally:
         taken.close()
     err = capsys.readouterr().err
-    assert str(port) in err
+    assert named in err
     assert "Traceback" not in err
+    assert len(err.strip().splitlines()) == 1  # one clear line
+    assert pending(notify) == []  # exited before READY=1
+    notify.close()
 
 
 HEALTH_S = 0.5
