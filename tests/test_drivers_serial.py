@@ -155,6 +155,33 @@ async def test_device_disappears_and_returns_at_the_same_path(
     assert (len(losses), len(recoveries)) == (1, 1)
 
 
+async def test_a_device_node_that_vanishes_without_a_hangup_is_noticed(
+    serial_on: SerialTransport, device: tuple[Path, list[Pty]], caplog: pytest.LogCaptureFixture
+) -> None:
+    """The node goes (udev removed it) while the open fd reports nothing, no error and no
+    hang-up: the liveness check must see the path gone, close the old fd and reconnect."""
+    caplog.set_level(logging.INFO, logger="drivers.serial")
+    link, ptys = device
+    ptys[0].write(b"".join(frames(4, 0, 3)))
+    assert len(await receive(serial_on, 3)) == 3
+    link.unlink()  # the pty stays open: its fd never signals anything
+    async with asyncio.timeout(TIMEOUT_S):
+        await serial_on.wait_state(LinkState.BACKOFF, LinkState.CONNECTING)
+    assert _open_fds_on(ptys[0].slave_name) == 0  # the silent fd was closed, not leaked
+    losses = [r.getMessage() for r in caplog.records if "link lost" in r.getMessage()]
+    assert len(losses) == 1
+    assert "device disappeared" in losses[0]
+
+    ptys.append(Pty())
+    link.symlink_to(ptys[1].slave_name)
+    async with asyncio.timeout(TIMEOUT_S):
+        await serial_on.wait_state(LinkState.OPEN)
+    ptys[1].write(b"".join(frames(4, 3, 2)))
+    got = await receive(serial_on, 2)
+    assert [m.revolution for m in got] == [3, 4]  # type: ignore[union-attr]
+    assert (serial_on.losses, serial_on.connects) == (1, 2)
+
+
 async def test_missing_device_at_start_is_a_clear_error(tmp_path: Path) -> None:
     transport = SerialTransport(str(tmp_path / "nothing"))
     with pytest.raises(TransportError, match="cannot open"):
