@@ -15,16 +15,38 @@ delta_d (condition ~2e7 scaled, ~1e10 raw): measured noise then masks the
 near-singularity in the condition number while the linear start is still wrong,
 hence the structural test.
 The covariance is this estimator's own (first-order, penalty included).
+
+Two checks the paper does not state keep a wrong minimum from being published.
+Eq. 10 holds for a reflection (det -1) as well as for a rotation, and with
+receivers close to one plane of the object frame (the seed target's 1, 2, 4
+and 6 lie in z_o = 0) the linear start often lies nearer the reflection, where
+the minimisation then ends: 60 of 200 noisy cycles of those four receivers did,
+each 85-180 degrees off, fitting its planes to 100-290 mm. The minimisation is
+then restarted from the nearest rotation (which found the true pose in all 60),
+and a fit that still is a reflection is refused. And the plane residuals must
+be consistent with the noise model (the chi2 gate of the other estimators):
+the method's own covariance says nothing about a fit that missed.
 """
 
 from __future__ import annotations
 
 import numpy as np
-from scipy.optimize import least_squares
+from scipy.optimize import OptimizeResult, least_squares
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.solvers.common import collinear_reason, pose_on_rows, project_to_so3
-from wmps_acq.solvers.model import MAX_CONDITION, lever
+from wmps_acq.solvers.common import (
+    collinear_reason,
+    plane_residuals,
+    pose_on_rows,
+    project_to_so3,
+)
+from wmps_acq.solvers.model import (
+    MAX_CONDITION,
+    VARIANCE_ALLOWANCE,
+    chi2_gate,
+    lever,
+    sigma_mm,
+)
 from wmps_acq.solvers.result import Insufficient, PoseSolution
 from wmps_acq.solvers.sensitivity import estimator_covariance
 from wmps_acq.solvers.six_point_linear import eq9_system, linear_pose
@@ -62,9 +84,15 @@ def solve_six_point(
     reason = collinear_reason(receivers_obj_mm, np.unique(planes.receiver))
     if reason is not None:
         return Insufficient(METHOD, reason)
+    if len(planes) < 12:
+        return Insufficient(METHOD, f"{len(planes)} plane(s): Eq. 9 needs >= 12 for 12 unknowns")
     lin = linear_pose(planes, receivers_obj_mm)
     if lin is None:
-        return Insufficient(METHOD, f"{len(planes)} plane(s): Eq. 9 needs >= 12 for 12 unknowns")
+        return Insufficient(
+            METHOD,
+            "Eq. 9 has a column of zeros: the receivers used share a zero coordinate in the "
+            "object frame (e.g. all at z_o = 0), so a column of the rotation is not observed",
+        )
     R_lin, T_lin, condition = lin
     if np.unique(planes.transmitter).size < 2 or not condition <= max_condition:
         return Insufficient(
@@ -85,14 +113,31 @@ def solve_six_point(
         J[n:, :9] = root_m * _defects_jacobian(x[:9].reshape(3, 3))
         return J
 
-    x0 = np.concatenate([R_lin.ravel(), T_lin])
-    fit = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+    def minimise(R0: FloatArray, T0: FloatArray) -> OptimizeResult:
+        x0 = np.concatenate([R0.ravel(), T0])
+        return least_squares(fun, x0, jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
+
+    fit = minimise(R_lin, T_lin)
     Rm = fit.x[:9].reshape(3, 3)
     R = project_to_so3(Rm)
+    if fit.success and R is not None and np.linalg.det(Rm) < 0:  # a reflection: try again
+        fit = minimise(R, fit.x[9:])
+        Rm = fit.x[:9].reshape(3, 3)
+        R = project_to_so3(Rm)
     if not fit.success or R is None:
         return Insufficient(METHOD, f"Levenberg-Marquardt did not converge: {fit.message}")
+    if np.linalg.det(Rm) < 0:
+        return Insufficient(METHOD, "the fit of Eqs. 9-11 is a reflection (det -1), no rotation")
     T = fit.x[9:]
     p_rows = receivers_obj_mm[planes.receiver]
+    z = plane_residuals(planes, receivers_obj_mm, R, T) / sigma_mm(planes, p_rows @ R.T + T)
+    chi2, gate = float(z @ z), chi2_gate(n - 6) * VARIANCE_ALLOWANCE
+    if not chi2 <= gate:
+        return Insufficient(
+            METHOD,
+            f"residuals inconsistent with the noise model (chi2 {chi2:.3g} for {n - 6} "
+            f"degrees of freedom, gate {gate:.3g}): a wrong minimum or a bad crossing",
+        )
     cov12 = estimator_covariance(
         jac(fit.x), n, lever(planes, p_rows @ Rm.T + T), planes.sigma_theta_rad
     )
