@@ -25,13 +25,14 @@ THREAD_JOIN_S = 5.0
 
 @pytest.fixture(autouse=True)
 def no_lingering_threads() -> Iterator[None]:
-    """Fail any test that leaves a thread of its own running behind it."""
+    """Fail any test that leaves a thread of its own running behind it (daemon or not:
+    the project's own helper threads are daemons, and a leak of one must show)."""
     before = set(threading.enumerate())
     yield
     left = [t for t in threading.enumerate() if t not in before and t.is_alive()]
     for thread in left:
         thread.join(THREAD_JOIN_S)
-    alive = [t.name for t in left if t.is_alive() and not t.daemon]
+    alive = [t.name for t in left if t.is_alive()]
     assert not alive, f"test left threads running: {alive}"
 
 
@@ -52,12 +53,24 @@ def mosquitto(tmp_path: Path) -> Iterator[MosquittoBroker]:
         broker.kill()
 
 
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Every async test runs with `no_lingering_tasks`, named in its fixture closure at
+    collection right after the thread check, where ``usefixtures`` would put it: set up
+    before the test's own fixtures, it is torn down after them (so a publisher fixture's
+    tasks are gone before it looks), and its event loop before the thread check (whose
+    join would otherwise wait on the loop's executor)."""
+    for item in items:
+        if not (isinstance(item, pytest.Function) and asyncio.iscoroutinefunction(item.obj)):
+            continue
+        names = item.fixturenames
+        if "no_lingering_tasks" not in names:
+            names.insert(names.index("no_lingering_threads") + 1, "no_lingering_tasks")
+
+
 @pytest.fixture
 async def no_lingering_tasks() -> AsyncIterator[None]:
-    """Fail an async test that leaves asyncio tasks of its own running behind it.
-
-    Opt in with ``pytestmark = pytest.mark.usefixtures("no_lingering_tasks")``.
-    """
+    """Fail an async test that leaves asyncio tasks of its own running behind it
+    (applied to every async test by `pytest_collection_modifyitems`)."""
     before = asyncio.all_tasks()
     yield
     await asyncio.sleep(0)  # one loop pass: cancellations already requested complete

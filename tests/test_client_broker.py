@@ -15,7 +15,6 @@ from typing import TypeVar
 
 import aiomqtt
 import numpy as np
-import pytest
 
 from tests.broker import MosquittoBroker
 from wmps_acq.client import Delivery, Event, Gap, NewRun, WmpsClient
@@ -25,7 +24,6 @@ from wmps_acq.publish.topics import Topics
 #: Bound on every wait for messages (s): the broker is local, so this only trips on bugs.
 WAIT_S = 5.0
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
 
 PREFIX = "test/cell"
 TOPICS = Topics(PREFIX)

@@ -6,15 +6,12 @@ import asyncio
 import re
 from pathlib import Path
 
-import pytest
-
 from tests.broker import MosquittoBroker
 from tests.test_client_broker import PREFIX, crafted_pose
 from tests.test_monitor_broker import publish_until_done, run_process
 
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "subscribe_poses.py"
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
 
 
 async def test_example_prints_the_published_poses(mosquitto: MosquittoBroker) -> None:

@@ -7,14 +7,10 @@ monitor reads (`wmps_acq.publish.tls_context`).
 
 from __future__ import annotations
 
-import pytest
-
 from tests.test_client_broker import PREFIX, connected, poses, publish, take
 from tests.test_publish_tls import USER, TlsBroker, tls_broker, tls_config
 from wmps_acq.client import WmpsClient
 from wmps_acq.publish import tls_context
-
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
 
 __all__ = ["tls_broker"]  # the fixture, used by name
 

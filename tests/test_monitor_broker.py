@@ -13,7 +13,6 @@ from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 import aiomqtt
-import pytest
 
 from simulator.emulator import Emulator
 from simulator.outputs import UdpSink
@@ -46,7 +45,6 @@ from wmps_acq.service.runner import Service
 
 Frames = asyncio.Queue[str]
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
 
 
 def monitor_args(*argv: str) -> tuple[WmpsClient, LiveView]:

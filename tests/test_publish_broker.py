@@ -9,11 +9,8 @@ from __future__ import annotations
 import asyncio
 
 import aiomqtt
-import pytest
 
 from tests.broker import MosquittoBroker
-
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
 
 #: Upper bound for any single wait on the broker (s).
 WAIT_S = 5.0

@@ -28,8 +28,6 @@ from wmps_acq.payloads import HealthPayload, PosePayload, StatusPayload, new_run
 from wmps_acq.publish import MqttPublisher, Topics
 from wmps_acq.publish.connection import make_client, paho_log
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
-
 #: Bound on every wait for a message (s); the broker is local, so this only trips on bugs.
 WAIT_S = 5.0
 

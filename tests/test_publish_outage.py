@@ -23,8 +23,6 @@ from tests.test_publish_mqtt import mqtt_config, pose, status_of
 from wmps_acq.payloads import PosePayload, new_run_id
 from wmps_acq.publish import MqttPublisher, Topics
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
-
 #: Poses enqueued before the kill, during the outage and after the restart.
 N_BEFORE, N_DURING, N_AFTER = 150, 300, 150
 

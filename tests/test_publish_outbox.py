@@ -10,8 +10,6 @@ from hypothesis import strategies as st
 
 from wmps_acq.publish import Backoff, Outbox, OutgoingMessage
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
-
 
 def msg(i: int, topic: str = "p/objects/a/pose") -> OutgoingMessage:
     return OutgoingMessage(topic, str(i).encode(), qos=1)

@@ -24,8 +24,6 @@ from wmps_acq.demo.broker import find_mosquitto, free_tcp_port
 from wmps_acq.payloads import new_run_id
 from wmps_acq.publish import MqttPublisher, Topics
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
-
 #: The only name in the server certificate: connecting to 127.0.0.1 mismatches it.
 SERVER_NAME = "broker.test"
 USER, PASSWORD = "wmps", "s3cret pass"

@@ -37,8 +37,6 @@ from tests.service_harness import (
 from wmps_acq.service.faults import StageFaults
 from wmps_acq.service.runner import Service
 
-pytestmark = pytest.mark.usefixtures("no_lingering_tasks")
-
 PLAYED_S = 2.0
 #: The configuration needs an input; the tests hand the service virtual transports instead.
 UNUSED_INPUT = [{"kind": "udp", "bind": "127.0.0.1:0"}]
