@@ -14,8 +14,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from drivers.virtual import VirtualTransport
 from simulator.emulator import Emulator
-from simulator.outputs import UdpSink
+from simulator.outputs import UdpSink, VirtualSink
+from simulator.runner import send
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
 from tests.notify_socket import (
@@ -167,6 +169,44 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
     assert seen.index("READY=1") < seen.index("WATCHDOG=1") < seen.index("STOPPING=1")
     assert proc.stderr is not None
     assert b"Traceback" not in await proc.stderr.read()
+
+
+async def test_the_watchdog_is_withheld_while_a_hung_broker_takes_nothing(
+    mosquitto: MosquittoBroker, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The broker stopped (SIGSTOP): the connection stays up, no QoS 1 publish is
+    acknowledged, poses pile up in the outbox: no WATCHDOG=1 until it moves again."""
+    notify = notify_socket(tmp_path)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    emulator = Emulator(scenario)
+    config = service_config(
+        scenario, mosquitto, [{"kind": "udp", "bind": "127.0.0.1:0"}], workers=0,
+        mqtt={"host": mosquitto.host, "port": mosquitto.port, "qos": 1, "keepalive_s": 60},
+    )  # fmt: skip
+    service = Service(config, transports=[VirtualTransport("watchdog-outbox")])
+    datagrams = list(emulator.datagrams(2.5))  # computed first: it would hold up the loop
+    try:
+        async with running(service):
+            playing = asyncio.create_task(send(datagrams, [VirtualSink("watchdog-outbox")]))
+            try:
+                assert await watchdog_pings_within(notify, 0.4) >= 2  # poses flow: fed
+                mosquitto.pause()
+                try:
+                    await watchdog_pings_within(notify, 0.3)  # one interval to notice
+                    assert await watchdog_pings_within(notify, 0.5) == 0  # withheld
+                    stats = service.publisher.stats()
+                    assert stats.connected
+                    assert stats.outbox_depth > 0
+                finally:
+                    mosquitto.resume()
+                assert await watchdog_pings_within(notify, 0.5) >= 2  # moving again: fed
+            finally:
+                playing.cancel()
+    finally:
+        notify.close()
 
 
 async def test_the_watchdog_waits_out_the_batch_timeout_before_it_is_withheld(
