@@ -28,9 +28,11 @@ def test_hot_path_matches_least_squares_reference(pattern: str) -> None:
     for _ in range(3):
         planes = noisy_planes(SETUP.array, POINTS, vis, SIGMA, rng, noise_factor=5.0)
         R, T, R_ref, T_ref = fit_near_truth(planes, rng)
-        # The same weighted problem: agreement far below the 1-sigma (0.01-0.4 mm, >2e-5 rad)
+        # The same weighted problem: agreement far below the 1-sigma (0.01-0.4 mm, >2e-5 rad).
+        # four_by_one's 8 planes leave a flat minimum: with scipy 1.17.1 its second draw
+        # agrees to 4.3e-7 mm and 3.6e-9 rad (both fits at the same chi2 to 10 digits).
         assert np.linalg.norm(T - T_ref) < 1e-6
-        assert Rotation.from_matrix(R @ R_ref.T).magnitude() < 1e-9
+        assert Rotation.from_matrix(R @ R_ref.T).magnitude() < 1e-8
         np.testing.assert_allclose(R @ R.T, np.eye(3), atol=1e-13)
 
 
