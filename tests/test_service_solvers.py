@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import asyncio
 import copy
+import logging
 import os
 import signal
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -20,6 +22,7 @@ from simulator.emulator import Emulator
 from simulator.outputs import UdpSink
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
+from tests.notify_socket import notifications_until, notify_socket, watchdog_pings_within
 from tests.service_harness import (
     SCENARIOS,
     StalledSolver,
@@ -37,6 +40,7 @@ from wmps_acq.config import ServiceConfig, load_config
 from wmps_acq.demo.run import demo_config
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.errors import SolverError
+from wmps_acq.service import runner
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.runner import SOLVE_BATCH_LIMIT, SOLVE_QUEUE_LIMIT, Service
 from wmps_acq.service.solving import (
@@ -136,6 +140,94 @@ async def test_a_dead_or_hung_solver_worker_is_replaced_and_poses_go_on(
         dpos, _ = pose_errors(pose, R_true, T_true)
         assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
     # the new worker numbers on: every seq of the run once, in order (QoS 0, one session)
+    seqs = [p["seq"] for p in before + after]
+    assert seqs == sorted(set(seqs))
+
+
+async def test_a_replacement_that_cannot_start_is_retried_and_withholds_the_watchdog(
+    mosquitto: MosquittoBroker,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """The worker killed while no new one can start (its interpreter gone: what a fork
+    the kernel refuses looks like too): the service stays up, counts each failed start,
+    logs the kind once, withholds the watchdog, and poses resume once a start works."""
+    notify = notify_socket(tmp_path)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
+    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    monkeypatch.setattr(runner, "RESTART_BACKOFF_S", 0.1)
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    emulator = Emulator(scenario)
+    truth = emulator.truth
+    port = free_udp_port()
+    service = Service(
+        service_config(scenario, mosquitto, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}])
+    )
+    solver = service.solvers[0]
+    assert isinstance(solver, ProcessSolver)
+    failed_twice = asyncio.Event()
+    record = service.faults.record
+
+    def recording(stage: str, what: str, exc: Exception) -> None:
+        record(stage, what, exc)
+        if service.faults.by_stage["solver-0 restart"] >= 2:
+            failed_twice.set()
+
+    monkeypatch.setattr(service.faults, "record", recording)
+    try:
+        async with (
+            Subscriber(mosquitto, ["wmps/objects/+/pose"], client_id="no-restart") as sub,
+            running(service),
+        ):
+            sink = await UdpSink("127.0.0.1", port).open([p.id for p in scenario.processors])
+            playing = asyncio.create_task(play(emulator, [sink], seconds=6.0))
+            try:
+                before = await _first_poses(sub, 3)
+                assert await watchdog_pings_within(notify, 0.3) >= 2
+                first_pid = solver.pid
+                assert first_pid is not None
+                with caplog.at_level(logging.WARNING, logger="wmps_acq.service"):
+                    with monkeypatch.context() as patch:
+                        patch.setattr(sys, "executable", str(tmp_path / "no-such-python"))
+                        os.kill(first_pid, signal.SIGKILL)
+                        async with asyncio.timeout(10):
+                            await failed_twice.wait()
+                        assert service.unreplaced_solvers == {solver.name}
+                        await watchdog_pings_within(notify, 0.2)  # one interval to notice
+                        assert await watchdog_pings_within(notify, 0.4) == 0
+                    restart_logs = [r for r in caplog.records if "restart" in str(r.args)]
+                    assert len(restart_logs) == 1  # logged once, however many failures
+                    assert isinstance(restart_logs[0].exc_info[1], FileNotFoundError)  # type: ignore[index]
+                    async with asyncio.timeout(10):  # fed again once a worker runs
+                        await notifications_until(notify, "WATCHDOG=1", [])
+                    assert await watchdog_pings_within(notify, 0.5) >= 2
+                    # the watchdog's state is logged as it changes, not every interval
+                    messages = [r.getMessage() for r in caplog.records]
+                    assert messages.count(f"watchdog withheld: {solver.name} not replaced") == 1
+                    assert "watchdog fed again" in messages
+                await playing
+            finally:
+                playing.cancel()
+                sink.close()
+            after = await poses_until(sub, truth.clock(1).seconds(5.9))
+            health = service.health()
+            replaced_pid = solver.pid
+    finally:
+        notify.close()
+    assert replaced_pid not in (None, first_pid)
+    assert solver.restarts == 1  # the failed starts are not restarts
+    assert service.unreplaced_solvers == set()
+    by_stage = health.engine["stage_errors_by_stage"]
+    assert isinstance(by_stage, dict)
+    assert by_stage["solver-0 restart"] == service.faults.by_stage["solver-0 restart"] >= 2
+    late = [p for p in after if truth.clock(1).true_time(p["t"]) > 4.5]
+    assert late  # the new worker's poses (the first died at ~0.2 s), right against the truth
+    for pose in late:
+        R_true, T_true = truth.pose_at("target", truth.clock(1).true_time(pose["t"]))
+        dpos, _ = pose_errors(pose, R_true, T_true)
+        assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
     seqs = [p["seq"] for p in before + after]
     assert seqs == sorted(set(seqs))
 

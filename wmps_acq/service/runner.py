@@ -60,8 +60,11 @@ SOLVE_QUEUE_LIMIT = 4096
 #: and each batch's own cost (a round trip, a first cycle solved with cold caches) is then
 #: shared by enough cycles not to matter.
 SOLVE_BATCH_LIMIT = 64
-#: Pause before another attempt to replace a solver worker that could not be started.
+#: Pause before another attempt to replace a solver worker that could not be started,
+#: doubled after each failed attempt up to `RESTART_BACKOFF_MAX_S` (a fork the kernel
+#: refuses, or an interpreter gone with a package upgrade, is not repaired in a second).
 RESTART_BACKOFF_S = 1.0
+RESTART_BACKOFF_MAX_S = 30.0
 #: The deadline ticker runs this many times per assembler deadline.
 TICKS_PER_DEADLINE = 4
 
@@ -103,6 +106,8 @@ class Service:
         self.faults = StageFaults()
         #: Names of the inputs whose transport stopped delivering (ended or failed).
         self.ended_inputs: set[str] = set()
+        #: Solver workers that died and whose replacement has failed to start so far.
+        self.unreplaced_solvers: set[str] = set()
         stated = config.solver.period_jitter_ppm
         #: None with "auto": the solvers take the measured jitter, nothing to check
         self._jitter_check = None if stated == "auto" else PeriodJitterCheck(stated)
@@ -213,7 +218,7 @@ class Service:
             except SolverError as exc:  # counted and logged; the next batch is solved as usual
                 self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
                 if isinstance(solver, ProcessSolver) and solver.broken:
-                    await self._replace(solver, len(batch))
+                    await self._replace(solver, stage, len(batch))
                 continue
             except Exception as exc:  # a bug: the batch is lost (and counted), not the service
                 self.queue_drops["solver"] += len(batch)
@@ -225,17 +230,37 @@ class Service:
             except Exception as exc:
                 self.faults.record("publish", "queueing a batch's payloads failed", exc)
 
-    async def _replace(self, solver: ProcessSolver, lost_cycles: int) -> None:
-        """A worker died mid-batch: count its batch as dropped and start a new one."""
+    async def _replace(self, solver: ProcessSolver, stage: str, lost_cycles: int) -> None:
+        """A worker died or hung mid-batch: count its batch as dropped and start a new one.
+
+        A start that fails (any exception: a `SolverError`, or an `OSError` of the fork)
+        is counted under ``"<stage> restart"``, logged once per kind, and tried again
+        after a backoff that doubles; until one succeeds the watchdog is withheld (a
+        restart of the whole service may repair what this one cannot), while the cycles
+        queued for the worker wait, bounded (`SOLVE_QUEUE_LIMIT`, the oldest dropped and
+        counted).
+        """
         self.queue_drops["solver"] += lost_cycles
+        backoff_s = RESTART_BACKOFF_S
+        failures = 0
         while True:
             try:
                 await solver.restart()
-            except SolverError:
-                log.exception("solver worker could not be restarted; retrying")
-                await asyncio.sleep(RESTART_BACKOFF_S)
+            except Exception as exc:
+                failures += 1
+                self.unreplaced_solvers.add(solver.name)
+                self.faults.record(
+                    f"{stage} restart", "the solver worker could not be started (retrying)", exc
+                )
+                await asyncio.sleep(backoff_s)
+                backoff_s = min(2.0 * backoff_s, RESTART_BACKOFF_MAX_S)
                 continue
-            log.warning("solver worker %s replaced (tracking restarts)", solver.name)
+            self.unreplaced_solvers.discard(solver.name)
+            log.warning(
+                "solver worker %s replaced after %d failed start(s) (tracking restarts)",
+                solver.name,
+                failures,
+            )
             return
 
     @property
@@ -287,13 +312,15 @@ class Service:
         none delivered), or while a batch has been solving for longer than ``[solver]
         batch_timeout_s`` plus one interval: a worker process that long over a batch is
         replaced by the service itself (`ProcessSolver.solve`), so only a solver thread,
-        or a replacement that failed, makes systemd restart the service.
+        or a replacement that failed to start (`_replace`), makes systemd restart the
+        service.
         """
         interval = watchdog_interval_s()
         if interval is None:
             return
         hung_after_s = self.config.solver.batch_timeout_s + interval
         last_published = self.publisher.stats().published
+        withheld_for: list[str] = []
         while True:
             await asyncio.sleep(interval)
             stats = self.publisher.stats()
@@ -306,12 +333,17 @@ class Service:
                 for s in self.solvers
             )
             last_published = stats.published
-            if stuck_outbox or stuck_solver or self.ended_inputs:
-                log.warning(
-                    "watchdog withheld: outbox stuck=%s solver stuck=%s inputs ended=%s",
-                    stuck_outbox,
-                    stuck_solver,
-                    sorted(self.ended_inputs),
-                )
-                continue
-            self._notifier.watchdog()
+            reasons = [
+                *(["the outbox is stuck"] if stuck_outbox else []),
+                *(["a solve hangs"] if stuck_solver else []),
+                *(f"input {name} ended" for name in sorted(self.ended_inputs)),
+                *(f"{name} not replaced" for name in sorted(self.unreplaced_solvers)),
+            ]
+            if reasons != withheld_for:  # logged when it changes, not every interval
+                if reasons:
+                    log.warning("watchdog withheld: %s", "; ".join(reasons))
+                else:
+                    log.warning("watchdog fed again")
+                withheld_for = reasons
+            if not reasons:
+                self._notifier.watchdog()

@@ -273,12 +273,15 @@ class ProcessSolver:
 
     async def restart(self) -> None:
         """Replace a worker that died, or hangs, by a new one. It is killed first: a hung
-        worker would not read a stop message, nor exit by itself."""
-        code = await self._shutdown(kill=True)
-        log.warning("%s: the worker ended (%s); starting a new one", self.name, _exit(code))
-        self._state.restarts += 1
-        self._ended_stats, self._state.stats = self.stats(), EngineStats()
+        worker would not read a stop message, nor exit by itself. Called again after a
+        start that failed, it only tries the start again; `restarts` counts the ones
+        that succeeded."""
+        if self._process is not None:
+            code = await self._shutdown(kill=True)
+            log.warning("%s: the worker ended (%s); starting a new one", self.name, _exit(code))
+            self._ended_stats, self._state.stats = self.stats(), EngineStats()
         await self.start()
+        self._state.restarts += 1
 
     async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
         """Solve one batch; a worker that has not answered within ``[solver]
