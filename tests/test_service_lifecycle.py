@@ -336,8 +336,10 @@ def _systemd_listening(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> socke
     return notify
 
 
-@pytest.mark.parametrize("kind", ["udp port taken", "serial device missing"])
-def test_run_with_an_input_that_cannot_open_exits_1_before_ready(
+@pytest.mark.parametrize(
+    "kind", ["udp port taken", "serial device missing", "solver worker cannot start"]
+)
+def test_run_that_cannot_open_an_input_or_start_a_worker_exits_1_before_ready(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
     kind: str,
 ) -> None:  # fmt: skip
@@ -348,9 +350,13 @@ def test_run_with_an_input_that_cannot_open_exits_1_before_ready(
         port = taken.getsockname()[1]
         if kind == "udp port taken":
             inputs, named = [{"kind": "udp", "bind": f"127.0.0.1:{port}"}], str(port)
-        else:
+        elif kind == "serial device missing":
             device = str(tmp_path / "ttyUSB7")  # no such device
             inputs, named = [{"kind": "serial", "port": device}], device
+        else:  # what a fork the kernel refuses, or an interpreter removed, looks like
+            named = str(tmp_path / "no-such-python")
+            monkeypatch.setattr(sys, "executable", named)
+            inputs = [{"kind": "udp", "bind": "127.0.0.1:0"}]
         monkeypatch.setenv("WMPS_INPUTS", json.dumps(inputs))
         assert cli_main(["run", "--config", str(DEPLOY_CONFIG)]) == 1
     finally:

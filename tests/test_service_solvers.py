@@ -199,7 +199,9 @@ async def test_a_replacement_that_cannot_start_is_retried_and_withholds_the_watc
                         assert await watchdog_pings_within(notify, 0.4) == 0
                     restart_logs = [r for r in caplog.records if "restart" in str(r.args)]
                     assert len(restart_logs) == 1  # logged once, however many failures
-                    assert isinstance(restart_logs[0].exc_info[1], FileNotFoundError)  # type: ignore[index]
+                    error = restart_logs[0].exc_info[1]  # type: ignore[index]
+                    assert isinstance(error, SolverError)
+                    assert isinstance(error.__cause__, FileNotFoundError)
                     async with asyncio.timeout(10):  # fed again once a worker runs
                         await notifications_until(notify, "WATCHDOG=1", [])
                     assert await watchdog_pings_within(notify, 0.5) >= 2

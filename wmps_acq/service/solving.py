@@ -255,6 +255,9 @@ class ProcessSolver:
                     sys.executable, "-m", "wmps_acq.service.solver_worker", str(child.fileno()),
                     pass_fds=(child.fileno(),), stdin=asyncio.subprocess.DEVNULL,
                 )  # fmt: skip
+        except OSError as exc:  # the fork refused (EAGAIN, ENOMEM), the interpreter gone
+            parent.close()
+            raise SolverError(f"{self.name}: cannot start a worker process: {exc}") from exc
         except BaseException:
             parent.close()
             raise
