@@ -207,6 +207,19 @@ def test_a_list_variable_that_is_no_json_array_is_an_error(
     assert "Traceback" not in err
 
 
+@pytest.mark.parametrize("name", ["WMPS_MQTT", "WMPS_SOLVER", "WMPS_ASSEMBLER", "WMPS_TRACKING"])
+def test_a_table_variable_set_to_null_is_an_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, name: str
+) -> None:
+    """JSON null would otherwise set nothing (pydantic-settings drops it) and pass."""
+    monkeypatch.setenv(name, "null")
+    path = write_config(tmp_path, base_text())
+    key = name.removeprefix("WMPS_").lower()
+    assert problems_of(path) == [
+        (key, f"{name}: expected a table, as a JSON object {{...}}, got null")
+    ]
+
+
 def test_a_refused_list_variable_is_not_blamed_for_the_files_list(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:

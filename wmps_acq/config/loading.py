@@ -126,14 +126,30 @@ def _environment() -> tuple[dict[str, Any], dict[str, Loc], list[Problem]]:
         if key in values and not isinstance(values[key], list):
             del values[key]
     for name, loc in list(env_vars.items()):
-        if loc[0] in _LISTS and loc[0] not in values:  # a JSON null is dropped, so absent
-            del env_vars[name]  # it set nothing: no problem of the file's list is its
-            if len(loc) == 1:
-                got = _json_kind(name)
-                message = f"{name}: expected a list, as a JSON array [...], got {got}"
-                problems.append((str(loc[0]), message))
+        if loc[0] not in fields or _holds(values, loc):
+            continue
+        # A JSON null is dropped by pydantic-settings, so absent: the variable set nothing
+        # (no problem of the file's value is its), and it is an error, not ignored.
+        del env_vars[name]
+        if loc[0] in _LISTS and len(loc) == 1:
+            got = _json_kind(name)
+            message = f"{name}: expected a list, as a JSON array [...], got {got}"
+            problems.append((str(loc[0]), message))
+        elif loc[0] not in _LISTS:
+            message = f"{name}: expected a table, as a JSON object {{...}}, got null"
+            problems.append((format_loc(loc), message))
     _mark_text(values, env_vars.values())
     return values, env_vars, problems
+
+
+def _holds(values: Mapping[str, Any], loc: Loc) -> bool:
+    """Whether the nested ``values`` have an entry at key path ``loc``."""
+    table: Any = values
+    for part in loc:
+        if not isinstance(table, Mapping) or part not in table:
+            return False
+        table = table[part]
+    return True
 
 
 def _json_kind(name: str) -> str:
