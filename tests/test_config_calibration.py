@@ -94,6 +94,10 @@ def test_gauge_by_control_points_has_no_reference_transmitter(tmp_path: Path) ->
         ("id = 2", "id = 1", "transmitters", "duplicate transmitter id(s) [1]"),
         ("bar_positions = 150", "bar_positions = -1", "calibration.bar_positions", "greater"),
         ("id = 2", "id = 2\nspin = 3", "transmitters[1].spin", "unknown key"),
+        ("created = 2026-12-12T06:30:01.123456+00:00", "created = 5", "calibration.created",
+         "expected a TOML date-time, got 5"),
+        ("created = 2026-12-12T06:30:01.123456+00:00", 'created = "2026-12-12"',
+         "calibration.created", "expected a TOML date-time, got the string '2026-12-12'"),
     ],
 )
 def test_bad_calibration_file(tmp_path: Path, old: str, new: str, key: str, fragment: str) -> None:

@@ -25,7 +25,6 @@ with ``calibration = "PATH"``; `wmps_acq.config.loading` merges it.
 
 from __future__ import annotations
 
-import datetime as dt
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -38,6 +37,7 @@ from wmps_acq.config.fields import (
     Real,
     Rotation,
     Std3,
+    Timestamp,
     Vector3,
     check_unique,
 )
@@ -55,7 +55,7 @@ class CalibrationHeader(_Strict):
     """``[calibration]``: what produced the file, from which data, how well."""
 
     format: str = FORMAT
-    created: dt.datetime | dt.date
+    created: Timestamp
     software_version: str
     recording: str = Field(description="name of the recording the estimate used")
     bar_positions: Integer = Field(ge=0, description="number of scale-bar positions used")

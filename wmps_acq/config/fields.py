@@ -9,6 +9,7 @@ accepts exactly what the transmitter model accepts.
 
 from __future__ import annotations
 
+import datetime as dt
 import ipaddress
 import numbers
 import re
@@ -157,6 +158,12 @@ Real = Annotated[float, _typed("number_type", "a number", _is_number), Field(all
 Integer = Annotated[int, _typed("int_type", "an integer", _is_integer)]
 #: true or false (not a number or a string; environment text such as "false" is parsed).
 Flag = Annotated[bool, _typed("bool_type", "true or false", lambda v: isinstance(v, bool))]
+#: A TOML date-time or date (``created = 2026-12-12T06:30:00Z``), not a number or a string
+#: (pydantic's lax mode reads ``5`` as 1970-01-01T00:00:05 and ``"2026-12-12"`` as a date).
+Timestamp = Annotated[
+    dt.datetime | dt.date,
+    _typed("datetime_type", "a TOML date-time", lambda v: isinstance(v, dt.date)),
+]
 
 
 def _number_or_auto(value: Any) -> Any:
