@@ -162,8 +162,8 @@ class SeedExperiment:
             tangents=tangents,
             pivots=pivots,
             receiver=self.receiver[sel].astype(np.int64),
-            transmitter=k,
-            plane=plane.astype(np.int64),
+            transmitter=self.tx[sel].astype(np.int64),  # ids, as PlaneSet holds them
+            plane=plane.astype(np.int64) + 1,  # planes 1 and 2
             time_s=self.t_strobe[sel] + theta / (2 * np.pi) / 30.0,
             sigma_theta_rad=np.full(len(sel), self.sigma_rad),
         )
