@@ -12,12 +12,27 @@ import contextlib
 import socket
 from pathlib import Path
 
+import pytest
+
+#: The watchdog interval the tests run the service with: a WATCHDOG=1 every 0.1 s.
+WATCHDOG_USEC = "200000"
+
 
 def notify_socket(tmp_path: Path) -> socket.socket:
     """A bound, non-blocking datagram socket at ``tmp_path / "notify.sock"``."""
     sock = socket.socket(socket.AF_UNIX, socket.SOCK_DGRAM)
     sock.bind(str(tmp_path / "notify.sock"))
     sock.setblocking(False)
+    return sock
+
+
+def systemd_listening(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> socket.socket:
+    """Run the service as under systemd: `notify_socket` bound and named by
+    ``NOTIFY_SOCKET``, the watchdog set (`WATCHDOG_USEC`) for this process."""
+    sock = notify_socket(tmp_path)
+    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
+    monkeypatch.setenv("WATCHDOG_USEC", WATCHDOG_USEC)
+    monkeypatch.delenv("WATCHDOG_PID", raising=False)
     return sock
 
 

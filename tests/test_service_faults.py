@@ -25,7 +25,7 @@ from simulator.emulator import Emulator
 from simulator.outputs import VirtualSink
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
-from tests.notify_socket import notify_socket, watchdog_pings_within
+from tests.notify_socket import systemd_listening, watchdog_pings_within
 from tests.service_harness import (
     SCENARIOS,
     play,
@@ -204,10 +204,7 @@ async def test_an_input_that_fails_withholds_the_watchdog_and_the_others_go_on(
     """A transport that raised receives nothing more, which only a restart repairs:
     the watchdog is withheld (systemd restarts the service), while the poses from the
     other input keep coming until then."""
-    notify = notify_socket(tmp_path)
-    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
-    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
-    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    notify = systemd_listening(tmp_path, monkeypatch)
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
     emulator = Emulator(scenario)
     good, breaking = VirtualTransport("faults-good"), BreakingTransport("faults-broken")

@@ -24,6 +24,7 @@ from tests.notify_socket import (
     notifications_until,
     notify_socket,
     pending,
+    systemd_listening,
     watchdog_pings_within,
 )
 from tests.service_harness import (
@@ -176,10 +177,7 @@ async def test_the_watchdog_is_withheld_while_a_hung_broker_takes_nothing(
 ) -> None:
     """The broker stopped (SIGSTOP): the connection stays up, no QoS 1 publish is
     acknowledged, poses pile up in the outbox: no WATCHDOG=1 until it moves again."""
-    notify = notify_socket(tmp_path)
-    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
-    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
-    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    notify = systemd_listening(tmp_path, monkeypatch)
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
     emulator = Emulator(scenario)
     config = service_config(
@@ -215,10 +213,7 @@ async def test_the_watchdog_waits_out_the_batch_timeout_before_it_is_withheld(
     """A solver busy with one batch keeps the watchdog fed while the service can still
     replace it itself (`batch_timeout_s`), and starves it once that time and one more
     watchdog interval have passed: then only systemd can help."""
-    notify = notify_socket(tmp_path)
-    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
-    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
-    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    notify = systemd_listening(tmp_path, monkeypatch)
     config = load_config(DEPLOY_CONFIG)
     config = config.model_copy(update={"solver": config.solver.model_copy(
         update={"workers": 0, "batch_timeout_s": 0.6}
@@ -310,7 +305,7 @@ def test_run_with_a_bad_configuration_exits_2_naming_the_key(
     patch: str,
     key_path: str,
 ) -> None:
-    notify = _systemd_listening(tmp_path, monkeypatch)
+    notify = systemd_listening(tmp_path, monkeypatch)
     text = DEPLOY_CONFIG.read_text()
     if patch.startswith("[mqtt]"):
         text = text.replace("qos = 1 ", "qos = 3 ")
@@ -327,15 +322,6 @@ def test_run_with_a_bad_configuration_exits_2_naming_the_key(
     notify.close()
 
 
-def _systemd_listening(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> socket.socket:
-    """Run under a stand-in systemd: its notification socket bound, the watchdog set."""
-    notify = notify_socket(tmp_path)
-    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
-    monkeypatch.setenv("WATCHDOG_USEC", "200000")
-    monkeypatch.delenv("WATCHDOG_PID", raising=False)
-    return notify
-
-
 @pytest.mark.parametrize(
     "kind", ["udp port taken", "serial device missing", "solver worker cannot start"]
 )
@@ -343,7 +329,7 @@ def test_run_that_cannot_open_an_input_or_start_a_worker_exits_1_before_ready(
     tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
     kind: str,
 ) -> None:  # fmt: skip
-    notify = _systemd_listening(tmp_path, monkeypatch)
+    notify = systemd_listening(tmp_path, monkeypatch)
     taken = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     taken.bind(("127.0.0.1", 0))
     try:

@@ -21,8 +21,9 @@ import pytest
 from simulator.emulator import Emulator
 from simulator.outputs import UdpSink
 from simulator.scenario import Scenario
+from simulator.truth import Truth
 from tests.broker import MosquittoBroker, Subscriber
-from tests.notify_socket import notifications_until, notify_socket, watchdog_pings_within
+from tests.notify_socket import notifications_until, systemd_listening, watchdog_pings_within
 from tests.service_harness import (
     SCENARIOS,
     StalledSolver,
@@ -81,6 +82,22 @@ async def _first_poses(sub: Subscriber, n: int) -> list[dict[str, Any]]:
     return poses
 
 
+def _assert_the_new_worker_tracks_on(
+    truth: Truth, before: list[dict[str, Any]], after: list[dict[str, Any]], since_s: float
+) -> None:
+    """The poses after ``since_s`` (true time), the replacement worker's: a new track,
+    still right against the truth; and it numbers on: every seq of the run once, in
+    order (QoS 0, one session)."""
+    late = [p for p in after if truth.clock(1).true_time(p["t"]) > since_s]
+    assert len(late) >= 10
+    for pose in late:
+        R_true, T_true = truth.pose_at("target", truth.clock(1).true_time(pose["t"]))
+        dpos, _ = pose_errors(pose, R_true, T_true)
+        assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
+    seqs = [p["seq"] for p in before + after]
+    assert seqs == sorted(set(seqs))
+
+
 @pytest.mark.parametrize(
     "fault",
     [
@@ -132,16 +149,7 @@ async def test_a_dead_or_hung_solver_worker_is_replaced_and_poses_go_on(
     assert health.queue_drops["solver"] >= 1  # and its cycles counted, not silently lost
     # the counters are the run's: the first worker's poses still count after it died
     assert health.poses_per_object["target"] >= len(before) + len(after)
-    # the new worker's poses: a new track, still right against the truth
-    late = [p for p in after if truth.clock(1).true_time(p["t"]) > 1.5]
-    assert len(late) >= 10
-    for pose in late:
-        R_true, T_true = truth.pose_at("target", truth.clock(1).true_time(pose["t"]))
-        dpos, _ = pose_errors(pose, R_true, T_true)
-        assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
-    # the new worker numbers on: every seq of the run once, in order (QoS 0, one session)
-    seqs = [p["seq"] for p in before + after]
-    assert seqs == sorted(set(seqs))
+    _assert_the_new_worker_tracks_on(truth, before, after, since_s=1.5)
 
 
 async def test_a_replacement_that_cannot_start_is_retried_and_withholds_the_watchdog(
@@ -153,10 +161,7 @@ async def test_a_replacement_that_cannot_start_is_retried_and_withholds_the_watc
     """The worker killed while no new one can start (its interpreter gone: what a fork
     the kernel refuses looks like too): the service stays up, counts each failed start,
     logs the kind once, withholds the watchdog, and poses resume once a start works."""
-    notify = notify_socket(tmp_path)
-    monkeypatch.setenv("NOTIFY_SOCKET", str(tmp_path / "notify.sock"))
-    monkeypatch.setenv("WATCHDOG_USEC", "200000")  # a WATCHDOG=1 every 0.1 s
-    monkeypatch.delenv("WATCHDOG_PID", raising=False)
+    notify = systemd_listening(tmp_path, monkeypatch)
     monkeypatch.setattr(runner, "RESTART_BACKOFF_S", 0.1)
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
     emulator = Emulator(scenario)
@@ -224,14 +229,7 @@ async def test_a_replacement_that_cannot_start_is_retried_and_withholds_the_watc
     by_stage = health.engine["stage_errors_by_stage"]
     assert isinstance(by_stage, dict)
     assert by_stage["solver-0 restart"] == service.faults.by_stage["solver-0 restart"] >= 2
-    late = [p for p in after if truth.clock(1).true_time(p["t"]) > 4.5]
-    assert late  # the new worker's poses (the first died at ~0.2 s), right against the truth
-    for pose in late:
-        R_true, T_true = truth.pose_at("target", truth.clock(1).true_time(pose["t"]))
-        dpos, _ = pose_errors(pose, R_true, T_true)
-        assert dpos <= 5.0 * float(np.linalg.norm(pose["std_position_mm"])) + 1e-3
-    seqs = [p["seq"] for p in before + after]
-    assert seqs == sorted(set(seqs))
+    _assert_the_new_worker_tracks_on(truth, before, after, since_s=4.5)  # died at ~0.2 s
 
 
 @pytest.mark.parametrize("kind", ["process", "thread"])
