@@ -77,13 +77,18 @@ def test_hello_after_restart_resets_and_periodic_hello_does_not() -> None:
     assert t.observe(2, is_hello=True) is SeqEvent.DUPLICATE  # a duplicated HELLO
 
 
-#: A restart whose old sequence ended near the wrap: its HELLO (seq 0) is within the
-#: reordering window ahead of the old newest frame, and in the second case seq 0 of the
-#: old start-up is missing too, so the HELLO could pass for that late frame. WSP/1: a
-#: HELLO resets the processor's tracking; seq 0 is a start-up's first frame.
+#: Restarts whose HELLO (seq 0) could pass for something else. Near the wrap it is
+#: within the reordering window ahead of the old newest frame, and in the second case
+#: seq 0 of the old start-up is missing too, so it could pass for that late frame; in
+#: the third the old sequence began at 0 and is still within the window of it, so the
+#: HELLO repeats the old start-up's seq: taken for a duplicate, the frame after it
+#: makes it the restart it was. WSP/1: a HELLO resets the processor's tracking; seq 0
+#: is a start-up's first frame. Values: (old seqs, lost before, the HELLO's event).
 NEAR_WRAP_RESTARTS = {
-    "gap-ahead": (list(range(65000, 65500)), 0),
-    "fills-an-old-gap": ([*range(65530, 65535), *range(1, 300)], 2),  # 65535 and 0 lost
+    "gap-ahead": (list(range(65000, 65500)), 0, SeqEvent.RESTART),
+    # 65535 and 0 lost
+    "fills-an-old-gap": ([*range(65530, 65535), *range(1, 300)], 2, SeqEvent.RESTART),
+    "within-the-window-of-the-old-start": (list(range(500)), 0, SeqEvent.DUPLICATE),
 }
 
 
@@ -93,10 +98,10 @@ def _near_wrap_run(old: list[int]) -> list[tuple[int, bool]]:
 
 
 def test_a_start_up_hello_resets_even_near_the_wrap() -> None:
-    for name, (old, lost_before) in NEAR_WRAP_RESTARTS.items():
+    for name, (old, lost_before, hello_event) in NEAR_WRAP_RESTARTS.items():
         t = SequenceTracker()
         events = [t.observe(seq, hello) for seq, hello in _near_wrap_run(old)]
-        assert events[len(old)] is SeqEvent.RESTART, name
+        assert events[len(old)] is hello_event, name
         assert set(events[len(old) + 1 :]) == {SeqEvent.IN_ORDER}, name
         assert (t.restarts, t.lost, t.late, t.duplicates, t.last_seq) == (
             1, lost_before, 0, 0, 9
@@ -105,7 +110,7 @@ def test_a_start_up_hello_resets_even_near_the_wrap() -> None:
 
 def test_a_start_up_hello_resets_on_every_decoding_path() -> None:
     """The stream framer, the batch decoder and the UDP datagram decoder agree."""
-    for name, (old, lost_before) in NEAR_WRAP_RESTARTS.items():
+    for name, (old, lost_before, _) in NEAR_WRAP_RESTARTS.items():
         hello, sweep = Hello(5, 1, 100, 2), Sweep(5, 1, 1, 0, 0, 1, 2, 3, 3, 0)
         frames = [encode_message(hello if h else sweep, seq) for seq, h in _near_wrap_run(old)]
         stream, framer = FrameAccounting(), StreamFramer()
@@ -129,6 +134,26 @@ def test_a_repeated_start_up_hello_is_a_duplicate_not_a_restart() -> None:
     assert t.observe(0, is_hello=True) is SeqEvent.DUPLICATE  # the network repeated it
     assert t.observe(6) is SeqEvent.IN_ORDER
     assert (t.restarts, t.lost, t.duplicates) == (0, 0, 1)
+
+
+def test_a_restart_before_the_sequence_passed_the_old_start_is_a_restart() -> None:
+    """A processor restarted 5,000 frames after its start-up: its HELLO seq 0 unwraps to
+    the old start-up's, but is far older than the reordering window: not a duplicate."""
+    t = SequenceTracker()
+    assert t.observe(0, is_hello=True) is SeqEvent.FIRST
+    observe_all(t, list(range(1, 5001)))
+    assert t.observe(0, is_hello=True) is SeqEvent.RESTART
+    observe_all(t, list(range(100, 200)))  # 1..99 of the new start-up lost
+    assert (t.restarts, t.lost, t.duplicates, t.stale, t.last_seq) == (1, 99, 0, 0, 199)
+
+
+def test_a_repeated_start_up_hello_followed_by_a_late_frame_is_still_a_duplicate() -> None:
+    t = SequenceTracker()
+    assert t.observe(0, is_hello=True) is SeqEvent.FIRST
+    observe_all(t, [1, 2, 3, 5, 6])  # 4 missing
+    assert t.observe(0, is_hello=True) is SeqEvent.DUPLICATE
+    assert t.observe(4) is SeqEvent.LATE  # the old sequence's own frame: no restart
+    assert (t.restarts, t.lost, t.late, t.duplicates) == (0, 0, 1, 1)
 
 
 @settings(max_examples=200, deadline=None)

@@ -78,8 +78,11 @@ class SequenceTracker:
     start-up's first frame (WSP/1) and resets tracking wherever it falls: after
     the restart of a processor whose seq was near the wrap it would otherwise
     look like a gap or a late frame. Not when it repeats this start-up's own
-    first frame, nor when it merely continues an unbroken sequence (nothing is
-    lost either way). Memory is O(window).
+    first frame while that is within the window of the newest one (beyond, the
+    same seq is a restart that came before the old sequence passed its start)
+    and the frame after it goes on with the old sequence, nor when it merely
+    continues an unbroken sequence (nothing is lost either way). Memory is
+    O(window).
     """
 
     def __init__(self, window: int = 1024) -> None:
@@ -91,6 +94,9 @@ class SequenceTracker:
         self.restarts = 0
         self._last: int | None = None  # unwrapped
         self._start = 0  # unwrapped seq of this start-up's first frame
+        #: The last frame was a repeat of the start-up HELLO: a duplicate, or a restart
+        #: that came before the sequence left the window (the next frame tells which).
+        self._repeated_start = False
         self._missing: dict[int, None] = {}  # unwrapped seqs, ascending (an ordered set)
 
     @property
@@ -106,7 +112,15 @@ class SequenceTracker:
             return SeqEvent.FIRST
         if seq == (last + 1) & 0xFFFF and not self._missing and self.window > 0:  # usual case
             self._last = last + 1
+            self._repeated_start = False
             return SeqEvent.IN_ORDER
+        if self._repeated_start:
+            self._repeated_start = False
+            if self._confirms_a_restart(seq, last):
+                self.duplicates -= 1
+                self._last = last = self._start = 0
+                self._missing.clear()
+                self.restarts += 1
         delta = (seq - last) % _SEQ_MOD
         if delta >= _HALF:
             delta -= _SEQ_MOD
@@ -116,8 +130,13 @@ class SequenceTracker:
         absolute = last + delta
         # WSP/1 section 3: a start-up's first frame is its HELLO, with seq 0 (section 4)
         start_up = is_hello and seq == 0
-        if start_up and absolute == self._start:  # this start-up's own HELLO, repeated
+        # this start-up's own HELLO, repeated: only while it is within the reordering
+        # window of the newest frame (a copy older than that is no network duplicate:
+        # the processor restarted before its seq went past the old start's); and only
+        # until the next frame says otherwise (`_confirms_a_restart`)
+        if start_up and absolute == self._start and last - self._start <= self.window:
             self.duplicates += 1
+            self._repeated_start = True
             return SeqEvent.DUPLICATE
         if delta < 0 and absolute in self._missing and not start_up:
             del self._missing[absolute]
@@ -137,6 +156,17 @@ class SequenceTracker:
             return SeqEvent.STALE
         return self._advance(absolute, delta)
 
+    def _confirms_a_restart(self, seq: int, last: int) -> bool:
+        """Whether ``seq``, the frame after a repeat of the start-up HELLO, shows that the
+        repeat was a restart's: it is behind the newest frame and no frame missing from
+        the old sequence (which a late frame would be), so it continues the HELLO's seq 0
+        (a network duplicate of the HELLO is followed by the old sequence, going on)."""
+        delta = (seq - last) % _SEQ_MOD
+        if 0 < delta < _HALF:  # ahead of the newest: the old sequence goes on
+            return False
+        absolute = last + delta - (_SEQ_MOD if delta else 0)
+        return 0 < seq <= self.window and absolute not in self._missing
+
     def _advance(self, absolute: int, delta: int) -> SeqEvent:
         assert self._last is not None
         self.lost += delta - 1
@@ -155,6 +185,7 @@ class SequenceTracker:
         """Advance over ``count`` frames known to be in order (the batch path's fast case)."""
         assert self._last is not None
         self._last += count
+        self._repeated_start = False  # the old sequence goes on: that HELLO was a duplicate
         floor = self._last - self.window
         while self._missing and next(iter(self._missing)) < floor:
             del self._missing[next(iter(self._missing))]
