@@ -87,7 +87,9 @@ def test_reference_processor_restart_resumes_cycles_with_new_numbers() -> None:
     idx = [f.index for f in a_frames]
     assert idx == sorted(set(idx))  # numbering never goes back
     resumed = [f for f in a_frames if f.index > 30 and f.t_start_s < 1.5]
-    assert len(resumed) > 40
+    # one revolution fewer than a restart taken at its first strobe: that one is doubted
+    # until the next goes on from it (a lone bad t_sync must not restart anything)
+    assert len(resumed) >= 40
     assert all(f.complete for f in resumed[3:-1])
     check_partition(resumed, again, after)
     assert asm.stats.grid_resets >= 1

@@ -22,7 +22,7 @@ import numpy as np
 import numpy.typing as npt
 
 from wmps_acq.assembler.cycles cimport ObjectCycles
-from wmps_acq.assembler.periods cimport REV_OLD, REV_RESTARTED, RevolutionTracker
+from wmps_acq.assembler.periods cimport REV_DOUBTED, REV_OLD, REV_RESTARTED, RevolutionTracker
 from wmps_acq.protocol.sweep cimport Sweep
 
 from wmps_acq.assembler.clock_sync import ClockSync
@@ -299,6 +299,9 @@ cdef class FrameAssembler:
         # Most sweeps repeat the revolution another channel of this processor just reported.
         if rev != trk.last_revolution:
             status = trk.observe(rev, t_sync, period)
+            if status == REV_DOUBTED:  # far back: a restart's first strobe, or a bad one
+                self._stats.doubted_strobes += 1
+                return 0
             if status == REV_RESTARTED:
                 self._restarted(out, proc, trk)
             if status != REV_OLD and self._sync.involves(p):

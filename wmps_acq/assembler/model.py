@@ -203,6 +203,9 @@ class AssemblerStats:
     grid_resets: int = 0
     #: Processor timers seen jumping back (restart): their grids and clock fits start over.
     processor_restarts: int = 0
+    #: Sweeps whose strobe was far before the newest, held until the next strobe showed a
+    #: restart (its first revolution) or not (a lone bad t_sync): not used.
+    doubted_strobes: int = 0
     reference_switches: int = 0
     heartbeats_unknown: int = 0
     #: Sweeps per transmitter from configured receivers (before lock/sync checks).

@@ -4,6 +4,7 @@ cdef enum:
     REV_OLD = 0
     REV_NEW = 1
     REV_RESTARTED = 2
+    REV_DOUBTED = 3
 
 
 cdef class RevolutionTracker:
@@ -14,6 +15,14 @@ cdef class RevolutionTracker:
     cdef readonly long long revolutions
     cdef public long long sweeps
     cdef double _last_sample
+    cdef long long _prev_revolution
+    cdef unsigned long long _prev_ticks
+    cdef bint _has_prev
+    cdef double _prev_period
+    cdef double _prev_sample
+    cdef long long _doubted_revolution
+    cdef unsigned long long _doubted_ticks
+    cdef bint _has_doubted
     cdef double _change_var
     cdef readonly long long jitter_samples
     cdef readonly double change_rms
@@ -21,3 +30,5 @@ cdef class RevolutionTracker:
     cpdef void forget(self)
     cpdef int observe(self, long long revolution, unsigned long long t_sync, double period) except -1
     cdef void _add_change(self, double change)
+    cdef bint _far_back(self, unsigned long long t_sync) noexcept
+    cdef bint _continues(self, bint has, unsigned long long ticks, unsigned long long t_sync, double period) noexcept

@@ -3,6 +3,7 @@
 OLD: int
 NEW: int
 RESTARTED: int
+DOUBTED: int
 JITTER_MIN_SAMPLES: int
 
 class RevolutionTracker:

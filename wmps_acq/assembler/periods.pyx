@@ -34,7 +34,7 @@ cdef double JITTER_CLIP_SIGMA_SQ = 5.0 * 5.0
 #: doubled or split period): left out.
 cdef double JITTER_MAX_CHANGE = 1e-3
 #: `RevolutionTracker.observe` results.
-OLD, NEW, RESTARTED = REV_OLD, REV_NEW, REV_RESTARTED
+OLD, NEW, RESTARTED, DOUBTED = REV_OLD, REV_NEW, REV_RESTARTED, REV_DOUBTED
 #: For Python callers (tests: when a jitter is reported).
 JITTER_MIN_SAMPLES = _JITTER_MIN_SAMPLES
 #: 2**64 as a double: a bound at or above it exceeds every tick difference.
@@ -72,6 +72,17 @@ cdef class RevolutionTracker:
         self.revolutions = 0
         self.sweeps = 0  # every sweep of this pair from a configured receiver
         self._last_sample = 0.0  # the previous revolution's period, 0 when not known
+        # The newest strobe's predecessor (what `observe` returns to when the newest was a
+        # lone strobe far ahead), and a strobe far back held until the next one confirms
+        # it (a restart) or not (a lone bad strobe).
+        self._prev_revolution = -1
+        self._prev_ticks = 0
+        self._has_prev = False
+        self._prev_period = 0.0
+        self._prev_sample = 0.0
+        self._doubted_revolution = -1
+        self._doubted_ticks = 0
+        self._has_doubted = False
         self._change_var = 0.0  # mean square of the relative period change
         self.jitter_samples = 0
         #: RMS relative period change from one revolution to the next, 0 before
@@ -99,23 +110,52 @@ cdef class RevolutionTracker:
         self._has_ticks = False
         self.period_ticks = 0.0
         self._last_sample = 0.0
+        self._has_prev = False
+        self._has_doubted = False
 
     cpdef int observe(self, long long revolution, unsigned long long t_sync, double period) except -1:
-        """Account one sweep: OLD, NEW (first of a newer revolution) or RESTARTED."""
+        """Account one sweep: OLD, NEW (first of a newer revolution), RESTARTED or DOUBTED.
+
+        Ticks that jump far back (`RESTART_PERIODS`) are a restart only once the next
+        strobe goes on from them; until then the strobe is DOUBTED (its sweeps are not
+        used). One CRC-valid sweep with a wild t_sync would otherwise restart the
+        processor's timing, clock fits and cycle grids, and lose good cycles after it:
+        a lone strobe far back is doubted and forgotten, and one far ahead, taken as the
+        newest, is given up when the next strobe goes on from the one before it.
+        """
         cdef int status = REV_NEW
         cdef double sample
         cdef bint consecutive
         if revolution == self.last_revolution or (self._has_ticks and t_sync <= self._last_ticks):
-            if (
-                self.period_ticks <= 0.0
-                or not self._has_ticks
-                or t_sync > self._last_ticks  # a later strobe of the same revolution
-                or _within(self._last_ticks - t_sync, RESTART_PERIODS * self.period_ticks)
-            ):
+            if not self._far_back(t_sync):
                 return REV_OLD
-            # Ticks jumped far back: the processor restarted. Start over.
-            status = REV_RESTARTED
-            self.forget()
+            if self._continues(self._has_prev, self._prev_ticks, t_sync, self._prev_period):
+                # the newest strobe was a lone one far ahead: back to the one before it
+                self.last_revolution = self._prev_revolution
+                self._last_ticks = self._prev_ticks
+                self.period_ticks = self._prev_period
+                self._last_sample = self._prev_sample
+                self._has_prev = False
+            elif (
+                self._has_doubted
+                and revolution != self._doubted_revolution
+                and self._continues(True, self._doubted_ticks, t_sync, self.period_ticks)
+            ):
+                # ticks jumped back and go on from there: the processor restarted
+                status = REV_RESTARTED
+                self.forget()
+            else:
+                self._doubted_revolution = revolution
+                self._doubted_ticks = t_sync
+                self._has_doubted = True
+                return REV_DOUBTED
+        self._has_doubted = False
+        if self._has_ticks:
+            self._prev_revolution = self.last_revolution
+            self._prev_ticks = self._last_ticks
+            self._prev_period = self.period_ticks
+            self._prev_sample = self._last_sample
+            self._has_prev = True
         sample = period
         consecutive = (
             self._has_ticks and ((revolution - self.last_revolution) & REVOLUTION_MASK) == 1
@@ -135,6 +175,24 @@ cdef class RevolutionTracker:
         self._has_ticks = True
         self.revolutions += 1
         return status
+
+    cdef bint _far_back(self, unsigned long long t_sync) noexcept:
+        """``t_sync`` is more than `RESTART_PERIODS` periods before the newest strobe (a
+        later strobe of the newest revolution, or an earlier one within that, is not)."""
+        return (
+            self.period_ticks > 0.0
+            and self._has_ticks
+            and t_sync <= self._last_ticks
+            and not _within(self._last_ticks - t_sync, RESTART_PERIODS * self.period_ticks)
+        )
+
+    cdef bint _continues(
+        self, bint has, unsigned long long ticks, unsigned long long t_sync, double period
+    ) noexcept:
+        """``t_sync`` follows the strobe at ``ticks`` within `RESTART_PERIODS` periods."""
+        return has and period > 0.0 and t_sync > ticks and _within(
+            t_sync - ticks, RESTART_PERIODS * period
+        )
 
     cdef void _add_change(self, double change):
         """One relative period change into the jitter's running mean square (clipped)."""

@@ -1,0 +1,103 @@
+"""A CRC-valid SWEEP with a wild t_sync changes no good pose, and restarts nothing.
+
+WSP/1's CRC catches what the link corrupts, not what a processor gets wrong: a
+strobe timestamp far ahead of or behind the processor's newest (a firmware
+glitch, a counter read mid-update) must cost the sweep that carries it and
+nothing else. Before, the one sweep made the processor look restarted (its ticks
+"jumped back" at the next good strobe): its timing, clock fits and cycle grid
+started over and 2-5 good poses were lost. Truth here is the same emulated run
+without the wild sweep: the poses must be identical.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import replace
+
+import pytest
+
+from simulator.emulator import Datagram, Emulator
+from simulator.scenario import Scenario
+from tests.service_harness import SCENARIOS, offline_pipeline
+from wmps_acq.assembler.periods import DOUBTED, NEW, OLD, RESTARTED, RevolutionTracker
+from wmps_acq.demo.run import demo_config
+from wmps_acq.protocol import Sweep, decode_frame, encode_message
+
+TICK_HZ = 100_000_000
+PERIOD = TICK_HZ // 50  # 50 rev/s
+
+#: (revolution step, new t_sync from the copied sweep's) of the wild sweep.
+WILD: dict[str, tuple[int, Callable[[int], int]]] = {
+    "far ahead": (1000, lambda t: t + (1 << 50)),
+    "at the end of the range": (1000, lambda t: (1 << 64) - 1),
+    "zero": (1000, lambda t: 0),
+    "a second back": (1, lambda t: t - TICK_HZ),
+    "a second ahead": (1, lambda t: t + TICK_HZ),
+}
+
+
+def _with_wild_sweep(
+    datagrams: list[Datagram], revs: int, t_sync: Callable[[int], int]
+) -> list[Datagram]:
+    """``datagrams`` with one forged SWEEP appended to the first datagram after 1.5 s that
+    starts with a sweep: a copy of that sweep, ``revs`` revolutions on, at ``t_sync``."""
+    i = next(
+        i for i, d in enumerate(datagrams)
+        if d.host_time_s > 1.5 and isinstance(decode_frame(d.frames[0]), Sweep)
+    )  # fmt: skip
+    d = datagrams[i]
+    sweep = decode_frame(d.frames[0])
+    assert isinstance(sweep, Sweep)
+    seq = int.from_bytes(d.frames[-1][6:8], "little")  # its own seq again: no gap to count
+    wild = replace(sweep, revolution=sweep.revolution + revs, t_sync=t_sync(sweep.t_sync))
+    forged = Datagram(d.host_time_s, d.processor_id, [*d.frames, encode_message(wild, seq)])
+    return [*datagrams[:i], forged, *datagrams[i + 1 :]]
+
+
+@pytest.mark.parametrize("case", list(WILD))
+def test_one_wild_strobe_costs_its_sweep_and_nothing_else(case: str) -> None:
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    config = demo_config(scenario, ("127.0.0.1", 1883), 5005)
+    datagrams = list(Emulator(scenario).datagrams(3.0))
+    clean_pipeline, clean_cycles, _ = offline_pipeline(config, datagrams)
+    revs, t_sync = WILD[case]
+    pipeline, cycles, _ = offline_pipeline(config, _with_wild_sweep(datagrams, revs, t_sync))
+    clean = clean_pipeline.solve(clean_cycles).poses
+    dirty = pipeline.solve(cycles).poses
+    assert len(clean) > 80
+    assert [p.model_dump() for p in dirty] == [p.model_dump() for p in clean]
+    stats = pipeline.assembler.stats
+    assert (stats.processor_restarts, stats.grid_resets) == (0, 0)
+    assert stats.sweeps_in == clean_pipeline.assembler.stats.sweeps_in + 1
+    assert stats.doubted_strobes + stats.out_of_window == 1  # the wild sweep, counted
+
+
+def test_a_lone_strobe_far_back_is_doubted_then_forgotten() -> None:
+    trk = RevolutionTracker()
+    for k in range(1, 20):
+        assert trk.observe(k, k * PERIOD, PERIOD) is not DOUBTED
+    assert trk.observe(20, 3 * PERIOD, PERIOD) == DOUBTED
+    assert trk.observe(20, 20 * PERIOD, PERIOD) == NEW  # the good one goes on
+    assert trk.observe(21, 21 * PERIOD, PERIOD) == NEW
+    assert trk.last_ticks == 21 * PERIOD
+
+
+def test_a_lone_strobe_far_ahead_is_given_up_for_the_one_before_it() -> None:
+    trk = RevolutionTracker()
+    for k in range(1, 20):
+        trk.observe(k, k * PERIOD, 0)  # the period measured from the strobes
+    assert trk.observe(1019, 1 << 50, 0) == NEW  # cannot be told yet
+    assert trk.observe(20, 20 * PERIOD, 0) == NEW  # goes on from revolution 19
+    assert (trk.last_revolution, trk.last_ticks, trk.period_ticks) == (20, 20 * PERIOD, PERIOD)
+    assert trk.observe(20, 20 * PERIOD, 0) == OLD
+
+
+def test_ticks_that_jump_back_and_go_on_are_a_restart() -> None:
+    trk = RevolutionTracker()
+    for k in range(1, 20):
+        trk.observe(k, 10 * TICK_HZ + k * PERIOD, PERIOD)
+    assert trk.observe(1, PERIOD, PERIOD) == DOUBTED  # restarted near 0: not yet known
+    assert trk.observe(1, PERIOD, PERIOD) == DOUBTED  # another channel, same strobe
+    assert trk.observe(2, 2 * PERIOD, PERIOD) == RESTARTED
+    assert trk.observe(3, 3 * PERIOD, PERIOD) == NEW
+    assert trk.last_ticks == 3 * PERIOD
