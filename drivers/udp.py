@@ -149,6 +149,8 @@ class UdpTransport(QueuedTransport):
 
     def _datagram(self, data: bytes, addr: tuple[str | Any, int]) -> None:
         host, port = str(addr[0]), int(addr[1])
+        if host.startswith("::ffff:") and "." in host:  # an IPv4 peer of a dual-stack socket
+            host = host[7:]
         if self._allow_ips is not None and not (
             host in self._allow_ips or (host, port) in self._allow_pairs
         ):

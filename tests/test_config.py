@@ -93,6 +93,9 @@ BAD: list[tuple[str, Edit, str, str]] = [
     ("period jitter neither a number nor auto", append('[solver]\nperiod_jitter_ppm = "ato"'),
      "solver.period_jitter_ppm", 'expected a number >= 0 or "auto", got the string \'ato\''),
     ("unknown nested key", append('[mqtt]\nhots = "x"'), "mqtt.hots", "unknown key"),
+    ("allowed source that is a host name",
+     replace('bind = "0.0.0.0:5005"', 'bind = "0.0.0.0:5005"\nallow_sources = ["proc1.local"]'),
+     "inputs[0].allow_sources[0]", "got 'proc1.local' (host names are not resolved)"),
     (
         "unknown transmitter key",
         replace("delta_d_mm = 1.1920", "delta_d_mm = 1.1920\nn3 = [1.0, 0.0, 0.0]"),
@@ -309,6 +312,19 @@ def test_base_configuration_is_valid_and_seed_blocks_stand_as_they_are(tmp_path:
     assert [t.id for t in config.transmitters] == [1, 2]
     assert [len(o.receivers) for o in config.objects] == [6]
     assert config.inputs == (UdpInputConfig(kind="udp", bind="0.0.0.0:5005"),)
+
+
+def test_allowed_sources_that_validate_are_the_ones_the_udp_driver_takes(
+    tmp_path: Path,
+) -> None:
+    """check-config and run agree: what the file passes, the transport is built from."""
+    from wmps_acq.service.inputs import transport_for
+
+    sources = '["10.0.0.21", "10.0.0.22:5005", "fd00::21", "[fd00::22]:5005"]'
+    edit = replace('bind = "0.0.0.0:5005"', f'bind = "0.0.0.0:5005"\nallow_sources = {sources}')
+    config = load_config(write_config(tmp_path, edit(base_text())))
+    udp = transport_for(config.inputs[0])
+    assert udp.name == "udp:0.0.0.0:5005"
 
 
 def test_every_problem_is_reported_at_once_one_line_each(tmp_path: Path) -> None:

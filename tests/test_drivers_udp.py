@@ -140,6 +140,21 @@ async def test_foreign_source_is_dropped_and_counted(sender: socket.socket) -> N
         allowed.close()
 
 
+@pytest.mark.skipif(not socket.has_dualstack_ipv6(), reason="needs a dual-stack IPv6 socket")
+async def test_an_ipv4_source_on_a_dual_stack_bind_matches_its_ipv4_entry(
+    sender: socket.socket,
+) -> None:
+    """On ``[::]`` an IPv4 peer shows as ``::ffff:a.b.c.d``: it is the allowed a.b.c.d."""
+    udp = UdpTransport(bind="[::]:0", allow=["127.0.0.1"])
+    async with udp:
+        assert udp.address is not None
+        sender.sendto(encode_message(sweep(1, 0), 0), ("127.0.0.1", udp.address[1]))
+        arrivals = await collect(udp, 1)
+    assert [m.processor_id for m in messages_of(arrivals)] == [1]
+    assert arrivals[0].peer == f"127.0.0.1:{sender.getsockname()[1]}"
+    assert udp.foreign_datagrams == 0
+
+
 def _rmem_max() -> int:
     return int(Path("/proc/sys/net/core/rmem_max").read_text())
 

@@ -231,6 +231,30 @@ def check_host(host: str) -> str:
     return host
 
 
+def check_allowed_source(value: str) -> str:
+    """An IP address, or ``ip:port`` / ``[ipv6]:port``; returns it unchanged.
+
+    Host names are refused: the UDP driver compares each datagram's source address,
+    and a name resolved once at start would go stale with a processor's DHCP lease.
+    """
+    try:
+        ipaddress.ip_address(value)
+        return value
+    except ValueError:
+        pass
+    problem = config_error(
+        "allowed_source",
+        f"expected an IP address, ip:port or [ipv6]:port, got {value!r} "
+        "(host names are not resolved)",
+    )
+    try:
+        host, _ = split_host_port(value)
+        ipaddress.ip_address(host)
+    except (PydanticCustomError, ValueError):
+        raise problem from None
+    return value
+
+
 def split_host_port(value: str) -> tuple[str, int]:
     """``host:port`` or ``[ipv6]:port`` -> (host, port); port 0 lets the OS choose."""
     host, sep, port_text = value.rpartition(":")
@@ -273,5 +297,7 @@ def _check_topic_prefix(value: str) -> str:
 BindAddress = Annotated[str, AfterValidator(_check_bind)]
 #: A host name or IP address.
 Host = Annotated[str, AfterValidator(check_host)]
+#: A source `[[inputs]]` of kind udp accepts datagrams from: an address, or address:port.
+AllowedSource = Annotated[str, AfterValidator(check_allowed_source)]
 #: One or more MQTT topic levels without wildcards or a leading/trailing slash.
 TopicPrefix = Annotated[str, AfterValidator(_check_topic_prefix)]

@@ -31,6 +31,7 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from wmps_acq.config.cross_checks import cross_problems
 from wmps_acq.config.fields import (
+    AllowedSource,
     BindAddress,
     Flag,
     Host,
@@ -123,7 +124,7 @@ class UdpInputConfig(_Section):
 
     kind: Literal["udp"]
     bind: BindAddress
-    allow_sources: tuple[Host, ...] = ()
+    allow_sources: tuple[AllowedSource, ...] = ()
     rcvbuf_bytes: Integer = Field(8 * 1024 * 1024, ge=1)
 
     @property
