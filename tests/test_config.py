@@ -7,6 +7,7 @@ CLI (`check-config` exits 2, no traceback).
 
 from __future__ import annotations
 
+import shutil
 from collections.abc import Callable
 from pathlib import Path
 
@@ -15,6 +16,7 @@ import pytest
 from pydantic import ValidationError
 from scipy.spatial.transform import Rotation as ScipyRotation
 
+from tests.pki import make_pki
 from tests.seed_setup import SETUP_PATH
 from wmps_acq.cli import main
 from wmps_acq.config import (
@@ -484,14 +486,56 @@ def test_udp_bind_parsing() -> None:
     assert UdpInputConfig(kind="udp", bind="localhost:0").host_port == ("localhost", 0)
 
 
-def test_tls_files_resolve_relative_to_the_config_file(tmp_path: Path) -> None:
-    (tmp_path / "ca.pem").write_text("dummy", encoding="utf-8")
-    text = append('[mqtt]\ntls = true\nca_file = "ca.pem"\ncertfile = "client.pem"')(base_text())
+@pytest.fixture
+def pki(tmp_path: Path) -> Path:
+    if shutil.which("openssl") is None:
+        pytest.skip("needs openssl")
+    return make_pki(tmp_path / "pki", "broker.test")
+
+
+def test_tls_files_resolve_relative_to_the_config_file(tmp_path: Path, pki: Path) -> None:
+    shutil.copy(pki / "ca.crt", tmp_path / "ca.pem")
+    text = append(
+        '[mqtt]\ntls = true\nca_file = "ca.pem"\ncertfile = "client.pem"\nkeyfile = "client.key"'
+    )(base_text())
     problems = problems_of(write_config(tmp_path, text))
-    assert problems == [("mqtt.certfile", f"file not found: {tmp_path / 'client.pem'}")]
-    (tmp_path / "client.pem").write_text("dummy", encoding="utf-8")
+    assert ("mqtt.certfile", f"file not found: {tmp_path / 'client.pem'}") in problems
+    shutil.copy(pki / "client.crt", tmp_path / "client.pem")
+    shutil.copy(pki / "client.key", tmp_path / "client.key")
     config = load_config(write_config(tmp_path, text))
     assert config.mqtt.ca_file == str(tmp_path / "ca.pem")
+
+
+@pytest.mark.parametrize(
+    ("broken", "key", "fragment"),
+    [
+        ("ca_file", "mqtt.ca_file", "not a usable CA certificate file"),
+        ("certfile", "mqtt.certfile / mqtt.keyfile", "not a usable certificate and key"),
+        ("keyfile", "mqtt.certfile / mqtt.keyfile", "not a usable certificate and key"),
+    ],
+)
+def test_tls_files_that_hold_no_certificate_are_the_files_problem(
+    tmp_path: Path, pki: Path, capsys: pytest.CaptureFixture[str],
+    broken: str, key: str, fragment: str,
+) -> None:  # fmt: skip
+    """check-config loads them as run will: no traceback at start (exit 2, the key)."""
+    files = {
+        "ca_file": pki / "ca.crt", "certfile": pki / "client.crt", "keyfile": pki / "client.key"
+    }  # fmt: skip
+    if broken == "keyfile":  # a key that is not the certificate's
+        files["keyfile"] = pki / "server.key"
+    else:
+        files[broken] = tmp_path / "not-a-certificate.pem"
+        files[broken].write_text("not a certificate\n", encoding="utf-8")
+    lines = "\n".join(f'{name} = "{path}"' for name, path in files.items())
+    path = write_config(tmp_path, append(f"[mqtt]\ntls = true\n{lines}")(base_text()))
+    [(where, message)] = problems_of(path)
+    assert where == key
+    assert fragment in message
+    assert main(["check-config", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert key in err
+    assert "Traceback" not in err
 
 
 def test_programmatic_construction_gets_the_same_cross_checks(tmp_path: Path) -> None:

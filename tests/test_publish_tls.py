@@ -18,6 +18,7 @@ from typing import Any
 import pytest
 
 from tests.broker import MosquittoBroker, Subscriber
+from tests.pki import make_pki
 from tests.test_publish_mqtt import STOP_S, WAIT_S, status_of
 from wmps_acq.config import MqttConfig
 from wmps_acq.demo.broker import find_mosquitto, free_tcp_port
@@ -41,36 +42,13 @@ class TlsBroker:
     client_key: Path
 
 
-def openssl(*args: str, cwd: Path) -> None:
-    subprocess.run(["openssl", *args], cwd=cwd, check=True, capture_output=True, timeout=30)
-
-
-def issue(name: str, cn: str, san: str | None, cwd: Path) -> None:
-    """An EC key and a certificate for `cn` signed by the test CA in `cwd`."""
-    ec = ("-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1", "-nodes")
-    openssl("req", *ec, "-keyout", f"{name}.key", "-out", f"{name}.csr", "-subj", f"/CN={cn}",
-            cwd=cwd)  # fmt: skip
-    extra: list[str] = []
-    if san:
-        (cwd / f"{name}.ext").write_text(f"subjectAltName={san}\n", encoding="utf-8")
-        extra = ["-extfile", f"{name}.ext"]
-    openssl("x509", "-req", "-in", f"{name}.csr", "-CA", "ca.crt", "-CAkey", "ca.key",
-            "-CAcreateserial", "-out", f"{name}.crt", "-days", "2", *extra, cwd=cwd)  # fmt: skip
-
-
 @pytest.fixture
 def tls_broker(tmp_path: Path) -> Any:
     if find_mosquitto() is None or shutil.which("openssl") is None:
         pytest.skip("needs mosquitto and openssl")
     if shutil.which("mosquitto_passwd") is None:
         pytest.skip("needs mosquitto_passwd")
-    pki = tmp_path / "pki"
-    pki.mkdir()
-    openssl("req", "-x509", "-newkey", "ec", "-pkeyopt", "ec_paramgen_curve:prime256v1",
-            "-nodes", "-keyout", "ca.key", "-out", "ca.crt", "-days", "2",
-            "-subj", "/CN=wmps-test-ca", cwd=pki)  # fmt: skip
-    issue("server", SERVER_NAME, f"DNS:{SERVER_NAME}", pki)
-    issue("client", "wmps-acq", None, pki)
+    pki = make_pki(tmp_path / "pki", SERVER_NAME)
     passwd = pki / "passwd"
     subprocess.run(["mosquitto_passwd", "-b", "-c", str(passwd), USER, PASSWORD], check=True,
                    capture_output=True, timeout=30)  # fmt: skip

@@ -18,6 +18,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import ssl
 from collections.abc import Iterable, Mapping
 from pathlib import Path
 from typing import Any, cast, get_origin
@@ -68,9 +69,30 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
     except ValidationError as exc:
         problems += [(_key(loc, env_vars), msg) for loc, msg in located_messages(exc)]
         raise ConfigFileError(source, problems) from None
+    problems += _tls_problems(config)
     if problems:
         raise ConfigFileError(source, problems)
     return config
+
+
+def _tls_problems(config: ServiceConfig) -> list[Problem]:
+    """The [mqtt] TLS files as `run` will load them: a file that exists but holds no
+    certificate, or a key that does not match its certificate, is the file's problem
+    (check-config reports it; `run` would otherwise fail at start with a traceback)."""
+    mqtt = config.mqtt
+    if not mqtt.tls:
+        return []
+    try:
+        context = ssl.create_default_context(cafile=mqtt.ca_file)
+    except (ssl.SSLError, OSError) as exc:
+        return [("mqtt.ca_file", f"not a usable CA certificate file: {exc}")]
+    if mqtt.certfile:
+        try:
+            context.load_cert_chain(mqtt.certfile, mqtt.keyfile)
+        except (ssl.SSLError, OSError) as exc:
+            where = "mqtt.certfile" if mqtt.keyfile is None else "mqtt.certfile / mqtt.keyfile"
+            return [(where, f"not a usable certificate and key: {exc}")]
+    return []
 
 
 def load_setup(path: str | Path) -> SetupConfig:
