@@ -26,6 +26,11 @@ log = logging.getLogger(__name__)
 #: measured here, that put 15-17 ms on the p99 of pose delivery (bench/latency.py);
 #: the broker needs the same (mosquitto: ``set_tcp_nodelay true``).
 NO_DELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
+#: Longest wait for the CONNACK, the subscription's and the status messages' acks (s), if
+#: ``keepalive_s`` is longer. A broker answers in milliseconds; aiomqtt does not fail the
+#: CONNACK wait when the socket drops before it (a reset: a packet over the broker's
+#: limit), so without this bound a lost attempt would hold publishing for keepalive_s.
+ACK_TIMEOUT_S = 5.0
 
 class _ErrorsAsWarnings(logging.Filter):
     """paho logs a reset socket ("failed to receive on socket") at ERROR on every
@@ -115,7 +120,7 @@ def make_client(
     Persistent session (clean_session False) under the config's stable client
     id; `will` is the last will, fixed at this connect; at most `window` QoS 1
     messages in flight in paho. The CONNACK and status publishes wait at most
-    ``keepalive_s``.
+    ``keepalive_s`` or `ACK_TIMEOUT_S`, whichever is shorter.
     """
     client = aiomqtt.Client(
         config.host,
@@ -125,7 +130,7 @@ def make_client(
         identifier=config.effective_client_id,
         clean_session=False,
         keepalive=config.keepalive_s,
-        timeout=float(config.keepalive_s),
+        timeout=min(float(config.keepalive_s), ACK_TIMEOUT_S),
         will=will,
         max_inflight_messages=window,
         tls_context=tls,

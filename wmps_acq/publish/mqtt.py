@@ -44,6 +44,7 @@ import math
 import os
 import socket
 import time
+from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from typing import Literal
@@ -74,6 +75,11 @@ DEFAULT_WINDOW = 32
 
 #: QoS of the retained status messages: the last will and online/offline must arrive.
 STATUS_QOS = 1
+#: A connection that lasted this long ends an outage: the reconnect backoff starts over
+#: and the next loss is logged as a new one. One dropped sooner (a broker that accepts and
+#: then closes: another client took over our client id, a packet over its size limit) is
+#: part of the same outage, retried with a growing backoff and logged once.
+STABLE_CONNECTION_S = 5.0
 
 #: Time allowed to `stop()` for flushing the outbox and publishing offline (s).
 DEFAULT_STOP_TIMEOUT_S = 5.0
@@ -95,6 +101,15 @@ def _leaves(error: BaseException) -> list[BaseException]:
     if isinstance(error, BaseExceptionGroup):
         return [leaf for sub in error.exceptions for leaf in _leaves(sub)]
     return [error]
+
+
+@dataclass
+class _Outage:
+    """One outage of the broker connection: since when, and what of it was logged."""
+
+    since: float
+    restored_logged: bool = False
+    drop_logged: bool = False
 
 
 class MqttPublisher:
@@ -262,18 +277,20 @@ class MqttPublisher:
 
     async def _run(self) -> None:
         """Connect, serve, and reconnect until stop() (the one connection loop)."""
-        lost_at: float | None = None
+        outage: _Outage | None = None
         while True:
+            up_since: float | None = None
             try:
                 async with self._client() as client:
-                    if lost_at is not None:
+                    up_since = time.monotonic()
+                    if outage is not None and not outage.restored_logged:
+                        outage.restored_logged = True
                         log.info(
                             "MQTT connection to %s:%d restored after %.1f s",
                             self.config.host,
                             self.config.port,
-                            time.monotonic() - lost_at,
+                            up_since - outage.since,
                         )
-                        lost_at = None
                     await self._serve(client)
                 return
             except* Exception as group:
@@ -285,15 +302,33 @@ class MqttPublisher:
                 _, unexpected = group.split(aiomqtt.MqttError)
                 if unexpected is not None:
                     log.error("MQTT publisher failed unexpectedly", exc_info=unexpected)
-                if lost_at is None:
-                    lost_at = time.monotonic()
+                now = time.monotonic()
+                if up_since is not None and now - up_since >= STABLE_CONNECTION_S:
+                    outage = None  # that connection held: this is a new outage
+                    self._backoff.reset()
+                reasons = "; ".join(str(e) for e in _leaves(group))
+                if outage is None:
+                    outage = _Outage(now)
                     log.warning(
                         "MQTT connection to %s:%d lost or refused (%s); %d message(s) "
                         "requeued, retrying with backoff up to %.1f s",
                         self.config.host,
                         self.config.port,
-                        "; ".join(str(e) for e in _leaves(group)),
+                        reasons,
                         requeued,
+                        self.config.reconnect_max_s,
+                    )
+                elif up_since is not None and not outage.drop_logged:
+                    outage.drop_logged = True
+                    log.warning(
+                        "MQTT connection to %s:%d dropped %.1f s after it was made (%s): "
+                        "another client with client_id %r, or a broker limit? Retrying with "
+                        "backoff up to %.1f s; further drops are counted (mqtt.reconnects)",
+                        self.config.host,
+                        self.config.port,
+                        now - up_since,
+                        reasons,
+                        self.config.effective_client_id,
                         self.config.reconnect_max_s,
                     )
             if self._stop.is_set():
@@ -309,18 +344,23 @@ class MqttPublisher:
         The last attempt made by stop() skips "online": it is there to flush and
         to replace a stale retained "online" with "offline", not to blink.
         """
-        if not self._stop.is_set():
-            await client.publish(
-                self.topics.status, self._status("online", "connected"), STATUS_QOS, retain=True
-            )
-        self._connections += 1
-        if self._connections > 1:
-            self.reconnects += 1
-        await client.subscribe(self.topics.status, STATUS_QOS)
-        self._backoff.reset()
-        self._set_connected(True)
         async with asyncio.TaskGroup() as tg:
+            # Watching from the start: a connection lost while the online status or the
+            # subscription waits for its acknowledgement is noticed at once (aiomqtt fails
+            # neither; each would sit out its timeout, keepalive_s, publishing nothing).
             watcher = tg.create_task(self._watch(client))
+            self._connections += 1
+            if self._connections > 1:
+                self.reconnects += 1
+            if not self._stop.is_set():
+                await client.publish(
+                    self.topics.status,
+                    self._status("online", "connected"),
+                    STATUS_QOS,
+                    retain=True,
+                )
+            await client.subscribe(self.topics.status, STATUS_QOS)
+            self._set_connected(True)
             pump = tg.create_task(self._pump(client))
             await self._stop.wait()
             with contextlib.suppress(TimeoutError):
@@ -343,27 +383,32 @@ class MqttPublisher:
         our "online" (the will of a half-open earlier connection, ours or a
         crashed predecessor's, that the broker drops only when we take the
         session over or its keepalive expires). Any "offline" seen while we are
-        connected is therefore answered with "online" again.
+        connected is therefore answered with "online" again, by a task of its own:
+        the watcher goes on watching while it waits for the acknowledgement.
         """
-        async for message in client.messages:
-            if not message.topic.matches(self.topics.status):
-                continue
-            try:
-                status = StatusPayload.model_validate_json(message.payload)
-            except ValidationError:
-                continue  # not a status this version understands: not ours to judge
-            if status.state == "offline" and not self._stop.is_set():
-                log.info(
-                    "stale offline status (run %s, %s) seen while connected: republishing online",
-                    status.run_id,
-                    status.reason,
-                )
-                await client.publish(
-                    self.topics.status,
-                    self._status("online", "connected"),
-                    STATUS_QOS,
-                    retain=True,
-                )
+        async with asyncio.TaskGroup() as republishing:
+            async for message in client.messages:
+                if not message.topic.matches(self.topics.status):
+                    continue
+                try:
+                    status = StatusPayload.model_validate_json(message.payload)
+                except ValidationError:
+                    continue  # not a status this version understands: not ours to judge
+                if status.state == "offline" and not self._stop.is_set():
+                    log.info(
+                        "stale offline status (run %s, %s) seen while connected: "
+                        "republishing online",
+                        status.run_id,
+                        status.reason,
+                    )
+                    republishing.create_task(
+                        client.publish(
+                            self.topics.status,
+                            self._status("online", "connected"),
+                            STATUS_QOS,
+                            retain=True,
+                        )
+                    )
 
     async def _pump(self, client: aiomqtt.Client) -> None:
         """Hand outbox entries to paho in order, at most `window` unacknowledged.
