@@ -117,10 +117,8 @@ def test_outbox_invariants_under_any_operation_sequence(maxsize: int, ops: list[
             assert int(entry.message.payload) == entry.key  # keys follow put order
         elif op == "ack" and flying:
             key = flying.pop(0)
-            before = outbox.in_flight
-            outbox.done(key)
-            if outbox.in_flight < before:  # not dropped meanwhile: delivered
-                acked.append(key)
+            outbox.done(key)  # the broker has it: delivered, even if given up meanwhile
+            acked.append(key)
         elif op == "requeue":
             outbox.requeue()
             flying.clear()
@@ -131,6 +129,29 @@ def test_outbox_invariants_under_any_operation_sequence(maxsize: int, ops: list[
     assert len(delivered) == len(set(delivered))
     assert rest == sorted(rest)
     assert len(delivered) + outbox.dropped == put
+
+
+def test_an_in_flight_message_given_up_but_delivered_is_no_drop() -> None:
+    """outbox_size below the send window: the oldest in flight makes room, and is
+    counted dropped only if its connection loses it, not when the broker acks it."""
+    outbox = Outbox(2)
+    outbox.put(msg(0))
+    first = outbox.take()
+    outbox.put(msg(1))
+    second = outbox.take()
+    assert first is not None
+    assert second is not None
+    outbox.put(msg(2))  # full, all in flight: the oldest is given up
+    assert outbox.dropped == 1
+    outbox.done(first.key)  # ... and reached the broker after all
+    assert outbox.dropped == 0
+    assert outbox.take() is not None  # 2 in flight too
+    outbox.put(msg(3))  # full, all in flight again: gives up the second
+    assert outbox.dropped == 1
+    outbox.requeue()  # its connection lost it: it stays dropped
+    outbox.done(second.key)  # (a late callback changes nothing)
+    assert outbox.dropped == 1
+    assert drain(outbox) == [b"2", b"3"]
 
 
 async def test_events_wake_the_pump_and_the_flush() -> None:

@@ -17,7 +17,9 @@ has accepted it (`done()`), and nowhere else counts:
 Bounded: `maxsize` counts waiting and in-flight messages. When full, `put()`
 drops the oldest waiting message (in flight ones are on the wire already; only
 if all are in flight does the oldest of those go), so the newest data always
-gets in and memory stays flat during an outage. Drops are counted.
+gets in and memory stays flat during an outage. Drops are counted; an in-flight
+message given up that the broker acknowledges after all is uncounted again
+(it was delivered), one lost with its connection stays counted.
 
 Conflated messages (`put(..., conflate=True)`, used for health reports) keep
 only the newest waiting message per topic: a stale report queued behind an
@@ -64,6 +66,8 @@ class Outbox:
         self._next_key = 0
         self._waiting: deque[OutboxEntry] = deque()
         self._in_flight: dict[int, OutboxEntry] = {}  # insertion order = send order
+        #: Keys of in-flight messages given up (counted dropped) still on the connection.
+        self._abandoned: set[int] = set()
         self._conflated: dict[str, OutboxEntry] = {}  # waiting conflated entries by topic
         self._has_waiting = asyncio.Event()
         self._empty = asyncio.Event()
@@ -104,7 +108,9 @@ class Outbox:
         if self._waiting:
             self._forget(self._waiting.popleft())
         else:  # everything is in flight: give up on the oldest of those
-            del self._in_flight[next(iter(self._in_flight))]
+            key = next(iter(self._in_flight))
+            del self._in_flight[key]
+            self._abandoned.add(key)
         self.dropped += 1
         self._update_events()
 
@@ -122,11 +128,15 @@ class Outbox:
         """The broker has the message `key`: forget it (unknown keys were dropped: ignored)."""
         if self._in_flight.pop(key, None) is not None:
             self._update_events()
+        elif key in self._abandoned:  # given up, but delivered after all: not a drop
+            self._abandoned.discard(key)
+            self.dropped -= 1
 
     def requeue(self) -> int:
         """Connection lost: put every in-flight entry back in front, in order; return how many."""
         entries = list(self._in_flight.values())
         self._in_flight.clear()
+        self._abandoned.clear()  # lost with the connection: they stay dropped
         for entry in reversed(entries):
             if entry.conflate and entry.message.topic in self._conflated:
                 continue  # a newer report for this topic is already waiting
