@@ -1,4 +1,4 @@
-"""A CRC-valid SWEEP with a wild t_sync changes no good pose, and restarts nothing.
+"""A CRC-valid SWEEP with a wild t_sync or period changes no good pose, restarts nothing.
 
 WSP/1's CRC catches what the link corrupts, not what a processor gets wrong: a
 strobe timestamp far ahead of or behind the processor's newest (a firmware
@@ -6,7 +6,9 @@ glitch, a counter read mid-update) must cost the sweep that carries it and
 nothing else. Before, the one sweep made the processor look restarted (its ticks
 "jumped back" at the next good strobe): its timing, clock fits and cycle grid
 started over and 2-5 good poses were lost. Truth here is the same emulated run
-without the wild sweep: the poses must be identical.
+without the wild sweep: the poses must be identical. A wild period (2**32 - 1
+ticks) moved the measured period to 0.26 s (of 0.033 s) and put a plane at a
+wrong angle into its cycle: 29 poses came from the track instead, 0.13 mm off.
 """
 
 from __future__ import annotations
@@ -26,21 +28,28 @@ from wmps_acq.protocol import Sweep, decode_frame, encode_message
 TICK_HZ = 100_000_000
 PERIOD = TICK_HZ // 50  # 50 rev/s
 
-#: (revolution step, new t_sync from the copied sweep's) of the wild sweep.
-WILD: dict[str, tuple[int, Callable[[int], int]]] = {
-    "far ahead": (1000, lambda t: t + (1 << 50)),
-    "at the end of the range": (1000, lambda t: (1 << 64) - 1),
-    "zero": (1000, lambda t: 0),
-    "a second back": (1, lambda t: t - TICK_HZ),
-    "a second ahead": (1, lambda t: t + TICK_HZ),
+#: The wild sweep, made from a copy of a good one.
+WILD: dict[str, Callable[[Sweep], Sweep]] = {
+    "far ahead": lambda s: replace(s, revolution=s.revolution + 1000, t_sync=s.t_sync + (1 << 50)),
+    "at the end of the range": lambda s: replace(
+        s, revolution=s.revolution + 1000, t_sync=(1 << 64) - 1
+    ),
+    "zero": lambda s: replace(s, revolution=s.revolution + 1000, t_sync=0),
+    "a second back": lambda s: replace(s, revolution=s.revolution + 1, t_sync=s.t_sync - TICK_HZ),
+    "a second ahead": lambda s: replace(s, revolution=s.revolution + 1, t_sync=s.t_sync + TICK_HZ),
+    "its period the largest": lambda s: replace(s, period=0xFFFF_FFFF),
+    "its period the largest, the next revolution": lambda s: replace(
+        s, period=0xFFFF_FFFF, revolution=s.revolution + 1, t_sync=s.t_sync + 1
+    ),
+    "its period doubled (a missed strobe)": lambda s: replace(s, period=2 * s.period),
 }
 
 
 def _with_wild_sweep(
-    datagrams: list[Datagram], revs: int, t_sync: Callable[[int], int]
+    datagrams: list[Datagram], wild_of: Callable[[Sweep], Sweep]
 ) -> list[Datagram]:
     """``datagrams`` with one forged SWEEP appended to the first datagram after 1.5 s that
-    starts with a sweep: a copy of that sweep, ``revs`` revolutions on, at ``t_sync``."""
+    starts with a sweep: ``wild_of`` that sweep."""
     i = next(
         i for i, d in enumerate(datagrams)
         if d.host_time_s > 1.5 and isinstance(decode_frame(d.frames[0]), Sweep)
@@ -49,7 +58,7 @@ def _with_wild_sweep(
     sweep = decode_frame(d.frames[0])
     assert isinstance(sweep, Sweep)
     seq = int.from_bytes(d.frames[-1][6:8], "little")  # its own seq again: no gap to count
-    wild = replace(sweep, revolution=sweep.revolution + revs, t_sync=t_sync(sweep.t_sync))
+    wild = wild_of(sweep)
     forged = Datagram(d.host_time_s, d.processor_id, [*d.frames, encode_message(wild, seq)])
     return [*datagrams[:i], forged, *datagrams[i + 1 :]]
 
@@ -60,8 +69,7 @@ def test_one_wild_strobe_costs_its_sweep_and_nothing_else(case: str) -> None:
     config = demo_config(scenario, ("127.0.0.1", 1883), 5005)
     datagrams = list(Emulator(scenario).datagrams(3.0))
     clean_pipeline, clean_cycles, _ = offline_pipeline(config, datagrams)
-    revs, t_sync = WILD[case]
-    pipeline, cycles, _ = offline_pipeline(config, _with_wild_sweep(datagrams, revs, t_sync))
+    pipeline, cycles, _ = offline_pipeline(config, _with_wild_sweep(datagrams, WILD[case]))
     clean = clean_pipeline.solve(clean_cycles).poses
     dirty = pipeline.solve(cycles).poses
     assert len(clean) > 80
@@ -69,7 +77,10 @@ def test_one_wild_strobe_costs_its_sweep_and_nothing_else(case: str) -> None:
     stats = pipeline.assembler.stats
     assert (stats.processor_restarts, stats.grid_resets) == (0, 0)
     assert stats.sweeps_in == clean_pipeline.assembler.stats.sweeps_in + 1
-    assert stats.doubted_strobes + stats.out_of_window == 1  # the wild sweep, counted
+    # the wild sweep, counted where it was dropped
+    assert stats.doubted_strobes + stats.out_of_window + stats.implausible_periods == 1
+    # the measured periods as without it (a plausible period field counts once more)
+    assert stats.tx_period_s == pytest.approx(clean_pipeline.assembler.stats.tx_period_s, rel=1e-6)
 
 
 def test_a_lone_strobe_far_back_is_doubted_then_forgotten() -> None:
@@ -101,3 +112,18 @@ def test_ticks_that_jump_back_and_go_on_are_a_restart() -> None:
     assert trk.observe(2, 2 * PERIOD, PERIOD) == RESTARTED
     assert trk.observe(3, 3 * PERIOD, PERIOD) == NEW
     assert trk.last_ticks == 3 * PERIOD
+
+
+def test_a_period_no_transmitter_spins_at_moves_nothing_until_it_persists() -> None:
+    trk = RevolutionTracker()
+    for k in range(1, 20):
+        trk.observe(k, k * PERIOD, PERIOD)
+    assert not trk.plausible(2 * PERIOD)  # a missed strobe's
+    trk.observe(20, 20 * PERIOD, 2 * PERIOD)
+    assert trk.period_ticks == PERIOD  # not moved
+    assert trk.plausible(PERIOD * 1.005)
+    slower = round(PERIOD * 1.1)  # the transmitter's new speed: three in a row
+    for k in range(21, 24):
+        trk.observe(k, 20 * PERIOD + (k - 20) * slower, slower)
+    assert trk.period_ticks == slower
+    assert trk.plausible(slower)

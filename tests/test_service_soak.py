@@ -170,8 +170,9 @@ async def test_a_faulty_half_minute_loses_nothing_and_keeps_memory_flat(
     assert a.sweeps_in == wire_sweeps
     buckets = (
         a.sweeps_accepted, a.duplicates, a.late, a.unlocked_discards, a.unsynced_discards,
-        a.warmup_discards, a.out_of_window, a.doubted_strobes, a.cycle_overflow,
-        a.invalid_sweeps, sum(a.unknown_receivers.values()) + a.unknown_receivers_pooled,
+        a.warmup_discards, a.out_of_window, a.doubted_strobes, a.implausible_periods,
+        a.cycle_overflow, a.invalid_sweeps,
+        sum(a.unknown_receivers.values()) + a.unknown_receivers_pooled,
     )  # fmt: skip
     assert sum(buckets) == a.sweeps_in, buckets
     # the faults arrived, and were counted where they belong

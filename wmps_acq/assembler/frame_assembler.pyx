@@ -306,6 +306,11 @@ cdef class FrameAssembler:
                 self._restarted(out, proc, trk)
             if status != REV_OLD and self._sync.involves(p):
                 self._sync.on_strobe(p, tx, t, trk.period_ticks / tick_hz, host)
+        if period != 0.0 and not trk.plausible(period):
+            # a period no transmitter spins at (a missed strobe's double, a wild field):
+            # the scan angles it gives are wrong by as much (WSP/1 section 1)
+            self._stats.implausible_periods += 1
+            return 0
         al = route.al
         if al is None:
             scale = 1.0 / tick_hz

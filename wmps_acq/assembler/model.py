@@ -206,6 +206,8 @@ class AssemblerStats:
     #: Sweeps whose strobe was far before the newest, held until the next strobe showed a
     #: restart (its first revolution) or not (a lone bad t_sync): not used.
     doubted_strobes: int = 0
+    #: Sweeps whose period was more than 1 % from the transmitter's measured one: not used.
+    implausible_periods: int = 0
     reference_switches: int = 0
     heartbeats_unknown: int = 0
     #: Sweeps per transmitter from configured receivers (before lock/sync checks).

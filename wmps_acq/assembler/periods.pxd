@@ -23,6 +23,7 @@ cdef class RevolutionTracker:
     cdef long long _doubted_revolution
     cdef unsigned long long _doubted_ticks
     cdef bint _has_doubted
+    cdef int _implausible_run
     cdef double _change_var
     cdef readonly long long jitter_samples
     cdef readonly double change_rms
@@ -30,5 +31,6 @@ cdef class RevolutionTracker:
     cpdef void forget(self)
     cpdef int observe(self, long long revolution, unsigned long long t_sync, double period) except -1
     cdef void _add_change(self, double change)
+    cpdef bint plausible(self, double period) noexcept
     cdef bint _far_back(self, unsigned long long t_sync) noexcept
     cdef bint _continues(self, bint has, unsigned long long ticks, unsigned long long t_sync, double period) noexcept

@@ -33,6 +33,12 @@ cdef double JITTER_CLIP_SIGMA_SQ = 5.0 * 5.0
 #: A relative change beyond this is no spin jitter but a missed or spurious strobe (a
 #: doubled or split period): left out.
 cdef double JITTER_MAX_CHANGE = 1e-3
+#: A period sample (SWEEP's field, or a strobe interval) further than this from the
+#: measured period is no spin at all (a missed strobe's doubled period, a wild field):
+#: it does not move the mean, and `plausible` refuses the sweep carrying it. So many
+#: such samples in a row are the transmitter's new speed: the mean starts over there.
+cdef double PERIOD_TOLERANCE = 1e-2
+cdef int PERIOD_RESEED_AFTER = 3
 #: `RevolutionTracker.observe` results.
 OLD, NEW, RESTARTED, DOUBTED = REV_OLD, REV_NEW, REV_RESTARTED, REV_DOUBTED
 #: For Python callers (tests: when a jitter is reported).
@@ -83,6 +89,7 @@ cdef class RevolutionTracker:
         self._doubted_revolution = -1
         self._doubted_ticks = 0
         self._has_doubted = False
+        self._implausible_run = 0
         self._change_var = 0.0  # mean square of the relative period change
         self.jitter_samples = 0
         #: RMS relative period change from one revolution to the next, 0 before
@@ -112,6 +119,7 @@ cdef class RevolutionTracker:
         self._last_sample = 0.0
         self._has_prev = False
         self._has_doubted = False
+        self._implausible_run = 0
 
     cpdef int observe(self, long long revolution, unsigned long long t_sync, double period) except -1:
         """Account one sweep: OLD, NEW (first of a newer revolution), RESTARTED or DOUBTED.
@@ -165,8 +173,14 @@ cdef class RevolutionTracker:
         if sample > 0.0:
             if self.period_ticks <= 0.0:
                 self.period_ticks = sample
-            else:
+            elif self.plausible(sample):
+                self._implausible_run = 0
                 self.period_ticks += PERIOD_ALPHA * (sample - self.period_ticks)
+            else:
+                self._implausible_run += 1
+                if self._implausible_run >= PERIOD_RESEED_AFTER:
+                    self._implausible_run = 0
+                    self.period_ticks = sample
             if consecutive and self._last_sample > 0.0:
                 self._add_change(sample / self._last_sample - 1.0)
         self._last_sample = sample
@@ -175,6 +189,11 @@ cdef class RevolutionTracker:
         self._has_ticks = True
         self.revolutions += 1
         return status
+
+    cpdef bint plausible(self, double period) noexcept:
+        """``period`` (ticks) is within `PERIOD_TOLERANCE` of the measured period (or none
+        is measured yet)."""
+        return self.period_ticks <= 0.0 or abs(period / self.period_ticks - 1.0) <= PERIOD_TOLERANCE
 
     cdef bint _far_back(self, unsigned long long t_sync) noexcept:
         """``t_sync`` is more than `RESTART_PERIODS` periods before the newest strobe (a
