@@ -83,6 +83,56 @@ def test_one_wild_strobe_costs_its_sweep_and_nothing_else(case: str) -> None:
     assert stats.tx_period_s == pytest.approx(clean_pipeline.assembler.stats.tx_period_s, rel=1e-6)
 
 
+def _revolution_rewritten(
+    datagrams: list[Datagram], rewrite: Callable[[Sweep], Sweep | None]
+) -> list[Datagram]:
+    """``datagrams`` with every SWEEP of one revolution (of the first sweep after 1.5 s:
+    its transmitter, its revolution number, all channels) rewritten, or left out (None)."""
+    first = next(
+        m for d in datagrams if d.host_time_s > 1.5
+        for m in map(decode_frame, d.frames) if isinstance(m, Sweep)
+    )  # fmt: skip
+    out = []
+    for d in datagrams:
+        frames = []
+        for frame in d.frames:
+            m = decode_frame(frame)
+            if isinstance(m, Sweep) and (m.transmitter_id, m.revolution) == (
+                first.transmitter_id, first.revolution
+            ):  # fmt: skip
+                wild = rewrite(m)
+                if wild is None:
+                    continue
+                frame = encode_message(wild, int.from_bytes(frame[6:8], "little"))
+            frames.append(frame)
+        out.append(Datagram(d.host_time_s, d.processor_id, frames))
+    return out
+
+
+@pytest.mark.parametrize(
+    "wild",
+    [
+        pytest.param(lambda s: replace(s, t_sync=s.t_sync + TICK_HZ), id="a second ahead"),
+        pytest.param(lambda s: replace(s, t_sync=s.t_sync - TICK_HZ), id="a second back"),
+        pytest.param(lambda s: replace(s, period=0xFFFF_FFFF), id="its period the largest"),
+    ],
+)
+def test_a_wild_revolution_costs_what_losing_it_costs(wild: Callable[[Sweep], Sweep]) -> None:
+    """A processor that stamps one strobe wrong gets it wrong in every channel's sweep:
+    the poses are those of the run in which that revolution never arrived."""
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    config = demo_config(scenario, ("127.0.0.1", 1883), 5005)
+    datagrams = list(Emulator(scenario).datagrams(3.0))
+    lost = _revolution_rewritten(datagrams, lambda s: None)
+    pipeline, cycles, _ = offline_pipeline(config, _revolution_rewritten(datagrams, wild))
+    truth_pipeline, truth_cycles, _ = offline_pipeline(config, lost)
+    dirty = pipeline.solve(cycles).poses
+    truth = truth_pipeline.solve(truth_cycles).poses
+    assert len(truth) > 80
+    assert [p.model_dump() for p in dirty] == [p.model_dump() for p in truth]
+    assert pipeline.assembler.stats.processor_restarts == 0
+
+
 def test_a_lone_strobe_far_back_is_doubted_then_forgotten() -> None:
     trk = RevolutionTracker()
     for k in range(1, 20):
