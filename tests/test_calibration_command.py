@@ -162,6 +162,10 @@ def test_transmitter_that_never_saw_the_bar_exits_1_naming_it(
     (["--bar", "1:1,1:1"], "must differ"),
     (["--bar", "1:x,1:2"], "processor:channel"),
     (["--bar", BAR, "--reference-transmitter", "9"], "not configured"),
+    # inf passed a `> 0` check: the scale unconstrained, a wrong calibration written
+    (["--bar", BAR, "--bar-sigma-mm", "inf"], "--bar-sigma-mm must be a finite number > 0"),
+    (["--bar", BAR, "--min-still-s", "-1"], "--min-still-s must be a finite number > 0"),
+    (["--bar", BAR, "--motion-threshold-arcsec", "nan"], "--motion-threshold-arcsec must be"),
 ])
 def test_bad_arguments_exit_2(
     args: list[str], message: str, tmp_path: Path, capsys: pytest.CaptureFixture[str],
@@ -171,6 +175,30 @@ def test_bad_arguments_exit_2(
             "--bar-length-mm", "1200", "-o", str(tmp_path / "out.toml"), *args]
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("where", ["a directory", "in no directory"])
+def test_an_output_that_cannot_be_written_is_refused_before_the_work(
+    where: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = write_config(tmp_path / "wmps.toml", 2)
+    out = tmp_path if where == "a directory" else tmp_path / "missing" / "cal.toml"
+    assert calibrate_cli(tmp_path / "none.wmpsrec", config, out) == 2
+    err = capsys.readouterr().err
+    assert str(out.name if where == "a directory" else out.parent) in err
+    assert "Traceback" not in err
+
+
+def test_control_points_that_are_no_text_are_a_bad_argument(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = write_config(tmp_path / "wmps.toml", 2)
+    binary = tmp_path / "points.csv"
+    binary.write_bytes(b"\xff\xfe\x00binary")
+    status = calibrate_cli(tmp_path / "none.wmpsrec", config, tmp_path / "out.toml",
+                           "--control-points", str(binary))  # fmt: skip
+    assert status == 2
+    assert "cannot read control points" in capsys.readouterr().err
 
 
 def test_unreadable_recording_exits_1(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

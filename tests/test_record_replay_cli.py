@@ -150,6 +150,54 @@ def test_replay_refuses_what_is_not_a_recording_and_bad_speeds(
     assert "--speed must be >= 0" in capsys.readouterr().err
 
 
+@pytest.mark.skipif(not Path("/dev/full").exists(), reason="needs /dev/full")
+def test_a_replay_output_that_fills_up_is_one_line_not_a_traceback(
+    recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    config = _config(tmp_path / "c.toml")
+    assert main(["replay", str(recording), "--config", str(config), "--jsonl", "/dev/full"]) == 1
+    err = capsys.readouterr().err
+    assert "cannot write /dev/full: [Errno 28] No space left on device" in err
+    assert "Traceback" not in err
+
+
+def test_a_replay_interrupted_before_its_loop_runs_fails_and_says_so(
+    recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:  # fmt: skip
+    """Ctrl-C while the configuration loads: the output is incomplete, so not exit 0."""
+    def interrupted(*_: object, **__: object) -> None:
+        raise KeyboardInterrupt
+
+    config = _config(tmp_path / "c.toml")
+    monkeypatch.setattr("wmps_acq.config.load_config", interrupted)
+    out = tmp_path / "p.jsonl"
+    assert main(["replay", str(recording), "--config", str(config), "--jsonl", str(out)]) == 1
+    assert "wmps-acq replay: interrupted" in capsys.readouterr().err
+
+
+async def test_a_replay_interrupted_while_the_broker_is_away_stops_at_once(
+    recording: Path, tmp_path: Path
+) -> None:
+    """The end of a replay waits for the broker to take what is queued (30 s at most):
+    a Ctrl-C in that wait ends it at once, and the replay counts as interrupted."""
+    from wmps_acq.demo.broker import free_tcp_port
+    from wmps_acq.publish import MqttPublisher
+    from wmps_acq.service.offline import MqttSink
+
+    config = load_config(_config(tmp_path / "c.toml"))
+    mqtt = config.mqtt.model_copy(update={"port": free_tcp_port()})  # nobody listens
+    sink = MqttSink(MqttPublisher(mqtt, "run-under-test"))
+    stop = asyncio.Event()
+    async with asyncio.timeout(10):
+        async with sink.running(stop):
+            summary = await Replay(config, recording, sink, speed=0.0).run(stop)
+            assert not summary.interrupted
+            assert len(sink.publisher.outbox) > 0  # all of it still waiting
+            asyncio.get_running_loop().call_later(0.2, stop.set)  # Ctrl-C, in the wait
+    assert sink.interrupted
+
+
 async def test_an_interrupted_replay_stops_at_once_and_says_so(
     recording: Path, tmp_path: Path
 ) -> None:

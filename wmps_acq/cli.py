@@ -39,7 +39,11 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module in _command_modules().items():
         command = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(command)
-        command.set_defaults(run=module.run)
+        # A batch command (replay, calibrate, report) interrupted has not done its job: it
+        # says so and fails; one that runs until Ctrl-C (run, record, monitor) ends with 0.
+        command.set_defaults(
+            run=module.run, exit_interrupted=getattr(module, "EXIT_INTERRUPTED", 0)
+        )
     return parser
 
 
@@ -52,7 +56,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"wmps-acq: {exc}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
-        return 0
+        interrupted: int = args.exit_interrupted
+        if interrupted:
+            print(f"wmps-acq {args.command}: interrupted", file=sys.stderr)
+        return interrupted
     return status
 
 

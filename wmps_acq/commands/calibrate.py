@@ -8,7 +8,8 @@ file (`wmps_acq.config.write_calibration`) that ``calibration = "OUT"`` in a
 configuration loads, prints the report on stdout and progress on stderr.
 
 Exit status: 0 written; 1 the data cannot calibrate (the message says what is
-missing) or the recording cannot be read; 2 a bad configuration or argument.
+missing), the recording cannot be read, the output cannot be written, or Ctrl-C;
+2 a bad configuration or argument.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import argparse
 import csv
 import dataclasses
 import datetime as dt
+import math
 import sys
 from importlib.metadata import version
 from pathlib import Path
@@ -37,6 +39,8 @@ ControlTable = tuple[list[tuple[int, int]], NDArray[np.float64], NDArray[np.floa
 
 HELP = "estimate the transmitters' extrinsics from a recorded scale-bar session"
 
+#: Interrupted (`wmps_acq.cli`): nothing was written.
+EXIT_INTERRUPTED = 1
 #: Progress is reported every this many frames while the recording is read.
 PROGRESS_FRAMES = 200_000
 
@@ -86,7 +90,7 @@ def read_control_points(path: Path) -> ControlTable:
     try:
         with path.open(newline="", encoding="utf-8") as file:
             rows = list(csv.reader(file))
-    except OSError as exc:
+    except (OSError, UnicodeDecodeError) as exc:
         raise ConfigError(f"{path}: cannot read control points: {exc}") from exc
     for line, row in enumerate(rows, start=1):
         cells = [c.strip() for c in row]
@@ -179,6 +183,14 @@ def _samples(
     )  # fmt: skip
 
 
+def _check_output(path: Path) -> None:
+    """Refuse an output that cannot be written before the work, not after it."""
+    if path.is_dir():
+        raise ConfigError(f"-o {path}: is a directory")
+    if not path.resolve().parent.is_dir():
+        raise ConfigError(f"-o {path}: no such directory {path.resolve().parent}")
+
+
 def run(args: argparse.Namespace) -> int:
     """Calibrate; see the module docstring for the exit status."""
     from wmps_acq.config import load_config
@@ -191,8 +203,12 @@ def run(args: argparse.Namespace) -> int:
     bar = (parse_receiver(bar_text[0], "--bar"), parse_receiver(bar_text[1], "--bar"))
     if bar[0] == bar[1]:
         raise ConfigError("--bar: the two bar receivers must differ")
-    if not args.bar_length_mm > 0 or not args.bar_sigma_mm > 0:
-        raise ConfigError("--bar-length-mm and --bar-sigma-mm must be positive")
+    for name in ("bar_length_mm", "bar_sigma_mm", "motion_threshold_arcsec", "min_still_s"):
+        value = getattr(args, name)
+        if not (math.isfinite(value) and value > 0):  # inf passed `> 0`: a wrong calibration
+            option = "--" + name.replace("_", "-")
+            raise ConfigError(f"{option} must be a finite number > 0, got {value}")
+    _check_output(args.output)
     control = None
     if args.control_points is not None:
         control = read_control_points(args.control_points)
@@ -206,6 +222,9 @@ def run(args: argparse.Namespace) -> int:
         return _calibrate(args, config, bar, control, reference)
     except WmpsError as exc:
         print(f"wmps-acq calibrate: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # writing the output (disk full, permissions)
+        print(f"wmps-acq calibrate: cannot write {args.output}: {exc}", file=sys.stderr)
         return 1
 
 

@@ -19,6 +19,8 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
+import os
 import signal
 import sys
 from collections.abc import Iterator
@@ -35,6 +37,8 @@ HELP = "run the pipeline on a recording: publish as `run` does, or write JSON li
 
 #: Exit status when the recording cannot be read or the replay did not reach its end.
 EXIT_INCOMPLETE = 1
+#: Interrupted before the end (`wmps_acq.cli`): the output is incomplete.
+EXIT_INTERRUPTED = EXIT_INCOMPLETE
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -66,8 +70,16 @@ def run(args: argparse.Namespace) -> int:
     except RecordingError as exc:
         print(f"wmps-acq replay: {exc}", file=sys.stderr)
         return EXIT_INCOMPLETE
-    except OSError as exc:
+    except OSError as exc:  # opening OUT
         print(f"wmps-acq replay: cannot write {args.jsonl}: {exc}", file=sys.stderr)
+        return EXIT_INCOMPLETE
+    except ExceptionGroup as group:  # writing OUT, inside the replay's tasks
+        error = _write_error(group)
+        if error is None:
+            raise
+        if isinstance(error, BrokenPipeError):  # `| head`: stdout is gone for good
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        print(f"wmps-acq replay: cannot write {args.jsonl}: {error}", file=sys.stderr)
         return EXIT_INCOMPLETE
     if summary.damage is not None or summary.interrupted:
         reason = summary.damage or "interrupted"
@@ -95,15 +107,29 @@ async def _main(
                         health_interval_s=config.mqtt.health_interval_s)
         replay = Replay(config, recording, sink, speed=speed, progress=progress, run_id=run_id)
         sink.health = replay.health
-        async with sink.running():
+        async with sink.running(stop):
             summary = await replay.run(stop)
             if summary.interrupted:
                 sink.drain_timeout_s = 0.0  # the operator wants out: no waiting for the broker
-            return summary
+        if sink.interrupted:  # during the wait for the broker at the end
+            summary = dataclasses.replace(summary, interrupted=True)
+        return summary
     with _output(jsonl) as file:
         return await Replay(
             config, recording, JsonlSink(file), speed=speed, progress=progress
         ).run(stop)
+
+
+def _write_error(group: BaseExceptionGroup[BaseException]) -> OSError | None:
+    """The OSError a failed write of the output raised inside ``group`` (disk full, a pipe
+    closed), None if the group holds anything else (a bug: re-raised)."""
+    match, rest = group.split(OSError)
+    if match is None or rest is not None:
+        return None
+    first: BaseException = match
+    while isinstance(first, BaseExceptionGroup):
+        first = first.exceptions[0]
+    return first if isinstance(first, OSError) else None
 
 
 @contextlib.contextmanager

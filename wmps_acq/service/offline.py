@@ -24,7 +24,7 @@ import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Protocol
+from typing import IO, Any, Protocol
 
 from drivers.replay import ReplayTransport
 from wmps_acq.assembler import CycleFrame
@@ -76,6 +76,8 @@ class MqttSink:
         #: How long the end of `running` waits for the broker to take what is queued (s);
         #: set it to 0 after an interruption, when the operator wants out.
         self.drain_timeout_s = DRAIN_TIMEOUT_S
+        #: `running`'s ``stop`` was set while it waited for the broker at the end.
+        self.interrupted = False
 
     async def emit(self, messages: Sequence[Encoded]) -> None:
         outbox = self.publisher.outbox
@@ -86,9 +88,10 @@ class MqttSink:
             self.publisher.publish_encoded(m.kind, m.name, m.payload)
 
     @contextlib.asynccontextmanager
-    async def running(self) -> AsyncIterator[MqttSink]:
+    async def running(self, stop: asyncio.Event | None = None) -> AsyncIterator[MqttSink]:
         """Connected for the block; at its end everything queued is delivered (bounded
-        by `drain_timeout_s`), the offline status published and the client closed."""
+        by `drain_timeout_s`, and cut short by ``stop``: `interrupted`), the offline
+        status published and the client closed."""
         self.publisher.start()
         reporter = asyncio.create_task(self._report_health(), name="replay-health")
         try:
@@ -96,17 +99,37 @@ class MqttSink:
             reporter.cancel()
             if self.health is not None:
                 self.publisher.publish_health(self.health(self.publisher.stats()))
-            try:
-                async with asyncio.timeout(self.drain_timeout_s):
-                    await self.publisher.outbox.wait_empty()
-            except TimeoutError:
-                log.warning("%d message(s) not taken by the broker within %.0f s",
-                            len(self.publisher.outbox), self.drain_timeout_s)
+            await self._drain(stop)
         finally:
             reporter.cancel()
             with contextlib.suppress(asyncio.CancelledError):
                 await reporter
             await self.publisher.stop()
+
+    async def _drain(self, stop: asyncio.Event | None) -> None:
+        """Wait for the broker to take what is queued: at most `drain_timeout_s`, and not
+        once ``stop`` is set (Ctrl-C while the broker is away must not wait it out)."""
+        waits: set[asyncio.Future[Any]] = {
+            asyncio.ensure_future(self.publisher.outbox.wait_empty())
+        }
+        stopping: asyncio.Future[Any] | None = (
+            None if stop is None else asyncio.ensure_future(stop.wait())
+        )
+        if stopping is not None:
+            waits.add(stopping)
+        done, pending = await asyncio.wait(
+            waits, timeout=self.drain_timeout_s, return_when=asyncio.FIRST_COMPLETED
+        )
+        for task in pending:
+            task.cancel()
+        await asyncio.gather(*pending, return_exceptions=True)
+        if stopping is not None and stopping in done and len(self.publisher.outbox):
+            self.interrupted = True
+            log.warning("interrupted: %d message(s) not taken by the broker",
+                        len(self.publisher.outbox))
+        elif not done:
+            log.warning("%d message(s) not taken by the broker within %.0f s",
+                        len(self.publisher.outbox), self.drain_timeout_s)
 
     async def _report_health(self) -> None:
         if self.health is None:
