@@ -11,6 +11,7 @@ import copy
 import logging
 import os
 import signal
+import subprocess
 import sys
 from pathlib import Path
 from typing import Any
@@ -275,6 +276,36 @@ async def test_a_worker_that_dies_while_idle_fails_the_next_batch_instead_of_han
         assert (await solver.solve([])).messages == []
     finally:
         await solver.stop()
+
+
+#: Runs the worker's entry point as `ProcessSolver` does, with an end of a closed socket
+#: pair (the worker sees EOF and returns), failing with 3 if numpy is imported while
+#: SIGINT or SIGTERM would still end the process.
+_EARLY_SIGNALS = """
+import builtins, runpy, signal, socket, sys
+real_import = builtins.__import__
+def checked_import(name, *args, **kwargs):
+    if name.split(".")[0] in ("numpy", "scipy") and (
+        signal.getsignal(signal.SIGINT) is not signal.SIG_IGN
+        or signal.getsignal(signal.SIGTERM) is not signal.SIG_IGN
+    ):
+        sys.exit(3)
+    return real_import(name, *args, **kwargs)
+builtins.__import__ = checked_import
+ours, theirs = socket.socketpair()
+ours.close()
+sys.argv = ["solver_worker", str(theirs.detach())]
+runpy.run_module("wmps_acq.service.solver_worker", run_name="__main__")
+"""
+
+
+def test_a_worker_ignores_the_stop_signals_before_its_slow_imports() -> None:
+    """A Ctrl-C (or systemctl stop) reaches the whole process group: arriving while the
+    worker still imported numpy and scipy (1-2 s), it ended the worker with a traceback
+    and the service's start with exit 1."""
+    done = subprocess.run([sys.executable, "-c", _EARLY_SIGNALS], capture_output=True,
+                          timeout=60, check=False)  # fmt: skip
+    assert done.returncode == 0, done.stderr.decode()
 
 
 @pytest.mark.skipif(not hasattr(os, "SCHED_BATCH"), reason="Linux scheduling policy")

@@ -25,7 +25,6 @@ import copy
 import gc
 import logging
 import os
-import signal
 import socket
 import sys
 import time
@@ -422,9 +421,8 @@ def serve(conn: Connection) -> None:
     """Worker process main: the configuration (with the run's id and where its numbering
     stands) first, then solve each batch received, until the pipe closes or says stop.
 
-    The worker yields its CPU to the event loop on wake-ups (`yield_to_event_loop`)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
+    The worker yields its CPU to the event loop on wake-ups (`yield_to_event_loop`); its
+    entry point (`solver_worker`) has made it ignore the stop signals."""
     yield_to_event_loop()
     try:
         config, run_id, first_seq = conn.recv()
