@@ -500,6 +500,10 @@ def test_tls_files_resolve_relative_to_the_config_file(tmp_path: Path, pki: Path
     )(base_text())
     problems = problems_of(write_config(tmp_path, text))
     assert ("mqtt.certfile", f"file not found: {tmp_path / 'client.pem'}") in problems
+    (tmp_path / "client.pem").mkdir()
+    problems = problems_of(write_config(tmp_path, text))
+    assert ("mqtt.certfile", f"a directory, not a file: {tmp_path / 'client.pem'}") in problems
+    (tmp_path / "client.pem").rmdir()
     shutil.copy(pki / "client.crt", tmp_path / "client.pem")
     shutil.copy(pki / "client.key", tmp_path / "client.key")
     config = load_config(write_config(tmp_path, text))

@@ -229,7 +229,8 @@ def _resolve(
         return
     file = (base / Path(table[key[-1]]).expanduser()).resolve()
     if not file.is_file() and not optional:
-        problems.append((format_loc(key), f"file not found: {file}"))
+        what = "a directory, not a file" if file.is_dir() else "file not found"
+        problems.append((format_loc(key), f"{what}: {file}"))
     table[key[-1]] = str(file)
 
 
