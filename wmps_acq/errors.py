@@ -8,6 +8,14 @@ chained with ``raise ... from``.
 from __future__ import annotations
 
 
+def exception_leaves(error: BaseException) -> list[BaseException]:
+    """The exceptions inside nested exception groups (what actually went wrong), in order;
+    ``[error]`` itself when it is no group."""
+    if isinstance(error, BaseExceptionGroup):
+        return [leaf for sub in error.exceptions for leaf in exception_leaves(sub)]
+    return [error]
+
+
 class WmpsError(Exception):
     """Base of every error raised on purpose by wmps-acq."""
 

@@ -27,7 +27,7 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
-from wmps_acq.errors import ConfigError
+from wmps_acq.errors import ConfigError, exception_leaves
 
 if TYPE_CHECKING:
     from wmps_acq.config import ServiceConfig
@@ -123,13 +123,11 @@ async def _main(
 def _write_error(group: BaseExceptionGroup[BaseException]) -> OSError | None:
     """The OSError a failed write of the output raised inside ``group`` (disk full, a pipe
     closed), None if the group holds anything else (a bug: re-raised)."""
-    match, rest = group.split(OSError)
-    if match is None or rest is not None:
-        return None
-    first: BaseException = match
-    while isinstance(first, BaseExceptionGroup):
-        first = first.exceptions[0]
-    return first if isinstance(first, OSError) else None
+    errors = exception_leaves(group)
+    first = errors[0]
+    if isinstance(first, OSError) and all(isinstance(e, OSError) for e in errors):
+        return first
+    return None
 
 
 @contextlib.contextmanager

@@ -53,6 +53,7 @@ import aiomqtt
 from pydantic import ValidationError
 
 from wmps_acq.config import MqttConfig
+from wmps_acq.errors import exception_leaves
 from wmps_acq.payloads import (
     HealthPayload,
     PointPayload,
@@ -94,13 +95,6 @@ def package_version() -> str:
         return version("wmps-acq")
     except PackageNotFoundError:
         return "unknown"
-
-
-def _leaves(error: BaseException) -> list[BaseException]:
-    """The exceptions inside nested exception groups (what actually went wrong)."""
-    if isinstance(error, BaseExceptionGroup):
-        return [leaf for sub in error.exceptions for leaf in _leaves(sub)]
-    return [error]
 
 
 @dataclass
@@ -306,7 +300,7 @@ class MqttPublisher:
                 if up_since is not None and now - up_since >= STABLE_CONNECTION_S:
                     outage = None  # that connection held: this is a new outage
                     self._backoff.reset()
-                reasons = "; ".join(str(e) for e in _leaves(group))
+                reasons = "; ".join(str(e) for e in exception_leaves(group))
                 if outage is None:
                     outage = _Outage(now)
                     log.warning(
