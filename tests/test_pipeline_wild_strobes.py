@@ -136,7 +136,7 @@ def test_a_wild_revolution_costs_what_losing_it_costs(wild: Callable[[Sweep], Sw
 def test_a_lone_strobe_far_back_is_doubted_then_forgotten() -> None:
     trk = RevolutionTracker()
     for k in range(1, 20):
-        assert trk.observe(k, k * PERIOD, PERIOD) is not DOUBTED
+        assert trk.observe(k, k * PERIOD, PERIOD) == NEW
     assert trk.observe(20, 3 * PERIOD, PERIOD) == DOUBTED
     assert trk.observe(20, 20 * PERIOD, PERIOD) == NEW  # the good one goes on
     assert trk.observe(21, 21 * PERIOD, PERIOD) == NEW

@@ -33,4 +33,4 @@ cdef class RevolutionTracker:
     cdef void _add_change(self, double change)
     cpdef bint plausible(self, double period) noexcept
     cdef bint _far_back(self, unsigned long long t_sync) noexcept
-    cdef bint _continues(self, bint has, unsigned long long ticks, unsigned long long t_sync, double period) noexcept
+    cdef bint _continues(self, unsigned long long ticks, unsigned long long t_sync, double period) noexcept

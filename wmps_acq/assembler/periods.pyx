@@ -137,7 +137,7 @@ cdef class RevolutionTracker:
         if revolution == self.last_revolution or (self._has_ticks and t_sync <= self._last_ticks):
             if not self._far_back(t_sync):
                 return REV_OLD
-            if self._continues(self._has_prev, self._prev_ticks, t_sync, self._prev_period):
+            if self._has_prev and self._continues(self._prev_ticks, t_sync, self._prev_period):
                 # the newest strobe was a lone one far ahead: back to the one before it
                 self.last_revolution = self._prev_revolution
                 self._last_ticks = self._prev_ticks
@@ -147,7 +147,7 @@ cdef class RevolutionTracker:
             elif (
                 self._has_doubted
                 and revolution != self._doubted_revolution
-                and self._continues(True, self._doubted_ticks, t_sync, self.period_ticks)
+                and self._continues(self._doubted_ticks, t_sync, self.period_ticks)
             ):
                 # ticks jumped back and go on from there: the processor restarted
                 status = REV_RESTARTED
@@ -206,12 +206,10 @@ cdef class RevolutionTracker:
         )
 
     cdef bint _continues(
-        self, bint has, unsigned long long ticks, unsigned long long t_sync, double period
+        self, unsigned long long ticks, unsigned long long t_sync, double period
     ) noexcept:
         """``t_sync`` follows the strobe at ``ticks`` within `RESTART_PERIODS` periods."""
-        return has and period > 0.0 and t_sync > ticks and _within(
-            t_sync - ticks, RESTART_PERIODS * period
-        )
+        return period > 0.0 and t_sync > ticks and _within(t_sync - ticks, RESTART_PERIODS * period)
 
     cdef void _add_change(self, double change):
         """One relative period change into the jitter's running mean square (clipped)."""

@@ -187,8 +187,9 @@ def _check_output(path: Path) -> None:
     """Refuse an output that cannot be written before the work, not after it."""
     if path.is_dir():
         raise ConfigError(f"-o {path}: is a directory")
-    if not path.resolve().parent.is_dir():
-        raise ConfigError(f"-o {path}: no such directory {path.resolve().parent}")
+    directory = path.resolve().parent
+    if not directory.is_dir():
+        raise ConfigError(f"-o {path}: no such directory {directory}")
 
 
 def run(args: argparse.Namespace) -> int:

@@ -24,7 +24,7 @@ import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any, Protocol
+from typing import IO, Protocol
 
 from drivers.replay import ReplayTransport
 from wmps_acq.assembler import CycleFrame
@@ -109,21 +109,16 @@ class MqttSink:
     async def _drain(self, stop: asyncio.Event | None) -> None:
         """Wait for the broker to take what is queued: at most `drain_timeout_s`, and not
         once ``stop`` is set (Ctrl-C while the broker is away must not wait it out)."""
-        waits: set[asyncio.Future[Any]] = {
-            asyncio.ensure_future(self.publisher.outbox.wait_empty())
-        }
-        stopping: asyncio.Future[Any] | None = (
-            None if stop is None else asyncio.ensure_future(stop.wait())
-        )
-        if stopping is not None:
-            waits.add(stopping)
+        emptied = asyncio.ensure_future(self.publisher.outbox.wait_empty())
+        stopping = asyncio.ensure_future((stop or asyncio.Event()).wait())  # none: never
         done, pending = await asyncio.wait(
-            waits, timeout=self.drain_timeout_s, return_when=asyncio.FIRST_COMPLETED
-        )
+            {emptied, stopping}, timeout=self.drain_timeout_s,
+            return_when=asyncio.FIRST_COMPLETED,
+        )  # fmt: skip
         for task in pending:
             task.cancel()
         await asyncio.gather(*pending, return_exceptions=True)
-        if stopping is not None and stopping in done and len(self.publisher.outbox):
+        if stopping in done and len(self.publisher.outbox):
             self.interrupted = True
             log.warning("interrupted: %d message(s) not taken by the broker",
                         len(self.publisher.outbox))
