@@ -22,7 +22,7 @@ from tests.service_harness import offline_poses
 from tests.tracking_scenes import moves
 from tests.tracking_scenes import scenario as tracking_scenario
 from wmps_acq.demo.run import demo_config
-from wmps_acq.geometry import PlaneSet
+from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PointSolution, PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
@@ -142,6 +142,27 @@ def test_static_covariance_is_honest_when_revolutions_share_their_error() -> Non
     assert np.sqrt(np.mean(np.square(err_w))) < np.sqrt(np.mean(np.square(err_i)))
 
 
+@pytest.mark.parametrize("method", ["conventional", "three_point", "six_point"])
+def test_the_paper_methods_covariance_is_their_own_under_shared_revolution_noise(
+    method: str,
+) -> None:
+    """The seed paper's methods weigh the crossings as independent (as the paper does), but
+    the covariance they report is their estimator's under the true noise, a revolution's
+    error shared by its crossings: over 300 draws of the error model the NEES averages 6
+    (it was 8.8, 8.6 and 15.0 with the shared part counted as independent)."""
+    rng = np.random.default_rng(23)
+    prior = solve_pose(_correlated_planes(rng, 0.0), SETUP.receivers_obj_mm)  # three_point's
+    assert isinstance(prior, PoseSolution)
+    nees = []
+    for _ in range(300):
+        sol = solve_pose(_correlated_planes(rng, SHARED_E), SETUP.receivers_obj_mm,
+                         method=method, prior=prior)
+        assert isinstance(sol, PoseSolution)
+        assert sol.method == method
+        nees.append(_nees(sol))
+    assert 5.3 < np.mean(nees) < 6.7  # 300 draws of chi2(6): 6 +- 0.2 (1 sigma)
+
+
 @pytest.mark.parametrize("configured", ["scenario", "auto"])
 def test_a_still_body_under_jittering_transmitters_stays_still_with_honest_poses(
     configured: str,
@@ -216,3 +237,36 @@ def test_a_located_point_is_the_generalised_least_squares_intersection() -> None
         d = x - POINTS[0]
         nees.append(float(d @ np.linalg.solve(sol.covariance_mm2, d)))
     assert 2.75 < np.mean(nees) < 3.3  # 400 draws of chi2(3): 3 +- 0.12
+
+
+def test_a_located_points_sensitivity_is_its_response_to_a_scan_angle_error() -> None:
+    """``PointSolution.sensitivity`` is d position / d theta of each plane used (against
+    the point located again from planes with one scan angle moved by 1e-7 rad, weighed
+    alike), and with the shared revolution noise it gives back the point's covariance."""
+    vis = PATTERNS["all_by_both"]
+    own = np.flatnonzero([r == 0 for r, _, _ in vis])
+    noise = _correlated_planes(np.random.default_rng(32), SHARED_E)  # its weighing
+
+    def located(moved: FloatArray) -> PointSolution:
+        planes = exact_planes(SETUP.array, POINTS, vis, theta_noise_rad=moved)
+        planes = dataclasses.replace(planes, sigma_theta_rad=noise.sigma_theta_rad,
+                                     jitter=noise.jitter)
+        sol = locate_point(planes.select(own))
+        assert isinstance(sol, PointSolution)
+        return sol
+
+    sol = located(np.zeros(len(vis)))
+    np.testing.assert_array_equal(sol.plane_rows, np.arange(len(own)))
+    assert noise.jitter is not None
+    jitter = noise.jitter.select(own)
+    shared = (sol.sensitivity * jitter.shared_rad) @ jitter.membership
+    np.testing.assert_allclose(
+        (sol.sensitivity * jitter.plain_rad**2) @ sol.sensitivity.T + shared @ shared.T,
+        sol.covariance_mm2, rtol=1e-6,
+    )
+    step = 1e-7
+    for k, row in enumerate(own):
+        moved = np.zeros(len(vis))
+        moved[row] = step
+        np.testing.assert_allclose((located(moved).position_mm - sol.position_mm) / step,
+                                   sol.sensitivity[:, k], rtol=1e-4, atol=1e-3)

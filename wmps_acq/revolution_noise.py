@@ -190,6 +190,26 @@ def apriori_weighing(
     return (jitter.plain_rad, True, jitter.revolution, *jitter.rank_one)
 
 
+def angle_error_covariance(
+    G: _Float, sigma_theta_rad: _Float, jitter: RevolutionJitter | None
+) -> _Float:
+    """``G C G^T``: the covariance of estimates that move by ``G`` (P, N) per radian of the
+    N crossings' scan-angle errors.
+
+    ``C`` is ``diag(sigma^2)`` where each crossing's noise is its own; with ``jitter``
+    it is ``plain^2`` on the diagonal plus ``shared_k shared_l`` for two crossings of
+    one revolution (one relative error ``e`` moves both, by ``theta_k e``), which is
+    what an estimator that weighs the crossings as independent (the seed paper's
+    methods) must still answer for: its covariance is its own, under the true noise.
+    """
+    if jitter is None:
+        own: _Float = (G * sigma_theta_rad**2) @ G.T
+        return own
+    per_revolution = (G * jitter.shared_rad) @ jitter.membership  # (P, revolutions)
+    both: _Float = (G * jitter.plain_rad**2) @ G.T + per_revolution @ per_revolution.T
+    return both
+
+
 def _unshared(n: int) -> tuple[_Int, _Float, _Float]:
     """Revolution labels, ``v`` and ``beta v`` of n rows that share no noise: one label,
     v = 0 (the whitening is the identity)."""

@@ -10,11 +10,12 @@ repeated with the weights at the previous solution (the weights change by
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
 
-from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.revolution_noise import row_noise
 from wmps_acq.solvers.model import (
     MAX_CONDITION,
@@ -57,7 +58,7 @@ def locate_point(
         return Insufficient(METHOD, "the planes belong to several receivers; locate one at a time")
     if not (np.all(np.isfinite(planes.normals)) and np.all(np.isfinite(planes.offsets))):
         return Insufficient(METHOD, "non-finite plane coefficients")
-    fit = _fit(planes, max_condition)
+    fit = _fit(planes, np.arange(n), max_condition)
     while not isinstance(fit, Insufficient) and not fit.consistent:
         if len(fit.planes) <= 4:
             return Insufficient(
@@ -66,8 +67,8 @@ def locate_point(
                 "a wrong crossing (reflection?) that cannot be isolated",
             )
         candidates = [
-            _fit(fit.planes.select(np.arange(len(fit.planes)) != k), max_condition)
-            for k in range(len(fit.planes))
+            _fit(fit.planes.select(keep), fit.rows[keep], max_condition)
+            for keep in (np.arange(len(fit.planes)) != k for k in range(len(fit.planes)))
         ]
         fits = [c for c in candidates if not isinstance(c, Insufficient)]
         consistent = [c for c in fits if c.consistent]
@@ -89,14 +90,18 @@ def locate_point(
         n_planes=len(fit.planes),
         rms_residual_mm=fit.rms_mm,
         t_s=float(np.mean(fit.planes.time_s)),
+        plane_rows=fit.rows,
+        sensitivity=fit.sensitivity,
     )
 
 
 @dataclass(frozen=True)
 class _PointFit:
     planes: PlaneSet
+    rows: IntArray
     x: FloatArray
     covariance: FloatArray
+    sensitivity: FloatArray
     chi2: float
     dof: int
     rms_mm: float
@@ -116,9 +121,10 @@ def _agree(fits: list[_PointFit]) -> bool:
     return True
 
 
-def _fit(planes: PlaneSet, max_condition: float) -> _PointFit | Insufficient:
-    """The weighted least-squares intersection of ``planes`` and its chi2 (generalised,
-    with the rows whitened, where a revolution's noise is shared: `revolution_noise`)."""
+def _fit(planes: PlaneSet, rows: IntArray, max_condition: float) -> _PointFit | Insufficient:
+    """The weighted least-squares intersection of ``planes`` (the rows ``rows`` of the
+    receiver's) and its chi2 (generalised, with the rows whitened, where a revolution's
+    noise is shared: `revolution_noise`)."""
     n = len(planes)
     A, b = planes.normals, -planes.offsets
     x = _lstsq(A, b)
@@ -127,7 +133,8 @@ def _fit(planes: PlaneSet, max_condition: float) -> _PointFit | Insufficient:
         s = sigma_mm(planes, q)
         if not np.all(s > 0.0):
             return Insufficient(METHOD, "a plane's transmitter lies on the point (zero lever)")
-        weights = row_noise(planes.jitter, lever(planes, q), s)
+        levers = lever(planes, q)
+        weights = row_noise(planes.jitter, levers, s)
         Aw, bw = weights.jacobian(A), weights.residuals(b)
         x = _lstsq(Aw, bw)
     sv = np.linalg.svd(Aw, compute_uv=False)
@@ -139,10 +146,14 @@ def _fit(planes: PlaneSet, max_condition: float) -> _PointFit | Insufficient:
         )
     r = A @ x - b
     rw = Aw @ x - bw
+    covariance = np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64)
     return _PointFit(
         planes=planes,
+        rows=rows,
         x=x,
-        covariance=np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64),
+        covariance=covariance,
+        # x = (Aw^T Aw)^-1 Aw^T W S b, and a scan-angle error moves b by -lever
+        sensitivity=-(covariance @ Aw.T) @ weights.jacobian(np.diag(levers)),
         chi2=float(rw @ rw),
         dof=n - 3,
         rms_mm=float(np.sqrt(np.mean(r**2))),
@@ -152,12 +163,14 @@ def _fit(planes: PlaneSet, max_condition: float) -> _PointFit | Insufficient:
 def locate_receivers(
     planes: PlaneSet, *, max_condition: float = MAX_CONDITION
 ) -> dict[int, PointSolution]:
-    """Every receiver of ``planes`` that can be located on its own, by receiver index."""
+    """Every receiver of ``planes`` that can be located on its own, by receiver index
+    (``plane_rows`` index ``planes``)."""
     out: dict[int, PointSolution] = {}
     for receiver in np.unique(planes.receiver):
-        sol = locate_point(planes.select(planes.receiver == receiver), max_condition=max_condition)
+        own = np.flatnonzero(planes.receiver == receiver)
+        sol = locate_point(planes.select(own), max_condition=max_condition)
         if isinstance(sol, PointSolution):
-            out[int(receiver)] = sol
+            out[int(receiver)] = dataclasses.replace(sol, plane_rows=own[sol.plane_rows])
     return out
 
 

@@ -33,7 +33,13 @@ class Insufficient:
 
 @dataclass(frozen=True)
 class PointSolution:
-    """One receiver located from its planes (the wMPS location principle), global mm."""
+    """One receiver located from its planes (the wMPS location principle), global mm.
+
+    ``plane_rows`` index the input PlaneSet (the rows used); ``sensitivity`` (3,
+    n_planes) is ``d position_mm / d theta`` of each of them (mm/rad), which carries
+    the scan-angle errors that several points share (one revolution's) into the
+    joint covariance of points located from one cycle (the conventional method).
+    """
 
     position_mm: FloatArray  # (3,)
     covariance_mm2: FloatArray  # (3, 3)
@@ -41,6 +47,8 @@ class PointSolution:
     n_planes: int
     rms_residual_mm: float
     t_s: float
+    plane_rows: IntArray
+    sensitivity: FloatArray  # (3, n_planes)
 
 
 @dataclass(frozen=True)

@@ -138,9 +138,7 @@ def solve_six_point(
             f"residuals inconsistent with the noise model (chi2 {chi2:.3g} for {n - 6} "
             f"degrees of freedom, gate {gate:.3g}): a wrong minimum or a bad crossing",
         )
-    cov12 = estimator_covariance(
-        jac(fit.x), n, lever(planes, p_rows @ Rm.T + T), planes.sigma_theta_rad
-    )
+    cov12 = estimator_covariance(jac(fit.x), planes, lever(planes, p_rows @ Rm.T + T))
     cov = _pose_covariance(cov12, Rm)
     return pose_on_rows(METHOD, R, T, cov, planes, np.arange(n), receivers_obj_mm)
 

@@ -83,8 +83,6 @@ def solve_three_point(
         return Insufficient(METHOD, f"Levenberg-Marquardt did not converge: {fit.message}")
     X = fit.x.reshape(3, 3)
     R, T = horn(p, X, np.ones(3))
-    points_cov = estimator_covariance(
-        jac(fit.x), n_rows, lever(sub, X[slot]), sub.sigma_theta_rad
-    )
+    points_cov = estimator_covariance(jac(fit.x), sub, lever(sub, X[slot]))
     cov = horn_covariance(R, T, p, np.ones(3), points_cov)
     return pose_on_rows(METHOD, R, T, cov, planes, rows, receivers_obj_mm)
