@@ -6,8 +6,8 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_planes
-from tests.seed_setup import TARGET_CENTRE_MM, load_seed_setup
-from wmps_acq.solvers import Insufficient, PointSolution, locate_point
+from tests.seed_setup import PATTERNS, TARGET_CENTRE_MM, load_seed_setup, seed_pose
+from wmps_acq.solvers import Insufficient, PointSolution, PoseSolution, locate_point, solve_pose
 from wmps_acq.solvers.horn import horn
 
 SETUP = load_seed_setup()
@@ -55,6 +55,39 @@ def test_two_planes_of_one_transmitter_do_not_fix_a_point() -> None:
     sol = locate_point(again)
     assert isinstance(sol, Insufficient)
     assert "line" in sol.reason
+
+
+def test_noisy_planes_of_one_transmitter_over_two_revolutions_do_not_fix_a_point() -> None:
+    """Their noise gives the four rows a third direction that passes the condition test:
+    such a "point" lay ~3.9 m off in 192 of 200 draws, and a conventional pose with it
+    metres off (a faster transmitter's two revolutions in one cycle)."""
+    rng = np.random.default_rng(12)
+    vis = [(0, 1, 1), (0, 1, 2), (0, 1, 1), (0, 1, 2)]
+    for _ in range(50):
+        noise = rng.normal(0.0, SIGMA, 4)
+        planes = exact_planes(SETUP.array, POINT, vis, sigma_theta_rad=SIGMA, theta_noise_rad=noise)
+        sol = locate_point(planes)
+        assert isinstance(sol, Insufficient)
+        assert "transmitter 1" in sol.reason
+
+
+def test_the_conventional_pose_leaves_out_a_receiver_seen_by_one_transmitter_only() -> None:
+    """Five receivers seen by both transmitters, the sixth by transmitter 1 in two
+    revolutions: the pose is the five's, within its own few sigma of the truth."""
+    R_true, T_true = seed_pose()
+    points = SETUP.receivers_obj_mm @ R_true.T + T_true
+    vis = [v for v in PATTERNS["all_by_both"] if v[0] != 5] + [(5, 1, 1), (5, 1, 2)] * 2
+    rng = np.random.default_rng(13)
+    for _ in range(20):
+        noise = rng.normal(0.0, SIGMA, len(vis))
+        planes = exact_planes(
+            SETUP.array, points, vis, sigma_theta_rad=SIGMA, theta_noise_rad=noise
+        )
+        sol = solve_pose(planes, SETUP.receivers_obj_mm, method="conventional")
+        assert isinstance(sol, PoseSolution)
+        assert sol.receivers_used == (0, 1, 2, 3, 4)
+        error = sol.T_obj2glob_mm - T_true
+        assert float(error @ np.linalg.solve(sol.covariance[3:, 3:], error)) < 30.0
 
 
 def test_planes_of_several_receivers_are_refused() -> None:

@@ -38,9 +38,11 @@ def locate_point(
     """Locate the one receiver crossed by ``planes`` (global frame, mm).
 
     Returns `Insufficient` for fewer than 3 planes, planes of several receivers,
-    non-finite input, or planes whose normals do not span 3-D (condition number
-    of the weighted design matrix above ``max_condition``: parallel planes, or
-    planes sharing one line, such as the two planes of one transmitter).
+    non-finite input, planes of one transmitter only (however many revolutions:
+    they repeat the same two planes, and their noise alone would pass the
+    condition test, placing the point metres off), or planes whose normals do not
+    span 3-D (condition number of the weighted design matrix above
+    ``max_condition``: parallel planes, or planes sharing one line).
 
     With redundancy (more than 3 planes) the fit must be consistent with the
     noise model (the chi2 gate of the pose estimator). When it is not, one
@@ -126,6 +128,14 @@ def _fit(planes: PlaneSet, rows: IntArray, max_condition: float) -> _PointFit | 
     receiver's) and its chi2 (generalised, with the rows whitened, where a revolution's
     noise is shared: `revolution_noise`)."""
     n = len(planes)
+    transmitters = np.unique(planes.transmitter)
+    if transmitters.size < 2:
+        return Insufficient(
+            METHOD,
+            f"the {n} planes are all of transmitter {int(transmitters[0])}: one transmitter's "
+            "planes through a point share a line (its planes 1 and 2 of every revolution "
+            "are the same two planes), so a point needs planes of >= 2 transmitters",
+        )
     A, b = planes.normals, -planes.offsets
     x = _lstsq(A, b)
     for _ in range(_REWEIGHT_PASSES):
