@@ -25,7 +25,13 @@ from simulator.service_config import service_config_toml
 from tests.service_harness import SCENARIOS
 from wmps_acq.cli import main
 from wmps_acq.config import load_config
-from wmps_acq.report import METHODS, PlottingUnavailableError, solve_recording, visibility
+from wmps_acq.report import (
+    METHODS,
+    PlottingUnavailableError,
+    load_truth,
+    solve_recording,
+    visibility,
+)
 from wmps_acq.report.compute import AXES, against_method, summarize, wrap_deg
 from wmps_acq.report.plots import pyplot
 from wmps_acq.report.solve import ObjectRuns, PoseRow, ThreePointPriors
@@ -58,9 +64,7 @@ def session(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path, Path,
 
 def _table(outdir: Path, subset: str = "all") -> dict[tuple[str, str], dict[str, str]]:
     with (outdir / "deviations.csv").open() as file:
-        return {
-            (r["method"], r["axis"]): r for r in csv.DictReader(file) if r["subset"] == subset
-        }
+        return {(r["method"], r["axis"]): r for r in csv.DictReader(file) if r["subset"] == subset}
 
 
 def _assert_nontrivial_png(path: Path) -> None:
@@ -77,8 +81,18 @@ def test_report_against_truth_matches_independent_deviations(
 ) -> None:
     recording, config_path, truth_path, emulator = session
     out = tmp_path / "report"
-    status = main(["report", str(recording), "--config", str(config_path),
-                   "--truth", str(truth_path), "-o", str(out)])
+    status = main(
+        [
+            "report",
+            str(recording),
+            "--config",
+            str(config_path),
+            "--truth",
+            str(truth_path),
+            "-o",
+            str(out),
+        ]
+    )
     assert status == 0, capsys.readouterr().err
     assert "report: wrote" in capsys.readouterr().err  # progress on stderr
 
@@ -111,9 +125,7 @@ def test_report_against_truth_matches_independent_deviations(
             assert max(float(table[(method, a)]["rms"]) for a in AXES[:3]) < PAPER_MM, method
             assert max(float(table[(method, a)]["rms"]) for a in AXES[3:]) < PAPER_DEG, method
     # the target stands still throughout: every compared pose is in the "still" subset
-    assert _table(out, "still") == {
-        key: {**row, "subset": "still"} for key, row in table.items()
-    }
+    assert _table(out, "still") == {key: {**row, "subset": "still"} for key, row in table.items()}
     # behind the board no receiver is seen by both transmitters: conventional stops there
     t_conv = [emulator.truth.clock(1).true_time(r.t_s) for r in runs.poses["conventional"]]
     t_six = [emulator.truth.clock(1).true_time(r.t_s) for r in runs.poses["six_point"]]
@@ -170,8 +182,10 @@ def test_missing_matplotlib_names_the_extra(
     with pytest.raises(PlottingUnavailableError, match=r"pip install 'wmps-acq\[plot\]'"):
         pyplot()
     recording, config_path, _, _ = session
-    assert main(["report", str(recording), "--config", str(config_path),
-                 "-o", str(tmp_path / "r")]) == 1
+    assert (
+        main(["report", str(recording), "--config", str(config_path), "-o", str(tmp_path / "r")])
+        == 1
+    )
     assert "pip install 'wmps-acq[plot]'" in capsys.readouterr().err
 
 
@@ -180,13 +194,38 @@ def test_unusable_truth_or_recording_is_a_clear_error(
 ) -> None:
     recording, config_path, _, _ = session
     old_truth = tmp_path / "old.jsonl"
-    old_truth.write_text('{"kind": "header", "format": "wmps-sim-truth/1", '
-                         '"clocks": {"1": {"tick_hz": 1e8}}}\n')
-    assert main(["report", str(recording), "--config", str(config_path), "--truth",
-                 str(old_truth), "-o", str(tmp_path / "r")]) == 1
+    old_truth.write_text(
+        '{"kind": "header", "format": "wmps-sim-truth/1", "clocks": {"1": {"tick_hz": 1e8}}}\n'
+    )
+    assert (
+        main(
+            [
+                "report",
+                str(recording),
+                "--config",
+                str(config_path),
+                "--truth",
+                str(old_truth),
+                "-o",
+                str(tmp_path / "r"),
+            ]
+        )
+        == 1
+    )
     assert "incomplete truth" in capsys.readouterr().err
-    assert main(["report", str(tmp_path / "missing.wmpsrec"), "--config", str(config_path),
-                 "-o", str(tmp_path / "r")]) == 1
+    assert (
+        main(
+            [
+                "report",
+                str(tmp_path / "missing.wmpsrec"),
+                "--config",
+                str(config_path),
+                "-o",
+                str(tmp_path / "r"),
+            ]
+        )
+        == 1
+    )
     assert "cannot read recording" in capsys.readouterr().err
 
 
@@ -197,8 +236,21 @@ def test_a_recording_without_frames_gives_an_empty_report_not_a_crash(
     empty = tmp_path / "empty.wmpsrec"
     RecordingSink(str(empty), {}).close()
     out = tmp_path / "r"
-    assert main(["report", str(empty), "--config", str(config_path), "--truth", str(truth_path),
-                 "-o", str(out)]) == 0
+    assert (
+        main(
+            [
+                "report",
+                str(empty),
+                "--config",
+                str(config_path),
+                "--truth",
+                str(truth_path),
+                "-o",
+                str(out),
+            ]
+        )
+        == 0
+    )
     table = _table(out)
     assert table
     assert {row["n"] for row in table.values()} == {"0"}
@@ -209,8 +261,10 @@ def test_a_recording_without_frames_gives_an_empty_report_not_a_crash(
 
 
 def test_angle_deviations_wrap_into_half_open_interval() -> None:
-    np.testing.assert_allclose(wrap_deg(np.array([190.0, -180.0, 180.0, -190.0, 359.5])),
-                               [-170.0, 180.0, 180.0, 170.0, -0.5])
+    np.testing.assert_allclose(
+        wrap_deg(np.array([190.0, -180.0, 180.0, -190.0, 359.5])),
+        [-170.0, 180.0, 180.0, 170.0, -0.5],
+    )
 
 
 def _row(cycle: int, x: float, kappa: float) -> PoseRow:
@@ -218,10 +272,15 @@ def _row(cycle: int, x: float, kappa: float) -> PoseRow:
 
 
 def test_methods_are_paired_by_cycle_and_summarized() -> None:
-    runs = ObjectRuns("obj", ("1:1",), 1, {
-        "conventional": [_row(0, 1.0, 179.0), _row(1, 1.0, 10.0), _row(3, 3.0, 0.0)],
-        "six_point": [_row(0, 1.5, -179.0), _row(2, 9.0, 0.0), _row(3, 2.5, 0.5)],
-    })
+    runs = ObjectRuns(
+        "obj",
+        ("1:1",),
+        1,
+        {
+            "conventional": [_row(0, 1.0, 179.0), _row(1, 1.0, 10.0), _row(3, 3.0, 0.0)],
+            "six_point": [_row(0, 1.5, -179.0), _row(2, 9.0, 0.0), _row(3, 2.5, 0.5)],
+        },
+    )
     d = against_method(runs, "six_point", "conventional")
     np.testing.assert_allclose(d.values[:, 0], [0.5, -0.5])  # cycle 2 has no reference
     np.testing.assert_allclose(d.values[:, 5], [2.0, 0.5])  # -179 - 179 wraps to +2
@@ -239,10 +298,18 @@ def test_methods_are_paired_by_cycle_and_summarized() -> None:
 def test_three_point_starts_from_the_newest_earlier_pose() -> None:
     def pose(t_s: float) -> PoseSolution:
         return PoseSolution(
-            method="m", R_obj2glob=np.eye(3), T_obj2glob_mm=np.zeros(3), covariance=np.eye(6),
-            std_position_mm=np.zeros(3), std_rotation_deg=np.zeros(3),
-            residuals_mm=np.zeros(6), rms_residual_mm=0.0, n_planes=6,
-            receivers_used=(0, 1, 2), plane_rows=np.arange(6), t_s=t_s,
+            method="m",
+            R_obj2glob=np.eye(3),
+            T_obj2glob_mm=np.zeros(3),
+            covariance=np.eye(6),
+            std_position_mm=np.zeros(3),
+            std_rotation_deg=np.zeros(3),
+            residuals_mm=np.zeros(6),
+            rms_residual_mm=0.0,
+            n_planes=6,
+            receivers_used=(0, 1, 2),
+            plane_rows=np.arange(6),
+            t_s=t_s,
         )
 
     priors = ThreePointPriors()
@@ -262,3 +329,98 @@ def test_clock_inversion_follows_a_restart() -> None:
     clock = ProcessorClock(1e-5, ((0.0, 0.0, 100.0), (50.0, 50.0, 0.0)))
     readings = np.array([100.0 + 1.00001 * 10.0, 1.00001 * 5.0])
     np.testing.assert_allclose(clock.true_times(readings), [10.0, 55.0])
+
+
+# ------------------------------------------------- what the table tells, where it goes
+
+
+def _report(recording: Path, config: Path, out: Path, *extra: str) -> int:
+    return main(["report", str(recording), "--config", str(config), "-o", str(out), *extra])
+
+
+def test_table_says_how_many_cycles_each_method_determined(
+    session: tuple[Path, Path, Path, Emulator], tmp_path: Path
+) -> None:
+    """Each method's rows are over its own poses: behind the board the conventional method
+    gives none, so without the counts it would look as good as the methods that never
+    failed, and without a truth file its own count (it is the reference) was nowhere."""
+    recording, config_path, truth_path, emulator = session
+    runs = solve_recording(load_config(config_path), recording).objects["target"]
+    cycles = len(runs.cycles)
+    clock = emulator.truth.clock(1)
+    clear = [c for c in runs.cycles if clock.true_time(c.t_s) < BOARD_FROM_S - 0.1]
+    conventional = len(runs.poses["conventional"])
+    assert len(clear) <= conventional < cycles  # the board stops it, as in the paper
+    for extra in (("--truth", str(truth_path)), ()):
+        out = tmp_path / ("truth" if extra else "plain")
+        assert _report(recording, config_path, out, *extra) == 0
+        for (method, _), row in _table(out).items():
+            assert (int(row["poses"]), int(row["cycles"])) == (len(runs.poses[method]), cycles)
+        line = f"{cycles} cycles; poses determined: " + ", ".join(
+            f"{m} {len(runs.poses[m])}" for m in METHODS
+        )
+        assert line in (out / "deviations.md").read_text()
+
+
+def test_an_object_the_truth_file_lacks_is_named_not_silently_empty(
+    session: tuple[Path, Path, Path, Emulator], tmp_path: Path
+) -> None:
+    recording, config_path, truth_path, _ = session
+    renamed = tmp_path / "renamed.toml"
+    renamed.write_text(config_path.read_text().replace('name = "target"', 'name = "tool"'))
+    out = tmp_path / "r"
+    assert _report(recording, renamed, out, "--truth", str(truth_path)) == 0
+    assert {row["n"] for row in _table(out).values()} == {"0"}
+    assert (
+        "No deviation: the truth file has no object 'tool'." in (out / "deviations.md").read_text()
+    )
+
+
+def test_an_outdir_that_cannot_be_used_fails_before_the_work(
+    session: tuple[Path, Path, Path, Emulator], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    recording, config_path, _, _ = session
+    a_file = tmp_path / "taken"
+    a_file.write_text("")
+    assert _report(recording, config_path, a_file) == 1
+    err = capsys.readouterr().err
+    assert f"cannot create {a_file}" in err
+    assert "solved" not in err  # refused before the recording was solved
+
+
+def test_a_figure_that_cannot_be_written_is_one_line_not_a_traceback(
+    session: tuple[Path, Path, Path, Emulator], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    recording, config_path, _, _ = session
+    out = tmp_path / "r"
+    blocked = out / "deviations-target-six_point.png"
+    blocked.mkdir(parents=True)  # what a full disk or a read-only file does to savefig
+    assert _report(recording, config_path, out) == 1
+    err = capsys.readouterr().err
+    assert f"wmps-acq report: cannot write {blocked}" in err
+    assert "Traceback" not in err
+
+
+def test_truth_of_a_moving_object_is_interpolated_to_a_micrometre(tmp_path: Path) -> None:
+    """Between the truth file's 50 Hz samples a moving object's reference must stay exact
+    to well below the deviations measured (~0.05 mm): a straight line between samples
+    of the seed scenario's minimum-jerk move errs by ~0.03 mm."""
+    emulator = Emulator(Scenario.load(SCENARIOS / "liu2013.toml"))
+    path = tmp_path / "truth.jsonl"
+    write_truth_jsonl(emulator.truth, path, 3.0)
+    truth = load_truth(path)
+    t_true = np.linspace(2.0, 3.0, 997)  # the first move starts after the 2 s dwell
+    clock = emulator.truth.clock(1)
+    readings = np.array([clock.seconds(t) for t in t_true])
+    R, T = truth.poses_at("target", 1, readings)
+    R_exact, T_exact = emulator.truth.pose_at(
+        "target", np.array([clock.true_time(r) for r in readings])
+    )
+    assert np.abs(T - T_exact).max() < 1e-3
+    angle = Rotation.from_matrix(R).inv() * Rotation.from_matrix(R_exact)
+    assert np.degrees(angle.magnitude()).max() < 1e-3
+    dt = 1e-4
+    _, ahead = emulator.truth.pose_at("target", t_true + dt)
+    _, behind = emulator.truth.pose_at("target", t_true - dt)
+    speed = np.linalg.norm(ahead - behind, axis=1) / (2 * dt)
+    np.testing.assert_allclose(truth.speeds_at("target", 1, readings), speed, atol=0.05)

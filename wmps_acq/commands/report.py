@@ -29,23 +29,34 @@ EXIT_IO = 1
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("recording", metavar="RECORDING", type=Path, help="recording file")
     parser.add_argument("--config", required=True, help="configuration file (TOML)")
-    parser.add_argument("--truth", type=Path, metavar="TRUTH",
-                        help="ground truth from `wmps-acq sim --truth` (default reference: "
-                             "the conventional method)")
-    parser.add_argument("-o", "--output", required=True, type=Path, metavar="OUTDIR",
-                        help="directory for the table and the figures")
+    parser.add_argument(
+        "--truth",
+        type=Path,
+        metavar="TRUTH",
+        help="ground truth from `wmps-acq sim --truth` (default reference: "
+        "the conventional method)",
+    )
+    parser.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        type=Path,
+        metavar="OUTDIR",
+        help="directory for the table and the figures",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     from wmps_acq.config import load_config
     from wmps_acq.errors import WmpsError
-    from wmps_acq.report import load_truth, plots, solve_recording, write_report
+    from wmps_acq.report import load_truth, plots, prepare_outdir, solve_recording, write_report
     from wmps_acq.service.progress import Progress
 
     config = load_config(args.config)
     progress = Progress("report")
     try:
         plots.pyplot()  # before the work: a missing extra is known at once
+        prepare_outdir(args.output)  # and so is an OUTDIR that cannot be written
         truth = load_truth(args.truth) if args.truth is not None else None
         solved = solve_recording(
             config,
@@ -54,8 +65,10 @@ def run(args: argparse.Namespace) -> int:
                 f"solving {100.0 * fraction:5.1f} %, {cycles} cycles"
             ),
         )
-        progress.done(f"solved {solved.frames} frames, "
-                      f"{sum(len(o.cycles) for o in solved.objects.values())} cycles")
+        progress.done(
+            f"solved {solved.frames} frames, "
+            f"{sum(len(o.cycles) for o in solved.objects.values())} cycles"
+        )
         written = write_report(
             solved,
             truth,

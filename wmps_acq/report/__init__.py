@@ -17,7 +17,7 @@ from wmps_acq.report.compute import (
     summarize,
     visibility,
 )
-from wmps_acq.report.output import write_report
+from wmps_acq.report.output import prepare_outdir, write_report
 from wmps_acq.report.plots import PlottingUnavailableError
 from wmps_acq.report.solve import METHODS, ObjectRuns, SolvedRecording, solve_recording
 from wmps_acq.report.truth import GroundTruth, TruthFileError, load_truth
@@ -35,6 +35,7 @@ __all__ = [
     "Visibility",
     "all_deviations",
     "load_truth",
+    "prepare_outdir",
     "solve_recording",
     "summarize",
     "visibility",

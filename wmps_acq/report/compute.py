@@ -22,8 +22,10 @@ from wmps_acq.report.truth import GroundTruth
 
 #: The six axes, in column order of every deviation array.
 AXES = ("x_mm", "y_mm", "z_mm", "omega_deg", "phi_deg", "kappa_deg")
-#: Name of the reference when it is the ground truth.
+#: Name of the reference when it is the ground truth ...
 TRUTH = "truth"
+#: ... and the method that is the reference without it, as in the seed paper.
+REFERENCE_METHOD = "conventional"
 #: A pose counts as taken while still when the true speed is below this (mm/s) ...
 STILL_SPEED_MM_S = 1.0
 #: ... or, without truth, when the reference moved less than this (mm) to each
@@ -62,6 +64,10 @@ class SummaryRow:
     std: float
     rms: float
     max_abs: float
+    #: Poses the method determined and cycles the object had: ``n`` counts only the
+    #: compared ones, so these say how many cycles a method failed or could not be compared.
+    poses: int
+    cycles: int
 
 
 def wrap_deg(angle_deg: FloatArray) -> FloatArray:
@@ -127,7 +133,7 @@ def all_deviations(runs: ObjectRuns, truth: GroundTruth | None) -> list[Deviatio
     """Every method against the reference (the reference method itself left out)."""
     if truth is not None:
         return [against_truth(runs, m, truth) for m in runs.poses]
-    return [against_method(runs, m, "conventional") for m in runs.poses if m != "conventional"]
+    return [against_method(runs, m, REFERENCE_METHOD) for m in runs.poses if m != REFERENCE_METHOD]
 
 
 def summarize(deviations: list[Deviations]) -> list[SummaryRow]:
@@ -155,6 +161,34 @@ def _stats(d: Deviations, subset: str, axis: str, v: FloatArray) -> SummaryRow:
         float(np.std(v, ddof=1)) if n > 1 else nan,
         float(np.sqrt(np.mean(v**2))) if n else nan,
         float(np.max(np.abs(v))) if n else nan,
+        d.poses,
+        d.cycles,
+    )
+
+
+@dataclass(frozen=True)
+class Coverage:
+    """One object's cycles and the poses each method determined in them.
+
+    Each method's statistics are over its own poses, so where these counts
+    differ the methods were compared on different cycles; the table says so
+    instead of letting a method that failed in half the cycles look as good
+    as one that never failed. ``note`` says why nothing could be compared.
+    """
+
+    reference: str
+    cycles: int
+    poses: dict[str, int]
+    note: str
+
+
+def coverage(runs: ObjectRuns, truth: GroundTruth | None) -> Coverage:
+    """Cycles, poses per method (the reference method included) and a note of one object."""
+    poses = {m: len(rows) for m, rows in runs.poses.items()}
+    if truth is None:
+        return Coverage(REFERENCE_METHOD, len(runs.cycles), poses, "")
+    return Coverage(
+        TRUTH, len(runs.cycles), poses, truth.missing(runs.name, runs.reference_processor)
     )
 
 

@@ -4,18 +4,28 @@ Files in OUTDIR (``<object>`` and ``<method>`` as configured / named):
 
 * ``deviations.md`` and ``deviations.csv``: per object, method and axis the
   number of compared poses, mean, standard deviation, RMS and largest
-  magnitude of the deviation from the reference;
+  magnitude of the deviation from the reference, and the poses each method
+  determined out of the object's cycles;
 * the PNG figures of `wmps_acq.report.plots`.
 """
 
 from __future__ import annotations
 
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
 from wmps_acq.errors import WmpsError
 from wmps_acq.report import plots, tables
-from wmps_acq.report.compute import AXES, Deviations, all_deviations, summarize, visibility
+from wmps_acq.report.compute import (
+    AXES,
+    Coverage,
+    Deviations,
+    all_deviations,
+    coverage,
+    summarize,
+    visibility,
+)
 from wmps_acq.report.solve import SolvedRecording
 from wmps_acq.report.truth import GroundTruth
 
@@ -29,15 +39,14 @@ def write_report(
     progress: Callable[[str], None] | None = None,
 ) -> list[Path]:
     """Compute the deviations and write table and figures into ``outdir``; the paths."""
-    try:
-        outdir.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise WmpsError(f"cannot create {outdir}: {exc}") from exc
+    prepare_outdir(outdir)
     written: list[Path] = []
     summary = []
+    covered: dict[str, Coverage] = {}
     for name, runs in solved.objects.items():
         devs = all_deviations(runs, truth)
         summary += summarize(devs)
+        covered[name] = coverage(runs, truth)
         t0 = runs.cycles[0].t_s if runs.cycles else 0.0
         written += _figures(name, devs, t0, outdir, progress)
         if progress is not None:
@@ -46,7 +55,7 @@ def write_report(
             plots.visibility_figure(name, visibility(runs), t0, outdir / f"visibility-{name}.png")
         )
     for filename, text in (
-        ("deviations.md", tables.markdown(summary, title)),
+        ("deviations.md", tables.markdown(summary, title, covered)),
         ("deviations.csv", tables.csv_text(summary)),
     ):
         path = outdir / filename
@@ -56,6 +65,20 @@ def write_report(
             raise WmpsError(f"cannot write {path}: {exc}") from exc
         written.append(path)
     return written
+
+
+def prepare_outdir(outdir: Path) -> None:
+    """Create ``outdir`` and prove it takes a file, `WmpsError` if not: the command calls
+    this before solving, so a path that cannot be used fails at once, not after the work."""
+    try:
+        outdir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise WmpsError(f"cannot create {outdir}: {exc}") from exc
+    try:
+        with tempfile.TemporaryFile(dir=outdir):
+            pass
+    except OSError as exc:
+        raise WmpsError(f"cannot write into {outdir}: {exc}") from exc
 
 
 def _figures(

@@ -31,8 +31,12 @@ if TYPE_CHECKING:
 
 DPI = 110
 _LABELS = {
-    "x_mm": "x (mm)", "y_mm": "y (mm)", "z_mm": "z (mm)",
-    "omega_deg": "omega (deg)", "phi_deg": "phi (deg)", "kappa_deg": "kappa (deg)",
+    "x_mm": "x (mm)",
+    "y_mm": "y (mm)",
+    "z_mm": "z (mm)",
+    "omega_deg": "omega (deg)",
+    "phi_deg": "phi (deg)",
+    "kappa_deg": "kappa (deg)",
 }
 
 
@@ -55,10 +59,16 @@ def pyplot() -> Any:
 
 
 def _save(fig: Figure, path: Path) -> Path:
-    fig.savefig(path, dpi=DPI)
+    """Write and close ``fig``; a file that cannot be written is a `WmpsError` (one line
+    from the command, as for the tables), not a traceback."""
     import matplotlib.pyplot as plt
 
-    plt.close(fig)
+    try:
+        fig.savefig(path, dpi=DPI)
+    except OSError as exc:
+        raise WmpsError(f"cannot write {path}: {exc}") from exc
+    finally:
+        plt.close(fig)
     return path
 
 
@@ -120,10 +130,21 @@ def visibility_figure(name: str, vis: Visibility, t0: float, path: Path) -> Path
     )
     t = vis.t_s - t0
     if len(t):
-        extent = (float(t[0]), float(t[-1]) if len(t) > 1 else float(t[0]) + 1.0,
-                  len(vis.labels) - 0.5, -0.5)
-        ax_map.imshow(vis.seen, aspect="auto", interpolation="nearest", cmap="Greens",
-                      extent=extent, vmin=0, vmax=1)
+        extent = (
+            float(t[0]),
+            float(t[-1]) if len(t) > 1 else float(t[0]) + 1.0,
+            len(vis.labels) - 0.5,
+            -0.5,
+        )
+        ax_map.imshow(
+            vis.seen,
+            aspect="auto",
+            interpolation="nearest",
+            cmap="Greens",
+            extent=extent,
+            vmin=0,
+            vmax=1,
+        )
     ax_map.set_yticks(range(len(vis.labels)), vis.labels, fontsize=7)
     ax_map.set_title(f"{name}: receiver / transmitter pairs seen per cycle (green)")
     for tx, count in vis.receivers_per_transmitter.items():

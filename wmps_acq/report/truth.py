@@ -6,18 +6,21 @@ instant on its object's *processor* clock. The header's ``clocks`` give each
 processor's clock law, ``seconds = (1 + drift) (t - epoch) + offset`` (epoch 0
 with ``offset_s`` from boot; a restart at r starts a clock with epoch r and
 offset 0), which this module inverts. Between samples the pose is
-interpolated: linearly in position, by SLERP in rotation (the trajectories are
-smooth; a still object is exact).
+interpolated: by a cubic spline in position, by SLERP in rotation
+(`TruthTrack` says why; a still object is exact).
 """
 
 from __future__ import annotations
 
 import json
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
+from scipy.interpolate import CubicSpline
 from scipy.spatial.transform import Rotation, Slerp
 
 from wmps_acq.errors import WmpsError
@@ -48,7 +51,8 @@ class ProcessorClock:
             candidates = [
                 t
                 for k, (_, epoch, offset) in enumerate(self.boots)
-                if starts[k] <= (t := (reading - offset) / (1.0 + self.drift) + epoch)
+                if starts[k]
+                <= (t := (reading - offset) / (1.0 + self.drift) + epoch)
                 < starts[k + 1]
             ]
             later = [t for t in candidates if t >= previous]
@@ -61,23 +65,46 @@ class ProcessorClock:
 
 @dataclass(frozen=True)
 class TruthTrack:
-    """Sampled true poses of one object on true time, interpolable."""
+    """Sampled true poses of one object on true time, interpolable.
+
+    Position is a cubic spline through the samples: the emulator's moves are
+    minimum-jerk, smooth to the acceleration, and a straight line between 50 Hz
+    samples of a moving object errs by tens of micrometres (0.035 mm on the seed
+    scenario's moves: a third of the deviations the report measures), the
+    spline by nanometres. Rotation is SLERP (errs < 0.001 deg there).
+    """
 
     t_s: FloatArray
     T_mm: FloatArray  # (n, 3)
     R: Rotation  # n rotations, object to global
 
+    @cached_property
+    def _position(self) -> CubicSpline:
+        return CubicSpline(self.t_s, self.T_mm, axis=0)
+
+    def _inside(self, t_true_s: FloatArray) -> npt.NDArray[np.bool_]:
+        inside: npt.NDArray[np.bool_] = (t_true_s >= self.t_s[0]) & (t_true_s <= self.t_s[-1])
+        return inside
+
     def at(self, t_true_s: FloatArray) -> tuple[FloatArray, FloatArray]:
         """(R (n, 3, 3), T (n, 3) mm) at true times inside the sampled span (NaN outside)."""
         t = np.asarray(t_true_s, dtype=np.float64)
-        inside = (t >= self.t_s[0]) & (t <= self.t_s[-1])
+        inside = self._inside(t)
         T = np.full((len(t), 3), np.nan)
         R = np.full((len(t), 3, 3), np.nan)
         if inside.any():
-            for axis in range(3):
-                T[inside, axis] = np.interp(t[inside], self.t_s, self.T_mm[:, axis])
+            T[inside] = self._position(t[inside])
             R[inside] = Slerp(self.t_s, self.R)(t[inside]).as_matrix()
         return R, T
+
+    def speeds(self, t_true_s: FloatArray) -> FloatArray:
+        """Speed (mm/s) of the object origin at true times inside the span (NaN outside)."""
+        t = np.asarray(t_true_s, dtype=np.float64)
+        inside = self._inside(t)
+        speed = np.full(len(t), np.nan)
+        if inside.any():
+            speed[inside] = np.linalg.norm(self._position(t[inside], 1), axis=1)
+        return speed
 
 
 @dataclass(frozen=True)
@@ -86,6 +113,14 @@ class GroundTruth:
 
     tracks: dict[str, TruthTrack]
     clocks: dict[int, ProcessorClock]
+
+    def missing(self, name: str, processor: int) -> str:
+        """Why object ``name`` (times on ``processor``'s clock) has no truth here, or ""."""
+        if name not in self.tracks:
+            return f"the truth file has no object {name!r}"
+        if processor not in self.clocks:
+            return f"the truth file has no clock of processor {processor}"
+        return ""
 
     def poses_at(
         self, name: str, processor: int, clock_s: FloatArray
@@ -98,21 +133,14 @@ class GroundTruth:
             return np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
         return track.at(clock.true_times(np.asarray(clock_s, dtype=np.float64)))
 
-
-    def speeds_at(
-        self, name: str, processor: int, clock_s: FloatArray, half_step_s: float = 0.02
-    ) -> FloatArray:
-        """True speed (mm/s) of the object's origin at readings ``clock_s`` (central
-        difference over +-``half_step_s`` of true time; NaN where unknown)."""
+    def speeds_at(self, name: str, processor: int, clock_s: FloatArray) -> FloatArray:
+        """True speed (mm/s) of the object's origin at readings ``clock_s`` (NaN where
+        unknown)."""
         track = self.tracks.get(name)
         clock = self.clocks.get(processor)
         if track is None or clock is None:
             return np.full(len(clock_s), np.nan)
-        t = clock.true_times(np.asarray(clock_s, dtype=np.float64))
-        _, before = track.at(t - half_step_s)
-        _, after = track.at(t + half_step_s)
-        speed: FloatArray = np.linalg.norm(after - before, axis=1) / (2.0 * half_step_s)
-        return speed
+        return track.speeds(clock.true_times(np.asarray(clock_s, dtype=np.float64)))
 
 
 def load_truth(path: str | Path) -> GroundTruth:
