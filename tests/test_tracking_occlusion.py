@@ -10,6 +10,8 @@ and it recovers when the planes return.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 from numpy.typing import NDArray
@@ -95,3 +97,23 @@ def test_minimal_six_plane_cycles_update_the_track_without_restarting() -> None:
     assert len(published) >= 0.8 * len(inside)
     assert max(float(np.linalg.norm(r.error[3:])) for r in published if r.error is not None) < 1.0
     assert np.mean([r.nees for r in published]) <= 9.0
+
+
+@pytest.mark.parametrize("hidden_from", [0.9, 1.2, 1.5])
+def test_a_restart_on_a_moving_body_after_a_gap_is_not_a_blurred_static_pose(
+    hidden_from: float,
+) -> None:
+    """Regression: after a gap longer than ``max_gap_s`` in the middle of a move, the
+    restart's robust static solver made the blurred crossings of the moving body fit one
+    pose by discarding half of them as outliers; the tracker took that for stillness and
+    published a static pose ~1-3 mm off with its ~0.03 mm covariance (NEES ~1e4)."""
+    hidden_to = hidden_from + 0.55
+    run = simulate(scenario(moves(250.0, 1), 2.85), seed=0,
+                   visibility=lambda t, *_: (t < hidden_from) | (t >= hidden_to))
+    run = replace(run, cycles=[c for c in run.cycles if np.any(c.valid1 | c.valid2)])
+    first = next(r for r in track(run, robust=True) if r.t >= hidden_to)
+    assert first.speed_mm_s > 100.0  # the body moves through the restart
+    assert first.result.restarted
+    assert isinstance(first.result.solution, PoseSolution)
+    assert not first.result.still
+    assert first.nees <= CHI2_6_999

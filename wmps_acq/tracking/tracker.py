@@ -26,11 +26,14 @@ instant the cycle's pose describes:
    track only while its 1-sigma per axis is within the configured bounds; far
    beyond them (``lose_factor``) the track is dropped.
 
-(Re)start: the static solver on the cycle; if it succeeds (its data do not
-contradict stillness) its pose is published and stillness presumed, else (a
-moving body's crossings do not fit one pose) the fit starts from the static
-solver's seeds (``all_planes_motion``). Either way pose and motion are fitted
-to this cycle alone, the motion with a broad prior.
+(Re)start: the static solver on the cycle; if it succeeds and its data do not
+contradict stillness (the motion fitted to every crossing is not significant,
+and the static fit discarded no more crossings than reflections explain) its
+pose is published and stillness presumed, else the motion fit is published
+(``all_planes_motion``), started from the static pose or, when the static
+solver refused (a moving body's crossings do not fit one pose), from its seeds.
+Either way pose and motion are fitted to this cycle alone, the motion with a
+broad prior.
 
 Pure maths and bookkeeping; no clock, no I/O.
 """
@@ -288,7 +291,16 @@ class Tracker:
         )
 
     def _start(self, planes: PlaneSet, rows: IntArray, static_solve: StaticSolve) -> TrackResult:
-        """(Re)start on one cycle (``rows``: its rows in the caller's PlaneSet)."""
+        """(Re)start on one cycle (``rows``: its rows in the caller's PlaneSet).
+
+        A static pose is published (and stillness presumed) only when the cycle's data
+        do not contradict stillness: the static solver's robust loss can make a moving
+        body's blurred crossings fit one pose by discarding half of them as "outliers",
+        a pose millimetres off that states hundredths. So the motion is fitted to every
+        crossing from the static pose: a consistent fit whose rate is significant
+        (`_moving`), or a static fit that discarded more crossings than reflections
+        explain (``manoeuvre_gated``), makes this a moving start.
+        """
         self.state = None
         self._forget_stillness()
         distinct = _distinct_planes(planes)
@@ -298,41 +310,73 @@ class Tracker:
             ))
         static = static_solve(planes, None)
         if isinstance(static, PoseSolution):
-            used = static.plane_rows
-            R, T = static.R_obj2glob, static.T_obj2glob_mm
+            seed: tuple[FloatArray, FloatArray] | None = (static.R_obj2glob, static.T_obj2glob_mm)
+            discarded = static.outliers.size
+            refused = f"the static fit discarded {discarded} of {len(planes)} crossings"
         else:
-            start = self._moving_seed(planes)
-            if start is None:
+            seed, discarded, refused = self._moving_seed(planes), 0, static.reason
+        est = None if seed is None else self._fit_motion(planes, *seed)
+        if isinstance(static, PoseSolution) and not (
+            discarded > self.settings.manoeuvre_gated * len(planes)
+            or (est is not None and self._moving(est))
+        ):
+            return self._start_still(planes, rows, static, est)
+        if est is None:
+            if seed is None:  # the static solver refused and no motion fit was possible
                 return TrackResult(static)
-            used, (R, T) = np.arange(len(planes)), start
-        sub = planes.select(used)
+            reason = "the motion fit is inconsistent with the noise model (outliers?)"
+            return TrackResult(Insufficient(METHOD_CYCLE, f"{refused}; {reason}"))
+        self.state = est.state
+        out = self._pose(est, np.unique(planes.receiver), rows, METHOD_CYCLE, "cycle")
+        return replace(out, restarted=True)
+
+    def _start_still(
+        self, planes: PlaneSet, rows: IntArray, static: PoseSolution, fitted: Estimate | None
+    ) -> TrackResult:
+        """A start on a static fit consistent with stillness: its pose is published and
+        stillness presumed; the track's motion is fitted to the static fit's crossings
+        (``fitted``: the fit to all of the cycle's, the same when the static fit used them
+        all)."""
+        R, T = static.R_obj2glob, static.T_obj2glob_mm
+        used = static.plane_rows
+        est = fitted if used.size == len(planes) else self._fit_motion(planes.select(used), R, T)
+        if est is None:  # keep the static pose, no track
+            return TrackResult(_reindex(static, rows))
+        self.state = est.state
+        arm = R @ self.centre
+        self._still.reset(presumed=True)
+        self._still.add(R, arm + T, contract_covariance(static.covariance, -arm))
+        self._was_still = True
+        self._still_pose = static
+        return replace(_still(static, rows), restarted=True)
+
+    def _fit_motion(self, planes: PlaneSet, R: FloatArray, T: FloatArray) -> Estimate | None:
+        """Pose and motion fitted to one cycle's crossings alone from the pose (R, T), with
+        the broad motion prior of a start; None when the fit is inconsistent with the noise."""
         sig = np.concatenate([
             np.repeat(np.asarray(level, dtype=np.float64), 3)
             for level in self.settings.start_sigma[: self.settings.order]
         ])
         guess = MotionState(
-            t_s=float(np.mean(sub.time_s)), R=R, x_mm=R @ self.centre + T,
+            t_s=float(np.mean(planes.time_s)), R=R, x_mm=R @ self.centre + T,
             deriv=np.zeros((self.settings.order, 6)), cov=np.eye(self.dim),
         )
         info = np.zeros((self.dim, self.dim))  # no pose prior: this cycle's crossings fix it
         info[self.motion, self.motion] = np.diag(1.0 / sig**2)
-        est = self._solve(sub, guess, guess, info)
-        if est is None or est.chi2 > self._chi2_gate(len(sub)):
-            if isinstance(static, PoseSolution):  # still: keep the static pose, no track
-                return TrackResult(_reindex(static, rows))
-            reason = "the motion fit is inconsistent with the noise model (outliers?)"
-            return TrackResult(Insufficient(METHOD_CYCLE, f"{static.reason}; {reason}"))
-        self.state = est.state
-        if isinstance(static, PoseSolution):
-            # The static fit is consistent: presume stillness until the poses move.
-            arm = R @ self.centre
-            self._still.reset(presumed=True)
-            self._still.add(R, arm + T, contract_covariance(static.covariance, -arm))
-            self._was_still = True
-            self._still_pose = static
-            return replace(_still(static, rows), restarted=True)
-        out = self._pose(est, np.unique(sub.receiver), rows[used], METHOD_CYCLE, "cycle")
-        return replace(out, restarted=True)
+        est = self._solve(planes, guess, guess, info)
+        if est is None or est.chi2 > self._chi2_gate(len(planes)):
+            return None
+        return est
+
+    def _moving(self, est: Estimate) -> bool:
+        """Whether a fit's angular rate and velocity differ from zero beyond their
+        covariance (chi-square, 6 dof, the stillness test's false alarm)."""
+        rate = est.state.deriv[0]
+        try:
+            chi2 = float(rate @ np.linalg.solve(est.state.cov[6:12, 6:12], rate))
+        except np.linalg.LinAlgError:
+            return False
+        return chi2 > chi2_gate(6, self.settings.still_alpha)
 
     def _moving_seed(self, planes: PlaneSet) -> tuple[FloatArray, FloatArray] | None:
         """Best static fit from the static solver's seeds, chi2 unchecked (blurred by motion).
