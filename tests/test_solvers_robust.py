@@ -10,7 +10,7 @@ from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_planes, full_visibility
 from tests.seed_setup import load_seed_setup, seed_pose
-from wmps_acq.geometry import FloatArray
+from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.solvers import Insufficient, PoseSolution, solve_pose
 
 SETUP = load_seed_setup()
@@ -123,3 +123,46 @@ def test_irls_stopped_for_sorting_rows_has_the_fixed_points_residuals(
     exact, early = results
     assert np.max(np.abs(early - exact)) < 0.05
     assert passes[1] < passes[0]
+
+
+
+#: The target's receivers twice: 6-11 are 0-5 again, crossed where the body stands 50 mm away.
+TWICE_OBJ_MM = np.vstack([SETUP.receivers_obj_mm, SETUP.receivers_obj_mm])
+TWICE_GLOB_MM = np.vstack([POINTS, POINTS + np.array([40.0, -25.0, 10.0])])
+
+
+def _two_poses(n_first: int, rng: np.random.Generator) -> PlaneSet:
+    """The 24 crossings, the first ``n_first`` of the true pose and the rest of the pose
+    50 mm away: two consistent subsets, neither of them outliers of the other."""
+    vis = [(r if k < n_first else r + 6, tx, plane) for k, (r, tx, plane) in enumerate(VIS)]
+    noise = rng.normal(0.0, SIGMA, len(vis))
+    return exact_planes(SETUP.array, TWICE_GLOB_MM, vis, sigma_theta_rad=SIGMA,
+                        theta_noise_rad=noise)
+
+
+@pytest.mark.parametrize("n_first", [10, 12])
+def test_a_robust_fit_that_would_reject_most_crossings_is_refused(n_first: int) -> None:
+    """From the true pose as prior, IRLS keeps a minority fitting neither pose: 10 of 24
+    gave a pose ~5 mm off both from 6 rows, with a clean covariance; more than half
+    rejected is no pose."""
+    rng = np.random.default_rng(40 + n_first)
+    prior = solve_pose(_two_poses(24, rng), TWICE_OBJ_MM)
+    assert isinstance(prior, PoseSolution)
+    sol = solve_pose(_two_poses(n_first, rng), TWICE_OBJ_MM, robust=True, prior=prior)
+    assert isinstance(sol, Insufficient)
+    assert "of 24 crossings" in sol.reason
+
+
+@pytest.mark.parametrize(("n_first", "prior"), [(20, False), (16, True)])
+def test_a_robust_fit_keeps_the_majority_pose(n_first: int, prior: bool) -> None:
+    """The crossings of the pose 50 mm away are the outliers, exactly: with 8 of them
+    the robust loss's bounded pull took 6 of the 16 good rows past the threshold too (a
+    pose from 10 rows, 14 rejected); re-sorted at the clean fit they come back."""
+    rng = np.random.default_rng(44)
+    start = solve_pose(_two_poses(24, rng), TWICE_OBJ_MM) if prior else None
+    assert start is None or isinstance(start, PoseSolution)
+    sol = solve_pose(_two_poses(n_first, rng), TWICE_OBJ_MM, robust=True, prior=start)
+    assert isinstance(sol, PoseSolution)
+    np.testing.assert_array_equal(sol.outliers, np.arange(n_first, 24))
+    error = sol.T_obj2glob_mm - T_TRUE
+    assert float(error @ np.linalg.solve(sol.covariance[3:, 3:], error)) < 25.0

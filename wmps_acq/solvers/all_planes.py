@@ -69,6 +69,10 @@ SAME_ROOT_SIGMA = 5.0
 #: Robust mode: loss scale and the outlier flagging threshold, both in units of sigma.
 ROBUST_SCALE = 3.0
 OUTLIER_SIGMA = 6.0
+#: ... and the largest share of a cycle's crossings it may reject: beyond half, the "inliers"
+#: are a minority that happens to fit one pose (a moving body's crossings with tracking off, a
+#: wrong calibration or clock), not a pose that outliers disturbed.
+MAX_OUTLIER_SHARE = 0.5
 #: IRLS only sorts the rows into inliers and outliers here (the pose is re-fitted from the
 #: inliers), so it stops once no residual moves by more than this (sigma) per pass: a row
 #: within that of the threshold is a coin toss either way. 7-9 passes -> 4-5.
@@ -324,11 +328,32 @@ def _robust(
         z_tol=OUTLIER_Z_TOL,
     )  # fmt: skip
     inliers = np.flatnonzero(np.abs(z) <= outlier_sigma)
-    outliers = np.flatnonzero(~(np.abs(z) <= outlier_sigma))
-    sol = solve_all_planes(
-        planes.select(inliers), problem.receivers, prior=prior,
-        max_condition=problem.max_condition, variance_allowance=problem.variance_allowance,
-    )
+    sol = _inlier_fit(problem, inliers, prior)
+    if isinstance(sol, PoseSolution):
+        # The robust loss bounds the outliers' pull, it does not end it: re-sorted at the
+        # clean fit, rows it pulled past the threshold come back (once; none leaves).
+        _, r, lev = problem.rows.evaluate(sol.R_obj2glob[None], sol.T_obj2glob_mm[None])
+        again = np.flatnonzero(np.abs(r[0] / problem.rows.sigma(lev)[0]) <= outlier_sigma)
+        if np.setdiff1d(again, inliers).size:
+            inliers = np.union1d(inliers, again)
+            sol = _inlier_fit(problem, inliers, prior)
+    outliers = np.setdiff1d(np.arange(len(planes)), inliers)
+    if outliers.size > MAX_OUTLIER_SHARE * len(planes):
+        return Insufficient(
+            METHOD,
+            f"the robust fit rejects {outliers.size} of {len(planes)} crossings: most of them "
+            "disagree with any one pose (a moving body untracked, a wrong calibration?)",
+        )
     if isinstance(sol, Insufficient):
         return Insufficient(METHOD, f"after rejecting {outliers.size} outlier(s): {sol.reason}")
     return replace(sol, plane_rows=inliers[sol.plane_rows], outliers=outliers)
+
+
+def _inlier_fit(
+    problem: _Problem, inliers: IntArray, prior: PoseSolution | None
+) -> PoseSolution | Insufficient:
+    """The plain fit of the rows ``inliers`` (its ``plane_rows`` index them)."""
+    return solve_all_planes(
+        problem.planes.select(inliers), problem.receivers, prior=prior,
+        max_condition=problem.max_condition, variance_allowance=problem.variance_allowance,
+    )  # fmt: skip
