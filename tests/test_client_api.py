@@ -18,6 +18,14 @@ from wmps_acq.client import WmpsClient
         ({"queue_size": 0}, "queue_size"),
         ({"topic_prefix": "cell/+"}, "wildcards"),
         ({"topic_prefix": "cell/"}, "start or end with /"),
+        # Names that would make a filter paho rejects (retried for ever) or that
+        # matches other topics than the object's.
+        ({"objects": ["a+b"]}, "object names"),
+        ({"objects": ["target", "#"]}, "object names"),
+        ({"objects": ["arm/tool"]}, "object names"),
+        ({"objects": ["+"]}, "object names"),
+        ({"objects": "target"}, "list of object names"),  # would be objects t, a, r, ...
+        ({"objects": [], "kinds": ["pose"]}, "subscribes to nothing"),
     ],
 )
 def test_bad_arguments_are_refused_with_a_reason(kwargs: dict[str, object], message: str) -> None:

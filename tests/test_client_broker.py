@@ -91,14 +91,9 @@ async def take(stream: AsyncIterator[T], n: int) -> list[T]:
 
 
 def client_for(broker: MosquittoBroker, **kwargs: object) -> WmpsClient:
-    return WmpsClient(
-        broker.host,
-        broker.port,
-        topic_prefix=PREFIX,
-        reconnect_min_s=0.05,
-        reconnect_max_s=0.2,
-        **kwargs,  # type: ignore[arg-type]
-    )
+    """A client of `broker` under PREFIX that retries quickly; `kwargs` override anything."""
+    retry: dict[str, object] = {"reconnect_min_s": 0.05, "reconnect_max_s": 0.2}
+    return WmpsClient(broker.host, broker.port, topic_prefix=PREFIX, **(retry | kwargs))  # type: ignore[arg-type]
 
 
 async def connected(client: WmpsClient) -> WmpsClient:

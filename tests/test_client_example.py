@@ -13,7 +13,6 @@ from tests.test_monitor_broker import publish_until_done, run_process
 EXAMPLE = Path(__file__).resolve().parent.parent / "examples" / "subscribe_poses.py"
 
 
-
 async def test_example_prints_the_published_poses(mosquitto: MosquittoBroker) -> None:
     example = asyncio.create_task(
         run_process(

@@ -88,6 +88,22 @@ def test_without_gap_tracking_skips_pass_but_duplicates_still_drop() -> None:
     ]
 
 
+def test_without_gap_tracking_a_seq_never_seen_here_is_late_not_a_duplicate() -> None:
+    """A shared-subscription member gets 0, 2, 5; then 3, which another member took
+    but left without acknowledging, so the broker redelivers it here: never seen by
+    this member, it must be delivered (once), not dropped as a repeat."""
+    tracker = SequenceTracker(track_gaps=False)
+    assert verdicts(tracker, [0, 2, 5, 3, 3, 1]) == [
+        Verdict.FIRST,
+        Verdict.NEXT,
+        Verdict.NEXT,
+        Verdict.LATE,
+        Verdict.DUPLICATE,
+        Verdict.LATE,
+    ]
+    assert tracker.observe("pose", "target", "a", 4).event is None  # never a Gap event
+
+
 def test_missing_ranges_are_bounded() -> None:
     tracker = SequenceTracker()
     seqs = [2 * i for i in range(MAX_MISSING_RANGES + 10)]  # every odd seq missing

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import json
 import re
+import shlex
 import sys
 import time
 from collections.abc import AsyncIterator, Callable
@@ -44,7 +45,6 @@ from wmps_acq.commands.monitor import REDRAW, build, watch
 from wmps_acq.service.runner import Service
 
 Frames = asyncio.Queue[str]
-
 
 
 def monitor_args(*argv: str) -> tuple[WmpsClient, LiveView]:
@@ -121,6 +121,21 @@ async def test_lines_report_broker_and_service_state_changes(mosquitto: Mosquitt
     assert text.startswith("# broker DISCONNECTED; service ONLINE (connected)  run run-a")
 
 
+async def test_lines_show_when_a_stream_stops(mosquitto: MosquittoBroker) -> None:
+    """A log gets lines only when something changes; a stream that stops is such a
+    change, so its line is printed again, marked STALE (before, nothing was printed
+    and the log's last word was the last pose, as if all were well)."""
+    client, view = monitor_args(
+        "--host", mosquitto.host, "--port", str(mosquitto.port), "--topic-prefix", PREFIX
+    )
+    async with monitoring(client, view, tty=False) as frames:
+        await publish(mosquitto, poses("run-a", [0]))
+        fresh = await frame_where(frames, lambda t: shown_seq(t) == 0)
+        stale = await frame_where(frames, lambda t: shown_seq(t) == 0)
+    assert not fresh.rstrip("\n").endswith("STALE")
+    assert stale.rstrip("\n").endswith(" STALE")
+
+
 async def test_lines_show_the_real_service_poses(
     mosquitto: MosquittoBroker, tmp_path: Path
 ) -> None:
@@ -168,8 +183,12 @@ async def test_lines_show_the_real_service_poses(
 
 async def run_process(*argv: str) -> tuple[int, str, str]:
     """``python argv...`` as its own process: (exit status, stdout, stderr)."""
+    return await run_process_argv(sys.executable, *argv)
+
+
+async def run_process_argv(*argv: str) -> tuple[int, str, str]:
+    """``argv`` as its own process: (exit status, stdout, stderr)."""
     proc = await asyncio.create_subprocess_exec(
-        sys.executable,
         *argv,
         stdout=asyncio.subprocess.PIPE,
         stderr=asyncio.subprocess.PIPE,
@@ -210,6 +229,24 @@ async def test_command_once_prints_lines_when_not_a_tty(mosquitto: MosquittoBrok
     x, y, z = crafted_pose("run-a", shown_seq(line)).position_mm
     assert f"xyz_mm=[{x:.3f} {y:.3f} {z:.3f}]" in line
     assert "method=six_point" in line
+
+
+async def test_command_piped_into_a_reader_that_stops_ends_quietly(
+    mosquitto: MosquittoBroker,
+) -> None:
+    """`wmps-acq monitor | head -n 1`: the next write finds the pipe closed. That is
+    the reader's choice, not an error: exit 0, no traceback (was an ExceptionGroup
+    of BrokenPipeError, exit 1)."""
+    monitor = [sys.executable, "-m", "wmps_acq.cli", "monitor", "--refresh", "0.05"]
+    args = ["--host", mosquitto.host, "--port", str(mosquitto.port), "--topic-prefix", PREFIX]
+    pipeline = f"{shlex.join(monitor + args)} | head -n 1; exit ${{PIPESTATUS[0]}}"
+    process = asyncio.create_task(run_process_argv("bash", "-c", pipeline))
+    await publish_until_done(mosquitto, process)
+    status, out, err = await process
+    assert out.startswith("# broker connected")  # what head let through
+    assert status == 0, err
+    assert "Traceback" not in err
+    assert "Exception ignored" not in err  # not even at the interpreter's final flush
 
 
 async def test_command_without_poses_exits_1(mosquitto: MosquittoBroker) -> None:

@@ -10,7 +10,13 @@ from pydantic import JsonValue
 
 from tests.test_client_broker import crafted_pose, crafted_status
 from wmps_acq.client import Delivery, Event, Gap
-from wmps_acq.client.live_view import STALE_AFTER_S, LiveView, render_lines, render_screen
+from wmps_acq.client.live_view import (
+    HEALTH_STALE_AFTER_S,
+    STALE_AFTER_S,
+    LiveView,
+    render_lines,
+    render_screen,
+)
 from wmps_acq.payloads import HealthPayload, PointPayload
 
 TOPIC = "wmps/objects/target/pose"
@@ -86,6 +92,40 @@ def test_a_stopped_stream_loses_its_rate_and_is_marked_stale(view: LiveView) -> 
     assert "rate - Hz" in later
     assert "jitter - ms" in later
     assert "1:1   0%" in later
+
+
+def test_stopped_points_and_health_are_marked_stale_too(view: LiveView) -> None:
+    """Not only the poses: a point's position and the health counters stop being news
+    when their stream stops, and the screen must say so rather than show them as now."""
+    point = PointPayload(
+        name="probe",
+        run_id="run-a",
+        seq=0,
+        t=1.0,
+        position_mm=(1.0, 2.0, 3.0),
+        std_mm=(0.01, 0.01, 0.01),
+        n_planes=4,
+    )
+    deliver(view, point, 1.0)
+    deliver(view, health(10.0, {1: 1000}), 2.0)
+    fresh = render_screen(view, now=1.0 + STALE_AFTER_S)
+    assert "point probe" in fresh
+    assert "age 1.000 s\n" in fresh  # the point, not yet stale
+    later = render_screen(view, now=2.0 + HEALTH_STALE_AFTER_S + 0.5)
+    point_line = next(x for x in later.splitlines() if x.startswith("point probe"))
+    assert point_line.endswith(f"age {HEALTH_STALE_AFTER_S + 1.5:.3f} s STALE")
+    assert f"health  age {HEALTH_STALE_AFTER_S + 0.5:.3f} s STALE  frames 1234" in later
+    assert "health  age 5.000 s  frames 1234" in render_screen(view, now=7.0)
+
+
+def test_lines_mark_stale_streams_and_the_view_names_them(view: LiveView) -> None:
+    deliver(view, crafted_pose("run-a", 0, name="fixture"), 2.0)
+    now = 0.5 + STALE_AFTER_S + 0.001  # target's last pose arrived at 0.5
+    assert view.stale(now) == {"target"}
+    fixture, target = render_lines(view, now)
+    assert target.endswith(" STALE")
+    assert not fixture.endswith(" STALE")
+    assert view.stale(0.5 + STALE_AFTER_S) == frozenset()
 
 
 def test_screen_shows_the_latest_pose_numbers(view: LiveView) -> None:

@@ -37,9 +37,13 @@ from wmps_acq.payloads import HealthPayload, PointPayload, PosePayload, StatusPa
 #: Sliding window of the rate, jitter and visibility figures (s).
 DEFAULT_WINDOW_S = 5.0
 
-#: Age of an object's latest pose above which it is marked STALE (s): far more
-#: than any cycle period, so only a stopped or stalled stream trips it.
+#: Age of an object's latest pose (or a point's position) above which it is marked
+#: STALE (s): far more than any cycle period, so only a stopped or stalled stream trips it.
 STALE_AFTER_S = 1.0
+
+#: Age of the latest health report above which it is marked STALE (s): twice the
+#: longest interval the contract allows (5 s), so a late report does not trip it.
+HEALTH_STALE_AFTER_S = 10.0
 
 
 @dataclass(slots=True)
@@ -131,6 +135,7 @@ class LiveView:
         self.points: dict[str, PointState] = {}
         self.status: StatusPayload | None = None
         self.health: HealthPayload | None = None
+        self.health_arrived = 0.0
         self.sweep_rates: dict[int, float] = {}
         self.connected = False
         self.client_stats = ClientStats()
@@ -153,6 +158,7 @@ class LiveView:
             self.status = event
         elif isinstance(event, HealthPayload):
             self._health(event)
+            self.health_arrived = arrived
 
     def _arrivals(self) -> _Arrivals:
         return _Arrivals(self.window_s)
@@ -184,6 +190,18 @@ class LiveView:
         """True once any pose has arrived."""
         return bool(self.objects)
 
+    def stale(self, now: float) -> frozenset[str]:
+        """Names of the objects and points whose latest message is older than STALE_AFTER_S.
+
+        Line mode prints when this changes, so that a log shows a stream that stopped
+        (no new message would ever print its line again).
+        """
+        states: list[tuple[str, ObjectState | PointState]] = [
+            *self.objects.items(),
+            *self.points.items(),
+        ]
+        return frozenset(name for name, state in states if _is_stale(state.arrived, now))
+
 
 def _f(values: Iterable[float], digits: int, width: int) -> str:
     return " ".join(f"{v:{width}.{digits}f}" for v in values)
@@ -193,8 +211,13 @@ def _opt(value: float | None, fmt: str, scale: float = 1.0) -> str:
     return "-" if value is None else format(value * scale, fmt)
 
 
-def _stale(o: ObjectState, now: float) -> str:
-    return " STALE" if now - o.arrived > STALE_AFTER_S else ""
+def _is_stale(arrived: float, now: float, after_s: float = STALE_AFTER_S) -> bool:
+    return now - arrived > after_s
+
+
+def _age(arrived: float, now: float, after_s: float = STALE_AFTER_S) -> str:
+    """The age of a message and, past `after_s`, the STALE mark."""
+    return f"{now - arrived:.3f} s" + (" STALE" if _is_stale(arrived, now, after_s) else "")
 
 
 def state_line(view: LiveView) -> str:
@@ -228,7 +251,7 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
         f"  omega/phi/kappa deg  {_f(p.omega_phi_kappa_deg, 4, 11)}",
         f"  sigma position mm    {_f(p.std_position_mm, 4, 11)}",
         f"  sigma rotation deg   {_f(p.std_rotation_deg, 5, 11)}",
-        f"  rate {_opt(a.rate_hz(now), '.1f')} Hz  age {now - o.arrived:.3f} s{_stale(o, now)}  "
+        f"  rate {_opt(a.rate_hz(now), '.1f')} Hz  age {_age(o.arrived, now)}  "
         f"jitter {_opt(a.jitter_s(now), '.1f', 1e3)} ms  gaps {o.gaps} (missing {o.missing})",
         f"  planes {p.n_planes}  rms {p.rms_residual_mm:.4f} mm  t {p.t:.3f} s (processor clock)",
         f"  receivers  {visibility}",
@@ -252,11 +275,11 @@ def _point_line(name: str, pt: PointState, now: float) -> str:
     return (
         f"point {name}  seq {p.seq}  position mm {_f(p.position_mm, 3, 11)}  "
         f"sigma mm {_f(p.std_mm, 4, 7)}  planes {p.n_planes}  "
-        f"rate {_opt(pt.arrivals.rate_hz(now), '.1f')} Hz  age {now - pt.arrived:.3f} s"
+        f"rate {_opt(pt.arrivals.rate_hz(now), '.1f')} Hz  age {_age(pt.arrived, now)}"
     )
 
 
-def _health_lines(view: LiveView) -> list[str]:
+def _health_lines(view: LiveView, now: float) -> list[str]:
     h = view.health
     if h is None:
         return ["health: none received yet"]
@@ -269,7 +292,8 @@ def _health_lines(view: LiveView) -> list[str]:
     )
     lines = [
         f"transmitters  sweeps per second (total): {sweeps or 'none'}",
-        f"health  frames {h.frames}  crc errors {h.crc_errors}  lost frames {h.lost_frames}",
+        f"health  age {_age(view.health_arrived, now, HEALTH_STALE_AFTER_S)}  "
+        f"frames {h.frames}  crc errors {h.crc_errors}  lost frames {h.lost_frames}",
     ]
     if h.mqtt is not None:
         m = h.mqtt
@@ -288,7 +312,7 @@ def render_screen(view: LiveView, now: float, title: str = "wmps-acq monitor") -
     for name in sorted(view.objects):
         lines += [*_object_block(name, view.objects[name], now, view.health), ""]
     lines += [_point_line(name, view.points[name], now) for name in sorted(view.points)]
-    lines += _health_lines(view)
+    lines += _health_lines(view, now)
     return "\n".join(lines) + "\n"
 
 
@@ -305,6 +329,7 @@ def render_lines(view: LiveView, now: float) -> list[str]:
             f"rate_hz={_opt(o.arrivals.rate_hz(now), '.1f')} age_s={now - o.arrived:.3f} "
             f"jitter_ms={_opt(o.arrivals.jitter_s(now), '.1f', 1e3)} "
             f"receivers={','.join(p.receivers)} gaps={o.gaps}"
+            + (" STALE" if _is_stale(o.arrived, now) else "")
         )
     out += [_point_line(name, view.points[name], now) for name in sorted(view.points)]
     return out

@@ -40,7 +40,7 @@ class Verdict(Enum):
     """What to do with one received message."""
 
     FIRST = "first"  # first message of a run seen: deliver (see NewRun)
-    NEXT = "next"  # seq = last + 1: deliver
+    NEXT = "next"  # seq = last + 1 (without gap tracking: any higher seq): deliver
     GAP = "gap"  # seq > last + 1: deliver, some messages are missing (see Gap)
     LATE = "late"  # a previously missing seq: deliver
     DUPLICATE = "duplicate"  # seen before: drop
@@ -116,7 +116,10 @@ class SequenceTracker:
     ``track_gaps=False`` keeps duplicate detection but never reports gaps: the
     right setting for a member of a shared subscription on a broker that
     distributes messages one by one (mosquitto does), where each member sees
-    only a share of every stream by design.
+    only a share of every stream by design. The skipped numbers are still
+    remembered, silently: one that reaches this member later (a message the
+    broker redelivers to it after another member left without acknowledging
+    it) was never seen here, so it is a late arrival, not a duplicate.
     """
 
     def __init__(self, *, track_gaps: bool = True) -> None:
@@ -137,10 +140,10 @@ class SequenceTracker:
         if seq > stream.last_seq:
             expected = stream.last_seq + 1
             stream.last_seq = seq
-            if not self.track_gaps:
-                return Observation(Verdict.NEXT)
             stream.missing.append((expected, seq))
             del stream.missing[:-MAX_MISSING_RANGES]
+            if not self.track_gaps:
+                return Observation(Verdict.NEXT)
             return Observation(Verdict.GAP, Gap(kind, name, run_id, expected, seq))
         if stream.take_missing(seq):
             return Observation(Verdict.LATE)

@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import re
 import ssl
 import time
 from collections import deque
@@ -51,7 +52,9 @@ from wmps_acq.client.decoder import ClientStats, Event, MessageDecoder
 from wmps_acq.client.sequence import Gap
 from wmps_acq.client.topics import Kind, TopicParser
 from wmps_acq.config.fields import TopicPrefix
+from wmps_acq.errors import exception_leaves
 from wmps_acq.payloads import (
+    NAME_PATTERN,
     HealthPayload,
     PointPayload,
     PosePayload,
@@ -60,6 +63,7 @@ from wmps_acq.payloads import (
 from wmps_acq.publish.backoff import Backoff
 from wmps_acq.publish.connection import NO_DELAY
 from wmps_acq.publish.link import LinkStatus
+from wmps_acq.publish.mqtt import STABLE_CONNECTION_S
 
 log = logging.getLogger(__name__)
 
@@ -68,6 +72,9 @@ ALL_KINDS: tuple[Kind, ...] = ("pose", "point", "status", "health")
 
 #: The service's rules for a topic prefix (levels, no wildcards), shared with the config.
 _PREFIX: TypeAdapter[str] = TypeAdapter(TopicPrefix)
+
+#: An object name as the configuration allows it (and so as a pose topic carries it).
+_OBJECT_NAME = re.compile(NAME_PATTERN)
 
 #: Session lifetime on the broker after a disconnect, for persistent sessions (s).
 DEFAULT_SESSION_EXPIRY_S = 24 * 3600
@@ -156,6 +163,7 @@ class WmpsClient:
         if queue_size < 1:
             msg = f"queue_size must be >= 1, got {queue_size}"
             raise ValueError(msg)
+        _check_objects(objects, kinds)
         self.host = host
         self.port = port
         self.parser = TopicParser(topic_prefix)
@@ -310,37 +318,80 @@ class WmpsClient:
 
     async def _run(self) -> None:
         """Connect, subscribe, queue messages; on loss wait a backoff and start over."""
-        lost_at: float | None = None
+        outage: _Outage | None = None
         while True:
+            up_since: float | None = None
             try:
-                async with self._client() as client:
+                async with self._client() as client, asyncio.TaskGroup() as tg:
+                    # Receiving from the start: a connection lost while the SUBACK is
+                    # awaited ends the attempt at once (aiomqtt fails no pending call
+                    # then; the subscribe would sit out keepalive_s), and what a
+                    # persistent session queued is taken as soon as it arrives.
+                    tg.create_task(self._receive(client))
                     await self._subscribe(client)
-                    self.stats.connections += 1
-                    self._backoff.reset()
-                    self._set_connected(True)
-                    if lost_at is not None:
-                        log.info(
-                            "MQTT subscription restored after %.1f s", time.monotonic() - lost_at
-                        )
-                        lost_at = None
-                    async for message in client.messages:
-                        self._enqueue(message)
-            except Exception as exc:
-                # MqttError is the expected case; anything else is a bug that must
-                # not end the subscription for the rest of the run either.
-                self._set_connected(False)
-                self.stats.connection_errors += 1
-                if not isinstance(exc, aiomqtt.MqttError):
-                    log.error("MQTT subscriber failed unexpectedly", exc_info=exc)
-                if lost_at is None:
-                    lost_at = time.monotonic()
-                    log.warning(
-                        "MQTT connection to %s:%d lost or refused (%s); retrying",
-                        self.host,
-                        self.port,
-                        exc,
-                    )
+                    up_since = time.monotonic()
+                    self._restored(outage, up_since)
+            except* Exception as group:
+                outage = self._lost(outage, up_since, group)
             await asyncio.sleep(self._backoff.next_delay())  # backoff, not synchronisation
+
+    async def _receive(self, client: aiomqtt.Client) -> None:
+        """Queue every message until the connection is lost (then MqttError)."""
+        async for message in client.messages:
+            self._enqueue(message)
+
+    def _restored(self, outage: _Outage | None, up_since: float) -> None:
+        """The subscriptions are acknowledged: count it, say so once per outage."""
+        self.stats.connections += 1
+        self._set_connected(True)
+        if outage is not None and not outage.restored_logged:
+            outage.restored_logged = True
+            log.info("MQTT subscription restored after %.1f s", up_since - outage.since)
+
+    def _lost(
+        self, outage: _Outage | None, up_since: float | None, group: BaseExceptionGroup[Exception]
+    ) -> _Outage:
+        """Count and log a lost or refused connection; returns the outage it belongs to.
+
+        Only a connection that held `STABLE_CONNECTION_S` ends an outage (the
+        backoff starts over, the next loss is logged as new): one dropped sooner
+        (another consumer took our client id over, a broker limit) is part of the
+        same outage, retried with a growing backoff and logged once, where
+        starting over at every accepted connection flapped at reconnect_min_s.
+        """
+        self._set_connected(False)
+        self.stats.connection_errors += 1
+        _, unexpected = group.split(aiomqtt.MqttError)
+        if unexpected is not None:
+            # Anything but MqttError is a bug that must not end the subscription either.
+            log.error("MQTT subscriber failed unexpectedly", exc_info=unexpected)
+        now = time.monotonic()
+        if up_since is not None and now - up_since >= STABLE_CONNECTION_S:
+            outage = None
+            self._backoff.reset()
+        reasons = "; ".join(str(e) for e in exception_leaves(group))
+        if outage is None:
+            log.warning(
+                "MQTT connection to %s:%d lost or refused (%s); retrying",
+                self.host,
+                self.port,
+                reasons,
+            )
+            return _Outage(now)
+        if up_since is not None and not outage.drop_logged:
+            outage.drop_logged = True
+            log.warning(
+                "MQTT connection to %s:%d dropped %.1f s after it was made (%s): another "
+                "consumer with client_id %r, or a broker limit? Retrying with backoff up to "
+                "%.1f s; further drops are counted (stats.connection_errors)",
+                self.host,
+                self.port,
+                now - up_since,
+                reasons,
+                self.client_id,
+                self._backoff.max_s,
+            )
+        return outage
 
     def _enqueue(self, message: aiomqtt.Message) -> None:
         self.stats.received += 1
@@ -348,6 +399,15 @@ class WmpsClient:
             self.stats.overflow += 1  # deque drops the oldest; seq checks see the gap
         self._queue.append((message.topic.value, message.payload, time.monotonic()))
         self._wakeup.set()
+
+
+@dataclass(slots=True)
+class _Outage:
+    """One outage of the broker connection: since when, and what of it was logged."""
+
+    since: float
+    restored_logged: bool = False
+    drop_logged: bool = False
 
 
 T = TypeVar("T")
@@ -378,6 +438,28 @@ def _pick(event: Event, kind: type[T], field: str = "", name: str | None = None)
     if isinstance(event, kind) and (name is None or getattr(event, field) == name):
         return event
     return None
+
+
+def _check_objects(objects: Sequence[str] | None, kinds: Collection[Kind]) -> None:
+    """Refuse object names that no service publishes, before they reach a topic filter.
+
+    A name with ``+``, ``#`` or ``/`` makes a filter that paho rejects, or one that
+    matches another topic than the object's: either way the client would retry
+    for ever and never receive a pose. A plain string would be taken letter by
+    letter, as the objects "t", "a", "r", ...
+    """
+    if objects is None:
+        return
+    if isinstance(objects, str):
+        msg = f"objects must be a list of object names, got the string {objects!r}"
+        raise ValueError(msg)
+    bad = [n for n in objects if not _OBJECT_NAME.fullmatch(n)]
+    if bad:
+        msg = f"objects must be object names ({NAME_PATTERN}), got {bad!r}"
+        raise ValueError(msg)
+    if not objects and set(kinds) <= {"pose"}:
+        msg = "objects=[] with kinds=['pose'] subscribes to nothing"
+        raise ValueError(msg)
 
 
 def _refused(code: object) -> bool:

@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import os
 import sys
 import time
 from collections.abc import Callable
@@ -79,8 +80,14 @@ def run(args: argparse.Namespace) -> int:
 
 def _writer() -> Callable[[str], None]:
     def write(text: str) -> None:
-        sys.stdout.write(text)
-        sys.stdout.flush()
+        try:
+            sys.stdout.write(text)
+            sys.stdout.flush()
+        except BrokenPipeError:
+            # The reader is gone (`wmps-acq monitor | head`). Point stdout at /dev/null
+            # so that the interpreter's final flush of what is buffered stays quiet too.
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            raise
 
     return write
 
@@ -140,7 +147,8 @@ async def watch(
     """Feed the view from the client and write a frame every `refresh_s`.
 
     Returns whether any pose arrived. Ends after `seconds` (if given), after
-    the first frame with a pose when `once`, or when cancelled (Ctrl-C).
+    the first frame with a pose when `once`, when `write` raises BrokenPipeError
+    (the reader of a pipe went away), or when cancelled (Ctrl-C).
     """
     from wmps_acq.client.live_view import render_lines, render_screen, state_line
 
@@ -153,7 +161,8 @@ async def watch(
             if view.has_pose:
                 first_pose.set()
 
-    printed, state = -1, ""
+    printed: tuple[int, frozenset[str]] = (-1, frozenset())
+    state = ""
 
     def frame() -> None:
         nonlocal printed, state
@@ -162,12 +171,13 @@ async def watch(
         if tty:
             write(REDRAW + render_screen(view, now, title))
             return
-        # A log gets lines only when something changed: state, or new messages.
+        # A log gets lines only when something changed: state, new messages, or which
+        # streams are stale (a stream that stopped would otherwise never show it).
         if (new_state := "# " + state_line(view)) != state:
             state = new_state
             write(state + "\n")
-        if client.stats.delivered != printed:
-            printed = client.stats.delivered
+        if (shown := (client.stats.delivered, view.stale(now))) != printed:
+            printed = shown
             write("".join(line + "\n" for line in render_lines(view, now)))
 
     loop = asyncio.get_running_loop()
@@ -183,7 +193,10 @@ async def watch(
             else:
                 await asyncio.sleep(max(wait_s, 0.0))  # the redraw interval
             if view.has_pose or not once:
-                frame()
+                try:
+                    frame()
+                except BrokenPipeError:
+                    break  # nobody reads the output any more: a normal end, no traceback
             if (once and view.has_pose) or (deadline is not None and loop.time() >= deadline):
                 break
         consumer.cancel()
