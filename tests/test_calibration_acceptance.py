@@ -95,6 +95,44 @@ def test_outlier_crossings_are_rejected_and_reported() -> None:
     assert cal.report.sigma0 == pytest.approx(1.0, abs=0.1)
 
 
+def _with_offsets(scene: Scene, rows: np.ndarray, offset_deg: float) -> Calibration:
+    """Calibrate the scene with the crossings ``rows`` off by ``offset_deg`` (reflections)."""
+    c = scene.problem.crossings
+    theta = c.theta.copy()
+    theta[rows] += np.radians(offset_deg)
+    return calibrate(dataclasses.replace(scene.problem,
+                                         crossings=dataclasses.replace(c, theta=theta)))
+
+
+@pytest.mark.parametrize("seed", [0, 2])
+def test_one_reflected_crossing_is_rejected_not_fatal(seed: int) -> None:
+    # Two transmitters: 4 crossings per bar end. The robust stage, stopped early, left one
+    # 0.2-degree crossing smeared over ~140 good ones, rejected them all and refused the
+    # session as singular.
+    scene = make_scene(n_tx=2, n_positions=50, seed=seed)
+    bad = np.random.default_rng(seed).integers(len(scene.problem.crossings))
+    cal = _with_offsets(scene, np.array([bad]), 0.2)
+    assert not cal.result.used[bad]
+    assert np.count_nonzero(~cal.result.used) <= 4  # at most the crossings of its bar end
+    assert np.max(np.abs(normalised_errors(scene, cal))) < 4.5
+    assert scene_rms_mm(scene, cal) < ACCEPTED_RMS_MM
+
+
+def test_bar_end_left_undetermined_by_rejection_is_dropped_with_its_bar() -> None:
+    # Three of the four crossings of bar end 7 reflected: no plane set of that bar position
+    # is trustworthy. It is dropped (its crossings rejected), not the whole session.
+    scene = make_scene(n_tx=2, n_positions=50, seed=3)
+    c = scene.problem.crossings
+    cal = _with_offsets(scene, np.flatnonzero(c.point == 7)[:3], 0.5)
+    dropped = np.unique(c.point[~cal.result.used])
+    assert 7 in dropped
+    assert set(dropped) <= {6, 7}  # bar position 3 only
+    assert np.all(np.isnan(cal.result.points[dropped]))
+    assert cal.report.bar.errors_mm.size == 49
+    assert np.max(np.abs(normalised_errors(scene, cal))) < 4.5
+    assert scene_rms_mm(scene, cal) < ACCEPTED_RMS_MM
+
+
 def test_transmitter_sharing_no_view_with_the_reference_is_chained() -> None:
     # Bar positions 0..29 are seen by transmitters 0 and 1 only, 30..59 by 1 and 2 only.
     scene = make_scene(n_tx=3, n_positions=60, seed=2)
@@ -137,6 +175,15 @@ def test_too_few_bar_positions_are_refused() -> None:
     scene = make_scene(n_tx=2, n_positions=8)
     with pytest.raises(CalibrationError, match="bar positions"):
         calibrate(scene.problem)
+
+
+def test_bar_length_in_metres_is_refused() -> None:
+    # 1.2 typed for the 1200 mm bar: every length a thousand times too small. The
+    # adjustment fitted that with a few hundred rejected crossings and wrote it.
+    scene = make_scene(n_tx=3, n_positions=50)
+    problem = dataclasses.replace(scene.problem, bar_length_mm=scene.problem.bar_length_mm / 1000)
+    with pytest.raises(CalibrationError, match="must be given in millimetres"):
+        calibrate(problem)
 
 
 def test_thin_coverage_is_warned_about() -> None:

@@ -17,17 +17,20 @@ from scipy.spatial.transform import Rotation
 
 from simulator.scenario import Scenario
 from tests.test_calibration_generator import (
+    CENTRE,
     DELTA_D,
+    HALF,
     N1,
     N2,
     bar_scenario,
+    observe,
     record,
     seed_intrinsics,
     volume_rms_mm,
 )
 from wmps_acq.cli import main
 from wmps_acq.config import load_config, read_calibration
-from wmps_acq.geometry import nearest_rotation
+from wmps_acq.geometry import TransmitterArray, nearest_rotation
 
 BAR = "1:1,1:2"
 #: Static control receivers of the 3-transmitter session (global mm).
@@ -35,12 +38,14 @@ CONTROL = np.array([[-1200.0, -1100.0, 100.0], [1300.0, -900.0, 300.0], [1100.0,
                     [-1000.0, 1250.0, 1500.0], [0.0, 0.0, 1000.0], [200.0, -1300.0, 1800.0]])
 
 
-def write_config(path: Path, n_tx: int, extra: str = "") -> Path:
+def write_config(
+    path: Path, n_tx: int, extra: str = "", delta_d_mm: list[float] = DELTA_D
+) -> Path:
     """A service configuration with intrinsics only (what `calibrate` needs)."""
     blocks = [extra, '[[inputs]]\nkind = "udp"\nbind = "127.0.0.1:5005"\n']
     for k in range(n_tx):
         blocks.append(f"[[transmitters]]\nid = {k + 1}\nn1 = {N1[k]}\nn2 = {N2[k]}\n"
-                      f"delta_d_mm = {DELTA_D[k]}\n")
+                      f"delta_d_mm = {delta_d_mm[k]}\n")
     path.write_text("\n".join(blocks), encoding="utf-8")
     return path
 
@@ -132,6 +137,46 @@ def test_calibration_file_loads_into_a_service_configuration(
     np.testing.assert_allclose(np.array(by_id[2].translation_mm), 0.0, atol=1e-9)
     assert calibrate_cli(recording, service, out) == 0  # re-calibration over the old file
     assert load_config(service).transmitters[0].translation_mm == (0.0, 0.0, 0.0)
+
+
+def service_volume_rms_mm(config: Path, R_true: np.ndarray, T_true: np.ndarray) -> float:
+    """RMS error (mm) of points over the working volume measured the way the service does
+    (`TransmitterArray` of the loaded configuration: its intrinsics and calibrated
+    extrinsics) from the emulator's true crossings, against the truth in the frame of
+    transmitter 1 (the gauge)."""
+    array = TransmitterArray(load_config(config).transmitter_models())
+    axes = [np.linspace(-1, 1, 5), np.linspace(-1, 1, 5), np.linspace(-1, 1, 4)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3) * HALF + CENTRE
+    point, tx, plane, theta = observe(seed_intrinsics(len(R_true)), R_true, T_true, grid)
+    n, d, _, _ = array.planes(tx, plane, theta)
+    A = np.zeros((len(grid), 3, 3))
+    b = np.zeros((len(grid), 3))
+    np.add.at(A, point, np.einsum("ni,nj->nij", n, n))
+    np.add.at(b, point, -d[:, None] * n)
+    measured = np.linalg.solve(A, b[..., None])[..., 0]
+    error = measured - (grid - T_true[0]) @ R_true[0]
+    return float(np.sqrt(np.mean(np.sum(error**2, axis=1))))
+
+
+def test_recalibration_keeps_the_intrinsics_refined_before(
+    sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
+) -> None:
+    # delta_d of transmitter 2 is configured 5 mm off; --refine-intrinsics corrects it in
+    # the calibration file. A later plain re-calibration estimates with the corrected value
+    # (the configuration loads it from the file) and must write it again: the service
+    # paired the new extrinsics with the configured 5 mm error, 2 mm off over the volume.
+    recording, R_true, T_true = sessions["3tx"]
+    wrong = [DELTA_D[0], DELTA_D[1] + 5.0, DELTA_D[2]]
+    service = write_config(tmp_path / "service.toml", 3, 'calibration = "calibration.toml"',
+                           wrong)
+    out = tmp_path / "calibration.toml"
+    assert calibrate_cli(recording, service, out, "--refine-intrinsics") == 0
+    refined = service_volume_rms_mm(service, R_true, T_true)
+    assert calibrate_cli(recording, service, out) == 0
+    delta_d = [t.delta_d_mm for t in read_calibration(out).transmitters]
+    assert delta_d[1] is not None
+    assert abs(delta_d[1] - DELTA_D[1]) < 1.0
+    assert service_volume_rms_mm(service, R_true, T_true) < refined + 0.01
 
 
 def test_bar_never_rotated_exits_1_saying_so(

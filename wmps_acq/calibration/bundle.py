@@ -35,6 +35,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from wmps_acq.calibration.bearings import fan_directions, rotated
+from wmps_acq.calibration.chain import MIN_PLANE_SPREAD
 from wmps_acq.calibration.model import CalibrationProblem, Intrinsics
 from wmps_acq.calibration.sparse import assemble_blocks, leading_covariance
 from wmps_acq.errors import CalibrationError
@@ -45,10 +46,14 @@ from wmps_acq.so3 import left_jacobian, skew
 ROBUST_SCALE = 3.0
 #: After the robust solve, crossings beyond this many sigma are rejected as outliers.
 OUTLIER_SIGMA = 5.0
-#: Tolerance of the first two stages (plain, then robust from there): they only have to
-#: separate the outliers, and soft L1 converges slowly in ``trf``; the final plain
-#: least-squares stage then converges in a few steps.
-ROBUST_TOL = 1e-4
+#: Tolerance of the first plain stage: it only has to bring the initial solution close.
+START_TOL = 1e-4
+#: Tolerance of the robust stage. It must converge to separate the outliers: stopped at
+#: 1e-4, ``trf`` ended on its step-size test after ~10 evaluations, still near the plain
+#: solution that smears one gross outlier over a hundred good crossings, and those were
+#: then rejected too (one reflected crossing left a bar end undetermined, the session
+#: refused as singular).
+ROBUST_TOL = 1e-8
 FINAL_TOL = 1e-10
 #: Re-solves after setting outliers aside, at most (the set is usually stable after one).
 MAX_SNOOPING_ROUNDS = 4
@@ -127,11 +132,15 @@ class _Adjustment:
             else np.flatnonzero(located[problem.control.point])
         )
         self._cache: tuple[bytes, dict[str, FloatArray]] | None = None
-        self.set_crossings(located[problem.crossings.point])
+        self.set_crossings(self.candidates())
 
-    def set_crossings(self, mask: NDArray[np.bool_]) -> None:
-        """Use only the crossings selected by ``mask``."""
-        self.rows = np.flatnonzero(mask)
+    def candidates(self) -> IntArray:
+        """Rows of every crossing of an adjusted point (the outlier tests choose among them)."""
+        return np.flatnonzero(self.point_col[self.problem.crossings.point] >= 0)
+
+    def set_crossings(self, rows: IntArray) -> None:
+        """Use only the crossings of ``rows``."""
+        self.rows = rows
         self._cache = None
 
     def rebase(self, x: FloatArray) -> FloatArray:
@@ -143,11 +152,16 @@ class _Adjustment:
         self._cache = None
         return x
 
-    def pack(self, T: FloatArray, points: FloatArray) -> FloatArray:
-        """Parameter vector at w = 0 (rotations are R0), intrinsics at their start values."""
+    def pack(
+        self, T: FloatArray, points: FloatArray, intrinsic_offsets: FloatArray | None = None
+    ) -> FloatArray:
+        """Parameter vector at w = 0 (rotations are R0), intrinsics at their start values
+        plus ``intrinsic_offsets`` (K, 4) when given."""
         x = np.zeros(self.n_params)
         for k in self.free:
             x[self.tx_col[k] + 3 : self.tx_col[k] + 6] = T[k]
+        if self.refine and intrinsic_offsets is not None:
+            x[6 * len(self.free) : self.n_fixed] = intrinsic_offsets.ravel()
         ok = self.point_col >= 0
         x[self.point_col[ok][:, None] + np.arange(3)] = points[ok]
         return x
@@ -285,45 +299,26 @@ def adjust(
     Plain least squares from the initial solution, then a robust (soft L1)
     solve; then crossings beyond `OUTLIER_SIGMA` are set aside and the plain
     problem re-solved, re-admitting crossings that fit again, until the set is
-    stable (data snooping). The covariance ``(J^T J)^-1`` is then that of a
-    Gaussian fit; it is scaled by ``sigma0^2`` when the residuals are larger
-    than their stated sigma.
+    stable (data snooping). A point whose kept planes no longer fix it is left
+    out with its crossings and bar length. The covariance ``(J^T J)^-1`` is then
+    that of a Gaussian fit; it is scaled by ``sigma0^2`` when the residuals are
+    larger than their stated sigma.
     """
     adj = _Adjustment(problem, R_init, refine_intrinsics, points_init)
     if len(adj.rows) < adj.n_params:
         raise CalibrationError(
             f"{len(adj.rows)} plane crossings cannot determine {adj.n_params} unknowns"
         )
-    candidates = adj.rows
-    n_eval = 0
-
-    def solve(x: FloatArray, loss: str, tol: float) -> FloatArray:
-        nonlocal n_eval
-        sol = least_squares(
-            adj.residuals, x, jac=adj.jacobian, method="trf", loss=loss, f_scale=ROBUST_SCALE,
-            x_scale="jac", tr_solver="lsmr", xtol=tol, ftol=tol, gtol=tol,
-            tr_options={"atol": LSMR_TOL, "btol": LSMR_TOL},
-        )
-        n_eval += int(sol.nfev)
-        solution: FloatArray = sol.x
-        return solution
-
-    def inliers(x: FloatArray) -> IntArray:
-        adj.set_crossings(_mask(len(problem.crossings), candidates))
-        r = adj.residuals(x)[: len(candidates)]
-        return candidates[np.abs(r) <= OUTLIER_SIGMA]
-
-    x = solve(adj.pack(T_init, points_init), "linear", ROBUST_TOL)
-    x = solve(x, "soft_l1", ROBUST_TOL)
-    inlier_rows = inliers(x)
-    for _ in range(MAX_SNOOPING_ROUNDS):
-        adj.set_crossings(_mask(len(problem.crossings), inlier_rows))
-        x = solve(x, "linear", FINAL_TOL)
-        again = inliers(x)
-        if np.array_equal(again, inlier_rows):
+    x, n_eval = _solve(adj, adj.pack(T_init, points_init), "linear", START_TOL, 0)
+    x, n_eval = _solve(adj, x, "soft_l1", ROBUST_TOL, n_eval)
+    rows = _inliers(adj, x)
+    for _ in range(MAX_SNOOPING_ROUNDS):  # exhausted: the last set solved is kept
+        adj.set_crossings(rows)
+        adj, x = _without_undetermined(adj, x)
+        x, n_eval = _solve(adj, x, "linear", FINAL_TOL, n_eval)
+        rows = _inliers(adj, x)
+        if np.array_equal(rows, adj.rows):
             break
-        inlier_rows = again
-    adj.set_crossings(_mask(len(problem.crossings), inlier_rows))
     x = adj.rebase(x)
     _, T, a, points = adj.unpack(x)
     residuals = adj.residuals(x)
@@ -356,8 +351,55 @@ def adjust(
     )
 
 
-def _mask(n: int, rows: IntArray) -> NDArray[np.bool_]:
-    """Boolean mask of length n selecting ``rows``."""
-    mask = np.zeros(n, dtype=bool)
-    mask[rows] = True
-    return mask
+def _solve(adj: _Adjustment, x: FloatArray, loss: str, tol: float, n_eval: int
+           ) -> tuple[FloatArray, int]:
+    """One ``least_squares`` run over the adjustment's crossings; the solution and the
+    running count of evaluations."""
+    sol = least_squares(
+        adj.residuals, x, jac=adj.jacobian, method="trf", loss=loss, f_scale=ROBUST_SCALE,
+        x_scale="jac", tr_solver="lsmr", xtol=tol, ftol=tol, gtol=tol,
+        tr_options={"atol": LSMR_TOL, "btol": LSMR_TOL},
+    )
+    solution: FloatArray = sol.x
+    return solution, n_eval + int(sol.nfev)
+
+
+def _inliers(adj: _Adjustment, x: FloatArray) -> IntArray:
+    """Rows of the candidate crossings within `OUTLIER_SIGMA` at ``x`` (the adjustment's
+    own selection is left as it was)."""
+    kept = adj.rows
+    candidates = adj.candidates()
+    adj.set_crossings(candidates)
+    r = adj.residuals(x)[: len(candidates)]
+    adj.set_crossings(kept)
+    inliers: IntArray = candidates[np.abs(r) <= OUTLIER_SIGMA]
+    return inliers
+
+
+def _without_undetermined(adj: _Adjustment, x: FloatArray) -> tuple[_Adjustment, FloatArray]:
+    """The adjustment without the points whose kept planes no longer fix all three
+    coordinates, and its parameters (unchanged when there are none).
+
+    Outlier rejection can take most crossings of one bar end (a reflected one smears
+    over the point's few crossings); its bar length alone does not fix it, so the
+    normal matrix would be singular and the whole session refused. Such a point is
+    dropped, as the initialisation drops one that its planes never fixed
+    (`chain.MIN_PLANE_SPREAD`), with its bar length; its crossings count as rejected.
+    A control point stays: its known coordinates fix it.
+    """
+    e = adj.evaluate(x)
+    c = adj.problem.crossings
+    i = adj.rows
+    normals = np.einsum("nij,nj->ni", e["R"][c.transmitter[i]], e["m"])
+    spread = np.zeros((adj.problem.n_points, 3, 3))
+    np.add.at(spread, c.point[i], np.einsum("ni,nj->nij", normals, normals))
+    lost = (adj.point_col >= 0) & (np.linalg.eigvalsh(spread)[:, 0] <= MIN_PLANE_SPREAD)
+    if adj.problem.control is not None:
+        lost[adj.problem.control.point] = False  # their known coordinates fix them
+    if not lost.any():
+        return adj, x
+    w, T, a, points = adj.unpack(x)
+    points[lost] = np.nan
+    reduced = _Adjustment(adj.problem, adj.rotations(w), adj.refine, points)
+    reduced.set_crossings(i[~lost[c.point[i]]])
+    return reduced, reduced.pack(T, points, a)

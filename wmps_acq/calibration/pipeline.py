@@ -30,6 +30,9 @@ from wmps_acq.geometry import FloatArray
 MIN_BAR_POSITIONS = 10
 #: Control points must span a triangle with at least this smallest singular value (mm).
 MIN_CONTROL_SPREAD_MM = 10.0
+#: No rotary-laser transmitter measures closer than this (mm; they work from ~0.5 m): bar
+#: ends nearer than this, in the median, mean a bar length not given in millimetres.
+MIN_RANGE_MM = 100.0
 
 Progress = Callable[[str], None]
 
@@ -67,6 +70,7 @@ def calibrate(
             f"only {int(whole.sum())} bar positions have both ends seen by two transmitters; "
             f"at least {MIN_BAR_POSITIONS} are needed"
         )
+    _check_scale(problem, T, points)
     spread = direction_spread(points, problem.bar_a, problem.bar_b)
     if spread[1] < MIN_DIRECTION_SPREAD:
         cone = np.degrees(np.arcsin(np.sqrt(1.0 - spread[0])))
@@ -82,6 +86,20 @@ def calibrate(
     result = adjust(problem, R, T, points, refine_intrinsics=refine_intrinsics)
     progress("report")
     return Calibration(result, build_report(problem, result))
+
+
+def _check_scale(problem: CalibrationProblem, T: FloatArray, points: FloatArray) -> None:
+    """Refuse a scale no transmitter can have: a bar length in metres (1.2 for 1200 mm)
+    scales the whole initial solution down a thousandfold, which the adjustment would
+    fit with a few rejected crossings and a warning only."""
+    c = problem.crossings
+    distance = float(np.nanmedian(np.linalg.norm(points[c.point] - T[c.transmitter], axis=1)))
+    if distance < MIN_RANGE_MM:
+        raise CalibrationError(
+            f"with a {problem.bar_length_mm:g} mm bar the bar ends come out {distance:.1f} mm "
+            f"from the transmitters (median), closer than any transmitter measures: the "
+            f"bar length must be given in millimetres"
+        )
 
 
 def _to_control_frame(

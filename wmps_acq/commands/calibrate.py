@@ -293,16 +293,36 @@ def _calibrate(
         intrinsics.index_of(reference), options, control_obs,
     )
     result = calibrate(problem, refine_intrinsics=args.refine_intrinsics, progress=_progress)
-    _write(args, result, reference if control is None else None, len(windows) - creeping)
+    written = set(intrinsics.ids.tolist()) if args.refine_intrinsics else _refined_before(config)
+    _write(args, result, reference if control is None else None, len(windows) - creeping,
+           written)
     print(format_report(result.report))
     _progress(f"wrote {args.output}")
     return 0
 
 
+def _refined_before(config: ServiceConfig) -> set[int]:
+    """Ids of the transmitters whose intrinsics the configuration took from its calibration
+    file (refined by an earlier ``--refine-intrinsics``).
+
+    The extrinsics estimated now hold with those intrinsics only, so the new file must
+    carry them on: without them the service would pair the new extrinsics with the
+    configuration's own intrinsics, off by what the refinement had corrected.
+    """
+    from wmps_acq.config import read_calibration
+
+    if config.calibration is None or not Path(config.calibration).is_file():
+        return set()
+    return {t.id for t in read_calibration(config.calibration).transmitters
+            if (t.n1, t.n2, t.delta_d_mm) != (None, None, None)}
+
+
 def _write(
-    args: argparse.Namespace, cal: Calibration, reference: int | None, n_positions: int
+    args: argparse.Namespace, cal: Calibration, reference: int | None, n_positions: int,
+    with_intrinsics: set[int],
 ) -> None:
-    """The calibration file: header, then every transmitter with its 1-sigma."""
+    """The calibration file: header, then every transmitter with its 1-sigma, and the
+    intrinsics of the transmitters in ``with_intrinsics``."""
     from wmps_acq.config import CalibratedTransmitter, CalibrationHeader, write_calibration
 
     res = cal.result
@@ -317,7 +337,7 @@ def _write(
     transmitters = []
     for k, stats in enumerate(cal.report.transmitters):
         intrinsics = {}
-        if args.refine_intrinsics:
+        if stats.id in with_intrinsics:
             intrinsics = {
                 "n1": res.intrinsics.normals[k, 0].tolist(),
                 "n2": res.intrinsics.normals[k, 1].tolist(),
