@@ -246,6 +246,20 @@ def test_control_points_that_are_no_text_are_a_bad_argument(
     assert "cannot read control points" in capsys.readouterr().err
 
 
+def test_a_reference_transmitter_with_control_points_is_a_bad_argument(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Control points fix the frame, so a reference transmitter would be ignored: said, not
+    silently dropped."""
+    config = write_config(tmp_path / "wmps.toml", 2)
+    points = tmp_path / "points.csv"
+    points.write_text("1,5,0,0,0\n1,6,1000,0,0\n1,7,0,1000,0\n", encoding="utf-8")
+    status = calibrate_cli(tmp_path / "none.wmpsrec", config, tmp_path / "out.toml",
+                           "--control-points", str(points), "--reference-transmitter", "1")
+    assert status == 2
+    assert "exclude each other" in capsys.readouterr().err
+
+
 def test_unreadable_recording_exits_1(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     bogus = tmp_path / "bogus.wmpsrec"
     bogus.write_bytes(b"not a recording")

@@ -176,6 +176,19 @@ def test_a_replay_interrupted_before_its_loop_runs_fails_and_says_so(
     assert "wmps-acq replay: interrupted" in capsys.readouterr().err
 
 
+def test_a_ctrl_c_while_the_commands_load_is_one_line_not_a_traceback(
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Ctrl-C in the first fraction of a second (the command modules importing): nothing
+    started, so not exit 0, and a line instead of a traceback."""
+    def interrupted() -> None:
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr("wmps_acq.cli.build_parser", interrupted)
+    assert main(["replay", "x.wrec", "--config", "c.toml", "--jsonl", "p.jsonl"]) == 1
+    assert capsys.readouterr().err == "wmps-acq: interrupted before the command started\n"
+
+
 async def test_a_replay_interrupted_while_the_broker_is_away_stops_at_once(
     recording: Path, tmp_path: Path
 ) -> None:

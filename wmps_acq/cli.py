@@ -18,6 +18,8 @@ from wmps_acq.errors import ConfigError
 
 #: Exit status of a user error (bad configuration, bad arguments), as argparse uses it.
 EXIT_USAGE = 2
+#: Exit status of a Ctrl-C before any command started: whatever was asked was not done.
+EXIT_INTERRUPTED_AT_START = 1
 
 
 def _command_modules() -> dict[str, ModuleType]:
@@ -50,7 +52,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit status."""
-    args = build_parser().parse_args(argv)
+    try:
+        args = build_parser().parse_args(argv)
+    except KeyboardInterrupt:  # while the commands load: none has started
+        print("wmps-acq: interrupted before the command started", file=sys.stderr)
+        return EXIT_INTERRUPTED_AT_START
     try:
         status: int = args.run(args)
     except ConfigError as exc:

@@ -215,6 +215,11 @@ def run(args: argparse.Namespace) -> int:
         control = read_control_points(args.control_points)
         if set(control[0]) & set(bar):
             raise ConfigError(f"{args.control_points}: a bar receiver cannot be a control point")
+    if control is not None and args.reference_transmitter is not None:
+        raise ConfigError(
+            "--reference-transmitter and --control-points exclude each other: with control "
+            "points the global frame is theirs and every transmitter is free"
+        )
     ids = [t.id for t in config.transmitters]
     reference = ids[0] if args.reference_transmitter is None else args.reference_transmitter
     if reference not in ids:
