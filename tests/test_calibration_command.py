@@ -122,6 +122,28 @@ def test_emulated_sessions_calibrate_within_stated_uncertainty(
     assert rms < 0.05
 
 
+def test_a_session_under_period_jitter_finds_every_dwell_and_calibrates_honestly(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """5 ppm revolution-to-revolution jitter puts ~13 arcsec (1-sigma) on a difference of
+    two crossings near theta = 2 pi: the fixed 15 arcsec motion threshold cut the dwells
+    (11-36 of 50 positions found in four sessions, dozens of good samples removed as
+    spikes). Measured from the sweeps' periods first, the jitter raises the thresholds."""
+    scenario, R_true, T_true = bar_scenario(2, 50, seed=1, rate_jitter=5e-6)
+    recording = tmp_path / "bar.wmpsrec"
+    record(scenario, recording)
+    out = tmp_path / "calibration.toml"
+    assert calibrate_cli(recording, write_config(tmp_path / "wmps.toml", 2), out) == 0
+    assert "ppm period jitter in the sweeps' periods" in capsys.readouterr().err
+    assert read_calibration(out).calibration.bar_positions >= 48
+    R0, T0 = R_true[0], T_true[0]
+    R_gauge, T_gauge = R0.T @ R_true, (T_true - T0) @ R0
+    z, R_est, T_est = file_errors(out, R_gauge, T_gauge)
+    assert np.max(np.abs(z)) < 4.5
+    rms = volume_rms_mm(seed_intrinsics(2), R_true, T_true, R_gauge, T_gauge, R_est, T_est)
+    assert rms < 0.05
+
+
 def test_calibration_file_loads_into_a_service_configuration(
     sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
 ) -> None:

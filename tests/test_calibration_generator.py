@@ -257,6 +257,7 @@ def bar_scenario(
     dwell_s: float = 0.6,
     control_xyz_mm: FloatArray | None = None,
     outlier_probability: float = 0.0,
+    rate_jitter: float = 0.0,
 ) -> tuple[Scenario, FloatArray, FloatArray]:
     """An emulator scenario of a scale-bar session (receivers 1:1 and 1:2, BAR_MM apart).
 
@@ -264,14 +265,16 @@ def bar_scenario(
     emulation stays quick; a 0.6 s dwell still gives ~7 revolutions). The bar moves fast
     between dwells (a test does not wait for a careful operator). ``control_xyz_mm``
     adds static receivers 1:11, 1:12, ... at those global points; ``outlier_probability``
-    is the emulator's chance of a reflection (0.2 to 3 degrees off). Returns the scenario
+    is the emulator's chance of a reflection (0.2 to 3 degrees off), ``rate_jitter`` the
+    transmitters' relative revolution-to-revolution period jitter. Returns the scenario
     and the true extrinsics (R, T) in the global frame.
     """
     R, T = true_transmitters(n_tx, np.random.default_rng(seed))
     transmitters = [
         {"id": k + 1, "n1": N1[k], "n2": N2[k], "delta_d_mm": DELTA_D[k],
          "rotation": R[k].tolist(), "translation_mm": T[k].tolist(),
-         "rev_per_s": 12.0 + 2 * k, "phase_s": 0.003 * k, "fan_opening_deg": 100.0}
+         "rev_per_s": 12.0 + 2 * k, "phase_s": 0.003 * k, "fan_opening_deg": 100.0,
+         "rate_jitter": rate_jitter}
         for k in range(n_tx)
     ]
     lo, hi = CENTRE - HALF + BAR_MM / 2, CENTRE + HALF - BAR_MM / 2

@@ -17,6 +17,7 @@ from wmps_acq.calibration.session import (
     drop_creeping,
     fit_noise,
     mean_sigma,
+    measured_period_jitter,
     still_windows,
 )
 
@@ -138,3 +139,31 @@ def test_no_samples_no_windows() -> None:
     empty = AngleSamples(np.zeros(0), *(np.zeros(0, dtype=np.int64),) * 3, np.zeros(0))
     assert still_windows(empty, StillOptions()) == []
     assert len(average(empty, []).theta) == 0
+
+
+def test_the_period_jitter_is_measured_from_the_reported_periods() -> None:
+    """Sweep rows of two receivers and two transmitters (3 and 8 ppm) whose periods jitter
+    revolution by revolution: the most jittery transmitter's 8 ppm comes back within
+    10 %, a missed strobe's doubled period and unknown (0) periods changing nothing."""
+    rng = np.random.default_rng(3)
+    rows = []
+    for tx, jitter in ((1, 3e-6), (2, 8e-6)):
+        periods = 1e6 * (1.0 + jitter * rng.normal(size=2000))
+        periods[100] *= 2.0  # a missed strobe
+        periods[200:210] = 0.0  # period unknown
+        for k, period in enumerate(periods):
+            for channel in (1, 2):  # one revolution, both receivers: the same period
+                rows.append((k / 20.0 + 0.001 * tx, 1, channel, tx, 1000, 2000, period, 3))
+    measured = measured_period_jitter(np.array(rows, dtype=np.float64))
+    assert abs(measured - 8e-6) < 0.8e-6
+
+
+def test_jittered_streams_keep_their_dwells_with_the_jitter_known() -> None:
+    """At 8 ppm (theta 1-3.5 rad) a fixed 15 arcsec takes the jitter for motion; thresholds
+    raised by the known jitter find the dwells and remove no sample as a spike."""
+    samples = streams(seed=4, base=2.5, jitter=8e-6)
+    fixed = StillOptions()
+    assert len(still_windows(samples, fixed)) != len(DWELLS)
+    known = dataclasses.replace(fixed, period_jitter=8e-6)
+    assert len(still_windows(samples, known)) == len(DWELLS)
+    assert despike(samples, known)[1] == 0

@@ -5,7 +5,13 @@ two ends of a moving bar are crossed at different instants, so their angles
 describe no single bar pose. A window is *still* when no watched stream
 (receiver, transmitter, plane) changes by more than `motion_threshold`
 between samples ``lag_s`` apart (a lag, not consecutive revolutions, so a slow
-creep at the end of a move accumulates and shows). The complement of all
+creep at the end of a move accumulates and shows), or by `MOTION_SIGMAS` times
+the noise of such a difference where that is larger: period jitter puts
+``theta (d_k - d_(k-1))`` on every crossing (`fit_noise`), 13 arcsec 1-sigma on a
+difference at 5 ppm and theta = 2 pi, which a fixed 15 arcsec took for motion
+(dwells cut to pieces, good samples removed as spikes, sessions refused). The
+jitter is measured before any window exists, from the periods the sweeps report
+(`measured_period_jitter`). The complement of all
 moving intervals, trimmed by ``guard_s`` at both ends and at least
 ``min_still_s`` long, gives one bar position each; every stream's angles are
 averaged over it (circular mean), with sigma ``sigma_single / sqrt(n)``.
@@ -32,6 +38,9 @@ ARCSEC = np.pi / 180.0 / 3600.0
 SIGMA_FLOOR_RAD = 0.05 * ARCSEC
 #: A stream whose scatter in a window exceeds this many sigma_single is not still: dropped.
 MAX_SCATTER_FACTOR = 3.0
+#: A change of angle is motion (or a spike) beyond this many sigma of its noise, where that
+#: is more than the motion threshold (with 2 arcsec and no jitter: 14.1 < 15 arcsec).
+MOTION_SIGMAS = 5.0
 
 
 @dataclass(frozen=True)
@@ -118,6 +127,55 @@ def _wrap(angle: FloatArray) -> FloatArray:
     return wrapped
 
 
+def crossing_noise(theta: FloatArray, options: StillOptions) -> FloatArray:
+    """1-sigma of one crossing's angle (rad): its own noise and the period jitter's
+    ``theta (d_k - d_(k-1))``."""
+    noise: FloatArray = np.sqrt(
+        options.sigma_single_rad**2 + 2.0 * (options.period_jitter * theta) ** 2
+    )
+    return noise
+
+
+def motion_thresholds(theta: FloatArray, options: StillOptions) -> FloatArray:
+    """Per crossing at ``theta``: the change of angle to another crossing of its stream
+    that counts as motion: the motion threshold, or `MOTION_SIGMAS` sigma of the change
+    where more (two revolutions' jitter terms share a period when adjacent: 6, not 4,
+    ``(jitter theta)^2``)."""
+    change = np.sqrt(
+        2.0 * options.sigma_single_rad**2 + 6.0 * (options.period_jitter * theta) ** 2
+    )
+    out: FloatArray = np.maximum(options.motion_threshold_rad, MOTION_SIGMAS * change)
+    return out
+
+
+def measured_period_jitter(rows: FloatArray) -> float:
+    """The relative period jitter (1-sigma, revolution to revolution) of the most jittery
+    transmitter, from the periods the sweeps report (``rows`` as `AngleSamples.from_sweeps`
+    takes them; 0 where none is reported).
+
+    Successive sweeps of one receiver and transmitter are distinct revolutions, whose
+    relative period deviations differ by ``sqrt(2) jitter``; a robust spread (MAD)
+    ignores a missed strobe's doubled period. Motion does not enter: the period is the
+    transmitter's, whatever the receiver does.
+    """
+    _, proc, chan, tx_id, _, _, period, _ = rows.reshape(-1, 8).T
+    known = period > 0
+    stream = (proc * 256 + chan) * 65536 + tx_id
+    order = np.lexsort((rows.reshape(-1, 8)[:, 0], stream))
+    order = order[known[order]]
+    same = stream[order][1:] == stream[order][:-1]
+    p = period[order]
+    change = (p[1:] - p[:-1])[same] / p[1:][same]
+    tx = tx_id[order][1:][same]
+    jitter = 0.0
+    for t in np.unique(tx):
+        c = change[tx == t]
+        if c.size >= 10:
+            mad = float(np.median(np.abs(c - np.median(c))))
+            jitter = max(jitter, 1.4826 * mad / np.sqrt(2.0))
+    return jitter
+
+
 def _streams(samples: AngleSamples) -> IntArray:
     """A stream id per sample (receiver, transmitter, plane)."""
     key = (samples.receiver * 256 + samples.transmitter) * 2 + samples.plane
@@ -138,8 +196,8 @@ def despike(samples: AngleSamples, options: StillOptions) -> tuple[AngleSamples,
     stream = _streams(samples)
     order = np.lexsort((samples.time_s, stream))
     th, st = samples.theta[order], stream[order]
-    thr = options.motion_threshold_rad
     inner = np.arange(1, len(th) - 1)
+    thr = motion_thresholds(th[inner], options)
     same = (st[inner - 1] == st[inner]) & (st[inner + 1] == st[inner])
     spike = (
         same
@@ -168,7 +226,7 @@ def still_windows(samples: AngleSamples, options: StillOptions) -> list[tuple[fl
     ok[ok] &= st[later[ok]] == st[ok]
     i = np.flatnonzero(ok)
     j = later[i]
-    moving = np.abs(_wrap(th[j] - th[i])) > options.motion_threshold_rad
+    moving = np.abs(_wrap(th[j] - th[i])) > motion_thresholds(th[i], options)
     starts, ends = t[i[moving]], t[j[moving]]
     t0, t1 = float(samples.time_s.min()), float(samples.time_s.max())
     cuts = sorted(zip(starts.tolist(), ends.tolist(), strict=True))
@@ -224,12 +282,14 @@ def _moments(
 
 
 def average(
-    samples: AngleSamples, windows: list[tuple[float, float]], reject_rad: float = np.inf
+    samples: AngleSamples, windows: list[tuple[float, float]],
+    options: StillOptions | None = None,
 ) -> Averages:
     """Circular means of every stream over every window (samples outside are ignored).
 
-    Samples further than ``reject_rad`` from their stream's median in the window
-    (reflections next to motion, which `despike` leaves) are left out of the mean.
+    With ``options``, samples further than their `motion_thresholds` from their
+    stream's median in the window (reflections next to motion, which `despike`
+    leaves) are left out of the mean.
     """
     if not windows:
         empty = np.zeros(0, dtype=np.int64)
@@ -249,7 +309,8 @@ def average(
     order = np.lexsort((dev, group))
     first = np.cumsum(count).astype(np.int64) - count.astype(np.int64)
     median = dev[order[first + (count.astype(np.int64) - 1) // 2]]
-    keep = np.abs(dev - median[group]) <= reject_rad
+    reject = np.inf if options is None else motion_thresholds(s.theta, options)
+    keep = np.abs(dev - median[group]) <= reject
     count, mean, scatter, slope, var_t = _moments(group[keep], s.theta[keep], s.time_s[keep], n)
     present = count > 0
     duration = np.diff(np.array(windows), axis=1)[:, 0]
@@ -273,7 +334,8 @@ def drop_creeping(averages: Averages, options: StillOptions) -> tuple[Averages, 
     """Averages without the windows in which any stream drifted by more than the motion
     threshold (a bar creeping too slowly for the lag test) plus three sigma of the drift
     estimate (a trend through few noisy samples is no creep), and how many were dropped."""
-    limit = options.motion_threshold_rad + 3.0 * options.sigma_single_rad * averages.drift_lever
+    noise = crossing_noise(averages.theta, options)
+    limit = options.motion_threshold_rad + 3.0 * noise * averages.drift_lever
     creeping = np.unique(averages.window[np.abs(averages.drift_rad) > limit])
     return averages.select(~np.isin(averages.window, creeping)), len(creeping)
 

@@ -251,6 +251,7 @@ def _calibrate(
         despike,
         drop_creeping,
         fit_noise,
+        measured_period_jitter,
         still_windows,
     )
 
@@ -269,17 +270,20 @@ def _calibrate(
               f"receivers (dropped: {collected.skipped_unlocked} sweeps with the clock "
               f"unlocked, {unknown} sweeps of unconfigured transmitters, {invalid} invalid "
               f"scan angles)")
+    jitter = config.solver.period_jitter  # None: "auto", measured from the periods
+    if jitter is None:
+        jitter = measured_period_jitter(np.array(collected.rows, dtype=np.float64))
+        _progress(f"{jitter * 1e6:.2f} ppm period jitter in the sweeps' periods")
     options = StillOptions(
         sigma_single_rad=config.solver.sigma_theta_arcsec * ARCSEC,
-        period_jitter=config.solver.period_jitter or 0.0,  # auto: fitted from the data
+        period_jitter=jitter,  # the windows' scatter refits it below
         motion_threshold_rad=args.motion_threshold_arcsec * ARCSEC,
         min_still_s=args.min_still_s,
     )
     samples, spikes = despike(samples, options)
     on_bar = samples.receiver < 2
     windows = still_windows(samples.select(on_bar), options)
-    reject = options.motion_threshold_rad
-    bar_avg, creeping = drop_creeping(average(samples.select(on_bar), windows, reject), options)
+    bar_avg, creeping = drop_creeping(average(samples.select(on_bar), windows, options), options)
     fitted = fit_noise(bar_avg, options)
     _progress(f"{len(windows) - creeping} still bar positions ({creeping} dropped: creeping; "
               f"{spikes} isolated spikes removed); "
@@ -292,7 +296,7 @@ def _calibrate(
         ctl = samples.select(~on_bar)
         ctl = dataclasses.replace(ctl, receiver=ctl.receiver - 2)
         span = [(float(ctl.time_s.min()), float(ctl.time_s.max()))] if len(ctl.time_s) else []
-        control_obs = ControlObservations(average(ctl, span, reject), control[1], control[2])
+        control_obs = ControlObservations(average(ctl, span, options), control[1], control[2])
     problem = build_problem(
         intrinsics, bar_avg, (0, 1), args.bar_length_mm, args.bar_sigma_mm,
         intrinsics.index_of(reference), options, control_obs,
