@@ -3,15 +3,18 @@
 #   deploy/install.sh [CONFIG.toml]
 # Puts the software in /opt/wmps-acq (a venv), the configuration in
 # /etc/wmps-acq/config.toml (kept if present), a system user `wmps-acq`, the
-# receive-buffer limit in /etc/sysctl.d, and the unit in /etc/systemd/system;
-# logs go to the journal (journalctl -u wmps-acq).
+# receive-buffer limit in /etc/sysctl.d, the unit in /etc/systemd/system and the
+# READMEs it names (Documentation=) in /usr/share/doc/wmps-acq; logs go to the journal
+# (journalctl -u wmps-acq).
 set -euo pipefail
 here="$(cd "$(dirname "$0")" && pwd)"
 src="$(dirname "$here")"
 config="${1:-$here/liu2013.toml}"
 
-id -u wmps-acq >/dev/null 2>&1 || useradd --system --no-create-home --shell /usr/sbin/nologin \
-  --groups dialout wmps-acq
+# --user-group: the group wmps-acq (the unit's Group=, the config file's group) whatever
+# /etc/login.defs says
+id -u wmps-acq >/dev/null 2>&1 || useradd --system --user-group --no-create-home \
+  --shell /usr/sbin/nologin --groups dialout wmps-acq
 python3 -m venv /opt/wmps-acq
 /opt/wmps-acq/bin/pip install --quiet --upgrade "$src"
 install -d -m 0755 /etc/wmps-acq
@@ -21,6 +24,8 @@ fi
 /opt/wmps-acq/bin/wmps-acq check-config /etc/wmps-acq/config.toml
 install -m 0644 "$here/sysctl.d/60-wmps-acq.conf" /etc/sysctl.d/60-wmps-acq.conf
 sysctl --quiet --load=/etc/sysctl.d/60-wmps-acq.conf   # the UDP receive buffer's limit, now
+install -D -m 0644 "$src/README.md" /usr/share/doc/wmps-acq/README.md
+install -D -m 0644 "$here/README.md" /usr/share/doc/wmps-acq/deploy.md
 install -m 0644 "$here/wmps-acq.service" /etc/systemd/system/wmps-acq.service
 systemctl daemon-reload
 systemctl enable --now wmps-acq.service

@@ -118,3 +118,32 @@ def test_check_config_applies_the_environment(
     out = capsys.readouterr().out
     assert "mqtt: broker.plant.local:1884" in out
     assert "from the environment: WMPS_MQTT__HOST" in out
+
+
+def test_a_file_named_from_the_environment_names_the_variable_when_missing(
+    config_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setenv("WMPS_CALIBRATION", "cal-2026-12.toml")
+    monkeypatch.setenv("WMPS_MQTT__TLS", "true")
+    monkeypatch.setenv("WMPS_MQTT__CA_FILE", "no-such-ca.pem")
+    problems = problems_of(config_path)
+    keys = [k for k, _ in problems]
+    assert "calibration (from environment variable WMPS_CALIBRATION)" in keys, problems
+    # one problem per missing file: not found, not also "not a usable CA certificate file"
+    ca = [(k, m) for k, m in problems if k.startswith("mqtt.ca_file")]
+    assert ca == [
+        (
+            "mqtt.ca_file (from environment variable WMPS_MQTT__CA_FILE)",
+            f"file not found: {config_path.parent / 'no-such-ca.pem'}",
+        )
+    ], problems
+
+
+def test_an_unusable_tls_file_from_the_environment_names_the_variable(
+    config_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    (config_path.parent / "ca.pem").write_text("not a certificate\n", encoding="utf-8")
+    monkeypatch.setenv("WMPS_MQTT", '{"tls": true, "ca_file": "ca.pem"}')
+    problems = problems_of(config_path)
+    assert [k for k, _ in problems] == ["mqtt.ca_file (from environment variable WMPS_MQTT)"]
+    assert "not a usable CA certificate file" in problems[0][1]

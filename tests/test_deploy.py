@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import shlex
 import shutil
 import subprocess
 import sys
@@ -48,6 +49,41 @@ def test_unit_is_notify_watchdog_restart_unprivileged_and_hardened() -> None:
     assert settings["NoNewPrivileges"] == "yes"
     assert settings["ProtectSystem"] == "strict"
     assert settings["RestartPreventExitStatus"] == "2"  # a bad config is not retried
+
+
+def test_the_paths_the_unit_names_are_made_by_install_sh() -> None:
+    unit = (DEPLOY / "wmps-acq.service").read_text()
+    install = (DEPLOY / "install.sh").read_text()
+    docs = next(line for line in unit.splitlines() if line.startswith("Documentation="))
+    for url in docs.split("=", 1)[1].split():
+        assert url.startswith("file://")
+        assert url.removeprefix("file://") in install, url
+    for path in ("/opt/wmps-acq", "/etc/wmps-acq/config.toml"):
+        assert path in unit
+        assert path in install
+    assert "User=wmps-acq" in unit
+    assert "--user-group" in install  # the unit's Group=wmps-acq, whatever login.defs says
+
+
+def test_a_configuration_error_is_the_exit_status_of_the_main_process(tmp_path: Path) -> None:
+    """RestartPreventExitStatus= looks at the main process only (systemd.service(5), and
+    service_shall_restart() tests main_exec_status): an ExecStartPre= check-config failing
+    with 2 is restarted by Restart=on-failure every RestartSec=, for ever. So nothing but
+    ExecStart= may stop on a bad configuration, and ExecStart= itself exits 2 on one."""
+    lines = (DEPLOY / "wmps-acq.service").read_text().splitlines()
+    execs = [line.split("=", 1) for line in lines if line.startswith("Exec")]
+    assert [key for key, _ in execs] == ["ExecStart"], execs  # no pre/post/condition step
+    argv = shlex.split(execs[0][1])
+    assert argv[0] == INSTALLED_EXE
+    config_at = argv.index("--config") + 1
+    bad = tmp_path / "config.toml"
+    bad.write_text('[mqtt]\nport = "1883"\n', encoding="utf-8")
+    argv[0] = str(Path(sys.executable).with_name("wmps-acq"))
+    argv[config_at] = str(bad)
+    result = subprocess.run(argv, capture_output=True, text=True, timeout=60, check=False)
+    assert result.returncode == 2, result.stderr
+    assert "mqtt.port" in result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def test_shipped_receive_buffer_limit_covers_the_default_request_and_is_installed() -> None:

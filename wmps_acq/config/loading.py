@@ -56,41 +56,53 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
     env_values, env_vars, problems = _environment()
     merged = _deep_merge(data, env_values)
     base = Path(path).resolve().parent
+    # Problems of values that came from the environment name the variable (the key path
+    # alone would send the operator looking in a file that does not hold the value).
+    located: list[tuple[Loc, str]] = []
     for key in _RELATIVE_FILES:
         # Without required extrinsics (the calibrate command) the calibration file
         # may not exist yet: it is usually the very file being made.
         optional = key == ("calibration",) and not require_extrinsics
-        _resolve(merged, key, base, problems, optional=optional)
+        _resolve(merged, key, base, located, optional=optional)
     if isinstance(merged.get("calibration"), str):
-        problems += _apply_calibration(merged)
+        located += _apply_calibration(merged)
+    problems += [(_key(loc, env_vars), msg) for loc, msg in located]
     context = {REQUIRE_EXTRINSICS: require_extrinsics}
     try:
         config = ServiceConfig.model_validate(merged, context=context)
     except ValidationError as exc:
         problems += [(_key(loc, env_vars), msg) for loc, msg in located_messages(exc)]
         raise ConfigFileError(source, problems) from None
-    problems += _tls_problems(config)
+    missing = {loc for loc, _ in located}  # a TLS file not found is not also "unusable"
+    problems += [
+        (" / ".join(_key(loc, env_vars) for loc in locs), msg)
+        for locs, msg in _tls_problems(config)
+        if not missing.intersection(locs)
+    ]
     if problems:
         raise ConfigFileError(source, problems)
     return config
 
 
-def _tls_problems(config: ServiceConfig) -> list[Problem]:
+def _tls_problems(config: ServiceConfig) -> list[tuple[tuple[Loc, ...], str]]:
     """The [mqtt] TLS files as `run` will load them: a file that exists but holds no
     certificate, or a key that does not match its certificate, is the file's problem
-    (check-config reports it; `run` would otherwise fail at start with a traceback)."""
+    (check-config reports it; `run` would otherwise fail at start with a traceback).
+    Each problem comes with the key path(s) it concerns."""
     mqtt = config.mqtt
     if not mqtt.tls:
         return []
     try:
         context = ssl.create_default_context(cafile=mqtt.ca_file)
     except (ssl.SSLError, OSError) as exc:
-        return [("mqtt.ca_file", f"not a usable CA certificate file: {exc}")]
+        return [((("mqtt", "ca_file"),), f"not a usable CA certificate file: {exc}")]
     if mqtt.certfile:
         try:
             context.load_cert_chain(mqtt.certfile, mqtt.keyfile)
         except (ssl.SSLError, OSError) as exc:
-            where = "mqtt.certfile" if mqtt.keyfile is None else "mqtt.certfile / mqtt.keyfile"
+            where: tuple[Loc, ...] = (("mqtt", "certfile"),)
+            if mqtt.keyfile is not None:
+                where += (("mqtt", "keyfile"),)
             return [(where, f"not a usable certificate and key: {exc}")]
     return []
 
@@ -217,7 +229,7 @@ def _resolve(
     data: dict[str, Any],
     key: tuple[str, ...],
     base: Path,
-    problems: list[Problem],
+    problems: list[tuple[Loc, str]],
     *,
     optional: bool = False,
 ) -> None:
@@ -230,11 +242,11 @@ def _resolve(
     file = (base / Path(table[key[-1]]).expanduser()).resolve()
     if not file.is_file() and not optional:
         what = "a directory, not a file" if file.is_dir() else "file not found"
-        problems.append((format_loc(key), f"{what}: {file}"))
+        problems.append((key, f"{what}: {file}"))
     table[key[-1]] = str(file)
 
 
-def _apply_calibration(data: dict[str, Any]) -> list[Problem]:
+def _apply_calibration(data: dict[str, Any]) -> list[tuple[Loc, str]]:
     """Fill the raw transmitters' extrinsics (and refined intrinsics) from the calibration.
 
     Problems: the file itself, ids that differ between configuration and
@@ -246,12 +258,12 @@ def _apply_calibration(data: dict[str, Any]) -> list[Problem]:
     try:
         calibration = read_calibration(path)
     except ConfigFileError as exc:
-        return [("calibration", line) for line in str(exc).splitlines()]
+        return [(("calibration",), line) for line in str(exc).splitlines()]
     transmitters = data.get("transmitters")
     if not isinstance(transmitters, list):
         return []
     calibrated = calibration.by_id()
-    problems: list[Problem] = []
+    problems: list[tuple[Loc, str]] = []
     config_ids = {t.get("id") for t in transmitters if isinstance(t, dict)}
     missing = sorted(i for i in config_ids if isinstance(i, int) and i not in calibrated)
     extra = sorted(set(calibrated) - config_ids)
@@ -261,7 +273,7 @@ def _apply_calibration(data: dict[str, Any]) -> list[Problem]:
             detail.append(f"not calibrated in {path}: {missing}")
         if extra:
             detail.append(f"in {path} but not configured: {extra}")
-        problems.append(("calibration", "transmitter ids do not match: " + "; ".join(detail)))
+        problems.append((("calibration",), "transmitter ids do not match: " + "; ".join(detail)))
     for i, t in enumerate(transmitters):
         if not isinstance(t, dict) or t.get("id") not in calibrated:
             continue
@@ -269,7 +281,7 @@ def _apply_calibration(data: dict[str, Any]) -> list[Problem]:
         for key in ("rotation", "translation_mm"):
             if key in t:
                 problems.append(
-                    (f"transmitters[{i}].{key}", f"given here and in the calibration file {path}")
+                    (("transmitters", i, key), f"given here and in the calibration file {path}")
                 )
         t["rotation"] = [list(row) for row in cal.rotation]
         t["translation_mm"] = list(cal.translation_mm)
