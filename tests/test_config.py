@@ -7,7 +7,10 @@ CLI (`check-config` exits 2, no traceback).
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 from collections.abc import Callable
 from pathlib import Path
 
@@ -380,6 +383,24 @@ def test_check_config_prints_a_summary_and_exits_0(
     stated = write_config(tmp_path, base_text() + "\n[solver]\nperiod_jitter_ppm = 2\n", "b.toml")
     assert main(["check-config", str(stated)]) == 0
     assert "period jitter 2 ppm" in capsys.readouterr().out
+
+
+def test_check_config_into_a_pipe_nobody_reads_ends_without_a_traceback() -> None:
+    """``wmps-acq check-config FILE | head -n 0``: the reader is gone before the summary is
+    written; one exit status, nothing on stderr (it was a BrokenPipeError traceback)."""
+    config = REPO / "deploy" / "liu2013.toml"
+    command = [sys.executable, "-m", "wmps_acq.cli", "check-config", str(config)]
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    try:
+        done = subprocess.run(
+            command,
+            stdout=write_end, stderr=subprocess.PIPE, timeout=60, check=False,
+        )
+    finally:
+        os.close(write_end)
+    assert done.returncode == 1
+    assert done.stderr == b""
 
 
 def test_deploy_example_validates(capsys: pytest.CaptureFixture[str]) -> None:

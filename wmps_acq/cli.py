@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
 from types import ModuleType
@@ -20,6 +21,8 @@ from wmps_acq.errors import ConfigError
 EXIT_USAGE = 2
 #: Exit status of a Ctrl-C before any command started: whatever was asked was not done.
 EXIT_INTERRUPTED_AT_START = 1
+#: Exit status when the reader of the output went away before it was all written.
+EXIT_OUTPUT_CLOSED = 1
 
 
 def _command_modules() -> dict[str, ModuleType]:
@@ -67,6 +70,11 @@ def main(argv: list[str] | None = None) -> int:
         if interrupted:
             print(f"wmps-acq {args.command}: interrupted", file=sys.stderr)
         return interrupted
+    except BrokenPipeError:
+        # The reader of the output went away (`wmps-acq check-config ... | head`): stdout
+        # is pointed at /dev/null so that the interpreter's last flush stays quiet too.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_OUTPUT_CLOSED
     return status
 
 
