@@ -178,6 +178,20 @@ def test_calibration_ids_must_match(tmp_path: Path) -> None:
     assert "missing" in messages["transmitters[1].rotation"]
 
 
+def test_a_transmitter_added_since_the_calibration_is_no_problem_for_calibrate(
+    tmp_path: Path,
+) -> None:
+    """The cell gained transmitter 2 after the file (of transmitter 1) was made: `run`
+    refuses the configuration, `calibrate` (no extrinsics required) loads it, with
+    transmitter 1's extrinsics from the file and none for the new one (it exited 2)."""
+    path = calibrated_config(tmp_path, [calibrated(1, seed=1)])
+    with pytest.raises(ConfigFileError):
+        load_config(path)
+    config = load_config(path, require_extrinsics=False)
+    assert config.transmitters[0].rotation is not None
+    assert config.transmitters[1].rotation is None
+
+
 def test_missing_or_broken_calibration_file(tmp_path: Path) -> None:
     path = calibrated_config(tmp_path, [calibrated(1, seed=1), calibrated(2, seed=2)])
     cal = tmp_path / "cal" / "cal.toml"

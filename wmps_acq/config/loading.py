@@ -65,7 +65,7 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
         optional = key == ("calibration",) and not require_extrinsics
         _resolve(merged, key, base, located, optional=optional)
     if isinstance(merged.get("calibration"), str):
-        located += _apply_calibration(merged)
+        located += _apply_calibration(merged, require_extrinsics)
     problems += [(_key(loc, env_vars), msg) for loc, msg in located]
     context = {REQUIRE_EXTRINSICS: require_extrinsics}
     try:
@@ -246,11 +246,11 @@ def _resolve(
     table[key[-1]] = str(file)
 
 
-def _apply_calibration(data: dict[str, Any]) -> list[tuple[Loc, str]]:
+def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[tuple[Loc, str]]:
     """Fill the raw transmitters' extrinsics (and refined intrinsics) from the calibration.
 
     Problems: the file itself, ids that differ between configuration and
-    calibration, extrinsics given in both places.
+    calibration (where extrinsics are required), extrinsics given in both places.
     """
     path = data["calibration"]
     if not Path(path).is_file():
@@ -267,7 +267,9 @@ def _apply_calibration(data: dict[str, Any]) -> list[tuple[Loc, str]]:
     config_ids = {t.get("id") for t in transmitters if isinstance(t, dict)}
     missing = sorted(i for i in config_ids if isinstance(i, int) and i not in calibrated)
     extra = sorted(set(calibrated) - config_ids)
-    if missing or extra:
+    # Without required extrinsics (the calibrate command) a transmitter added to the cell
+    # since the file was made is what the new calibration is for, not a mismatch.
+    if require_extrinsics and (missing or extra):
         detail = []
         if missing:
             detail.append(f"not calibrated in {path}: {missing}")
