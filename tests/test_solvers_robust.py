@@ -140,11 +140,11 @@ def _two_poses(n_first: int, rng: np.random.Generator) -> PlaneSet:
                         theta_noise_rad=noise)
 
 
-@pytest.mark.parametrize("n_first", [10, 12])
+@pytest.mark.parametrize("n_first", [10, 12, 16])
 def test_a_robust_fit_that_would_reject_most_crossings_is_refused(n_first: int) -> None:
-    """From the true pose as prior, IRLS keeps a minority fitting neither pose: 10 of 24
-    gave a pose ~5 mm off both from 6 rows, with a clean covariance; more than half
-    rejected is no pose."""
+    """From the true pose as prior, IRLS keeps a minority fitting neither pose (10 of 24
+    gave a pose ~5 mm off both from 6 rows, with a clean covariance) or the two thirds of
+    one pose: beyond a quarter of the crossings rejected is no pose (no reflections)."""
     rng = np.random.default_rng(40 + n_first)
     prior = solve_pose(_two_poses(24, rng), TWICE_OBJ_MM)
     assert isinstance(prior, PoseSolution)
@@ -153,12 +153,12 @@ def test_a_robust_fit_that_would_reject_most_crossings_is_refused(n_first: int) 
     assert "of 24 crossings" in sol.reason
 
 
-@pytest.mark.parametrize(("n_first", "prior"), [(20, False), (16, True)])
+@pytest.mark.parametrize(("n_first", "prior"), [(20, False), (18, True)])
 def test_a_robust_fit_keeps_the_majority_pose(n_first: int, prior: bool) -> None:
-    """The crossings of the pose 50 mm away are the outliers, exactly: with 8 of them
-    the robust loss's bounded pull took 6 of the 16 good rows past the threshold too (a
-    pose from 10 rows, 14 rejected); re-sorted at the clean fit they come back."""
-    rng = np.random.default_rng(44)
+    """The crossings of the pose 50 mm away are the outliers, exactly: with 6 of them
+    the robust loss's bounded pull took a good row past the threshold too (7 rejected:
+    beyond the share allowed, refused); re-sorted at the clean fit it comes back."""
+    rng = np.random.default_rng(45)
     start = solve_pose(_two_poses(24, rng), TWICE_OBJ_MM) if prior else None
     assert start is None or isinstance(start, PoseSolution)
     sol = solve_pose(_two_poses(n_first, rng), TWICE_OBJ_MM, robust=True, prior=start)

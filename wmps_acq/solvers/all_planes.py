@@ -69,10 +69,11 @@ SAME_ROOT_SIGMA = 5.0
 #: Robust mode: loss scale and the outlier flagging threshold, both in units of sigma.
 ROBUST_SCALE = 3.0
 OUTLIER_SIGMA = 6.0
-#: ... and the largest share of a cycle's crossings it may reject: beyond half, the "inliers"
-#: are a minority that happens to fit one pose (a moving body's crossings with tracking off, a
-#: wrong calibration or clock), not a pose that outliers disturbed.
-MAX_OUTLIER_SHARE = 0.5
+#: ... and the largest share of a cycle's crossings it may reject: reflections are a few
+#: crossings; beyond a quarter the "inliers" are a subset that happens to fit one pose (a
+#: moving body's crossings with tracking off, a wrong calibration or clock, two poses'
+#: crossings in one cycle), not a pose that outliers disturbed.
+MAX_OUTLIER_SHARE = 0.25
 #: IRLS only sorts the rows into inliers and outliers here (the pose is re-fitted from the
 #: inliers), so it stops once no residual moves by more than this (sigma) per pass: a row
 #: within that of the threshold is a coin toss either way. 7-9 passes -> 4-5.
@@ -341,8 +342,9 @@ def _robust(
     if outliers.size > MAX_OUTLIER_SHARE * len(planes):
         return Insufficient(
             METHOD,
-            f"the robust fit rejects {outliers.size} of {len(planes)} crossings: most of them "
-            "disagree with any one pose (a moving body untracked, a wrong calibration?)",
+            f"the robust fit rejects {outliers.size} of {len(planes)} crossings, more than "
+            "reflections explain: they disagree with any one pose (a moving body untracked, "
+            "a wrong calibration?)",
         )
     if isinstance(sol, Insufficient):
         return Insufficient(METHOD, f"after rejecting {outliers.size} outlier(s): {sol.reason}")
