@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -109,6 +110,126 @@ def test_a_single_shared_transmitter_is_aligned_through_the_host_clock() -> None
     assert state.usable
     t2 = CLOCKS[2].ticks(3.0) / 1e8
     assert abs(mapped(state, t2) - truth_to_ref(t2)) < 1e-6
+    check_partition(frames, sched, arrivals)
+
+
+def test_a_forward_clock_step_is_reacquired() -> None:
+    """Processor 2's clock steps 0.5 s ahead at 2 s (a re-lock to its time reference).
+
+    Its strobes then map 15 revolutions of transmitter 1 past every strobe processor 1
+    keeps: no partner is near, which used to be taken for "not arrived yet", for good.
+    Processor 2's sweeps were mapped 0.5 s ahead from then on, all dropped out of window.
+    """
+    before = two_processor_schedule()
+    after = two_processor_schedule()
+    after.clocks[2] = replace(CLOCKS[2], offset_s=CLOCKS[2].offset_s + 0.5)
+    arrivals = sorted(
+        [a for a in before.arrivals(4.0) if a.strobe_true_s < 2.0]
+        + [a for a in after.arrivals(4.0) if a.strobe_true_s >= 2.0],
+        key=lambda a: (a.host_s, a.receiver, a.tx),
+    )
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    frames = run(asm, arrivals)
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    assert state.resets == 1
+    clock2 = after.clocks[2]
+    for t_true in (3.0, 3.9):
+        t2 = clock2.ticks(t_true) / 1e8
+        assert abs(mapped(state, t2) - (CLOCKS[1].offset_s + clock2.true_time(t2))) < 1e-6
+    late = [f for f in frames if f.t_start_s > CLOCKS[1].offset_s + 3.0]
+    assert len(late) > 20
+    check_partition(late, after, [a for a in arrivals if a.strobe_true_s >= 3.0])
+    for f in late[:-1]:
+        assert sorted(f.receiver[f.transmitter == 1].tolist()) == [0, 1, 2, 3]
+
+
+@pytest.mark.parametrize("processor", [1, 2])
+def test_a_wild_strobe_during_single_transmitter_acquisition_costs_nothing(processor: int) -> None:
+    """One CRC-valid SWEEP with t_sync 2**50 ticks ahead, 0.2 s in, while acquiring.
+
+    Its host-clock lag (host - t_sync, 130 days negative) was the processor's minimum
+    for 2 s: the host clock picked an offset days off, and as no strobe was ever near
+    it, no pair was ever rejected: processor 2 was never aligned, all its sweeps lost.
+    """
+    receivers = {(1, 1): (1, 2), (2, 1): (2,), (1, 2): (1, 2), (2, 2): (2,)}
+    sched = Schedule(clocks=dict(CLOCKS), receivers=receivers)
+    arrivals = sched.arrivals(3.0)
+    i = next(i for i, a in enumerate(arrivals) if a.host_s > sched.host_offset_s + 0.2
+             and a.receiver[0] == processor)  # fmt: skip
+    a = arrivals[i]
+    wild = replace(a.sweep, revolution=a.sweep.revolution + 1000, t_sync=a.sweep.t_sync + 2**50)
+    arrivals.insert(i + 1, replace(a, sweep=wild))
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    run(asm, arrivals)
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    assert state.resets == 0
+    t2 = CLOCKS[2].ticks(2.9) / 1e8
+    assert abs(mapped(state, t2) - truth_to_ref(t2)) < 1e-6
+    assert asm.stats.unsynced_discards < 60  # acquisition only, as without the wild one
+
+
+@pytest.mark.parametrize(("rates", "extra_latency"), [((25.0, 55.0), 0.0), ((30.0, 55.0), 0.004)])
+def test_a_single_shared_transmitter_is_aligned_when_the_reference_also_sees_a_faster_one(
+    rates: tuple[float, float], extra_latency: float
+) -> None:
+    """Processor 2 shares only transmitter 1 with processor 1, which also sees a faster one.
+
+    A revolution's sweeps go out when it ends, so host arrival - strobe is that
+    transmitter's period plus the latency. Taken over all of a processor's transmitters,
+    the host-clock estimate was off by the difference of their fastest periods (25 rev/s
+    against 55: 22 ms, more than half of the shared 40 ms): processor 2 was aligned one
+    revolution off, for good (every later pair agrees with it), its sweeps 40 ms off.
+    """
+    receivers = {(1, 1): (1, 2), (2, 1): (1,), (1, 2): (1, 2), (2, 2): (1,)}
+    sched = Schedule(
+        rates=dict(zip((1, 2), rates, strict=True)),
+        clocks=dict(CLOCKS),
+        receivers=receivers,
+        extra_latency_s={2: extra_latency},
+    )
+    arrivals = sched.arrivals(3.0)
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    frames = run(asm, arrivals)
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    for t_true in (2.0, 2.9):
+        t2 = CLOCKS[2].ticks(t_true) / 1e8
+        assert abs(mapped(state, t2) - truth_to_ref(t2)) < 1e-6
+    check_partition(frames, sched, arrivals)
+    steady = [f for f in frames if f.t_start_s > 0.5 + 1.5][:-1]
+    assert steady
+    for f in steady:  # one revolution of tx 1 on both processors, the same strobe
+        assert sorted(f.receiver[f.transmitter == 1].tolist()) == [0, 1, 2, 3]
+        assert np.ptp(f.t_sync_s[f.transmitter == 1]) < 1e-6
+
+
+@pytest.mark.parametrize("shared", [(1,), (1, 2)])
+def test_alignment_when_the_reference_reports_every_other_revolution(
+    shared: tuple[int, ...],
+) -> None:
+    """Processor 1's sweeps of transmitter 1 arrive for even revolutions only (a lossy link).
+
+    The processors still measure the period (SWEEP's field). Its strobe intervals are
+    two periods: taken as the period, they made the candidate offsets two periods apart,
+    so with one shared transmitter the host clock chose one a revolution off (33 ms),
+    which every later pair agrees with; with two, mismatched pairs a period apart
+    passed the half-period test and were counted as rejections.
+    """
+    receivers = {(1, 1): (1, 2), (2, 1): shared, (1, 2): (1, 2), (2, 2): shared}
+    sched = Schedule(clocks=dict(CLOCKS), receivers=receivers)
+    arrivals = [
+        a for a in sched.arrivals(3.0) if not (a.receiver[0] == 1 and a.tx == 1 and a.n % 2)
+    ]
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    frames = run(asm, arrivals)
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    assert (state.rejected_pairs, state.resets) == (0, 0)
+    for t_true in (2.0, 2.9):
+        t2 = CLOCKS[2].ticks(t_true) / 1e8
+        assert abs(mapped(state, t2) - truth_to_ref(t2)) < 1e-6
     check_partition(frames, sched, arrivals)
 
 

@@ -13,14 +13,19 @@ a residue d_k = t_q - t_p, equal to the offset modulo k's period P_k (measured o
 q). With two or more transmitters the offset is the one value, within
 ACQUIRE_WINDOW_S of the host-clock estimate, that is congruent to every recent
 residue within microseconds; distinct spin rates make it unique (for 30 and 35
-rev/s the pattern repeats only every 0.2 s). The host-clock estimate is each
-processor's minimum (host arrival - t_sync) over recent strobes, whose
-difference between p and q is the offset to within the difference of their
-network latencies. With a single shared transmitter the host clock alone picks
-the revolution. The acquired offset (good to a few us) then only selects
-same-revolution pairs; those alone enter the fit, behind a gate that tightens
-as it converges. A transmitter whose pairs keep failing the gate means a wrong
-lock (or a clock step): acquisition starts over.
+rev/s the pattern repeats only every 0.2 s). The host-clock estimate is, per
+processor and transmitter, the minimum (host arrival - t_sync) over recent
+strobes; its difference between p and q for the same transmitter is the offset
+to within the difference of their network latencies (a revolution's sweeps go
+out when it ends, so the lag holds that transmitter's period: mixed across
+transmitters, the processors' fastest ones would differ by up to a period). With
+a single shared transmitter the host clock alone picks the revolution. Each
+period is the one the processor's revolution tracker measures (SWEEP's own
+field), not a strobe interval (several periods where sweeps were lost). The
+acquired offset (good to a few us) then only selects same-revolution pairs;
+those alone enter the fit, behind a gate that tightens as it converges. A
+transmitter whose pairs keep failing the gate means a wrong lock (or a clock
+step): acquisition starts over.
 """
 
 from __future__ import annotations
@@ -28,7 +33,6 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Iterable
-from itertools import pairwise
 
 from wmps_acq.assembler.model import ClockSyncState
 
@@ -143,22 +147,38 @@ class ClockAligner:
         predicted = self.fit.predict(t_proc) if n else t_proc + (self._seed or 0.0)
         innovation = t_ref - predicted
         if abs(innovation) > 0.5 * period_ref:
-            return False  # not this strobe's partner (it has not arrived yet, or is long gone)
+            # Not this strobe's partner: it has not arrived yet, or is long gone; or the
+            # clock stepped by more than the strobes kept (no partner is near any more),
+            # which only the host clock shows.
+            if self._contradicts_host_clock(predicted - t_proc):
+                return self._reject(tx)
+            return False
         if n < PAIRS_TO_LOCK:
             gate = ACQUIRE_GATE_S
         else:
             gate = max(LOCKED_GATE_S, GATE_SIGMAS * math.sqrt(self.residual2))
         if abs(innovation) > gate:
-            self.rejected += 1
-            run = self._reject_runs[tx] = self._reject_runs.get(tx, 0) + 1
-            if run >= REJECTS_TO_RESET:  # this transmitter disagrees for good: wrong lock
-                self.reset()
-            return False
+            return self._reject(tx)
         self._reject_runs[tx] = 0
         self.residual2 += RESIDUAL_ALPHA * (innovation * innovation - self.residual2)
         self.fit.update(t_proc, t_ref - t_proc)
         self._refresh()
         return True
+
+    def _reject(self, tx: int) -> bool:
+        """A pair the estimate refuses (False); a run of them from one transmitter means a
+        wrong lock or a clock step: acquire again."""
+        self.rejected += 1
+        run = self._reject_runs[tx] = self._reject_runs.get(tx, 0) + 1
+        if run >= REJECTS_TO_RESET:
+            self.reset()
+        return False
+
+    def _contradicts_host_clock(self, offset: float) -> bool:
+        """`offset` is further from the host-clock estimate than any latency difference
+        acquisition allows."""
+        coarse = self.coarse_offset
+        return coarse is not None and abs(offset - coarse) > ACQUIRE_WINDOW_S
 
     def _acquire(self, tx: int, t_proc: float, t_ref: float, period: float) -> bool:
         """Find the offset from residues modulo each transmitter's period (module docstring)."""
@@ -244,6 +264,28 @@ class _CoarseClock:
             self.host = host
 
 
+class _TxStrobes:
+    """What one processor saw of one transmitter: its recent strobes (processor s), its
+    period as the processor's revolution tracker measures it (s, 0 while unknown: not
+    the strobe intervals, which are several periods where revolutions were not
+    reported) and the host-clock lag of its strobes."""
+
+    __slots__ = ("lag", "period", "times")
+
+    def __init__(self) -> None:
+        self.times: deque[float] = deque(maxlen=STROBE_HISTORY)
+        self.period = 0.0
+        self.lag = _CoarseClock()
+
+    def continues(self, t: float, period: float) -> bool:
+        """`t` follows the newest strobe by at most the strobes kept (or nothing tells):
+        only such strobes move the host-clock lag, which a lone wild t_sync far ahead
+        would otherwise hold at a wrong minimum for `COARSE_WINDOW_S`."""
+        if not self.times or period <= 0.0:
+            return True
+        return 0.0 < t - self.times[-1] <= STROBE_HISTORY * period
+
+
 class ClockSync:
     """Every processor pair that an object spans, fed with each processor's new strobes."""
 
@@ -258,62 +300,58 @@ class ClockSync:
             self.aligners[(p, q)] = al
             self._as_processor.setdefault(p, []).append(al)
             self._as_reference.setdefault(q, []).append(al)
-        self._coarse = {p: _CoarseClock() for pq in self.aligners for p in pq}
-        self._strobes: dict[tuple[int, int], deque[float]] = {}
+        self._processors = {p for pq in self.aligners for p in pq}
+        self._seen: dict[tuple[int, int], _TxStrobes] = {}  # key: (processor, transmitter)
 
     def involves(self, processor: int) -> bool:
-        return processor in self._coarse
+        return processor in self._processors
 
     def on_strobe(self, processor: int, tx: int, t: float, period_s: float, host: float) -> None:
-        """The first sweep of a new revolution of `tx` on `processor` (t: processor s)."""
-        self._coarse[processor].update(host - t, host)
-        hist = self._strobes.get((processor, tx))
-        if hist is None:
-            hist = self._strobes[(processor, tx)] = deque(maxlen=STROBE_HISTORY)
+        """The first sweep of a new revolution of `tx` on `processor` (t: processor s;
+        period_s: the transmitter's measured period on that processor, 0 if unknown)."""
+        seen = self._seen.get((processor, tx))
+        if seen is None:
+            seen = self._seen[(processor, tx)] = _TxStrobes()
+        if seen.continues(t, period_s):
+            seen.lag.update(host - t, host)
+        seen.period = period_s
         if period_s > 0.0:
             self._pair(processor, tx, t, period_s)
-        hist.append(t)
+        seen.times.append(t)
 
     def restarted(self, processor: int) -> None:
-        """`processor`'s ticks started over: its strobes and fits are void."""
-        for key in [k for k in self._strobes if k[0] == processor]:
-            del self._strobes[key]
-        self._coarse[processor] = _CoarseClock()
+        """`processor`'s ticks started over: its strobes, host-clock lags and fits are void."""
+        for key in [k for k in self._seen if k[0] == processor]:
+            del self._seen[key]
         for al in (*self._as_processor.get(processor, ()), *self._as_reference.get(processor, ())):
             al.reset()
 
     def _pair(self, processor: int, tx: int, t: float, period: float) -> None:
         """Offer `t` with its nearest counterpart on each processor it is aligned with."""
         for al in self._as_processor.get(processor, ()):
-            self._refresh_coarse(al)
-            cands = self._strobes.get((al.reference, tx))
+            ref = self._seen.get((al.reference, tx))
+            self._refresh_coarse(al, tx)
             predicted = al.to_ref(t)
-            if cands and predicted is not None:
-                best = min(cands, key=lambda c: abs(c - predicted))
-                al.offer(tx, t, best, _history_period(cands) or period)
-        own = self._strobes.get((processor, tx))
+            if ref is not None and ref.times and predicted is not None:
+                best = min(ref.times, key=lambda c: abs(c - predicted))
+                al.offer(tx, t, best, ref.period or period)
         for al in self._as_reference.get(processor, ()):
-            self._refresh_coarse(al)
-            cands = self._strobes.get((al.processor, tx))
-            if cands:
-                mapped = [(abs(m - t), c) for c in cands if (m := al.to_ref(c)) is not None]
+            other = self._seen.get((al.processor, tx))
+            self._refresh_coarse(al, tx)
+            if other is not None:
+                mapped = [(abs(m - t), c) for c in other.times if (m := al.to_ref(c)) is not None]
                 if mapped:
-                    al.offer(tx, min(mapped)[1], t, (own and _history_period(own)) or period)
+                    al.offer(tx, min(mapped)[1], t, period)
 
-    def _refresh_coarse(self, al: ClockAligner) -> None:
-        cp = self._coarse[al.processor].value
-        cq = self._coarse[al.reference].value
-        al.coarse_offset = cp - cq if math.isfinite(cp) and math.isfinite(cq) else None
+    def _refresh_coarse(self, al: ClockAligner, tx: int) -> None:
+        """The host-clock estimate of `al`'s offset from `tx`'s lags on both processors (the
+        same transmitter: the period its sweeps wait for cancels)."""
+        p = self._seen.get((al.processor, tx))
+        q = self._seen.get((al.reference, tx))
+        al.coarse_offset = p.lag.value - q.lag.value if p is not None and q is not None else None
 
 
 def _lattice_distance(x: float, residue: float, period: float) -> float:
     """Distance (s) from x to the nearest residue + k * period."""
     r = (x - residue) % period
     return min(r, period - r)
-
-
-def _history_period(strobes: deque[float]) -> float:
-    """A transmitter's period on one clock from its recent strobes (0 if unknown): the
-    smallest interval, which is one revolution unless every gap has a loss."""
-    gaps = [b - a for a, b in pairwise(strobes) if b > a]
-    return min(gaps, default=0.0)
