@@ -12,14 +12,20 @@ through a newer decoder reproduces (or improves on) a run exactly. Layout::
       'F' f64 host_time_s, u16 id, u16 n, n bytes   one frame from source ``id``
 
 A file cut inside its last record (power loss) reads up to that record;
-`RecordingReader.truncated` then says so. Anything else unexpected raises
-`RecordingError` with the byte offset.
+`RecordingReader.truncated` then says so. A damaged stretch inside the file (a
+bad sector, a block of zeros after a crash, a flipped length) is skipped: the
+reader resumes at the next frame record holding exactly one CRC-valid WSP/1
+frame of a declared source (a check random bytes pass about once in 2^32
+tries), so the data on both sides is kept, and `RecordingReader.damage` says
+what was skipped.
 """
 
 from __future__ import annotations
 
 import json
 import logging
+import math
+import re
 import struct
 from collections.abc import Iterator
 from pathlib import Path
@@ -27,6 +33,8 @@ from types import TracebackType
 from typing import Any, BinaryIO, NamedTuple, Self
 
 from wmps_acq.errors import RecordingError
+from wmps_acq.protocol.decode import FrameCheck, check_frame
+from wmps_acq.protocol.messages import MAX_FRAME
 
 MAGIC = b"\x89WMPSREC"
 FORMAT_VERSION = 1
@@ -38,6 +46,8 @@ _TAG_FRAME = b"F"
 #: A header larger than this is not one we wrote (protects against reading a huge bogus length).
 MAX_HEADER = 16 << 20
 MAX_SOURCES = 1 << 16
+#: Where a record may start: resynchronisation only looks at these bytes.
+_CANDIDATE = re.compile(rb"[FS]")
 
 log = logging.getLogger(__name__)
 
@@ -72,6 +82,8 @@ class RecordingWriter:
         """Record one raw frame received at ``host_time_s`` from input ``source``."""
         if self._file is None:
             raise RecordingError(f"recording {self.path} is closed")
+        if len(frame) > MAX_FRAME:  # a reader takes a longer one for damage
+            raise RecordingError(f"a frame of {len(frame)} bytes is no WSP/1 frame")
         source_id = self._sources.get(source)
         try:
             if source_id is None:
@@ -114,6 +126,89 @@ class RecordingWriter:
         self.close()
 
 
+class _DamagedError(Exception):
+    """A record that cannot be what a writer wrote (the reader resynchronises after it)."""
+
+
+class _CutError(Exception):
+    """The file ends inside a record."""
+
+
+#: Bytes searched per read while resynchronising after damage.
+_SCAN_BLOCK = 1 << 16
+#: Longest source declaration followed by the longest frame record: what must be in memory
+#: beyond a candidate position to judge it.
+_LOOKAHEAD = 1 + _SOURCE.size + 0xFFFF + 1 + _FRAME.size + MAX_FRAME
+#: Damaged stretches logged one by one at most (the rest are counted).
+_LOGGED_DAMAGE = 10
+
+
+def _read_exact(file: BinaryIO, n: int) -> bytes:
+    data = file.read(n)
+    if len(data) < n:
+        raise _CutError
+    return data
+
+
+def _read_record(
+    file: BinaryIO, tag: bytes, sources: dict[int, str]
+) -> tuple[int, RecordedFrame | None]:
+    """The record after ``tag``: its size and frame (None for a source declaration)."""
+    if tag == _TAG_FRAME:
+        host_time_s, source_id, length = _FRAME.unpack(_read_exact(file, _FRAME.size))
+        if length > MAX_FRAME:
+            raise _DamagedError(f"frame record of {length} bytes (WSP/1: <= {MAX_FRAME})")
+        if not math.isfinite(host_time_s):
+            raise _DamagedError(f"host time {host_time_s}")
+        frame = _read_exact(file, length)
+        if source_id not in sources:
+            raise _DamagedError("frame from undeclared source")
+        return 1 + _FRAME.size + length, RecordedFrame(host_time_s, sources[source_id], frame)
+    if tag == _TAG_SOURCE:
+        source_id, length = _SOURCE.unpack(_read_exact(file, _SOURCE.size))
+        raw = _read_exact(file, length)
+        if source_id in sources:  # a writer declares each source once
+            raise _DamagedError(f"source {source_id} declared twice")
+        try:
+            sources[source_id] = raw.decode()
+        except UnicodeDecodeError:
+            raise _DamagedError("bad source name") from None
+        return 1 + _SOURCE.size + length, None
+    raise _DamagedError(f"unknown record tag {tag!r}")
+
+
+def _frame_record_at(data: bytes, pos: int, sources: dict[int, str] | set[int]) -> int:
+    """Size of a frame record at ``data[pos]`` that holds exactly one valid WSP/1 frame of
+    a declared source (0 if there is none): strong enough to resume at after damage."""
+    end = pos + 1 + _FRAME.size
+    if data[pos : pos + 1] != _TAG_FRAME or end > len(data):
+        return 0
+    host_time_s, source_id, length = _FRAME.unpack_from(data, pos + 1)
+    if source_id not in sources or not math.isfinite(host_time_s) or end + length > len(data):
+        return 0
+    check, size = check_frame(data[end : end + length])
+    return 1 + _FRAME.size + length if check is FrameCheck.OK and size == length else 0
+
+
+def _resumes_at(data: bytes, pos: int, sources: dict[int, str]) -> bool:
+    """Whether a record a writer wrote plausibly starts at ``data[pos]``: a valid frame
+    record, or a source declaration followed by a valid frame record of that source."""
+    if _frame_record_at(data, pos, sources):
+        return True
+    end = pos + 1 + _SOURCE.size
+    if data[pos : pos + 1] != _TAG_SOURCE or end > len(data):
+        return False
+    source_id, length = _SOURCE.unpack_from(data, pos + 1)
+    if source_id in sources:
+        return False
+    try:
+        data[end : end + length].decode()
+    except UnicodeDecodeError:
+        return False
+    # the writer declares a source just before its first frame
+    return _frame_record_at(data, end + length, {source_id}) > 0
+
+
 class RecordingReader:
     """Read a recording: `header` at once, frames by iteration (each pass reads the file anew)."""
 
@@ -121,6 +216,10 @@ class RecordingReader:
         self.path = Path(path)
         #: True once an iteration met a record cut short at the end of the file.
         self.truncated = False
+        #: Damaged stretches the last pass met, and their bytes (see `damage`).
+        self.damaged = 0
+        self.damaged_bytes = 0
+        self._first_damage = ""
         try:
             with self.path.open("rb") as file:
                 preamble = file.read(_PREAMBLE.size)
@@ -159,37 +258,73 @@ class RecordingReader:
             raise RecordingError(f"cannot read recording {self.path}: {exc}") from exc
 
     def _records(self, file: BinaryIO) -> Iterator[RecordedFrame]:
+        self.truncated, self.damaged, self.damaged_bytes, self._first_damage = False, 0, 0, ""
         sources: dict[int, str] = {}
         offset = self._records_at
+        previous: int | None = None  # offset of the last whole record
         while tag := file.read(1):
-            if tag == _TAG_FRAME:
-                fixed = file.read(_FRAME.size)
-                if len(fixed) < _FRAME.size:
-                    return self._cut(offset)
-                host_time_s, source_id, length = _FRAME.unpack(fixed)
-                frame = file.read(length)
-                if len(frame) < length:
-                    return self._cut(offset)
-                if source_id not in sources:
-                    raise RecordingError(f"{self.path}@{offset}: frame from undeclared source")
-                yield RecordedFrame(host_time_s, sources[source_id], frame)
-                offset += 1 + _FRAME.size + length
-            elif tag == _TAG_SOURCE:
-                fixed = file.read(_SOURCE.size)
-                if len(fixed) < _SOURCE.size:
-                    return self._cut(offset)
-                source_id, length = _SOURCE.unpack(fixed)
-                name = file.read(length)
-                if len(name) < length:
-                    return self._cut(offset)
-                try:
-                    sources[source_id] = name.decode()
-                except UnicodeDecodeError as exc:
-                    raise RecordingError(f"{self.path}@{offset}: bad source name") from exc
-                offset += 1 + _SOURCE.size + length
-            else:
-                raise RecordingError(f"{self.path}@{offset}: unknown record tag {tag!r}")
+            try:
+                size, record = _read_record(file, tag, sources)
+            except (_DamagedError, _CutError) as problem:
+                # resume inside the previous record too: a length made too long by the
+                # damage swallowed the records after it
+                resumed = _resync(file, (offset if previous is None else previous) + 1, sources)
+                if resumed is None and isinstance(problem, _CutError):
+                    self._cut(offset)
+                    return
+                end = resumed if resumed is not None else file.seek(0, 2)
+                # resumed inside the previous record: that one was the damaged record
+                start = offset if previous is None or end >= offset else previous
+                self._skip(start, end, str(problem) or "record cut short")
+                if resumed is None:
+                    return
+                file.seek(resumed)
+                offset, previous = resumed, None
+                continue
+            if record is not None:
+                yield record
+            offset, previous = offset + size, offset
+
+    @property
+    def damage(self) -> str | None:
+        """What the last pass skipped as damaged, in one line; None if nothing."""
+        if not self.damaged:
+            return None
+        return (
+            f"{self.path}: {self.damaged} damaged stretch(es) of {self.damaged_bytes} bytes "
+            f"in all skipped (the first at byte {self._first_damage}); the records around "
+            "them were read"
+        )
+
+    def _skip(self, start: int, resumed: int, reason: str) -> None:
+        size = resumed - start
+        self.damaged += 1
+        self.damaged_bytes += size
+        where = f"{start}: {reason}"
+        if self.damaged == 1:
+            self._first_damage = where
+        if self.damaged <= _LOGGED_DAMAGE:
+            log.warning(
+                "recording %s damaged at byte %s; %d bytes skipped, reading resumes at byte %d%s",
+                self.path, where, size, resumed,
+                " (further damage only counted)" if self.damaged == _LOGGED_DAMAGE else "",
+            )  # fmt: skip
 
     def _cut(self, offset: int) -> None:
         self.truncated = True
         log.warning("recording %s is cut inside its last record at byte %d", self.path, offset)
+
+
+def _resync(file: BinaryIO, start: int, sources: dict[int, str]) -> int | None:
+    """Offset of the first place at or after ``start`` where a record plausibly starts
+    (`_resumes_at`); None if there is none before the end of the file."""
+    pos = start
+    while True:
+        file.seek(pos)
+        data = file.read(_SCAN_BLOCK + _LOOKAHEAD)
+        for match in _CANDIDATE.finditer(data, 0, _SCAN_BLOCK):
+            if _resumes_at(data, match.start(), sources):
+                return pos + match.start()
+        if len(data) <= _SCAN_BLOCK:
+            return None
+        pos += _SCAN_BLOCK

@@ -5,9 +5,10 @@ read) come back as one arrival. ``speed`` scales the recorded pacing: 1 is
 real time, 10 ten times faster, 0 (or infinity) as fast as possible. The
 frames are validated and decoded again with today's decoder, so the counters
 of a replay are those a live run would have had. The file is read in a worker
-thread in blocks (no disk I/O on the event loop). A file that is damaged
-inside (not just cut at the end) replays up to the damage, then ends with the
-error logged and kept in ``error``.
+thread in blocks (no disk I/O on the event loop). Damaged stretches inside the
+file are skipped by the reader, which resumes after them (logged; what was
+skipped is kept in ``error``); a file that cannot be read on (an I/O error)
+ends the replay there, the error logged and kept in ``error``.
 """
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ class ReplayTransport(Transport):
         self.speed = speed
         self.header: dict[str, Any] = {}
         self.truncated = False
-        #: Why the replay ended early (damage inside the file), None if it did not.
+        #: What was skipped as damaged, or why the replay ended early; None: neither.
         self.error: str | None = None
         self._reader: RecordingReader | None = None
         self._records: Iterator[RecordedFrame] | None = None
@@ -78,9 +79,11 @@ class ReplayTransport(Transport):
                 return None
             self._block, error = await asyncio.to_thread(_take, records, READ_BLOCK)
             self._next = 0
-            if error is not None:  # damage inside the file: the replay ends there
-                log.error("%s: %s; replay ends there", self.name, error)
-                self.error = str(error)  # (the reader is finished: the next read ends it)
+            if error is not None:  # the file cannot be read on: the replay ends there
+                self.error = f"{error}; the replay ends there"  # (the next read ends it)
+                log.error("%s: %s", self.name, self.error)
+            elif self._reader is not None and self._reader.damage is not None:
+                self.error = self._reader.damage
             if not self._block:
                 self._exhausted()
                 return None
@@ -151,7 +154,8 @@ class ReplayTransport(Transport):
 def _take(
     records: Iterator[RecordedFrame], n: int
 ) -> tuple[list[RecordedFrame], RecordingError | None]:
-    """Up to ``n`` records, and the error that stopped the file early (records before it kept)."""
+    """Up to ``n`` records, and the read error that stopped the file early (records before
+    it kept)."""
     out: list[RecordedFrame] = []
     try:
         for record in records:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import struct
 from pathlib import Path
 
@@ -102,15 +103,93 @@ def test_foreign_or_damaged_files_raise_recording_error(
         RecordingReader(path)
 
 
-def test_unknown_record_tag_raises_after_the_good_records(tmp_path: Path) -> None:
+def test_garbage_after_the_last_record_is_skipped_and_said(tmp_path: Path) -> None:
     path = tmp_path / "run.wmpsrec"
     frames = _frames(2)
     _write(path, frames)
     path.write_bytes(path.read_bytes() + b"X123")
-    got: list[RecordedFrame] = []
-    with pytest.raises(RecordingError, match="unknown record tag"):
-        got.extend(RecordingReader(path))
-    assert got == frames
+    reader = RecordingReader(path)
+    assert list(reader) == frames
+    assert (reader.damaged, reader.damaged_bytes, reader.truncated) == (1, 4, False)
+    assert "unknown record tag" in str(reader.damage)
+
+
+def _offsets(path: Path) -> list[int]:
+    """Byte offset of each frame record of a file `_write` made."""
+    raw, out = path.read_bytes(), []
+    pos = 14 + struct.unpack_from("<I", raw, 10)[0]
+    while pos < len(raw):
+        if raw[pos : pos + 1] == b"F":
+            out.append(pos)
+            pos += 13 + struct.unpack_from("<H", raw, pos + 11)[0]
+        else:
+            pos += 5 + struct.unpack_from("<H", raw, pos + 3)[0]
+    return out
+
+
+def _damage(raw: bytearray, at: int, kind: str) -> None:
+    """Damage the frame record at byte ``at`` of ``raw`` in place, as ``kind`` says."""
+    if kind == "tag":
+        raw[at] = 0
+    elif kind == "longer length":  # it swallows the next records
+        raw[at + 11 : at + 13] = struct.pack("<H", struct.unpack_from("<H", raw, at + 11)[0] + 300)
+    elif kind == "shorter length":
+        raw[at + 11 : at + 13] = struct.pack("<H", struct.unpack_from("<H", raw, at + 11)[0] - 9)
+    elif kind == "undeclared source":
+        raw[at + 9 : at + 11] = struct.pack("<H", 7)
+    elif kind == "nan time":
+        raw[at + 1 : at + 9] = struct.pack("<d", float("nan"))
+    elif kind == "zeroed block":  # as a crashed file system may leave it
+        raw[at - 20 : at + 500] = bytes(520)
+    elif kind == "inserted garbage":
+        raw[at:at] = bytes((i * 37 + 11) % 256 for i in range(100))
+
+
+@pytest.mark.parametrize(
+    "kind",
+    ["tag", "longer length", "shorter length", "undeclared source", "nan time",
+     "zeroed block", "inserted garbage"],
+)  # fmt: skip
+def test_damage_inside_the_file_is_skipped_and_the_records_after_it_are_read(
+    tmp_path: Path, kind: str
+) -> None:
+    path = tmp_path / "run.wmpsrec"
+    frames = _frames(60)
+    _write(path, frames)
+    raw = bytearray(path.read_bytes())
+    offsets = _offsets(path)
+    _damage(raw, offsets[30], kind)
+    path.write_bytes(bytes(raw))
+    reader = RecordingReader(path)
+    got = list(reader)
+    hit = {  # the bytes damaged
+        "zeroed block": range(offsets[30] - 20, offsets[30] + 500),
+        "inserted garbage": range(offsets[30], offsets[30]),
+    }.get(kind, range(offsets[30], offsets[30] + 1))
+    ends = [*offsets[1:], len(raw)]
+    kept = [
+        f for f, a, b in zip(frames, offsets, ends, strict=True) if b <= hit.start or a >= hit.stop
+    ]
+    # a damaged record may still come out (with its bytes: replay validates them again)
+    assert [r for r in got if r in frames] == kept
+    assert len(got) - len(kept) <= 1
+    assert reader.damaged == 1
+    assert not reader.truncated
+    assert reader.damage is not None
+    first = int(re.search(r"at byte (\d+)", reader.damage).group(1))  # type: ignore[union-attr]
+    assert hit.start - 20 <= first <= offsets[31]
+
+
+def test_a_damaged_source_declaration_loses_only_that_source(tmp_path: Path) -> None:
+    path = tmp_path / "run.wmpsrec"
+    frames = _frames(30)  # frame 0 declares serial, frame 1 declares udp
+    _write(path, frames)
+    raw = bytearray(path.read_bytes())
+    raw[raw.index(b"udp:0.0.0.0") - 5] = 0  # the tag of udp's declaration
+    path.write_bytes(bytes(raw))
+    reader = RecordingReader(path)
+    assert list(reader) == [f for f in frames if f.source == "serial:/dev/ttyUSB0"]
+    assert reader.damaged >= 1
 
 
 def test_missing_file_and_bad_header(tmp_path: Path) -> None:

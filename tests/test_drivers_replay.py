@@ -84,16 +84,19 @@ async def test_truncated_recording_replays_what_is_whole(tmp_path: Path) -> None
     assert replay.truncated
 
 
-async def test_damage_inside_the_file_ends_the_replay_there(tmp_path: Path) -> None:
+async def test_damage_inside_the_file_is_skipped_and_said(tmp_path: Path) -> None:
     path = tmp_path / "s.wmpsrec"
     recorded = write_session(path)
-    path.write_bytes(path.read_bytes() + b"Z-damage")
+    raw = path.read_bytes()
+    third = raw.index(recorded[2][2][0]) - 13  # the record of the third arrival
+    path.write_bytes(raw[:third] + bytes(13) + raw[third + 13 :])  # its record header zeroed
     replay = ReplayTransport(path, speed=0)
     async with replay:
         got = await drain(replay)
-    assert [a.frames for a in got] == [r[2] for r in recorded]
+    assert [a.frames for a in got] == [r[2] for r in recorded if r is not recorded[2]]
     assert replay.error is not None
-    assert "unknown record tag" in replay.stats()["error"]
+    assert f"at byte {third}" in replay.stats()["error"]
+    assert not replay.truncated
 
 
 async def test_bad_file_and_bad_speed(tmp_path: Path) -> None:

@@ -45,7 +45,13 @@ from wmps_acq.publish import MqttPublisher
 from wmps_acq.publish.mqtt import package_version
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.offline import JsonlSink, MqttSink, Replay
-from wmps_acq.service.recorder import ArrivalRecorder, Recorder, RecordingTap, recording_header
+from wmps_acq.service.recorder import (
+    FLUSH_INTERVAL_S,
+    ArrivalRecorder,
+    Recorder,
+    RecordingTap,
+    recording_header,
+)
 from wmps_acq.service.runner import Service
 
 #: Simulated seconds played: 1 s unoccluded, then 0.6 s behind the board.
@@ -238,3 +244,66 @@ async def test_a_full_disk_ends_the_recording_with_an_error() -> None:
     with pytest.raises(RecordingError, match="cannot write to recording"):
         await fill_until_failed()
     assert rec.frames == 64
+
+
+def _frames_on_disk(path: Path) -> int:
+    """Frames a crash of the recorder now would leave in the file (what the OS holds)."""
+    try:
+        return len(list(RecordingReader(path)))
+    except RecordingError:  # not even the header is there yet
+        return 0
+
+
+async def test_the_last_frames_reach_the_os_in_time_even_when_no_more_arrive(
+    tmp_path: Path,
+) -> None:
+    """The recorder flushes at least every FLUSH_INTERVAL_S: an input falling silent must not
+    leave its last frames in the process's buffer (a crash or power loss would lose them)."""
+    from drivers.base import Arrival
+
+    path = tmp_path / "r.wmpsrec"
+    async with ArrivalRecorder(path, {}) as rec:
+        for k in range(3):
+            rec.add(Arrival(float(k), "udp:x", [b"\x01\x02"], []))
+        for _ in range(int((FLUSH_INTERVAL_S + 3.0) / 0.02)):
+            if _frames_on_disk(path) == 3:
+                break
+            await asyncio.sleep(0.02)  # poll interval: a file's content cannot be awaited
+        assert _frames_on_disk(path) == 3
+
+
+async def test_a_full_disk_under_run_record_keeps_serving_and_says_so_in_health() -> None:
+    """`run --record` on a disk that fills up: the tapped input goes on delivering, and its
+    stats (the health topic's inputs) say that the recording failed and what it missed."""
+    from drivers.virtual import VirtualTransport
+    from wmps_acq.protocol import Sweep, encode_message
+
+    frames = [encode_message(Sweep(1, 1, 2, k, 10 * k, 5, 6, 7, 3, 9), k) for k in range(400)]
+    rec = ArrivalRecorder("/dev/full", {})  # every write: ENOSPC
+    tap = RecordingTap(VirtualTransport("full-disk-tap"), rec)
+
+    async def receive(n: int) -> None:
+        got = 0
+        while got < n:
+            arrival = await tap.recv()
+            assert arrival is not None
+            got += len(arrival.frames)
+
+    async def serve_while_the_disk_is_full() -> None:
+        async with rec, tap:
+            for frame in frames[:300]:  # more than the file buffer holds
+                tap.inner.inject(frame)  # type: ignore[attr-defined]
+            async with asyncio.timeout(10):
+                await receive(300)
+                await rec.failed.wait()
+                for frame in frames[300:]:
+                    tap.inner.inject(frame)  # type: ignore[attr-defined]
+                await receive(100)  # still serving
+            seen.update(tap.stats()["recording"])
+
+    seen: dict[str, Any] = {}
+    with pytest.raises(RecordingError, match="cannot write to recording"):  # at the end
+        await serve_while_the_disk_is_full()
+    assert "No space left" in seen["error"]
+    assert (seen["frames"], seen["unrecorded_frames"]) == (300, 100)
+    assert seen["written_frames"] < 300

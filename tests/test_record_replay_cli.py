@@ -121,21 +121,25 @@ async def test_replay_command_publishes_like_run(
     assert len({json.loads(p)["run_id"] for p in poses}) == 1
 
 
-def test_replay_of_a_damaged_recording_keeps_what_precedes_the_damage(
+def test_replay_of_a_damaged_recording_keeps_what_is_around_the_damage(
     recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     damaged = tmp_path / "damaged.wmpsrec"
     data = recording.read_bytes()
-    damaged.write_bytes(data + b"Zgarbage")  # an unknown record tag after the last record
+    middle = len(data) // 2
+    damaged.write_bytes(data[:middle] + bytes(2000) + data[middle + 2000 :])  # a zeroed block
     config = _config(tmp_path / "c.toml")
     out = tmp_path / "poses.jsonl"
     assert main(["replay", str(damaged), "--config", str(config), "--jsonl", str(out)]) == 1
-    assert "unknown record tag" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    assert "1 damaged stretch(es)" in err
+    assert "records around them were read" in err
     whole = tmp_path / "whole.jsonl"
     assert main(["replay", str(recording), "--config", str(config), "--jsonl", str(whole)]) == 0
-    assert _without_run(out.read_text().splitlines()) == _without_run(
-        whole.read_text().splitlines()
-    )
+    got = [json.loads(line)["t"] for line in out.read_text().splitlines()]
+    expected = [json.loads(line)["t"] for line in whole.read_text().splitlines()]
+    assert got[-1] == expected[-1]  # the poses after the damage are there
+    assert len(expected) - 4 <= len(got) <= len(expected)
 
 
 def test_replay_refuses_what_is_not_a_recording_and_bad_speeds(

@@ -10,8 +10,9 @@ when publishing and as fast as possible with ``--jsonl``. Progress on stderr.
 
 Exit status: 0 replayed to the end (a recording cut inside its last record,
 as after a power loss, counts as the end); 1 the recording cannot be read,
-is damaged before its end, or the replay was interrupted (SIGINT/SIGTERM);
-2 a bad configuration or argument.
+is damaged inside (the damaged stretches are skipped, everything around them
+is replayed, and the last line says what was skipped), or the replay was
+interrupted (SIGINT/SIGTERM); 2 a bad configuration or argument.
 """
 
 from __future__ import annotations
@@ -35,7 +36,8 @@ if TYPE_CHECKING:
 
 HELP = "run the pipeline on a recording: publish as `run` does, or write JSON lines"
 
-#: Exit status when the recording cannot be read or the replay did not reach its end.
+#: Exit status when the recording cannot be read, is damaged, or the replay did not reach
+#: its end.
 EXIT_INCOMPLETE = 1
 #: Interrupted before the end (`wmps_acq.cli`): the output is incomplete.
 EXIT_INTERRUPTED = EXIT_INCOMPLETE
@@ -81,9 +83,11 @@ def run(args: argparse.Namespace) -> int:
             os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         print(f"wmps-acq replay: cannot write {args.jsonl}: {error}", file=sys.stderr)
         return EXIT_INCOMPLETE
-    if summary.damage is not None or summary.interrupted:
-        reason = summary.damage or "interrupted"
-        print(f"wmps-acq replay: stopped before the end ({reason})", file=sys.stderr)
+    if summary.interrupted:
+        print("wmps-acq replay: stopped before the end (interrupted)", file=sys.stderr)
+        return EXIT_INCOMPLETE
+    if summary.damage is not None:  # what was skipped, or where reading had to stop
+        print(f"wmps-acq replay: {summary.damage}", file=sys.stderr)
         return EXIT_INCOMPLETE
     return 0
 

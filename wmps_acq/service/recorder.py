@@ -28,6 +28,7 @@ import datetime as dt
 import logging
 import socket
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from types import TracebackType
@@ -79,7 +80,9 @@ class ArrivalRecorder:
 
     Counters (read them any time): ``frames`` and ``bytes`` accepted,
     ``written_frames`` on disk (in the OS's hands), ``dropped_frames`` (memory
-    bound hit), ``first_host_s`` / ``last_host_s`` (host times recorded).
+    bound hit), ``unrecorded_frames`` (arrived after writing failed: a live
+    service goes on without recording them), ``first_host_s`` /
+    ``last_host_s`` (host times recorded).
     """
 
     def __init__(
@@ -99,6 +102,7 @@ class ArrivalRecorder:
         self._closing = False
         self._task: asyncio.Task[None] | None = None
         self._last_flush = 0.0
+        self._unflushed = False  # records written since the last flush
         #: Set when writing failed (``error`` says why); the recording is then over.
         self.failed = asyncio.Event()
         self.error: RecordingError | None = None
@@ -106,6 +110,7 @@ class ArrivalRecorder:
         self.bytes = 0
         self.written_frames = 0
         self.dropped_frames = 0
+        self.unrecorded_frames = 0
         self.first_host_s: float | None = None
         self.last_host_s: float | None = None
         self._frame_waiters: list[tuple[int, asyncio.Future[None]]] = []
@@ -131,7 +136,10 @@ class ArrivalRecorder:
     def add(self, arrival: Arrival) -> None:
         """Queue one arrival for writing (on the event loop; O(1), never blocks)."""
         n = len(arrival.frames)
-        if self._closing or self.error is not None or n == 0:
+        if self.error is not None:
+            self.unrecorded_frames += n
+            return
+        if self._closing or n == 0:
             return
         if self._pending_frames + n > self._max_pending:
             if self.dropped_frames == 0:
@@ -185,20 +193,34 @@ class ArrivalRecorder:
 
     async def _drain(self) -> None:
         while True:
-            await self._wakeup.wait()
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self._flush_due_s()):
+                    await self._wakeup.wait()
             self._wakeup.clear()
             while self._pending:
                 batch, self._pending, self._pending_frames = self._pending, [], 0
-                try:
-                    await asyncio.to_thread(self._write, batch)
-                except RecordingError as exc:
-                    log.error("%s", exc)
-                    self.error = exc
-                    self._pending, self._pending_frames = [], 0
-                    self.failed.set()
-                    raise
+                await self._in_thread(self._write, batch)
+            if self._flush_due_s() == 0.0:  # due, also when no arrival came after the last
+                await self._in_thread(self._flush_if_due)
             if self._closing:
                 return
+
+    def _flush_due_s(self) -> float | None:
+        """Seconds until written records must be pushed to the OS; None: nothing to push."""
+        if not self._unflushed:
+            return None
+        return max(0.0, self._last_flush + FLUSH_INTERVAL_S - time.monotonic())
+
+    async def _in_thread(self, work: Callable[..., None], *args: Any) -> None:
+        """Run a write in the worker thread; its error ends the recording (raised)."""
+        try:
+            await asyncio.to_thread(work, *args)
+        except RecordingError as exc:
+            log.error("%s; the recording stops here", exc)
+            self.error = exc
+            self._pending, self._pending_frames = [], 0
+            self.failed.set()
+            raise
 
     def _write(self, batch: list[Arrival]) -> None:
         """Worker thread: append the batch, flush if the last flush is old enough."""
@@ -209,13 +231,20 @@ class ArrivalRecorder:
             for frame in arrival.frames:
                 writer.write(arrival.host_time_s, arrival.source, frame)
             self.written_frames += len(arrival.frames)
+        self._unflushed = True
+        self._flush_if_due()
+
+    def _flush_if_due(self) -> None:
+        """Worker thread: push the written records to the OS if the last push is old enough."""
         now = time.monotonic()
-        if now - self._last_flush >= FLUSH_INTERVAL_S:
-            self._last_flush = now
-            try:
-                writer.flush()
-            except OSError as exc:
-                raise RecordingError(f"cannot write to recording {self.path}: {exc}") from exc
+        if self._writer is None or now - self._last_flush < FLUSH_INTERVAL_S:
+            return
+        self._last_flush = now
+        self._unflushed = False
+        try:
+            self._writer.flush()
+        except OSError as exc:
+            raise RecordingError(f"cannot write to recording {self.path}: {exc}") from exc
 
 
 class RecordingTap(Transport):
@@ -250,13 +279,18 @@ class RecordingTap(Transport):
         return arrival
 
     def stats(self) -> dict[str, Any]:
-        """The inner transport's counters plus what was recorded."""
+        """The inner transport's counters plus what was recorded, and whether recording
+        failed (a full disk: the service goes on, its health says so)."""
+        recorder = self.recorder
         return {
             **self.inner.stats(),
             "recording": {
-                "path": str(self.recorder.path),
-                "frames": self.recorder.frames,
-                "dropped_frames": self.recorder.dropped_frames,
+                "path": str(recorder.path),
+                "frames": recorder.frames,
+                "written_frames": recorder.written_frames,
+                "dropped_frames": recorder.dropped_frames,
+                "unrecorded_frames": recorder.unrecorded_frames,
+                "error": None if recorder.error is None else str(recorder.error),
             },
         }
 
