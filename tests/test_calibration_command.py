@@ -144,6 +144,24 @@ def test_a_session_under_period_jitter_finds_every_dwell_and_calibrates_honestly
     assert rms < 0.05
 
 
+def test_a_damaged_session_is_calibrated_from_what_is_around_the_damage_and_said(
+    sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A zeroed block in the middle of the recording: the positions on both sides are
+    used (the reading used to stop at the damage), and the output says
+    what was skipped."""
+    recording, _, _ = sessions["2tx"]
+    data = recording.read_bytes()
+    middle = len(data) // 2
+    damaged = tmp_path / "damaged.wmpsrec"
+    damaged.write_bytes(data[:middle] + bytes(2000) + data[middle + 2000 :])
+    out = tmp_path / "calibration.toml"
+    assert calibrate_cli(damaged, write_config(tmp_path / "wmps.toml", 2), out) == 0
+    assert "1 damaged stretch(es)" in capsys.readouterr().err
+    assert read_calibration(out).calibration.bar_positions >= 45
+
+
 def test_calibration_file_loads_into_a_service_configuration(
     sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
 ) -> None:

@@ -362,6 +362,25 @@ def test_table_says_how_many_cycles_each_method_determined(
         assert line in (out / "deviations.md").read_text()
 
 
+def test_a_damaged_recording_is_reported_around_the_damage_and_said(
+    session: tuple[Path, Path, Path, Emulator], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A zeroed block in the middle: the report covers the cycles on both sides (it said
+    nothing of what the reader skipped, and exited 0), and its last line says what."""
+    recording, config_path, _, _ = session
+    data = recording.read_bytes()
+    middle = len(data) // 2
+    damaged = tmp_path / "damaged.wmpsrec"
+    damaged.write_bytes(data[:middle] + bytes(2000) + data[middle + 2000 :])
+    whole = solve_recording(load_config(config_path), recording).objects["target"].cycles
+    assert _report(damaged, config_path, tmp_path / "out") == 1
+    assert "1 damaged stretch(es)" in capsys.readouterr().err.splitlines()[-1]
+    kept = solve_recording(load_config(config_path), damaged).objects["target"].cycles
+    assert kept[-1].t_s == whole[-1].t_s  # the cycles after the damage are there
+    assert len(whole) - 4 <= len(kept) < len(whole)
+
+
 def test_an_object_the_truth_file_lacks_is_named_not_silently_empty(
     session: tuple[Path, Path, Path, Emulator], tmp_path: Path
 ) -> None:

@@ -123,6 +123,8 @@ class _Collected:
         self.unlocked: set[int] = set()
         self.frames = 0
         self.skipped_unlocked = 0
+        #: What the reader skipped as damaged, or None.
+        self.damage: str | None = None
 
 
 def read_sweeps(path: Path, watched: set[tuple[int, int]]) -> _Collected:
@@ -140,7 +142,8 @@ def read_sweeps(path: Path, watched: set[tuple[int, int]]) -> _Collected:
 
     out = _Collected()
     stats = InputStats()
-    for record in RecordingReader(path):
+    reader = RecordingReader(path)
+    for record in reader:
         for frame in frame_datagram(record.frame, stats):
             out.frames += 1
             if out.frames % PROGRESS_FRAMES == 0:
@@ -161,6 +164,7 @@ def read_sweeps(path: Path, watched: set[tuple[int, int]]) -> _Collected:
                     out.unlocked.add(msg.processor_id)
                 else:
                     out.unlocked.discard(msg.processor_id)
+    out.damage = reader.damage
     return out
 
 
@@ -265,6 +269,8 @@ def _calibrate(
     receivers = [*bar, *control_keys]
     _progress(f"reading {args.recording}")
     collected = read_sweeps(args.recording, set(receivers))
+    if collected.damage is not None:
+        _progress(collected.damage)
     samples, unknown, invalid = _samples(collected, receivers, config, intrinsics)
     _progress(f"{collected.frames} frames, {len(samples.theta)} crossings of the watched "
               f"receivers (dropped: {collected.skipped_unlocked} sweeps with the clock "

@@ -10,7 +10,9 @@ when ``--truth`` names an emulator truth file (``wmps-acq sim --truth``), else
 the conventional method, as in the paper. Progress on stderr.
 
 Exit status: 0 written; 1 the recording, the truth file or OUTDIR cannot be
-used, or matplotlib is missing (``pip install 'wmps-acq[plot]'``); 2 a bad
+used, matplotlib is missing (``pip install 'wmps-acq[plot]'``), or the
+recording is damaged inside (the report is written from everything around the
+damaged stretches, and the last line says what was skipped); 2 a bad
 configuration or argument.
 """
 
@@ -80,4 +82,7 @@ def run(args: argparse.Namespace) -> int:
         print(f"wmps-acq report: {exc}", file=sys.stderr)
         return EXIT_IO
     progress.done(f"wrote {len(written)} files to {args.output}")
+    if solved.damage is not None:
+        print(f"wmps-acq report: {solved.damage}", file=sys.stderr)
+        return EXIT_IO
     return 0

@@ -81,6 +81,8 @@ class SolvedRecording:
     methods: tuple[str, ...]
     objects: dict[str, ObjectRuns]
     frames: int
+    #: What was skipped of the recording as damaged (or why reading stopped), or None.
+    damage: str | None = None
 
 
 def method_config(config: ServiceConfig, method: str) -> ServiceConfig:
@@ -138,7 +140,7 @@ async def _solve(
     _add(assembly.flush(), objects, solvers, priors)
     if progress is not None:
         progress(1.0, _cycles(objects))
-    return SolvedRecording(methods, objects, transport.frames)
+    return SolvedRecording(methods, objects, transport.frames, transport.error)
 
 
 def _cycles(objects: dict[str, ObjectRuns]) -> int:

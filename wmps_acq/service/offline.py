@@ -169,7 +169,8 @@ class ReplaySummary:
     recorded_s: float
     wall_s: float
     truncated: bool
-    #: Why reading stopped early (a damaged record), or None.
+    #: What was skipped as damaged inside the file, or why reading stopped early; None:
+    #: neither.
     damage: str | None
     interrupted: bool
     stage_errors: int
@@ -267,8 +268,9 @@ class Replay:
         return self._last_s - self._first_s
 
     async def _read(self) -> None:
-        # damage inside the file ends the iteration there (the transport logs it and
-        # keeps it in `error`): what preceded it is replayed and flushed as usual
+        # damaged stretches inside the file are skipped by the reader (the transport keeps
+        # what was skipped in `error`); a read error ends the iteration, and what preceded
+        # it is replayed and flushed as usual
         async for arrival in self.transport:
             if self._first_s is None:
                 self._first_s = arrival.host_time_s
