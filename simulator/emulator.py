@@ -161,6 +161,22 @@ class Emulator:
         yield from run.iterate()
 
 
+def _periodic(up: float, interval: float, first: int, start: float, end: float) -> Iterator[float]:
+    """The times ``up + k interval`` (k >= first) in [start, end).
+
+    Each time is tested as computed, ``up + k * interval``, against both bounds:
+    chunks that meet at ``start`` then agree on which of them owns a time that lies
+    on the boundary. (Estimating the first k as ``ceil((start - up) / interval)``
+    rounds either way when the boundary is such a time: a message went missing from
+    the cadence, or went out twice.)
+    """
+    k = max(first, int(np.floor((start - up) / interval)) - 1)
+    while (t := up + k * interval) < end:
+        if t >= start:
+            yield t
+        k += 1
+
+
 class _Run:
     """One run's mutable state (processors, schedules, pending deliveries)."""
 
@@ -232,11 +248,8 @@ class _Run:
                 (sp.heartbeat_interval_s, 1, proc.heartbeat),
             )
             for interval, rank, message in schedule:
-                k = max(rank, int(np.ceil((start - up) / interval)))
-                while up + k * interval < min(end, down):
-                    t = up + k * interval
+                for t in _periodic(up, interval, rank, start, min(end, down)):
                     out.append(_Emission(t, rank, proc.id, partial(message, t)))
-                    k += 1
         return out
 
     def _revolutions(self, i: int, sched: _Schedule, start: float, end: float) -> list[_Emission]:

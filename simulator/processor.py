@@ -46,7 +46,7 @@ class Clock:
     ) -> None:
         self.tick_hz = spec.tick_hz
         self.epoch_s = epoch_s
-        self._scale = spec.tick_hz * (1.0 + spec.clock_drift_ppm * 1e-6)
+        self._scale = spec.ticks_per_s()
         self._offset = spec.tick_hz * (spec.clock_offset_s if offset_s is None else offset_s)
 
     def ticks(self, t: FloatArray) -> IntArray:

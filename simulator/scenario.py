@@ -50,12 +50,22 @@ def _ordered_pair(pair: list[float]) -> list[float]:
     return pair
 
 
+#: Largest relative revolution jitter: a revolution is then negative in 1 case in 1e23.
+MAX_RATE_JITTER = 0.1
+#: WSP/1 carries ``period`` and the delays in 4 bytes of ticks.
+U32_TICKS = 2**32
+#: The processor clock is computed in signed 64-bit ticks: the offset leaves half of them
+#: (~1460 years at 100 MHz) to the run.
+MAX_OFFSET_TICKS = 2**62
+
+
 #: A time window [start, end) in seconds.
 Window = Annotated[list[float], Field(min_length=2, max_length=2), AfterValidator(_ordered_pair)]
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    # TOML spells nan and inf: a NaN offset or position would silently make nothing seen
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
 
 class TransmitterSpec(_Strict):
@@ -68,7 +78,7 @@ class TransmitterSpec(_Strict):
     rotation: Mat3
     translation_mm: Vec3
     rev_per_s: Positive = Field(description="nominal spin rate; distinct per transmitter")
-    rate_jitter: NonNegative = Field(
+    rate_jitter: Annotated[float, Field(ge=0.0, le=MAX_RATE_JITTER)] = Field(
         0.0, description="relative sigma of each revolution's duration (revolution to revolution)"
     )
     phase_s: NonNegative = Field(0.0, description="time of the first strobe")
@@ -86,7 +96,9 @@ class ProcessorSpec(_Strict):
     id: Id16
     tick_hz: Annotated[int, Field(gt=0, lt=2**32)] = 100_000_000
     clock_offset_s: NonNegative = 0.0
-    clock_drift_ppm: float = 0.0
+    clock_drift_ppm: Annotated[float, Field(gt=-1e6)] = Field(
+        0.0, description="crystal error; above -1e6 ppm, so that the clock runs forward"
+    )
     firmware: Id16 = 0x0100
     channels: Annotated[int, Field(ge=1, le=255)] | None = Field(
         None, description="receiver channels in HELLO (default: the number wired)"
@@ -118,7 +130,13 @@ class ProcessorSpec(_Strict):
             set(self.restarts_s)
         ):
             raise ValueError("restarts_s must be increasing and after boot_s")
+        if self.tick_hz * self.clock_offset_s >= MAX_OFFSET_TICKS:
+            raise ValueError(f"clock_offset_s is {MAX_OFFSET_TICKS} ticks or more")
         return self
+
+    def ticks_per_s(self) -> float:
+        """Ticks this processor counts per true second (its drift included)."""
+        return self.tick_hz * (1.0 + self.clock_drift_ppm * 1e-6)
 
 
 class ReceiverSpec(_Strict):
@@ -269,7 +287,21 @@ class Scenario(_Strict):
         missing = sorted({p for p, _ in wired} - known)
         if missing:
             raise ValueError(f"receivers wired to undeclared processors {missing}")
+        self._check_periods_fit()
         return self
+
+    def _check_periods_fit(self) -> None:
+        """Every processor measures every transmitter's period in 4 bytes of ticks
+        (WSP/1 SWEEP ``period``, ``dt1``, ``dt2``): the longest revolution, stretched by
+        8 sigma of its jitter, must fit, or the processor could not encode its sweep."""
+        for i, t in enumerate(self.transmitters):
+            longest_s = (1.0 + 8.0 * t.rate_jitter) / t.rev_per_s
+            for p in self.processors:
+                if longest_s * p.ticks_per_s() >= U32_TICKS:
+                    raise ValueError(
+                        f"transmitters[{i}].rev_per_s = {t.rev_per_s}: a revolution does not"
+                        f" fit in 2^32 ticks of processor {p.id} ({p.tick_hz} Hz)"
+                    )
 
     @classmethod
     def load(cls, path: str | Path) -> Scenario:

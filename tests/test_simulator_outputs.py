@@ -245,6 +245,8 @@ def test_cli_user_errors_exit_2(tmp_path: Path) -> None:
     )
     assert main(["sim", str(bad)]) == 2
     assert main(["sim", str(SEED_SCENARIO), "--udp", "nowhere", "--seconds", "0.1"]) == 2
+    unwritable = str(tmp_path / "no-such-dir" / "truth.jsonl")  # was a traceback
+    assert main(["sim", str(SEED_SCENARIO), "--seconds", "0.1", "--truth", unwritable]) == 2
 
 
 @pytest.mark.parametrize("name", ["liu2013", "cell-occlusion", "scale-bar"])

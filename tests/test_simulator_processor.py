@@ -108,6 +108,35 @@ def test_schedule_counters_periods_and_clock() -> None:
         assert abs(periods.mean() - 50e6 * (1 + 40e-6) / rate) < 3.0
 
 
+def test_hello_and_heartbeat_cadence_holds_across_chunk_boundaries() -> None:
+    """Every HELLO and HEARTBEAT of each start-up, once, also where one falls on a
+    boundary of the emulator's chunks of simulated time (here 2.5, 3.0 and 3.5 s)."""
+    boot, restart, end = 0.05, 2.3, 3.96
+    sc = _scenario(
+        processors=[
+            {
+                "id": 1,
+                "boot_s": boot,
+                "restarts_s": [restart],
+                "hello_interval_s": 0.2,
+                "heartbeat_interval_s": 0.1,
+            }
+        ]
+    )
+    msgs = _messages(Emulator(sc), end)
+    latency = sc.network.latency_s
+    for kind, interval, first in ((0x01, 0.2, 0), (0x20, 0.1, 1)):
+        expected = [
+            up + k * interval
+            for up, down in ((boot, restart), (restart, end))
+            for k in range(first, 100)
+            if up + k * interval < down - 1e-6
+        ]
+        sent = [t - latency for t, msg_type, _, _ in msgs if msg_type == kind]
+        assert len(sent) == len(expected)
+        np.testing.assert_allclose(sent, expected, atol=1e-9)
+
+
 def test_same_seed_same_bytes_other_seed_other_noise() -> None:
     sc = _scenario()
     a = [f for _, fs in Emulator(sc, seed=5).events(1.0) for f in fs]

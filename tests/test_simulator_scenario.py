@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import math
 import re
 import tomllib
 from pathlib import Path
@@ -69,11 +70,31 @@ def _variant(path: str, value: Any) -> dict[str, Any]:
         ("objects.0.motion.type", "teleport", "objects[0].motion"),
         ("transmitters.0.range_mm", [5000.0, 100.0], "transmitters[0].range_mm"),
         ("obstacles.0.present_s", [[2.0, 1.0]], "obstacles[0].box.present_s[0]"),
+        # what the emulator could not encode or compute (they ended in tracebacks, or
+        # were accepted and made nothing seen)
+        ("transmitters.0.rev_per_s", 0.02, "transmitters[0].rev_per_s = 0.02"),
+        ("transmitters.0.rate_jitter", 2.0, "transmitters[0].rate_jitter"),
+        ("processors.0.clock_drift_ppm", -1e6, "processors[0].clock_drift_ppm"),
+        ("processors.0.clock_offset_s", 1e11, "processors[0]: Value error, clock_offset_s"),
+        ("transmitters.0.delta_d_mm", float("nan"), "transmitters[0].delta_d_mm"),
+        ("objects.0.receivers.2.position_mm", [0.0, math.inf, 0.0], "position_mm[1]"),
     ],
 )
 def test_invalid_scenarios_name_the_key(path: str, value: Any, message: str) -> None:
     with pytest.raises(ConfigError, match=re.escape(message)):
         Scenario.from_dict(_variant(path, value), source="x.toml")
+
+
+def test_limits_of_the_wire_format_are_accepted() -> None:
+    """The period check refuses only what does not fit: 1 rev/s at 4 GHz ticks does."""
+    data = _variant("transmitters.0.rev_per_s", 1.0)
+    data["processors"][0]["tick_hz"] = 4_000_000_000
+    data["processors"][0]["clock_drift_ppm"] = 0.0
+    data["transmitters"][0]["rate_jitter"] = 0.0
+    Scenario.from_dict(data)
+    data["processors"][0]["clock_drift_ppm"] = 80_000.0  # 4.32e9 ticks a revolution
+    with pytest.raises(ConfigError, match=re.escape("2^32 ticks of processor 1")):
+        Scenario.from_dict(data)
 
 
 def test_format_version_is_required() -> None:

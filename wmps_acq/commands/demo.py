@@ -9,11 +9,14 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import sys
 from pathlib import Path
 
 HELP = "run emulator -> service -> broker and print live poses (Ctrl-C ends)"
 #: The broker port when --broker names a host only.
 MQTT_PORT = 1883
+#: Exit status when the broker, the service or the emulator could not run.
+EXIT_FAILED = 1
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,19 +28,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from drivers.udp import parse_host_port
+    """Run the demo; a broker or emulator that fails ends it with a message and status 1."""
     from wmps_acq.commands.run import configure_logging
+    from wmps_acq.errors import SolverError, TransportError
+
+    configure_logging("WARNING")
+    try:
+        _demo(args)
+    except (TransportError, SolverError) as exc:
+        print(f"wmps-acq demo: {exc}", file=sys.stderr)
+        return EXIT_FAILED
+    return 0
+
+
+def _demo(args: argparse.Namespace) -> None:
+    from drivers.udp import parse_host_port
     from wmps_acq.demo.broker import local_broker
     from wmps_acq.demo.run import run_demo
 
-    configure_logging("WARNING")
     if args.broker:
         broker = parse_host_port(args.broker, default_port=MQTT_PORT)
         asyncio.run(run_demo(broker, scenario_path=args.scenario, seconds=args.seconds))
-        return 0
+        return
     with local_broker() as (port_number, description):
         print(f"demo: broker {description} on 127.0.0.1:{port_number}", flush=True)
         asyncio.run(
             run_demo(("127.0.0.1", port_number), scenario_path=args.scenario, seconds=args.seconds)
         )
-    return 0

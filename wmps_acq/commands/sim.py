@@ -127,7 +127,10 @@ def run(args: argparse.Namespace) -> int:
     emulator = Emulator(scenario, seed=args.seed)
     if args.truth:
         duration = scenario.duration_s if args.seconds is None else args.seconds
-        write_truth_jsonl(emulator.truth, args.truth, duration, TRUTH_RATE_HZ)
+        try:
+            write_truth_jsonl(emulator.truth, args.truth, duration, TRUTH_RATE_HZ)
+        except OSError as exc:  # a user error, as with --write-config
+            raise ConfigError(f"--truth {args.truth}: {exc}") from exc
     datagrams = 0
     try:
         with contextlib.suppress(KeyboardInterrupt):
