@@ -81,18 +81,7 @@ def test_report_against_truth_matches_independent_deviations(
 ) -> None:
     recording, config_path, truth_path, emulator = session
     out = tmp_path / "report"
-    status = main(
-        [
-            "report",
-            str(recording),
-            "--config",
-            str(config_path),
-            "--truth",
-            str(truth_path),
-            "-o",
-            str(out),
-        ]
-    )
+    status = _report(recording, config_path, out, "--truth", str(truth_path))
     assert status == 0, capsys.readouterr().err
     assert "report: wrote" in capsys.readouterr().err  # progress on stderr
 
@@ -236,21 +225,7 @@ def test_a_recording_without_frames_gives_an_empty_report_not_a_crash(
     empty = tmp_path / "empty.wmpsrec"
     RecordingSink(str(empty), {}).close()
     out = tmp_path / "r"
-    assert (
-        main(
-            [
-                "report",
-                str(empty),
-                "--config",
-                str(config_path),
-                "--truth",
-                str(truth_path),
-                "-o",
-                str(out),
-            ]
-        )
-        == 0
-    )
+    assert _report(empty, config_path, out, "--truth", str(truth_path)) == 0
     table = _table(out)
     assert table
     assert {row["n"] for row in table.values()} == {"0"}

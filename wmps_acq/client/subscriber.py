@@ -60,7 +60,7 @@ from wmps_acq.payloads import (
     PosePayload,
     StatusPayload,
 )
-from wmps_acq.publish.backoff import Backoff
+from wmps_acq.publish.backoff import Backoff, Outage
 from wmps_acq.publish.connection import NO_DELAY
 from wmps_acq.publish.link import LinkStatus
 from wmps_acq.publish.mqtt import STABLE_CONNECTION_S
@@ -318,7 +318,7 @@ class WmpsClient:
 
     async def _run(self) -> None:
         """Connect, subscribe, queue messages; on loss wait a backoff and start over."""
-        outage: _Outage | None = None
+        outage: Outage | None = None
         while True:
             up_since: float | None = None
             try:
@@ -340,7 +340,7 @@ class WmpsClient:
         async for message in client.messages:
             self._enqueue(message)
 
-    def _restored(self, outage: _Outage | None, up_since: float) -> None:
+    def _restored(self, outage: Outage | None, up_since: float) -> None:
         """The subscriptions are acknowledged: count it, say so once per outage."""
         self.stats.connections += 1
         self._set_connected(True)
@@ -349,8 +349,8 @@ class WmpsClient:
             log.info("MQTT subscription restored after %.1f s", up_since - outage.since)
 
     def _lost(
-        self, outage: _Outage | None, up_since: float | None, group: BaseExceptionGroup[Exception]
-    ) -> _Outage:
+        self, outage: Outage | None, up_since: float | None, group: BaseExceptionGroup[Exception]
+    ) -> Outage:
         """Count and log a lost or refused connection; returns the outage it belongs to.
 
         Only a connection that held `STABLE_CONNECTION_S` ends an outage (the
@@ -377,7 +377,7 @@ class WmpsClient:
                 self.port,
                 reasons,
             )
-            return _Outage(now)
+            return Outage(now)
         if up_since is not None and not outage.drop_logged:
             outage.drop_logged = True
             log.warning(
@@ -399,15 +399,6 @@ class WmpsClient:
             self.stats.overflow += 1  # deque drops the oldest; seq checks see the gap
         self._queue.append((message.topic.value, message.payload, time.monotonic()))
         self._wakeup.set()
-
-
-@dataclass(slots=True)
-class _Outage:
-    """One outage of the broker connection: since when, and what of it was logged."""
-
-    since: float
-    restored_logged: bool = False
-    drop_logged: bool = False
 
 
 T = TypeVar("T")

@@ -1,4 +1,5 @@
-"""Capped, jittered exponential backoff between reconnection attempts.
+"""Capped, jittered exponential backoff between reconnection attempts, and the outage
+they belong to.
 
 Pure logic with an injectable random source, so the schedule is testable
 without waiting. Jitter spreads the reconnects of many services after a broker
@@ -10,6 +11,18 @@ from __future__ import annotations
 
 import random
 from collections.abc import Callable
+from dataclasses import dataclass
+
+
+@dataclass(slots=True)
+class Outage:
+    """One outage of a broker connection (the publisher's or a subscriber's): since when,
+    and what of it was logged (each once per outage: a connection that drops again soon
+    after it was made belongs to the same outage)."""
+
+    since: float
+    restored_logged: bool = False
+    drop_logged: bool = False
 
 
 class Backoff:

@@ -44,7 +44,6 @@ import math
 import os
 import socket
 import time
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from importlib.metadata import PackageNotFoundError, version
 from typing import Literal
@@ -61,7 +60,7 @@ from wmps_acq.payloads import (
     PublisherStats,
     StatusPayload,
 )
-from wmps_acq.publish.backoff import Backoff
+from wmps_acq.publish.backoff import Backoff, Outage
 from wmps_acq.publish.connection import make_client, tls_context
 from wmps_acq.publish.link import LinkStatus
 from wmps_acq.publish.outbox import Outbox, OutboxEntry, OutgoingMessage
@@ -95,15 +94,6 @@ def package_version() -> str:
         return version("wmps-acq")
     except PackageNotFoundError:
         return "unknown"
-
-
-@dataclass
-class _Outage:
-    """One outage of the broker connection: since when, and what of it was logged."""
-
-    since: float
-    restored_logged: bool = False
-    drop_logged: bool = False
 
 
 class MqttPublisher:
@@ -271,7 +261,7 @@ class MqttPublisher:
 
     async def _run(self) -> None:
         """Connect, serve, and reconnect until stop() (the one connection loop)."""
-        outage: _Outage | None = None
+        outage: Outage | None = None
         while True:
             up_since: float | None = None
             try:
@@ -302,7 +292,7 @@ class MqttPublisher:
                     self._backoff.reset()
                 reasons = "; ".join(str(e) for e in exception_leaves(group))
                 if outage is None:
-                    outage = _Outage(now)
+                    outage = Outage(now)
                     log.warning(
                         "MQTT connection to %s:%d lost or refused (%s); %d message(s) "
                         "requeued, retrying with backoff up to %.1f s",
