@@ -247,3 +247,30 @@ def test_batch_path_tracks_the_same_processors_at_the_cap() -> None:
     decoder.feed(frames)
     assert sorted(scalar.processors) == sorted(decoder.accounting.processors) == [3, 7, 9]
     assert scalar.untracked_frames == decoder.accounting.untracked_frames == 2
+
+
+def test_a_delayed_duplicate_of_a_periodic_hello_is_a_duplicate_not_a_restart() -> None:
+    """The network repeats the every-10-s HELLO after frames that followed it: a copy of
+    a frame already received, within the window. Taken for a restart, it moved the
+    newest frame back, so the frames received after the HELLO were counted lost and
+    their copies not as duplicates."""
+    t = SequenceTracker()
+    observe_all(t, list(range(3890, 3898)))
+    assert t.observe(3898, is_hello=True) is SeqEvent.IN_ORDER
+    assert t.observe(3899) is SeqEvent.IN_ORDER  # the HELLO's datagram: HELLO, HEARTBEAT
+    assert t.observe(3898, is_hello=True) is SeqEvent.DUPLICATE  # the HELLO's copy alone
+    assert t.observe(3900) is SeqEvent.IN_ORDER
+    assert t.observe(3898, is_hello=True) is SeqEvent.DUPLICATE  # the datagram's copy
+    assert t.observe(3899) is SeqEvent.DUPLICATE
+    assert (t.restarts, t.lost, t.duplicates, t.last_seq) == (0, 0, 3, 3900)
+
+
+def test_a_hello_beyond_the_window_either_way_is_still_a_restart() -> None:
+    """A processor restarted without its start-up HELLO (lost): its next periodic HELLO
+    resets the tracking when it is no frame of the window."""
+    for hello_seq in (3000, 9000):  # behind and ahead of the window of 5000..6000
+        t = SequenceTracker()
+        observe_all(t, list(range(5000, 6000)))
+        assert t.observe(hello_seq, is_hello=True) is SeqEvent.RESTART, hello_seq
+        assert t.observe(hello_seq + 1) is SeqEvent.IN_ORDER, hello_seq
+        assert (t.restarts, t.lost, t.duplicates) == (1, 0, 0), hello_seq

@@ -71,18 +71,20 @@ class SequenceTracker:
 
     Sequence numbers are unwrapped to an ever-growing count; frames up to
     `window` behind the newest one are remembered as missing, so a late frame
-    fills its gap (``lost`` goes down again). A HELLO resets tracking unless it
-    is the in-order continuation (processors also send HELLO every 10 s), a
-    duplicate, or a late frame; a delayed *duplicate* of an old HELLO is
-    therefore taken for a restart (a documented limit). A HELLO with seq 0 is a
-    start-up's first frame (WSP/1) and resets tracking wherever it falls: after
-    the restart of a processor whose seq was near the wrap it would otherwise
-    look like a gap or a late frame. Not when it repeats this start-up's own
-    first frame while that is within the window of the newest one (beyond, the
-    same seq is a restart that came before the old sequence passed its start)
-    and the frame after it goes on with the old sequence, nor when it merely
-    continues an unbroken sequence (nothing is lost either way). Memory is
-    O(window).
+    fills its gap (``lost`` goes down again). A HELLO resets tracking when its
+    seq is more than `window` frames from the newest one, either way: within the
+    window it is the in-order continuation (processors also send HELLO every
+    10 s), a late frame, or a network duplicate of one received (delayed behind
+    the frames that followed it: a restart taken for it would move the newest
+    frame back, count those frames lost and their copies as new). A HELLO with
+    seq 0 is a start-up's first frame (WSP/1) and resets tracking wherever it
+    falls: after the restart of a processor whose seq was near the wrap it would
+    otherwise look like a gap or a late frame. Not when it repeats this
+    start-up's own first frame while that is within the window of the newest one
+    (beyond, the same seq is a restart that came before the old sequence passed
+    its start) and the frame after it goes on with the old sequence, nor when it
+    merely continues an unbroken sequence (nothing is lost either way). Memory
+    is O(window).
     """
 
     def __init__(self, window: int = 1024) -> None:
@@ -143,7 +145,7 @@ class SequenceTracker:
             self.lost -= 1
             self.late += 1
             return SeqEvent.LATE
-        if start_up or (is_hello and not 0 < delta <= self.window):
+        if start_up or (is_hello and abs(delta) > self.window):
             self._last = self._start = seq
             self._missing.clear()
             self.restarts += 1
