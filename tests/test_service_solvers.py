@@ -47,9 +47,11 @@ from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.runner import SOLVE_BATCH_LIMIT, SOLVE_QUEUE_LIMIT, Service
 from wmps_acq.service.solving import (
     ProcessSolver,
+    SolvedBatch,
     ThreadSolver,
     assign_objects,
     merge_stats,
+    solve_batch,
 )
 
 DEPLOY_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "liu2013.toml"
@@ -234,9 +236,10 @@ async def test_a_replacement_that_cannot_start_is_retried_and_withholds_the_watc
 
 
 @pytest.mark.parametrize("kind", ["process", "thread"])
-async def test_a_batch_that_raises_is_reported_and_the_solver_goes_on(kind: str) -> None:
-    """Either solver turns a failing batch into `SolverError`, the one error the service's
-    feeder catches: a bug in one batch must not end acquisition."""
+async def test_a_cycle_that_raises_is_reported_and_the_solver_goes_on(kind: str) -> None:
+    """Either solver answers a batch with a cycle it cannot solve with that cycle counted
+    as failed, its traceback kept (the service's feeder counts and logs it): a bug in
+    one cycle must not end acquisition."""
     config = load_config(DEPLOY_CONFIG)
     solver: ProcessSolver | ThreadSolver = (
         ProcessSolver(config, "run-under-test", "solver-under-test")
@@ -245,8 +248,9 @@ async def test_a_batch_that_raises_is_reported_and_the_solver_goes_on(kind: str)
     )
     await solver.start()
     try:
-        with pytest.raises(SolverError, match="solving failed"):
-            await solver.solve(["not a cycle"])  # type: ignore[list-item]
+        failed = await solver.solve(["not a cycle"])  # type: ignore[list-item]
+        assert (failed.failed, failed.messages) == (1, [])
+        assert "AttributeError" in failed.failure
         if isinstance(solver, ProcessSolver):
             assert not solver.broken
         batch = await solver.solve([])
@@ -381,6 +385,71 @@ async def test_a_backlog_beyond_the_queue_limit_drops_the_oldest_and_counts_them
     solved = [c for b in stalled.batches[1:] for c in b]
     assert solved == [(c.object, c.index) for c in backlog[dropped:]]
     assert service.queue_drops["solver"] == dropped
+
+
+def test_a_cycle_whose_solve_raises_is_counted_and_the_rest_of_its_batch_goes_out(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A bug in one cycle's solve lost the whole batch, with the poses of the cycles
+    solved before it (counted as poses in health, never published)."""
+    config, cycles = _liu2013(1.0)
+    pipeline = Pipeline(config, "run-under-test")
+    expected = len(solve_batch(Pipeline(config, "run-under-test"), cycles[:6]).messages)
+    solve_object = pipeline.engine.solve_object
+    calls = 0
+
+    def third_raises(*args: Any) -> Any:
+        nonlocal calls
+        calls += 1
+        if calls == 3:
+            raise ZeroDivisionError("a bug")
+        return solve_object(*args)
+
+    monkeypatch.setattr(pipeline.engine, "solve_object", third_raises)
+    solved = solve_batch(pipeline, cycles[:6])
+    assert (solved.failed, "ZeroDivisionError: a bug" in solved.failure) == (1, True)
+    assert len(solved.messages) == expected - 1
+
+
+class _FailingSolver(StalledSolver):
+    """A solver whose first batch fails: as a whole (``SolverError``, the solver still
+    usable) or in ``failed`` of its cycles; the batches after it succeed."""
+
+    def __init__(self, failed: int | None) -> None:
+        super().__init__(expected=5)  # the second batch: 4 + 1 cycles
+        self.resume.set()
+        self._failed = failed
+
+    async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
+        await super().solve(cycles)
+        if len(self.batches) > 1:
+            return SolvedBatch([], EngineStats(), 0.0)
+        if self._failed is None:
+            raise SolverError("solving failed: a bug")
+        return SolvedBatch([], EngineStats(), 0.0, self._failed, "Traceback: a bug")
+
+
+@pytest.mark.parametrize("failed", [None, 2])
+async def test_cycles_a_solver_could_not_solve_are_counted_as_dropped(
+    failed: int | None,
+) -> None:
+    """A batch that fails as a whole (the solver not broken) vanished from health: cycles
+    closed, no pose, no insufficient cycle, no drop; so did a batch's failed cycles."""
+    config, cycles = _liu2013(1.0)
+    service = Service(config)
+    solver = _FailingSolver(failed)
+    service.solvers[0] = solver
+    feeder = asyncio.create_task(service._feed(0))
+    try:
+        async with asyncio.timeout(10):
+            service._enqueue(cycles[:4])
+            await solver.first_batch.wait()
+            service._enqueue(cycles[4:5])
+            await solver.all_batches.wait()  # the first batch's outcome is accounted
+    finally:
+        feeder.cancel()
+    assert service.queue_drops["solver"] == (4 if failed is None else failed)
+    assert service.faults.by_stage["solver-0"] == 1
 
 
 async def test_a_stopped_worker_never_blocks_the_event_loop() -> None:

@@ -219,11 +219,17 @@ class Service:
                 self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
                 if isinstance(solver, ProcessSolver) and solver.broken:
                     await self._replace(solver, stage, len(batch))
+                else:
+                    self.queue_drops["solver"] += len(batch)
                 continue
             except Exception as exc:  # a bug: the batch is lost (and counted), not the service
                 self.queue_drops["solver"] += len(batch)
                 self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
                 continue
+            if solved.failed:  # lost (and counted), the batch's other cycles published
+                self.queue_drops["solver"] += solved.failed
+                what = f"solving {solved.failed} of a batch's {len(batch)} cycles failed"
+                self.faults.record(stage, what, SolverError(solved.failure))
             try:
                 for message in solved.messages:
                     self.publisher.publish_encoded(message.kind, message.name, message.payload)

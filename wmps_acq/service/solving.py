@@ -31,7 +31,7 @@ import time
 import traceback
 from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from multiprocessing.connection import Connection
 from typing import Literal, Protocol
 
@@ -74,6 +74,10 @@ class SolvedBatch:
     messages: list[Encoded]
     stats: EngineStats
     started_s: float
+    #: Cycles whose solve raised (a bug; the batch's others are solved as usual), and the
+    #: first one's traceback.
+    failed: int = 0
+    failure: str = ""
 
 
 def solve_batch(pipeline: Pipeline, cycles: Sequence[CycleFrame]) -> SolvedBatch:
@@ -83,8 +87,14 @@ def solve_batch(pipeline: Pipeline, cycles: Sequence[CycleFrame]) -> SolvedBatch
     """
     started = time.monotonic()
     out: list[Encoded] = []
+    failed, failure = 0, ""
     for cycle in cycles:
-        published = pipeline.solve((cycle,))
+        try:
+            published = pipeline.solve((cycle,))
+        except Exception:  # one cycle's bug: the cycles solved before it still go out
+            failed += 1
+            failure = failure or traceback.format_exc()
+            continue
         built = time.monotonic()
         i = cycle.index
         out += [
@@ -93,7 +103,7 @@ def solve_batch(pipeline: Pipeline, cycles: Sequence[CycleFrame]) -> SolvedBatch
         out += [
             Encoded("point", p.name, i, p.seq, p.to_json(), built) for p in published.points
         ]
-    return SolvedBatch(out, pipeline.engine.stats, started)
+    return SolvedBatch(out, pipeline.engine.stats, started, failed, failure)
 
 
 def assign_objects(names: Sequence[str], solvers: int) -> list[frozenset[str]]:
@@ -183,7 +193,7 @@ class ThreadSolver:
     def _solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
         batch = solve_batch(self._pipeline, cycles)
         # a snapshot taken on the solver thread: health reads it from the loop
-        return SolvedBatch(batch.messages, copy.deepcopy(batch.stats), batch.started_s)
+        return replace(batch, stats=copy.deepcopy(batch.stats))
 
     def stats(self) -> EngineStats:
         return self._state.stats
