@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 import random
+import tomllib
 from dataclasses import replace
 
 import numpy as np
@@ -12,6 +13,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from simulator.emulator import Emulator
+from simulator.scenario import Scenario
+from tests.service_harness import SCENARIOS, offline_pipeline
 from tests.test_assembler_cycles import (
     OBJECTS,
     POINTS,
@@ -25,7 +29,9 @@ from tests.test_assembler_cycles import (
 from tests.test_assembler_schedule import MASK32, Arrival, Schedule
 from wmps_acq.assembler import SWEEP_FIELDS, CycleFrame, FrameAssembler
 from wmps_acq.assembler.periods import NEW, RevolutionTracker
+from wmps_acq.demo.run import demo_config
 from wmps_acq.protocol.batch import SWEEP_DTYPE
+from wmps_acq.protocol.decode import decode_frame
 from wmps_acq.protocol.messages import Heartbeat, Sweep
 
 
@@ -78,6 +84,34 @@ def test_late_and_unknown_sweeps_are_counted_not_used() -> None:
     assert st.unknown_receivers == {9: 1, 1: 2}
     ref = run(make(), arrivals)
     assert content(frames, sched, 0.0) == content(ref, sched, 0.0)
+
+
+def test_a_transmitter_that_is_not_configured_changes_nothing_and_is_counted() -> None:
+    """A neighbouring cell's transmitter (id 9, 22 rev/s) that the receivers see: its
+    sweeps are counted per id and not used. They took part in the cycles, and as the
+    slowest it set their pace: 85 cycles in 4 s where the configured transmitters give
+    116 (the same cycles and poses as without it, now)."""
+    data = tomllib.loads((SCENARIOS / "liu2013.toml").read_text(encoding="utf-8"))
+    data |= {"duration_s": 4.0, "obstacles": []}
+    own = Scenario.from_dict(data)
+    foreign = dict(data["transmitters"][0], id=9, rev_per_s=22.0, phase_s=0.004)
+    x, y, z = foreign["translation_mm"]
+    foreign["translation_mm"] = [x + 800.0, y - 900.0, z]
+    seen = Scenario.from_dict(data | {"transmitters": [*data["transmitters"], foreign]})
+    config = demo_config(own, ("127.0.0.1", 1883), 5005)
+    datagrams = list(Emulator(seen).datagrams(seen.duration_s))
+    foreign_sweeps = sum(
+        isinstance(m := decode_frame(f), Sweep) and m.transmitter_id == 9
+        for d in datagrams for f in d.frames
+    )
+    assert foreign_sweeps > 400
+    with_foreign, cycles, _ = offline_pipeline(config, datagrams)
+    _, alone, _ = offline_pipeline(config, list(Emulator(own).datagrams(own.duration_s)))
+    assert [(c.object, c.index, c.reference_transmitter, c.n_sweeps) for c in cycles] == [
+        (c.object, c.index, c.reference_transmitter, c.n_sweeps) for c in alone
+    ]
+    assert with_foreign.assembler.stats.unknown_transmitters == {9: foreign_sweeps}
+    assert 9 not in with_foreign.assembler.stats.tx_sweeps
 
 
 def test_memory_is_bounded_under_a_flood_of_junk() -> None:

@@ -96,6 +96,8 @@ cdef class FrameAssembler:
     """
 
     cdef object _cfg, _stats, _sync
+    cdef bint _filter_tx
+    cdef unsigned char _known_tx[256]  # 1 where a transmitter id is configured
     cdef double _next_due
     cdef dict _procs, _routes
     cdef list _objects
@@ -117,6 +119,9 @@ cdef class FrameAssembler:
             ref = receivers[0][0]
             pairs += [(p, ref) for p, _ in receivers if p != ref]
         self._sync = ClockSync(pairs)
+        self._filter_tx = config.transmitters is not None
+        for tx in range(256):
+            self._known_tx[tx] = not self._filter_tx or tx in config.transmitters
         self._sweeps_in = 0
         #: No object has a deadline before this host time (may be early, never late).
         self._next_due = math.inf
@@ -287,6 +292,10 @@ cdef class FrameAssembler:
             return 0
         obj = route.obj
         proc = route.proc
+        if not self._known_tx[tx]:
+            counts = self._stats.unknown_transmitters
+            counts[tx] = counts.get(tx, 0) + 1
+            return 0
         if proc.unlocked:
             self._stats.unlocked_discards += 1
             return 0

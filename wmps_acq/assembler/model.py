@@ -42,6 +42,11 @@ class AssemblerConfig:
     points: Mapping[str, ReceiverId] = field(default_factory=dict)
     tick_hz: Mapping[int, float] = field(default_factory=dict)
     deadline_s: float = 0.05
+    #: The configured transmitter ids: a sweep of another (a neighbouring cell's transmitter
+    #: that a receiver sees) is dropped and counted in `AssemblerStats.unknown_transmitters`,
+    #: where it took part in the cycles, and as the slowest set their pace (a foreign 22
+    #: rev/s transmitter cut the seed setup's 29 poses/s to 21). None: every transmitter.
+    transmitters: frozenset[int] | None = None
     #: Open (unreleased) cycles kept per object; the oldest is closed when exceeded.
     max_open_cycles: int = 16
     #: Sweeps one cycle may hold per receiver (a flood of distinct timestamps stops here;
@@ -186,6 +191,9 @@ class AssemblerStats:
     late: int = 0
     unknown_receivers: dict[int, int] = field(default_factory=dict)
     unknown_receivers_pooled: int = 0
+    #: Sweeps of configured receivers from a transmitter not configured, per its id (at most
+    #: 256 keys: the id is one byte): not used.
+    unknown_transmitters: dict[int, int] = field(default_factory=dict)
     unlocked_discards: int = 0
     unsynced_discards: int = 0
     warmup_discards: int = 0
@@ -210,7 +218,9 @@ class AssemblerStats:
     implausible_periods: int = 0
     reference_switches: int = 0
     heartbeats_unknown: int = 0
-    #: Sweeps per transmitter from configured receivers (before lock/sync checks).
+    #: Sweeps per transmitter from configured receivers and transmitters (after the clock
+    #: lock check: an unlocked processor's sweeps are in `unlocked_discards`, before the
+    #: sync checks).
     tx_sweeps: dict[int, int] = field(default_factory=dict)
     tx_period_s: dict[int, float] = field(default_factory=dict)
     #: Transmitter -> its measured revolution-to-revolution period jitter (1-sigma, ppm; the

@@ -42,6 +42,7 @@ def assembler_config(config: ServiceConfig) -> AssemblerConfig:
         points={p.name: (p.processor, p.channel) for p in config.points},
         tick_hz={p.id: p.tick_hz for p in config.processors if p.tick_hz is not None},
         deadline_s=config.assembler.deadline_ms / 1000.0,
+        transmitters=frozenset(t.id for t in config.transmitters),
     )
 
 
