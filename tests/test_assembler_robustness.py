@@ -94,9 +94,10 @@ def test_a_transmitter_that_is_not_configured_changes_nothing_and_is_counted() -
     data = tomllib.loads((SCENARIOS / "liu2013.toml").read_text(encoding="utf-8"))
     data |= {"duration_s": 4.0, "obstacles": []}
     own = Scenario.from_dict(data)
-    foreign = dict(data["transmitters"][0], id=9, rev_per_s=22.0, phase_s=0.004)
-    x, y, z = foreign["translation_mm"]
-    foreign["translation_mm"] = [x + 800.0, y - 900.0, z]
+    x, y, z = data["transmitters"][0]["translation_mm"]
+    foreign = data["transmitters"][0] | {
+        "id": 9, "rev_per_s": 22.0, "phase_s": 0.004, "translation_mm": [x + 800.0, y - 900.0, z]
+    }
     seen = Scenario.from_dict(data | {"transmitters": [*data["transmitters"], foreign]})
     config = demo_config(own, ("127.0.0.1", 1883), 5005)
     datagrams = list(Emulator(seen).datagrams(seen.duration_s))
