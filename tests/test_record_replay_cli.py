@@ -121,6 +121,46 @@ async def test_replay_command_publishes_like_run(
     assert len({json.loads(p)["run_id"] for p in poses}) == 1
 
 
+async def test_a_replay_onto_the_prefix_of_a_running_service_is_refused(
+    recording: Path, tmp_path: Path, mosquitto: MosquittoBroker
+) -> None:
+    """A service's retained online status on the prefix: the replay would mix its poses
+    into the live streams and leave its own offline status behind (under the service's
+    client id it also knocked the service off the broker), so it exits 2 saying so and
+    publishes nothing; with the service gone (offline), it replays."""
+    import aiomqtt
+
+    from wmps_acq.payloads import StatusPayload
+
+    config = tmp_path / "c.toml"
+    config.write_text(service_config_toml(
+        _scenario(), [{"kind": "udp", "bind": "127.0.0.1:5005"}],
+        mqtt={"host": mosquitto.host, "port": mosquitto.port, "topic_prefix": "cell7"},
+    ))  # fmt: skip
+    live = StatusPayload(
+        state="online", reason="connected", run_id="0123456789abcdef", version="0.1.0",
+        started="2026-12-24T10:00:00Z", host="cell-pc", pid=4242, topic_prefix="cell7",
+    )  # fmt: skip
+    command = [sys.executable, "-m", "wmps_acq.cli", "replay", str(recording),
+               "--config", str(config), "--speed", "0"]  # fmt: skip
+    async with aiomqtt.Client(mosquitto.host, mosquitto.port) as client:
+        await client.publish("cell7/status", live.to_json(), qos=1, retain=True)
+        done = await asyncio.create_subprocess_exec(
+            *command, stderr=asyncio.subprocess.PIPE, env=_env()
+        )
+        _, err = await asyncio.wait_for(done.communicate(), timeout=60)
+        assert done.returncode == 2, err.decode()
+        assert "a service is online under topic prefix 'cell7' (run 0123456789abcdef on " \
+            "cell-pc, pid 4242)" in err.decode()
+        offline = live.model_copy(update={"state": "offline", "reason": "shutdown"})
+        await client.publish("cell7/status", offline.to_json(), qos=1, retain=True)
+        done = await asyncio.create_subprocess_exec(
+            *command, stderr=asyncio.subprocess.PIPE, env=_env()
+        )
+        _, err = await asyncio.wait_for(done.communicate(), timeout=60)
+        assert done.returncode == 0, err.decode()
+
+
 def test_replay_of_a_damaged_recording_keeps_what_is_around_the_damage(
     recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -97,6 +97,7 @@ async def _main(
 ) -> ReplaySummary:
     from wmps_acq.payloads import new_run_id
     from wmps_acq.publish import MqttPublisher
+    from wmps_acq.publish.live_status import online_service
     from wmps_acq.service.offline import JsonlSink, MqttSink, Replay
     from wmps_acq.service.progress import Progress
 
@@ -106,9 +107,21 @@ async def _main(
         loop.add_signal_handler(signum, stop.set)
     progress = Progress("replay")
     if jsonl is None:
+        live = await online_service(config.mqtt)
+        if live is not None:
+            raise ConfigError(
+                f"a service is online under topic prefix {config.mqtt.topic_prefix!r} (run "
+                f"{live.run_id} on {live.host}, pid {live.pid}): a replay there would mix its "
+                "poses into the live streams and leave its own status on the status topic; "
+                "replay under another prefix (e.g. WMPS_MQTT__TOPIC_PREFIX=replay) or --jsonl"
+            )
         run_id = new_run_id()
-        sink = MqttSink(MqttPublisher(config.mqtt, run_id),
-                        health_interval_s=config.mqtt.health_interval_s)
+        # a client id of its own: under the service's, the broker would close the service's
+        # connection (one session per id)
+        mqtt = config.mqtt.model_copy(
+            update={"client_id": config.mqtt.effective_client_id + "-replay"}
+        )
+        sink = MqttSink(MqttPublisher(mqtt, run_id), health_interval_s=mqtt.health_interval_s)
         replay = Replay(config, recording, sink, speed=speed, progress=progress, run_id=run_id)
         sink.health = replay.health
         async with sink.running(stop):
