@@ -252,7 +252,8 @@ BAD: list[tuple[str, Edit, str, str]] = [
         "transmitters",
         "needs at least 1 entries, got 0",
     ),
-    ("unknown input kind", replace('kind = "udp"', 'kind = "tcp"'), "inputs[0]", "'tcp'"),
+    ("unknown input kind", replace('kind = "udp"', 'kind = "tcp"'),
+     "inputs[0].kind", "unknown kind 'tcp': expected one of 'udp', 'serial'"),
     ("udp input without bind", replace('bind = "0.0.0.0:5005"', ""), "inputs[0].bind", "missing"),
     (
         "serial input without port",
@@ -349,6 +350,18 @@ def test_every_problem_is_reported_at_once_one_line_each(tmp_path: Path) -> None
     assert all(line.startswith(f"{path}: ") for line in lines)
     keys = sorted(k for k, _ in caught.value.problems)  # type: ignore[attr-defined]
     assert keys == ["mqtt.qos", "points[0]", "transmitters[1].id", "transmitters[1].n2"]
+
+
+def test_check_config_says_every_problem_line_is_its_own(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Each line of several problems starts with the program's name (only the first did)."""
+    text = append("[mqtt]\nqos = 3")(replace("id = 2", "id = 1")(base_text()))
+    path = write_config(tmp_path, text)
+    assert main(["check-config", str(path)]) == 2
+    lines = capsys.readouterr().err.splitlines()
+    assert len(lines) == 2
+    assert all(line.startswith(f"wmps-acq: {path}: ") for line in lines)
 
 
 def test_missing_file(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -62,8 +62,9 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_INTERRUPTED_AT_START
     try:
         status: int = args.run(args)
-    except ConfigError as exc:
-        print(f"wmps-acq: {exc}", file=sys.stderr)
+    except ConfigError as exc:  # every problem on a line of its own, each said to be ours
+        for line in str(exc).splitlines():
+            print(f"wmps-acq: {line}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
         interrupted: int = args.exit_interrupted

@@ -56,6 +56,8 @@ def located_messages(exc: ValidationError) -> list[tuple[Loc, str]]:
         inner = any(len(o) > len(loc) and o[: len(loc)] == loc for o, _ in errors)
         if e["type"] == "too_short" and inner:
             continue
+        if e["type"] == "union_tag_invalid":  # the key whose value is wrong: ``kind``
+            loc = (*loc, str(e.get("ctx", {}).get("discriminator", "")).strip("'"))
         out.append((loc, _message(e)))
     return out
 
@@ -64,6 +66,8 @@ def _message(error: ErrorDetails) -> str:
     ctx = error.get("ctx", {})
     if error["type"] == "union_tag_not_found":
         return f"required key {ctx.get('discriminator', '')} missing (it selects the kind of table)"
+    if error["type"] == "union_tag_invalid":
+        return f"unknown kind {ctx.get('tag')!r}: expected one of {ctx.get('expected_tags', '')}"
     if error["type"] == "too_short" and "min_length" in ctx:
         return f"needs at least {ctx['min_length']} entries, got {ctx.get('actual_length', 0)}"
     return _MESSAGES.get(error["type"], error["msg"])
