@@ -513,6 +513,9 @@ def test_client_id_is_stable_and_derived_from_the_prefix() -> None:
     assert a.effective_client_id == MqttConfig(topic_prefix="plant/cell7").effective_client_id
     assert a.effective_client_id != MqttConfig(topic_prefix="plant/cell8").effective_client_id
     assert MqttConfig(client_id="me").effective_client_id == "me"
+    # "/" becomes "-": prefixes that differ only there still get distinct ids
+    dashed = {MqttConfig(topic_prefix=p).effective_client_id for p in ("x/a-b", "x-a/b", "x/a/b")}
+    assert len(dashed) == 3
 
 
 def test_udp_bind_parsing() -> None:

@@ -12,6 +12,7 @@ of a file instead of the first one.
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Mapping
 from typing import Annotated, Any, Literal
 
@@ -114,9 +115,17 @@ class MqttConfig(_Section):
 
         Stable across restarts, so that a persistent session (clean_session
         false) survives a service restart; two services need distinct prefixes
-        anyway.
+        anyway, and distinct prefixes give distinct ids: where the prefix holds a
+        ``-`` (so that ``/`` -> ``-`` could map two prefixes to one id, as
+        ``journey/a-b`` and ``journey-a/b``, which then took each other's broker
+        connection in turn), a hash of the prefix follows.
         """
-        return self.client_id or "wmps-acq-" + self.topic_prefix.replace("/", "-")
+        if self.client_id:
+            return self.client_id
+        readable = "wmps-acq-" + self.topic_prefix.replace("/", "-")
+        if "-" not in self.topic_prefix:
+            return readable
+        return f"{readable}-{hashlib.sha256(self.topic_prefix.encode()).hexdigest()[:8]}"
 
 
 class UdpInputConfig(_Section):
