@@ -338,25 +338,34 @@ def _liu2013(seconds: float) -> tuple[ServiceConfig, list[CycleFrame]]:
     return config, cycles
 
 
+async def _fed(
+    config: ServiceConfig, solver: StalledSolver, first: list[CycleFrame],
+    then: list[CycleFrame],
+) -> Service:
+    """A service whose solver is handed ``first``, and ``then`` once that batch is being
+    solved (queued behind it); returned once the solver has had the cycles it expects."""
+    service = Service(config)
+    service.solvers[0] = solver
+    feeder = asyncio.create_task(service._feed(0))
+    try:
+        async with asyncio.timeout(10):
+            service._enqueue(first)
+            await solver.first_batch.wait()
+            service._enqueue(then)
+            solver.resume.set()
+            await solver.all_batches.wait()
+    finally:
+        feeder.cancel()
+    return service
+
+
 async def _backlog(
     config: ServiceConfig, cycles: list[CycleFrame], delivered: int
 ) -> tuple[Service, StalledSolver]:
     """A service whose solver is stalled on ``cycles[0]`` while the rest queue up; returned
     once ``delivered`` cycles in all reached the solver."""
-    service = Service(config)
     stalled = StalledSolver(delivered)
-    service.solvers[0] = stalled
-    feeder = asyncio.create_task(service._feed(0))
-    try:
-        async with asyncio.timeout(10):
-            service._enqueue(cycles[:1])
-            await stalled.first_batch.wait()
-            service._enqueue(cycles[1:])  # the backlog, while the first batch is solved
-            stalled.resume.set()
-            await stalled.all_batches.wait()
-    finally:
-        feeder.cancel()
-    return service, stalled
+    return await _fed(config, stalled, cycles[:1], cycles[1:]), stalled
 
 
 async def test_a_backlog_reaches_the_solver_in_bounded_batches_in_order() -> None:
@@ -436,18 +445,8 @@ async def test_cycles_a_solver_could_not_solve_are_counted_as_dropped(
     """A batch that fails as a whole (the solver not broken) vanished from health: cycles
     closed, no pose, no insufficient cycle, no drop; so did a batch's failed cycles."""
     config, cycles = _liu2013(1.0)
-    service = Service(config)
-    solver = _FailingSolver(failed)
-    service.solvers[0] = solver
-    feeder = asyncio.create_task(service._feed(0))
-    try:
-        async with asyncio.timeout(10):
-            service._enqueue(cycles[:4])
-            await solver.first_batch.wait()
-            service._enqueue(cycles[4:5])
-            await solver.all_batches.wait()  # the first batch's outcome is accounted
-    finally:
-        feeder.cancel()
+    # returned with the second batch handed over: the first's outcome is accounted
+    service = await _fed(config, _FailingSolver(failed), cycles[:4], cycles[4:5])
     assert service.queue_drops["solver"] == (4 if failed is None else failed)
     assert service.faults.by_stage["solver-0"] == 1
 
