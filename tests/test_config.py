@@ -633,6 +633,19 @@ def test_an_object_that_can_never_have_a_pose_is_warned_about(
     assert fragment in capsys.readouterr().out
 
 
+def test_a_receiver_on_a_processor_the_processors_table_does_not_list_is_warned_about(
+    tmp_path: Path,
+) -> None:
+    """[[processors]] lists the cell's processors: a receiver on another (a mistyped id)
+    would never be seen, silently; without the table nothing is said."""
+    assert load_config(write_config(tmp_path, base_text())).warnings() == []
+    listed = append("[[processors]]\nid = 2")(base_text())
+    warnings = load_config(write_config(tmp_path, listed)).warnings()
+    assert warnings
+    assert all("processor 1 is not in [[processors]] (listed: [2])" in w for w in warnings)
+    assert warnings[0].startswith("objects[0].receivers[0]: ")
+
+
 def test_more_solver_workers_than_objects_is_warned_about(tmp_path: Path) -> None:
     config = load_config(write_config(tmp_path, base_text() + "\n[solver]\nworkers = 4\n"))
     names = len(config.objects) + len(config.points)

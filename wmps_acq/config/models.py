@@ -375,7 +375,7 @@ class ServiceConfig(SetupConfig):
 
     def warnings(self) -> list[str]:
         """The setup's warnings, and a solver pool larger than there is work to share."""
-        out = super().warnings()
+        out = super().warnings() + self._unlisted_processors()
         if self.solver.workers > self.solver_processes:
             out.append(
                 f"solver.workers = {self.solver.workers}, but "
@@ -383,6 +383,22 @@ class ServiceConfig(SetupConfig):
                 f"{self.solver_processes} worker process(es) will run"
             )
         return out
+
+    def _unlisted_processors(self) -> list[str]:
+        """Receivers on a processor that ``[[processors]]`` (when given) does not list: valid
+        (the table is optional), but where it lists the cell's processors a mistyped id
+        leaves a receiver that is never seen."""
+        if not self.processors:
+            return []
+        listed = {p.id for p in self.processors}
+        used = [(f"objects[{k}].receivers[{j}]", r.processor)
+                for k, o in enumerate(self.objects) for j, r in enumerate(o.receivers)]
+        used += [(f"points[{k}]", p.processor) for k, p in enumerate(self.points)]
+        return [
+            f"{where}: processor {pid} is not in [[processors]] (listed: {sorted(listed)})"
+            for where, pid in used
+            if pid not in listed
+        ]
 
     def tick_hz(self, processor_id: int, announced_hz: float | None = None) -> float:
         """Tick rate of a processor: configured, else announced (HELLO), else 1e8."""
