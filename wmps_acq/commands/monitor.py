@@ -12,8 +12,9 @@ signal processor's clock, which this host does not share. The monitor shows
 the age of the latest pose and the jitter of the arrival intervals instead;
 see `wmps_acq.client.live_view`.
 
-``--once`` prints one screen as soon as a pose has arrived; ``--seconds N``
-stops after N seconds. Either ends with exit status 1 when no pose arrived
+``--once`` prints one screen as soon as a pose has arrived (waiting
+`ONCE_DEFAULT_S` at most, or ``--seconds``); ``--seconds N`` stops after N
+seconds. Either ends with exit status 1 when no pose arrived
 (a quick check that a service is publishing).
 """
 
@@ -53,7 +54,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--window", type=float, default=5.0, help="seconds of history for rate and visibility"
     )
-    parser.add_argument("--once", action="store_true", help="print once a pose has arrived")
+    parser.add_argument(
+        "--once", action="store_true",
+        help="print once a pose has arrived (wait at most 10 s, or --seconds)",
+    )
     parser.add_argument("--seconds", type=float, help="stop after this many seconds")
 
 

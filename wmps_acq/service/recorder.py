@@ -382,7 +382,8 @@ class Recorder:
 
 
 def _status(frames: int, n_bytes: int, seconds: float) -> str:
-    return f"{frames} frames, {human_bytes(n_bytes)}, {seconds:.1f} s"
+    """Progress of a recording: the bytes are the frames' (the file adds 13 a frame)."""
+    return f"{frames} frames ({human_bytes(n_bytes)} of frames), {seconds:.1f} s"
 
 
 async def _first_of(*events: asyncio.Event, timeout_s: float | None) -> None:
