@@ -98,6 +98,8 @@ BAD: list[tuple[str, Edit, str, str]] = [
     ("period jitter neither a number nor auto", append('[solver]\nperiod_jitter_ppm = "ato"'),
      "solver.period_jitter_ppm", 'expected a number >= 0 or "auto", got the string \'ato\''),
     ("unknown nested key", append('[mqtt]\nhots = "x"'), "mqtt.hots", "unknown key"),
+    ("top-level key below a table", append('[mqtt]\ncalibration = "cal.toml"'),
+     "mqtt.calibration", "it is a top-level key: put it above the first [table] header"),
     ("allowed source that is a host name",
      replace('bind = "0.0.0.0:5005"', 'bind = "0.0.0.0:5005"\nallow_sources = ["proc1.local"]'),
      "inputs[0].allow_sources[0]", "got 'proc1.local' (host names are not resolved)"),

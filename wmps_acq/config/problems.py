@@ -19,6 +19,10 @@ Loc = tuple[int | str, ...]
 Problem = tuple[str, str]
 
 #: pydantic's wording replaced where an operator would not know what it means.
+_MISPLACED = (
+    "unknown key here; it is a top-level key: put it above the first [table] header "
+    "(TOML puts every key after a header into that table)"
+)
 _MESSAGES = {
     "extra_forbidden": "unknown key (a typo? every key is listed in docs/configuration.md)",
     "missing": "required key missing",
@@ -43,12 +47,16 @@ def clean_loc(loc: Sequence[int | str]) -> Loc:
     return tuple(parts)
 
 
-def located_messages(exc: ValidationError) -> list[tuple[Loc, str]]:
+def located_messages(
+    exc: ValidationError, top_level: frozenset[str] = frozenset()
+) -> list[tuple[Loc, str]]:
     """(location, message) of every error, without consequential noise.
 
     A list that is "too short after validation" only because its entries
     failed is not a problem of its own: that error is dropped when an error
-    inside the list explains it.
+    inside the list explains it. An unknown key of a table that is one of the
+    ``top_level`` keys was written below a ``[table]`` header, where TOML puts it
+    into that table: the message says so (a typo it is not).
     """
     errors = [(clean_loc(e["loc"]), e) for e in exc.errors()]
     out = []
@@ -58,6 +66,9 @@ def located_messages(exc: ValidationError) -> list[tuple[Loc, str]]:
             continue
         if e["type"] == "union_tag_invalid":  # the key whose value is wrong: ``kind``
             loc = (*loc, str(e.get("ctx", {}).get("discriminator", "")).strip("'"))
+        if e["type"] == "extra_forbidden" and len(loc) > 1 and loc[-1] in top_level:
+            out.append((loc, _MISPLACED))
+            continue
         out.append((loc, _message(e)))
     return out
 
