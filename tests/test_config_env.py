@@ -59,8 +59,8 @@ def test_a_table_can_be_set_whole_as_json(
 @pytest.mark.parametrize(
     ("name", "value", "key", "fragment"),
     [
-        ("WMPS_MQTT__PORT", "abc", "mqtt.port", "valid integer"),
-        ("WMPS_MQTT__QOS", "2", "mqtt.qos", "less than or equal to 1"),
+        ("WMPS_MQTT__PORT", "abc", "mqtt.port", "expected an integer, got 'abc'"),
+        ("WMPS_MQTT__QOS", "2", "mqtt.qos", "expected a number <= 1, got '2'"),
         ("WMPS_MQTT__HOTS", "x", "mqtt.hots", "unknown key"),
         ("WMPS_COLOUR", "blue", "colour", "unknown key"),
         ("WMPS_INPUTS", '[{"kind": "udp", ', "inputs", "not valid JSON"),

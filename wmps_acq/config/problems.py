@@ -73,8 +73,29 @@ def located_messages(
     return out
 
 
+#: pydantic's bound errors: the bound's name in the error context, and how it reads.
+_BOUNDS = {
+    "greater_than": ("gt", ">"),
+    "greater_than_equal": ("ge", ">="),
+    "less_than": ("lt", "<"),
+    "less_than_equal": ("le", "<="),
+}
+
+
 def _message(error: ErrorDetails) -> str:
+    """The problem in the words of the configuration's other messages (``expected ..., got
+    ...``), pydantic's own text where none is written."""
     ctx = error.get("ctx", {})
+    given = error.get("input")
+    if error["type"] in _BOUNDS:
+        bound, relation = _BOUNDS[error["type"]]
+        return f"expected a number {relation} {ctx.get(bound)}, got {given!r}"
+    if error["type"] == "finite_number":
+        return f"expected a finite number, got {given!r}"
+    if error["type"] == "int_parsing":
+        return f"expected an integer, got {given!r}"
+    if error["type"] == "string_pattern_mismatch":
+        return f"expected text matching {ctx.get('pattern')}, got {given!r}"
     if error["type"] == "union_tag_not_found":
         return f"required key {ctx.get('discriminator', '')} missing (it selects the kind of table)"
     if error["type"] == "union_tag_invalid":
