@@ -332,7 +332,10 @@ class PublisherStats(_Payload):
 
 
 class HealthPayload(_Payload):
-    """``{prefix}/health``: the service's counters since start (monotonic).
+    """``{prefix}/health``: the service's counters since start. They only grow, but for
+    ``lost_frames`` and ``mqtt.dropped`` (what is missing now: a frame that arrives late,
+    or a message the broker acknowledges after it was given up, takes its count back)
+    and the gauges (``mqtt.outbox_depth``, ``engine.solver_backlog``).
 
     Per-key dictionaries are keyed by transmitter id / object name / queue name.
     ``inputs`` and ``processors`` hold free-form per-input and per-processor
