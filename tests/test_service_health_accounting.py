@@ -20,7 +20,8 @@ from simulator.emulator import Emulator
 from simulator.scenario import Scenario
 from tests.service_harness import SCENARIOS, service_config
 from wmps_acq.assembler import AssemblerStats, CycleFrame
-from wmps_acq.payloads import HealthPayload
+from wmps_acq.engine.pose_engine import EngineStats
+from wmps_acq.payloads import HealthPayload, PublisherStats
 from wmps_acq.protocol import Hello, Sweep, encode_message
 from wmps_acq.protocol.decode import decode_frame
 from wmps_acq.service.health import compose_health
@@ -183,3 +184,23 @@ async def test_each_fault_on_the_wire_is_counted_once_and_the_sums_balance() -> 
     assert a.cycles_complete + a.cycles_deadline == len(cycles)
     posed = health.poses_per_object.get("target", 0)
     assert posed + health.insufficient_cycles_per_object.get("target", 0) == len(cycles)
+
+
+async def test_queue_drops_holds_every_bounded_queue() -> None:
+    """An input whose queue overflowed and an outbox that dropped: both in `queue_drops`
+    beside the solver queue's (it held the solver queue's alone: the contract's one place
+    for queue drops said nothing of the others)."""
+    async with VirtualTransport("full", queue_limit=3) as transport:
+        for sent in _clean()[:5]:
+            transport.inject(sent.data, PEER)
+        await transport.close()
+        assert sum([len(a.frames) async for a in transport]) > 0
+    publisher = PublisherStats(
+        connected=False, published=10, dropped=4, reconnects=0, publish_errors=1, outbox_depth=6
+    )
+    health = compose_health(
+        run_id="run-under-test", uptime_s=1.0, transports=[transport],
+        assembler=AssemblerStats(), engine=EngineStats(), publisher=publisher,
+        queue_drops={"solver": 1}, stage_errors={},
+    )  # fmt: skip
+    assert health.queue_drops == {"solver": 1, "mqtt": 4, "input virtual:full": 2}

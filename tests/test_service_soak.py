@@ -180,7 +180,8 @@ async def test_a_faulty_half_minute_loses_nothing_and_keeps_memory_flat(
     assert a.late > 0
     assert a.unlocked_discards > 0
     assert a.processor_restarts == 1  # processor 3's watchdog reset at 20 s
-    assert health.queue_drops == {"solver": 0}
+    assert set(health.queue_drops.values()) == {0}
+    assert {"solver", "mqtt"} < health.queue_drops.keys()
     assert health.mqtt is not None
     assert health.mqtt.dropped == 0
     # every published pose and point arrived once, in order, without a gap

@@ -56,13 +56,22 @@ def compose_health(
 
     ``solver``: the live service's solver pool (workers, restarts, backlog), reported
     with the engine counters.
+
+    ``queue_drops`` holds every bounded queue's drops, so that one place shows what the
+    service let go: the caller's (the solver queue), the MQTT outbox's (``mqtt``, as
+    ``mqtt.dropped``) and each input's (``input NAME``, as in ``inputs``).
     """
+    drops = dict(queue_drops)
+    if publisher is not None:
+        drops["mqtt"] = publisher.dropped
     inputs: dict[str, dict[str, Any]] = {}
     processors: dict[str, dict[str, Any]] = {}
     crc_errors = lost = frames = 0
     for transport in transports:
         stats = transport.stats()
         inputs[transport.name] = _jsonable(stats)
+        if isinstance(stats.get("queue_drops"), int):
+            drops[f"input {transport.name}"] = stats["queue_drops"]
         frames += transport.frames
         crc_errors += sum(s.crc_errors for s in transport.inputs.values())
         for pid, proc in transport.accounting.processors.items():
@@ -86,7 +95,7 @@ def compose_health(
         sweeps_per_transmitter=dict(assembler.tx_sweeps),
         poses_per_object=dict(engine.solved),
         insufficient_cycles_per_object=dict(engine.insufficient),
-        queue_drops=dict(queue_drops),
+        queue_drops=drops,
         mqtt=publisher,
         inputs=inputs,
         processors=processors,
