@@ -26,7 +26,7 @@ from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PointSolution, PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
-from wmps_acq.solvers.locate import locate_point
+from wmps_acq.solvers.locate import angle_sensitivity, locate_point
 from wmps_acq.solvers.model import lever, rms_radius, sigma_mm
 from wmps_acq.solvers.reference import dense_covariance
 
@@ -240,28 +240,32 @@ def test_a_located_point_is_the_generalised_least_squares_intersection() -> None
 
 
 def test_a_located_points_sensitivity_is_its_response_to_a_scan_angle_error() -> None:
-    """``PointSolution.sensitivity`` is d position / d theta of each plane used (against
+    """`angle_sensitivity` is d position / d theta of each plane used (against
     the point located again from planes with one scan angle moved by 1e-7 rad, weighed
     alike), and with the shared revolution noise it gives back the point's covariance."""
     vis = PATTERNS["all_by_both"]
     own = np.flatnonzero([r == 0 for r, _, _ in vis])
     noise = _correlated_planes(np.random.default_rng(32), SHARED_E)  # its weighing
 
-    def located(moved: FloatArray) -> PointSolution:
+    def planes_of(moved: FloatArray) -> PlaneSet:
         planes = exact_planes(SETUP.array, POINTS, vis, theta_noise_rad=moved)
-        planes = dataclasses.replace(planes, sigma_theta_rad=noise.sigma_theta_rad,
-                                     jitter=noise.jitter)
-        sol = locate_point(planes.select(own))
+        return dataclasses.replace(
+            planes, sigma_theta_rad=noise.sigma_theta_rad, jitter=noise.jitter
+        ).select(own)
+
+    def located(moved: FloatArray) -> PointSolution:
+        sol = locate_point(planes_of(moved))
         assert isinstance(sol, PointSolution)
         return sol
 
     sol = located(np.zeros(len(vis)))
     np.testing.assert_array_equal(sol.plane_rows, np.arange(len(own)))
+    sensitivity = angle_sensitivity(planes_of(np.zeros(len(vis))), sol)
     assert noise.jitter is not None
     jitter = noise.jitter.select(own)
-    shared = (sol.sensitivity * jitter.shared_rad) @ jitter.membership
+    shared = (sensitivity * jitter.shared_rad) @ jitter.membership
     np.testing.assert_allclose(
-        (sol.sensitivity * jitter.plain_rad**2) @ sol.sensitivity.T + shared @ shared.T,
+        (sensitivity * jitter.plain_rad**2) @ sensitivity.T + shared @ shared.T,
         sol.covariance_mm2, rtol=1e-6,
     )
     step = 1e-7
@@ -269,4 +273,4 @@ def test_a_located_points_sensitivity_is_its_response_to_a_scan_angle_error() ->
         moved = np.zeros(len(vis))
         moved[row] = step
         np.testing.assert_allclose((located(moved).position_mm - sol.position_mm) / step,
-                                   sol.sensitivity[:, k], rtol=1e-4, atol=1e-3)
+                                   sensitivity[:, k], rtol=1e-4, atol=1e-3)

@@ -16,7 +16,7 @@ from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import angle_error_covariance
 from wmps_acq.solvers.common import collinear_reason, pose_on_rows
 from wmps_acq.solvers.horn import horn, horn_covariance
-from wmps_acq.solvers.locate import locate_receivers
+from wmps_acq.solvers.locate import angle_sensitivity, locate_receivers
 from wmps_acq.solvers.model import MAX_CONDITION
 from wmps_acq.solvers.result import Insufficient, PointSolution, PoseSolution
 
@@ -51,5 +51,5 @@ def _joint_covariance(sols: list[PointSolution], planes: PlaneSet) -> FloatArray
     their points are correlated (without shared noise the off-diagonal blocks are 0)."""
     G = np.zeros((3 * len(sols), len(planes)))
     for i, s in enumerate(sols):
-        G[3 * i: 3 * i + 3, s.plane_rows] = s.sensitivity
+        G[3 * i: 3 * i + 3, s.plane_rows] = angle_sensitivity(planes.select(s.plane_rows), s)
     return angle_error_covariance(G, planes.sigma_theta_rad, planes.jitter)

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
-from wmps_acq.revolution_noise import row_noise
+from wmps_acq.revolution_noise import RowWeights, row_noise
 from wmps_acq.solvers.model import (
     MAX_CONDITION,
     VARIANCE_ALLOWANCE,
@@ -93,7 +93,6 @@ def locate_point(
         rms_residual_mm=fit.rms_mm,
         t_s=float(np.mean(fit.planes.time_s)),
         plane_rows=fit.rows,
-        sensitivity=fit.sensitivity,
     )
 
 
@@ -103,7 +102,6 @@ class _PointFit:
     rows: IntArray
     x: FloatArray
     covariance: FloatArray
-    sensitivity: FloatArray
     chi2: float
     dof: int
     rms_mm: float
@@ -139,12 +137,10 @@ def _fit(planes: PlaneSet, rows: IntArray, max_condition: float) -> _PointFit | 
     A, b = planes.normals, -planes.offsets
     x = _lstsq(A, b)
     for _ in range(_REWEIGHT_PASSES):
-        q = x[None, :].repeat(n, 0)
-        s = sigma_mm(planes, q)
-        if not np.all(s > 0.0):
+        weighed = _weighing(planes, x)
+        if weighed is None:
             return Insufficient(METHOD, "a plane's transmitter lies on the point (zero lever)")
-        levers = lever(planes, q)
-        weights = row_noise(planes.jitter, levers, s)
+        weights, _ = weighed
         Aw, bw = weights.jacobian(A), weights.residuals(b)
         x = _lstsq(Aw, bw)
     sv = np.linalg.svd(Aw, compute_uv=False)
@@ -156,18 +152,44 @@ def _fit(planes: PlaneSet, rows: IntArray, max_condition: float) -> _PointFit | 
         )
     r = A @ x - b
     rw = Aw @ x - bw
-    covariance = np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64)
     return _PointFit(
         planes=planes,
         rows=rows,
         x=x,
-        covariance=covariance,
-        # x = (Aw^T Aw)^-1 Aw^T W S b, and a scan-angle error moves b by -lever
-        sensitivity=-(covariance @ Aw.T) @ weights.jacobian(np.diag(levers)),
+        covariance=np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64),
         chi2=float(rw @ rw),
         dof=n - 3,
         rms_mm=float(np.sqrt(np.mean(r**2))),
     )
+
+
+def _weighing(planes: PlaneSet, x: FloatArray) -> tuple[RowWeights, FloatArray] | None:
+    """The rows' weighing at the point ``x`` and their levers there; None where a plane's
+    transmitter lies on the point (zero lever)."""
+    q = x[None, :].repeat(len(planes), 0)
+    s = sigma_mm(planes, q)
+    if not np.all(s > 0.0):
+        return None
+    levers = lever(planes, q)
+    return row_noise(planes.jitter, levers, s), levers
+
+
+def angle_sensitivity(planes: PlaneSet, point: PointSolution) -> FloatArray:
+    """``d position_mm / d theta`` (3, n) of a located point to the scan angle of each of
+    the ``planes`` it used (``planes.select(point.plane_rows)`` of its receiver's), mm/rad.
+
+    It carries the errors that several points share (one revolution's) into their joint
+    covariance (the conventional method); computed where that is wanted, not for every
+    located point. ``x = (Aw^T Aw)^-1 Aw^T W S b``, and a scan-angle error moves ``b``
+    by ``-lever``.
+    """
+    weighed = _weighing(planes, point.position_mm)
+    if weighed is None:  # not a point `locate_point` returned
+        raise ValueError("a plane's transmitter lies on the point (zero lever)")
+    weights, levers = weighed
+    Aw = weights.jacobian(planes.normals)
+    out: FloatArray = -(point.covariance_mm2 @ Aw.T) @ weights.jacobian(np.diag(levers))
+    return out
 
 
 def locate_receivers(

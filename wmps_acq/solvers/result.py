@@ -35,10 +35,8 @@ class Insufficient:
 class PointSolution:
     """One receiver located from its planes (the wMPS location principle), global mm.
 
-    ``plane_rows`` index the input PlaneSet (the rows used); ``sensitivity`` (3,
-    n_planes) is ``d position_mm / d theta`` of each of them (mm/rad), which carries
-    the scan-angle errors that several points share (one revolution's) into the
-    joint covariance of points located from one cycle (the conventional method).
+    ``plane_rows`` index the input PlaneSet (the rows used; `locate.angle_sensitivity`
+    gives the point's response to their scan angles).
     """
 
     position_mm: FloatArray  # (3,)
@@ -48,7 +46,6 @@ class PointSolution:
     rms_residual_mm: float
     t_s: float
     plane_rows: IntArray
-    sensitivity: FloatArray  # (3, n_planes)
 
 
 @dataclass(frozen=True)
