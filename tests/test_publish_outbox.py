@@ -9,6 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from wmps_acq.publish import Backoff, Outbox, OutgoingMessage
+from wmps_acq.publish.backoff import STABLE_CONNECTION_S, after_loss
 
 
 def msg(i: int, topic: str = "p/objects/a/pose") -> OutgoingMessage:
@@ -195,3 +196,22 @@ def test_backoff_stays_finite_after_very_many_failures() -> None:
 def test_backoff_rejects_inverted_bounds() -> None:
     with pytest.raises(ValueError, match="min_s <= max_s"):
         Backoff(2.0, 1.0)
+
+
+def test_only_a_connection_that_held_ends_an_outage() -> None:
+    """A refused attempt starts an outage; a connection dropped within
+    `STABLE_CONNECTION_S` of being made is the same outage, told once; one that held
+    ends it and starts the backoff over."""
+    backoff = Backoff(0.5, 4.0, uniform=lambda _lo, hi: hi)
+    outage, news = after_loss(None, None, 100.0, backoff)
+    assert (outage.since, news) == (100.0, "lost")
+    assert backoff.next_delay() == 0.5
+    assert after_loss(outage, 101.0, 102.0, backoff) == (outage, "dropped")
+    assert after_loss(outage, 103.0, 104.0, backoff) == (outage, None)  # told once
+    assert after_loss(outage, None, 105.0, backoff) == (outage, None)
+    assert backoff.next_delay() == 1.0  # still growing
+    held = 110.0
+    later, news = after_loss(outage, held, held + STABLE_CONNECTION_S, backoff)
+    assert later is not outage
+    assert news == "lost"
+    assert backoff.next_delay() == 0.5  # started over

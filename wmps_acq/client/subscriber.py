@@ -60,10 +60,9 @@ from wmps_acq.payloads import (
     PosePayload,
     StatusPayload,
 )
-from wmps_acq.publish.backoff import Backoff, Outage
+from wmps_acq.publish.backoff import Backoff, Outage, after_loss
 from wmps_acq.publish.connection import NO_DELAY
 from wmps_acq.publish.link import LinkStatus
-from wmps_acq.publish.mqtt import STABLE_CONNECTION_S
 
 log = logging.getLogger(__name__)
 
@@ -351,14 +350,8 @@ class WmpsClient:
     def _lost(
         self, outage: Outage | None, up_since: float | None, group: BaseExceptionGroup[Exception]
     ) -> Outage:
-        """Count and log a lost or refused connection; returns the outage it belongs to.
-
-        Only a connection that held `STABLE_CONNECTION_S` ends an outage (the
-        backoff starts over, the next loss is logged as new): one dropped sooner
-        (another consumer took our client id over, a broker limit) is part of the
-        same outage, retried with a growing backoff and logged once, where
-        starting over at every accepted connection flapped at reconnect_min_s.
-        """
+        """Count and log a lost or refused connection; returns the outage it belongs to
+        (`publish.backoff.after_loss`: the publisher's rule)."""
         self._set_connected(False)
         self.stats.connection_errors += 1
         _, unexpected = group.split(aiomqtt.MqttError)
@@ -366,20 +359,16 @@ class WmpsClient:
             # Anything but MqttError is a bug that must not end the subscription either.
             log.error("MQTT subscriber failed unexpectedly", exc_info=unexpected)
         now = time.monotonic()
-        if up_since is not None and now - up_since >= STABLE_CONNECTION_S:
-            outage = None
-            self._backoff.reset()
+        outage, news = after_loss(outage, up_since, now, self._backoff)
         reasons = "; ".join(str(e) for e in exception_leaves(group))
-        if outage is None:
+        if news == "lost":
             log.warning(
                 "MQTT connection to %s:%d lost or refused (%s); retrying",
                 self.host,
                 self.port,
                 reasons,
             )
-            return Outage(now)
-        if up_since is not None and not outage.drop_logged:
-            outage.drop_logged = True
+        elif news == "dropped" and up_since is not None:
             log.warning(
                 "MQTT connection to %s:%d dropped %.1f s after it was made (%s): another "
                 "consumer with client_id %r, or a broker limit? Retrying with backoff up to "

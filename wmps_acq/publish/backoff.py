@@ -12,6 +12,7 @@ from __future__ import annotations
 import random
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Literal
 
 
 @dataclass(slots=True)
@@ -57,3 +58,33 @@ class Backoff:
     def reset(self) -> None:
         """A connection succeeded: the next failure waits min_s (jittered) again."""
         self.failures = 0
+
+
+#: A connection that held this long ends an outage (the backoff starts over); one dropped
+#: sooner (another client took the client id over, a broker limit) belongs to the outage.
+STABLE_CONNECTION_S = 5.0
+
+#: What a lost connection is worth logging: the start of an outage, the outage's first
+#: connection that dropped soon after it was made, or nothing new.
+LossNews = Literal["lost", "dropped", None]
+
+
+def after_loss(
+    outage: Outage | None, up_since: float | None, now: float, backoff: Backoff
+) -> tuple[Outage, LossNews]:
+    """The outage a lost (or refused) connection belongs to, and what of it to log.
+
+    ``up_since``: when the lost connection was made (None: none was made). Only one
+    that held `STABLE_CONNECTION_S` ends the outage and restarts the backoff: starting
+    over at every accepted connection flapped at the shortest delay when the broker
+    kept dropping it, logging each time.
+    """
+    if up_since is not None and now - up_since >= STABLE_CONNECTION_S:
+        outage = None
+        backoff.reset()
+    if outage is None:
+        return Outage(now), "lost"
+    if up_since is not None and not outage.drop_logged:
+        outage.drop_logged = True
+        return outage, "dropped"
+    return outage, None

@@ -60,7 +60,7 @@ from wmps_acq.payloads import (
     PublisherStats,
     StatusPayload,
 )
-from wmps_acq.publish.backoff import Backoff, Outage
+from wmps_acq.publish.backoff import Backoff, Outage, after_loss
 from wmps_acq.publish.connection import make_client, tls_context
 from wmps_acq.publish.link import LinkStatus
 from wmps_acq.publish.outbox import Outbox, OutboxEntry, OutgoingMessage
@@ -75,12 +75,6 @@ DEFAULT_WINDOW = 32
 
 #: QoS of the retained status messages: the last will and online/offline must arrive.
 STATUS_QOS = 1
-#: A connection that lasted this long ends an outage: the reconnect backoff starts over
-#: and the next loss is logged as a new one. One dropped sooner (a broker that accepts and
-#: then closes: another client took over our client id, a packet over its size limit) is
-#: part of the same outage, retried with a growing backoff and logged once.
-STABLE_CONNECTION_S = 5.0
-
 #: Time allowed to `stop()` for flushing the outbox and publishing offline (s).
 DEFAULT_STOP_TIMEOUT_S = 5.0
 
@@ -287,12 +281,9 @@ class MqttPublisher:
                 if unexpected is not None:
                     log.error("MQTT publisher failed unexpectedly", exc_info=unexpected)
                 now = time.monotonic()
-                if up_since is not None and now - up_since >= STABLE_CONNECTION_S:
-                    outage = None  # that connection held: this is a new outage
-                    self._backoff.reset()
+                outage, news = after_loss(outage, up_since, now, self._backoff)
                 reasons = "; ".join(str(e) for e in exception_leaves(group))
-                if outage is None:
-                    outage = Outage(now)
+                if news == "lost":
                     log.warning(
                         "MQTT connection to %s:%d lost or refused (%s); %d message(s) "
                         "requeued, retrying with backoff up to %.1f s",
@@ -302,8 +293,7 @@ class MqttPublisher:
                         requeued,
                         self.config.reconnect_max_s,
                     )
-                elif up_since is not None and not outage.drop_logged:
-                    outage.drop_logged = True
+                elif news == "dropped" and up_since is not None:
                     log.warning(
                         "MQTT connection to %s:%d dropped %.1f s after it was made (%s): "
                         "another client with client_id %r, or a broker limit? Retrying with "
