@@ -48,14 +48,22 @@ class ReplayTransport(Transport):
         self.speed = speed
         self.header: dict[str, Any] = {}
         self.truncated = False
-        #: What was skipped as damaged, or why the replay ended early; None: neither.
-        self.error: str | None = None
+        #: Why the file could not be read on (the replay ended there), None if it could.
+        self._read_error: str | None = None
         self._reader: RecordingReader | None = None
         self._records: Iterator[RecordedFrame] | None = None
         self._block: list[RecordedFrame] = []
         self._next = 0
         self._origin: tuple[float, float] | None = None  # (recorded time, wall time) at start
         self._since_yield = 0
+
+    @property
+    def error(self) -> str | None:
+        """Why the replay ended early (a read error), else what the reader skipped as
+        damaged; None: neither."""
+        if self._read_error is not None:
+            return self._read_error
+        return None if self._reader is None else self._reader.damage
 
     @property
     def _paced(self) -> bool:
@@ -66,6 +74,7 @@ class ReplayTransport(Transport):
         self.header = self._reader.header
         self._records = iter(self._reader)
         self._block, self._next, self._origin = [], 0, None
+        self._read_error = None
         self.state = LinkState.OPEN
 
     async def _close(self) -> None:
@@ -80,10 +89,8 @@ class ReplayTransport(Transport):
             self._block, error = await asyncio.to_thread(_take, records, READ_BLOCK)
             self._next = 0
             if error is not None:  # the file cannot be read on: the replay ends there
-                self.error = f"{error}; the replay ends there"  # (the next read ends it)
-                log.error("%s: %s", self.name, self.error)
-            elif self._reader is not None and self._reader.damage is not None:
-                self.error = self._reader.damage
+                self._read_error = f"{error}; the replay ends there"  # (the next read ends it)
+                log.error("%s: %s", self.name, self._read_error)
             if not self._block:
                 self._exhausted()
                 return None

@@ -4,12 +4,14 @@ from __future__ import annotations
 
 import asyncio
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
 from drivers.base import Arrival, create_transport
-from drivers.recording import RecordingWriter
+from drivers.recording import RecordedFrame, RecordingReader, RecordingWriter
 from drivers.replay import ReplayTransport
 from drivers.virtual import VirtualTransport
 from wmps_acq.errors import ConfigError, RecordingError
@@ -97,6 +99,33 @@ async def test_damage_inside_the_file_is_skipped_and_said(tmp_path: Path) -> Non
     assert replay.error is not None
     assert f"at byte {third}" in replay.stats()["error"]
     assert not replay.truncated
+
+
+async def test_a_read_error_after_damage_is_what_the_replay_says(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Damage skipped, then the file cannot be read on: the replay ends there and says
+    that (the damage summary, taken again after every block, overwrote it)."""
+    path = tmp_path / "s.wmpsrec"
+    recorded = write_session(path)
+    raw = path.read_bytes()
+    third = raw.index(recorded[2][2][0]) - 13
+    path.write_bytes(raw[:third] + bytes(13) + raw[third + 13 :])
+    records = RecordingReader._records
+
+    def failing(reader: RecordingReader, file: Any) -> Iterator[RecordedFrame]:
+        for k, record in enumerate(records(reader, file)):
+            if k == 3:
+                raise RecordingError("cannot read: Input/output error")
+            yield record
+
+    monkeypatch.setattr(RecordingReader, "_records", failing)
+    monkeypatch.setattr("drivers.replay.READ_BLOCK", 2)  # the error inside a block, one after
+    replay = ReplayTransport(path, speed=0)
+    async with replay:
+        got = await drain(replay)
+    assert 0 < len(got) < len(recorded) - 1  # what was read before the error
+    assert replay.error == "cannot read: Input/output error; the replay ends there"
 
 
 async def test_bad_file_and_bad_speed(tmp_path: Path) -> None:
