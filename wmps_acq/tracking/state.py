@@ -48,6 +48,8 @@ from wmps_acq.tracking._motion_kernel import (
 #: Slices of the error state: the pose (rotation, position), then every derivative.
 THETA, X = slice(0, 3), slice(3, 6)
 POSE = slice(0, 6)
+#: ... and its first derivative: angular rate and velocity (`MotionState.deriv[0]`).
+RATE = slice(6, 12)
 #: Cyclic column permutations of a 3-vector: (a x b)_i = a_{i+1} b_{i+2} - a_{i+2} b_{i+1}.
 _NEXT, _PREV = np.array([1, 2, 0]), np.array([2, 0, 1])
 #: Default number of derivative levels: rate, acceleration, jerk.

@@ -63,6 +63,7 @@ from wmps_acq.solvers.seeds import seed_poses
 from wmps_acq.tracking.state import (
     ORDER,
     POSE,
+    RATE,
     MotionState,
     cross,
     motion_slice,
@@ -244,7 +245,7 @@ class Tracker:
             keep = innovation_chi2(lin, pred.cov) <= chi2_gate(1, s.gate_alpha)
             n = int(np.count_nonzero(keep))
             if (
-                len(planes) - n <= max(1.0, s.manoeuvre_gated * len(planes))
+                not self._beyond_reflections(len(planes) - n, len(planes))
                 and n
                 and innovation_nis(lin, pred, keep) <= chi2_gate(n, s.manoeuvre_alpha)
             ):
@@ -311,19 +312,22 @@ class Tracker:
         static = static_solve(planes, None)
         if isinstance(static, PoseSolution):
             seed: tuple[FloatArray, FloatArray] | None = (static.R_obj2glob, static.T_obj2glob_mm)
-            discarded = static.outliers.size
-            refused = f"the static fit discarded {discarded} of {len(planes)} crossings"
         else:
-            seed, discarded, refused = self._moving_seed(planes), 0, static.reason
+            seed = self._moving_seed(planes)
         est = None if seed is None else self._fit_motion(planes, *seed)
         if isinstance(static, PoseSolution) and not (
-            discarded > self.settings.manoeuvre_gated * len(planes)
+            self._beyond_reflections(static.outliers.size, len(planes))
             or (est is not None and self._moving(est))
         ):
             return self._start_still(planes, rows, static, est)
         if est is None:
             if seed is None:  # the static solver refused and no motion fit was possible
                 return TrackResult(static)
+            refused = (
+                f"the static fit discarded {static.outliers.size} of {len(planes)} crossings"
+                if isinstance(static, PoseSolution)
+                else static.reason
+            )
             reason = "the motion fit is inconsistent with the noise model (outliers?)"
             return TrackResult(Insufficient(METHOD_CYCLE, f"{refused}; {reason}"))
         self.state = est.state
@@ -368,15 +372,20 @@ class Tracker:
             return None
         return est
 
+    def _beyond_reflections(self, rejected: int, n: int) -> bool:
+        """More of a cycle's ``n`` crossings rejected than reflections explain
+        (``manoeuvre_gated``, at least one): the gate's and a start's one rule."""
+        return rejected > max(1.0, self.settings.manoeuvre_gated * n)
+
     def _moving(self, est: Estimate) -> bool:
         """Whether a fit's angular rate and velocity differ from zero beyond their
         covariance (chi-square, 6 dof, the stillness test's false alarm)."""
         rate = est.state.deriv[0]
         try:
-            chi2 = float(rate @ np.linalg.solve(est.state.cov[6:12, 6:12], rate))
+            chi2 = float(rate @ np.linalg.solve(est.state.cov[RATE, RATE], rate))
         except np.linalg.LinAlgError:
             return False
-        return chi2 > chi2_gate(6, self.settings.still_alpha)
+        return chi2 > self._still.gate
 
     def _moving_seed(self, planes: PlaneSet) -> tuple[FloatArray, FloatArray] | None:
         """Best static fit from the static solver's seeds, chi2 unchecked (blurred by motion).
