@@ -448,7 +448,7 @@ async def test_cycles_a_solver_could_not_solve_are_counted_as_dropped(
     # returned with the second batch handed over: the first's outcome is accounted
     service = await _fed(config, _FailingSolver(failed), cycles[:4], cycles[4:5])
     assert service.queue_drops["solver"] == (4 if failed is None else failed)
-    assert service.faults.by_stage["solver-0"] == 1
+    assert service.faults.by_stage["solver-0" if failed is None else "solver-0 cycle"] == 1
 
 
 async def test_a_stopped_worker_never_blocks_the_event_loop() -> None:

@@ -215,21 +215,18 @@ class Service:
                 queued.clear()
             try:
                 solved = await solver.solve(batch)
-            except SolverError as exc:  # counted and logged; the next batch is solved as usual
+            except Exception as exc:  # counted and logged; the next batch is solved as usual
                 self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
-                if isinstance(solver, ProcessSolver) and solver.broken:
+                if isinstance(solver, ProcessSolver) and solver.broken:  # died or hung
                     await self._replace(solver, stage, len(batch))
-                else:
+                else:  # the batch is lost (and counted), not the solver
                     self.queue_drops["solver"] += len(batch)
-                continue
-            except Exception as exc:  # a bug: the batch is lost (and counted), not the service
-                self.queue_drops["solver"] += len(batch)
-                self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
                 continue
             if solved.failed:  # lost (and counted), the batch's other cycles published
                 self.queue_drops["solver"] += solved.failed
                 what = f"solving {solved.failed} of a batch's {len(batch)} cycles failed"
-                self.faults.record(stage, what, SolverError(solved.failure))
+                # a key of its own: a cycle's bug is not told apart from a worker's death else
+                self.faults.record(f"{stage} cycle", what, SolverError(solved.failure))
             try:
                 for message in solved.messages:
                     self.publisher.publish_encoded(message.kind, message.name, message.payload)
