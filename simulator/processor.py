@@ -26,12 +26,10 @@ import numpy as np
 from numpy.typing import NDArray
 
 from simulator.observe import Observations
-from simulator.scenario import ProcessorSpec
+from simulator.scenario import U32_TICKS, ProcessorSpec
 from simulator.scene import FloatArray, IntArray
 from wmps_acq.protocol import Heartbeat, Hello, Sweep, SweepFlags, encode_frame, encode_message
 from wmps_acq.protocol.messages import HeartbeatStatus
-
-U32 = 2**32
 
 
 class Clock:
@@ -141,7 +139,8 @@ class ProcessorEmu:
         if self._reports_unlocked(t):
             status |= HeartbeatStatus.CLOCK_UNLOCKED
         self.overflow = False
-        msg = Heartbeat(self.id, int(self.ticks(np.array([t]))[0]), int(status), self.dropped % U32)
+        ticks = int(self.ticks(np.array([t]))[0])
+        msg = Heartbeat(self.id, ticks, int(status), self.dropped % U32_TICKS)
         return [encode_message(msg, self._next_seq())]
 
     def sweeps(
@@ -163,12 +162,12 @@ class ProcessorEmu:
         first = self.first_rev.setdefault(tx_id, rev)
         t_sync, t_prev = (int(v) for v in self.ticks(np.array([t_strobe, t_prev_strobe])))
         period = 0 if rev == first else t_sync - t_prev
-        counter = (self.spec.revolution_start + rev - first) % U32
+        counter = (self.spec.revolution_start + rev - first) % U32_TICKS
         t_meas = np.nan_to_num(obs.t_meas[pairs])
         if self._unlocked(t_strobe):  # an unlocked clock: timestamps off by microseconds
             t_meas = t_meas + self.rng.normal(0.0, self.spec.unlocked_sigma_ns * 1e-9, t_meas.shape)
         dt = self.ticks(t_meas) - t_sync
-        limit = period if period > 0 else U32
+        limit = period if period > 0 else U32_TICKS
         valid = obs.seen[pairs] & (dt >= 0) & (dt < limit)
         dt = np.where(valid, dt, 0)
         flags = valid[:, 0] * SweepFlags.DT1_VALID + valid[:, 1] * SweepFlags.DT2_VALID

@@ -96,7 +96,6 @@ cdef class FrameAssembler:
     """
 
     cdef object _cfg, _stats, _sync
-    cdef bint _filter_tx
     cdef unsigned char _known_tx[256]  # 1 where a transmitter id is configured
     cdef double _next_due
     cdef dict _procs, _routes
@@ -119,9 +118,9 @@ cdef class FrameAssembler:
             ref = receivers[0][0]
             pairs += [(p, ref) for p, _ in receivers if p != ref]
         self._sync = ClockSync(pairs)
-        self._filter_tx = config.transmitters is not None
+        known = config.transmitters
         for tx in range(256):
-            self._known_tx[tx] = not self._filter_tx or tx in config.transmitters
+            self._known_tx[tx] = known is None or tx in known
         self._sweeps_in = 0
         #: No object has a deadline before this host time (may be early, never late).
         self._next_due = math.inf

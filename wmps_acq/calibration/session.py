@@ -417,9 +417,7 @@ def build_problem(
         parts.append((ctl_avg, 2 * n_windows + ctl_avg.receiver, np.ones(len(ctl_avg.theta), bool)))
     rows = []
     for avg, pts, keep in parts:
-        jitter = np.sqrt(2.0) * options.period_jitter * avg.theta
-        single = np.hypot(options.sigma_single_rad, jitter)
-        quiet = avg.scatter_rad <= MAX_SCATTER_FACTOR * single
+        quiet = avg.scatter_rad <= MAX_SCATTER_FACTOR * crossing_noise(avg.theta, options)
         sel = keep & (quiet | (avg.count < 3))
         sigma = mean_sigma(avg.theta[sel], avg.count[sel], options)
         rows.append((pts[sel], avg.transmitter[sel], avg.plane[sel], avg.theta[sel], sigma))

@@ -20,6 +20,7 @@ import dataclasses
 import datetime as dt
 import math
 import sys
+from functools import cached_property
 from importlib.metadata import version
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -126,6 +127,11 @@ class _Collected:
         #: What the reader skipped as damaged, or None.
         self.damage: str | None = None
 
+    @cached_property
+    def array(self) -> NDArray[np.float64]:
+        """The rows as one (N, 8) float array, made once (the whole session's sweeps)."""
+        return np.array(self.rows, dtype=np.float64)
+
 
 def read_sweeps(path: Path, watched: set[tuple[int, int]]) -> _Collected:
     """Every SWEEP of a watched (processor, channel) in a recording, with host times.
@@ -178,7 +184,7 @@ def _samples(
 
     processors = {p for _, p, *_ in collected.rows}
     return AngleSamples.from_sweeps(
-        np.array(collected.rows, dtype=np.float64),
+        collected.array,
         receivers,
         intrinsics.ids.tolist(),
         {p: config.tick_hz(p, collected.tick_hz.get(p)) for p in processors},
@@ -278,7 +284,7 @@ def _calibrate(
               f"scan angles)")
     jitter = config.solver.period_jitter  # None: "auto", measured from the periods
     if jitter is None:
-        jitter = measured_period_jitter(np.array(collected.rows, dtype=np.float64))
+        jitter = measured_period_jitter(collected.array)
         _progress(f"{jitter * 1e6:.2f} ppm period jitter in the sweeps' periods")
     options = StillOptions(
         sigma_single_rad=config.solver.sigma_theta_arcsec * ARCSEC,
