@@ -33,7 +33,6 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import re
 import ssl
 import time
 from collections import deque
@@ -56,12 +55,13 @@ from wmps_acq.errors import exception_leaves
 from wmps_acq.payloads import (
     NAME_PATTERN,
     HealthPayload,
+    Name,
     PointPayload,
     PosePayload,
     StatusPayload,
 )
 from wmps_acq.publish.backoff import Backoff, Outage, after_loss
-from wmps_acq.publish.connection import NO_DELAY
+from wmps_acq.publish.connection import ACK_TIMEOUT_S, NO_DELAY
 from wmps_acq.publish.link import LinkStatus
 
 log = logging.getLogger(__name__)
@@ -73,7 +73,7 @@ ALL_KINDS: tuple[Kind, ...] = ("pose", "point", "status", "health")
 _PREFIX: TypeAdapter[str] = TypeAdapter(TopicPrefix)
 
 #: An object name as the configuration allows it (and so as a pose topic carries it).
-_OBJECT_NAME = re.compile(NAME_PATTERN)
+_NAME: TypeAdapter[str] = TypeAdapter(Name)
 
 #: Session lifetime on the broker after a disconnect, for persistent sessions (s).
 DEFAULT_SESSION_EXPIRY_S = 24 * 3600
@@ -302,7 +302,7 @@ class WmpsClient:
             password=password,
             tls_context=self._tls,
             keepalive=self.keepalive_s,
-            timeout=float(self.keepalive_s),
+            timeout=min(float(self.keepalive_s), ACK_TIMEOUT_S),  # the publisher's bound
             logger=log,
             socket_options=NO_DELAY,  # its acknowledgements are not held back either
         )
@@ -433,13 +433,21 @@ def _check_objects(objects: Sequence[str] | None, kinds: Collection[Kind]) -> No
     if isinstance(objects, str):
         msg = f"objects must be a list of object names, got the string {objects!r}"
         raise ValueError(msg)
-    bad = [n for n in objects if not _OBJECT_NAME.fullmatch(n)]
+    bad = [n for n in objects if not _is_name(n)]
     if bad:
-        msg = f"objects must be object names ({NAME_PATTERN}), got {bad!r}"
+        msg = f"objects must be object names ({NAME_PATTERN}, at most 128), got {bad!r}"
         raise ValueError(msg)
     if not objects and set(kinds) <= {"pose"}:
         msg = "objects=[] with kinds=['pose'] subscribes to nothing"
         raise ValueError(msg)
+
+
+def _is_name(value: str) -> bool:
+    try:
+        _NAME.validate_python(value)
+    except ValidationError:
+        return False
+    return True
 
 
 def _refused(code: object) -> bool:
