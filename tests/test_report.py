@@ -418,3 +418,17 @@ def test_truth_of_a_moving_object_is_interpolated_to_a_micrometre(tmp_path: Path
     _, behind = emulator.truth.pose_at("target", t_true - dt)
     speed = np.linalg.norm(ahead - behind, axis=1) / (2 * dt)
     np.testing.assert_allclose(truth.speeds_at("target", 1, readings), speed, atol=0.05)
+
+
+def test_a_report_interrupted_fails_and_says_so(
+    session: tuple[Path, Path, Path, Emulator], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """Ctrl-C while solving: the report is not written, so not exit 0 (it was 0, silently)."""
+    def interrupted(*_: object, **__: object) -> None:
+        raise KeyboardInterrupt
+
+    recording, config_path, _, _ = session
+    monkeypatch.setattr("wmps_acq.report.solve_recording", interrupted)
+    assert _report(recording, config_path, tmp_path / "out") == 1
+    assert "wmps-acq report: interrupted" in capsys.readouterr().err

@@ -44,9 +44,9 @@ def build_parser() -> argparse.ArgumentParser:
     for name, module in _command_modules().items():
         command = sub.add_parser(name, help=module.HELP, description=module.HELP)
         module.add_arguments(command)
-        # A batch command that sets EXIT_INTERRUPTED (replay, calibrate) has not done its job
-        # when interrupted: it says so and fails; the others end with 0 (run, record and
-        # monitor run until Ctrl-C).
+        # A batch command that sets EXIT_INTERRUPTED (replay, calibrate, report) has not
+        # done its job when interrupted: it says so and fails; the others end with 0 (run,
+        # record and monitor run until Ctrl-C).
         command.set_defaults(
             run=module.run, exit_interrupted=getattr(module, "EXIT_INTERRUPTED", 0)
         )

@@ -12,8 +12,8 @@ the conventional method, as in the paper. Progress on stderr.
 Exit status: 0 written; 1 the recording, the truth file or OUTDIR cannot be
 used, matplotlib is missing (``pip install 'wmps-acq[plot]'``), or the
 recording is damaged inside (the report is written from everything around the
-damaged stretches, and the last line says what was skipped); 2 a bad
-configuration or argument.
+damaged stretches, and the last line says what was skipped), or the report
+was interrupted (SIGINT); 2 a bad configuration or argument.
 """
 
 from __future__ import annotations
@@ -26,6 +26,8 @@ HELP = "accuracy report of a recording: every pose method against truth or the c
 
 #: Exit status when an input or output cannot be used.
 EXIT_IO = 1
+#: Interrupted before the end (`wmps_acq.cli`): the report is incomplete or not written.
+EXIT_INTERRUPTED = EXIT_IO
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
