@@ -9,12 +9,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import os
 import pkgutil
 import sys
 from types import ModuleType
 
 from wmps_acq import commands
+from wmps_acq.commands._output import discard_stdout
 from wmps_acq.errors import ConfigError
 
 #: Exit status of a user error (bad configuration, bad arguments), as argparse uses it.
@@ -71,10 +71,8 @@ def main(argv: list[str] | None = None) -> int:
         if interrupted:
             print(f"wmps-acq {args.command}: interrupted", file=sys.stderr)
         return interrupted
-    except BrokenPipeError:
-        # The reader of the output went away (`wmps-acq check-config ... | head`): stdout
-        # is pointed at /dev/null so that the interpreter's last flush stays quiet too.
-        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+    except BrokenPipeError:  # the reader of the output went away (`check-config ... | head`)
+        discard_stdout()
         return EXIT_OUTPUT_CLOSED
     return status
 

@@ -23,11 +23,12 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import os
 import sys
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
+
+from wmps_acq.commands._output import discard_stdout
 
 if TYPE_CHECKING:
     from wmps_acq.client import WmpsClient
@@ -87,10 +88,8 @@ def _writer() -> Callable[[str], None]:
         try:
             sys.stdout.write(text)
             sys.stdout.flush()
-        except BrokenPipeError:
-            # The reader is gone (`wmps-acq monitor | head`). Point stdout at /dev/null
-            # so that the interpreter's final flush of what is buffered stays quiet too.
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        except BrokenPipeError:  # the reader is gone (`wmps-acq monitor | head`)
+            discard_stdout()
             raise
 
     return write

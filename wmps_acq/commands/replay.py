@@ -21,13 +21,13 @@ import argparse
 import asyncio
 import contextlib
 import dataclasses
-import os
 import signal
 import sys
 from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, TYPE_CHECKING
 
+from wmps_acq.commands._output import discard_stdout
 from wmps_acq.errors import ConfigError, exception_leaves
 
 if TYPE_CHECKING:
@@ -80,7 +80,7 @@ def run(args: argparse.Namespace) -> int:
         if error is None:
             raise
         if isinstance(error, BrokenPipeError):  # `| head`: stdout is gone for good
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            discard_stdout()
         print(f"wmps-acq replay: cannot write {args.jsonl}: {error}", file=sys.stderr)
         return EXIT_INCOMPLETE
     if summary.interrupted:
