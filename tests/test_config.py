@@ -334,6 +334,10 @@ def test_allowed_sources_that_validate_are_the_ones_the_udp_driver_takes(
     config = load_config(write_config(tmp_path, edit(base_text())))
     udp = transport_for(config.inputs[0])
     assert udp.name == "udp:0.0.0.0:5005"
+    # each entry reached the driver's allow-list as what it names: an IP, or an IP and port
+    assert (udp._allow_ips, udp._allow_pairs) == (  # type: ignore[attr-defined]
+        {"10.0.0.21", "fd00::21"}, {("10.0.0.22", 5005), ("fd00::22", 5005)}
+    )
 
 
 def test_every_problem_is_reported_at_once_one_line_each(tmp_path: Path) -> None:

@@ -91,3 +91,5 @@ async def test_two_publishers_sharing_a_client_id_back_off_and_log_once(
     messages = [r.getMessage() for r in caplog.records]
     for kind in ("lost or refused", "restored after", "after it was made"):
         assert sum(kind in m for m in messages) <= 2 * len(twins), (kind, messages)
+    # the takeover named as the likely cause, with the id both use
+    assert any("after it was made" in m and "'wmps-twin'" in m for m in messages), messages

@@ -145,6 +145,7 @@ async def test_a_replay_onto_the_prefix_of_a_running_service_is_refused(
                "--config", str(config), "--speed", "0"]  # fmt: skip
     async with aiomqtt.Client(mosquitto.host, mosquitto.port) as client:
         await client.publish("cell7/status", live.to_json(), qos=1, retain=True)
+        await client.subscribe("cell7/#", qos=1)  # before the replay: all it would publish
         done = await asyncio.create_subprocess_exec(
             *command, stderr=asyncio.subprocess.PIPE, env=_env()
         )
@@ -152,6 +153,16 @@ async def test_a_replay_onto_the_prefix_of_a_running_service_is_refused(
         assert done.returncode == 2, err.decode()
         assert "a service is online under topic prefix 'cell7' (run 0123456789abcdef on " \
             "cell-pc, pid 4242)" in err.decode()
+        # nothing of the refused replay on the prefix: up to a marker sent after it, only
+        # the live status (retained) arrives
+        await client.publish("cell7/marker", b"", qos=1)
+        seen = []
+        async with asyncio.timeout(10):
+            async for message in client.messages:
+                if str(message.topic) == "cell7/marker":
+                    break
+                seen.append((str(message.topic), message.payload))
+        assert seen == [("cell7/status", live.to_json())]
         offline = live.model_copy(update={"state": "offline", "reason": "shutdown"})
         await client.publish("cell7/status", offline.to_json(), qos=1, retain=True)
         done = await asyncio.create_subprocess_exec(
