@@ -35,7 +35,7 @@ from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
 from wmps_acq.calibration.bearings import fan_directions, rotated
-from wmps_acq.calibration.chain import MIN_PLANE_SPREAD
+from wmps_acq.calibration.chain import plane_normal_sums, planes_fix
 from wmps_acq.calibration.model import CalibrationProblem, Intrinsics
 from wmps_acq.calibration.sparse import assemble_blocks, leading_covariance
 from wmps_acq.errors import CalibrationError
@@ -384,16 +384,15 @@ def _without_undetermined(adj: _Adjustment, x: FloatArray) -> tuple[_Adjustment,
     over the point's few crossings); its bar length alone does not fix it, so the
     normal matrix would be singular and the whole session refused. Such a point is
     dropped, as the initialisation drops one that its planes never fixed
-    (`chain.MIN_PLANE_SPREAD`), with its bar length; its crossings count as rejected.
+    (`chain.planes_fix`), with its bar length; its crossings count as rejected.
     A control point stays: its known coordinates fix it.
     """
     e = adj.evaluate(x)
     c = adj.problem.crossings
     i = adj.rows
     normals = np.einsum("nij,nj->ni", e["R"][c.transmitter[i]], e["m"])
-    spread = np.zeros((adj.problem.n_points, 3, 3))
-    np.add.at(spread, c.point[i], np.einsum("ni,nj->nij", normals, normals))
-    lost = (adj.point_col >= 0) & (np.linalg.eigvalsh(spread)[:, 0] <= MIN_PLANE_SPREAD)
+    sums = plane_normal_sums(c.point[i], normals, adj.problem.n_points)
+    lost = (adj.point_col >= 0) & ~planes_fix(sums)
     if adj.problem.control is not None:
         lost[adj.problem.control.point] = False  # their known coordinates fix them
     if not lost.any():

@@ -14,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from wmps_acq.calibration.bearings import Rays, bearing_rays
 from wmps_acq.calibration.model import CalibrationProblem, Intrinsics
@@ -148,6 +149,21 @@ def initial_extrinsics(problem: CalibrationProblem) -> tuple[FloatArray, FloatAr
     return R, T
 
 
+def plane_normal_sums(point: IntArray, normals: FloatArray, n_points: int) -> FloatArray:
+    """Per point, the sum of ``n n^T`` over its planes' unit normals, (P, 3, 3): the
+    normal matrix of its planes' intersection."""
+    sums = np.zeros((n_points, 3, 3))
+    np.add.at(sums, point, np.einsum("ni,nj->nij", normals, normals))
+    return sums
+
+
+def planes_fix(normal_sums: FloatArray) -> NDArray[np.bool_]:
+    """Per point, whether its planes fix all three coordinates (their normals spread by
+    more than `MIN_PLANE_SPREAD` in every direction)."""
+    fixed: NDArray[np.bool_] = np.linalg.eigvalsh(normal_sums)[:, 0] > MIN_PLANE_SPREAD
+    return fixed
+
+
 def intersect_planes(
     problem: CalibrationProblem, R: FloatArray, T: FloatArray, intrinsics: Intrinsics | None = None
 ) -> FloatArray:
@@ -163,12 +179,10 @@ def intersect_planes(
     )
     c = problem.crossings
     n, d, _, _ = array.planes(c.transmitter, c.plane, c.theta)
-    A = np.zeros((problem.n_points, 3, 3))
+    A = plane_normal_sums(c.point, n, problem.n_points)
     b = np.zeros((problem.n_points, 3))
-    np.add.at(A, c.point, np.einsum("ni,nj->nij", n, n))
     np.add.at(b, c.point, -d[:, None] * n)
-    spread = np.linalg.eigvalsh(A)[:, 0]
-    ok = spread > MIN_PLANE_SPREAD
+    ok = planes_fix(A)
     points = np.full((problem.n_points, 3), np.nan)
     points[ok] = np.linalg.solve(A[ok], b[ok][..., None])[..., 0]
     return points
