@@ -28,21 +28,37 @@ from wmps_acq.protocol import Sweep, decode_frame, encode_message
 TICK_HZ = 100_000_000
 PERIOD = TICK_HZ // 50  # 50 rev/s
 
-#: The wild sweep, made from a copy of a good one.
-WILD: dict[str, Callable[[Sweep], Sweep]] = {
-    "far ahead": lambda s: replace(s, revolution=s.revolution + 1000, t_sync=s.t_sync + (1 << 50)),
-    "at the end of the range": lambda s: replace(
-        s, revolution=s.revolution + 1000, t_sync=(1 << 64) - 1
+#: The wild sweep, made from a copy of a good one, and the counter that drops it: a strobe
+#: far ahead falls outside every cycle window, one far back is doubted (a restart or not),
+#: a period unlike the measured one is implausible.
+WILD: dict[str, tuple[Callable[[Sweep], Sweep], str]] = {
+    "far ahead": (
+        lambda s: replace(s, revolution=s.revolution + 1000, t_sync=s.t_sync + (1 << 50)),
+        "out_of_window",
     ),
-    "zero": lambda s: replace(s, revolution=s.revolution + 1000, t_sync=0),
-    "a second back": lambda s: replace(s, revolution=s.revolution + 1, t_sync=s.t_sync - TICK_HZ),
-    "a second ahead": lambda s: replace(s, revolution=s.revolution + 1, t_sync=s.t_sync + TICK_HZ),
-    "its period the largest": lambda s: replace(s, period=0xFFFF_FFFF),
-    "its period the largest, the next revolution": lambda s: replace(
-        s, period=0xFFFF_FFFF, revolution=s.revolution + 1, t_sync=s.t_sync + 1
+    "at the end of the range": (
+        lambda s: replace(s, revolution=s.revolution + 1000, t_sync=(1 << 64) - 1),
+        "out_of_window",
     ),
-    "its period doubled (a missed strobe)": lambda s: replace(s, period=2 * s.period),
+    "zero": (lambda s: replace(s, revolution=s.revolution + 1000, t_sync=0), "doubted_strobes"),
+    "a second back": (
+        lambda s: replace(s, revolution=s.revolution + 1, t_sync=s.t_sync - TICK_HZ),
+        "doubted_strobes",
+    ),
+    "a second ahead": (
+        lambda s: replace(s, revolution=s.revolution + 1, t_sync=s.t_sync + TICK_HZ),
+        "out_of_window",
+    ),
+    "its period the largest": (lambda s: replace(s, period=0xFFFF_FFFF), "implausible_periods"),
+    "its period the largest, the next revolution": (
+        lambda s: replace(s, period=0xFFFF_FFFF, revolution=s.revolution + 1, t_sync=s.t_sync + 1),
+        "implausible_periods",
+    ),
+    "its period doubled (a missed strobe)": (
+        lambda s: replace(s, period=2 * s.period), "implausible_periods"
+    ),
 }
+_DROPPED_BY = ("doubted_strobes", "out_of_window", "implausible_periods")
 
 
 def _with_wild_sweep(
@@ -69,7 +85,8 @@ def test_one_wild_strobe_costs_its_sweep_and_nothing_else(case: str) -> None:
     config = demo_config(scenario, ("127.0.0.1", 1883), 5005)
     datagrams = list(Emulator(scenario).datagrams(3.0))
     clean_pipeline, clean_cycles, _ = offline_pipeline(config, datagrams)
-    pipeline, cycles, _ = offline_pipeline(config, _with_wild_sweep(datagrams, WILD[case]))
+    wild_of, dropped_by = WILD[case]
+    pipeline, cycles, _ = offline_pipeline(config, _with_wild_sweep(datagrams, wild_of))
     clean = clean_pipeline.solve(clean_cycles).poses
     dirty = pipeline.solve(cycles).poses
     assert len(clean) > 80
@@ -77,8 +94,9 @@ def test_one_wild_strobe_costs_its_sweep_and_nothing_else(case: str) -> None:
     stats = pipeline.assembler.stats
     assert (stats.processor_restarts, stats.grid_resets) == (0, 0)
     assert stats.sweeps_in == clean_pipeline.assembler.stats.sweeps_in + 1
-    # the wild sweep, counted where it was dropped
-    assert stats.doubted_strobes + stats.out_of_window + stats.implausible_periods == 1
+    # the wild sweep, counted where it was dropped (and nowhere else)
+    counted = {c: getattr(stats, c) for c in _DROPPED_BY}
+    assert counted == {c: int(c == dropped_by) for c in _DROPPED_BY}
     # the measured periods as without it (a plausible period field counts once more)
     assert stats.tx_period_s == pytest.approx(clean_pipeline.assembler.stats.tx_period_s, rel=1e-6)
 
