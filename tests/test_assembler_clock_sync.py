@@ -159,6 +159,8 @@ def test_a_wild_strobe_during_single_transmitter_acquisition_costs_nothing(proce
              and a.receiver[0] == processor)  # fmt: skip
     a = arrivals[i]
     wild = replace(a.sweep, revolution=a.sweep.revolution + 1000, t_sync=a.sweep.t_sync + 2**50)
+    clean = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    run(clean, arrivals)
     arrivals.insert(i + 1, replace(a, sweep=wild))
     asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
     run(asm, arrivals)
@@ -167,7 +169,9 @@ def test_a_wild_strobe_during_single_transmitter_acquisition_costs_nothing(proce
     assert state.resets == 0
     t2 = CLOCKS[2].ticks(2.9) / 1e8
     assert abs(mapped(state, t2) - truth_to_ref(t2)) < 1e-6
-    assert asm.stats.unsynced_discards < 60  # acquisition only, as without the wild one
+    # acquisition costs no more than without the wild strobe (the strobes it pairs differ)
+    assert asm.stats.unsynced_discards <= clean.stats.unsynced_discards
+    assert asm.stats.sweeps_accepted >= clean.stats.sweeps_accepted
 
 
 @pytest.mark.parametrize(("rates", "extra_latency"), [((25.0, 55.0), 0.0), ((30.0, 55.0), 0.004)])
