@@ -9,7 +9,10 @@ own poses. bench/motion.py prints the full table per speed.
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
+import pytest
 
 from tests.tracking_scenes import (
     moves,
@@ -21,7 +24,7 @@ from tests.tracking_scenes import (
     track,
 )
 from wmps_acq.geometry import PlaneSet
-from wmps_acq.solvers import PoseSolution, solve_pose
+from wmps_acq.solvers import Insufficient, PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
 from wmps_acq.solvers.model import rms_radius
 from wmps_acq.tracking import METHOD_TRACK, Tracker, TrackerSettings, TrackResult
@@ -99,6 +102,29 @@ def test_still_target_gets_the_static_solution() -> None:
         assert r.result.velocity_mm_s is not None
         assert np.all(r.result.velocity_mm_s == 0.0)
 
+
+
+@pytest.mark.parametrize("ppm", [50.0, 200.0, 1000.0])
+def test_a_still_body_under_a_systematic_angle_error_is_not_given_invented_motion(
+    ppm: float,
+) -> None:
+    """Regression: with every measured angle scaled by 1 + ppm (a systematic error of the
+    model, as a drifted calibration makes), a still body's crossings misfit any one pose;
+    the start fitted the misfit as motion and the tracker published every cycle, at 200 ppm
+    2.65 mm RMS off with a covariance of hundredths (NEES median ~1300). Invented motion
+    mispredicts the cycles after it, so the moving start is never confirmed: nothing is
+    published, and each cycle says why."""
+    run = simulate(scenario(moves(0.0), 2.0), seed=5)
+    assert all(r.error is not None for r in track(run))  # the true model: every cycle
+    k = 1.0 + ppm * 1e-6
+    scaled = [replace(c, dt1_s=c.dt1_s * k, dt2_s=c.dt2_s * k) for c in run.cycles]
+    records = track(replace(run, cycles=scaled))
+    assert len(records) >= 50
+    published = [r for r in records if r.error is not None]
+    assert not published, [(r.t, r.nees) for r in published]
+    for r in records:
+        assert isinstance(r.result.solution, Insufficient)
+        assert r.result.solution.reason
 
 
 def test_a_still_track_accumulates_information_and_a_start_from_rest_is_a_manoeuvre() -> None:

@@ -20,6 +20,7 @@ from tests.tracking_scenes import Record, flicker, moves, scenario, simulate, tr
 from wmps_acq.geometry import FloatArray, IntArray
 from wmps_acq.solvers import Insufficient, PoseSolution
 from wmps_acq.tracking import TrackerSettings
+from wmps_acq.tracking.tracker import MOVING_START_CONFIRM
 
 #: The occlusion: 2 s inside a 2.25 s move at 500 mm/s peak (45 deg/s).
 OCCLUDED = (0.5, 2.5)
@@ -106,14 +107,24 @@ def test_a_restart_on_a_moving_body_after_a_gap_is_not_a_blurred_static_pose(
     """Regression: after a gap longer than ``max_gap_s`` in the middle of a move, the
     restart's robust static solver made the blurred crossings of the moving body fit one
     pose by discarding half of them as outliers; the tracker took that for stillness and
-    published a static pose ~1-3 mm off with its ~0.03 mm covariance (NEES ~1e4)."""
+    published a static pose ~1-3 mm off with its ~0.03 mm covariance (NEES ~1e4). The
+    restart is a moving start: its motion, fitted from one cycle, is published once the
+    cycles after it confirm it."""
     hidden_to = hidden_from + 0.55
     run = simulate(scenario(moves(250.0, 1), 2.85), seed=0,
                    visibility=lambda t, *_: (t < hidden_from) | (t >= hidden_to))
     run = replace(run, cycles=[c for c in run.cycles if np.any(c.valid1 | c.valid2)])
-    first = next(r for r in track(run, robust=True) if r.t >= hidden_to)
-    assert first.speed_mm_s > 100.0  # the body moves through the restart
-    assert first.result.restarted
+    after = [r for r in track(run, robust=True) if r.t >= hidden_to]
+    assert after[0].speed_mm_s > 100.0  # the body moves through the restart
+    assert after[0].result.restarted
+    waiting = after[:MOVING_START_CONFIRM]
+    for r in waiting:
+        assert isinstance(r.result.solution, Insufficient)
+        assert "confirms" in r.result.solution.reason
+    first = after[MOVING_START_CONFIRM]
     assert isinstance(first.result.solution, PoseSolution)
+    assert first.result.source == "track"
     assert not first.result.still
+    assert first.error is not None
     assert first.nees <= CHI2_6_999
+    assert float(np.linalg.norm(first.error[3:])) < 0.2

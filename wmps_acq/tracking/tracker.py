@@ -29,11 +29,13 @@ instant the cycle's pose describes:
 (Re)start: the static solver on the cycle; if it succeeds and its data do not
 contradict stillness (the motion fitted to every crossing is not significant,
 and the static fit discarded no more crossings than reflections explain) its
-pose is published and stillness presumed, else the motion fit is published
-(``all_planes_motion``), started from the static pose or, when the static
-solver refused (a moving body's crossings do not fit one pose), from its seeds.
-Either way pose and motion are fitted to this cycle alone, the motion with a
-broad prior.
+pose is published and stillness presumed, else the motion fit
+(``all_planes_motion``) starts the track, from the static pose or, when the
+static solver refused (a moving body's crossings do not fit one pose), from its
+seeds. Either way pose and motion are fitted to this cycle alone, the motion
+with a broad prior; a moving start publishes nothing until
+``MOVING_START_CONFIRM`` determined cycles have agreed with its prediction
+without a manoeuvre (one cycle's fit takes systematic model error for motion).
 
 Pure maths and bookkeeping; no clock, no I/O.
 """
@@ -90,10 +92,20 @@ METHOD_TRACK = "track"
 
 #: Distinct planes a start on a moving body needs (its fit must expose a wrong root).
 MOVING_START_PLANES = 12
+#: Determined cycles, each consistent with the track's prediction without a manoeuvre,
+#: that must follow a moving start before the track publishes (the last of them is its
+#: first published pose). A start's motion is fitted to one cycle: systematic errors of
+#: the model (an angle scale, a drifted calibration) make a still body's crossings misfit
+#: one pose, and the fit takes the misfit for motion. Invented motion mispredicts the
+#: next cycles, which restart the track (a manoeuvre cannot confirm); genuine motion
+#: predicts them. One cycle was measured to be not enough (a still body at 50 ppm angle
+#: error published half its cycles 1.6 mm off), two were (nothing from 50 to 1000 ppm).
+MOVING_START_CONFIRM = 2
 
 Source = Literal["cycle", "track"]
 StaticSolve = Callable[[PlaneSet, PoseSolution | None], PoseSolution | Insufficient]
 _NO_ROWS: IntArray = np.zeros(0, dtype=np.int64)
+_UNCONFIRMED = "a moving start: its motion awaits a cycle that confirms it"
 
 
 @dataclass(frozen=True)
@@ -181,6 +193,8 @@ class Tracker:
         self._was_still = False
         #: The newest static pose published while still (the next still cycle's prior).
         self._still_pose: PoseSolution | None = None
+        #: The track began on a moving cycle whose motion no later cycle has confirmed yet.
+        self._unconfirmed = 0
 
     def step(self, planes: PlaneSet, static_solve: StaticSolve) -> TrackResult:
         """One cycle's crossings in, a result out; ``static_solve(planes, prior)`` is the
@@ -204,7 +218,9 @@ class Tracker:
         centred = self._centred(planes)
         pred, lin, keep, scale = self._gate(planes, centred, t, leaving)
         rows, gated = np.flatnonzero(keep), np.flatnonzero(~keep)
-        if gated.size > self.settings.restart_fraction * len(planes):
+        if gated.size > self.settings.restart_fraction * len(planes) or (
+            self._unconfirmed and scale > 1.0
+        ):
             return self._start(planes, np.arange(len(planes)), static_solve)
         if scale > 1.0:
             self._forget_stillness()  # a manoeuvre: the body is not still
@@ -303,6 +319,7 @@ class Tracker:
         explain (``manoeuvre_gated``), makes this a moving start.
         """
         self.state = None
+        self._unconfirmed = 0
         self._forget_stillness()
         distinct = _distinct_planes(planes)
         if distinct < 6:  # no track to bridge with and too few planes for a pose
@@ -330,9 +347,8 @@ class Tracker:
             )
             reason = "the motion fit is inconsistent with the noise model (outliers?)"
             return TrackResult(Insufficient(METHOD_CYCLE, f"{refused}; {reason}"))
-        self.state = est.state
-        out = self._pose(est, np.unique(planes.receiver), rows, METHOD_CYCLE, "cycle")
-        return replace(out, restarted=True)
+        self.state, self._unconfirmed = est.state, MOVING_START_CONFIRM
+        return TrackResult(Insufficient(METHOD_CYCLE, _UNCONFIRMED), restarted=True)
 
     def _start_still(
         self, planes: PlaneSet, rows: IntArray, static: PoseSolution, fitted: Estimate | None
@@ -436,8 +452,15 @@ class Tracker:
         if not determined:
             self.state = post.state
             self._forget_stillness()
+            if self._unconfirmed:
+                return TrackResult(Insufficient(METHOD_TRACK, _UNCONFIRMED), determined=False)
             out = self._pose(post, used, rows, METHOD_TRACK, "track")
             return replace(self._within_bounds(out, len(sub)), determined=False)
+        if self._unconfirmed:
+            self._unconfirmed -= 1
+            self.state = post.state
+            if self._unconfirmed:
+                return TrackResult(Insufficient(METHOD_TRACK, _UNCONFIRMED))
         was_still = self._was_still
         st = post.state
         self._was_still = still = self._still.add(st.R, st.x_mm, st.cov[POSE, POSE])
