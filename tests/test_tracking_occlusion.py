@@ -60,12 +60,16 @@ def test_flickering_occlusion_holds_the_track_with_honest_covariance(seed: int) 
     assert all(isinstance(r.result.solution, PoseSolution) and r.result.determined for r in after)
 
 
-def _fixed_five(t: FloatArray, receiver: IntArray, tx: int, plane: int) -> NDArray[np.bool_]:
-    """Over the occlusion only receivers 1 and 4 (two planes each) and 6 (one) remain."""
+def _five(receiver: IntArray, tx: int, plane: int) -> NDArray[np.bool_]:
+    """The crossings of five fixed planes: receivers 1 and 4 (two planes each) and 6 (one)."""
     kept = {(0, 1, 1), (0, 2, 2), (3, 1, 2), (3, 2, 1), (5, 1, 1)}
+    return np.array([(int(r), tx, plane) in kept for r in receiver], dtype=bool)
+
+
+def _fixed_five(t: FloatArray, receiver: IntArray, tx: int, plane: int) -> NDArray[np.bool_]:
+    """Over the occlusion only the five fixed planes remain."""
     inside = (t >= OCCLUDED[0]) & (t < OCCLUDED[1])
-    listed = np.array([(int(r), tx, plane) in kept for r in receiver], dtype=bool)
-    out: NDArray[np.bool_] = ~inside | listed
+    out: NDArray[np.bool_] = ~inside | _five(receiver, tx, plane)
     return out
 
 
@@ -128,3 +132,34 @@ def test_a_restart_on_a_moving_body_after_a_gap_is_not_a_blurred_static_pose(
     assert first.error is not None
     assert first.nees <= CHI2_6_999
     assert float(np.linalg.norm(first.error[3:])) < 0.2
+
+
+def test_an_unconfirmed_track_under_occlusion_is_bounded_as_any_track() -> None:
+    """Regression: a moving start followed at once by the same five planes every cycle kept
+    its unconfirmed track for the whole occlusion (25 cycles), each refused only as awaiting
+    confirmation, never as beyond the bound, and never dropped. The bound applies first:
+    the track is lost as a confirmed one would be, and restarts when the planes return."""
+    gap, five = (0.9, 1.45), (1.49, 2.3)
+
+    def hide(t: FloatArray, receiver: IntArray, tx: int, plane: int) -> NDArray[np.bool_]:
+        in_gap = (t >= gap[0]) & (t < gap[1])
+        in_five = (t >= five[0]) & (t < five[1])
+        out: NDArray[np.bool_] = ~in_gap & (~in_five | _five(receiver, tx, plane))
+        return out
+
+    run = simulate(scenario(moves(500.0, 1), 2.85), seed=3, visibility=hide)
+    run = replace(run, cycles=[c for c in run.cycles if np.any(c.valid1 | c.valid2)])
+    after = [r for r in track(run) if r.t >= gap[1]]
+    start, occluded = after[0], [r for r in after if five[0] + 0.04 < r.t < five[1]]
+    assert start.speed_mm_s > 100.0
+    assert start.result.restarted
+    assert len(occluded) >= 20
+    reasons = [r.result.solution.reason for r in occluded
+               if isinstance(r.result.solution, Insufficient)]
+    assert len(reasons) == len(occluded)  # nothing published
+    assert not any("confirms" in reason for reason in reasons)
+    assert any("track lost" in reason for reason in reasons)
+    back = [r for r in after if r.t > five[1] + 0.1]
+    assert back
+    assert all(isinstance(r.result.solution, PoseSolution) for r in back)
+    assert np.mean([r.nees for r in back]) <= 9.0

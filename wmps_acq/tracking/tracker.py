@@ -452,10 +452,10 @@ class Tracker:
         if not determined:
             self.state = post.state
             self._forget_stillness()
-            if self._unconfirmed:
-                return TrackResult(Insufficient(METHOD_TRACK, _UNCONFIRMED), determined=False)
-            out = self._pose(post, used, rows, METHOD_TRACK, "track")
-            return replace(self._within_bounds(out, len(sub)), determined=False)
+            out = self._within_bounds(self._pose(post, used, rows, METHOD_TRACK, "track"), len(sub))
+            if self._unconfirmed and isinstance(out.solution, PoseSolution):
+                out = TrackResult(Insufficient(METHOD_TRACK, _UNCONFIRMED))
+            return replace(out, determined=False)
         if self._unconfirmed:
             self._unconfirmed -= 1
             self.state = post.state
