@@ -31,6 +31,7 @@ def health(
     sweeps: dict[int, int],
     run_id: str = "run-a",
     assembler: dict[str, JsonValue] | None = None,
+    engine: dict[str, JsonValue] | None = None,
 ) -> HealthPayload:
     return HealthPayload(
         run_id=run_id,
@@ -43,6 +44,7 @@ def health(
         poses_per_object={"target": 77},
         insufficient_cycles_per_object={"target": 3},
         assembler=assembler or {},
+        engine=engine or {},
     )
 
 
@@ -159,9 +161,16 @@ def test_sweep_rates_from_consecutive_health_reports(view: LiveView) -> None:
     text = render_screen(view, now=3.0)
     assert "T1 150.0/s (1300) spin jitter 2.0 ppm  T2 100.0/s (900)\n" in text
     assert "frames 1234  crc errors 5  lost frames 6" in text
-    assert "cycles solved 77 insufficient 3" in text
+    assert "cycles solved 77 insufficient 3\n" in text
     deliver(view, health(1.0, {1: 10}, run_id="run-b"), 4.0)  # restart: no rate across it
     assert view.sweep_rates == {}
+
+
+def test_the_latest_reason_for_no_pose_is_shown(view: LiveView) -> None:
+    refused: dict[str, JsonValue] = {"last_insufficient": {"target": "auto: 4 planes"}}
+    deliver(view, health(10.0, {1: 1000}, engine=refused), 1.0)
+    text = render_screen(view, now=1.0)
+    assert "cycles solved 77 insufficient 3 (latest: auto: 4 planes)\n" in text
 
 
 def test_status_and_points_are_shown(view: LiveView) -> None:

@@ -69,8 +69,10 @@ def test_merged_counters_add_up_per_name() -> None:
     one = EngineStats(solved={"a": 3}, methods={"track": 2, "all_planes": 1},
                       unknown_transmitter_planes=1)  # fmt: skip
     two = EngineStats(solved={"b": 5}, methods={"track": 4}, invalid_angle_planes=2,
-                      still_cycles={"b": 5})  # fmt: skip
-    merged = merge_stats([one, two])
+                      still_cycles={"b": 5}, last_insufficient={"b": "auto: old"})  # fmt: skip
+    later = EngineStats(last_insufficient={"b": "auto: new"})  # b's solver, restarted
+    merged = merge_stats([one, two, later])
+    assert merged.last_insufficient == {"b": "auto: new"}
     assert merged.solved == {"a": 3, "b": 5}
     assert merged.methods == {"track": 6, "all_planes": 1}
     assert merged.still_cycles == {"b": 5}

@@ -12,12 +12,14 @@ import json
 
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from tests.tracking_scenes import Run, flicker, moves, pose_error, scenario, simulate
 from wmps_acq.config.models import TrackingConfig
 from wmps_acq.engine.pose_engine import CycleResult, ObjectModel, PoseEngine
+from wmps_acq.geometry import FloatArray, IntArray
 from wmps_acq.service.payload_builder import PayloadBuilder
-from wmps_acq.solvers import PoseSolution
+from wmps_acq.solvers import Insufficient, PoseSolution
 
 IDS = tuple(f"1:{c}" for c in range(1, 7))
 
@@ -119,3 +121,23 @@ def test_track_only_poses_and_gated_planes_are_counted() -> None:
     assert stats.track_only_poses["target"] >= track_only
     assert stats.gated_planes["target"] >= 3
     assert stats.insufficient["target"] >= 1  # beyond the bound: nothing published
+
+
+def test_the_latest_reason_for_no_pose_is_kept_per_object() -> None:
+    """Health counted the refused cycles and dropped why: the engine now keeps the
+    latest refusal's method and reason per object, also once poses resume."""
+
+    def two_receivers(t: FloatArray, receiver: IntArray, tx: int, plane: int) -> NDArray[np.bool_]:
+        hidden = (t >= 0.5) & (t < 0.8) & (receiver > 1)
+        out: NDArray[np.bool_] = ~hidden
+        return out
+
+    run = simulate(scenario(moves(0.0), 1.2), seed=2, visibility=two_receivers)
+    engine = _engine(run, tracking=TrackingConfig())
+    results = _results(run, engine)
+    refused = [r.solution for r in results if isinstance(r.solution, Insufficient)]
+    assert refused
+    assert engine.stats.insufficient == {"target": len(refused)}
+    assert isinstance(results[-1].solution, PoseSolution)  # poses resumed
+    latest = refused[-1]
+    assert engine.stats.last_insufficient == {"target": f"{latest.method}: {latest.reason}"}

@@ -362,7 +362,11 @@ class HealthPayload(_Payload):
         default_factory=dict, description="frame assembler counters (duplicates, late, ...)"
     )
     engine: dict[str, JsonValue] = Field(
-        default_factory=dict, description="pose engine counters (methods, tracking, errors)"
+        default_factory=dict,
+        description=(
+            "pose engine counters (methods, tracking, errors), and per object why its latest"
+            " insufficient cycle gave no pose (last_insufficient)"
+        ),
     )
 
 

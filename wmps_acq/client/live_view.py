@@ -263,9 +263,12 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
         )
         lines.append(f"  planes per receiver and transmitter (latest)  {seen}")
     if health is not None:
+        refused = health.engine.get("last_insufficient")
+        reason = refused.get(name) if isinstance(refused, dict) else None
         lines.append(
             f"  cycles solved {health.poses_per_object.get(name, 0)}"
             f" insufficient {health.insufficient_cycles_per_object.get(name, 0)}"
+            + (f" (latest: {reason})" if isinstance(reason, str) else "")
         )
     return lines
 

@@ -61,6 +61,9 @@ class EngineStats:
 
     solved: dict[str, int] = field(default_factory=dict)
     insufficient: dict[str, int] = field(default_factory=dict)
+    #: Why the latest insufficient cycle gave nothing, per object or point (kept when
+    #: poses resume): a count says that cycles were refused, this says why.
+    last_insufficient: dict[str, str] = field(default_factory=dict)
     methods: dict[str, int] = field(default_factory=dict)
     unknown_transmitter_planes: int = 0
     invalid_angle_planes: int = 0
@@ -219,6 +222,8 @@ class PoseEngine:
         failed = isinstance(solution, Insufficient)
         counter = self.stats.insufficient if failed else self.stats.solved
         counter[name] = counter.get(name, 0) + 1
+        if isinstance(solution, Insufficient):
+            self.stats.last_insufficient[name] = f"{solution.method}: {solution.reason}"
 
     def _count_discards(self, discards: PlaneDiscards) -> None:
         self.stats.unknown_transmitter_planes += discards.unknown_transmitter

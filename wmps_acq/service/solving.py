@@ -113,12 +113,16 @@ def assign_objects(names: Sequence[str], solvers: int) -> list[frozenset[str]]:
 
 
 def merge_stats(parts: Sequence[EngineStats]) -> EngineStats:
-    """One set of engine counters from solvers that own disjoint objects."""
+    """One set of engine counters from solvers that own disjoint objects, or from a
+    solver's ended workers and its current one (in that order): counts add, and of the
+    latest reasons (``last_insufficient``) the later part's wins."""
     out = EngineStats()
     for part in parts:
         for f in fields(EngineStats):
             value = getattr(part, f.name)
-            if isinstance(value, dict):
+            if f.name == "last_insufficient":
+                out.last_insufficient.update(value)
+            elif isinstance(value, dict):
                 merged: dict[str, int] = getattr(out, f.name)
                 for key, n in value.items():
                     merged[key] = merged.get(key, 0) + n
