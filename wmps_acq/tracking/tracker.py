@@ -193,7 +193,7 @@ class Tracker:
         self._was_still = False
         #: The newest static pose published while still (the next still cycle's prior).
         self._still_pose: PoseSolution | None = None
-        #: The track began on a moving cycle whose motion no later cycle has confirmed yet.
+        #: Determined cycles still to confirm a moving start's motion (0: none due).
         self._unconfirmed = 0
 
     def step(self, planes: PlaneSet, static_solve: StaticSolve) -> TrackResult:
