@@ -22,6 +22,7 @@ from simulator.outputs import RecordingSink
 from simulator.service_config import service_config_toml
 from tests.broker import MosquittoBroker, Subscriber
 from tests.service_harness import SCENARIOS, free_udp_port
+from tests.tracking_scenes import moves, scenario
 from wmps_acq.cli import main
 from wmps_acq.config import load_config
 from wmps_acq.errors import RecordingError
@@ -79,6 +80,39 @@ def test_replay_command_writes_the_pipeline_payloads(
         return buffer.getvalue().decode().splitlines()
 
     assert _without_run(lines) == _without_run(asyncio.run(direct()))
+
+
+def test_replay_warns_of_fits_whose_noise_the_configuration_understates(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The emulator's angles have 2 arcsec of noise: configured as 1, every fit's chi2
+    is 4x what it should be (the variance factor), yet each passes its own test, which
+    tolerates 2x; the replay says so, as the service's log would. (The seed scenario's
+    target held still, tracking off: only static fits count, and with sigma understated
+    the tracker would take the still target for moving.)"""
+    still = scenario(moves(0.0), PLAYED_S)
+    recording = tmp_path / "still.wmpsrec"
+    sink = RecordingSink(str(recording), {"source": "test"})
+    for datagram in Emulator(still).datagrams(PLAYED_S):
+        sink.send(datagram)
+    sink.close()
+    config = tmp_path / "c.toml"
+    config.write_text(service_config_toml(still, [{"kind": "udp", "bind": "127.0.0.1:5005"}]))
+    out = tmp_path / "poses.jsonl"
+    args = ["replay", str(recording), "--config", str(config), "--jsonl", str(out)]
+    monkeypatch.setenv("WMPS_TRACKING__ENABLED", "false")
+    assert load_config(config).solver.sigma_theta_arcsec == still.noise.angle_sigma_arcsec
+    assert main(args) == 0
+    assert "warning" not in capsys.readouterr().err
+    honest_poses = len(out.read_text().splitlines())
+    monkeypatch.setenv("WMPS_SOLVER__SIGMA_THETA_ARCSEC", "1.0")
+    assert main(args) == 0  # a warning, not a failure
+    [warning] = [x for x in capsys.readouterr().err.splitlines() if "warning" in x]
+    assert warning.startswith("wmps-acq replay: warning: object target: its static fits' "
+                              "variance factor is ")  # fmt: skip
+    factor = float(warning.split("variance factor is ")[1].split()[0])
+    assert 3.0 < factor < 5.5
+    assert len(out.read_text().splitlines()) == honest_poses
 
 
 async def test_replay_command_publishes_like_run(

@@ -365,7 +365,8 @@ class HealthPayload(_Payload):
         default_factory=dict,
         description=(
             "pose engine counters (methods, tracking, errors), and per object why its latest"
-            " insufficient cycle gave no pose (last_insufficient)"
+            " insufficient cycle gave no pose (last_insufficient) and the variance factor of"
+            " its recent static fits (variance_factor)"
         ),
     )
 

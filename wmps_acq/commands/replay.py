@@ -83,6 +83,8 @@ def run(args: argparse.Namespace) -> int:
             discard_stdout()
         print(f"wmps-acq replay: cannot write {args.jsonl}: {error}", file=sys.stderr)
         return EXIT_INCOMPLETE
+    for warning in summary.warnings:
+        print(f"wmps-acq replay: warning: {warning}", file=sys.stderr)
     if summary.interrupted:
         print("wmps-acq replay: stopped before the end (interrupted)", file=sys.stderr)
         return EXIT_INCOMPLETE

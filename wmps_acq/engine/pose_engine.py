@@ -21,6 +21,7 @@ from typing import Literal
 from wmps_acq.config.models import TrackingConfig
 from wmps_acq.engine._planes_kernel import planes_per_receiver
 from wmps_acq.engine.cycle_planes import CycleObservations, PlaneDiscards, planes_from_cycle
+from wmps_acq.engine.variance_factor import VarianceFactor
 from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
 from wmps_acq.solvers import Insufficient, PointSolution, PoseSolution, locate_point, solve_pose
 from wmps_acq.tracking import Tracker, TrackerSettings
@@ -55,6 +56,9 @@ class CycleResult:
     planes_per_receiver: dict[int, dict[int, int]] | None = None
 
 
+#: Marks an `EngineStats` field holding the latest value per name, not a count: merging
+#: the stats of a solver's ended workers with its current one's keeps the newer value.
+LATEST = {"merge": "latest"}
 @dataclass
 class EngineStats:
     """Counters of the pose engine, per object or point name."""
@@ -63,7 +67,11 @@ class EngineStats:
     insufficient: dict[str, int] = field(default_factory=dict)
     #: Why the latest insufficient cycle gave nothing, per object or point (kept when
     #: poses resume): a count says that cycles were refused, this says why.
-    last_insufficient: dict[str, str] = field(default_factory=dict)
+    last_insufficient: dict[str, str] = field(default_factory=dict, metadata=LATEST)
+    #: A-posteriori variance factor of each object's recent static fits (chi2 over degrees
+    #: of freedom, see `VarianceFactor`): 1 when the noise model and the calibration fit
+    #: the data; well above 1 the poses' covariances understate their errors.
+    variance_factor: dict[str, float] = field(default_factory=dict, metadata=LATEST)
     methods: dict[str, int] = field(default_factory=dict)
     unknown_transmitter_planes: int = 0
     invalid_angle_planes: int = 0
@@ -106,6 +114,7 @@ class PoseEngine:
         self.prior_max_age_s = prior_max_age_s
         self.stats = EngineStats()
         self._priors: dict[str, PoseSolution] = {}
+        self._variance: dict[str, VarianceFactor] = {}
         settings = (
             TrackerSettings.from_config(tracking)
             if isinstance(tracking, TrackingConfig) else tracking
@@ -147,6 +156,7 @@ class PoseEngine:
         if isinstance(solution, PoseSolution):
             self._priors[name] = solution
             self.stats.methods[solution.method] = self.stats.methods.get(solution.method, 0) + 1
+            self._note_static_fit(name, solution)
         self._count(name, solution)
         return CycleResult(
             name, index, solution, discards, planes_per_receiver=_visibility(planes, solution)
@@ -202,6 +212,8 @@ class PoseEngine:
         if isinstance(res.solution, PoseSolution):
             self._priors[name] = res.solution
             stats.methods[res.solution.method] = stats.methods.get(res.solution.method, 0) + 1
+            if res.source == "cycle":  # the static solver's (a track's chi2 has a prior)
+                self._note_static_fit(name, res.solution)
         self._count(name, res.solution)
         return CycleResult(
             name, index, res.solution, discards, res.source,
@@ -217,6 +229,11 @@ class PoseEngine:
         solution = locate_point(planes)
         self._count(name, solution)
         return CycleResult(name, index, solution, discards)
+
+    def _note_static_fit(self, name: str, solution: PoseSolution) -> None:
+        factor = self._variance.setdefault(name, VarianceFactor()).add(solution)
+        if factor is not None:
+            self.stats.variance_factor[name] = factor
 
     def _count(self, name: str, solution: PoseSolution | PointSolution | Insufficient) -> None:
         failed = isinstance(solution, Insufficient)

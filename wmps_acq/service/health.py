@@ -141,3 +141,34 @@ class PeriodJitterCheck:
                     f"errors; set period_jitter_ppm to about {ppm:.1f}"
                 )
         return out
+
+
+#: A variance factor above this warns: the covariances understate the errors by more than
+#: sqrt(2) in sigma. An honest setup gives 1.0 +- 0.1 (the factor is reported from 200
+#: weighted degrees of freedom on); the seed setup with its angles 5 ppm off gives 1.9.
+VARIANCE_FACTOR_WARN = 2.0
+
+
+class VarianceFactorCheck:
+    """Warns once per object whose static fits' variance factor
+    (`EngineStats.variance_factor`) exceeds `VARIANCE_FACTOR_WARN`: the data do not fit
+    the noise model or the calibration, and the poses' covariances understate their
+    errors, which no single fit's consistency test shows (docs/solvers.md)."""
+
+    def __init__(self) -> None:
+        self._warned: set[str] = set()
+
+    def check(self, factors: Mapping[str, float]) -> list[str]:
+        """The warnings not given before for these factors."""
+        due = sorted(
+            name for name, factor in factors.items()
+            if factor > VARIANCE_FACTOR_WARN and name not in self._warned
+        )
+        self._warned.update(due)
+        return [
+            f"object {name}: its static fits' variance factor is {factors[name]:.2g} (1 "
+            f"expected): the data do not fit the noise model or the transmitters' "
+            f"calibration, and the poses' covariances understate their errors; check the "
+            f"calibration, [solver] sigma_theta_arcsec and period_jitter_ppm"
+            for name in due
+        ]

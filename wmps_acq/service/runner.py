@@ -38,7 +38,12 @@ from wmps_acq.payloads import HealthPayload, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
 from wmps_acq.service.faults import StageFaults
-from wmps_acq.service.health import PeriodJitterCheck, compose_health, health_sleep_s
+from wmps_acq.service.health import (
+    PeriodJitterCheck,
+    VarianceFactorCheck,
+    compose_health,
+    health_sleep_s,
+)
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.solving import (
@@ -111,6 +116,7 @@ class Service:
         stated = config.solver.period_jitter_ppm
         #: None with "auto": the solvers take the measured jitter, nothing to check
         self._jitter_check = None if stated == "auto" else PeriodJitterCheck(stated)
+        self._variance_check = VarianceFactorCheck()
         #: Set once every input is open and the publisher task runs (READY=1 was sent).
         self.ready = asyncio.Event()
 
@@ -280,22 +286,28 @@ class Service:
         while True:
             await asyncio.sleep(health_sleep_s(self.config.mqtt.health_interval_s))
             assembler = self.pipeline.assembler.stats
+            engine = self.engine_stats()
+            warnings = self._variance_check.check(engine.variance_factor)
             if self._jitter_check is not None:
-                for warning in self._jitter_check.check(assembler.tx_period_jitter_ppm):
-                    log.warning("%s", warning)
+                warnings += self._jitter_check.check(assembler.tx_period_jitter_ppm)
+            for warning in warnings:
+                log.warning("%s", warning)
             try:
-                self.publisher.publish_health(self.health(assembler))
+                self.publisher.publish_health(self.health(assembler, engine))
             except Exception as exc:  # the next report is due in one interval
                 self.faults.record("health", "the health report could not be composed", exc)
 
-    def health(self, assembler: AssemblerStats | None = None) -> HealthPayload:
-        """The current health report (``assembler``: a snapshot of its counters just taken)."""
+    def health(
+        self, assembler: AssemblerStats | None = None, engine: EngineStats | None = None
+    ) -> HealthPayload:
+        """The current health report (``assembler``, ``engine``: snapshots of their
+        counters just taken)."""
         return compose_health(
             run_id=self.run_id,
             uptime_s=self._clock() - self._started,
             transports=self.transports,
             assembler=self.pipeline.assembler.stats if assembler is None else assembler,
-            engine=self.engine_stats(),
+            engine=self.engine_stats() if engine is None else engine,
             publisher=self.publisher.stats(),
             queue_drops=self.queue_drops,
             stage_errors=self.faults.by_stage,

@@ -37,7 +37,7 @@ from typing import Literal, Protocol
 
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig
-from wmps_acq.engine.pose_engine import EngineStats
+from wmps_acq.engine.pose_engine import LATEST, EngineStats
 from wmps_acq.errors import SolverError
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.worker_pipe import read_message, write_message
@@ -115,13 +115,13 @@ def assign_objects(names: Sequence[str], solvers: int) -> list[frozenset[str]]:
 def merge_stats(parts: Sequence[EngineStats]) -> EngineStats:
     """One set of engine counters from solvers that own disjoint objects, or from a
     solver's ended workers and its current one (in that order): counts add, and of the
-    latest reasons (``last_insufficient``) the later part's wins."""
+    latest values (fields marked `LATEST`) the later part's wins."""
     out = EngineStats()
     for part in parts:
         for f in fields(EngineStats):
             value = getattr(part, f.name)
-            if f.name == "last_insufficient":
-                out.last_insufficient.update(value)
+            if f.metadata == LATEST:
+                getattr(out, f.name).update(value)
             elif isinstance(value, dict):
                 merged: dict[str, int] = getattr(out, f.name)
                 for key, n in value.items():
