@@ -166,11 +166,16 @@ def test_sweep_rates_from_consecutive_health_reports(view: LiveView) -> None:
     assert view.sweep_rates == {}
 
 
-def test_the_latest_reason_for_no_pose_is_shown(view: LiveView) -> None:
-    refused: dict[str, JsonValue] = {"last_insufficient": {"target": "auto: 4 planes"}}
-    deliver(view, health(10.0, {1: 1000}, engine=refused), 1.0)
+def test_the_latest_reason_for_no_pose_and_the_variance_factor_are_shown(
+    view: LiveView,
+) -> None:
+    engine: dict[str, JsonValue] = {
+        "last_insufficient": {"target": "auto: 4 planes"},
+        "variance_factor": {"target": 1.0361},
+    }
+    deliver(view, health(10.0, {1: 1000}, engine=engine), 1.0)
     text = render_screen(view, now=1.0)
-    assert "cycles solved 77 insufficient 3 (latest: auto: 4 planes)\n" in text
+    assert "insufficient 3 (latest: auto: 4 planes)  variance factor 1.04\n" in text
 
 
 def test_status_and_points_are_shown(view: LiveView) -> None:

@@ -29,6 +29,8 @@ from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 
+from pydantic import JsonValue
+
 from wmps_acq.client.decoder import ClientStats
 from wmps_acq.client.sequence import Gap
 from wmps_acq.client.subscriber import Delivery
@@ -263,14 +265,21 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
         )
         lines.append(f"  planes per receiver and transmitter (latest)  {seen}")
     if health is not None:
-        refused = health.engine.get("last_insufficient")
-        reason = refused.get(name) if isinstance(refused, dict) else None
+        reason = _engine_value(health, "last_insufficient", name)
+        factor = _engine_value(health, "variance_factor", name)
         lines.append(
             f"  cycles solved {health.poses_per_object.get(name, 0)}"
             f" insufficient {health.insufficient_cycles_per_object.get(name, 0)}"
             + (f" (latest: {reason})" if isinstance(reason, str) else "")
+            + (f"  variance factor {factor:.2f}" if isinstance(factor, float) else "")
         )
     return lines
+
+
+def _engine_value(health: HealthPayload, key: str, name: str) -> JsonValue:
+    """``health.engine[key][name]``, None where the report has none."""
+    per_name = health.engine.get(key)
+    return per_name.get(name) if isinstance(per_name, dict) else None
 
 
 def _point_line(name: str, pt: PointState, now: float) -> str:
