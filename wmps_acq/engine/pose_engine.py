@@ -59,6 +59,8 @@ class CycleResult:
 #: Marks an `EngineStats` field holding the latest value per name, not a count: merging
 #: the stats of a solver's ended workers with its current one's keeps the newer value.
 LATEST = {"merge": "latest"}
+
+
 @dataclass
 class EngineStats:
     """Counters of the pose engine, per object or point name."""

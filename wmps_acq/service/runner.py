@@ -285,17 +285,20 @@ class Service:
     async def _health(self) -> None:
         while True:
             await asyncio.sleep(health_sleep_s(self.config.mqtt.health_interval_s))
-            assembler = self.pipeline.assembler.stats
-            engine = self.engine_stats()
-            warnings = self._variance_check.check(engine.variance_factor)
-            if self._jitter_check is not None:
-                warnings += self._jitter_check.check(assembler.tx_period_jitter_ppm)
-            for warning in warnings:
-                log.warning("%s", warning)
             try:
+                assembler, engine = self.pipeline.assembler.stats, self.engine_stats()
+                self._warn_of(assembler, engine)
                 self.publisher.publish_health(self.health(assembler, engine))
             except Exception as exc:  # the next report is due in one interval
                 self.faults.record("health", "the health report could not be composed", exc)
+
+    def _warn_of(self, assembler: AssemblerStats, engine: EngineStats) -> None:
+        """Log, once each, what the counters say the configuration understates."""
+        warnings = self._variance_check.check(engine.variance_factor)
+        if self._jitter_check is not None:
+            warnings += self._jitter_check.check(assembler.tx_period_jitter_ppm)
+        for warning in warnings:
+            log.warning("%s", warning)
 
     def health(
         self, assembler: AssemblerStats | None = None, engine: EngineStats | None = None
