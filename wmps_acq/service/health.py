@@ -152,8 +152,9 @@ VARIANCE_FACTOR_WARN = 2.0
 class VarianceFactorCheck:
     """Warns once per object whose static fits' variance factor
     (`EngineStats.variance_factor`) exceeds `VARIANCE_FACTOR_WARN`: the data do not fit
-    the noise model or the calibration, and the poses' covariances understate their
-    errors, which no single fit's consistency test shows (docs/solvers.md)."""
+    the noise model or the calibration (or a static fit of a moving body, tracking off),
+    and the poses' covariances understate their errors, which no single fit's
+    consistency test shows (docs/solvers.md)."""
 
     def __init__(self) -> None:
         self._warned: set[str] = set()
@@ -167,8 +168,8 @@ class VarianceFactorCheck:
         self._warned.update(due)
         return [
             f"object {name}: its static fits' variance factor is {factors[name]:.2g} (1 "
-            f"expected): the data do not fit the noise model or the transmitters' "
-            f"calibration, and the poses' covariances understate their errors; check the "
-            f"calibration, [solver] sigma_theta_arcsec and period_jitter_ppm"
+            f"expected): the poses' covariances understate their errors; the noise model "
+            f"([solver] sigma_theta_arcsec, period_jitter_ppm) or the transmitters' "
+            f"calibration does not fit the data, or the object moves with [tracking] off"
             for name in due
         ]
