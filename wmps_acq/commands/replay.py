@@ -128,8 +128,6 @@ async def _main(
         sink.health = replay.health
         async with sink.running(stop):
             summary = await replay.run(stop)
-            if summary.interrupted:
-                sink.drain_timeout_s = 0.0  # the operator wants out: no waiting for the broker
         if sink.interrupted:  # during the wait for the broker at the end
             summary = dataclasses.replace(summary, interrupted=True)
         return summary
