@@ -406,7 +406,7 @@ def test_truth_of_a_moving_object_is_interpolated_to_a_micrometre(tmp_path: Path
     t_true = np.linspace(2.0, 3.0, 997)  # the first move starts after the 2 s dwell
     clock = emulator.truth.clock(1)
     readings = np.array([clock.seconds(t) for t in t_true])
-    R, T = truth.poses_at("target", 1, readings)
+    R, T, true_speed = truth.at("target", 1, readings)
     R_exact, T_exact = emulator.truth.pose_at(
         "target", np.array([clock.true_time(r) for r in readings])
     )
@@ -417,7 +417,7 @@ def test_truth_of_a_moving_object_is_interpolated_to_a_micrometre(tmp_path: Path
     _, ahead = emulator.truth.pose_at("target", t_true + dt)
     _, behind = emulator.truth.pose_at("target", t_true - dt)
     speed = np.linalg.norm(ahead - behind, axis=1) / (2 * dt)
-    np.testing.assert_allclose(truth.speeds_at("target", 1, readings), speed, atol=0.05)
+    np.testing.assert_allclose(true_speed, speed, atol=0.05)
 
 
 def test_a_report_interrupted_fails_and_says_so(

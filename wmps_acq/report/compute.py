@@ -115,15 +115,14 @@ def against_truth(runs: ObjectRuns, method: str, truth: GroundTruth) -> Deviatio
     """``method`` minus the ground truth at each pose's instant (mapped to true time)."""
     rows = runs.poses[method]
     t = np.array([r.t_s for r in rows], dtype=np.float64)
-    R_true, T_true = truth.poses_at(runs.name, runs.reference_processor, t)
+    R_true, T_true, speed = truth.at(runs.name, runs.reference_processor, t)
     known = np.isfinite(T_true).all(axis=1)
     true_axes = np.array(
         [(*T_true[i], *rotation_fields(R_true[i])[1]) for i in np.flatnonzero(known)],
         dtype=np.float64,
     ).reshape(-1, 6)
     values = _difference(_axes([rows[i] for i in np.flatnonzero(known)]), true_axes)
-    speed = truth.speeds_at(runs.name, runs.reference_processor, t[known])
-    still = speed < STILL_SPEED_MM_S
+    still = speed[known] < STILL_SPEED_MM_S
     return Deviations(
         runs.name, method, TRUTH, t[known], values, still, len(rows), len(runs.cycles)
     )

@@ -82,6 +82,10 @@ class TruthTrack:
     def _position(self) -> CubicSpline:
         return CubicSpline(self.t_s, self.T_mm, axis=0)
 
+    @cached_property
+    def _rotation(self) -> Slerp:
+        return Slerp(self.t_s, self.R)
+
     def _inside(self, t_true_s: FloatArray) -> npt.NDArray[np.bool_]:
         inside: npt.NDArray[np.bool_] = (t_true_s >= self.t_s[0]) & (t_true_s <= self.t_s[-1])
         return inside
@@ -94,7 +98,7 @@ class TruthTrack:
         R = np.full((len(t), 3, 3), np.nan)
         if inside.any():
             T[inside] = self._position(t[inside])
-            R[inside] = Slerp(self.t_s, self.R)(t[inside]).as_matrix()
+            R[inside] = self._rotation(t[inside]).as_matrix()
         return R, T
 
     def speeds(self, t_true_s: FloatArray) -> FloatArray:
@@ -122,25 +126,18 @@ class GroundTruth:
             return f"the truth file has no clock of processor {processor}"
         return ""
 
-    def poses_at(
+    def at(
         self, name: str, processor: int, clock_s: FloatArray
-    ) -> tuple[FloatArray, FloatArray]:
-        """True (R, T) of object ``name`` at readings ``clock_s`` of ``processor``'s clock."""
+    ) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """True (R, T, speed in mm/s) of object ``name`` at readings ``clock_s`` of
+        ``processor``'s clock (NaN where unknown); the clock is inverted once."""
         track = self.tracks.get(name)
         clock = self.clocks.get(processor)
+        n = len(clock_s)
         if track is None or clock is None:
-            n = len(clock_s)
-            return np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan)
-        return track.at(clock.true_times(np.asarray(clock_s, dtype=np.float64)))
-
-    def speeds_at(self, name: str, processor: int, clock_s: FloatArray) -> FloatArray:
-        """True speed (mm/s) of the object's origin at readings ``clock_s`` (NaN where
-        unknown)."""
-        track = self.tracks.get(name)
-        clock = self.clocks.get(processor)
-        if track is None or clock is None:
-            return np.full(len(clock_s), np.nan)
-        return track.speeds(clock.true_times(np.asarray(clock_s, dtype=np.float64)))
+            return np.full((n, 3, 3), np.nan), np.full((n, 3), np.nan), np.full(n, np.nan)
+        t_true = clock.true_times(np.asarray(clock_s, dtype=np.float64))
+        return (*track.at(t_true), track.speeds(t_true))
 
 
 def load_truth(path: str | Path) -> GroundTruth:
