@@ -144,9 +144,11 @@ class PeriodJitterCheck:
 
 
 #: A variance factor above this warns: the covariances understate the errors by more than
-#: sqrt(2) in sigma. An honest setup gives 1.0 +- 0.1 (the factor is reported from 200
-#: weighted degrees of freedom on); the seed setup with its angles 5 ppm off gives 1.9.
-VARIANCE_FACTOR_WARN = 2.0
+#: 22 % in sigma. Static fits have exactly ``n_planes - 6`` degrees of freedom, and honest
+#: setups measured 0.97-1.05 (1-sigma at most 0.1 once reported, from 200 weighted degrees
+#: of freedom); the seed setup with its angles 5 ppm off gives 1.9, the 4-transmitter cell
+#: with one transmitter 1 mm off 1.4-1.9 (its poses' NEES 20-40).
+VARIANCE_FACTOR_WARN = 1.5
 
 
 class VarianceFactorCheck:
