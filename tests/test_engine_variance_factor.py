@@ -1,19 +1,33 @@
 """The variance factor of an object's static fits: 1 when the model fits the data, and
 the warning when a systematic error (angles scaled, as a drifted calibration scales them)
-makes every fit's chi2 a little too large, which no single fit's consistency test shows."""
+makes every fit's chi2 a little too large, which no single fit's consistency test shows;
+and each transmitter's share of the misfit, which points at a transmitter that moved."""
 
 from __future__ import annotations
 
+import tomllib
 from dataclasses import replace
 
 import pytest
 
+from simulator.emulator import Emulator
+from simulator.scenario import Scenario
+from simulator.service_config import service_config_toml
+from tests.service_harness import SCENARIOS, offline_pipeline
 from tests.test_tracking_engine import _engine, _results
 from tests.tracking_scenes import Run, moves, scenario, simulate
-from wmps_acq.config.models import TrackingConfig
+from wmps_acq.config.models import ServiceConfig, TrackingConfig
 from wmps_acq.engine.pose_engine import EngineStats
-from wmps_acq.service.health import VARIANCE_FACTOR_WARN, VarianceFactorCheck
+from wmps_acq.engine.variance_factor import TransmitterMisfit, transmitter_factors
+from wmps_acq.service.health import (
+    VARIANCE_FACTOR_WARN,
+    FitWarnings,
+    TransmitterMisfitCheck,
+    VarianceFactorCheck,
+    compose_health,
+)
 from wmps_acq.service.solving import merge_stats
+from wmps_acq.solvers import PoseSolution, solve_pose
 
 
 def _scaled(run: Run, ppm: float) -> Run:
@@ -65,3 +79,64 @@ def test_merged_stats_keep_the_newer_factor() -> None:
     ended = EngineStats(variance_factor={"a": 4.0, "b": 1.0})
     current = EngineStats(variance_factor={"a": 1.1})  # a's solver was replaced
     assert merge_stats([ended, current]).variance_factor == {"a": 1.1, "b": 1.0}
+
+
+def test_each_transmitters_squares_add_up_to_the_fits_chi2(still: Run) -> None:
+    """Independent rows (no shared revolution noise here): the per-transmitter squared
+    normalised residuals, unscaled, are the fit's chi2 split by transmitter."""
+    planes = still.planes(still.cycles[3])
+    assert planes.jitter is None
+    fit = solve_pose(planes, still.receivers_obj_mm)
+    assert isinstance(fit, PoseSolution)
+    misfit = TransmitterMisfit()
+    misfit.add(planes, still.receivers_obj_mm, fit)
+    n = fit.plane_rows.size
+    assert sorted(misfit.rows) == sorted(set(planes.transmitter.tolist()))
+    assert sum(misfit.rows.values()) == n
+    assert sum(misfit.squares.values()) * (n - 6) / n == pytest.approx(fit.chi2, rel=1e-9)
+
+
+def test_transmitter_factors_of_an_honest_model_are_one(still: Run) -> None:
+    engine = _engine(still, tracking=TrackingConfig())
+    _results(still, engine)
+    stats = engine.stats
+    factors = transmitter_factors(stats.transmitter_squares, stats.transmitter_rows)
+    assert sorted(factors) == [1, 2]
+    assert all(f == pytest.approx(1.0, abs=0.15) for f in factors.values()), factors
+
+
+def test_the_odd_transmitter_out_is_warned_of_once() -> None:
+    check = TransmitterMisfitCheck()
+    assert check.check({1: 7.4, 2: 2.5}) == []  # two: a moved one shares its error
+    assert check.check({1: 1.4, 2: 0.6, 3: 0.5, 4: 0.6}) == []  # odd, but fits
+    [warning] = check.check({1: 7.4, 2: 2.5, 3: 1.7, 4: 1.1})
+    assert warning.startswith("transmitter 1: its crossings fit the poses 3.5x worse than")
+    assert check.check({1: 9.0, 2: 2.5, 3: 1.7, 4: 1.1}) == []  # said once
+
+
+def test_a_transmitter_moved_in_the_calibration_is_named() -> None:
+    """The four-transmitter cell, transmitter 1 moved 1 mm along x in the configuration
+    only: its rows fit ~4x worse than the others' median, and it alone is warned of (with
+    the true calibration: no warning, every factor near 1)."""
+    cell = Scenario.load(SCENARIOS / "cell-occlusion.toml")
+    datagrams = list(Emulator(cell).datagrams(3.0))
+    config = tomllib.loads(service_config_toml(cell, [{"kind": "udp", "bind": "127.0.0.1:0"}]))
+    found = {}
+    for moved_mm in (0.0, 1.0):
+        config["transmitters"][0]["translation_mm"][0] += moved_mm
+        pipeline, cycles, _ = offline_pipeline(ServiceConfig.model_validate(config), datagrams)
+        pipeline.solve(cycles)
+        stats = pipeline.engine.stats
+        found[moved_mm] = transmitter_factors(stats.transmitter_squares, stats.transmitter_rows)
+        warnings = [w for w in FitWarnings().check(stats) if w.startswith("transmitter")]
+        assert len(warnings) == int(moved_mm > 0), warnings
+    assert sorted(found[0.0]) == [1, 2, 3, 4]
+    assert all(0.8 < f < 1.2 for f in found[0.0].values()), found
+    assert found[1.0][1] > 3.0 * max(f for tx, f in found[1.0].items() if tx != 1), found
+    assert warnings[0].startswith("transmitter 1: ")
+    health = compose_health(
+        run_id="r", uptime_s=1.0, transports=[], assembler=pipeline.assembler.stats,
+        engine=stats, publisher=None, queue_drops={}, stage_errors={},
+    )  # fmt: skip
+    assert health.engine["transmitter_misfit"] == {str(tx): f for tx, f in found[1.0].items()}
+    assert "transmitter_squares" not in health.engine

@@ -156,10 +156,11 @@ def test_sweep_rates_from_consecutive_health_reports(view: LiveView) -> None:
     deliver(view, health(10.0, {1: 1000, 2: 700}), 1.0)
     assert view.sweep_rates == {}
     jitter: dict[str, JsonValue] = {"tx_period_jitter_ppm": {"1": 2.04}}  # T2: not yet
-    deliver(view, health(12.0, {1: 1300, 2: 900}, assembler=jitter), 3.0)
+    misfit: dict[str, JsonValue] = {"transmitter_misfit": {"2": 7.364}}  # T1: not yet
+    deliver(view, health(12.0, {1: 1300, 2: 900}, assembler=jitter, engine=misfit), 3.0)
     assert view.sweep_rates == {1: pytest.approx(150.0), 2: pytest.approx(100.0)}
     text = render_screen(view, now=3.0)
-    assert "T1 150.0/s (1300) spin jitter 2.0 ppm  T2 100.0/s (900)\n" in text
+    assert "T1 150.0/s (1300) spin jitter 2.0 ppm  T2 100.0/s (900) misfit 7.36\n" in text
     assert "frames 1234  crc errors 5  lost frames 6" in text
     assert "cycles solved 77 insufficient 3\n" in text
     deliver(view, health(1.0, {1: 10}, run_id="run-b"), 4.0)  # restart: no rate across it

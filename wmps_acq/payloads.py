@@ -366,7 +366,8 @@ class HealthPayload(_Payload):
         description=(
             "pose engine counters (methods, tracking, errors), and per object why its latest"
             " insufficient cycle gave no pose (last_insufficient) and the variance factor of"
-            " its recent static fits (variance_factor)"
+            " its recent static fits (variance_factor), and per transmitter id how well its"
+            " crossings fit them (transmitter_misfit)"
         ),
     )
 

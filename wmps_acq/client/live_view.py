@@ -300,6 +300,8 @@ def _health_lines(view: LiveView, now: float) -> list[str]:
     sweeps = "  ".join(
         f"T{tx} {_opt(view.sweep_rates.get(tx), '.1f')}/s ({n})"
         + (f" spin jitter {j:.1f} ppm" if isinstance(j := jitter_ppm.get(str(tx)), float) else "")
+        + (f" misfit {fit:.2f}"
+           if isinstance(fit := _engine_value(h, "transmitter_misfit", str(tx)), float) else "")
         for tx, n in sorted(h.sweeps_per_transmitter.items())
     )
     lines = [

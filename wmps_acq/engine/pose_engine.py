@@ -21,7 +21,7 @@ from typing import Literal
 from wmps_acq.config.models import TrackingConfig
 from wmps_acq.engine._planes_kernel import planes_per_receiver
 from wmps_acq.engine.cycle_planes import CycleObservations, PlaneDiscards, planes_from_cycle
-from wmps_acq.engine.variance_factor import VarianceFactor
+from wmps_acq.engine.variance_factor import TransmitterMisfit, VarianceFactor
 from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
 from wmps_acq.solvers import Insufficient, PointSolution, PoseSolution, locate_point, solve_pose
 from wmps_acq.tracking import Tracker, TrackerSettings
@@ -74,6 +74,10 @@ class EngineStats:
     #: of freedom, see `VarianceFactor`): 1 when the noise model and the calibration fit
     #: the data; well above 1 the poses' covariances understate their errors.
     variance_factor: dict[str, float] = field(default_factory=dict, metadata=LATEST)
+    #: Per transmitter id, the static fits' squared normalised residuals and rows
+    #: (`TransmitterMisfit`; health reports their ratio, `transmitter_factors`).
+    transmitter_squares: dict[int, float] = field(default_factory=dict)
+    transmitter_rows: dict[int, float] = field(default_factory=dict)
     methods: dict[str, int] = field(default_factory=dict)
     unknown_transmitter_planes: int = 0
     invalid_angle_planes: int = 0
@@ -117,6 +121,10 @@ class PoseEngine:
         self.stats = EngineStats()
         self._priors: dict[str, PoseSolution] = {}
         self._variance: dict[str, VarianceFactor] = {}
+        #: Writes into the stats' two transmitter dicts (the stats hold its sums).
+        self._misfit = TransmitterMisfit(
+            self.stats.transmitter_squares, self.stats.transmitter_rows
+        )
         settings = (
             TrackerSettings.from_config(tracking)
             if isinstance(tracking, TrackingConfig) else tracking
@@ -158,7 +166,7 @@ class PoseEngine:
         if isinstance(solution, PoseSolution):
             self._priors[name] = solution
             self.stats.methods[solution.method] = self.stats.methods.get(solution.method, 0) + 1
-            self._note_static_fit(name, solution)
+            self._note_static_fit(name, planes, solution)
         self._count(name, solution)
         return CycleResult(
             name, index, solution, discards, planes_per_receiver=_visibility(planes, solution)
@@ -215,7 +223,7 @@ class PoseEngine:
             self._priors[name] = res.solution
             stats.methods[res.solution.method] = stats.methods.get(res.solution.method, 0) + 1
             if res.source == "cycle":  # the static solver's (a track's chi2 has a prior)
-                self._note_static_fit(name, res.solution)
+                self._note_static_fit(name, planes, res.solution)
         self._count(name, res.solution)
         return CycleResult(
             name, index, res.solution, discards, res.source,
@@ -232,10 +240,11 @@ class PoseEngine:
         self._count(name, solution)
         return CycleResult(name, index, solution, discards)
 
-    def _note_static_fit(self, name: str, solution: PoseSolution) -> None:
+    def _note_static_fit(self, name: str, planes: PlaneSet, solution: PoseSolution) -> None:
         factor = self._variance.setdefault(name, VarianceFactor()).add(solution)
         if factor is not None:
             self.stats.variance_factor[name] = factor
+        self._misfit.add(planes, self.objects[name].receivers_obj_mm, solution)
 
     def _count(self, name: str, solution: PoseSolution | PointSolution | Insufficient) -> None:
         failed = isinstance(solution, Insufficient)

@@ -1,17 +1,22 @@
-"""The a-posteriori variance factor of an object's static fits, over many cycles.
+"""The a-posteriori variance factor of an object's static fits, over many cycles, and
+each transmitter's share of their misfit.
 
 One fit's chi2 says little about the noise model (18 degrees of freedom: +-33 %
 relative 1-sigma); a hundred fits' say whether the configured ``sigma_theta``,
 the period jitter and the transmitters' calibration fit the data. A steady
 calibration error does not show in one fit's consistency test (the fit absorbs
-most of it) but raises every fit's chi2 a little: the factor is where it shows.
+most of it) but raises every fit's chi2 a little: the factor is where it shows, and
+the transmitters' shares say which transmitter it comes from.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numpy as np
+
+from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.solvers import PoseSolution
 
 #: Static fits the variance factor remembers: each new fit weighs 1 / this (an
@@ -38,3 +43,48 @@ class VarianceFactor:
             self.chi2 = keep * self.chi2 + solution.chi2
             self.dof = keep * self.dof + dof
         return self.chi2 / self.dof if self.dof >= VARIANCE_FACTOR_MIN_DOF else None
+
+
+@dataclass
+class TransmitterMisfit:
+    """Every transmitter's share of the static fits' misfit: per transmitter, the squared
+    residuals of its rows in units of their a-priori sigma (each fit's scaled by
+    ``n / (n - 6)``, so that a row expects 1 on average) and its row count, exponentially
+    weighted over about the last `VARIANCE_FACTOR_MEMORY` fits it took part in.
+
+    A transmitter whose calibration moved leaves its rows fitting worse than the
+    others' (the fit spreads the error, but the moved transmitter keeps most of it):
+    in the four-transmitter cell, one moved by 1 mm gave 7.4 against 1.1-2.5.
+    """
+
+    squares: dict[int, float] = field(default_factory=dict)
+    rows: dict[int, float] = field(default_factory=dict)
+
+    def add(self, planes: PlaneSet, receivers_obj_mm: FloatArray, solution: PoseSolution) -> None:
+        """Take one static fit of ``planes`` (its rows: ``solution.plane_rows``, whose
+        residuals it holds); per static cycle, so a few vector operations."""
+        rows = solution.plane_rows
+        n = rows.size
+        if n <= 6:
+            return
+        sel = slice(None) if n == len(planes) else rows  # every row used: no copies
+        at = receivers_obj_mm @ solution.R_obj2glob.T + solution.T_obj2glob_mm
+        lever = np.einsum("ij,ij->i", at[planes.receiver[sel]] - planes.pivots[sel],
+                          planes.tangents[sel])  # fmt: skip
+        z = solution.residuals_mm / (planes.sigma_theta_rad[sel] * lever)
+        if not np.isfinite(z).all():  # a row without noise: nothing to weigh it by
+            return
+        tx = planes.transmitter[sel]
+        squares = np.bincount(tx, weights=z * z) * (n / (n - 6))
+        counts = np.bincount(tx)
+        keep = 1.0 - 1.0 / VARIANCE_FACTOR_MEMORY
+        for t in np.flatnonzero(counts).tolist():
+            self.squares[t] = keep * self.squares.get(t, 0.0) + float(squares[t])
+            self.rows[t] = keep * self.rows.get(t, 0.0) + float(counts[t])
+
+
+def transmitter_factors(squares: dict[int, float], rows: dict[int, float]) -> dict[int, float]:
+    """Each transmitter's mean squared normalised residual (`TransmitterMisfit`), for those
+    with `VARIANCE_FACTOR_MIN_DOF` weighted rows behind it (1: its rows fit as the noise
+    model says)."""
+    return {tx: squares[tx] / n for tx, n in sorted(rows.items()) if n >= VARIANCE_FACTOR_MIN_DOF}

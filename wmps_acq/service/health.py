@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import statistics
 from collections.abc import Mapping, Sequence
 from datetime import UTC, datetime
 from typing import Any
@@ -10,6 +11,7 @@ from typing import Any
 from drivers.base import Transport
 from wmps_acq.assembler import AssemblerStats
 from wmps_acq.engine.pose_engine import EngineStats
+from wmps_acq.engine.variance_factor import transmitter_factors
 from wmps_acq.payloads import HealthPayload, PublisherStats
 
 #: A health report is scheduled this share of `[mqtt] health_interval_s` early. The
@@ -100,13 +102,23 @@ def compose_health(
         inputs=inputs,
         processors=processors,
         assembler=assembler_dict,
-        engine=_jsonable(engine)
+        engine=_engine_section(engine)
         | {
             "stage_errors": sum(stage_errors.values()),
             "stage_errors_by_stage": dict(stage_errors),
             **(solver or {}),
         },
     )
+
+
+def _engine_section(engine: EngineStats) -> dict[str, Any]:
+    """The engine's counters, with each transmitter's misfit factor (``transmitter_misfit``)
+    in place of the sums it is made of."""
+    out: dict[str, Any] = _jsonable(engine)
+    del out["transmitter_squares"], out["transmitter_rows"]
+    factors = transmitter_factors(engine.transmitter_squares, engine.transmitter_rows)
+    out["transmitter_misfit"] = {str(tx): f for tx, f in factors.items()}
+    return out
 
 
 #: The configured period jitter understates the measured one when the measured is more
@@ -175,3 +187,53 @@ class VarianceFactorCheck:
             f"calibration does not fit the data, or the object moves with [tracking] off"
             for name in due
         ]
+
+
+#: A transmitter whose misfit factor is more than this many times the median of all
+#: transmitters' (and above `VARIANCE_FACTOR_WARN`) is warned of as the odd one out.
+TRANSMITTER_ODD_FACTOR = 2.0
+
+
+class TransmitterMisfitCheck:
+    """Warns once per transmitter whose crossings fit the static poses much worse than the
+    other transmitters' (`transmitter_factors`): its calibration has probably moved (a
+    bumped stand). Needs three transmitters with a factor: with two, a moved one shares
+    its error with the other."""
+
+    def __init__(self) -> None:
+        self._warned: set[int] = set()
+
+    def check(self, factors: Mapping[int, float]) -> list[str]:
+        """The warnings not given before for these factors."""
+        if len(factors) < 3:
+            return []
+        median = statistics.median(factors.values())
+        due = sorted(
+            tx for tx, f in factors.items()
+            if f > max(VARIANCE_FACTOR_WARN, TRANSMITTER_ODD_FACTOR * median)
+            and tx not in self._warned
+        )
+        self._warned.update(due)
+        return [
+            f"transmitter {tx}: its crossings fit the poses {factors[tx] / median:.2g}x worse "
+            f"than the transmitters' median (mean squared normalised residual "
+            f"{factors[tx]:.2g}, median {median:.2g}): its calibration has probably moved; "
+            f"recalibrate it"
+            for tx in due
+        ]
+
+
+class FitWarnings:
+    """What the static fits say the configuration gets wrong, each said once: an object's
+    variance factor (`VarianceFactorCheck`), a transmitter's misfit
+    (`TransmitterMisfitCheck`)."""
+
+    def __init__(self) -> None:
+        self._objects = VarianceFactorCheck()
+        self._transmitters = TransmitterMisfitCheck()
+
+    def check(self, engine: EngineStats) -> list[str]:
+        """The warnings not given before for these counters."""
+        return self._objects.check(engine.variance_factor) + self._transmitters.check(
+            transmitter_factors(engine.transmitter_squares, engine.transmitter_rows)
+        )

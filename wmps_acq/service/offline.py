@@ -33,7 +33,7 @@ from wmps_acq.errors import RecordingError, SolverError
 from wmps_acq.payloads import HealthPayload, PublisherStats, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.service.faults import StageFaults
-from wmps_acq.service.health import VarianceFactorCheck, compose_health, health_sleep_s
+from wmps_acq.service.health import FitWarnings, compose_health, health_sleep_s
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.progress import Progress
 from wmps_acq.service.solving import Encoded, ThreadSolver
@@ -174,8 +174,8 @@ class ReplaySummary:
     damage: str | None
     interrupted: bool
     stage_errors: int
-    #: What the live service would have logged as warnings of its data (the static fits'
-    #: variance factor, `VarianceFactorCheck`), as of the end of the replay.
+    #: What the live service would have logged as warnings of its data (`FitWarnings`:
+    #: the static fits' variance factors and transmitters' misfit), as of the end.
     warnings: tuple[str, ...] = ()
 
 
@@ -246,7 +246,7 @@ class Replay:
             damage=self.transport.error,
             interrupted=interrupted,
             stage_errors=self.faults.total,
-            warnings=tuple(VarianceFactorCheck().check(self.solver.stats().variance_factor)),
+            warnings=tuple(FitWarnings().check(self.solver.stats())),
         )
         if self.progress is not None:
             self.progress.done(self._status(1.0 if not interrupted else None) + " - "

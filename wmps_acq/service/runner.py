@@ -39,8 +39,8 @@ from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
 from wmps_acq.service.faults import StageFaults
 from wmps_acq.service.health import (
+    FitWarnings,
     PeriodJitterCheck,
-    VarianceFactorCheck,
     compose_health,
     health_sleep_s,
 )
@@ -116,7 +116,7 @@ class Service:
         stated = config.solver.period_jitter_ppm
         #: None with "auto": the solvers take the measured jitter, nothing to check
         self._jitter_check = None if stated == "auto" else PeriodJitterCheck(stated)
-        self._variance_check = VarianceFactorCheck()
+        self._fit_warnings = FitWarnings()
         #: Set once every input is open and the publisher task runs (READY=1 was sent).
         self.ready = asyncio.Event()
 
@@ -294,7 +294,7 @@ class Service:
 
     def _warn_of(self, assembler: AssemblerStats, engine: EngineStats) -> None:
         """Log, once each, what the counters say the configuration understates."""
-        warnings = self._variance_check.check(engine.variance_factor)
+        warnings = self._fit_warnings.check(engine)
         if self._jitter_check is not None:
             warnings += self._jitter_check.check(assembler.tx_period_jitter_ppm)
         for warning in warnings:
