@@ -108,6 +108,7 @@ def test_transmitter_factors_of_an_honest_model_are_one(still: Run) -> None:
 def test_the_odd_transmitter_out_is_warned_of_once() -> None:
     check = TransmitterMisfitCheck()
     assert check.check({1: 7.4, 2: 2.5}) == []  # two: a moved one shares its error
+    assert check.check({1: 7.4, 2: 0.0, 3: 0.0}) == []  # no scale to compare with
     assert check.check({1: 1.4, 2: 0.6, 3: 0.5, 4: 0.6}) == []  # odd, but fits
     [warning] = check.check({1: 7.4, 2: 2.5, 3: 1.7, 4: 1.1})
     assert warning.startswith("transmitter 1: its crossings fit the poses 3.5x worse than")

@@ -205,9 +205,9 @@ class TransmitterMisfitCheck:
 
     def check(self, factors: Mapping[int, float]) -> list[str]:
         """The warnings not given before for these factors."""
-        if len(factors) < 3:
+        median = statistics.median(factors.values()) if len(factors) >= 3 else 0.0
+        if not median > 0.0:  # fewer than three, or residuals that are all exactly zero
             return []
-        median = statistics.median(factors.values())
         due = sorted(
             tx for tx, f in factors.items()
             if f > max(VARIANCE_FACTOR_WARN, TRANSMITTER_ODD_FACTOR * median)
