@@ -67,7 +67,8 @@ class TransmitterMisfit:
         n = rows.size
         if n <= 6:
             return
-        sel = slice(None) if n == len(planes) else rows  # every row used: no copies
+        every = n == len(planes) and bool((rows == np.arange(n)).all())
+        sel = slice(None) if every else rows  # every row used, in order: no copies
         at = receivers_obj_mm @ solution.R_obj2glob.T + solution.T_obj2glob_mm
         lever = np.einsum("ij,ij->i", at[planes.receiver[sel]] - planes.pivots[sel],
                           planes.tangents[sel])  # fmt: skip
