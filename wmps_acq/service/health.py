@@ -4,15 +4,18 @@ from __future__ import annotations
 
 import dataclasses
 import statistics
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from datetime import UTC, datetime
-from typing import Any
+from typing import Any, Generic, TypeVar
 
 from drivers.base import Transport
 from wmps_acq.assembler import AssemblerStats
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.engine.variance_factor import transmitter_factors
 from wmps_acq.payloads import HealthPayload, PublisherStats
+
+#: What a warning is about: a transmitter id or an object name.
+Key = TypeVar("Key", int, str)
 
 #: A health report is scheduled this share of `[mqtt] health_interval_s` early. The
 #: interval is the longest gap between two reports (the contract: health "at least every
@@ -128,6 +131,20 @@ JITTER_UNDERSTATED = 1.5
 JITTER_FLOOR_PPM = 0.5
 
 
+class SaidOnce(Generic[Key]):
+    """The keys a check has not warned of before, remembered as it warns of them: each
+    warning is given once per run."""
+
+    def __init__(self) -> None:
+        self._said: set[Key] = set()
+
+    def new(self, keys: Iterable[Key]) -> list[Key]:
+        """``keys`` not warned of before, ascending; from now on they have been."""
+        fresh = sorted(set(keys) - self._said)
+        self._said.update(fresh)
+        return fresh
+
+
 class PeriodJitterCheck:
     """Warns once per transmitter whose measured revolution-to-revolution period jitter
     (`AssemblerStats.tx_period_jitter_ppm`) the configured ``[solver] period_jitter_ppm``
@@ -136,23 +153,18 @@ class PeriodJitterCheck:
 
     def __init__(self, configured_ppm: float) -> None:
         self.configured_ppm = configured_ppm
-        self._warned: set[int] = set()
+        self._once = SaidOnce[int]()
 
     def check(self, measured_ppm: Mapping[int, float]) -> list[str]:
         """The warnings not given before for these measurements."""
-        out = []
-        for tx, ppm in sorted(measured_ppm.items()):
-            if tx in self._warned:
-                continue
-            if ppm > JITTER_UNDERSTATED * self.configured_ppm + JITTER_FLOOR_PPM:
-                self._warned.add(tx)
-                out.append(
-                    f"transmitter {tx}: its period jitters by {ppm:.1f} ppm from one "
-                    f"revolution to the next (measured), but [solver] period_jitter_ppm is "
-                    f"{self.configured_ppm:g}: the poses' covariances understate their "
-                    f"errors; set period_jitter_ppm to about {ppm:.1f}"
-                )
-        return out
+        limit = JITTER_UNDERSTATED * self.configured_ppm + JITTER_FLOOR_PPM
+        return [
+            f"transmitter {tx}: its period jitters by {measured_ppm[tx]:.1f} ppm from one "
+            f"revolution to the next (measured), but [solver] period_jitter_ppm is "
+            f"{self.configured_ppm:g}: the poses' covariances understate their "
+            f"errors; set period_jitter_ppm to about {measured_ppm[tx]:.1f}"
+            for tx in self._once.new(tx for tx, ppm in measured_ppm.items() if ppm > limit)
+        ]
 
 
 #: A variance factor above this warns: the covariances understate the errors by more than
@@ -171,15 +183,11 @@ class VarianceFactorCheck:
     consistency test shows (docs/solvers.md)."""
 
     def __init__(self) -> None:
-        self._warned: set[str] = set()
+        self._once = SaidOnce[str]()
 
     def check(self, factors: Mapping[str, float]) -> list[str]:
         """The warnings not given before for these factors."""
-        due = sorted(
-            name for name, factor in factors.items()
-            if factor > VARIANCE_FACTOR_WARN and name not in self._warned
-        )
-        self._warned.update(due)
+        due = self._once.new(n for n, factor in factors.items() if factor > VARIANCE_FACTOR_WARN)
         return [
             f"object {name}: its static fits' variance factor is {factors[name]:.2g} (1 "
             f"expected): the poses' covariances understate their errors; the noise model "
@@ -201,19 +209,15 @@ class TransmitterMisfitCheck:
     its error with the other."""
 
     def __init__(self) -> None:
-        self._warned: set[int] = set()
+        self._once = SaidOnce[int]()
 
     def check(self, factors: Mapping[int, float]) -> list[str]:
         """The warnings not given before for these factors."""
         median = statistics.median(factors.values()) if len(factors) >= 3 else 0.0
         if not median > 0.0:  # fewer than three, or residuals that are all exactly zero
             return []
-        due = sorted(
-            tx for tx, f in factors.items()
-            if f > max(VARIANCE_FACTOR_WARN, TRANSMITTER_ODD_FACTOR * median)
-            and tx not in self._warned
-        )
-        self._warned.update(due)
+        limit = max(VARIANCE_FACTOR_WARN, TRANSMITTER_ODD_FACTOR * median)
+        due = self._once.new(tx for tx, f in factors.items() if f > limit)
         return [
             f"transmitter {tx}: its crossings fit the poses {factors[tx] / median:.2g}x worse "
             f"than the transmitters' median (mean squared normalised residual "
