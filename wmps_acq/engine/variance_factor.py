@@ -22,6 +22,7 @@ from wmps_acq.solvers import PoseSolution
 #: Static fits the variance factor remembers: each new fit weighs 1 / this (an
 #: exponentially weighted mean over about the last 100 fits).
 VARIANCE_FACTOR_MEMORY = 100.0
+_KEEP = 1.0 - 1.0 / VARIANCE_FACTOR_MEMORY  # the weight left to the sums before a fit
 #: Weighted degrees of freedom before the factor is reported: its relative 1-sigma is
 #: sqrt(2 / dof), 10 % here (a dozen fits of 24 planes).
 VARIANCE_FACTOR_MIN_DOF = 200.0
@@ -39,9 +40,8 @@ class VarianceFactor:
         """Take one fit; the factor once enough degrees of freedom are behind it."""
         dof = solution.n_planes - 6
         if dof > 0 and math.isfinite(solution.chi2):
-            keep = 1.0 - 1.0 / VARIANCE_FACTOR_MEMORY
-            self.chi2 = keep * self.chi2 + solution.chi2
-            self.dof = keep * self.dof + dof
+            self.chi2 = _KEEP * self.chi2 + solution.chi2
+            self.dof = _KEEP * self.dof + dof
         return self.chi2 / self.dof if self.dof >= VARIANCE_FACTOR_MIN_DOF else None
 
 
@@ -78,10 +78,9 @@ class TransmitterMisfit:
         tx = planes.transmitter[sel]
         squares = np.bincount(tx, weights=z * z) * (n / (n - 6))
         counts = np.bincount(tx)
-        keep = 1.0 - 1.0 / VARIANCE_FACTOR_MEMORY
         for t in np.flatnonzero(counts).tolist():
-            self.squares[t] = keep * self.squares.get(t, 0.0) + float(squares[t])
-            self.rows[t] = keep * self.rows.get(t, 0.0) + float(counts[t])
+            self.squares[t] = _KEEP * self.squares.get(t, 0.0) + float(squares[t])
+            self.rows[t] = _KEEP * self.rows.get(t, 0.0) + float(counts[t])
 
 
 def transmitter_factors(squares: dict[int, float], rows: dict[int, float]) -> dict[int, float]:
