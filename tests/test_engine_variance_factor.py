@@ -56,6 +56,18 @@ def test_an_honest_model_gives_one_and_a_scaled_angle_more(
     assert biased.stats.variance_factor["target"] > 2.0 * VARIANCE_FACTOR_WARN
 
 
+@pytest.mark.parametrize("method", ["conventional", "six_point"])
+def test_a_paper_methods_poses_are_not_fits_to_diagnose(still: Run, method: str) -> None:
+    """Their residuals are not a least-squares fit's (no chi2): both diagnostics leave
+    them out, so a forced paper method reports neither (the transmitters' split took
+    them, at 1.06-1.09 on this honest scene)."""
+    engine = _engine(still, tracking=None, method=method)
+    _results(still, engine)
+    assert engine.stats.methods == {method: len(still.cycles)}
+    assert engine.stats.variance_factor == {}
+    assert engine.stats.transmitter_rows == {}
+
+
 def test_a_tracked_moving_target_gives_one() -> None:
     """Two moves with dwells, tracked: the factor, from the still cycles' static fits (a
     track pose's chi2 has a prior and is left out), is 1: no false warning."""

@@ -14,6 +14,7 @@ six_point) is per-cycle by definition and is not tracked.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Literal
@@ -241,6 +242,11 @@ class PoseEngine:
         return CycleResult(name, index, solution, discards)
 
     def _note_static_fit(self, name: str, planes: PlaneSet, solution: PoseSolution) -> None:
+        """Feed the fit diagnostics (`VarianceFactor`, `TransmitterMisfit`) with a static
+        all-planes fit; a paper method's pose (no chi2: its residuals are not those of a
+        least-squares fit of the planes) is left out of both."""
+        if not math.isfinite(solution.chi2):
+            return
         factor = self._variance.setdefault(name, VarianceFactor()).add(solution)
         if factor is not None:
             self.stats.variance_factor[name] = factor

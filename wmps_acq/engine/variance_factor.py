@@ -11,7 +11,6 @@ the transmitters' shares say which transmitter it comes from.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -30,8 +29,8 @@ VARIANCE_FACTOR_MIN_DOF = 200.0
 
 @dataclass
 class VarianceFactor:
-    """One object's static fits: their chi2 and degrees of freedom (``n_planes - 6``),
-    each an exponentially weighted sum; the factor is their ratio."""
+    """One object's static all-planes fits: their chi2 and degrees of freedom
+    (``n_planes - 6``), each an exponentially weighted sum; the factor is their ratio."""
 
     chi2: float = 0.0
     dof: float = 0.0
@@ -39,7 +38,7 @@ class VarianceFactor:
     def add(self, solution: PoseSolution) -> float | None:
         """Take one fit; the factor once enough degrees of freedom are behind it."""
         dof = solution.n_planes - 6
-        if dof > 0 and math.isfinite(solution.chi2):
+        if dof > 0:
             self.chi2 = _KEEP * self.chi2 + solution.chi2
             self.dof = _KEEP * self.dof + dof
         return self.chi2 / self.dof if self.dof >= VARIANCE_FACTOR_MIN_DOF else None
