@@ -188,7 +188,10 @@ def angle_sensitivity(planes: PlaneSet, point: PointSolution) -> FloatArray:
         raise ValueError("a plane's transmitter lies on the point (zero lever)")
     weights, levers = weighed
     Aw = weights.jacobian(planes.normals)
-    out: FloatArray = -(point.covariance_mm2 @ Aw.T) @ weights.jacobian(np.diag(levers))
+    # (Aw^T Aw)^-1 of this same weighing: the point's covariance is the last reweighting
+    # pass's, weighed one iterate before its final position
+    C = np.linalg.inv(Aw.T @ Aw)
+    out: FloatArray = -(C @ Aw.T) @ weights.jacobian(np.diag(levers))
     return out
 
 
