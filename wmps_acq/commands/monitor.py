@@ -57,7 +57,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--once", action="store_true",
-        help="print once a pose has arrived (wait at most 10 s, or --seconds)",
+        help=f"print once a pose has arrived (wait at most {ONCE_DEFAULT_S:g} s, or --seconds)",
     )
     parser.add_argument("--seconds", type=float, help="stop after this many seconds")
 

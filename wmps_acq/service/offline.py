@@ -73,9 +73,6 @@ class MqttSink:
         #: Composes a health report (``Replay.health``); published every interval and at the end.
         self.health = health
         self.health_interval_s = health_interval_s
-        #: How long the end of `running` waits for the broker to take what is queued (s);
-        #: set it to 0 after an interruption, when the operator wants out.
-        self.drain_timeout_s = DRAIN_TIMEOUT_S
         #: `running`'s ``stop`` was set while it waited for the broker at the end.
         self.interrupted = False
 
@@ -90,7 +87,7 @@ class MqttSink:
     @contextlib.asynccontextmanager
     async def running(self, stop: asyncio.Event | None = None) -> AsyncIterator[MqttSink]:
         """Connected for the block; at its end everything queued is delivered (bounded
-        by `drain_timeout_s`, and cut short by ``stop``: `interrupted`), the offline
+        by `DRAIN_TIMEOUT_S`, and cut short by ``stop``: `interrupted`), the offline
         status published and the client closed."""
         self.publisher.start()
         reporter = asyncio.create_task(self._report_health(), name="replay-health")
@@ -107,12 +104,12 @@ class MqttSink:
             await self.publisher.stop()
 
     async def _drain(self, stop: asyncio.Event | None) -> None:
-        """Wait for the broker to take what is queued: at most `drain_timeout_s`, and not
+        """Wait for the broker to take what is queued: at most `DRAIN_TIMEOUT_S`, and not
         once ``stop`` is set (Ctrl-C while the broker is away must not wait it out)."""
         emptied = asyncio.ensure_future(self.publisher.outbox.wait_empty())
         stopping = asyncio.ensure_future((stop or asyncio.Event()).wait())  # none: never
         done, pending = await asyncio.wait(
-            {emptied, stopping}, timeout=self.drain_timeout_s,
+            {emptied, stopping}, timeout=DRAIN_TIMEOUT_S,
             return_when=asyncio.FIRST_COMPLETED,
         )  # fmt: skip
         for task in pending:
@@ -124,7 +121,7 @@ class MqttSink:
                         len(self.publisher.outbox))
         elif not done:
             log.warning("%d message(s) not taken by the broker within %.0f s",
-                        len(self.publisher.outbox), self.drain_timeout_s)
+                        len(self.publisher.outbox), DRAIN_TIMEOUT_S)
 
     async def _report_health(self) -> None:
         if self.health is None:
