@@ -185,11 +185,14 @@ def test_a_damaged_source_declaration_loses_only_that_source(tmp_path: Path) -> 
     frames = _frames(30)  # frame 0 declares serial, frame 1 declares udp
     _write(path, frames)
     raw = bytearray(path.read_bytes())
-    raw[raw.index(b"udp:0.0.0.0") - 5] = 0  # the tag of udp's declaration
+    tag = raw.index(b"udp:0.0.0.0") - 5  # the tag of udp's declaration
+    raw[tag] = 0
     path.write_bytes(bytes(raw))
     reader = RecordingReader(path)
     assert list(reader) == [f for f in frames if f.source == "serial:/dev/ttyUSB0"]
-    assert reader.damaged >= 1
+    assert reader.damaged >= 1  # the declaration, then udp's frames (an undeclared source)
+    assert reader.damage is not None
+    assert f"(the first at byte {tag}: unknown record tag b'\\x00')" in reader.damage
 
 
 def test_missing_file_and_bad_header(tmp_path: Path) -> None:
