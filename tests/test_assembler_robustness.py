@@ -90,7 +90,8 @@ def test_a_transmitter_that_is_not_configured_changes_nothing_and_is_counted() -
     """A neighbouring cell's transmitter (id 9, 22 rev/s) that the receivers see: its
     sweeps are counted per id and not used. They took part in the cycles, and as the
     slowest it set their pace: 85 cycles in 4 s where the configured transmitters give
-    116 (the same cycles and poses as without it, now)."""
+    116 (the same cycles as without it, now, and poses that agree with those within their
+    stated 1-sigma: the two emulator runs draw their noise apart)."""
     data = tomllib.loads((SCENARIOS / "liu2013.toml").read_text(encoding="utf-8"))
     data |= {"duration_s": 4.0, "obstacles": []}
     own = Scenario.from_dict(data)
@@ -107,12 +108,18 @@ def test_a_transmitter_that_is_not_configured_changes_nothing_and_is_counted() -
     )
     assert foreign_sweeps > 400
     with_foreign, cycles, _ = offline_pipeline(config, datagrams)
-    _, alone, _ = offline_pipeline(config, list(Emulator(own).datagrams(own.duration_s)))
+    without, alone, _ = offline_pipeline(config, list(Emulator(own).datagrams(own.duration_s)))
     assert [(c.object, c.index, c.reference_transmitter, c.n_sweeps) for c in cycles] == [
         (c.object, c.index, c.reference_transmitter, c.n_sweeps) for c in alone
     ]
     assert with_foreign.assembler.stats.unknown_transmitters == {9: foreign_sweeps}
     assert 9 not in with_foreign.assembler.stats.tx_sweeps
+    poses, reference = with_foreign.solve(cycles).poses, without.solve(alone).poses
+    assert len(poses) == len(reference) == len(alone)
+    for pose, ref in zip(poses, reference, strict=True):
+        assert pose.method == ref.method
+        apart = np.abs(np.subtract(pose.position_mm, ref.position_mm))
+        assert np.all(apart <= 5.0 * np.hypot(pose.std_position_mm, ref.std_position_mm))
 
 
 def test_memory_is_bounded_under_a_flood_of_junk() -> None:
