@@ -113,22 +113,29 @@ def tls_context(config: MqttConfig) -> ssl.SSLContext | None:
 
 
 def make_client(
-    config: MqttConfig, will: aiomqtt.Will, tls: ssl.SSLContext | None, window: int
+    config: MqttConfig,
+    will: aiomqtt.Will | None,
+    tls: ssl.SSLContext | None,
+    window: int,
+    *,
+    persistent: bool = True,
 ) -> aiomqtt.Client:
     """A new aiomqtt client for one connection attempt.
 
     Persistent session (clean_session False) under the config's stable client
-    id; `will` is the last will, fixed at this connect; at most `window` QoS 1
-    messages in flight in paho. The CONNACK and status publishes wait at most
-    ``keepalive_s`` or `ACK_TIMEOUT_S`, whichever is shorter.
+    id, or (``persistent=False``, a one-off look at the broker) a clean session
+    under a random id, never another client's; `will` is the last will, fixed at
+    this connect; at most `window` QoS 1 messages in flight in paho. The CONNACK
+    and status publishes wait at most ``keepalive_s`` or `ACK_TIMEOUT_S`,
+    whichever is shorter.
     """
     client = aiomqtt.Client(
         config.host,
         config.port,
         username=config.username,
         password=config.password.get_secret_value() if config.password else None,
-        identifier=config.effective_client_id,
-        clean_session=False,
+        identifier=config.effective_client_id if persistent else None,
+        clean_session=not persistent,
         keepalive=config.keepalive_s,
         timeout=min(float(config.keepalive_s), ACK_TIMEOUT_S),
         will=will,

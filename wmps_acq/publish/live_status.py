@@ -20,7 +20,7 @@ from pydantic import ValidationError
 
 from wmps_acq.config import MqttConfig
 from wmps_acq.payloads import StatusPayload
-from wmps_acq.publish.connection import ACK_TIMEOUT_S, tls_context
+from wmps_acq.publish.connection import make_client, tls_context
 from wmps_acq.publish.topics import Topics
 
 log = logging.getLogger(__name__)
@@ -33,17 +33,7 @@ RETAINED_WAIT_S = 1.0
 async def online_service(config: MqttConfig) -> StatusPayload | None:
     """The retained ``online`` status of a service under ``config``'s prefix, or None (no
     status, ``offline``, not a status payload, or the broker cannot be reached now)."""
-    client = aiomqtt.Client(
-        config.host,
-        config.port,
-        username=config.username,
-        password=config.password.get_secret_value() if config.password else None,
-        identifier=None,  # a clean session of its own: never another client's
-        clean_session=True,
-        keepalive=config.keepalive_s,
-        timeout=ACK_TIMEOUT_S,
-        tls_context=tls_context(config),
-    )
+    client = make_client(config, None, tls_context(config), 1, persistent=False)
     try:
         async with client:
             await client.subscribe(Topics(config.topic_prefix).status, qos=1)
