@@ -9,7 +9,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from wmps_acq.publish import Backoff, Outbox, OutgoingMessage
-from wmps_acq.publish.backoff import STABLE_CONNECTION_S, after_loss
+from wmps_acq.publish.backoff import STABLE_CONNECTION_S, after_loss, restored_after
 
 
 def msg(i: int, topic: str = "p/objects/a/pose") -> OutgoingMessage:
@@ -215,3 +215,10 @@ def test_only_a_connection_that_held_ends_an_outage() -> None:
     assert later is not outage
     assert news == "lost"
     assert backoff.next_delay() == 0.5  # started over
+
+
+def test_an_outage_is_said_restored_once_with_its_length() -> None:
+    outage, _ = after_loss(None, None, 100.0, Backoff(0.5, 4.0))
+    assert restored_after(None, 101.0) is None  # no outage: nothing to say
+    assert restored_after(outage, 102.5) == 2.5
+    assert restored_after(outage, 104.0) is None  # said once

@@ -60,7 +60,7 @@ from wmps_acq.payloads import (
     PosePayload,
     StatusPayload,
 )
-from wmps_acq.publish.backoff import Backoff, Outage, after_loss
+from wmps_acq.publish.backoff import Backoff, Outage, after_loss, restored_after
 from wmps_acq.publish.connection import ACK_TIMEOUT_S, NO_DELAY
 from wmps_acq.publish.link import LinkStatus
 
@@ -343,9 +343,8 @@ class WmpsClient:
         """The subscriptions are acknowledged: count it, say so once per outage."""
         self.stats.connections += 1
         self._set_connected(True)
-        if outage is not None and not outage.restored_logged:
-            outage.restored_logged = True
-            log.info("MQTT subscription restored after %.1f s", up_since - outage.since)
+        if (lasted := restored_after(outage, up_since)) is not None:
+            log.info("MQTT subscription restored after %.1f s", lasted)
 
     def _lost(
         self, outage: Outage | None, up_since: float | None, group: BaseExceptionGroup[Exception]

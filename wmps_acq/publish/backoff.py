@@ -26,6 +26,15 @@ class Outage:
     drop_logged: bool = False
 
 
+def restored_after(outage: Outage | None, now: float) -> float | None:
+    """How long ``outage`` lasted, the first time a connection restores it (to log once);
+    None when there was none or it was said before."""
+    if outage is None or outage.restored_logged:
+        return None
+    outage.restored_logged = True
+    return now - outage.since
+
+
 class Backoff:
     """Delays min_s, 2 min_s, 4 min_s, ... capped at max_s, each scaled by U(0.5, 1].
 

@@ -60,7 +60,7 @@ from wmps_acq.payloads import (
     PublisherStats,
     StatusPayload,
 )
-from wmps_acq.publish.backoff import Backoff, Outage, after_loss
+from wmps_acq.publish.backoff import Backoff, Outage, after_loss, restored_after
 from wmps_acq.publish.connection import make_client, tls_context
 from wmps_acq.publish.link import LinkStatus
 from wmps_acq.publish.outbox import Outbox, OutboxEntry, OutgoingMessage
@@ -261,13 +261,12 @@ class MqttPublisher:
             try:
                 async with self._client() as client:
                     up_since = time.monotonic()
-                    if outage is not None and not outage.restored_logged:
-                        outage.restored_logged = True
+                    if (lasted := restored_after(outage, up_since)) is not None:
                         log.info(
                             "MQTT connection to %s:%d restored after %.1f s",
                             self.config.host,
                             self.config.port,
-                            up_since - outage.since,
+                            lasted,
                         )
                     await self._serve(client)
                 return
