@@ -169,6 +169,56 @@ def test_extrinsics_in_both_places(tmp_path: Path, capsys: pytest.CaptureFixture
     assert "transmitters[1].translation_mm" in capsys.readouterr().err
 
 
+def test_the_stated_uncertainty_comes_with_the_extrinsics(tmp_path: Path) -> None:
+    """The file's 1-sigmas reach the geometry in radians and mm; a transmitter the file
+    states none for may state its own in the configuration; one part stated alone
+    leaves the other exact."""
+    cal = [
+        calibrated(1, seed=1, rotation_std_deg=[0.001, 0.002, 0.003],
+                   translation_std_mm=[0.01, 0.02, 0.03]),
+        calibrated(2, seed=2, rotation_std_deg=None, translation_std_mm=None),
+    ]  # fmt: skip
+    path = calibrated_config(tmp_path, cal)
+    text = path.read_text(encoding="utf-8").replace(
+        "delta_d_mm = 1.1920", "delta_d_mm = 1.1920\ntranslation_std_mm = [0.1, 0.2, 0.3]"
+    )
+    path.write_text(text, encoding="utf-8")
+    first, second = load_config(path).transmitter_models()
+    assert first.extrinsic_std is not None
+    np.testing.assert_allclose(
+        first.extrinsic_std, [*np.radians([0.001, 0.002, 0.003]), 0.01, 0.02, 0.03], rtol=1e-15
+    )
+    assert second.extrinsic_std is not None
+    np.testing.assert_array_equal(second.extrinsic_std, [0.0, 0.0, 0.0, 0.1, 0.2, 0.3])
+    path.write_text(text.replace("translation_std_mm = [0.1, 0.2, 0.3]", ""), encoding="utf-8")
+    assert load_config(path).transmitter_models()[1].extrinsic_std is None
+
+
+def test_a_stated_uncertainty_in_both_places_or_negative(tmp_path: Path) -> None:
+    path = calibrated_config(tmp_path, [calibrated(1, seed=1), calibrated(2, seed=2)])
+    text = path.read_text(encoding="utf-8")
+    path.write_text(
+        text.replace("delta_d_mm = 1.1920", "delta_d_mm = 1.1920\nrotation_std_deg = [0, 0, 0]"),
+        encoding="utf-8",
+    )
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    [(key, message)] = caught.value.problems
+    assert key == "transmitters[1].rotation_std_deg"
+    assert "given here and in the calibration file" in message
+    write_calibration(
+        tmp_path / "cal" / "cal.toml", header(),
+        [calibrated(1, seed=1), calibrated(2, seed=2, rotation_std_deg=None)],
+    )  # fmt: skip
+    path.write_text(text.replace("delta_d_mm = 1.1920", "delta_d_mm = 1.1920\n"
+                                 "rotation_std_deg = [0.1, -0.1, 0]"), encoding="utf-8")
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    [(key, message)] = caught.value.problems
+    assert key == "transmitters[1].rotation_std_deg[1]"
+    assert "-0.1" in message
+
+
 def test_calibration_ids_must_match(tmp_path: Path) -> None:
     path = calibrated_config(tmp_path, [calibrated(1, seed=1), calibrated(3, seed=3)])
     with pytest.raises(ConfigFileError) as caught:

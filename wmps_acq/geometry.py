@@ -124,7 +124,9 @@ class Transmitter:
     """One calibrated transmitter: intrinsics, extrinsics and nominal speed.
 
     ``normals_tx[p]`` is the unit normal of plane p+1 at the initial time and
-    ``offsets_tx[p]`` its offset d_p, in the transmitter frame.
+    ``offsets_tx[p]`` its offset d_p, in the transmitter frame. ``extrinsic_std``
+    is the 1-sigma of the extrinsics when the calibration states it: rotation
+    about the global x, y, z axes (rad, ``R <- exp([w]x) R``), then T (mm).
     """
 
     id: int
@@ -134,6 +136,7 @@ class Transmitter:
     R_tx2glob: FloatArray
     T_tx2glob_mm: FloatArray
     speed_rpm: float | None = None
+    extrinsic_std: FloatArray | None = None
     normals_tx: FloatArray = field(init=False, repr=False)
     offsets_tx: FloatArray = field(init=False, repr=False)
 
@@ -145,6 +148,11 @@ class Transmitter:
         if t.shape != (3,) or not np.all(np.isfinite(t)):
             raise GeometryError(f"a translation needs 3 finite components, got {t!r}")
         object.__setattr__(self, "T_tx2glob_mm", t)
+        if self.extrinsic_std is not None:
+            std = np.asarray(self.extrinsic_std, dtype=np.float64)
+            if std.shape != (6,) or not np.all(np.isfinite(std)) or np.any(std < 0.0):
+                raise GeometryError(f"an extrinsic std needs 6 finite values >= 0, got {std!r}")
+            object.__setattr__(self, "extrinsic_std", std)
         object.__setattr__(self, "normals_tx", np.stack([self.n1, self.n2]))
         object.__setattr__(
             self, "offsets_tx", np.array([0.0, self.n2[2] * float(self.delta_d_mm)])
@@ -246,6 +254,14 @@ class TransmitterArray:
         self.R_tx2glob = np.stack([t.R_tx2glob for t in transmitters])  # (K, 3, 3)
         self.T_tx2glob_mm = np.stack([t.T_tx2glob_mm for t in transmitters])  # (K, 3)
         self.omega_nominal_rad_s = np.array([t.omega_nominal_rad_s for t in transmitters])
+        #: (K, 6) `Transmitter.extrinsic_std`, zero where one is not stated; None when no
+        #: transmitter states one (then no pose has a calibration uncertainty).
+        self.extrinsic_std: FloatArray | None = None
+        if any(t.extrinsic_std is not None for t in transmitters):
+            self.extrinsic_std = np.stack([
+                np.zeros(6) if t.extrinsic_std is None else t.extrinsic_std
+                for t in transmitters
+            ])
         #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
         self._row_of_id: IntArray | None = None
         if all(0 <= tid < 256 for tid in ids):

@@ -187,6 +187,21 @@ class PosePayload(_Payload):
     )
     velocity_mm_s: Vec3 | None = Field(default=None, description="mm/s, global frame")
     angular_rate_deg_s: Vec3 | None = Field(default=None, description="deg/s, global axes")
+    calibration_std_position_mm: Std3 | None = Field(
+        default=None,
+        description="1-sigma of position_mm from the transmitters' stated calibration "
+        "uncertainty, mm: a bias, the same every cycle (not in std_position_mm)",
+    )
+    calibration_std_rotation_deg: Std3 | None = Field(
+        default=None,
+        description="1-sigma rotation about global x, y, z from the transmitters' stated "
+        "calibration uncertainty, deg",
+    )
+    calibration_covariance: Matrix6 | None = Field(
+        default=None,
+        description="6x6 covariance from the transmitters' stated calibration uncertainty, "
+        "in covariance's order; add it to covariance for the whole first-order uncertainty",
+    )
     planes_per_receiver: dict[str, dict[str, Count]] | None = Field(
         default=None,
         description='planes used per receiver ("processor:channel") and transmitter id: '
@@ -252,13 +267,24 @@ class PosePayload(_Payload):
         velocity_mm_s: npt.ArrayLike | None = None,
         angular_rate_deg_s: npt.ArrayLike | None = None,
         planes_per_receiver: dict[str, dict[str, int]] | None = None,
+        calibration_covariance: npt.ArrayLike | None = None,
     ) -> Self:
-        """A pose whose rotation, quaternion and angles all come from one R.
+        """A pose whose rotation, quaternion and angles all come from one R, and whose
+        calibration 1-sigmas come from its ``calibration_covariance``.
 
         Array arguments may be numpy arrays (the solver's output) or sequences.
         """
         R = np.asarray(R_obj2glob, dtype=np.float64)
         quaternion, opk = rotation_fields(R)
+        calibration: dict[str, Any] = {}
+        if calibration_covariance is not None:
+            C = np.asarray(calibration_covariance, dtype=np.float64)
+            std = np.sqrt(np.maximum(np.diag(C), 0.0))
+            calibration = {
+                "calibration_std_position_mm": std[3:].tolist(),
+                "calibration_std_rotation_deg": np.degrees(std[:3]).tolist(),
+                "calibration_covariance": C.tolist(),
+            }
         return cls.model_validate(
             {
                 "object": object,
@@ -282,6 +308,7 @@ class PosePayload(_Payload):
                     None if angular_rate_deg_s is None else _floats(angular_rate_deg_s)
                 ),
                 "planes_per_receiver": planes_per_receiver,
+                **calibration,
             }
         )
 
@@ -301,6 +328,11 @@ class PointPayload(_Payload):
     position_mm: Vec3 = Field(description="position in the global frame, mm")
     std_mm: Std3 = Field(description="1-sigma of position_mm, mm")
     n_planes: Count = Field(description="number of plane equations used")
+    calibration_std_mm: Std3 | None = Field(
+        default=None,
+        description="1-sigma of position_mm from the transmitters' stated calibration "
+        "uncertainty, mm: a bias, the same every cycle (not in std_mm)",
+    )
 
 
 class StatusPayload(_Payload):

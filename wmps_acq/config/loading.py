@@ -246,11 +246,17 @@ def _resolve(
     table[key[-1]] = str(file)
 
 
+#: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
+_STD_KEYS = ("rotation_std_deg", "translation_std_mm")
+
+
 def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[tuple[Loc, str]]:
-    """Fill the raw transmitters' extrinsics (and refined intrinsics) from the calibration.
+    """Fill the raw transmitters' extrinsics, their stated uncertainty (and refined
+    intrinsics) from the calibration.
 
     Problems: the file itself, ids that differ between configuration and
-    calibration (where extrinsics are required), extrinsics given in both places.
+    calibration (where extrinsics are required), extrinsics (or a std the file
+    states) given in both places.
     """
     path = data["calibration"]
     if not Path(path).is_file():
@@ -280,13 +286,16 @@ def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[t
         if not isinstance(t, dict) or t.get("id") not in calibrated:
             continue
         cal = calibrated[t["id"]]
-        for key in ("rotation", "translation_mm"):
+        stated = [key for key in _STD_KEYS if getattr(cal, key) is not None]
+        for key in ("rotation", "translation_mm", *stated):
             if key in t:
                 problems.append(
                     (("transmitters", i, key), f"given here and in the calibration file {path}")
                 )
         t["rotation"] = [list(row) for row in cal.rotation]
         t["translation_mm"] = list(cal.translation_mm)
+        for key in stated:
+            t[key] = list(getattr(cal, key))
         for key in ("n1", "n2", "delta_d_mm"):
             refined = getattr(cal, key)
             if refined is not None:

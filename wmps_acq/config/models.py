@@ -45,6 +45,7 @@ from wmps_acq.config.fields import (
     Positive,
     Real,
     Rotation,
+    Std3,
     TopicPrefix,
     Vector3,
     check_unique,
@@ -54,7 +55,7 @@ from wmps_acq.config.fields import (
 )
 from wmps_acq.config.problems import located_messages
 from wmps_acq.errors import ConfigError
-from wmps_acq.geometry import Transmitter
+from wmps_acq.geometry import FloatArray, Transmitter
 
 #: Tick rate of a processor neither configured nor announced by a HELLO (contract).
 DEFAULT_TICK_HZ = 100_000_000.0
@@ -210,6 +211,10 @@ class TransmitterConfig(_Section):
     delta_d_mm: Real
     rotation: Rotation | None = None
     translation_mm: Vector3 | None = None
+    #: 1-sigma of the extrinsics, when the calibration states it (the calibration file's,
+    #: or given here): the poses then carry the uncertainty it gives them.
+    rotation_std_deg: Std3 | None = None
+    translation_std_mm: Std3 | None = None
     speed_rpm: Positive | None = None
 
     def to_geometry(self) -> Transmitter:
@@ -224,7 +229,15 @@ class TransmitterConfig(_Section):
             R_tx2glob=np.array(self.rotation),
             T_tx2glob_mm=np.array(self.translation_mm),
             speed_rpm=self.speed_rpm,
+            extrinsic_std=self._extrinsic_std(),
         )
+
+    def _extrinsic_std(self) -> FloatArray | None:
+        """`Transmitter.extrinsic_std` (rad, mm); a part not stated counts as exact."""
+        if self.rotation_std_deg is None and self.translation_std_mm is None:
+            return None
+        rotation = np.radians(self.rotation_std_deg or (0.0, 0.0, 0.0))
+        return np.concatenate([rotation, self.translation_std_mm or (0.0, 0.0, 0.0)])
 
 
 class ReceiverConfig(_Section):

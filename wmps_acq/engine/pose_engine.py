@@ -24,7 +24,18 @@ from wmps_acq.engine._planes_kernel import planes_per_receiver
 from wmps_acq.engine.cycle_planes import CycleObservations, PlaneDiscards, planes_from_cycle
 from wmps_acq.engine.variance_factor import TransmitterMisfit, VarianceFactor
 from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
-from wmps_acq.solvers import Insufficient, PointSolution, PoseSolution, locate_point, solve_pose
+from wmps_acq.solvers import (
+    PAPER_METHODS,
+    Insufficient,
+    PointSolution,
+    PoseSolution,
+    locate_point,
+    solve_pose,
+)
+from wmps_acq.solvers.calibration_error import (
+    point_calibration_covariance,
+    pose_calibration_covariance,
+)
 from wmps_acq.tracking import Tracker, TrackerSettings
 
 #: Strategies whose poses the tracker may replace (its model is the all-planes one).
@@ -55,6 +66,10 @@ class CycleResult:
     #: Planes used per receiver index and transmitter id (a pose's visibility), both levels
     #: in ascending order.
     planes_per_receiver: dict[int, dict[int, int]] | None = None
+    #: The covariance the transmitters' stated calibration uncertainty gives the pose (6x6,
+    #: the covariance's order) or point (3x3, mm^2), beside the noise one
+    #: (`solvers.calibration_error`); None where none is stated or it does not apply.
+    calibration_covariance: FloatArray | None = None
 
 
 #: Marks an `EngineStats` field holding the latest value per name, not a count: merging
@@ -170,7 +185,8 @@ class PoseEngine:
             self._note_static_fit(name, planes, solution)
         self._count(name, solution)
         return CycleResult(
-            name, index, solution, discards, planes_per_receiver=_visibility(planes, solution)
+            name, index, solution, discards, planes_per_receiver=_visibility(planes, solution),
+            calibration_covariance=self._calibration_of(name, planes, solution),
         )
 
     def _three_point_procedure(
@@ -229,6 +245,7 @@ class PoseEngine:
         return CycleResult(
             name, index, res.solution, discards, res.source,
             res.velocity_mm_s, res.angular_rate_deg_s, _visibility(planes, res.solution),
+            self._calibration_of(name, planes, res.solution),
         )
 
     def locate(self, name: str, index: int, cycle: CycleObservations) -> CycleResult:
@@ -239,7 +256,25 @@ class PoseEngine:
         self._count_discards(discards)
         solution = locate_point(planes)
         self._count(name, solution)
-        return CycleResult(name, index, solution, discards)
+        calibration = (
+            point_calibration_covariance(planes, solution, self.transmitters)
+            if isinstance(solution, PointSolution) else None
+        )
+        return CycleResult(name, index, solution, discards, calibration_covariance=calibration)
+
+    def _calibration_of(
+        self, name: str, planes: PlaneSet, solution: PoseSolution | Insufficient
+    ) -> FloatArray | None:
+        """`CycleResult.calibration_covariance` of a pose: for the least-squares fits of the
+        planes (static, motion and track); a paper method is an estimator of its own."""
+        if (
+            self.transmitters.extrinsic_std is None
+            or not isinstance(solution, PoseSolution)
+            or solution.method in PAPER_METHODS
+        ):
+            return None
+        receivers = self.objects[name].receivers_obj_mm
+        return pose_calibration_covariance(planes, receivers, solution, self.transmitters)
 
     def _note_static_fit(self, name: str, planes: PlaneSet, solution: PoseSolution) -> None:
         """Feed the fit diagnostics (`VarianceFactor`, `TransmitterMisfit`) with a static

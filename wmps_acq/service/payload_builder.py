@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
+import numpy as np
+
 from wmps_acq.engine.pose_engine import CycleResult
+from wmps_acq.geometry import FloatArray
 from wmps_acq.payloads import PointPayload, PosePayload
 from wmps_acq.solvers import PointSolution, PoseSolution
 
@@ -77,6 +80,7 @@ class PayloadBuilder:
                     for r, per_tx in sorted(visibility.items())
                 }
             ),
+            calibration_covariance=result.calibration_covariance,
         )
 
     def point(self, result: CycleResult) -> PointPayload | None:
@@ -92,4 +96,13 @@ class PayloadBuilder:
             position_mm=(float(s.position_mm[0]), float(s.position_mm[1]), float(s.position_mm[2])),
             std_mm=(float(s.std_mm[0]), float(s.std_mm[1]), float(s.std_mm[2])),
             n_planes=s.n_planes,
+            calibration_std_mm=_std(result.calibration_covariance),
         )
+
+
+def _std(covariance: FloatArray | None) -> tuple[float, float, float] | None:
+    """The 1-sigmas of a 3x3 covariance (None passes through)."""
+    if covariance is None:
+        return None
+    sx, sy, sz = np.sqrt(np.maximum(np.diag(covariance), 0.0)).tolist()
+    return sx, sy, sz

@@ -9,10 +9,11 @@ docs/solvers.md.
 
 from wmps_acq.solvers.locate import locate_point
 from wmps_acq.solvers.result import Insufficient, PointSolution, PoseSolution
-from wmps_acq.solvers.strategy import METHODS, solve_pose
+from wmps_acq.solvers.strategy import METHODS, PAPER_METHODS, solve_pose
 
 __all__ = [
     "METHODS",
+    "PAPER_METHODS",
     "Insufficient",
     "PointSolution",
     "PoseSolution",

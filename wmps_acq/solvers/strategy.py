@@ -20,7 +20,9 @@ from wmps_acq.solvers.robust import LOSSES
 from wmps_acq.solvers.six_point import DEFAULT_PENALTY, solve_six_point
 from wmps_acq.solvers.three_point import solve_three_point
 
-METHODS = ("auto", "conventional", "three_point", "six_point", "all_planes")
+#: The seed paper's methods: each its own estimator (not a least-squares fit of the planes).
+PAPER_METHODS = ("conventional", "three_point", "six_point")
+METHODS = ("auto", *PAPER_METHODS, "all_planes")
 
 
 def solve_pose(

@@ -1,0 +1,96 @@
+"""The engine and the payloads carry the stated calibration uncertainty, where it applies.
+
+The uncertainty itself is checked against Monte Carlo truth in
+tests/test_solvers_calibration_error.py; here: which poses and points get it, and
+that the payloads' 1-sigmas are the covariance's, in the contract's units.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from tests.tracking_scenes import Run, moves, scenario, simulate
+from wmps_acq.config.models import TrackingConfig
+from wmps_acq.engine.cycle_planes import PlaneDiscards
+from wmps_acq.engine.pose_engine import CycleResult, ObjectModel, PoseEngine
+from wmps_acq.geometry import FloatArray, TransmitterArray
+from wmps_acq.service.payload_builder import PayloadBuilder
+from wmps_acq.solvers import PointSolution, PoseSolution, locate_point
+
+IDS = tuple(f"1:{c}" for c in range(1, 7))
+#: 1 arcsec about each axis and 0.01 mm along each: a good calibration.
+STD = np.array([*np.radians([1 / 3600] * 3), 0.01, 0.01, 0.01])
+CALIBRATION_KEYS = {
+    "calibration_std_position_mm", "calibration_std_rotation_deg", "calibration_covariance"
+}  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def moving() -> Run:
+    return simulate(scenario(moves(1000.0, 1), 2.85), seed=8)
+
+
+def stated(array: TransmitterArray) -> TransmitterArray:
+    return TransmitterArray([dataclasses.replace(t, extrinsic_std=STD) for t in array.transmitters])
+
+
+def poses(run: Run, array: TransmitterArray, method: str = "auto") -> list[CycleResult]:
+    engine = PoseEngine(
+        array, [ObjectModel("target", run.receivers_obj_mm, IDS)], method=method,
+        sigma_theta_rad=run.sigma_theta_rad, tracking=TrackingConfig(),
+    )  # fmt: skip
+    return [engine.solve_object("target", k, c) for k, c in enumerate(run.cycles)]
+
+
+def test_static_and_track_poses_carry_it_in_the_contracts_units(moving: Run) -> None:
+    builder = PayloadBuilder("run1", {"target": IDS})
+    sources: dict[str, int] = {}
+    for result in poses(moving, stated(moving.array)):
+        payload = builder.pose(result)
+        if payload is None:
+            continue
+        C = result.calibration_covariance
+        assert C is not None, (result.source, payload.n_planes)  # every cycle fixes a pose
+        sources[result.source] = sources.get(result.source, 0) + 1
+        std = np.sqrt(np.diag(C))
+        np.testing.assert_allclose(payload.calibration_std_position_mm or (), std[3:])
+        np.testing.assert_allclose(
+            payload.calibration_std_rotation_deg or (), np.degrees(std[:3])
+        )
+        assert json.loads(payload.to_json()).keys() >= CALIBRATION_KEYS
+        # ~4 m away, 1 arcsec is ~0.02 mm; with 0.01 mm more, a few hundredths in all
+        assert 0.003 < float(np.linalg.norm(std[3:])) < 0.1
+    assert sources.get("cycle", 0) >= 5
+    assert sources.get("track", 0) >= 20
+
+
+def test_nothing_without_a_stated_std_or_for_a_paper_method(moving: Run) -> None:
+    builder = PayloadBuilder("run1", {"target": IDS})
+    for array, method in ((moving.array, "auto"), (stated(moving.array), "conventional")):
+        results = poses(moving, array, method)
+        assert any(isinstance(r.solution, PoseSolution) for r in results)
+        for result in results:
+            assert result.calibration_covariance is None
+            payload = builder.pose(result)
+            if payload is not None:
+                assert not CALIBRATION_KEYS & json.loads(payload.to_json()).keys()
+
+
+def test_a_located_point_carries_its_1_sigmas(moving: Run) -> None:
+    planes = moving.planes(moving.cycles[0])
+    own = planes.select(np.flatnonzero(planes.receiver == 0))
+    point = locate_point(own)
+    assert isinstance(point, PointSolution)
+    C: FloatArray = np.diag([4e-4, 9e-4, 1e-4])
+    result = CycleResult("probe", 0, point, PlaneDiscards(), calibration_covariance=C)
+    payload = PayloadBuilder("run1", {}).point(result)
+    assert payload is not None
+    assert payload.calibration_std_mm == pytest.approx((0.02, 0.03, 0.01))
+    unstated = dataclasses.replace(result, calibration_covariance=None)
+    bare = PayloadBuilder("run1", {}).point(unstated)
+    assert bare is not None
+    assert "calibration_std_mm" not in json.loads(bare.to_json())

@@ -1,0 +1,148 @@
+"""The calibration's uncertainty carried into poses and points, against Monte Carlo truth.
+
+The truth is the solvers themselves: the seed setup's exact scan angles (no angle
+noise) solved with transmitters whose extrinsics are drawn from their stated
+1-sigma, as a calibration that good would be wrong. The poses' and points' spread
+over the draws must be what `calibration_error` predicts from the stated 1-sigma
+alone.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tests.exact_crossings import exact_angles
+from tests.seed_setup import PATTERNS, load_seed_setup, seed_pose
+from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
+from wmps_acq.solvers import PointSolution, PoseSolution, locate_point, solve_pose
+from wmps_acq.solvers.calibration_error import (
+    point_calibration_covariance,
+    pose_calibration_covariance,
+)
+
+#: Stated 1-sigma of each transmitter's extrinsics: rotation about global x, y, z (rad),
+#: then translation (mm); different per axis, so that a swapped axis shows, and the
+#: rotation's share the larger, so that a rotation about another centre than the
+#: transmitter's origin (transmitter 1 stands 3 m from the global one) shows too.
+STD = np.array([*np.radians(np.array([2.0, 4.0, 1.0]) / 3600), 0.005, 0.01, 0.008])
+DRAWS = 300
+#: The mean of DRAWS squared Mahalanobis distances with P degrees of freedom has 1-sigma
+#: sqrt(2 P / DRAWS) (0.2 for a pose, 0.14 for a point): 4 sigma either side.
+NEES_SIGMAS = 4.0
+#: Planes weighed with an angle sigma far above the calibration's effect, so that every
+#: biased fit passes its consistency gate (the weights' scale does not change S).
+WEIGHT_SIGMA_RAD = 1e-4
+
+SETUP = load_seed_setup()
+R_TRUE, T_TRUE = seed_pose()
+POINTS = SETUP.receivers_obj_mm @ R_TRUE.T + T_TRUE
+
+
+def stated(array: TransmitterArray, errors: FloatArray | None = None) -> TransmitterArray:
+    """The transmitters with `STD` stated, their extrinsics moved by ``errors`` (K, 6)."""
+    out = []
+    for k, t in enumerate(array.transmitters):
+        R, T = t.R_tx2glob, t.T_tx2glob_mm
+        if errors is not None:
+            R = Rotation.from_rotvec(errors[k, :3]).as_matrix() @ R
+            T = T + errors[k, 3:]
+        out.append(dataclasses.replace(t, R_tx2glob=R, T_tx2glob_mm=T, extrinsic_std=STD))
+    return TransmitterArray(out)
+
+
+def planes_through(array: TransmitterArray, visibility: list[tuple[int, int, int]]) -> PlaneSet:
+    """The true crossings' angles turned into planes by ``array``'s calibration."""
+    theta = exact_angles(SETUP.array, POINTS, visibility)
+    tx_rows = np.array([array.index_of(tx) for _, tx, _ in visibility])
+    normals, offsets, tangents, pivots = array.planes(
+        tx_rows, np.array([p - 1 for _, _, p in visibility]), theta
+    )
+    n = len(visibility)
+    return PlaneSet(
+        normals, offsets, tangents, pivots,
+        receiver=np.array([r for r, _, _ in visibility]),
+        transmitter=np.array([tx for _, tx, _ in visibility]),
+        plane=np.array([p for _, _, p in visibility]),
+        time_s=np.zeros(n),
+        sigma_theta_rad=np.full(n, WEIGHT_SIGMA_RAD),
+    )  # fmt: skip
+
+
+def mean_nees(errors: list[FloatArray], covariances: list[FloatArray]) -> float:
+    pairs = zip(errors, covariances, strict=True)
+    return float(np.mean([e @ np.linalg.solve(C, e) for e, C in pairs]))
+
+
+@pytest.mark.parametrize("pattern", ["all_by_both", "paper_occlusion", "single_fans_crossed"])
+def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(pattern: str) -> None:
+    rng = np.random.default_rng(7)
+    errors, covariances = [], []
+    for _ in range(DRAWS):
+        array = stated(SETUP.array, rng.normal(size=(len(SETUP.array), 6)) * STD)
+        planes = planes_through(array, PATTERNS[pattern])
+        pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
+        assert isinstance(pose, PoseSolution), pose
+        w = Rotation.from_matrix(pose.R_obj2glob @ R_TRUE.T).as_rotvec()  # left, as covariance
+        errors.append(np.concatenate([w, pose.T_obj2glob_mm - T_TRUE]))
+        C = pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, array)
+        assert C is not None
+        covariances.append(C)
+    assert abs(mean_nees(errors, covariances) - 6.0) < NEES_SIGMAS * np.sqrt(12 / DRAWS)
+    spread = np.std(errors, axis=0)
+    predicted = np.sqrt(np.diag(np.mean(covariances, axis=0)))
+    # each 1-sigma within 4 of its own sampling sigmas (1 / sqrt(2 DRAWS), 4 %)
+    np.testing.assert_allclose(spread, predicted, rtol=0.17)
+
+
+def test_point_spread_under_drawn_calibrations_is_the_predicted_one() -> None:
+    rng = np.random.default_rng(8)
+    errors, covariances = [], []
+    for _ in range(DRAWS):
+        array = stated(SETUP.array, rng.normal(size=(len(SETUP.array), 6)) * STD)
+        planes = planes_through(array, [(0, tx, p) for tx in (1, 2) for p in (1, 2)])
+        point = locate_point(planes)
+        assert isinstance(point, PointSolution), point
+        errors.append(point.position_mm - POINTS[0])
+        C = point_calibration_covariance(planes, point, array)
+        assert C is not None
+        covariances.append(C)
+    assert abs(mean_nees(errors, covariances) - 3.0) < NEES_SIGMAS * np.sqrt(6 / DRAWS)
+
+
+def test_nothing_without_a_stated_std_or_from_rows_that_do_not_fix_a_pose() -> None:
+    array = stated(SETUP.array)
+    planes = planes_through(array, PATTERNS["all_by_both"])
+    pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
+    assert isinstance(pose, PoseSolution)
+    assert pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, SETUP.array) is None
+    # a track pose on five of the rows: the cycle alone fixes no pose, so no sensitivity
+    track_like = dataclasses.replace(pose, plane_rows=np.arange(5), n_planes=5)
+    assert pose_calibration_covariance(planes, SETUP.receivers_obj_mm, track_like, array) is None
+    point = locate_point(planes.select(np.flatnonzero(planes.receiver == 0)))
+    assert isinstance(point, PointSolution)
+    assert point_calibration_covariance(planes, point, SETUP.array) is None
+
+
+def test_an_exact_transmitter_adds_nothing_and_one_stated_alone_adds_its_share() -> None:
+    """With only transmitter 1's std stated, the covariance is the part of both's that
+    transmitter 1 gives: both parts sum to the whole (independent errors)."""
+    planes = planes_through(stated(SETUP.array), PATTERNS["all_by_both"])
+    pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
+    assert isinstance(pose, PoseSolution)
+
+    def with_std(stds: list[FloatArray | None]) -> FloatArray:
+        pairs = zip(SETUP.array.transmitters, stds, strict=True)
+        array = TransmitterArray([dataclasses.replace(t, extrinsic_std=s) for t, s in pairs])
+        C = pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, array)
+        assert C is not None
+        return C
+
+    both, first, second = with_std([STD, STD]), with_std([STD, None]), with_std([None, STD])
+    np.testing.assert_allclose(first + second, both, rtol=1e-9, atol=1e-15)
+    assert np.all(np.diag(first) > 0)
+    assert np.all(np.diag(second) > 0)
+    np.testing.assert_array_equal(with_std([np.zeros(6), np.zeros(6)]), np.zeros((6, 6)))
