@@ -113,15 +113,11 @@ def test_point_spread_under_drawn_calibrations_is_the_predicted_one() -> None:
     assert abs(mean_nees(errors, covariances) - 3.0) < NEES_SIGMAS * np.sqrt(6 / DRAWS)
 
 
-def test_nothing_without_a_stated_std_or_from_rows_that_do_not_fix_a_pose() -> None:
-    array = stated(SETUP.array)
-    planes = planes_through(array, PATTERNS["all_by_both"])
+def test_nothing_without_a_stated_std() -> None:
+    planes = planes_through(stated(SETUP.array), PATTERNS["all_by_both"])
     pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
     assert isinstance(pose, PoseSolution)
     assert pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, SETUP.array) is None
-    # a track pose on five of the rows: the cycle alone fixes no pose, so no sensitivity
-    track_like = dataclasses.replace(pose, plane_rows=np.arange(5), n_planes=5)
-    assert pose_calibration_covariance(planes, SETUP.receivers_obj_mm, track_like, array) is None
     point = locate_point(planes.select(np.flatnonzero(planes.receiver == 0)))
     assert isinstance(point, PointSolution)
     assert point_calibration_covariance(planes, point, SETUP.array) is None

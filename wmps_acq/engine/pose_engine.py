@@ -245,7 +245,7 @@ class PoseEngine:
         return CycleResult(
             name, index, res.solution, discards, res.source,
             res.velocity_mm_s, res.angular_rate_deg_s, _visibility(planes, res.solution),
-            self._calibration_of(name, planes, res.solution),
+            self._calibration_of(name, planes, res.solution) if res.determined else None,
         )
 
     def locate(self, name: str, index: int, cycle: CycleObservations) -> CycleResult:
@@ -265,8 +265,9 @@ class PoseEngine:
     def _calibration_of(
         self, name: str, planes: PlaneSet, solution: PoseSolution | Insufficient
     ) -> FloatArray | None:
-        """`CycleResult.calibration_covariance` of a pose: for the least-squares fits of the
-        planes (static, motion and track); a paper method is an estimator of its own."""
+        """`CycleResult.calibration_covariance` of a pose its cycle's rows fix: for the
+        least-squares fits of the planes (static, motion and track; not a track-only pose);
+        a paper method is an estimator of its own."""
         if (
             self.transmitters.extrinsic_std is None
             or not isinstance(solution, PoseSolution)

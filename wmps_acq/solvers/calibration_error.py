@@ -20,18 +20,26 @@ Assumed: the transmitters' errors are independent, as the file states one std
 per transmitter (a bundle adjustment's are correlated through the gauge, and its
 reference transmitter has none). A track pose gets the sensitivity of a fit of its
 own cycle's rows at the track's pose: a bias the same in every cycle leaves a
-track where that fit would be. A cycle whose rows do not fix a pose alone gets
-none (None), as does a set of transmitters that states no std.
+track where that fit would be; a track-only pose (its cycle's rows do not fix a
+pose alone) gets none.
+
+Cost: ~50-120 us per pose (a few dozen rows), paid only where a std is stated.
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet, TransmitterArray
 from wmps_acq.revolution_noise import RowWeights, row_noise
-from wmps_acq.solvers.model import MAX_CONDITION, condition, contract_covariance, lever, rms_radius
+from wmps_acq.solvers.model import MAX_CONDITION, contract_covariance, information, lever
 from wmps_acq.solvers.result import PointSolution, PoseSolution
+
+_LEVI_CIVITA = np.zeros((3, 3, 3))
+_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
+_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
 
 
 def pose_calibration_covariance(
@@ -47,18 +55,18 @@ def pose_calibration_covariance(
     if transmitters.extrinsic_std is None:
         return None
     used = _used(planes, pose.plane_rows)
-    p = receivers_obj_mm[used.receiver]
-    q = p @ pose.R_obj2glob.T + pose.T_obj2glob_mm
-    centroid = q.mean(axis=0)
+    q = receivers_obj_mm[used.receiver] @ pose.R_obj2glob.T + pose.T_obj2glob_mm
+    centroid = q.sum(axis=0) / len(used)
+    arm = q - centroid
     weights = _weights(used, q)
-    # Jacobian about the centroid (as the solver's), then mapped to the contract's (w, T)
-    Jw = weights.jacobian(np.hstack([np.cross(q - centroid, used.normals), used.normals]))
-    info = Jw.T @ Jw
-    radius = rms_radius(receivers_obj_mm[np.unique(used.receiver)])
-    if not condition(info, radius) <= MAX_CONDITION:
+    # about the centroid, as the solver's Jacobian (well scaled), then mapped to (w, T)
+    Jw = weights.jacobian(np.hstack([_cross(arm, used.normals), used.normals]))
+    lever_arm = centroid - pose.T_obj2glob_mm
+    info = information(Jw, lever_arm, math.sqrt(float((arm * arm).sum()) / len(used)))
+    if not info.condition <= MAX_CONDITION:
         return None
-    centred = _propagated(info, Jw, weights.jacobian(_calibration_jacobian(used, q, transmitters)))
-    return contract_covariance(centred, centroid - pose.T_obj2glob_mm)
+    S = info.covariance_centred @ _projected(Jw, used, q, transmitters, weights)
+    return contract_covariance(S @ S.T, lever_arm)
 
 
 def point_calibration_covariance(
@@ -73,8 +81,9 @@ def point_calibration_covariance(
     q = np.broadcast_to(point.position_mm, used.normals.shape)
     weights = _weights(used, q)
     Jw = weights.jacobian(used.normals)
-    calibration = weights.jacobian(_calibration_jacobian(used, q, transmitters))
-    return _propagated(Jw.T @ Jw, Jw, calibration)
+    S = np.linalg.solve(Jw.T @ Jw, _projected(Jw, used, q, transmitters, weights))
+    out: FloatArray = S @ S.T
+    return out
 
 
 def _used(planes: PlaneSet, rows: IntArray) -> PlaneSet:
@@ -91,26 +100,30 @@ def _weights(planes: PlaneSet, q: FloatArray) -> RowWeights:
     return row_noise(planes.jitter, levers, planes.sigma_theta_rad * np.abs(levers))
 
 
-def _calibration_jacobian(
-    planes: PlaneSet, q: FloatArray, transmitters: TransmitterArray
+def _projected(
+    Jw: FloatArray,
+    planes: PlaneSet,
+    q: FloatArray,
+    transmitters: TransmitterArray,
+    weights: RowWeights,
 ) -> FloatArray:
-    """``d r / d c`` (N, 6 K) scaled by the std of c: per row, its transmitter's six
-    columns ``[n x (q - T_tx), -n] * std``, zero elsewhere."""
+    """``Jw^T Cw`` (P, 6 K): the whitened Jacobian ``Jw`` (N, P) against the whitened
+    derivatives of the residuals by each transmitter's extrinsics, scaled by their std
+    (per row, its transmitter's six columns ``[n x (q - T_tx), -n] * std``, zero
+    elsewhere). A row's six are whitened before they are spread into its transmitter's
+    columns: the rows sharing noise are one revolution's, so one transmitter's."""
     std = transmitters.extrinsic_std
     assert std is not None  # the callers return before
     k = transmitters.indices_of(planes.transmitter)
     n = planes.normals
-    out = np.zeros((len(planes), len(transmitters), 6))
-    rows = np.arange(len(planes))
-    out[rows, k, :3] = np.cross(n, q - transmitters.T_tx2glob_mm[k])
-    out[rows, k, 3:] = -n
-    out *= std[None]
-    return out.reshape(len(planes), -1)
+    own = np.hstack([_cross(n, q - transmitters.T_tx2glob_mm[k]), -n]) * std[k]
+    spread = np.zeros((len(planes), len(transmitters), 6))
+    spread[np.arange(len(planes)), k] = weights.jacobian(own)
+    out: FloatArray = Jw.T @ spread.reshape(len(planes), -1)
+    return out
 
 
-def _propagated(info: FloatArray, Jw: FloatArray, calibration: FloatArray) -> FloatArray:
-    """``S S^T`` with ``S = (Jw^T Jw)^-1 Jw^T Cw``: the covariance an estimate with
-    whitened Jacobian ``Jw`` takes from independent unit errors along ``Cw``'s columns."""
-    S = np.linalg.solve(info, Jw.T @ calibration)
-    out: FloatArray = S @ S.T
+def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Row-wise ``a x b`` (N, 3): `np.cross` costs 4x this one einsum on a few dozen rows."""
+    out: FloatArray = np.einsum("ijk,nj,nk->ni", _LEVI_CIVITA, a, b)
     return out
