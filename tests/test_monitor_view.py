@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 from datetime import UTC, datetime
 
+import numpy as np
 import pytest
 from pydantic import JsonValue
 
@@ -206,3 +207,21 @@ def test_lines_are_one_per_object_with_the_same_numbers(view: LiveView) -> None:
     assert "xyz_mm=[1004.000 2000.500 -300.250]" in target
     assert "rate_hz=8.0 age_s=0.500" in target
     assert "receivers=1:1,1:2" in target
+
+
+def test_the_calibrations_1_sigmas_are_shown_where_the_poses_carry_them(view: LiveView) -> None:
+    assert "calibration" not in render_screen(view, now=1.0)  # none stated: no line
+    C = np.diag([np.radians(0.001) ** 2, np.radians(0.002) ** 2, np.radians(0.003) ** 2,
+                 0.02**2, 0.03**2, 0.04**2])  # fmt: skip
+    deliver(view, crafted_pose("run-a", 5, calibration_covariance=C), 0.6)
+    point = PointPayload(
+        name="probe", run_id="run-a", seq=0, t=1.0, position_mm=(1.0, 2.0, 3.0),
+        std_mm=(0.01, 0.02, 0.03), n_planes=4, calibration_std_mm=(0.05, 0.06, 0.07),
+    )  # fmt: skip
+    deliver(view, point, 0.6)
+    text = render_screen(view, now=1.0)
+    assert "calibration mm            0.0200      0.0300      0.0400  (1-sigma, a bias)" in text
+    assert "calibration deg          0.00100     0.00200     0.00300" in text
+    assert "calibration  0.0500  0.0600  0.0700  planes 4" in text
+    [line] = [x for x in render_lines(view, now=1.0) if x.startswith("target")]
+    assert "calibration_std_mm=[0.0200 0.0300 0.0400] rate_hz=" in line

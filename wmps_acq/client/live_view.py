@@ -253,6 +253,7 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
         f"  omega/phi/kappa deg  {_f(p.omega_phi_kappa_deg, 4, 11)}",
         f"  sigma position mm    {_f(p.std_position_mm, 4, 11)}",
         f"  sigma rotation deg   {_f(p.std_rotation_deg, 5, 11)}",
+        *_calibration_lines(p),
         f"  rate {_opt(a.rate_hz(now), '.1f')} Hz  age {_age(o.arrived, now)}  "
         f"jitter {_opt(a.jitter_s(now), '.1f', 1e3)} ms  gaps {o.gaps} (missing {o.missing})",
         f"  planes {p.n_planes}  rms {p.rms_residual_mm:.4f} mm  t {p.t:.3f} s (processor clock)",
@@ -276,6 +277,16 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
     return lines
 
 
+def _calibration_lines(p: PosePayload) -> list[str]:
+    """The calibration's 1-sigmas of a pose, where its calibration states them."""
+    if p.calibration_std_position_mm is None or p.calibration_std_rotation_deg is None:
+        return []
+    return [
+        f"  calibration mm       {_f(p.calibration_std_position_mm, 4, 11)}  (1-sigma, a bias)",
+        f"  calibration deg      {_f(p.calibration_std_rotation_deg, 5, 11)}",
+    ]
+
+
 def _engine_value(health: HealthPayload, key: str, name: str) -> JsonValue:
     """``health.engine[key][name]``, None where the report has none."""
     per_name = health.engine.get(key)
@@ -284,9 +295,12 @@ def _engine_value(health: HealthPayload, key: str, name: str) -> JsonValue:
 
 def _point_line(name: str, pt: PointState, now: float) -> str:
     p = pt.last
+    stated = p.calibration_std_mm
     return (
         f"point {name}  seq {p.seq}  position mm {_f(p.position_mm, 3, 11)}  "
-        f"sigma mm {_f(p.std_mm, 4, 7)}  planes {p.n_planes}  "
+        f"sigma mm {_f(p.std_mm, 4, 7)}  "
+        + ("" if stated is None else f"calibration {_f(stated, 4, 7)}  ")
+        + f"planes {p.n_planes}  "
         f"rate {_opt(pt.arrivals.rate_hz(now), '.1f')} Hz  age {_age(pt.arrived, now)}"
     )
 
@@ -340,7 +354,12 @@ def render_lines(view: LiveView, now: float) -> list[str]:
             f"{name} seq={p.seq} method={p.method} source={p.source} "
             f"xyz_mm=[{_f(p.position_mm, 3, 0)}] opk_deg=[{_f(p.omega_phi_kappa_deg, 4, 0)}] "
             f"std_mm=[{_f(p.std_position_mm, 4, 0)}] std_deg=[{_f(p.std_rotation_deg, 5, 0)}] "
-            f"rate_hz={_opt(o.arrivals.rate_hz(now), '.1f')} age_s={now - o.arrived:.3f} "
+            + (
+                ""
+                if p.calibration_std_position_mm is None
+                else f"calibration_std_mm=[{_f(p.calibration_std_position_mm, 4, 0)}] "
+            )
+            + f"rate_hz={_opt(o.arrivals.rate_hz(now), '.1f')} age_s={now - o.arrived:.3f} "
             f"jitter_ms={_opt(o.arrivals.jitter_s(now), '.1f', 1e3)} "
             f"receivers={','.join(p.receivers)} gaps={o.gaps}"
             + (" STALE" if _is_stale(o.arrived, now) else "")
