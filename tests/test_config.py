@@ -400,9 +400,15 @@ def test_check_config_prints_a_summary_and_exits_0(
     assert "udp 0.0.0.0:5005" in out
     assert "target (6 receivers)" in out
     assert "solver: auto, 1 worker process(es), period jitter as measured" in out
+    assert "calibration 1-sigma: none stated" in out
     stated = write_config(tmp_path, base_text() + "\n[solver]\nperiod_jitter_ppm = 2\n", "b.toml")
     assert main(["check-config", str(stated)]) == 0
     assert "period jitter 2 ppm" in capsys.readouterr().out
+    text = replace("delta_d_mm = 1.1920", "delta_d_mm = 1.1920\ntranslation_std_mm = [0, 0, 0.02]")
+    one = write_config(tmp_path, text(base_text()), "c.toml")
+    assert main(["check-config", str(one)]) == 0
+    out = capsys.readouterr().out
+    assert "calibration 1-sigma: stated for transmitter(s) 2 (poses carry" in out
 
 
 def test_check_config_into_a_pipe_nobody_reads_ends_without_a_traceback() -> None:

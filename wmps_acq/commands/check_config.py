@@ -52,6 +52,16 @@ def summary(config: ServiceConfig, env_vars: list[str]) -> str:
     ]
     if config.calibration:
         lines.append(f"calibration: {config.calibration}")
+    stated = [
+        str(t.id) for t in config.transmitters
+        if t.rotation_std_deg is not None or t.translation_std_mm is not None
+    ]  # fmt: skip
+    lines.append(
+        f"calibration 1-sigma: stated for transmitter(s) {', '.join(stated)}"
+        " (poses carry calibration_covariance)"
+        if stated
+        else "calibration 1-sigma: none stated (poses carry their noise covariance only)"
+    )
     if env_vars:
         lines.append(f"from the environment: {', '.join(env_vars)}")
     return "\n".join(lines)
