@@ -63,7 +63,12 @@ def file_errors(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Normalised errors (estimate - truth) / sigma of the free transmitters of a
     calibration file (a fixed reference has zero sigma), and its R, T."""
-    transmitters = read_calibration(path).transmitters
+    calibration = read_calibration(path)
+    transmitters = calibration.transmitters
+    # the joint covariance of all of them is written too, in their order (its blocks'
+    # agreement with the 1-sigmas is checked on reading)
+    assert calibration.extrinsic_covariance is not None
+    assert calibration.extrinsic_covariance.transmitters == tuple(t.id for t in transmitters)
     R_est = np.array([t.rotation for t in transmitters])
     T_est = np.array([t.translation_mm for t in transmitters])
     z = []

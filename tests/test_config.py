@@ -606,7 +606,8 @@ def test_docs_list_every_key() -> None:
     models = [
         getattr(package, name)
         for name in package.__all__
-        if name.endswith(("Config", "Header", "Transmitter")) and name != "InputConfig"
+        if name.endswith(("Config", "Header", "Transmitter", "Covariance"))
+        and name != "InputConfig"
     ]
 
     def documented(key: str) -> bool:

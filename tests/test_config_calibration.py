@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from pydantic import ValidationError
 from scipy.spatial.transform import Rotation as ScipyRotation
 
 from tests.test_config import INPUTS, replace, write_config
@@ -19,11 +20,14 @@ from wmps_acq.config import (
     CalibrationFile,
     CalibrationHeader,
     ConfigFileError,
+    JointCovariance,
     load_config,
     read_calibration,
     write_calibration,
 )
+from wmps_acq.config.toml_file import toml_table
 from wmps_acq.errors import ConfigError
+from wmps_acq.geometry import FloatArray
 
 AWKWARD = 'bar "A"\\run\n2\ttab \u00e9\u4e2d\U0001f600\x7f'
 
@@ -184,14 +188,47 @@ def test_the_stated_uncertainty_comes_with_the_extrinsics(tmp_path: Path) -> Non
     )
     path.write_text(text, encoding="utf-8")
     first, second = load_config(path).transmitter_models()
-    assert first.extrinsic_std is not None
+    assert first.extrinsic_covariance is not None
+    expected = np.array([*np.radians([0.001, 0.002, 0.003]), 0.01, 0.02, 0.03])
+    np.testing.assert_allclose(first.extrinsic_covariance, np.diag(expected**2), rtol=1e-14)
+    assert second.extrinsic_covariance is not None
     np.testing.assert_allclose(
-        first.extrinsic_std, [*np.radians([0.001, 0.002, 0.003]), 0.01, 0.02, 0.03], rtol=1e-15
+        second.extrinsic_covariance, np.diag([0.0, 0.0, 0.0, 0.01, 0.04, 0.09]), rtol=1e-15
     )
-    assert second.extrinsic_std is not None
-    np.testing.assert_array_equal(second.extrinsic_std, [0.0, 0.0, 0.0, 0.1, 0.2, 0.3])
     path.write_text(text.replace("translation_std_mm = [0.1, 0.2, 0.3]", ""), encoding="utf-8")
-    assert load_config(path).transmitter_models()[1].extrinsic_std is None
+    assert load_config(path).transmitter_models()[1].extrinsic_covariance is None
+
+
+def _correlated(std: FloatArray) -> list[list[float]]:
+    """A valid 6x6 covariance with 1-sigmas ``std``: rotation about z and T_x correlated."""
+    correlation = np.eye(6)
+    correlation[2, 3] = correlation[3, 2] = -0.9
+    covariance: list[list[float]] = (correlation * np.outer(std, std)).tolist()
+    return covariance
+
+
+def test_a_stated_covariance_is_taken_whole_and_must_be_one(tmp_path: Path) -> None:
+    std = np.array([*np.radians([0.001, 0.002, 0.003]), 0.01, 0.02, 0.03])
+    full = _correlated(std)
+    cal = [
+        calibrated(1, seed=1, rotation_std_deg=np.degrees(std[:3]).tolist(),
+                   translation_std_mm=std[3:].tolist(), extrinsic_covariance=full),
+        calibrated(2, seed=2, rotation_std_deg=None, translation_std_mm=None),
+    ]  # fmt: skip
+    first = load_config(calibrated_config(tmp_path, cal)).transmitter_models()[0]
+    np.testing.assert_array_equal(first.extrinsic_covariance, np.array(full))
+    with pytest.raises(ValidationError, match="not the roots of extrinsic_covariance"):
+        calibrated(1, seed=1, translation_std_mm=[0.01, 0.02, 0.04], extrinsic_covariance=full,
+                   rotation_std_deg=np.degrees(std[:3]).tolist())  # fmt: skip
+    bad = np.array(full)
+    bad[2, 3] = bad[3, 2] = -1.1 * std[2] * std[3]  # a correlation beyond 1
+    with pytest.raises(ValidationError, match="positive semi-definite"):
+        calibrated(1, seed=1, rotation_std_deg=None, translation_std_mm=None,
+                   extrinsic_covariance=bad.tolist())  # fmt: skip
+    bad[2, 3] = 0.0  # one half of the pair changed
+    with pytest.raises(ValidationError, match="symmetric"):
+        calibrated(1, seed=1, rotation_std_deg=None, translation_std_mm=None,
+                   extrinsic_covariance=bad.tolist())  # fmt: skip
 
 
 def test_a_stated_uncertainty_in_both_places_or_negative(tmp_path: Path) -> None:
@@ -314,3 +351,75 @@ def test_a_calibration_file_still_to_be_made_is_fine_without_required_extrinsics
     assert config.transmitters[0].rotation is None
     with pytest.raises(ConfigFileError, match="calibration: file not found"):
         load_config(path)
+
+
+def _joint(ids: tuple[int, ...], seed: int) -> JointCovariance:
+    """A valid joint covariance of ``ids``, correlated within and between transmitters."""
+    B = np.random.default_rng(seed).normal(size=(6 * len(ids), 3))
+    scale = np.tile([1e-5, 1e-5, 1e-5, 0.01, 0.01, 0.01], len(ids))
+    matrix = (B @ B.T + 0.1 * np.eye(6 * len(ids))) * np.outer(scale, scale)
+    return JointCovariance(transmitters=ids, matrix=matrix.tolist())
+
+
+def _roots(block: FloatArray) -> tuple[list[float], list[float]]:
+    std = np.sqrt(np.diag(block))
+    return np.degrees(std[:3]).tolist(), std[3:].tolist()
+
+
+def test_the_joint_covariance_comes_from_the_file_in_any_order(tmp_path: Path) -> None:
+    joint = _joint((2, 1), seed=4)  # the file's order need not be the configuration's
+    cal = []
+    for tid, seed in ((1, 1), (2, 2)):
+        rotation, translation = _roots(joint.block(tid))
+        cal.append(calibrated(tid, seed=seed, rotation_std_deg=rotation,
+                              translation_std_mm=translation))  # fmt: skip
+    path = calibrated_config(tmp_path, cal)
+    write_calibration(tmp_path / "cal" / "cal.toml", header(), cal, joint)
+    assert read_calibration(tmp_path / "cal" / "cal.toml").extrinsic_covariance == joint
+    array = load_config(path).transmitter_array()
+    assert array.extrinsic_factor is not None
+    order = np.r_[6:12, 0:6]  # the configuration's transmitter 1 is the joint's second
+    np.testing.assert_allclose(
+        array.extrinsic_factor @ array.extrinsic_factor.T,
+        np.array(joint.matrix)[np.ix_(order, order)],
+        rtol=1e-9, atol=1e-20,
+    )  # fmt: skip
+
+
+def test_a_joint_covariance_must_agree_with_the_transmitters(tmp_path: Path) -> None:
+    joint = _joint((1, 2), seed=5)
+    rotation, _ = _roots(joint.block(1))
+    own = _correlated(np.array([*np.radians([0.001] * 3), 0.01, 0.01, 0.01]))
+    bad = [
+        calibrated(1, seed=1, rotation_std_deg=rotation, translation_std_mm=[0.1, 0.1, 0.1]),
+        calibrated(2, seed=2, rotation_std_deg=None, translation_std_mm=None,
+                   extrinsic_covariance=own),
+    ]  # fmt: skip
+    with pytest.raises(ValidationError) as caught:
+        CalibrationFile(calibration=header(), transmitters=tuple(bad), extrinsic_covariance=joint)
+    text = str(caught.value)
+    assert "transmitters.0.translation_std_mm" in text
+    assert "not the roots of extrinsic_covariance's diagonal" in text
+    assert "transmitters.1.extrinsic_covariance" in text
+    assert "given here and in [extrinsic_covariance]" in text
+    unknown = r"transmitter\(s\) \[3\] not in \[\[transmitters\]\]"
+    with pytest.raises(ValidationError, match=unknown):
+        CalibrationFile(calibration=header(), transmitters=(bad[0],),
+                        extrinsic_covariance=_joint((1, 3), seed=5))  # fmt: skip
+    with pytest.raises(ValidationError, match="a covariance needs 12 rows of 12"):
+        JointCovariance(transmitters=(1, 2), matrix=np.eye(6).tolist())
+
+
+def test_a_joint_covariance_in_both_places(tmp_path: Path) -> None:
+    cal = [calibrated(t, seed=t, rotation_std_deg=None, translation_std_mm=None) for t in (1, 2)]
+    path = calibrated_config(tmp_path, cal)
+    joint = _joint((1, 2), seed=6)
+    write_calibration(tmp_path / "cal" / "cal.toml", header(), cal, joint)
+    text = path.read_text(encoding="utf-8")
+    table = toml_table("[extrinsic_covariance]", joint.model_dump())
+    path.write_text(text + "\n" + table, encoding="utf-8")
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    [(key, message)] = caught.value.problems
+    assert key == "extrinsic_covariance"
+    assert "given here and in the calibration file" in message

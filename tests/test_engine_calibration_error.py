@@ -35,7 +35,10 @@ def moving() -> Run:
 
 
 def stated(array: TransmitterArray) -> TransmitterArray:
-    return TransmitterArray([dataclasses.replace(t, extrinsic_std=STD) for t in array.transmitters])
+    covariance = np.diag(STD**2)
+    return TransmitterArray(
+        [dataclasses.replace(t, extrinsic_covariance=covariance) for t in array.transmitters]
+    )
 
 
 def poses(run: Run, array: TransmitterArray, method: str = "auto") -> list[CycleResult]:

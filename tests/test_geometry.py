@@ -9,6 +9,7 @@ from wmps_acq.errors import GeometryError
 from wmps_acq.geometry import (
     Transmitter,
     TransmitterArray,
+    covariance_matrix,
     nearest_rotation,
     rot_z,
     scan_angle,
@@ -99,3 +100,44 @@ def test_indices_of_by_table_and_by_comparison_agree(array_ids: tuple[int, ...])
         )
         assert rows.dtype == np.int64
         assert rows.shape == np.shape(query)
+
+
+def test_a_stated_covariance_is_checked_on_its_correlations() -> None:
+    std = np.array([1e-5, 2e-5, 3e-5, 0.01, 0.02, 0.0])  # rad, rad, rad, mm, mm, exact
+    correlation = np.eye(6)
+    correlation[0, 3] = correlation[3, 0] = 0.999
+    good = correlation * np.outer(std, std)
+    np.testing.assert_array_equal(covariance_matrix(good), good)
+    wrong = good.copy()
+    wrong[0, 3] *= 1.0 + 1e-4  # the rotation-translation pair no longer symmetric
+    with pytest.raises(GeometryError, match="symmetric"):
+        covariance_matrix(wrong)
+    beyond = good.copy()
+    beyond[0, 3] = beyond[3, 0] = 1.01 * std[0] * std[3]  # a correlation above 1
+    with pytest.raises(GeometryError, match="positive semi-definite"):
+        covariance_matrix(beyond)
+    exact = good.copy()
+    exact[5, 4] = exact[4, 5] = 1e-9  # covariance with a parameter of variance 0
+    with pytest.raises(GeometryError, match="variance 0"):
+        covariance_matrix(exact)
+    with pytest.raises(GeometryError, match="6 rows of 6"):
+        covariance_matrix(np.eye(3))
+
+
+def test_the_transmitters_factor_reproduces_their_joint_covariance() -> None:
+    """With a reference transmitter exact (a zero block) and rad^2 beside mm^2: A A^T is
+    the joint covariance to each element's own precision."""
+    tx = [
+        Transmitter(id=i, n1=np.array([0.0, 0.6826, 0.7308]),
+                    n2=np.array([-0.6476, 0.0053, -0.762]), delta_d_mm=2.15,
+                    R_tx2glob=np.eye(3), T_tx2glob_mm=np.full(3, 1000.0 * i))
+        for i in (1, 2)
+    ]  # fmt: skip
+    B = np.random.default_rng(2).normal(size=(6, 6))
+    scale = np.array([1e-5, 1e-5, 1e-5, 0.01, 0.01, 0.01])
+    joint = np.zeros((12, 12))
+    joint[6:, 6:] = (B @ B.T) * np.outer(scale, scale)
+    factor = TransmitterArray(tx, joint).extrinsic_factor
+    assert factor is not None
+    np.testing.assert_allclose(factor @ factor.T, joint, rtol=1e-12, atol=0.0)
+    assert TransmitterArray(tx).extrinsic_factor is None  # none stated

@@ -29,6 +29,15 @@ from wmps_acq.solvers.calibration_error import (
 #: rotation's share the larger, so that a rotation about another centre than the
 #: transmitter's origin (transmitter 1 stands 3 m from the global one) shows too.
 STD = np.array([*np.radians(np.array([2.0, 4.0, 1.0]) / 3600), 0.005, 0.01, 0.008])
+#: The same 1-sigmas, strongly correlated (as a bundle adjustment's rotation and
+#: translation errors are): correlations of B B^T + 0.05 I, B a fixed random 6 x 2.
+_B = np.random.default_rng(3).normal(size=(6, 2))
+_CORRELATION = _B @ _B.T + 0.05 * np.eye(6)
+_CORRELATION /= np.sqrt(np.outer(np.diag(_CORRELATION), np.diag(_CORRELATION)))
+COVARIANCES = {
+    "independent": np.diag(STD**2),
+    "correlated": _CORRELATION * np.outer(STD, STD),
+}
 DRAWS = 300
 #: The mean of DRAWS squared Mahalanobis distances with P degrees of freedom has 1-sigma
 #: sqrt(2 P / DRAWS) (0.2 for a pose, 0.14 for a point): 4 sigma either side.
@@ -42,15 +51,23 @@ R_TRUE, T_TRUE = seed_pose()
 POINTS = SETUP.receivers_obj_mm @ R_TRUE.T + T_TRUE
 
 
-def stated(array: TransmitterArray, errors: FloatArray | None = None) -> TransmitterArray:
-    """The transmitters with `STD` stated, their extrinsics moved by ``errors`` (K, 6)."""
+def stated(
+    array: TransmitterArray,
+    covariance: FloatArray = COVARIANCES["independent"],
+    rng: np.random.Generator | None = None,
+) -> TransmitterArray:
+    """The transmitters with ``covariance`` stated, their extrinsics moved by an error
+    drawn from it (with ``rng``)."""
     out = []
-    for k, t in enumerate(array.transmitters):
+    for t in array.transmitters:
         R, T = t.R_tx2glob, t.T_tx2glob_mm
-        if errors is not None:
-            R = Rotation.from_rotvec(errors[k, :3]).as_matrix() @ R
-            T = T + errors[k, 3:]
-        out.append(dataclasses.replace(t, R_tx2glob=R, T_tx2glob_mm=T, extrinsic_std=STD))
+        if rng is not None:
+            error = rng.multivariate_normal(np.zeros(6), covariance)
+            R = Rotation.from_rotvec(error[:3]).as_matrix() @ R
+            T = T + error[3:]
+        out.append(
+            dataclasses.replace(t, R_tx2glob=R, T_tx2glob_mm=T, extrinsic_covariance=covariance)
+        )
     return TransmitterArray(out)
 
 
@@ -77,12 +94,23 @@ def mean_nees(errors: list[FloatArray], covariances: list[FloatArray]) -> float:
     return float(np.mean([e @ np.linalg.solve(C, e) for e, C in pairs]))
 
 
-@pytest.mark.parametrize("pattern", ["all_by_both", "paper_occlusion", "single_fans_crossed"])
-def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(pattern: str) -> None:
+@pytest.mark.parametrize(
+    ("pattern", "stated_as"),
+    [
+        ("all_by_both", "independent"),
+        ("paper_occlusion", "independent"),
+        ("single_fans_crossed", "independent"),
+        ("all_by_both", "correlated"),
+        ("paper_occlusion", "correlated"),
+    ],
+)
+def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(
+    pattern: str, stated_as: str
+) -> None:
     rng = np.random.default_rng(7)
     errors, covariances = [], []
     for _ in range(DRAWS):
-        array = stated(SETUP.array, rng.normal(size=(len(SETUP.array), 6)) * STD)
+        array = stated(SETUP.array, COVARIANCES[stated_as], rng)
         planes = planes_through(array, PATTERNS[pattern])
         pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
         assert isinstance(pose, PoseSolution), pose
@@ -102,7 +130,7 @@ def test_point_spread_under_drawn_calibrations_is_the_predicted_one() -> None:
     rng = np.random.default_rng(8)
     errors, covariances = [], []
     for _ in range(DRAWS):
-        array = stated(SETUP.array, rng.normal(size=(len(SETUP.array), 6)) * STD)
+        array = stated(SETUP.array, COVARIANCES["correlated"], rng)
         planes = planes_through(array, [(0, tx, p) for tx in (1, 2) for p in (1, 2)])
         point = locate_point(planes)
         assert isinstance(point, PointSolution), point
@@ -124,21 +152,25 @@ def test_nothing_without_a_stated_std() -> None:
 
 
 def test_an_exact_transmitter_adds_nothing_and_one_stated_alone_adds_its_share() -> None:
-    """With only transmitter 1's std stated, the covariance is the part of both's that
+    """With only transmitter 1's covariance stated, the pose's is the part of both's that
     transmitter 1 gives: both parts sum to the whole (independent errors)."""
     planes = planes_through(stated(SETUP.array), PATTERNS["all_by_both"])
     pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
     assert isinstance(pose, PoseSolution)
 
-    def with_std(stds: list[FloatArray | None]) -> FloatArray:
-        pairs = zip(SETUP.array.transmitters, stds, strict=True)
-        array = TransmitterArray([dataclasses.replace(t, extrinsic_std=s) for t, s in pairs])
+    def with_stated(covariances: list[FloatArray | None]) -> FloatArray:
+        pairs = zip(SETUP.array.transmitters, covariances, strict=True)
+        array = TransmitterArray(
+            [dataclasses.replace(t, extrinsic_covariance=c) for t, c in pairs]
+        )
         C = pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, array)
         assert C is not None
         return C
 
-    both, first, second = with_std([STD, STD]), with_std([STD, None]), with_std([None, STD])
+    S = COVARIANCES["correlated"]
+    both, first, second = with_stated([S, S]), with_stated([S, None]), with_stated([None, S])
     np.testing.assert_allclose(first + second, both, rtol=1e-9, atol=1e-15)
     assert np.all(np.diag(first) > 0)
     assert np.all(np.diag(second) > 0)
-    np.testing.assert_array_equal(with_std([np.zeros(6), np.zeros(6)]), np.zeros((6, 6)))
+    zero = np.zeros((6, 6))
+    np.testing.assert_array_equal(with_stated([zero, zero]), zero)

@@ -34,6 +34,9 @@ IntArray = NDArray[np.int64]
 MIN_NORMAL_TILT = 1e-3
 #: A printed rotation may deviate from orthonormal by rounding; beyond this it is a typo.
 MAX_ROTATION_DEVIATION = 1e-2
+#: A stated covariance may deviate from symmetric, positive semi-definite by this much in
+#: its correlations (rounding of printed values to ~7 digits); beyond it, it is a typo.
+COVARIANCE_TOLERANCE = 1e-6
 
 TWO_PI = 2.0 * np.pi
 
@@ -57,6 +60,57 @@ def unit_normal(vector: ArrayLike) -> FloatArray:
             f"normal {n.tolist()} lies within {MIN_NORMAL_TILT} of the spin axis z"
         )
     return n
+
+
+def covariance_matrix(matrix: ArrayLike, size: int = 6) -> FloatArray:
+    """Check a stated covariance: ``size`` x ``size``, finite, symmetric and positive
+    semi-definite; returns it made exactly symmetric.
+
+    Judged as correlations (each element over the roots of its two variances), so
+    that a block in rad^2 beside one in mm^2 is held to the same rounding,
+    `COVARIANCE_TOLERANCE`; a variance of 0 (an exact parameter) must have no
+    covariance. Raises `GeometryError` otherwise: a covariance that is not one (a
+    typo, a transposed block) would give uncertainties that mean nothing.
+    """
+    m = np.asarray(matrix, dtype=np.float64)
+    if m.shape != (size, size):
+        raise GeometryError(f"a covariance needs {size} rows of {size}, got shape {m.shape}")
+    if not np.all(np.isfinite(m)):
+        raise GeometryError("a covariance must have finite elements")
+    variances = np.diag(m)
+    if np.any(variances < 0.0):
+        raise GeometryError("a covariance must have variances >= 0 on its diagonal")
+    exact = variances == 0.0
+    if np.any(m[exact]) or np.any(m[:, exact]):
+        raise GeometryError("a parameter of variance 0 must have covariance 0 with every other")
+    free = ~exact
+    roots = np.sqrt(variances[free])
+    correlation = m[np.ix_(free, free)] / np.outer(roots, roots)
+    if float(np.max(np.abs(correlation - correlation.T), initial=0.0)) > COVARIANCE_TOLERANCE:
+        raise GeometryError("a covariance must be symmetric")
+    symmetric: FloatArray = 0.5 * (m + m.T)
+    if correlation.size:
+        lowest = float(np.linalg.eigvalsh(0.5 * (correlation + correlation.T))[0])
+        if lowest < -COVARIANCE_TOLERANCE:
+            raise GeometryError(
+                "a covariance must be positive semi-definite (its correlation matrix has "
+                f"an eigenvalue {lowest:.3g})"
+            )
+    return symmetric
+
+
+def _square_root(covariance: FloatArray) -> FloatArray:
+    """A with ``A A^T = covariance`` (PSD, possibly singular: a gauge's reference
+    transmitter is exact), from the eigen-decomposition of its correlations: rotations
+    in rad^2 beside translations in mm^2 keep their own relative precision."""
+    roots = np.sqrt(np.diag(covariance))
+    free = roots > 0.0
+    out = np.zeros_like(covariance)
+    if free.any():
+        scaled = covariance[np.ix_(free, free)] / np.outer(roots[free], roots[free])
+        values, vectors = np.linalg.eigh(scaled)
+        out[np.ix_(free, free)] = roots[free, None] * vectors * np.sqrt(np.maximum(values, 0.0))
+    return out
 
 
 def nearest_rotation(matrix: ArrayLike) -> FloatArray:
@@ -124,9 +178,10 @@ class Transmitter:
     """One calibrated transmitter: intrinsics, extrinsics and nominal speed.
 
     ``normals_tx[p]`` is the unit normal of plane p+1 at the initial time and
-    ``offsets_tx[p]`` its offset d_p, in the transmitter frame. ``extrinsic_std``
-    is the 1-sigma of the extrinsics when the calibration states it: rotation
-    about the global x, y, z axes (rad, ``R <- exp([w]x) R``), then T (mm).
+    ``offsets_tx[p]`` its offset d_p, in the transmitter frame.
+    ``extrinsic_covariance`` is the 6x6 covariance of the extrinsics when the
+    calibration states it: rotation about the global x, y, z axes (rad,
+    ``R <- exp([w]x) R``), then T (mm).
     """
 
     id: int
@@ -136,7 +191,7 @@ class Transmitter:
     R_tx2glob: FloatArray
     T_tx2glob_mm: FloatArray
     speed_rpm: float | None = None
-    extrinsic_std: FloatArray | None = None
+    extrinsic_covariance: FloatArray | None = None
     normals_tx: FloatArray = field(init=False, repr=False)
     offsets_tx: FloatArray = field(init=False, repr=False)
 
@@ -148,11 +203,9 @@ class Transmitter:
         if t.shape != (3,) or not np.all(np.isfinite(t)):
             raise GeometryError(f"a translation needs 3 finite components, got {t!r}")
         object.__setattr__(self, "T_tx2glob_mm", t)
-        if self.extrinsic_std is not None:
-            std = np.asarray(self.extrinsic_std, dtype=np.float64)
-            if std.shape != (6,) or not np.all(np.isfinite(std)) or np.any(std < 0.0):
-                raise GeometryError(f"an extrinsic std needs 6 finite values >= 0, got {std!r}")
-            object.__setattr__(self, "extrinsic_std", std)
+        if self.extrinsic_covariance is not None:
+            covariance = covariance_matrix(self.extrinsic_covariance)
+            object.__setattr__(self, "extrinsic_covariance", covariance)
         object.__setattr__(self, "normals_tx", np.stack([self.n1, self.n2]))
         object.__setattr__(
             self, "offsets_tx", np.array([0.0, self.n2[2] * float(self.delta_d_mm)])
@@ -238,9 +291,19 @@ _PLANE_DTYPES = (
 
 
 class TransmitterArray:
-    """Transmitters stacked for vectorised plane construction, indexed by id."""
+    """Transmitters stacked for vectorised plane construction, indexed by id.
 
-    def __init__(self, transmitters: Sequence[Transmitter]) -> None:
+    ``extrinsic_covariance`` (6K x 6K, the transmitters' order, six per transmitter as
+    in `Transmitter.extrinsic_covariance`) is their extrinsics' joint covariance, with
+    the correlations between transmitters a calibration of them all has; without it,
+    each transmitter's own (independent of the others).
+    """
+
+    def __init__(
+        self,
+        transmitters: Sequence[Transmitter],
+        extrinsic_covariance: FloatArray | None = None,
+    ) -> None:
         if not transmitters:
             raise GeometryError("at least one transmitter is needed")
         ids = [t.id for t in transmitters]
@@ -254,14 +317,21 @@ class TransmitterArray:
         self.R_tx2glob = np.stack([t.R_tx2glob for t in transmitters])  # (K, 3, 3)
         self.T_tx2glob_mm = np.stack([t.T_tx2glob_mm for t in transmitters])  # (K, 3)
         self.omega_nominal_rad_s = np.array([t.omega_nominal_rad_s for t in transmitters])
-        #: (K, 6) `Transmitter.extrinsic_std`, zero where one is not stated; None when no
-        #: transmitter states one (then no pose has a calibration uncertainty).
-        self.extrinsic_std: FloatArray | None = None
-        if any(t.extrinsic_std is not None for t in transmitters):
-            self.extrinsic_std = np.stack([
-                np.zeros(6) if t.extrinsic_std is None else t.extrinsic_std
-                for t in transmitters
-            ])
+        #: (6K, 6K) A with ``A A^T`` the extrinsics' covariance (zero where none is stated);
+        #: None when none is (then no pose has a calibration uncertainty).
+        self.extrinsic_factor: FloatArray | None = None
+        if extrinsic_covariance is None and any(
+            t.extrinsic_covariance is not None for t in transmitters
+        ):
+            extrinsic_covariance = np.zeros((6 * len(transmitters), 6 * len(transmitters)))
+            for k, t in enumerate(transmitters):
+                if t.extrinsic_covariance is not None:
+                    extrinsic_covariance[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = (
+                        t.extrinsic_covariance
+                    )
+        if extrinsic_covariance is not None:
+            joint = covariance_matrix(extrinsic_covariance, 6 * len(transmitters))
+            self.extrinsic_factor = _square_root(joint)
         #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
         self._row_of_id: IntArray | None = None
         if all(0 <= tid < 256 for tid in ids):

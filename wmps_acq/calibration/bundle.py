@@ -70,9 +70,10 @@ _Z = np.array([0.0, 0.0, 1.0])
 class BundleResult:
     """Adjusted session in the gauge frame.
 
-    ``covariance[k]`` is the 6x6 covariance of (rotation about the gauge x, y, z
-    axes in rad, translation in mm) of transmitter k (zero for a fixed
-    reference); ``intrinsic_std[k]`` the 1-sigma of `INTRINSIC_NAMES` (None when
+    ``extrinsic_covariance`` is the joint covariance (6K x 6K) of every transmitter's
+    (rotation about the gauge x, y, z axes in rad, translation in mm), six rows per
+    transmitter in their order (zero for a fixed reference), and ``covariance[k]``
+    transmitter k's own 6x6 of it; ``intrinsic_std[k]`` the 1-sigma of `INTRINSIC_NAMES` (None when
     not refined). ``angle_residuals`` are the crossings' scan-angle residuals
     (rad) and ``distance_residuals`` the point-to-plane distances (mm), NaN for
     crossings not adjusted; ``used`` marks the crossings kept (the rest were outliers).
@@ -83,13 +84,21 @@ class BundleResult:
     T: FloatArray
     intrinsics: Intrinsics
     points: FloatArray
-    covariance: FloatArray
+    extrinsic_covariance: FloatArray
     intrinsic_std: FloatArray | None
     angle_residuals: FloatArray
     distance_residuals: FloatArray
     used: NDArray[np.bool_]
     sigma0: float
     n_evaluations: int
+
+    @property
+    def covariance(self) -> FloatArray:
+        """(K, 6, 6): each transmitter's own block of `extrinsic_covariance`."""
+        K = len(self.R)
+        blocks = self.extrinsic_covariance.reshape(K, 6, K, 6)
+        out: FloatArray = blocks[np.arange(K), :, np.arange(K), :]
+        return out
 
 
 def intrinsic_basis(normals: FloatArray) -> FloatArray:
@@ -327,10 +336,10 @@ def adjust(
     J = adj.jacobian(x)
     cov_fixed = leading_covariance(J, adj.n_fixed) * max(1.0, sigma0**2)
     K = len(problem.intrinsics)
-    covariance = np.zeros((K, 6, 6))
-    for k in adj.free:
-        s = slice(adj.tx_col[k], adj.tx_col[k] + 6)
-        covariance[k] = cov_fixed[s, s]
+    # the free transmitters' columns are the leading ones, six each in their order
+    rows = (6 * adj.free[:, None] + np.arange(6)).ravel()
+    covariance = np.zeros((6 * K, 6 * K))
+    covariance[np.ix_(rows, rows)] = cov_fixed[: rows.size, : rows.size]
     intrinsic_std = None
     normals, _, delta_d = adj.intrinsics_at(a)
     if refine_intrinsics:
@@ -345,7 +354,7 @@ def adjust(
     used[adj.rows] = True
     return BundleResult(
         R=adj.R0, T=T, intrinsics=Intrinsics(problem.intrinsics.ids, normals, delta_d),
-        points=points, covariance=covariance, intrinsic_std=intrinsic_std,
+        points=points, extrinsic_covariance=covariance, intrinsic_std=intrinsic_std,
         angle_residuals=angle, distance_residuals=distance, used=used, sigma0=sigma0,
         n_evaluations=n_eval,
     )

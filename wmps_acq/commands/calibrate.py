@@ -344,7 +344,12 @@ def _write(
 ) -> None:
     """The calibration file: header, then every transmitter with its 1-sigma, and the
     intrinsics of the transmitters in ``with_intrinsics``."""
-    from wmps_acq.config import CalibratedTransmitter, CalibrationHeader, write_calibration
+    from wmps_acq.config import (
+        CalibratedTransmitter,
+        CalibrationHeader,
+        JointCovariance,
+        write_calibration,
+    )
 
     res = cal.result
     header = CalibrationHeader(
@@ -373,4 +378,7 @@ def _write(
             rms_residual_mm=stats.rms_mm,
             **intrinsics,
         ))
-    write_calibration(args.output, header, transmitters)
+    joint = JointCovariance(
+        transmitters=tuple(t.id for t in transmitters), matrix=res.extrinsic_covariance.tolist()
+    )
+    write_calibration(args.output, header, transmitters, joint)

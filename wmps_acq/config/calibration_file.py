@@ -17,7 +17,12 @@ Format ``wmps-calibration/1`` (documented in docs/configuration.md)::
     translation_mm = [0.0, 0.0, 0.0]
     rotation_std_deg = [0.0, 0.0, 0.0]        # optional, about global x, y, z
     translation_std_mm = [0.0, 0.0, 0.0]      # optional
+    extrinsic_covariance = [[...], ...]       # optional, 6x6: rotation (rad), T (mm)
     n1 = [...]; n2 = [...]; delta_d_mm = ...  # optional refined intrinsics
+
+    [extrinsic_covariance]                    # optional: all transmitters' joint one
+    transmitters = [1, 2]
+    matrix = [[...], ...]                     # 12 x 12, six per transmitter as above
 
 Frames as everywhere: ``x_glob = R x_tx + T``. A configuration names the file
 with ``calibration = "PATH"``; `wmps_acq.config.loading` merges it.
@@ -28,9 +33,18 @@ from __future__ import annotations
 from collections.abc import Sequence
 from pathlib import Path
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
+from wmps_acq.config.extrinsic_uncertainty import JointCovariance, disagreements, joint_problems
 from wmps_acq.config.fields import (
+    Covariance6,
     Id8,
     Integer,
     Normal,
@@ -40,6 +54,8 @@ from wmps_acq.config.fields import (
     Timestamp,
     Vector3,
     check_unique,
+    raise_at,
+    raise_located,
 )
 from wmps_acq.config.problems import ConfigFileError, format_loc, located_messages
 from wmps_acq.config.toml_file import read_toml, toml_table
@@ -80,10 +96,19 @@ class CalibratedTransmitter(_Strict):
     translation_mm: Vector3
     rotation_std_deg: Std3 | None = None
     translation_std_mm: Std3 | None = None
+    extrinsic_covariance: Covariance6 | None = None
     rms_residual_mm: Real | None = Field(None, ge=0)
     n1: Normal | None = None
     n2: Normal | None = None
     delta_d_mm: Real | None = None
+
+    @model_validator(mode="after")
+    def _stated_alike(self) -> CalibratedTransmitter:
+        problems = disagreements(
+            self.rotation_std_deg, self.translation_std_mm, self.extrinsic_covariance
+        )
+        raise_at(type(self).__name__, problems)
+        return self
 
 
 class CalibrationFile(_Strict):
@@ -91,6 +116,14 @@ class CalibrationFile(_Strict):
 
     calibration: CalibrationHeader
     transmitters: tuple[CalibratedTransmitter, ...] = Field(min_length=1)
+    extrinsic_covariance: JointCovariance | None = None
+
+    @model_validator(mode="after")
+    def _joint_agrees(self) -> CalibrationFile:
+        if self.extrinsic_covariance is not None:
+            problems = joint_problems(self.transmitters, self.extrinsic_covariance)
+            raise_located(type(self).__name__, problems)
+        return self
 
     @field_validator("transmitters")
     @classmethod
@@ -119,18 +152,27 @@ def write_calibration(
     path: str | Path,
     header: CalibrationHeader,
     transmitters: Sequence[CalibratedTransmitter],
+    extrinsic_covariance: JointCovariance | None = None,
 ) -> None:
     """Write a calibration file that `read_calibration` reads back exactly.
 
     Validated first (a file we write must be one we accept), then written to a
     temporary name and renamed, so that a crash never leaves half a file.
     """
-    checked = CalibrationFile(calibration=header, transmitters=tuple(transmitters))
+    checked = CalibrationFile(
+        calibration=header,
+        transmitters=tuple(transmitters),
+        extrinsic_covariance=extrinsic_covariance,
+    )
     parts = [
         f"# wMPS transmitter calibration ({FORMAT}), written by wmps-acq calibrate.\n",
         toml_table("[calibration]", checked.calibration.model_dump()),
     ]
     parts += [toml_table("[[transmitters]]", t.model_dump()) for t in checked.transmitters]
+    if checked.extrinsic_covariance is not None:
+        parts.append(
+            toml_table("[extrinsic_covariance]", checked.extrinsic_covariance.model_dump())
+        )
     target = Path(path)
     tmp = target.with_name(target.name + ".tmp")
     tmp.write_text("\n".join(parts), encoding="utf-8")

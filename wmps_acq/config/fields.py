@@ -27,7 +27,7 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from wmps_acq import payloads
 from wmps_acq.errors import GeometryError
-from wmps_acq.geometry import FloatArray, nearest_rotation, unit_normal
+from wmps_acq.geometry import FloatArray, covariance_matrix, nearest_rotation, unit_normal
 
 #: A normal or rotation this close to unit length / orthonormal (max element of the
 #: change normalising would make) is kept bit for bit: normalising it again would
@@ -94,12 +94,18 @@ def raise_at(title: str, problems: Sequence[tuple[str, str]]) -> None:
     For checks that relate several keys of a table, so that the message still
     names the key to change (``mqtt.keyfile``), not only the table.
     """
+    raise_located(title, [((k,), m) for k, m in problems])
+
+
+def raise_located(title: str, problems: Sequence[tuple[tuple[str | int, ...], str]]) -> None:
+    """`raise_at` for problems located anywhere in the model (``("transmitters", 1,
+    "rotation_std_deg")``): checks across its tables."""
     if problems:
         raise ValidationError.from_exception_data(
             title,
             [
-                InitErrorDetails(type=config_error("config", m), loc=(k,), input=None)
-                for k, m in problems
+                InitErrorDetails(type=config_error("config", m), loc=loc, input=None)
+                for loc, m in problems
             ],
         )
 
@@ -205,6 +211,14 @@ Std3 = Annotated[
         Annotated[Real, Field(ge=0)],
     ],
     _sequence_of(3, "numbers"),
+]
+_Row6 = Annotated[tuple[Real, Real, Real, Real, Real, Real], _sequence_of(6, "numbers")]
+#: A 6x6 covariance (rotation about x, y, z in rad, then translation in mm), 6 rows of 6:
+#: symmetric and positive semi-definite to the rounding of printed values.
+Covariance6 = Annotated[
+    tuple[_Row6, _Row6, _Row6, _Row6, _Row6, _Row6],
+    _sequence_of(6, "rows"),
+    _geometric("covariance", covariance_matrix),
 ]
 #: An object or point name: the very type the pose and point payloads carry it as
 #: ([A-Za-z0-9_-], at most 128 characters; it is also a topic level), so that a name

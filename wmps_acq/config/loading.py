@@ -247,7 +247,7 @@ def _resolve(
 
 
 #: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
-_STD_KEYS = ("rotation_std_deg", "translation_std_mm")
+_STD_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
 
 
 def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[tuple[Loc, str]]:
@@ -295,9 +295,17 @@ def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[t
         t["rotation"] = [list(row) for row in cal.rotation]
         t["translation_mm"] = list(cal.translation_mm)
         for key in stated:
-            t[key] = list(getattr(cal, key))
+            t[key] = getattr(cal, key)
         for key in ("n1", "n2", "delta_d_mm"):
             refined = getattr(cal, key)
             if refined is not None:
                 t[key] = refined
+    joint = calibration.extrinsic_covariance
+    # with ids that differ (reported above, or of no concern to calibrate) it is not taken
+    if joint is not None and set(joint.transmitters) <= config_ids:
+        if "extrinsic_covariance" in data:
+            problems.append(
+                (("extrinsic_covariance",), f"given here and in the calibration file {path}")
+            )
+        data["extrinsic_covariance"] = joint.model_dump()
     return problems

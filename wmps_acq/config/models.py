@@ -31,9 +31,16 @@ from pydantic import (
 from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from wmps_acq.config.cross_checks import cross_problems
+from wmps_acq.config.extrinsic_uncertainty import (
+    JointCovariance,
+    disagreements,
+    joint_problems,
+    stated_covariance,
+)
 from wmps_acq.config.fields import (
     AllowedSource,
     BindAddress,
+    Covariance6,
     Flag,
     Host,
     Id8,
@@ -51,11 +58,12 @@ from wmps_acq.config.fields import (
     check_unique,
     config_error,
     raise_at,
+    raise_located,
     split_host_port,
 )
 from wmps_acq.config.problems import located_messages
 from wmps_acq.errors import ConfigError
-from wmps_acq.geometry import FloatArray, Transmitter
+from wmps_acq.geometry import Transmitter, TransmitterArray
 
 #: Tick rate of a processor neither configured nor announced by a HELLO (contract).
 DEFAULT_TICK_HZ = 100_000_000.0
@@ -211,11 +219,20 @@ class TransmitterConfig(_Section):
     delta_d_mm: Real
     rotation: Rotation | None = None
     translation_mm: Vector3 | None = None
-    #: 1-sigma of the extrinsics, when the calibration states it (the calibration file's,
-    #: or given here): the poses then carry the uncertainty it gives them.
+    #: The extrinsics' uncertainty, when the calibration states it (the calibration file's,
+    #: or given here; `extrinsic_uncertainty`): the poses then carry what it does to them.
     rotation_std_deg: Std3 | None = None
     translation_std_mm: Std3 | None = None
+    extrinsic_covariance: Covariance6 | None = None
     speed_rpm: Positive | None = None
+
+    @model_validator(mode="after")
+    def _stated_alike(self) -> TransmitterConfig:
+        raise_at(type(self).__name__, disagreements(*self._stated()))
+        return self
+
+    def _stated(self) -> tuple[Std3 | None, Std3 | None, Covariance6 | None]:
+        return self.rotation_std_deg, self.translation_std_mm, self.extrinsic_covariance
 
     def to_geometry(self) -> Transmitter:
         """The geometry model; ConfigError when the extrinsics are missing."""
@@ -229,15 +246,8 @@ class TransmitterConfig(_Section):
             R_tx2glob=np.array(self.rotation),
             T_tx2glob_mm=np.array(self.translation_mm),
             speed_rpm=self.speed_rpm,
-            extrinsic_std=self._extrinsic_std(),
+            extrinsic_covariance=stated_covariance(*self._stated()),
         )
-
-    def _extrinsic_std(self) -> FloatArray | None:
-        """`Transmitter.extrinsic_std` (rad, mm); a part not stated counts as exact."""
-        if self.rotation_std_deg is None and self.translation_std_mm is None:
-            return None
-        rotation = np.radians(self.rotation_std_deg or (0.0, 0.0, 0.0))
-        return np.concatenate([rotation, self.translation_std_mm or (0.0, 0.0, 0.0)])
 
 
 class ReceiverConfig(_Section):
@@ -305,8 +315,18 @@ class SetupConfig(_Section):
     """
 
     transmitters: tuple[TransmitterConfig, ...] = Field(min_length=1)
+    #: The joint covariance of the transmitters' extrinsics (a calibration file's, or
+    #: given here); see `extrinsic_uncertainty`.
+    extrinsic_covariance: JointCovariance | None = None
     objects: tuple[ObjectConfig, ...] = ()
     points: tuple[PointConfig, ...] = ()
+
+    @model_validator(mode="after")
+    def _joint_agrees(self) -> SetupConfig:
+        if self.extrinsic_covariance is not None:
+            problems = joint_problems(self.transmitters, self.extrinsic_covariance)
+            raise_located(type(self).__name__, problems)
+        return self
 
     @model_validator(mode="wrap")
     @classmethod
@@ -342,6 +362,23 @@ class SetupConfig(_Section):
     def transmitter_models(self) -> list[Transmitter]:
         """The validated transmitters as `wmps_acq.geometry.Transmitter` objects."""
         return [t.to_geometry() for t in self.transmitters]
+
+    def transmitter_array(self) -> TransmitterArray:
+        """The transmitters stacked, with their extrinsics' joint covariance where
+        ``[extrinsic_covariance]`` states one (the others' own beside it)."""
+        models = self.transmitter_models()
+        joint = self.extrinsic_covariance
+        if joint is None:
+            return TransmitterArray(models)
+        covariance = np.zeros((6 * len(models), 6 * len(models)))
+        for k, t in enumerate(models):
+            if t.extrinsic_covariance is not None:
+                covariance[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = t.extrinsic_covariance
+        rows = np.concatenate([
+            6 * [t.id for t in models].index(tid) + np.arange(6) for tid in joint.transmitters
+        ])  # fmt: skip
+        covariance[np.ix_(rows, rows)] = np.array(joint.matrix)
+        return TransmitterArray(models, covariance)
 
 
 class ServiceConfig(SetupConfig):

@@ -269,7 +269,7 @@ class PoseEngine:
         least-squares fits of the planes (static, motion and track; not a track-only pose);
         a paper method is an estimator of its own."""
         if (
-            self.transmitters.extrinsic_std is None
+            self.transmitters.extrinsic_factor is None
             or not isinstance(solution, PoseSolution)
             or solution.method in PAPER_METHODS
         ):

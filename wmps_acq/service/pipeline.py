@@ -20,7 +20,6 @@ from drivers.base import Arrival
 from wmps_acq.assembler import AssemblerConfig, CycleFrame, FrameAssembler
 from wmps_acq.config import ServiceConfig
 from wmps_acq.engine.pose_engine import ObjectModel, PoseEngine
-from wmps_acq.geometry import TransmitterArray
 from wmps_acq.payloads import PointPayload, PosePayload
 from wmps_acq.service.payload_builder import PayloadBuilder
 
@@ -68,7 +67,7 @@ class Pipeline:
         self.assembler = FrameAssembler(assembler_config(config))
         objects = object_models(config)
         self.engine = PoseEngine(
-            TransmitterArray(config.transmitter_models()),
+            config.transmitter_array(),
             objects,
             method=config.solver.method,
             sigma_theta_rad=config.solver.sigma_theta_arcsec * ARCSEC,

@@ -2,8 +2,9 @@
 
 A solver's covariance covers the scan angles' noise: the estimate's
 repeatability. The transmitters' poses in the global frame come from a
-calibration with its own 1-sigma (`Transmitter.extrinsic_std`, the calibration
-file's ``rotation_std_deg`` and ``translation_std_mm``), and an error there is
+calibration with its own covariance (`Transmitter.extrinsic_covariance`: the
+calibration file's, or its ``rotation_std_deg`` and ``translation_std_mm``), and an
+error there is
 not noise: it moves every plane of that transmitter the same way every cycle, so
 a still body keeps the same error however many cycles are averaged. This is the
 part of the accuracy that the covariance leaves out (docs/solvers.md).
@@ -14,16 +15,18 @@ To first order: with the calibration's parametrisation, ``R_tx <- exp([w]x) R_tx
 weighted least-squares estimate x with whitened Jacobian ``Jw`` then moves by
 ``dx = -(Jw^T Jw)^-1 Jw^T Cw dc``, ``Cw`` those derivatives whitened alike (the
 same weighing as the fit's: `revolution_noise`), and its covariance is
-``S diag(std^2) S^T`` over the transmitters the rows came from.
+``S Sigma S^T``, Sigma the extrinsics' covariance (`TransmitterArray`: the joint one a
+calibration of all transmitters gives, else each transmitter's own, independent).
+The correlations matter: a bundle's rotation and translation errors largely cancel
+in the working volume (its 1-sigmas alone overstate a pose's error there about
+threefold), and its transmitters' errors are correlated through the gauge
+(docs/solvers.md).
 
-Assumed: the transmitters' errors are independent, as the file states one std
-per transmitter (a bundle adjustment's are correlated through the gauge, and its
-reference transmitter has none). A track pose gets the sensitivity of a fit of its
-own cycle's rows at the track's pose: a bias the same in every cycle leaves a
-track where that fit would be; a track-only pose (its cycle's rows do not fix a
-pose alone) gets none.
+A track pose gets the sensitivity of a fit of its own cycle's rows at the track's
+pose: a bias the same in every cycle leaves a track where that fit would be; a
+track-only pose (its cycle's rows do not fix a pose alone) gets none.
 
-Cost: ~50-120 us per pose (a few dozen rows), paid only where a std is stated.
+Cost: ~50-120 us per pose (a few dozen rows), paid only where a covariance is stated.
 """
 
 from __future__ import annotations
@@ -51,8 +54,8 @@ def pose_calibration_covariance(
     """The 6x6 covariance (the contract's order: rotation about global x, y, z in rad as
     ``R <- exp([w]x) R``, then position in mm) of ``pose`` from the calibration of the
     transmitters whose rows it used (``pose.plane_rows`` of ``planes``); None when no
-    transmitter states a std or those rows alone leave the pose undetermined."""
-    if transmitters.extrinsic_std is None:
+    transmitter states one or those rows alone leave the pose undetermined."""
+    if transmitters.extrinsic_factor is None:
         return None
     used = _used(planes, pose.plane_rows)
     q = receivers_obj_mm[used.receiver] @ pose.R_obj2glob.T + pose.T_obj2glob_mm
@@ -74,8 +77,8 @@ def point_calibration_covariance(
 ) -> FloatArray | None:
     """The 3x3 covariance (mm^2) of a located point from the calibration of the
     transmitters whose rows it used (``point.plane_rows`` of ``planes``); None when no
-    transmitter states a std."""
-    if transmitters.extrinsic_std is None:
+    transmitter states one."""
+    if transmitters.extrinsic_factor is None:
         return None
     used = _used(planes, point.plane_rows)
     q = np.broadcast_to(point.position_mm, used.normals.shape)
@@ -107,19 +110,20 @@ def _projected(
     transmitters: TransmitterArray,
     weights: RowWeights,
 ) -> FloatArray:
-    """``Jw^T Cw`` (P, 6 K): the whitened Jacobian ``Jw`` (N, P) against the whitened
-    derivatives of the residuals by each transmitter's extrinsics, scaled by their std
-    (per row, its transmitter's six columns ``[n x (q - T_tx), -n] * std``, zero
-    elsewhere). A row's six are whitened before they are spread into its transmitter's
-    columns: the rows sharing noise are one revolution's, so one transmitter's."""
-    std = transmitters.extrinsic_std
-    assert std is not None  # the callers return before
+    """``Jw^T Cw A`` (P, 6 K): the whitened Jacobian ``Jw`` (N, P) against the whitened
+    derivatives of the residuals by every transmitter's extrinsics (per row, its
+    transmitter's six columns ``[n x (q - T_tx), -n]``, zero elsewhere), in units of
+    the extrinsics' joint covariance's square root A. A row's six are whitened before
+    they are spread into its transmitter's columns: the rows sharing noise are one
+    revolution's, so one transmitter's."""
+    factor = transmitters.extrinsic_factor
+    assert factor is not None  # the callers return before
     k = transmitters.indices_of(planes.transmitter)
     n = planes.normals
-    own = np.hstack([_cross(n, q - transmitters.T_tx2glob_mm[k]), -n]) * std[k]
+    derivatives = np.hstack([_cross(n, q - transmitters.T_tx2glob_mm[k]), -n])
     spread = np.zeros((len(planes), len(transmitters), 6))
-    spread[np.arange(len(planes)), k] = weights.jacobian(own)
-    out: FloatArray = Jw.T @ spread.reshape(len(planes), -1)
+    spread[np.arange(len(planes)), k] = weights.jacobian(derivatives)
+    out: FloatArray = (Jw.T @ spread.reshape(len(planes), -1)) @ factor
     return out
 
 

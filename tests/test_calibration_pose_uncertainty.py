@@ -1,0 +1,128 @@
+"""What the calibration says of its own uncertainty is what a pose measured with it gets.
+
+Thirty generated scale-bar sessions of four transmitters (independent noise
+draws, tests/test_calibration_generator.py) are each calibrated; a plate of the
+seed setup's six receivers at the volume's centre is then measured from exact
+scan angles with each estimated calibration, so its pose error is the
+calibration's alone. Over the sessions that error must be what the pose's
+calibration covariance predicts from the bundle's joint covariance, which the
+calibration file carries as ``[extrinsic_covariance]``; the 1-sigmas alone (all
+an uncorrelated statement has) would not be.
+"""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from tests.exact_crossings import exact_angles, full_visibility
+from tests.seed_setup import load_seed_setup
+from tests.test_calibration_generator import make_scene
+from wmps_acq.calibration import calibrate
+from wmps_acq.calibration.bundle import BundleResult
+from wmps_acq.geometry import FloatArray, PlaneSet, Transmitter, TransmitterArray
+from wmps_acq.solvers import PoseSolution, solve_pose
+from wmps_acq.solvers.calibration_error import pose_calibration_covariance
+
+SESSIONS = 30
+RECEIVERS = load_seed_setup().receivers_obj_mm
+R_PLATE = Rotation.from_euler("z", 30.0, degrees=True).as_matrix()
+#: Mean of SESSIONS squared Mahalanobis distances (6 dof): 1-sigma sqrt(12 / 30) = 0.63.
+NEES_BOUNDS = (6.0 - 3 * 0.63, 6.0 + 4 * 0.63)  # a bundle's covariance is a little optimistic
+
+
+def _array(
+    result: BundleResult, joint: FloatArray | None, own: FloatArray | None
+) -> TransmitterArray:
+    """The calibration's transmitters with its joint covariance, or each with its own."""
+    intrinsics = result.intrinsics
+    return TransmitterArray(
+        [
+            Transmitter(
+                id=int(intrinsics.ids[k]), n1=intrinsics.normals[k, 0],
+                n2=intrinsics.normals[k, 1], delta_d_mm=float(intrinsics.delta_d_mm[k]),
+                R_tx2glob=result.R[k], T_tx2glob_mm=result.T[k],
+                extrinsic_covariance=None if own is None else own[k],
+            )
+            for k in range(len(result.R))
+        ],
+        joint,
+    )  # fmt: skip
+
+
+def _measured(
+    array: TransmitterArray, theta: FloatArray, visibility: list[tuple[int, int, int]]
+) -> tuple[PoseSolution, FloatArray]:
+    """The plate's pose from the true angles with ``array``'s calibration, and its
+    calibration covariance."""
+    tx_rows = np.array([array.index_of(tx) for _, tx, _ in visibility])
+    normals, offsets, tangents, pivots = array.planes(
+        tx_rows, np.array([p - 1 for _, _, p in visibility]), theta
+    )
+    n = len(visibility)
+    planes = PlaneSet(
+        normals, offsets, tangents, pivots,
+        receiver=np.array([r for r, _, _ in visibility]),
+        transmitter=np.array([tx for _, tx, _ in visibility]),
+        plane=np.array([p for _, _, p in visibility]),
+        time_s=np.zeros(n), sigma_theta_rad=np.full(n, 1e-4),
+    )  # fmt: skip
+    pose = solve_pose(planes, RECEIVERS, method="all_planes")
+    assert isinstance(pose, PoseSolution), pose
+    covariance = pose_calibration_covariance(planes, RECEIVERS, pose, array)
+    assert covariance is not None
+    return pose, covariance
+
+
+@pytest.fixture(scope="module")
+def sessions() -> tuple[FloatArray, list[FloatArray], list[FloatArray]]:
+    """Per session: the pose error (w, dT), and its predicted calibration covariance from
+    the joint covariance and from the 1-sigmas alone."""
+    errors, joint, sigmas = [], [], []
+    for seed in range(SESSIONS):
+        scene = make_scene(n_tx=4, n_positions=100, seed=100 + seed)
+        result = calibrate(scene.problem).result
+        R_gauge, T_gauge = scene.truth_in_gauge()
+        truth = replace(result, R=R_gauge, T=T_gauge, intrinsics=scene.problem.intrinsics)
+        ref = scene.problem.reference
+        centre = (np.array([0.0, 0.0, 1000.0]) - scene.T_true[ref]) @ scene.R_true[ref]
+        T_plate = centre - R_PLATE @ RECEIVERS.mean(axis=0)
+        visibility = full_visibility(len(RECEIVERS), result.intrinsics.ids.tolist())
+        theta = exact_angles(
+            _array(truth, None, None), RECEIVERS @ R_PLATE.T + T_plate, visibility
+        )
+        pose, with_joint = _measured(_array(result, result.extrinsic_covariance, None), theta,
+                                     visibility)  # fmt: skip
+        diagonal = np.stack([np.diag(np.diag(c)) for c in result.covariance])
+        _, with_sigmas = _measured(_array(result, None, diagonal), theta, visibility)
+        w = Rotation.from_matrix(pose.R_obj2glob @ R_PLATE.T).as_rotvec()
+        errors.append(np.concatenate([w, pose.T_obj2glob_mm - T_plate]))
+        joint.append(with_joint)
+        sigmas.append(with_sigmas)
+    return np.array(errors), joint, sigmas
+
+
+def test_the_joint_covariance_predicts_the_pose_errors(
+    sessions: tuple[FloatArray, list[FloatArray], list[FloatArray]],
+) -> None:
+    errors, joint, _ = sessions
+    nees = np.mean([e @ np.linalg.solve(C, e) for e, C in zip(errors, joint, strict=True)])
+    assert NEES_BOUNDS[0] < nees < NEES_BOUNDS[1]
+    spread = np.sqrt(np.mean(errors**2, axis=0))
+    predicted = np.sqrt(np.mean([np.diag(C) for C in joint], axis=0))
+    # each within 3 of its sampling 1-sigmas (1 / sqrt(2 SESSIONS), 13 %) and the optimism
+    np.testing.assert_allclose(spread, predicted, rtol=0.45)
+
+
+def test_the_1_sigmas_alone_overstate_the_position_error(
+    sessions: tuple[FloatArray, list[FloatArray], list[FloatArray]],
+) -> None:
+    """Why the file carries the covariance: uncorrelated, the bundle's 1-sigmas say a
+    position error 2-5x the one the calibration leaves in the volume."""
+    errors, _, sigmas = sessions
+    spread = np.sqrt(np.mean(errors[:, 3:] ** 2, axis=0))
+    predicted = np.sqrt(np.mean([np.diag(C)[3:] for C in sigmas], axis=0))
+    assert np.all(predicted > 1.8 * spread)

@@ -1,0 +1,147 @@
+"""A transmitter's stated calibration uncertainty: its 1-sigmas, its covariance, or both.
+
+The calibration file (and a ``[[transmitters]]`` table) may state the extrinsics'
+1-sigma as ``rotation_std_deg`` and ``translation_std_mm``, for a reader, and their
+full 6x6 ``extrinsic_covariance`` (rotation about the global x, y, z in rad, then T
+in mm), which `wmps-acq calibrate` writes: a bundle's rotation and translation errors
+are strongly correlated, and the 1-sigmas alone overstate what they do to a pose.
+Stated together, the 1-sigmas must be the covariance's. A calibration of several
+transmitters also correlates them with one another (through its gauge): their joint
+covariance is the ``[extrinsic_covariance]`` table (`JointCovariance`), in the file
+and in a configuration alike.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Protocol
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+
+from wmps_acq.config.fields import Id8, Real, check_unique, raise_at
+from wmps_acq.config.problems import Loc
+from wmps_acq.errors import GeometryError
+from wmps_acq.geometry import FloatArray, covariance_matrix
+
+#: Stated 1-sigmas may differ from the roots of the covariance's diagonal by this
+#: (relative): the rounding of printed values.
+AGREEMENT = 1e-6
+
+
+class StatedUncertainty(Protocol):
+    """What a transmitter's table (configuration or calibration file) states."""
+
+    @property
+    def id(self) -> int: ...
+    @property
+    def rotation_std_deg(self) -> Sequence[float] | None: ...
+    @property
+    def translation_std_mm(self) -> Sequence[float] | None: ...
+    @property
+    def extrinsic_covariance(self) -> Sequence[Sequence[float]] | None: ...
+
+
+def stated_covariance(
+    rotation_std_deg: Sequence[float] | None,
+    translation_std_mm: Sequence[float] | None,
+    covariance: Sequence[Sequence[float]] | None,
+) -> FloatArray | None:
+    """The extrinsics' 6x6 covariance (rad, mm): the stated one, else the 1-sigmas'
+    (uncorrelated; a part not stated counts as exact), else None."""
+    if covariance is not None:
+        return np.array(covariance, dtype=np.float64)
+    if rotation_std_deg is None and translation_std_mm is None:
+        return None
+    rotation = np.radians(rotation_std_deg or (0.0, 0.0, 0.0))
+    std = np.concatenate([rotation, translation_std_mm or (0.0, 0.0, 0.0)])
+    out: FloatArray = np.diag(std * std)
+    return out
+
+
+def disagreements(
+    rotation_std_deg: Sequence[float] | None,
+    translation_std_mm: Sequence[float] | None,
+    covariance: Sequence[Sequence[float]] | None,
+) -> list[tuple[str, str]]:
+    """(key, problem) for each stated 1-sigma that is not its covariance's."""
+    if covariance is None:
+        return []
+    roots = np.sqrt(np.diag(np.array(covariance, dtype=np.float64)))
+    implied = {
+        "rotation_std_deg": np.degrees(roots[:3]),
+        "translation_std_mm": roots[3:],
+    }
+    problems = []
+    for key, stated in (
+        ("rotation_std_deg", rotation_std_deg), ("translation_std_mm", translation_std_mm)
+    ):
+        if stated is None:
+            continue
+        expected = implied[key]
+        if not np.allclose(stated, expected, rtol=AGREEMENT, atol=0.0):
+            problems.append((
+                key,
+                f"{list(stated)} are not the roots of extrinsic_covariance's diagonal "
+                f"({expected.tolist()})",
+            ))  # fmt: skip
+    return problems
+
+
+class JointCovariance(BaseModel):
+    """``[extrinsic_covariance]``: the joint covariance of several transmitters' extrinsics,
+    with the correlations between them that a calibration of them all gives (`wmps-acq
+    calibrate` writes it): ``matrix`` is 6n x 6n, six rows and columns per transmitter in
+    the order of ``transmitters`` (their ids), each six as `extrinsic_covariance`'s."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    transmitters: tuple[Id8, ...] = Field(min_length=1)
+    matrix: tuple[tuple[Real, ...], ...]
+
+    @field_validator("transmitters")
+    @classmethod
+    def _unique(cls, ids: tuple[int, ...]) -> tuple[int, ...]:
+        check_unique(list(ids), "transmitter")
+        return ids
+
+    @model_validator(mode="after")
+    def _a_covariance(self) -> JointCovariance:
+        try:
+            covariance_matrix(self.matrix, 6 * len(self.transmitters))
+        except (GeometryError, ValueError) as exc:
+            raise_at(type(self).__name__, [("matrix", str(exc))])
+        return self
+
+    def block(self, transmitter_id: int) -> FloatArray:
+        """One transmitter's own 6x6."""
+        k = 6 * self.transmitters.index(transmitter_id)
+        out: FloatArray = np.array(self.matrix)[k : k + 6, k : k + 6]
+        return out
+
+
+def joint_problems(
+    transmitters: Sequence[StatedUncertainty], joint: JointCovariance
+) -> list[tuple[Loc, str]]:
+    """Where a joint covariance and the transmitters' own statements disagree: an id it
+    names that is not configured, a transmitter's own covariance beside it, 1-sigmas that
+    are not its blocks'."""
+    configured = {t.id: k for k, t in enumerate(transmitters)}
+    problems: list[tuple[Loc, str]] = []
+    unknown = [i for i in joint.transmitters if i not in configured]
+    if unknown:
+        where = ("extrinsic_covariance", "transmitters")
+        problems.append((where, f"transmitter(s) {unknown} not in [[transmitters]]"))
+    for tid in joint.transmitters:
+        if tid not in configured:
+            continue
+        k, t = configured[tid], transmitters[configured[tid]]
+        if t.extrinsic_covariance is not None:
+            problems.append((
+                ("transmitters", k, "extrinsic_covariance"),
+                "given here and in [extrinsic_covariance] (which holds this transmitter's)",
+            ))  # fmt: skip
+        block = joint.block(tid).tolist()
+        for key, message in disagreements(t.rotation_std_deg, t.translation_std_mm, block):
+            problems.append((("transmitters", k, key), message))
+    return problems
