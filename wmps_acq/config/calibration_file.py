@@ -42,7 +42,7 @@ from pydantic import (
     model_validator,
 )
 
-from wmps_acq.config.extrinsic_uncertainty import JointCovariance, disagreements, joint_problems
+from wmps_acq.config.extrinsic_uncertainty import JointCovariance, check_joint, check_stated
 from wmps_acq.config.fields import (
     Covariance6,
     Id8,
@@ -54,8 +54,6 @@ from wmps_acq.config.fields import (
     Timestamp,
     Vector3,
     check_unique,
-    raise_at,
-    raise_located,
 )
 from wmps_acq.config.problems import ConfigFileError, format_loc, located_messages
 from wmps_acq.config.toml_file import read_toml, toml_table
@@ -104,10 +102,7 @@ class CalibratedTransmitter(_Strict):
 
     @model_validator(mode="after")
     def _stated_alike(self) -> CalibratedTransmitter:
-        problems = disagreements(
-            self.rotation_std_deg, self.translation_std_mm, self.extrinsic_covariance
-        )
-        raise_at(type(self).__name__, problems)
+        check_stated(type(self).__name__, self)
         return self
 
 
@@ -120,9 +115,7 @@ class CalibrationFile(_Strict):
 
     @model_validator(mode="after")
     def _joint_agrees(self) -> CalibrationFile:
-        if self.extrinsic_covariance is not None:
-            problems = joint_problems(self.transmitters, self.extrinsic_covariance)
-            raise_located(type(self).__name__, problems)
+        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance)
         return self
 
     @field_validator("transmitters")

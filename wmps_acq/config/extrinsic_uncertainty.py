@@ -19,7 +19,7 @@ from typing import Protocol
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
-from wmps_acq.config.fields import Id8, Real, check_unique, raise_at
+from wmps_acq.config.fields import Id8, Real, check_unique, raise_at, raise_located
 from wmps_acq.config.problems import Loc
 from wmps_acq.errors import GeometryError
 from wmps_acq.geometry import FloatArray, covariance_matrix
@@ -145,3 +145,23 @@ def joint_problems(
         for key, message in disagreements(t.rotation_std_deg, t.translation_std_mm, block):
             problems.append((("transmitters", k, key), message))
     return problems
+
+
+def check_stated(title: str, transmitter: StatedUncertainty) -> None:
+    """Raise (at the keys) where a transmitter's 1-sigmas are not its covariance's."""
+    raise_at(
+        title,
+        disagreements(
+            transmitter.rotation_std_deg,
+            transmitter.translation_std_mm,
+            transmitter.extrinsic_covariance,
+        ),
+    )
+
+
+def check_joint(
+    title: str, transmitters: Sequence[StatedUncertainty], joint: JointCovariance | None
+) -> None:
+    """Raise (at the keys) where a joint covariance and the transmitters disagree."""
+    if joint is not None:
+        raise_located(title, joint_problems(transmitters, joint))

@@ -33,8 +33,8 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 from wmps_acq.config.cross_checks import cross_problems
 from wmps_acq.config.extrinsic_uncertainty import (
     JointCovariance,
-    disagreements,
-    joint_problems,
+    check_joint,
+    check_stated,
     stated_covariance,
 )
 from wmps_acq.config.fields import (
@@ -58,7 +58,6 @@ from wmps_acq.config.fields import (
     check_unique,
     config_error,
     raise_at,
-    raise_located,
     split_host_port,
 )
 from wmps_acq.config.problems import located_messages
@@ -228,11 +227,8 @@ class TransmitterConfig(_Section):
 
     @model_validator(mode="after")
     def _stated_alike(self) -> TransmitterConfig:
-        raise_at(type(self).__name__, disagreements(*self._stated()))
+        check_stated(type(self).__name__, self)
         return self
-
-    def _stated(self) -> tuple[Std3 | None, Std3 | None, Covariance6 | None]:
-        return self.rotation_std_deg, self.translation_std_mm, self.extrinsic_covariance
 
     def to_geometry(self) -> Transmitter:
         """The geometry model; ConfigError when the extrinsics are missing."""
@@ -246,7 +242,9 @@ class TransmitterConfig(_Section):
             R_tx2glob=np.array(self.rotation),
             T_tx2glob_mm=np.array(self.translation_mm),
             speed_rpm=self.speed_rpm,
-            extrinsic_covariance=stated_covariance(*self._stated()),
+            extrinsic_covariance=stated_covariance(
+                self.rotation_std_deg, self.translation_std_mm, self.extrinsic_covariance
+            ),
         )
 
 
@@ -323,9 +321,7 @@ class SetupConfig(_Section):
 
     @model_validator(mode="after")
     def _joint_agrees(self) -> SetupConfig:
-        if self.extrinsic_covariance is not None:
-            problems = joint_problems(self.transmitters, self.extrinsic_covariance)
-            raise_located(type(self).__name__, problems)
+        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance)
         return self
 
     @model_validator(mode="wrap")
