@@ -26,7 +26,8 @@ A track pose gets the sensitivity of a fit of its own cycle's rows at the track'
 pose: a bias the same in every cycle leaves a track where that fit would be; a
 track-only pose (its cycle's rows do not fix a pose alone) gets none.
 
-Cost: ~50-120 us per pose (a few dozen rows), paid only where a covariance is stated.
+Cost: 100-200 us per pose (24-128 rows, 2-8 transmitters) on a host where a static
+fit costs 130-300 us, paid only where a covariance is stated (docs/performance.md).
 """
 
 from __future__ import annotations
@@ -40,9 +41,9 @@ from wmps_acq.revolution_noise import RowWeights, row_noise
 from wmps_acq.solvers.model import MAX_CONDITION, contract_covariance, information, lever
 from wmps_acq.solvers.result import PointSolution, PoseSolution
 
-_LEVI_CIVITA = np.zeros((3, 3, 3))
-_LEVI_CIVITA[0, 1, 2] = _LEVI_CIVITA[1, 2, 0] = _LEVI_CIVITA[2, 0, 1] = 1.0
-_LEVI_CIVITA[0, 2, 1] = _LEVI_CIVITA[2, 1, 0] = _LEVI_CIVITA[1, 0, 2] = -1.0
+#: ``(a x b)_i = a_(i+1) b_(i+2) - a_(i+2) b_(i+1)``, indices mod 3.
+_NEXT = np.array([1, 2, 0])
+_AFTER = np.array([2, 0, 1])
 
 
 def pose_calibration_covariance(
@@ -128,6 +129,7 @@ def _projected(
 
 
 def _cross(a: FloatArray, b: FloatArray) -> FloatArray:
-    """Row-wise ``a x b`` (N, 3): `np.cross` costs 4x this one einsum on a few dozen rows."""
-    out: FloatArray = np.einsum("ijk,nj,nk->ni", _LEVI_CIVITA, a, b)
+    """Row-wise ``a x b`` (N, 3) by two gathers of the cyclic components: `np.cross`
+    costs 3-6x this on 24-128 rows (an einsum with the Levi-Civita tensor 1-2.5x)."""
+    out: FloatArray = a[:, _NEXT] * b[:, _AFTER] - a[:, _AFTER] * b[:, _NEXT]
     return out
