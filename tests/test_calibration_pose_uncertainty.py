@@ -49,7 +49,7 @@ def _array(
             )
             for k in range(len(result.R))
         ],
-        joint,
+        None if joint is None else (intrinsics.ids.tolist(), joint),
     )  # fmt: skip
 
 

@@ -137,7 +137,12 @@ def test_the_transmitters_factor_reproduces_their_joint_covariance() -> None:
     scale = np.array([1e-5, 1e-5, 1e-5, 0.01, 0.01, 0.01])
     joint = np.zeros((12, 12))
     joint[6:, 6:] = (B @ B.T) * np.outer(scale, scale)
-    factor = TransmitterArray(tx, joint).extrinsic_factor
+    factor = TransmitterArray(tx, ((1, 2), joint)).extrinsic_factor
+    assert factor is not None
+    np.testing.assert_allclose(factor @ factor.T, joint, rtol=1e-12, atol=0.0)
+    # given in another order than the array's: placed at each transmitter's rows
+    swapped = np.r_[6:12, 0:6]
+    factor = TransmitterArray(tx, ((2, 1), joint[np.ix_(swapped, swapped)])).extrinsic_factor
     assert factor is not None
     np.testing.assert_allclose(factor @ factor.T, joint, rtol=1e-12, atol=0.0)
     assert TransmitterArray(tx).extrinsic_factor is None  # none stated

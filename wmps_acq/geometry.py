@@ -293,16 +293,16 @@ _PLANE_DTYPES = (
 class TransmitterArray:
     """Transmitters stacked for vectorised plane construction, indexed by id.
 
-    ``extrinsic_covariance`` (6K x 6K, the transmitters' order, six per transmitter as
-    in `Transmitter.extrinsic_covariance`) is their extrinsics' joint covariance, with
-    the correlations between transmitters a calibration of them all has; without it,
-    each transmitter's own (independent of the others).
+    ``joint_covariance`` is ``(ids, matrix)``: the joint covariance of those
+    transmitters' extrinsics (6n x 6n, six per transmitter in the order of ``ids``, each
+    six as `Transmitter.extrinsic_covariance`), with the correlations between them that
+    a calibration of them all gives; the others keep their own, independent of it.
     """
 
     def __init__(
         self,
         transmitters: Sequence[Transmitter],
-        extrinsic_covariance: FloatArray | None = None,
+        joint_covariance: tuple[Sequence[int], ArrayLike] | None = None,
     ) -> None:
         if not transmitters:
             raise GeometryError("at least one transmitter is needed")
@@ -320,18 +320,10 @@ class TransmitterArray:
         #: (6K, 6K) A with ``A A^T`` the extrinsics' covariance (zero where none is stated);
         #: None when none is (then no pose has a calibration uncertainty).
         self.extrinsic_factor: FloatArray | None = None
-        if extrinsic_covariance is None and any(
+        if joint_covariance is not None or any(
             t.extrinsic_covariance is not None for t in transmitters
         ):
-            extrinsic_covariance = np.zeros((6 * len(transmitters), 6 * len(transmitters)))
-            for k, t in enumerate(transmitters):
-                if t.extrinsic_covariance is not None:
-                    extrinsic_covariance[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = (
-                        t.extrinsic_covariance
-                    )
-        if extrinsic_covariance is not None:
-            joint = covariance_matrix(extrinsic_covariance, 6 * len(transmitters))
-            self.extrinsic_factor = _square_root(joint)
+            self.extrinsic_factor = _square_root(self._extrinsic_covariance(joint_covariance))
         #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
         self._row_of_id: IntArray | None = None
         if all(0 <= tid < 256 for tid in ids):
@@ -340,6 +332,24 @@ class TransmitterArray:
 
     def __len__(self) -> int:
         return len(self.transmitters)
+
+    def _extrinsic_covariance(
+        self, joint: tuple[Sequence[int], ArrayLike] | None
+    ) -> FloatArray:
+        """(6K, 6K): each transmitter's own block, the joint one over those it covers."""
+        K = len(self.transmitters)
+        out = np.zeros((6 * K, 6 * K))
+        for k, t in enumerate(self.transmitters):
+            if t.extrinsic_covariance is not None:
+                out[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = t.extrinsic_covariance
+        if joint is not None:
+            ids, matrix = joint
+            unknown = [i for i in ids if i not in self._index]
+            if unknown or len(set(ids)) != len(ids):
+                raise GeometryError(f"a joint covariance of ids {list(ids)}: unknown or repeated")
+            rows = (6 * np.array([self._index[i] for i in ids])[:, None] + np.arange(6)).ravel()
+            out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
+        return out
 
     def index_of(self, transmitter_id: int) -> int:
         """Row of a transmitter id; raises KeyError for an unknown id."""

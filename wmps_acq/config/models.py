@@ -362,19 +362,11 @@ class SetupConfig(_Section):
     def transmitter_array(self) -> TransmitterArray:
         """The transmitters stacked, with their extrinsics' joint covariance where
         ``[extrinsic_covariance]`` states one (the others' own beside it)."""
-        models = self.transmitter_models()
         joint = self.extrinsic_covariance
-        if joint is None:
-            return TransmitterArray(models)
-        covariance = np.zeros((6 * len(models), 6 * len(models)))
-        for k, t in enumerate(models):
-            if t.extrinsic_covariance is not None:
-                covariance[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = t.extrinsic_covariance
-        rows = np.concatenate([
-            6 * [t.id for t in models].index(tid) + np.arange(6) for tid in joint.transmitters
-        ])  # fmt: skip
-        covariance[np.ix_(rows, rows)] = np.array(joint.matrix)
-        return TransmitterArray(models, covariance)
+        return TransmitterArray(
+            self.transmitter_models(),
+            None if joint is None else (joint.transmitters, joint.matrix),
+        )
 
 
 class ServiceConfig(SetupConfig):

@@ -2,12 +2,12 @@
 
 A solver's covariance covers the scan angles' noise: the estimate's
 repeatability. The transmitters' poses in the global frame come from a
-calibration with its own covariance (`Transmitter.extrinsic_covariance`: the
-calibration file's, or its ``rotation_std_deg`` and ``translation_std_mm``), and an
-error there is
-not noise: it moves every plane of that transmitter the same way every cycle, so
-a still body keeps the same error however many cycles are averaged. This is the
-part of the accuracy that the covariance leaves out (docs/solvers.md).
+calibration with its own covariance (`TransmitterArray.extrinsic_factor`: from the
+calibration file's, or from ``rotation_std_deg`` and ``translation_std_mm``), and an
+error there is not noise: it moves every plane of that transmitter the same way
+every cycle, so a still body keeps the same error however many cycles are
+averaged. This is the part of the accuracy that the covariance leaves out
+(docs/solvers.md).
 
 To first order: with the calibration's parametrisation, ``R_tx <- exp([w]x) R_tx``
 (about the global axes) and ``T_tx <- T_tx + dT``, a row's residual
