@@ -400,7 +400,7 @@ def test_check_config_prints_a_summary_and_exits_0(
     assert "udp 0.0.0.0:5005" in out
     assert "target (6 receivers)" in out
     assert "solver: auto, 1 worker process(es), period jitter as measured" in out
-    assert "calibration 1-sigma: none stated" in out
+    assert "calibration uncertainty: none stated" in out
     stated = write_config(tmp_path, base_text() + "\n[solver]\nperiod_jitter_ppm = 2\n", "b.toml")
     assert main(["check-config", str(stated)]) == 0
     assert "period jitter 2 ppm" in capsys.readouterr().out
@@ -408,7 +408,16 @@ def test_check_config_prints_a_summary_and_exits_0(
     one = write_config(tmp_path, text(base_text()), "c.toml")
     assert main(["check-config", str(one)]) == 0
     out = capsys.readouterr().out
-    assert "calibration 1-sigma: stated for transmitter(s) 2 (poses carry" in out
+    assert "calibration uncertainty: stated for transmitter(s) 2; calibration_covariance " in out
+    # a transmitter's own covariance alone states it too, and a forced paper method's
+    # poses carry none
+    covariance = str(np.diag([1e-10] * 3 + [1e-4] * 3).tolist())
+    with_covariance = f"delta_d_mm = 1.1920\nextrinsic_covariance = {covariance}"
+    text = replace("delta_d_mm = 1.1920", with_covariance)
+    own = write_config(tmp_path, text(base_text()) + '\n[solver]\nmethod = "six_point"\n', "d.toml")
+    assert main(["check-config", str(own)]) == 0
+    out = capsys.readouterr().out
+    assert "stated for transmitter(s) 2; calibration_covariance carried by points only" in out
 
 
 def test_check_config_into_a_pipe_nobody_reads_ends_without_a_traceback() -> None:

@@ -52,19 +52,32 @@ def summary(config: ServiceConfig, env_vars: list[str]) -> str:
     ]
     if config.calibration:
         lines.append(f"calibration: {config.calibration}")
-    stated = [
-        str(t.id) for t in config.transmitters
-        if t.rotation_std_deg is not None or t.translation_std_mm is not None
-    ]  # fmt: skip
-    lines.append(
-        f"calibration 1-sigma: stated for transmitter(s) {', '.join(stated)}"
-        " (poses carry calibration_covariance)"
-        if stated
-        else "calibration 1-sigma: none stated (poses carry their noise covariance only)"
-    )
+    lines.append(_calibration_uncertainty(config))
     if env_vars:
         lines.append(f"from the environment: {', '.join(env_vars)}")
     return "\n".join(lines)
+
+
+def _calibration_uncertainty(config: ServiceConfig) -> str:
+    """Which transmitters' calibration uncertainty the poses carry (their own 1-sigmas or
+    covariance, or the joint table's), and which poses do."""
+    from wmps_acq.solvers import PAPER_METHODS
+
+    array = config.transmitter_array()
+    stated = [str(tid) for tid, s in zip(array.ids.tolist(), array.extrinsic_stated, strict=True)
+              if s]  # fmt: skip
+    if not stated:
+        return "calibration uncertainty: none stated (poses carry their noise covariance only)"
+    joint = " (joint covariance)" if config.extrinsic_covariance is not None else ""
+    which = (
+        "points only (the forced paper method's poses carry none)"
+        if config.solver.method in PAPER_METHODS
+        else "all-planes and track poses, and points"
+    )
+    return (
+        f"calibration uncertainty: stated for transmitter(s) {', '.join(stated)}{joint}; "
+        f"calibration_covariance carried by {which}"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
