@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.tracking_scenes import Run, moves, scenario, simulate
+from tests.tracking_scenes import Run, flicker, moves, scenario, simulate
 from wmps_acq.config.models import TrackingConfig
 from wmps_acq.engine.cycle_planes import PlaneDiscards
 from wmps_acq.engine.pose_engine import CycleResult, ObjectModel, PoseEngine
@@ -69,6 +69,25 @@ def test_static_and_track_poses_carry_it_in_the_contracts_units(moving: Run) -> 
         assert 0.003 < float(np.linalg.norm(std[3:])) < 0.1
     assert sources.get("cycle", 0) >= 5
     assert sources.get("track", 0) >= 20
+
+
+def test_a_track_only_pose_carries_none(moving: Run) -> None:
+    """Under flickering occlusion (3-5 of 24 planes a cycle) the track publishes poses its
+    cycles' rows do not fix alone: the sensitivity of such a fit does not exist."""
+    run = simulate(scenario(moves(500.0, 1), 2.85), seed=9, visibility=flicker(0.5, 2.5, 3, 5, 9))
+    track_only = determined = 0
+    for result in poses(run, stated(run.array)):
+        s = result.solution
+        if not isinstance(s, PoseSolution):
+            continue
+        if s.n_planes < 6:  # fewer planes than unknowns: certainly track-only
+            assert result.source == "track"
+            assert result.calibration_covariance is None
+            track_only += 1
+        elif result.calibration_covariance is not None:
+            determined += 1
+    assert track_only >= 10
+    assert determined >= 10
 
 
 def test_nothing_without_a_stated_std_or_for_a_paper_method(moving: Run) -> None:

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 from tests.exact_crossings import exact_angles
 from tests.seed_setup import PATTERNS, load_seed_setup, seed_pose
 from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
+from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PointSolution, PoseSolution, locate_point, solve_pose
 from wmps_acq.solvers.calibration_error import (
     point_calibration_covariance,
@@ -71,21 +72,32 @@ def stated(
     return TransmitterArray(out)
 
 
-def planes_through(array: TransmitterArray, visibility: list[tuple[int, int, int]]) -> PlaneSet:
-    """The true crossings' angles turned into planes by ``array``'s calibration."""
+def planes_through(
+    array: TransmitterArray, visibility: list[tuple[int, int, int]], *, shared: bool = False
+) -> PlaneSet:
+    """The true crossings' angles turned into planes by ``array``'s calibration; with
+    ``shared``, weighed as sharing one revolution's error per transmitter (its part of a
+    crossing's sigma grows with the scan angle, as period jitter's does), so that the
+    fit and the propagation both whiten the rows."""
     theta = exact_angles(SETUP.array, POINTS, visibility)
-    tx_rows = np.array([array.index_of(tx) for _, tx, _ in visibility])
+    tx_ids = np.array([tx for _, tx, _ in visibility])
+    tx_rows = np.array([array.index_of(tx) for tx in tx_ids])
     normals, offsets, tangents, pivots = array.planes(
         tx_rows, np.array([p - 1 for _, _, p in visibility]), theta
     )
     n = len(visibility)
+    sigma, jitter = np.full(n, WEIGHT_SIGMA_RAD), None
+    if shared:
+        jitter = RevolutionJitter(tx_rows, WEIGHT_SIGMA_RAD * theta / np.pi, sigma)
+        sigma = np.hypot(jitter.shared_rad, jitter.plain_rad)
     return PlaneSet(
         normals, offsets, tangents, pivots,
         receiver=np.array([r for r, _, _ in visibility]),
-        transmitter=np.array([tx for _, tx, _ in visibility]),
+        transmitter=tx_ids,
         plane=np.array([p for _, _, p in visibility]),
         time_s=np.zeros(n),
-        sigma_theta_rad=np.full(n, WEIGHT_SIGMA_RAD),
+        sigma_theta_rad=sigma,
+        jitter=jitter,
     )  # fmt: skip
 
 
@@ -95,23 +107,24 @@ def mean_nees(errors: list[FloatArray], covariances: list[FloatArray]) -> float:
 
 
 @pytest.mark.parametrize(
-    ("pattern", "stated_as"),
+    ("pattern", "stated_as", "shared"),
     [
-        ("all_by_both", "independent"),
-        ("paper_occlusion", "independent"),
-        ("single_fans_crossed", "independent"),
-        ("all_by_both", "correlated"),
-        ("paper_occlusion", "correlated"),
+        ("all_by_both", "independent", False),
+        ("paper_occlusion", "independent", False),
+        ("single_fans_crossed", "independent", False),
+        ("all_by_both", "correlated", False),
+        ("paper_occlusion", "correlated", False),
+        ("all_by_both", "correlated", True),
     ],
 )
 def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(
-    pattern: str, stated_as: str
+    pattern: str, stated_as: str, shared: bool
 ) -> None:
     rng = np.random.default_rng(7)
     errors, covariances = [], []
     for _ in range(DRAWS):
         array = stated(SETUP.array, COVARIANCES[stated_as], rng)
-        planes = planes_through(array, PATTERNS[pattern])
+        planes = planes_through(array, PATTERNS[pattern], shared=shared)
         pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
         assert isinstance(pose, PoseSolution), pose
         w = Rotation.from_matrix(pose.R_obj2glob @ R_TRUE.T).as_rotvec()  # left, as covariance
@@ -139,13 +152,54 @@ def test_point_spread_under_drawn_calibrations_is_the_predicted_one() -> None:
         assert C is not None
         covariances.append(C)
     assert abs(mean_nees(errors, covariances) - 3.0) < NEES_SIGMAS * np.sqrt(6 / DRAWS)
+    spread = np.std(errors, axis=0)
+    np.testing.assert_allclose(spread, np.sqrt(np.diag(np.mean(covariances, axis=0))), rtol=0.17)
 
 
-def test_nothing_without_a_stated_std() -> None:
+def test_a_robust_fit_propagates_through_its_inliers_alone() -> None:
+    """A reflected crossing the robust loss sets aside moves nothing: the pose's
+    calibration covariance is that of the same fit of the other rows."""
+    array = stated(SETUP.array, COVARIANCES["correlated"])
+    planes = planes_through(array, PATTERNS["all_by_both"])
+    reflected = dataclasses.replace(planes, offsets=planes.offsets.copy())
+    reflected.offsets[5] += 5.0  # mm: ~50 sigma off its plane
+    pose = solve_pose(reflected, SETUP.receivers_obj_mm, method="all_planes", robust=True)
+    assert isinstance(pose, PoseSolution)
+    assert pose.outliers.tolist() == [5]
+    inliers = np.delete(np.arange(len(planes)), 5)
+    clean = solve_pose(planes.select(inliers), SETUP.receivers_obj_mm, method="all_planes")
+    assert isinstance(clean, PoseSolution)
+    robust_C = pose_calibration_covariance(reflected, SETUP.receivers_obj_mm, pose, array)
+    clean_C = pose_calibration_covariance(
+        planes.select(inliers), SETUP.receivers_obj_mm, clean, array
+    )
+    assert robust_C is not None
+    assert clean_C is not None
+    np.testing.assert_allclose(robust_C, clean_C, rtol=1e-6)
+    everything = pose_calibration_covariance(
+        planes, SETUP.receivers_obj_mm, dataclasses.replace(pose, plane_rows=np.arange(24)), array
+    )
+    assert everything is not None
+    assert not np.allclose(everything, robust_C, rtol=1e-3)  # the row does count when used
+
+
+def test_nothing_where_no_transmitter_of_the_rows_states_its_uncertainty() -> None:
     planes = planes_through(stated(SETUP.array), PATTERNS["all_by_both"])
     pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
     assert isinstance(pose, PoseSolution)
     assert pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, SETUP.array) is None
+    # only transmitter 2 states one: a pose of transmitter 1's rows gets none (zeros would
+    # read as an exact calibration), one of both transmitters' rows gets 2's share
+    first, second = SETUP.array.transmitters
+    only_second = TransmitterArray(
+        [first, dataclasses.replace(second, extrinsic_covariance=COVARIANCES["independent"])]
+    )
+    of_first = dataclasses.replace(pose, plane_rows=np.flatnonzero(planes.transmitter == 1))
+    unstated = pose_calibration_covariance(planes, SETUP.receivers_obj_mm, of_first, only_second)
+    assert unstated is None
+    C = pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, only_second)
+    assert C is not None
+    assert np.all(np.diag(C) > 0)
     point = locate_point(planes.select(np.flatnonzero(planes.receiver == 0)))
     assert isinstance(point, PointSolution)
     assert point_calibration_covariance(planes, point, SETUP.array) is None

@@ -320,9 +320,10 @@ class TransmitterArray:
         #: (6K, 6K) A with ``A A^T`` the extrinsics' covariance (zero where none is stated);
         #: None when none is (then no pose has a calibration uncertainty).
         self.extrinsic_factor: FloatArray | None = None
-        if joint_covariance is not None or any(
-            t.extrinsic_covariance is not None for t in transmitters
-        ):
+        #: (K,) whether each transmitter's uncertainty is stated (its own, or in the joint
+        #: covariance): a zero block there is exact (a gauge's reference), elsewhere unknown.
+        self.extrinsic_stated = np.array([t.extrinsic_covariance is not None for t in transmitters])
+        if joint_covariance is not None or self.extrinsic_stated.any():
             self.extrinsic_factor = _square_root(self._extrinsic_covariance(joint_covariance))
         #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
         self._row_of_id: IntArray | None = None
@@ -347,8 +348,10 @@ class TransmitterArray:
             unknown = [i for i in ids if i not in self._index]
             if unknown or len(set(ids)) != len(ids):
                 raise GeometryError(f"a joint covariance of ids {list(ids)}: unknown or repeated")
-            rows = (6 * np.array([self._index[i] for i in ids])[:, None] + np.arange(6)).ravel()
+            covered = np.array([self._index[i] for i in ids])
+            rows = (6 * covered[:, None] + np.arange(6)).ravel()
             out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
+            self.extrinsic_stated[covered] = True
         return out
 
     def index_of(self, transmitter_id: int) -> int:

@@ -18,27 +18,31 @@ same weighing as the fit's: `revolution_noise`), and its covariance is
 ``S Sigma S^T``, Sigma the extrinsics' covariance (`TransmitterArray`: the joint one a
 calibration of all transmitters gives, else each transmitter's own, independent).
 The correlations matter: a bundle's rotation and translation errors largely cancel
-in the working volume (its 1-sigmas alone overstate a pose's error there about
-threefold), and its transmitters' errors are correlated through the gauge
+in the working volume (its 1-sigmas alone overstate a pose's position error there
+2.7-6.9x), and its transmitters' errors are correlated through the gauge
 (docs/solvers.md).
 
 A track pose gets the sensitivity of a fit of its own cycle's rows at the track's
 pose: a bias the same in every cycle leaves a track where that fit would be; a
 track-only pose (its cycle's rows do not fix a pose alone) gets none.
 
-Cost: 100-200 us per pose (24-128 rows, 2-8 transmitters) on a host where a static
-fit costs 130-300 us, paid only where a covariance is stated (docs/performance.md).
+Cost: 115-230 us per pose (24-128 rows, 2-8 transmitters) on a host where a static
+fit costs 130-145 us, paid only where a covariance is stated (docs/performance.md).
 """
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet, TransmitterArray
 from wmps_acq.revolution_noise import RowWeights, row_noise
-from wmps_acq.solvers.model import MAX_CONDITION, contract_covariance, information, lever
+from wmps_acq.solvers.model import (
+    MAX_CONDITION,
+    contract_covariance,
+    information,
+    lever,
+    rms_radius,
+)
 from wmps_acq.solvers.result import PointSolution, PoseSolution
 
 #: ``(a x b)_i = a_(i+1) b_(i+2) - a_(i+2) b_(i+1)``, indices mod 3.
@@ -54,19 +58,20 @@ def pose_calibration_covariance(
 ) -> FloatArray | None:
     """The 6x6 covariance (the contract's order: rotation about global x, y, z in rad as
     ``R <- exp([w]x) R``, then position in mm) of ``pose`` from the calibration of the
-    transmitters whose rows it used (``pose.plane_rows`` of ``planes``); None when no
-    transmitter states one or those rows alone leave the pose undetermined."""
-    if transmitters.extrinsic_factor is None:
-        return None
+    transmitters whose rows it used (``pose.plane_rows`` of ``planes``); None when none
+    of them states one or those rows alone leave the pose undetermined (the solver's
+    test)."""
     used = _used(planes, pose.plane_rows)
+    if not _stated(used, transmitters):
+        return None
     q = receivers_obj_mm[used.receiver] @ pose.R_obj2glob.T + pose.T_obj2glob_mm
     centroid = q.sum(axis=0) / len(used)
-    arm = q - centroid
     weights = _weights(used, q)
     # about the centroid, as the solver's Jacobian (well scaled), then mapped to (w, T)
-    Jw = weights.jacobian(np.hstack([_cross(arm, used.normals), used.normals]))
+    Jw = weights.jacobian(np.hstack([_cross(q - centroid, used.normals), used.normals]))
     lever_arm = centroid - pose.T_obj2glob_mm
-    info = information(Jw, lever_arm, math.sqrt(float((arm * arm).sum()) / len(used)))
+    radius = max(rms_radius(receivers_obj_mm[np.unique(used.receiver)]), 1.0)  # the solver's
+    info = information(Jw, lever_arm, radius)
     if not info.condition <= MAX_CONDITION:
         return None
     S = info.covariance_centred @ _projected(Jw, used, q, transmitters, weights)
@@ -77,11 +82,11 @@ def point_calibration_covariance(
     planes: PlaneSet, point: PointSolution, transmitters: TransmitterArray
 ) -> FloatArray | None:
     """The 3x3 covariance (mm^2) of a located point from the calibration of the
-    transmitters whose rows it used (``point.plane_rows`` of ``planes``); None when no
-    transmitter states one."""
-    if transmitters.extrinsic_factor is None:
-        return None
+    transmitters whose rows it used (``point.plane_rows`` of ``planes``); None when none
+    of them states one."""
     used = _used(planes, point.plane_rows)
+    if not _stated(used, transmitters):
+        return None
     q = np.broadcast_to(point.position_mm, used.normals.shape)
     weights = _weights(used, q)
     Jw = weights.jacobian(used.normals)
@@ -96,6 +101,14 @@ def _used(planes: PlaneSet, rows: IntArray) -> PlaneSet:
     if n == len(planes) and bool((rows == np.arange(n)).all()):
         return planes
     return planes.select(rows)
+
+
+def _stated(planes: PlaneSet, transmitters: TransmitterArray) -> bool:
+    """Whether any transmitter of the rows states its uncertainty (zeros published for
+    transmitters that state none would read as an exact calibration)."""
+    if transmitters.extrinsic_factor is None:
+        return False
+    return bool(transmitters.extrinsic_stated[transmitters.indices_of(planes.transmitter)].any())
 
 
 def _weights(planes: PlaneSet, q: FloatArray) -> RowWeights:
