@@ -278,12 +278,11 @@ class PosePayload(_Payload):
         quaternion, opk = rotation_fields(R)
         calibration: dict[str, Any] = {}
         if calibration_covariance is not None:
-            C = np.asarray(calibration_covariance, dtype=np.float64)
-            std = np.sqrt(np.maximum(np.diag(C), 0.0))
+            std = np.array(std_of(calibration_covariance))
             calibration = {
                 "calibration_std_position_mm": std[3:].tolist(),
                 "calibration_std_rotation_deg": np.degrees(std[:3]).tolist(),
-                "calibration_covariance": C.tolist(),
+                "calibration_covariance": _floats(calibration_covariance),
             }
         return cls.model_validate(
             {
@@ -311,6 +310,12 @@ class PosePayload(_Payload):
                 **calibration,
             }
         )
+
+
+def std_of(covariance: npt.ArrayLike) -> list[float]:
+    """The 1-sigmas of a covariance: the roots of its diagonal (a rounding below 0 is 0)."""
+    out: list[float] = np.sqrt(np.maximum(np.diag(np.asarray(covariance)), 0.0)).tolist()
+    return out
 
 
 def _floats(a: npt.ArrayLike) -> Any:

@@ -25,7 +25,8 @@ from wmps_acq.errors import GeometryError
 from wmps_acq.geometry import FloatArray, covariance_matrix
 
 #: Stated 1-sigmas may differ from the roots of the covariance's diagonal by this
-#: (relative): the rounding of printed values.
+#: (relative). `calibrate` writes both with ``repr``, so they agree exactly; 1e-6 admits
+#: values printed to 7 significant digits, not fewer.
 AGREEMENT = 1e-6
 
 

@@ -247,7 +247,7 @@ def _resolve(
 
 
 #: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
-_STD_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
+_UNCERTAINTY_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
 
 
 def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[tuple[Loc, str]]:
@@ -286,7 +286,7 @@ def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[t
         if not isinstance(t, dict) or t.get("id") not in calibrated:
             continue
         cal = calibrated[t["id"]]
-        stated = [key for key in _STD_KEYS if getattr(cal, key) is not None]
+        stated = [key for key in _UNCERTAINTY_KEYS if getattr(cal, key) is not None]
         for key in ("rotation", "translation_mm", *stated):
             if key in t:
                 problems.append(

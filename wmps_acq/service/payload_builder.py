@@ -4,11 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-import numpy as np
-
 from wmps_acq.engine.pose_engine import CycleResult
-from wmps_acq.geometry import FloatArray
-from wmps_acq.payloads import PointPayload, PosePayload
+from wmps_acq.payloads import PointPayload, PosePayload, std_of
 from wmps_acq.solvers import PointSolution, PoseSolution
 
 
@@ -96,13 +93,13 @@ class PayloadBuilder:
             position_mm=(float(s.position_mm[0]), float(s.position_mm[1]), float(s.position_mm[2])),
             std_mm=(float(s.std_mm[0]), float(s.std_mm[1]), float(s.std_mm[2])),
             n_planes=s.n_planes,
-            calibration_std_mm=_std(result.calibration_covariance),
+            calibration_std_mm=(
+                None if (C := result.calibration_covariance) is None else _three(std_of(C))
+            ),
         )
 
 
-def _std(covariance: FloatArray | None) -> tuple[float, float, float] | None:
-    """The 1-sigmas of a 3x3 covariance (None passes through)."""
-    if covariance is None:
-        return None
-    sx, sy, sz = np.sqrt(np.maximum(np.diag(covariance), 0.0)).tolist()
-    return sx, sy, sz
+def _three(values: list[float]) -> tuple[float, float, float]:
+    """Three 1-sigmas as the payload types them."""
+    x, y, z = values
+    return x, y, z
