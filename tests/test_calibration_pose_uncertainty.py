@@ -20,9 +20,10 @@ from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_angles, full_visibility
 from tests.seed_setup import load_seed_setup
-from tests.test_calibration_generator import make_scene
+from tests.test_calibration_generator import make_scene, volume_rms_mm
 from wmps_acq.calibration import calibrate
 from wmps_acq.calibration.bundle import BundleResult
+from wmps_acq.calibration.report import format_report
 from wmps_acq.geometry import FloatArray, PlaneSet, Transmitter, TransmitterArray
 from wmps_acq.solvers import PoseSolution, solve_pose
 from wmps_acq.solvers.calibration_error import pose_calibration_covariance
@@ -126,3 +127,28 @@ def test_the_1_sigmas_alone_overstate_the_position_error(
     spread = np.sqrt(np.mean(errors[:, 3:] ** 2, axis=0))
     predicted = np.sqrt(np.mean([np.diag(C)[3:] for C in sigmas], axis=0))
     assert np.all(predicted > 1.8 * spread)
+
+
+def test_the_reported_volume_uncertainty_is_the_volumes_error() -> None:
+    """The report's 1-sigma of a point located where the bar went, against the error the
+    calibration actually leaves over a grid filling the volume (exact angles, estimated
+    against true extrinsics), pooled over twelve two-transmitter sessions. Measured:
+    0.0169 mm predicted against 0.0195 mm (the grid's corners lie beyond the bar's
+    reach); with four transmitters 0.0096 against 0.0111."""
+    predicted, actual = [], []
+    for seed in range(12):
+        scene = make_scene(n_tx=2, n_positions=100, seed=200 + seed)
+        cal = calibrate(scene.problem)
+        R_gauge, T_gauge = scene.truth_in_gauge()
+        actual.append(volume_rms_mm(
+            scene.problem.intrinsics, scene.R_true, scene.T_true, R_gauge, T_gauge,
+            cal.result.R, cal.result.T,
+        ))  # fmt: skip
+        volume = cal.report.volume
+        assert volume.std_mm.size == 200  # every bar end located
+        predicted.append(float(np.sqrt(np.mean(volume.std_mm**2))))
+    ratio = np.sqrt(np.mean(np.square(predicted)) / np.mean(np.square(actual)))
+    assert 0.7 < ratio < 1.3
+    assert "calibration 1-sigma of a point located where the bar went (200 points" in (
+        format_report(cal.report)
+    )

@@ -20,7 +20,7 @@ from wmps_acq.calibration.bearings import Rays, bearing_rays
 from wmps_acq.calibration.model import CalibrationProblem, Intrinsics
 from wmps_acq.calibration.relative import MIN_SHARED_BEARINGS, relative_pose, triangulate
 from wmps_acq.errors import CalibrationError
-from wmps_acq.geometry import FloatArray, IntArray, Transmitter, TransmitterArray
+from wmps_acq.geometry import FloatArray, IntArray
 
 #: A pair is scaled from at least this many bars seen whole by both transmitters.
 MIN_SHARED_BARS = 3
@@ -169,14 +169,7 @@ def intersect_planes(
 ) -> FloatArray:
     """Least-squares intersection of every point's planes, (P, 3) mm; NaN rows where the
     planes do not fix all three coordinates (a point seen by one transmitter only)."""
-    intr = problem.intrinsics if intrinsics is None else intrinsics
-    array = TransmitterArray(
-        [
-            Transmitter(int(intr.ids[k]), intr.normals[k, 0], intr.normals[k, 1],
-                        float(intr.delta_d_mm[k]), R[k], T[k])
-            for k in range(len(intr))
-        ]
-    )
+    array = (problem.intrinsics if intrinsics is None else intrinsics).with_extrinsics(R, T)
     c = problem.crossings
     n, d, _, _ = array.planes(c.transmitter, c.plane, c.theta)
     A = plane_normal_sums(c.point, n, problem.n_points)

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.errors import CalibrationError
-from wmps_acq.geometry import FloatArray, IntArray, unit_normal
+from wmps_acq.geometry import FloatArray, IntArray, Transmitter, TransmitterArray, unit_normal
 
 #: Receivers are defined by ``(processor, channel)`` everywhere in wmps-acq.
 ReceiverKey = tuple[int, int]
@@ -65,6 +65,20 @@ class Intrinsics:
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    def with_extrinsics(
+        self, R: FloatArray, T: FloatArray, covariance: FloatArray | None = None
+    ) -> TransmitterArray:
+        """These transmitters placed at (R, T) (K, 3, 3), (K, 3), as the service would use
+        them; ``covariance`` (6K x 6K) their extrinsics' joint one, in this order."""
+        return TransmitterArray(
+            [
+                Transmitter(int(self.ids[k]), self.normals[k, 0], self.normals[k, 1],
+                            float(self.delta_d_mm[k]), R[k], T[k])
+                for k in range(len(self))
+            ],
+            None if covariance is None else (self.ids.tolist(), covariance),
+        )  # fmt: skip
 
     def index_of(self, transmitter_id: int) -> int:
         """Row of a transmitter id; `CalibrationError` for an unknown one."""

@@ -12,6 +12,7 @@ has been.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -19,7 +20,9 @@ import numpy as np
 from wmps_acq.calibration.bundle import BundleResult
 from wmps_acq.calibration.chain import intersect_planes
 from wmps_acq.calibration.model import CalibrationProblem
-from wmps_acq.geometry import FloatArray, IntArray
+from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
+from wmps_acq.solvers import PointSolution, locate_point
+from wmps_acq.solvers.calibration_error import point_calibration_covariance
 
 RAD_TO_ARCSEC = 180.0 / np.pi * 3600.0
 #: The smallest principal extent of the bar ends below this fraction of the largest is thin.
@@ -87,12 +90,35 @@ class Coverage:
 
 
 @dataclass(frozen=True)
+class VolumeUncertainty:
+    """What the calibration's own uncertainty leaves a single receiver located where the
+    bar went (its ends' planes, the joint covariance; `solvers.calibration_error`): the
+    1-sigma of its position's error, ``sqrt(trace)`` of the 3x3, per located point (mm).
+    A bias every later measurement there shares, not noise."""
+
+    std_mm: FloatArray
+
+    @property
+    def median_mm(self) -> float:
+        return float(np.median(self.std_mm))
+
+    @property
+    def p95_mm(self) -> float:
+        return float(np.percentile(self.std_mm, 95))
+
+    @property
+    def max_mm(self) -> float:
+        return float(np.max(self.std_mm))
+
+
+@dataclass(frozen=True)
 class CalibrationReport:
     """Everything the user should see about a calibration, plus its warnings."""
 
     transmitters: list[TransmitterStats]
     bar: BarStats
     coverage: Coverage
+    volume: VolumeUncertainty
     sigma0: float
     rms_mm: float
     warnings: list[str]
@@ -152,7 +178,32 @@ def build_report(problem: CalibrationProblem, result: BundleResult) -> Calibrati
     dist = result.distance_residuals[result.used]
     rms_mm = float(np.sqrt(np.mean(dist**2))) if dist.size else np.nan
     warnings = _warnings(stats, cov, result.sigma0)
-    return CalibrationReport(stats, bar, cov, result.sigma0, rms_mm, warnings)
+    volume = volume_uncertainty(used, result)
+    return CalibrationReport(stats, bar, cov, volume, result.sigma0, rms_mm, warnings)
+
+
+def volume_uncertainty(problem: CalibrationProblem, result: BundleResult) -> VolumeUncertainty:
+    """`VolumeUncertainty` of every point of ``problem`` (its crossings used) that its
+    planes locate, with the adjusted transmitters and their joint covariance."""
+    array = result.intrinsics.with_extrinsics(result.R, result.T, result.extrinsic_covariance)
+    c = problem.crossings
+    normals, offsets, tangents, pivots = array.planes(c.transmitter, c.plane, c.theta)
+    order = np.argsort(c.point, kind="stable")
+    starts = np.flatnonzero(np.diff(c.point[order], prepend=-1))
+    std = []
+    for rows in np.split(order, starts[1:]):
+        n = rows.size
+        planes = PlaneSet(
+            normals[rows], offsets[rows], tangents[rows], pivots[rows],
+            receiver=np.zeros(n, dtype=np.int64), transmitter=array.ids[c.transmitter[rows]],
+            plane=c.plane[rows] + 1, time_s=np.zeros(n), sigma_theta_rad=c.sigma_theta[rows],
+        )  # fmt: skip
+        point = locate_point(planes)
+        if isinstance(point, PointSolution):
+            covariance = point_calibration_covariance(planes, point, array)
+            if covariance is not None:
+                std.append(math.sqrt(float(np.trace(covariance))))
+    return VolumeUncertainty(np.array(std))
 
 
 def _warnings(stats: list[TransmitterStats], cov: Coverage, sigma0: float) -> list[str]:
@@ -203,6 +254,11 @@ def format_report(report: CalibrationReport) -> str:
     lines.append(f"bar length error over {b.errors_mm.size} positions (re-measured, mm): "
                  f"mean {b.mean_mm:+.4f}  rms {b.rms_mm:.4f}  95% |e| {b.p95_abs_mm:.4f}  "
                  f"max |e| {b.max_abs_mm:.4f}")
+    v = report.volume
+    if v.std_mm.size:
+        lines.append(f"calibration 1-sigma of a point located where the bar went ({v.std_mm.size} "
+                     f"points, a bias later measurements there share, mm): median "
+                     f"{v.median_mm:.4f}  95% {v.p95_mm:.4f}  max {v.max_mm:.4f}")
     c = report.coverage
     lines.append(f"coverage: extents {' x '.join(f'{e:.0f}' for e in c.extent_mm)} mm, "
                  f"grid {c.occupancy:.0%} visited, bar direction spread "
