@@ -206,6 +206,43 @@ async def test_a_replay_onto_the_prefix_of_a_running_service_is_refused(
         assert done.returncode == 0, err.decode()
 
 
+async def test_a_replay_beside_a_running_service_leaves_its_connection_alone(
+    recording: Path, tmp_path: Path, mosquitto: MosquittoBroker
+) -> None:
+    """The service's configuration names its client id; a replay of it under another
+    prefix connects as that id + "-replay": under the service's own the broker would close
+    the service's connection (one session per id). A stand-in holds the service's id
+    through the whole replay, and its connection still carries a QoS 1 round trip after."""
+    import aiomqtt
+
+    config = tmp_path / "c.toml"
+    config.write_text(service_config_toml(
+        _scenario(), [{"kind": "udp", "bind": "127.0.0.1:5005"}],
+        mqtt={"host": mosquitto.host, "port": mosquitto.port, "topic_prefix": "cell7",
+              "client_id": "cell7-service"},
+    ))  # fmt: skip
+    command = [sys.executable, "-m", "wmps_acq.cli", "replay", str(recording),
+               "--config", str(config), "--speed", "0"]  # fmt: skip
+    env = {**_env(), "WMPS_MQTT__TOPIC_PREFIX": "replay"}
+    async with aiomqtt.Client(mosquitto.host, mosquitto.port, identifier="cell7-service") as svc:
+        await svc.subscribe("replay/status", qos=1)
+        await svc.subscribe("cell7/alive", qos=1)
+        done = await asyncio.create_subprocess_exec(
+            *command, stderr=asyncio.subprocess.PIPE, env=env
+        )
+        _, err = await asyncio.wait_for(done.communicate(), timeout=60)
+        assert done.returncode == 0, err.decode()
+        await svc.publish("cell7/alive", b"still here", qos=1)  # raises when disconnected
+        states = []
+        async with asyncio.timeout(10):
+            async for message in svc.messages:
+                if str(message.topic) == "cell7/alive":
+                    break
+                assert isinstance(message.payload, bytes)
+                states.append(json.loads(message.payload)["state"])
+    assert states[-1] == "offline"  # the replay ran, and ended, while the stand-in held on
+
+
 def test_replay_of_a_damaged_recording_keeps_what_is_around_the_damage(
     recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
