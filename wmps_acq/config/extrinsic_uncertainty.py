@@ -1,14 +1,15 @@
 """A transmitter's stated calibration uncertainty: its 1-sigmas, its covariance, or both.
 
-The calibration file (and a ``[[transmitters]]`` table) may state the extrinsics'
-1-sigma as ``rotation_std_deg`` and ``translation_std_mm``, for a reader, and their
-full 6x6 ``extrinsic_covariance`` (rotation about the global x, y, z in rad, then T
-in mm), which `wmps-acq calibrate` writes: a bundle's rotation and translation errors
-are strongly correlated, and the 1-sigmas alone overstate what they do to a pose.
-Stated together, the 1-sigmas must be the covariance's. A calibration of several
-transmitters also correlates them with one another (through its gauge): their joint
-covariance is the ``[extrinsic_covariance]`` table (`JointCovariance`), in the file
-and in a configuration alike.
+A transmitter's table (in the calibration file or the configuration) may state its
+extrinsics' 1-sigma as ``rotation_std_deg`` and ``translation_std_mm`` and their full
+6x6 ``extrinsic_covariance`` (rotation about the global x, y, z in rad, then T in mm;
+e.g. from a survey of that transmitter). Stated together, the 1-sigmas must be the
+covariance's. A calibration of several transmitters correlates their errors (a
+bundle's rotation and translation errors of one transmitter largely cancel in the
+volume, and its transmitters are tied through its gauge), so `wmps-acq calibrate`
+writes their joint covariance as the ``[extrinsic_covariance]`` table
+(`JointCovariance`) and each transmitter's 1-sigmas beside it for a reader; alone,
+the 1-sigmas would overstate what the calibration does to a pose several-fold.
 """
 
 from __future__ import annotations
