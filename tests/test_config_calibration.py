@@ -195,6 +195,11 @@ def test_the_stated_uncertainty_comes_with_the_extrinsics(tmp_path: Path) -> Non
     np.testing.assert_allclose(
         second.extrinsic_covariance, np.diag([0.0, 0.0, 0.0, 0.01, 0.04, 0.09]), rtol=1e-15
     )
+    # 1-sigmas without a covariance, from a calibration file: warned of (a bundle's are
+    # correlated, and taken as uncorrelated they overstate the poses' uncertainty)
+    [warning] = load_config(path).warnings()
+    assert warning.startswith("transmitter(s) [1, 2]: 1-sigmas without their covariance")
+    assert "calibrate again to write the covariance" in warning
     path.write_text(text.replace("translation_std_mm = [0.1, 0.2, 0.3]", ""), encoding="utf-8")
     assert load_config(path).transmitter_models()[1].extrinsic_covariance is None
 
@@ -376,6 +381,7 @@ def test_the_joint_covariance_comes_from_the_file_in_any_order(tmp_path: Path) -
     path = calibrated_config(tmp_path, cal)
     write_calibration(tmp_path / "cal" / "cal.toml", header(), cal, joint)
     assert read_calibration(tmp_path / "cal" / "cal.toml").extrinsic_covariance == joint
+    assert load_config(path).warnings() == []  # the covariance comes with the 1-sigmas
     array = load_config(path).transmitter_array()
     assert array.extrinsic_factor is not None
     order = np.r_[6:12, 0:6]  # the configuration's transmitter 1 is the joint's second

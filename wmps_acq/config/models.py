@@ -412,8 +412,9 @@ class ServiceConfig(SetupConfig):
         return min(self.solver.workers, max(len(self.objects) + len(self.points), 1))
 
     def warnings(self) -> list[str]:
-        """The setup's warnings, and a solver pool larger than there is work to share."""
-        out = super().warnings() + self._unlisted_processors()
+        """The setup's warnings, a solver pool larger than there is work to share, and a
+        calibration file whose 1-sigmas come without their covariance."""
+        out = super().warnings() + self._unlisted_processors() + self._uncorrelated_calibration()
         if self.solver.workers > self.solver_processes:
             out.append(
                 f"solver.workers = {self.solver.workers}, but "
@@ -421,6 +422,28 @@ class ServiceConfig(SetupConfig):
                 f"{self.solver_processes} worker process(es) will run"
             )
         return out
+
+    def _uncorrelated_calibration(self) -> list[str]:
+        """A calibration file (an earlier `calibrate`'s) that states its transmitters'
+        1-sigmas but no covariance: taken as uncorrelated, a bundle's 1-sigmas overstate
+        the poses' calibration_covariance several-fold (docs/solvers.md)."""
+        if self.calibration is None:
+            return []
+        joint = self.extrinsic_covariance
+        covered = set() if joint is None else set(joint.transmitters)
+        bare = [
+            t.id for t in self.transmitters
+            if (t.rotation_std_deg is not None or t.translation_std_mm is not None)
+            and t.extrinsic_covariance is None and t.id not in covered
+        ]  # fmt: skip
+        if not bare:
+            return []
+        return [
+            f"transmitter(s) {bare}: 1-sigmas without their covariance, which the poses take "
+            "as uncorrelated; a bundle's are not (an earlier calibrate's file, without "
+            f"[extrinsic_covariance] in {self.calibration}?), and so taken they overstate "
+            "calibration_covariance several-fold: calibrate again to write the covariance"
+        ]
 
     def _unlisted_processors(self) -> list[str]:
         """Receivers on a processor that ``[[processors]]`` (when given) does not list: valid
