@@ -15,11 +15,13 @@ import pytest
 
 from tests.tracking_scenes import Run, flicker, moves, scenario, simulate
 from wmps_acq.config.models import TrackingConfig
+from wmps_acq.engine.calibration_memo import CalibrationMemo
 from wmps_acq.engine.cycle_planes import PlaneDiscards
 from wmps_acq.engine.pose_engine import CycleResult, ObjectModel, PoseEngine
 from wmps_acq.geometry import FloatArray, TransmitterArray
 from wmps_acq.service.payload_builder import PayloadBuilder
-from wmps_acq.solvers import PointSolution, PoseSolution, locate_point
+from wmps_acq.solvers import PointSolution, PoseSolution, locate_point, solve_pose
+from wmps_acq.solvers.calibration_error import pose_calibration_covariance
 
 IDS = tuple(f"1:{c}" for c in range(1, 7))
 #: 1 arcsec about each axis and 0.01 mm along each: a good calibration.
@@ -116,3 +118,39 @@ def test_a_located_point_carries_its_1_sigmas(moving: Run) -> None:
     bare = PayloadBuilder("run1", {}).point(unstated)
     assert bare is not None
     assert "calibration_std_mm" not in json.loads(bare.to_json())
+
+
+def _agree(C: FloatArray, fresh: FloatArray) -> float:
+    """Largest difference of two covariances in units of their roots (unit-free)."""
+    roots = np.sqrt(np.diag(fresh))
+    return float(np.max(np.abs(C - fresh) / np.outer(roots, roots)))
+
+
+@pytest.mark.parametrize(("speed_mm_s", "computed_share"), [(0.0, (0.0, 0.1)), (30.0, (0.2, 1.0))])
+def test_a_still_body_reuses_its_calibration_covariance(
+    speed_mm_s: float, computed_share: tuple[float, float]
+) -> None:
+    """Still, the rows take a few patterns (transmitter 2's 35 rev/s give a 30 Hz cycle one
+    revolution or two) and the pose moves by its noise only: after the first of each
+    pattern the covariance is reused (measured: computed twice in 84 cycles). Moving at
+    30 mm/s (a receiver 1 mm further every cycle or so) it is computed again as the body
+    leaves `REUSE_MM` (23 times in 62 cycles). Either way it is what a fresh computation
+    gives to 0.5 % (measured 0.10-0.15 %: the cycles' own noise moves it that much)."""
+    run = simulate(scenario(moves(speed_mm_s, 1), 2.85), seed=3)
+    array = stated(run.array)
+    memo = CalibrationMemo(array, run.receivers_obj_mm)
+    posed = 0
+    for cycle in run.cycles:
+        planes = run.planes(cycle)
+        pose = solve_pose(planes, run.receivers_obj_mm, method="all_planes")
+        if not isinstance(pose, PoseSolution):
+            continue
+        C = memo.covariance(planes, pose)
+        fresh = pose_calibration_covariance(planes, run.receivers_obj_mm, pose, array)
+        assert C is not None
+        assert fresh is not None
+        assert _agree(C, fresh) < 5e-3
+        posed += 1
+    assert posed >= 60
+    low, high = computed_share
+    assert low * posed <= memo.computed <= high * posed

@@ -21,6 +21,7 @@ from typing import Literal
 
 from wmps_acq.config.models import TrackingConfig
 from wmps_acq.engine._planes_kernel import planes_per_receiver
+from wmps_acq.engine.calibration_memo import CalibrationMemo
 from wmps_acq.engine.cycle_planes import CycleObservations, PlaneDiscards, planes_from_cycle
 from wmps_acq.engine.variance_factor import TransmitterMisfit, VarianceFactor
 from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
@@ -32,10 +33,7 @@ from wmps_acq.solvers import (
     locate_point,
     solve_pose,
 )
-from wmps_acq.solvers.calibration_error import (
-    point_calibration_covariance,
-    pose_calibration_covariance,
-)
+from wmps_acq.solvers.calibration_error import point_calibration_covariance
 from wmps_acq.tracking import Tracker, TrackerSettings
 
 #: Strategies whose poses the tracker may replace (its model is the all-planes one).
@@ -137,6 +135,7 @@ class PoseEngine:
         self.stats = EngineStats()
         self._priors: dict[str, PoseSolution] = {}
         self._variance: dict[str, VarianceFactor] = {}
+        self._calibration: dict[str, CalibrationMemo] = {}
         #: Writes into the stats' two transmitter dicts (the stats hold its sums).
         self._misfit = TransmitterMisfit(
             self.stats.transmitter_squares, self.stats.transmitter_rows
@@ -274,8 +273,11 @@ class PoseEngine:
             or solution.method in PAPER_METHODS
         ):
             return None
-        receivers = self.objects[name].receivers_obj_mm
-        return pose_calibration_covariance(planes, receivers, solution, self.transmitters)
+        memo = self._calibration.get(name)
+        if memo is None:
+            memo = CalibrationMemo(self.transmitters, self.objects[name].receivers_obj_mm)
+            self._calibration[name] = memo
+        return memo.covariance(planes, solution)
 
     def _note_static_fit(self, name: str, planes: PlaneSet, solution: PoseSolution) -> None:
         """Feed the fit diagnostics (`VarianceFactor`, `TransmitterMisfit`) with a static
