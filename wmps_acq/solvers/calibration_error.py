@@ -61,6 +61,8 @@ def pose_calibration_covariance(
     transmitters whose rows it used (``pose.plane_rows`` of ``planes``); None when none
     of them states one or those rows alone leave the pose undetermined (the solver's
     test)."""
+    if transmitters.extrinsic_factor is None:  # nothing stated: no work
+        return None
     used = _used(planes, pose.plane_rows)
     if not _stated(used, transmitters):
         return None
@@ -84,6 +86,8 @@ def point_calibration_covariance(
     """The 3x3 covariance (mm^2) of a located point from the calibration of the
     transmitters whose rows it used (``point.plane_rows`` of ``planes``); None when none
     of them states one."""
+    if transmitters.extrinsic_factor is None:  # nothing stated: no work
+        return None
     used = _used(planes, point.plane_rows)
     if not _stated(used, transmitters):
         return None
@@ -106,8 +110,6 @@ def _used(planes: PlaneSet, rows: IntArray) -> PlaneSet:
 def _stated(planes: PlaneSet, transmitters: TransmitterArray) -> bool:
     """Whether any transmitter of the rows states its uncertainty (zeros published for
     transmitters that state none would read as an exact calibration)."""
-    if transmitters.extrinsic_factor is None:
-        return False
     return bool(transmitters.extrinsic_stated[transmitters.indices_of(planes.transmitter)].any())
 
 
