@@ -410,14 +410,14 @@ def test_check_config_prints_a_summary_and_exits_0(
     out = capsys.readouterr().out
     assert "calibration uncertainty: stated for transmitter(s) 2; calibration_covariance " in out
     # a transmitter's own covariance alone states it too, and a forced paper method's
-    # poses carry none
+    # poses carry it as well
     covariance = str(np.diag([1e-10] * 3 + [1e-4] * 3).tolist())
     with_covariance = f"delta_d_mm = 1.1920\nextrinsic_covariance = {covariance}"
     text = replace("delta_d_mm = 1.1920", with_covariance)
     own = write_config(tmp_path, text(base_text()) + '\n[solver]\nmethod = "six_point"\n', "d.toml")
     assert main(["check-config", str(own)]) == 0
     out = capsys.readouterr().out
-    assert "stated for transmitter(s) 2; calibration_covariance carried by points only" in out
+    assert "stated for transmitter(s) 2; calibration_covariance carried by every pose" in out
 
 
 def test_check_config_into_a_pipe_nobody_reads_ends_without_a_traceback() -> None:

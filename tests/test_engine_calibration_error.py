@@ -92,16 +92,47 @@ def test_a_track_only_pose_carries_none(moving: Run) -> None:
     assert determined >= 10
 
 
-def test_nothing_without_a_stated_std_or_for_a_paper_method(moving: Run) -> None:
+def test_nothing_without_a_stated_std(moving: Run) -> None:
     builder = PayloadBuilder("run1", {"target": IDS})
-    for array, method in ((moving.array, "auto"), (stated(moving.array), "conventional")):
-        results = poses(moving, array, method)
+    for method in ("auto", "conventional"):
+        results = poses(moving, moving.array, method)
         assert any(isinstance(r.solution, PoseSolution) for r in results)
         for result in results:
             assert result.calibration_covariance is None
             payload = builder.pose(result)
             if payload is not None:
                 assert not CALIBRATION_KEYS & json.loads(payload.to_json()).keys()
+
+
+@pytest.mark.parametrize("method", ["conventional", "six_point"])
+def test_a_paper_methods_poses_carry_their_own(moving: Run, method: str) -> None:
+    """Each paper method's pose carries the covariance of its own response to its rows
+    (Monte Carlo truth in tests/test_solvers_calibration_error.py), not the all-planes
+    fit's: the conventional method weighs each located point as a whole, the others
+    weigh every plane alike."""
+    builder = PayloadBuilder("run1", {"target": IDS})
+    array = stated(moving.array)
+    methods: dict[str, int] = {}
+    differs = 0
+    for result, cycle in zip(poses(moving, array, method), moving.cycles, strict=True):
+        s = result.solution
+        if not isinstance(s, PoseSolution):
+            continue
+        methods[s.method] = methods.get(s.method, 0) + 1
+        C = result.calibration_covariance
+        assert C is not None, s.method
+        payload = builder.pose(result)
+        assert payload is not None
+        assert json.loads(payload.to_json()).keys() >= CALIBRATION_KEYS
+        assert 0.003 < float(np.linalg.norm(np.sqrt(np.diag(C))[3:])) < 0.1
+        as_fit = dataclasses.replace(s, row_sensitivity=None)  # the fit's response, at s
+        least_squares = pose_calibration_covariance(
+            moving.planes(cycle), moving.receivers_obj_mm, as_fit, array
+        )
+        assert least_squares is not None
+        differs += _agree(C, least_squares) > 1e-3
+    assert methods.get(method, 0) >= 20, methods
+    assert differs >= 20
 
 
 def test_a_located_point_carries_its_1_sigmas(moving: Run) -> None:

@@ -106,27 +106,44 @@ def mean_nees(errors: list[FloatArray], covariances: list[FloatArray]) -> float:
     return float(np.mean([e @ np.linalg.solve(C, e) for e, C in pairs]))
 
 
+def prior_at_truth() -> PoseSolution:
+    """A pose at the truth, the three-point method's start."""
+    prior = solve_pose(
+        planes_through(SETUP.array, PATTERNS["all_by_both"]), SETUP.receivers_obj_mm,
+        method="all_planes",
+    )  # fmt: skip
+    assert isinstance(prior, PoseSolution)
+    return prior
+
+
 @pytest.mark.parametrize(
-    ("pattern", "stated_as", "shared"),
+    ("method", "pattern", "stated_as", "shared"),
     [
-        ("all_by_both", "independent", False),
-        ("paper_occlusion", "independent", False),
-        ("single_fans_crossed", "independent", False),
-        ("all_by_both", "correlated", False),
-        ("paper_occlusion", "correlated", False),
-        ("all_by_both", "correlated", True),
+        ("all_planes", "all_by_both", "independent", False),
+        ("all_planes", "paper_occlusion", "independent", False),
+        ("all_planes", "single_fans_crossed", "independent", False),
+        ("all_planes", "all_by_both", "correlated", False),
+        ("all_planes", "paper_occlusion", "correlated", False),
+        ("all_planes", "all_by_both", "correlated", True),
+        # the paper's methods, each with its own response to its rows
+        ("conventional", "all_by_both", "correlated", True),
+        ("six_point", "all_by_both", "independent", False),
+        ("six_point", "paper_occlusion", "correlated", False),
+        ("three_point", "paper_occlusion", "correlated", False),
     ],
 )
 def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(
-    pattern: str, stated_as: str, shared: bool
+    method: str, pattern: str, stated_as: str, shared: bool
 ) -> None:
     rng = np.random.default_rng(7)
+    prior = prior_at_truth()
     errors, covariances = [], []
     for _ in range(DRAWS):
         array = stated(SETUP.array, COVARIANCES[stated_as], rng)
         planes = planes_through(array, PATTERNS[pattern], shared=shared)
-        pose = solve_pose(planes, SETUP.receivers_obj_mm, method="all_planes")
+        pose = solve_pose(planes, SETUP.receivers_obj_mm, method=method, prior=prior)
         assert isinstance(pose, PoseSolution), pose
+        assert pose.method == method
         w = Rotation.from_matrix(pose.R_obj2glob @ R_TRUE.T).as_rotvec()  # left, as covariance
         errors.append(np.concatenate([w, pose.T_obj2glob_mm - T_TRUE]))
         C = pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, array)
@@ -137,6 +154,27 @@ def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(
     predicted = np.sqrt(np.diag(np.mean(covariances, axis=0)))
     # each 1-sigma within 4 of its own sampling sigmas (1 / sqrt(2 DRAWS), 4 %)
     np.testing.assert_allclose(spread, predicted, rtol=0.17)
+
+
+def test_a_pose_from_one_transmitters_rows_moves_with_that_transmitter() -> None:
+    """Hand-derived truth: the three-point method on three receivers that transmitter 1
+    alone sees measures the body in that transmitter's frame, so a calibration error
+    carries the body rigidly with it: the pose's rotation error is the transmitter's,
+    and its origin moves by ``dT + w x (T_body - T_tx)``."""
+    array = stated(SETUP.array, COVARIANCES["correlated"])
+    planes = planes_through(array, PATTERNS["paper_occlusion"])
+    pose = solve_pose(planes, SETUP.receivers_obj_mm, method="three_point", prior=prior_at_truth())
+    assert isinstance(pose, PoseSolution)
+    assert set(planes.transmitter[pose.plane_rows].tolist()) == {1}
+    C = pose_calibration_covariance(planes, SETUP.receivers_obj_mm, pose, array)
+    assert C is not None
+    arm = pose.T_obj2glob_mm - array.transmitters[0].T_tx2glob_mm
+    carried = np.eye(6)
+    carried[3:, :3] = -np.array([[0, -arm[2], arm[1]], [arm[2], 0, -arm[0]], [-arm[1], arm[0], 0]])
+    expected = carried @ COVARIANCES["correlated"] @ carried.T
+    roots = np.sqrt(np.diag(expected))
+    np.testing.assert_allclose(C / np.outer(roots, roots), expected / np.outer(roots, roots),
+                               atol=1e-6)  # fmt: skip
 
 
 def test_point_spread_under_drawn_calibrations_is_the_predicted_one() -> None:

@@ -26,7 +26,7 @@ from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PointSolution, PoseSolution, solve_pose
 from wmps_acq.solvers.lm import Rows, refine
-from wmps_acq.solvers.locate import angle_sensitivity, locate_point
+from wmps_acq.solvers.locate import locate_point, offset_sensitivity
 from wmps_acq.solvers.model import lever, rms_radius, sigma_mm
 from wmps_acq.solvers.reference import dense_covariance
 
@@ -240,9 +240,10 @@ def test_a_located_point_is_the_generalised_least_squares_intersection() -> None
 
 
 def test_a_located_points_sensitivity_is_its_response_to_a_scan_angle_error() -> None:
-    """`angle_sensitivity` is d position / d theta of each plane used (against
-    the point located again from planes with one scan angle moved by 1e-7 rad, weighed
-    alike), and with the shared revolution noise it gives back the point's covariance."""
+    """`offset_sensitivity` times the levers is d position / d theta of each plane used
+    (against the point located again from planes with one scan angle moved by 1e-7 rad,
+    weighed alike), and with the shared revolution noise it gives back the point's
+    covariance."""
     vis = PATTERNS["all_by_both"]
     own = np.flatnonzero([r == 0 for r, _, _ in vis])
     noise = _correlated_planes(np.random.default_rng(32), SHARED_E)  # its weighing
@@ -260,7 +261,9 @@ def test_a_located_points_sensitivity_is_its_response_to_a_scan_angle_error() ->
 
     sol = located(np.zeros(len(vis)))
     np.testing.assert_array_equal(sol.plane_rows, np.arange(len(own)))
-    sensitivity = angle_sensitivity(planes_of(np.zeros(len(vis))), sol)
+    exact = planes_of(np.zeros(len(vis)))
+    at_point = np.broadcast_to(sol.position_mm, exact.normals.shape)
+    sensitivity = offset_sensitivity(exact, sol) * lever(exact, at_point)
     assert noise.jitter is not None
     jitter = noise.jitter.select(own)
     shared = (sensitivity * jitter.shared_rad) @ jitter.membership

@@ -60,23 +60,17 @@ def summary(config: ServiceConfig, env_vars: list[str]) -> str:
 
 def _calibration_uncertainty(config: ServiceConfig) -> str:
     """Which transmitters' calibration uncertainty the poses carry (their own 1-sigmas or
-    covariance, or the joint table's), and which poses do."""
-    from wmps_acq.solvers import PAPER_METHODS
-
+    covariance, or the joint table's)."""
     array = config.transmitter_array()
     stated = [str(tid) for tid, s in zip(array.ids.tolist(), array.extrinsic_stated, strict=True)
               if s]  # fmt: skip
     if not stated:
         return "calibration uncertainty: none stated (poses carry their noise covariance only)"
     joint = " (joint covariance)" if config.extrinsic_covariance is not None else ""
-    which = (
-        "points only (the forced paper method's poses carry none)"
-        if config.solver.method in PAPER_METHODS
-        else "all-planes and track poses, and points"
-    )
     return (
         f"calibration uncertainty: stated for transmitter(s) {', '.join(stated)}{joint}; "
-        f"calibration_covariance carried by {which}"
+        "calibration_covariance carried by every pose its cycle fixes (not a track-only "
+        "one) and by points"
     )
 
 

@@ -26,14 +26,16 @@ from wmps_acq.engine.cycle_planes import CycleObservations, PlaneDiscards, plane
 from wmps_acq.engine.variance_factor import TransmitterMisfit, VarianceFactor
 from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
 from wmps_acq.solvers import (
-    PAPER_METHODS,
     Insufficient,
     PointSolution,
     PoseSolution,
     locate_point,
     solve_pose,
 )
-from wmps_acq.solvers.calibration_error import point_calibration_covariance
+from wmps_acq.solvers.calibration_error import (
+    point_calibration_covariance,
+    pose_calibration_covariance,
+)
 from wmps_acq.tracking import Tracker, TrackerSettings
 
 #: Strategies whose poses the tracker may replace (its model is the all-planes one).
@@ -264,18 +266,18 @@ class PoseEngine:
     def _calibration_of(
         self, name: str, planes: PlaneSet, solution: PoseSolution | Insufficient
     ) -> FloatArray | None:
-        """`CycleResult.calibration_covariance` of a pose its cycle's rows fix: for the
-        least-squares fits of the planes (static, motion and track; not a track-only pose);
-        a paper method is an estimator of its own."""
-        if (
-            self.transmitters.extrinsic_factor is None
-            or not isinstance(solution, PoseSolution)
-            or solution.method in PAPER_METHODS
-        ):
+        """`CycleResult.calibration_covariance` of a pose its cycle's rows fix (static,
+        motion and track; not a track-only pose). A paper method's pose carries its own
+        response to its rows: the product with the rows' derivatives is all that is left,
+        so only the least-squares fits' (a solve of their own) are remembered."""
+        if self.transmitters.extrinsic_factor is None or not isinstance(solution, PoseSolution):
             return None
+        receivers = self.objects[name].receivers_obj_mm
+        if solution.row_sensitivity is not None:
+            return pose_calibration_covariance(planes, receivers, solution, self.transmitters)
         memo = self._calibration.get(name)
         if memo is None:
-            memo = CalibrationMemo(self.transmitters, self.objects[name].receivers_obj_mm)
+            memo = CalibrationMemo(self.transmitters, receivers)
             self._calibration[name] = memo
         return memo.covariance(planes, solution)
 

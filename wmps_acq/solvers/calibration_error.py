@@ -24,7 +24,10 @@ in the working volume (its 1-sigmas alone overstate a pose's position error ther
 
 A track pose gets the sensitivity of a fit of its own cycle's rows at the track's
 pose: a bias the same in every cycle leaves a track where that fit would be; a
-track-only pose (its cycle's rows do not fix a pose alone) gets none.
+track-only pose (its cycle's rows do not fix a pose alone) gets none. A paper
+method's pose is not that fit: it carries its own response to its rows
+(`PoseSolution.row_sensitivity`, `sensitivity`), and its covariance is that response
+times the same derivatives.
 
 Cost: 115-230 us per pose (24-128 rows, 2-8 transmitters) on a host where a static
 fit costs 130-145 us, paid only where a covariance is stated (docs/performance.md).
@@ -60,13 +63,19 @@ def pose_calibration_covariance(
     ``R <- exp([w]x) R``, then position in mm) of ``pose`` from the calibration of the
     transmitters whose rows it used (``pose.plane_rows`` of ``planes``); None when none
     of them states one or those rows alone leave the pose undetermined (the solver's
-    test)."""
+    test). A paper method's pose by its own ``row_sensitivity``, the least-squares fits'
+    by their rows' weighing."""
     if transmitters.extrinsic_factor is None:  # nothing stated: no work
         return None
     used = _used(planes, pose.plane_rows)
     if not _stated(used, transmitters):
         return None
     q = receivers_obj_mm[used.receiver] @ pose.R_obj2glob.T + pose.T_obj2glob_mm
+    if pose.row_sensitivity is not None:  # a paper method's own response to its rows
+        k, derivatives = _derivatives(used, q, transmitters)
+        S = pose.row_sensitivity @ _spread(k, derivatives, transmitters)
+        out: FloatArray = S @ S.T
+        return out
     centroid = q.sum(axis=0) / len(used)
     weights = _weights(used, q)
     # about the centroid, as the solver's Jacobian (well scaled), then mapped to (w, T)
@@ -126,20 +135,34 @@ def _projected(
     transmitters: TransmitterArray,
     weights: RowWeights,
 ) -> FloatArray:
-    """``Jw^T Cw A`` (P, 6 K): the whitened Jacobian ``Jw`` (N, P) against the whitened
-    derivatives of the residuals by every transmitter's extrinsics (per row, its
-    transmitter's six columns ``[n x (q - T_tx), -n]``, zero elsewhere), in units of
-    the extrinsics' joint covariance's square root A. A row's six are whitened before
-    they are spread into its transmitter's columns: the rows sharing noise are one
-    revolution's, so one transmitter's."""
-    factor = transmitters.extrinsic_factor
-    assert factor is not None  # the callers return before
+    """``Jw^T Cw A`` (P, 6 K): the whitened Jacobian ``Jw`` (N, P) against the rows'
+    whitened `_derivatives`. A row's six are whitened before they are `_spread` into its
+    transmitter's columns: the rows sharing noise are one revolution's, so one
+    transmitter's."""
+    k, derivatives = _derivatives(planes, q, transmitters)
+    out: FloatArray = Jw.T @ _spread(k, weights.jacobian(derivatives), transmitters)
+    return out
+
+
+def _derivatives(
+    planes: PlaneSet, q: FloatArray, transmitters: TransmitterArray
+) -> tuple[IntArray, FloatArray]:
+    """Each row's transmitter (its index in ``transmitters``) and its residual's
+    derivatives by that transmitter's extrinsics, ``[n x (q - T_tx), -n]`` (N, 6), at
+    its receiver's point ``q``."""
     k = transmitters.indices_of(planes.transmitter)
     n = planes.normals
-    derivatives = np.hstack([_cross(n, q - transmitters.T_tx2glob_mm[k]), -n])
-    spread = np.zeros((len(planes), len(transmitters), 6))
-    spread[np.arange(len(planes)), k] = weights.jacobian(derivatives)
-    out: FloatArray = (Jw.T @ spread.reshape(len(planes), -1)) @ factor
+    return k, np.hstack([_cross(n, q - transmitters.T_tx2glob_mm[k]), -n])
+
+
+def _spread(k: IntArray, derivatives: FloatArray, transmitters: TransmitterArray) -> FloatArray:
+    """``C A`` (N, 6 K): each row's six ``derivatives`` in its transmitter's columns (``k``),
+    zero elsewhere, in units of the extrinsics' joint covariance's square root A."""
+    factor = transmitters.extrinsic_factor
+    assert factor is not None  # the callers return before
+    spread = np.zeros((len(k), len(transmitters), 6))
+    spread[np.arange(len(k)), k] = derivatives
+    out: FloatArray = spread.reshape(len(k), -1) @ factor
     return out
 
 

@@ -81,12 +81,14 @@ def project_to_so3(M: FloatArray) -> FloatArray | None:
 
 
 def pose_on_rows(
-    method: str, R: FloatArray, T: FloatArray, covariance: FloatArray, planes: PlaneSet,
-    rows: IntArray, receivers_obj_mm: FloatArray,
+    method: str, R: FloatArray, T: FloatArray, row_sensitivity: FloatArray,
+    covariance: FloatArray, planes: PlaneSet, rows: IntArray, receivers_obj_mm: FloatArray,
 ) -> PoseSolution:
-    """A paper method's PoseSolution: residuals, receivers and time of the ``rows`` it used."""
+    """A paper method's PoseSolution: residuals, receivers and time of the ``rows`` it used,
+    and its response to them (``row_sensitivity``, (6, rows.size))."""
     sub = planes.select(rows)
     return make_pose(
         method, R, T, covariance, plane_residuals(sub, receivers_obj_mm, R, T),
         receivers_of(sub.receiver), rows, float(np.mean(sub.time_s)),
+        row_sensitivity=row_sensitivity,
     )

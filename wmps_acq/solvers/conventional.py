@@ -3,9 +3,10 @@
 Every receiver crossed by >= 3 independent planes is located on its own
 (`locate.locate_point`); with >= 3 non-collinear located receivers the pose is
 Horn's weighted absolute orientation, each point weighted by 1/trace of its
-covariance. The pose covariance propagates the points' joint covariance through
-Horn: points located in one cycle share each revolution's scan-angle error, so
-they are correlated where the transmitters' spin jitters (`_joint_covariance`).
+covariance. The pose's response to its rows is Horn's to the located points
+times theirs to the rows (`sensitivity`): points located in one cycle share each
+revolution's scan-angle error (and each transmitter's calibration error), so they
+are correlated, and the covariance is taken over all the rows at once.
 """
 
 from __future__ import annotations
@@ -13,12 +14,12 @@ from __future__ import annotations
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.revolution_noise import angle_error_covariance
 from wmps_acq.solvers.common import collinear_reason, pose_on_rows
-from wmps_acq.solvers.horn import horn, horn_covariance
-from wmps_acq.solvers.locate import angle_sensitivity, locate_receivers
-from wmps_acq.solvers.model import MAX_CONDITION
+from wmps_acq.solvers.horn import horn, horn_sensitivity
+from wmps_acq.solvers.locate import locate_receivers, offset_sensitivity
+from wmps_acq.solvers.model import MAX_CONDITION, lever
 from wmps_acq.solvers.result import Insufficient, PointSolution, PoseSolution
+from wmps_acq.solvers.sensitivity import angle_covariance
 
 METHOD = "conventional"
 
@@ -40,16 +41,20 @@ def solve_conventional(
     weights = np.array([1.0 / np.trace(s.covariance_mm2) for s in sols])
     p = receivers_obj_mm[used]
     R, T = horn(p, x, weights)
-    cov = horn_covariance(R, T, p, weights, _joint_covariance(sols, planes))
     rows = np.flatnonzero(np.isin(planes.receiver, used))
-    return pose_on_rows(METHOD, R, T, cov, planes, rows, receivers_obj_mm)
+    sub = planes.select(rows)
+    sensitivity = horn_sensitivity(R, T, p, weights) @ _points_sensitivity(sols, planes)[:, rows]
+    located_at = x[np.searchsorted(used, sub.receiver)]
+    cov = angle_covariance(sensitivity, sub, lever(sub, located_at))
+    return pose_on_rows(METHOD, R, T, sensitivity, cov, planes, rows, receivers_obj_mm)
 
 
-def _joint_covariance(sols: list[PointSolution], planes: PlaneSet) -> FloatArray:
-    """(3M, 3M) covariance of the stacked located points: each point's own block is its
-    covariance; two points located from crossings of one revolution share its error, so
-    their points are correlated (without shared noise the off-diagonal blocks are 0)."""
+def _points_sensitivity(sols: list[PointSolution], planes: PlaneSet) -> FloatArray:
+    """(3M, N): the stacked located points' response to an offset of each row of
+    ``planes``; a point moves with its own rows alone, but two points located from
+    crossings of one revolution share its error, so the pose's covariance is taken
+    over all the rows together (without shared noise the points are independent)."""
     G = np.zeros((3 * len(sols), len(planes)))
     for i, s in enumerate(sols):
-        G[3 * i: 3 * i + 3, s.plane_rows] = angle_sensitivity(planes.select(s.plane_rows), s)
-    return angle_error_covariance(G, planes.sigma_theta_rad, planes.jitter)
+        G[3 * i: 3 * i + 3, s.plane_rows] = offset_sensitivity(planes.select(s.plane_rows), s)
+    return G

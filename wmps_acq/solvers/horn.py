@@ -3,8 +3,8 @@
 Finds the rotation and translation minimising ``sum_i w_i |R p_i + T - x_i|^2``
 between object-frame points ``p_i`` and measured global points ``x_i``: the
 quaternion is the eigenvector of the largest eigenvalue of Horn's symmetric 4x4
-matrix built from the weighted cross-covariance. `horn_covariance` propagates
-the measured points' covariances through that estimator to first order.
+matrix built from the weighted cross-covariance. `horn_sensitivity` is that
+estimator's first-order response to the measured points.
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from wmps_acq.geometry import FloatArray
-from wmps_acq.solvers.model import contract_covariance
+from wmps_acq.so3 import skew
 
 
 def horn(
@@ -38,30 +38,23 @@ def horn(
     return R, T
 
 
-def horn_covariance(
-    R: FloatArray, T: FloatArray, p_obj: FloatArray, weights: FloatArray, points_cov: FloatArray
+def horn_sensitivity(
+    R: FloatArray, T: FloatArray, p_obj: FloatArray, weights: FloatArray
 ) -> FloatArray:
-    """6x6 contract covariance of Horn's estimate given the measured points' covariance.
+    """``d pose / d x`` (6, 3M) of Horn's estimate to the stacked measured global points,
+    in the contract's parametrisation (rotation ``w``, then position).
 
-    ``points_cov`` is the (3M, 3M) covariance of the stacked global points (block
-    diagonal when they were located independently). First-order sandwich
-    ``H^-1 (G^T C G) H^-1`` with ``G`` the stacked ``w_i J_i``, ``J_i = [-[q_i - c]x, I]``
-    (centred perturbation, then mapped to the contract's parametrisation).
+    First order about the centroid c of the points at the pose: ``H^-1 G^T`` with ``G``
+    the stacked ``w_i J_i``, ``J_i = [-[q_i - c]x, I]``, then ``dT = dt + [c - T]x w``.
+    A points' covariance C gives the pose's as ``K C K^T``.
     """
     q = p_obj @ R.T + T
     c = (weights @ q) / np.sum(weights)
-    a = q - c
-    zero = np.zeros(len(q))
-    skew_neg = np.stack(  # -[a]x per point, (M, 3, 3)
-        [
-            np.stack([zero, a[:, 2], -a[:, 1]], -1),
-            np.stack([-a[:, 2], zero, a[:, 0]], -1),
-            np.stack([a[:, 1], -a[:, 0], zero], -1),
-        ],
-        -2,
-    )
-    J = np.concatenate([skew_neg, np.broadcast_to(np.eye(3), skew_neg.shape)], axis=-1)
-    G = (J * weights[:, None, None]).reshape(-1, 6)  # (3M, 6)
-    H = np.einsum("mki,mkj->ij", J * weights[:, None, None], J)
-    Hinv = np.linalg.inv(H)
-    return contract_covariance(Hinv @ (G.T @ points_cov @ G) @ Hinv, c - T)
+    J = np.concatenate([-skew(q - c), np.broadcast_to(np.eye(3), (len(q), 3, 3))], axis=-1)
+    weighed = J * weights[:, None, None]
+    H = np.einsum("mki,mkj->ij", weighed, J)
+    centred = np.linalg.solve(H, weighed.reshape(-1, 6).T)
+    to_contract = np.eye(6)
+    to_contract[3:, :3] = skew(c - T)
+    out: FloatArray = to_contract @ centred
+    return out

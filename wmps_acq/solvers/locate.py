@@ -174,24 +174,24 @@ def _weighing(planes: PlaneSet, x: FloatArray) -> tuple[RowWeights, FloatArray] 
     return row_noise(planes.jitter, levers, s), levers
 
 
-def angle_sensitivity(planes: PlaneSet, point: PointSolution) -> FloatArray:
-    """``d position_mm / d theta`` (3, n) of a located point to the scan angle of each of
-    the ``planes`` it used (``planes.select(point.plane_rows)`` of its receiver's), mm/rad.
-
-    It carries the errors that several points share (one revolution's) into their joint
-    covariance (the conventional method); computed where that is wanted, not for every
-    located point. ``x = (Aw^T Aw)^-1 Aw^T W S b``, and a scan-angle error moves ``b``
-    by ``-lever``.
+def offset_sensitivity(planes: PlaneSet, point: PointSolution) -> FloatArray:
+    """``d position_mm / d r`` (3, n) of a located point to an offset of the residual
+    ``r = n . x + d`` of each of the ``planes`` it used (``planes.select(point.plane_rows)``
+    of its receiver's): a scan-angle error moves a row's ``r`` by its lever times the
+    error, a calibration error by its own derivative, so this one response carries
+    both into what several located points share (the conventional method); computed
+    where that is wanted, not for every located point. ``x = (Aw^T Aw)^-1 Aw^T W b``
+    with ``b = -d``.
     """
     weighed = _weighing(planes, point.position_mm)
     if weighed is None:  # not a point `locate_point` returned
         raise ValueError("a plane's transmitter lies on the point (zero lever)")
-    weights, levers = weighed
+    weights = weighed[0]
     Aw = weights.jacobian(planes.normals)
     # (Aw^T Aw)^-1 of this same weighing: the point's covariance is the last reweighting
     # pass's, weighed one iterate before its final position
     C = np.linalg.inv(Aw.T @ Aw)
-    out: FloatArray = -(C @ Aw.T) @ weights.jacobian(np.diag(levers))
+    out: FloatArray = -(C @ Aw.T) @ weights.jacobian(np.eye(len(planes)))
     return out
 
 

@@ -56,7 +56,11 @@ class PoseSolution:
     the signed point-to-plane distances of those rows at the pose. ``outliers`` are
     rows the robust loss rejected (never part of ``plane_rows``). ``chi2`` is the
     sum of squared residuals in units of their a-priori sigma (``n_planes - 6``
-    degrees of freedom for the all-planes estimator).
+    degrees of freedom for the all-planes estimator). ``row_sensitivity`` (6, n_planes),
+    a paper method's: the pose's first-order response (the covariance's order) to an
+    offset of each used row's residual (mm), what carries a transmitter's calibration
+    error into the pose (`calibration_error`); None for a least-squares fit of the
+    planes, whose response follows from its rows.
     """
 
     method: str
@@ -74,6 +78,7 @@ class PoseSolution:
     outliers: IntArray = field(default_factory=lambda: _EMPTY_INT.copy())
     chi2: float = float("nan")
     iterations: int = 0
+    row_sensitivity: FloatArray | None = None
 
 
 def receivers_of(receiver_rows: IntArray) -> tuple[int, ...]:
@@ -94,6 +99,7 @@ def make_pose(
     outliers: IntArray | None = None,
     chi2: float = float("nan"),
     iterations: int = 0,
+    row_sensitivity: FloatArray | None = None,
 ) -> PoseSolution:
     """Assemble a PoseSolution, deriving the 1-sigma values and the RMS residual."""
     rms = float(np.sqrt(residuals_mm @ residuals_mm / residuals_mm.size)) if rows.size else 0.0
@@ -114,4 +120,5 @@ def make_pose(
         outliers=_EMPTY_INT.copy() if outliers is None else outliers,
         chi2=chi2,
         iterations=iterations,
+        row_sensitivity=row_sensitivity,
     )

@@ -48,7 +48,7 @@ from wmps_acq.solvers.model import (
     sigma_mm,
 )
 from wmps_acq.solvers.result import Insufficient, PoseSolution
-from wmps_acq.solvers.sensitivity import estimator_covariance
+from wmps_acq.solvers.sensitivity import angle_covariance, row_sensitivity
 from wmps_acq.solvers.six_point_linear import eq9_system, linear_pose
 
 METHOD = "six_point"
@@ -138,13 +138,14 @@ def solve_six_point(
             f"residuals inconsistent with the noise model (chi2 {chi2:.3g} for {n - 6} "
             f"degrees of freedom, gate {gate:.3g}): a wrong minimum or a bad crossing",
         )
-    cov12 = estimator_covariance(jac(fit.x), planes, lever(planes, p_rows @ Rm.T + T))
-    cov = _pose_covariance(cov12, Rm)
-    return pose_on_rows(METHOD, R, T, cov, planes, np.arange(n), receivers_obj_mm)
+    sensitivity = _to_pose(Rm) @ row_sensitivity(jac(fit.x), n)
+    cov = angle_covariance(sensitivity, planes, lever(planes, p_rows @ Rm.T + T))
+    return pose_on_rows(METHOD, R, T, sensitivity, cov, planes, np.arange(n), receivers_obj_mm)
 
 
-def _pose_covariance(cov12: FloatArray, Rm: FloatArray) -> FloatArray:
-    """Map cov of (r1..r9, t) to (w, T): ``[w]x = skew(dR R^T)``, the projection's first order."""
+def _to_pose(Rm: FloatArray) -> FloatArray:
+    """``d (w, T) / d (r1..r9, t)`` (6, 12): ``[w]x = skew(dR R^T)``, the projection's
+    first order."""
     L = np.zeros((6, 12))
     for k in range(9):
         dR = np.zeros(9)
@@ -153,5 +154,4 @@ def _pose_covariance(cov12: FloatArray, Rm: FloatArray) -> FloatArray:
         K = 0.5 * (S - S.T)
         L[:3, k] = (K[2, 1], K[0, 2], K[1, 0])
     L[3:, 9:] = np.eye(3)
-    out: FloatArray = L @ cov12 @ L.T
-    return out
+    return L

@@ -9,7 +9,8 @@ pose is then Horn's from the three point pairs (equal weights).
 
 Data requirement: a previous pose, and three non-collinear receivers each crossed
 by >= 2 planes (with more receivers, the three spanning the largest triangle).
-The covariance is this estimator's own (first-order, `sensitivity`).
+The covariance is this estimator's own (first-order, `sensitivity`: Eq. 7's response
+to its plane rows, then Horn's to the three points).
 """
 
 from __future__ import annotations
@@ -21,10 +22,10 @@ from scipy.optimize import least_squares
 
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.solvers.common import collinear_reason, pose_on_rows
-from wmps_acq.solvers.horn import horn, horn_covariance
+from wmps_acq.solvers.horn import horn, horn_sensitivity
 from wmps_acq.solvers.model import lever
 from wmps_acq.solvers.result import Insufficient, PoseSolution
-from wmps_acq.solvers.sensitivity import estimator_covariance
+from wmps_acq.solvers.sensitivity import angle_covariance, row_sensitivity
 
 METHOD = "three_point"
 _PAIRS = [(i, j) for i in range(3) for j in range(3) if i != j]
@@ -83,6 +84,6 @@ def solve_three_point(
         return Insufficient(METHOD, f"Levenberg-Marquardt did not converge: {fit.message}")
     X = fit.x.reshape(3, 3)
     R, T = horn(p, X, np.ones(3))
-    points_cov = estimator_covariance(jac(fit.x), sub, lever(sub, X[slot]))
-    cov = horn_covariance(R, T, p, np.ones(3), points_cov)
-    return pose_on_rows(METHOD, R, T, cov, planes, rows, receivers_obj_mm)
+    sensitivity = horn_sensitivity(R, T, p, np.ones(3)) @ row_sensitivity(jac(fit.x), n_rows)
+    cov = angle_covariance(sensitivity, sub, lever(sub, X[slot]))
+    return pose_on_rows(METHOD, R, T, sensitivity, cov, planes, rows, receivers_obj_mm)
