@@ -261,6 +261,31 @@ def test_a_stated_uncertainty_in_both_places_or_negative(tmp_path: Path) -> None
     assert "-0.1" in message
 
 
+def test_a_problem_of_a_value_from_the_calibration_file_says_so(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The calibration file states transmitter 2's 1-sigmas, the configuration a
+    covariance they are not the roots of: the 1-sigmas are named as the calibration
+    file's (the configuration does not hold them)."""
+    cal = [calibrated(1, seed=1),
+           calibrated(2, seed=2, rotation_std_deg=[0.001] * 3, translation_std_mm=[0.01] * 3)]
+    path = calibrated_config(tmp_path, cal)
+    own = _correlated(np.array([*np.radians([0.002] * 3), 0.02, 0.02, 0.02]))
+    text = path.read_text(encoding="utf-8")
+    path.write_text(text.replace("delta_d_mm = 1.1920", f"delta_d_mm = 1.1920\n"
+                                 f"extrinsic_covariance = {own}"), encoding="utf-8")  # fmt: skip
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    origin = f"(from the calibration file {tmp_path / 'cal' / 'cal.toml'})"
+    keys = [key for key, _ in caught.value.problems]
+    assert keys == [f"transmitters[1].rotation_std_deg {origin}",
+                    f"transmitters[1].translation_std_mm {origin}"]  # fmt: skip
+    assert main(["check-config", str(path)]) == 2
+    assert f"transmitters[1].translation_std_mm {origin}: [0.01, 0.01, 0.01] are not" in (
+        capsys.readouterr().err
+    )
+
+
 def test_calibration_ids_must_match(tmp_path: Path) -> None:
     path = calibrated_config(tmp_path, [calibrated(1, seed=1), calibrated(3, seed=3)])
     with pytest.raises(ConfigFileError) as caught:

@@ -19,7 +19,7 @@ import json
 import os
 import re
 import ssl
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, cast, get_origin
 
@@ -56,8 +56,10 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
     env_values, env_vars, problems = _environment()
     merged = _deep_merge(data, env_values)
     base = Path(path).resolve().parent
-    # Problems of values that came from the environment name the variable (the key path
-    # alone would send the operator looking in a file that does not hold the value).
+    # Problems of values that came from the environment or the calibration file name
+    # where they came from (the key path alone would send the operator looking in a file
+    # that does not hold the value).
+    sources = [(loc, f"from environment variable {name}") for name, loc in env_vars.items()]
     located: list[tuple[Loc, str]] = []
     for key in _RELATIVE_FILES:
         # Without required extrinsics (the calibrate command) the calibration file
@@ -65,17 +67,17 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
         optional = key == ("calibration",) and not require_extrinsics
         _resolve(merged, key, base, located, optional=optional)
     if isinstance(merged.get("calibration"), str):
-        located += _apply_calibration(merged, require_extrinsics)
-    problems += [(_key(loc, env_vars), msg) for loc, msg in located]
+        located += _apply_calibration(merged, require_extrinsics, sources)
+    problems += [(_key(loc, sources), msg) for loc, msg in located]
     context = {REQUIRE_EXTRINSICS: require_extrinsics}
     try:
         config = ServiceConfig.model_validate(merged, context=context)
     except ValidationError as exc:
-        problems += [(_key(loc, env_vars), msg) for loc, msg in located_messages(exc)]
+        problems += [(_key(loc, sources), msg) for loc, msg in located_messages(exc)]
         raise ConfigFileError(source, problems) from None
     missing = {loc for loc, _ in located}  # a TLS file not found is not also "unusable"
     problems += [
-        (" / ".join(_key(loc, env_vars) for loc in locs), msg)
+        (" / ".join(_key(loc, sources) for loc in locs), msg)
         for locs, msg in _tls_problems(config)
         if not missing.intersection(locs)
     ]
@@ -206,12 +208,13 @@ def _mark_text(values: dict[str, Any], locs: Iterable[Loc]) -> None:
             table[loc[-1]] = EnvText(table[loc[-1]])
 
 
-def _key(loc: Loc, env_vars: Mapping[str, Loc]) -> str:
-    """The printed key path, naming the environment variable that set it, if any."""
+def _key(loc: Loc, sources: Sequence[tuple[Loc, str]]) -> str:
+    """The printed key path, saying where its value came from where that is not the
+    file (``sources``: key paths and where their values came from)."""
     text = format_loc(loc)
-    for name, prefix in env_vars.items():
+    for prefix, origin in sources:
         if loc[: len(prefix)] == prefix:
-            return f"{text} (from environment variable {name})"
+            return f"{text} ({origin})"
     return text
 
 
@@ -250,9 +253,11 @@ def _resolve(
 _UNCERTAINTY_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
 
 
-def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[tuple[Loc, str]]:
+def _apply_calibration(
+    data: dict[str, Any], require_extrinsics: bool, sources: list[tuple[Loc, str]]
+) -> list[tuple[Loc, str]]:
     """Fill the raw transmitters' extrinsics, their stated uncertainty (and refined
-    intrinsics) from the calibration.
+    intrinsics) from the calibration, each key so filled added to ``sources``.
 
     Problems: the file itself, ids that differ between configuration and
     calibration (where extrinsics are required), extrinsics (or a std the file
@@ -269,6 +274,7 @@ def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[t
     if not isinstance(transmitters, list):
         return []
     calibrated = calibration.by_id()
+    origin = f"from the calibration file {path}"
     problems: list[tuple[Loc, str]] = []
     config_ids = {t.get("id") for t in transmitters if isinstance(t, dict)}
     missing = sorted(i for i in config_ids if isinstance(i, int) and i not in calibrated)
@@ -287,19 +293,17 @@ def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[t
             continue
         cal = calibrated[t["id"]]
         stated = [key for key in _UNCERTAINTY_KEYS if getattr(cal, key) is not None]
-        for key in ("rotation", "translation_mm", *stated):
-            if key in t:
-                problems.append(
-                    (("transmitters", i, key), f"given here and in the calibration file {path}")
-                )
-        t["rotation"] = [list(row) for row in cal.rotation]
-        t["translation_mm"] = list(cal.translation_mm)
-        for key in stated:
-            t[key] = getattr(cal, key)
-        for key in ("n1", "n2", "delta_d_mm"):
-            refined = getattr(cal, key)
-            if refined is not None:
-                t[key] = refined
+        given = [key for key in ("rotation", "translation_mm", *stated) if key in t]
+        problems += [
+            (("transmitters", i, key), f"given here and in the calibration file {path}")
+            for key in given
+        ]
+        refined = [key for key in ("n1", "n2", "delta_d_mm") if getattr(cal, key) is not None]
+        for key in ("rotation", "translation_mm", *stated, *refined):
+            value = getattr(cal, key)
+            t[key] = [list(row) for row in value] if key == "rotation" else value
+            if key not in given:  # a value given twice is reported where it was given
+                sources.append((("transmitters", i, key), origin))
     joint = calibration.extrinsic_covariance
     # with ids that differ (reported above, or of no concern to calibrate) it is not taken
     if joint is not None and set(joint.transmitters) <= config_ids:
@@ -307,5 +311,7 @@ def _apply_calibration(data: dict[str, Any], require_extrinsics: bool) -> list[t
             problems.append(
                 (("extrinsic_covariance",), f"given here and in the calibration file {path}")
             )
+        else:
+            sources.append((("extrinsic_covariance",), origin))
         data["extrinsic_covariance"] = joint.model_dump()
     return problems
