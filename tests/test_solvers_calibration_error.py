@@ -156,6 +156,37 @@ def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(
     np.testing.assert_allclose(spread, predicted, rtol=0.17)
 
 
+@pytest.mark.parametrize(
+    ("method", "pattern"),
+    [("conventional", "all_by_both"), ("six_point", "all_by_both"),
+     ("six_point", "paper_occlusion"), ("three_point", "paper_occlusion")],
+)  # fmt: skip
+def test_a_paper_methods_row_sensitivity_is_its_response_to_a_rows_offset(
+    method: str, pattern: str
+) -> None:
+    """Against the pose solved again with one row's offset moved by 1e-4 mm (weighed
+    with the shared revolution noise, which the conventional method's location uses)."""
+    planes = planes_through(SETUP.array, PATTERNS[pattern], shared=True)
+    prior = prior_at_truth()
+    pose = solve_pose(planes, SETUP.receivers_obj_mm, method=method, prior=prior)
+    assert isinstance(pose, PoseSolution)
+    H = pose.row_sensitivity
+    assert H is not None
+    assert H.shape == (6, pose.n_planes)
+    step = 1e-4
+    largest = np.abs(H).max(axis=1)  # each component's scale (rad or mm per mm)
+    for column, row in enumerate(pose.plane_rows):
+        moved = dataclasses.replace(planes, offsets=planes.offsets.copy())
+        moved.offsets[row] += step
+        again = solve_pose(moved, SETUP.receivers_obj_mm, method=method, prior=prior)
+        assert isinstance(again, PoseSolution)
+        w = Rotation.from_matrix(again.R_obj2glob @ pose.R_obj2glob.T).as_rotvec()
+        response = np.concatenate([w, again.T_obj2glob_mm - pose.T_obj2glob_mm]) / step
+        # within 1e-5 of each component's largest response (measured: 4e-7 to 1.1e-6)
+        off = np.abs(response - H[:, column]) / largest
+        assert off.max() < 1e-5, (row, off)
+
+
 def test_a_pose_from_one_transmitters_rows_moves_with_that_transmitter() -> None:
     """Hand-derived truth: the three-point method on three receivers that transmitter 1
     alone sees measures the body in that transmitter's frame, so a calibration error
