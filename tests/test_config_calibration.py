@@ -284,6 +284,22 @@ def test_a_problem_of_a_value_from_the_calibration_file_says_so(
     assert f"transmitters[1].translation_std_mm {origin}: [0.01, 0.01, 0.01] are not" in (
         capsys.readouterr().err
     )
+    # the file's joint table beside the configuration's own covariance of transmitter 2
+    joint = _joint((1, 2), seed=4)
+    for tid in (1, 2):
+        rotation, translation = _roots(joint.block(tid))
+        cal[tid - 1] = calibrated(tid, seed=tid, rotation_std_deg=rotation,
+                                  translation_std_mm=translation)  # fmt: skip
+    write_calibration(tmp_path / "cal" / "cal.toml", header(), cal, joint)
+    path.write_text(text.replace("delta_d_mm = 1.1920", f"delta_d_mm = 1.1920\n"
+                                 f"extrinsic_covariance = {joint.block(2).tolist()}"),
+                    encoding="utf-8")  # fmt: skip
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    [(key, message)] = caught.value.problems
+    assert key == "transmitters[1].extrinsic_covariance"  # the configuration's own
+    table = f"[extrinsic_covariance] of the calibration file {tmp_path / 'cal' / 'cal.toml'}"
+    assert message == f"given here and in {table} (which holds this transmitter's)"
 
 
 def test_calibration_ids_must_match(tmp_path: Path) -> None:
@@ -430,7 +446,7 @@ def test_a_joint_covariance_must_agree_with_the_transmitters(tmp_path: Path) -> 
         CalibrationFile(calibration=header(), transmitters=tuple(bad), extrinsic_covariance=joint)
     text = str(caught.value)
     assert "transmitters.0.translation_std_mm" in text
-    assert "not the roots of extrinsic_covariance's diagonal" in text
+    assert "not the roots of this transmitter's block of [extrinsic_covariance]'s diagonal" in text
     assert "transmitters.1.extrinsic_covariance" in text
     assert "given here and in [extrinsic_covariance]" in text
     unknown = r"transmitter\(s\) \[3\] not in \[\[transmitters\]\]"

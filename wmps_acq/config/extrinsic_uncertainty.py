@@ -65,8 +65,10 @@ def disagreements(
     rotation_std_deg: Sequence[float] | None,
     translation_std_mm: Sequence[float] | None,
     covariance: Sequence[Sequence[float]] | None,
+    covariance_name: str = "extrinsic_covariance",
 ) -> list[tuple[str, str]]:
-    """(key, problem) for each stated 1-sigma that is not its covariance's."""
+    """(key, problem) for each stated 1-sigma that is not its covariance's (named in the
+    problem as ``covariance_name``)."""
     if covariance is None:
         return []
     roots = np.sqrt(np.diag(np.array(covariance, dtype=np.float64)))
@@ -84,7 +86,7 @@ def disagreements(
         if not np.allclose(stated, expected, rtol=AGREEMENT, atol=0.0):
             problems.append((
                 key,
-                f"{list(stated)} are not the roots of extrinsic_covariance's diagonal "
+                f"{list(stated)} are not the roots of {covariance_name}'s diagonal "
                 f"({expected.tolist()})",
             ))  # fmt: skip
     return problems
@@ -122,12 +124,17 @@ class JointCovariance(BaseModel):
         return out
 
 
+#: How a problem names the joint covariance table where it is the file's own.
+JOINT_TABLE = "[extrinsic_covariance]"
+
+
 def joint_problems(
-    transmitters: Sequence[StatedUncertainty], joint: JointCovariance
+    transmitters: Sequence[StatedUncertainty], joint: JointCovariance, table: str = JOINT_TABLE
 ) -> list[tuple[Loc, str]]:
     """Where a joint covariance and the transmitters' own statements disagree: an id it
     names that is not configured, a transmitter's own covariance beside it, 1-sigmas that
-    are not its blocks'."""
+    are not its blocks'. ``table`` names the joint covariance in the problems (another
+    file's, merged in, says so)."""
     configured = {t.id: k for k, t in enumerate(transmitters)}
     problems: list[tuple[Loc, str]] = []
     unknown = [i for i in joint.transmitters if i not in configured]
@@ -141,10 +148,11 @@ def joint_problems(
         if t.extrinsic_covariance is not None:
             problems.append((
                 ("transmitters", k, "extrinsic_covariance"),
-                "given here and in [extrinsic_covariance] (which holds this transmitter's)",
+                f"given here and in {table} (which holds this transmitter's)",
             ))  # fmt: skip
         block = joint.block(tid).tolist()
-        for key, message in disagreements(t.rotation_std_deg, t.translation_std_mm, block):
+        name = f"this transmitter's block of {table}"
+        for key, message in disagreements(t.rotation_std_deg, t.translation_std_mm, block, name):
             problems.append((("transmitters", k, key), message))
     return problems
 
@@ -162,8 +170,11 @@ def check_stated(title: str, transmitter: StatedUncertainty) -> None:
 
 
 def check_joint(
-    title: str, transmitters: Sequence[StatedUncertainty], joint: JointCovariance | None
+    title: str,
+    transmitters: Sequence[StatedUncertainty],
+    joint: JointCovariance | None,
+    table: str = JOINT_TABLE,
 ) -> None:
     """Raise (at the keys) where a joint covariance and the transmitters disagree."""
     if joint is not None:
-        raise_located(title, joint_problems(transmitters, joint))
+        raise_located(title, joint_problems(transmitters, joint, table))

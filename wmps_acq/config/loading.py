@@ -27,8 +27,14 @@ from pydantic import ValidationError
 from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsError
 
 from wmps_acq.config.calibration_file import read_calibration
+from wmps_acq.config.extrinsic_uncertainty import JOINT_TABLE
 from wmps_acq.config.fields import EnvText
-from wmps_acq.config.models import REQUIRE_EXTRINSICS, ServiceConfig, SetupConfig
+from wmps_acq.config.models import (
+    JOINT_TABLE_NAME,
+    REQUIRE_EXTRINSICS,
+    ServiceConfig,
+    SetupConfig,
+)
 from wmps_acq.config.problems import ConfigFileError, Loc, Problem, format_loc, located_messages
 from wmps_acq.config.toml_file import read_toml
 
@@ -69,7 +75,10 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
     if isinstance(merged.get("calibration"), str):
         located += _apply_calibration(merged, require_extrinsics, sources)
     problems += [(_key(loc, sources), msg) for loc, msg in located]
-    context = {REQUIRE_EXTRINSICS: require_extrinsics}
+    context: dict[str, object] = {REQUIRE_EXTRINSICS: require_extrinsics}
+    calibration = merged.get("calibration")
+    if (("extrinsic_covariance",), _from_calibration(calibration)) in sources:  # merged in
+        context[JOINT_TABLE_NAME] = f"{JOINT_TABLE} of the calibration file {calibration}"
     try:
         config = ServiceConfig.model_validate(merged, context=context)
     except ValidationError as exc:
@@ -249,6 +258,11 @@ def _resolve(
     table[key[-1]] = str(file)
 
 
+def _from_calibration(path: object) -> str:
+    """Where a value merged from the calibration file ``path`` came from, as problems say."""
+    return f"from the calibration file {path}"
+
+
 #: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
 _UNCERTAINTY_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
 
@@ -274,7 +288,7 @@ def _apply_calibration(
     if not isinstance(transmitters, list):
         return []
     calibrated = calibration.by_id()
-    origin = f"from the calibration file {path}"
+    origin = _from_calibration(path)
     problems: list[tuple[Loc, str]] = []
     config_ids = {t.get("id") for t in transmitters if isinstance(t, dict)}
     missing = sorted(i for i in config_ids if isinstance(i, int) and i not in calibrated)

@@ -32,6 +32,7 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from wmps_acq.config.cross_checks import cross_problems
 from wmps_acq.config.extrinsic_uncertainty import (
+    JOINT_TABLE,
     JointCovariance,
     check_joint,
     check_stated,
@@ -70,6 +71,9 @@ DEFAULT_TICK_HZ = 100_000_000.0
 COLLINEAR_TOLERANCE_MM = 0.01
 #: Validation context key: False lets transmitters lack extrinsics (calibrate command).
 REQUIRE_EXTRINSICS = "require_extrinsics"
+#: Validation context key: how problems name ``[extrinsic_covariance]`` (the calibration
+#: file's, where it came from there).
+JOINT_TABLE_NAME = "joint_table_name"
 
 
 class _Section(BaseModel):
@@ -320,8 +324,10 @@ class SetupConfig(_Section):
     points: tuple[PointConfig, ...] = ()
 
     @model_validator(mode="after")
-    def _joint_agrees(self) -> SetupConfig:
-        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance)
+    def _joint_agrees(self, info: ValidationInfo) -> SetupConfig:
+        context = info.context if isinstance(info.context, Mapping) else {}
+        table = context.get(JOINT_TABLE_NAME, JOINT_TABLE)
+        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance, table)
         return self
 
     @model_validator(mode="wrap")
