@@ -18,6 +18,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from simulator.emulator import Emulator
@@ -75,21 +76,28 @@ def _nees(pose: dict[str, Any], R_true: np.ndarray, T_true: np.ndarray) -> tuple
     return float(e @ np.linalg.solve(noise, e)), float(e @ np.linalg.solve(both, e))
 
 
-def test_a_calibration_off_by_its_stated_sigma_is_covered(tmp_path: Path) -> None:
+@pytest.mark.parametrize("method", ["auto", "conventional", "six_point"])
+def test_a_calibration_off_by_its_stated_sigma_is_covered(tmp_path: Path, method: str) -> None:
+    """The default estimator and two of the paper's methods (their poses' calibration
+    covariance is each method's own response)."""
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
-    config = load_config(_config_with_calibration(tmp_path, scenario))
+    loaded = load_config(_config_with_calibration(tmp_path, scenario))
+    config = loaded.model_copy(
+        update={"solver": loaded.solver.model_copy(update={"method": method})}
+    )
     emulator = Emulator(scenario)
     poses, _ = offline_poses(config, list(emulator.datagrams(PLAYED_S)))
     assert len(poses) >= 20
     noise_only, with_calibration = [], []
     for payload in poses:
         pose = json.loads(payload.to_json())
+        assert pose["method"] == ("all_planes" if method == "auto" else method)
         t_true = emulator.truth.clock(1).true_time(pose["t"])
         R_true, T_true = emulator.truth.pose_at("target", t_true)
         a, b = _nees(pose, R_true, T_true)
         noise_only.append(a)
         with_calibration.append(b)
-    # measured: noise alone median 58; with both 2.3 (the stated 1-sigma covers all six
-    # translations, and the error lies along one of them)
+    # measured: noise alone median 58 (conventional 47, six_point 38); with both 2.3 (2.6,
+    # 2.0): the stated 1-sigma covers all six translations, and the error lies along one
     assert np.median(noise_only) > 30.0
     assert np.median(with_calibration) < 12.0
