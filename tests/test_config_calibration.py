@@ -424,10 +424,10 @@ def test_the_joint_covariance_comes_from_the_file_in_any_order(tmp_path: Path) -
     assert read_calibration(tmp_path / "cal" / "cal.toml").extrinsic_covariance == joint
     assert load_config(path).warnings() == []  # the covariance comes with the 1-sigmas
     array = load_config(path).transmitter_array()
-    assert array.extrinsic_factor is not None
+    assert array.calibration_factor is not None
     order = np.r_[6:12, 0:6]  # the configuration's transmitter 1 is the joint's second
     np.testing.assert_allclose(
-        array.extrinsic_factor @ array.extrinsic_factor.T,
+        array.calibration_factor @ array.calibration_factor.T,
         np.array(joint.matrix)[np.ix_(order, order)],
         rtol=1e-9, atol=1e-20,
     )  # fmt: skip

@@ -10,6 +10,8 @@ from wmps_acq.geometry import (
     Transmitter,
     TransmitterArray,
     covariance_matrix,
+    fan_directions,
+    intrinsic_directions,
     nearest_rotation,
     rot_z,
     scan_angle,
@@ -137,12 +139,54 @@ def test_the_transmitters_factor_reproduces_their_joint_covariance() -> None:
     scale = np.array([1e-5, 1e-5, 1e-5, 0.01, 0.01, 0.01])
     joint = np.zeros((12, 12))
     joint[6:, 6:] = (B @ B.T) * np.outer(scale, scale)
-    factor = TransmitterArray(tx, ((1, 2), joint)).extrinsic_factor
+    factor = TransmitterArray(tx, ((1, 2), joint)).calibration_factor
     assert factor is not None
     np.testing.assert_allclose(factor @ factor.T, joint, rtol=1e-12, atol=0.0)
     # given in another order than the array's: placed at each transmitter's rows
     swapped = np.r_[6:12, 0:6]
-    factor = TransmitterArray(tx, ((2, 1), joint[np.ix_(swapped, swapped)])).extrinsic_factor
+    factor = TransmitterArray(tx, ((2, 1), joint[np.ix_(swapped, swapped)])).calibration_factor
     assert factor is not None
     np.testing.assert_allclose(factor @ factor.T, joint, rtol=1e-12, atol=0.0)
-    assert TransmitterArray(tx).extrinsic_factor is None  # none stated
+    assert TransmitterArray(tx).calibration_factor is None  # none stated
+
+
+def test_a_stated_intrinsic_covariance_takes_its_place_beside_the_extrinsics() -> None:
+    """Ten parameters per transmitter once any states its intrinsics' uncertainty: its six
+    extrinsics, then the four intrinsics, each transmitter's own blocks on the diagonal
+    and the joint extrinsic covariance at the extrinsic rows."""
+    intrinsic = np.diag(np.array([1e-5, 2e-5, 3e-5, 0.01]) ** 2)
+    base = dict(n1=np.array([0.0, 0.6826, 0.7308]), n2=np.array([-0.6476, 0.0053, -0.762]),
+                delta_d_mm=2.15, R_tx2glob=np.eye(3))  # fmt: skip
+    tx = [
+        Transmitter(id=1, T_tx2glob_mm=np.zeros(3), intrinsic_covariance=intrinsic, **base),
+        Transmitter(id=2, T_tx2glob_mm=np.full(3, 1000.0), **base),
+    ]
+    joint = np.diag(np.tile([1e-10, 1e-10, 1e-10, 1e-4, 1e-4, 1e-4], 2))
+    array = TransmitterArray(tx, ((1, 2), joint))
+    assert array.calibration_parameters == 10
+    assert array.calibration_factor is not None
+    covariance = array.calibration_factor @ array.calibration_factor.T
+    expected = np.zeros((20, 20))
+    expected[6:10, 6:10] = intrinsic
+    extrinsic = np.r_[0:6, 10:16]
+    expected[np.ix_(extrinsic, extrinsic)] = joint
+    np.testing.assert_allclose(covariance, expected, rtol=1e-12, atol=0.0)
+    assert array.calibration_stated.tolist() == [True, True]
+    assert TransmitterArray(tx[1:]).calibration_parameters == 6  # none states intrinsics
+    with pytest.raises(GeometryError, match="4 rows of 4"):
+        Transmitter(id=1, T_tx2glob_mm=np.zeros(3), intrinsic_covariance=np.eye(6), **base)
+
+
+def test_the_intrinsic_directions_turn_each_normal_within_its_own_constraints() -> None:
+    """Unit, perpendicular to their normal (a first-order turn keeps it a unit vector);
+    a tilt leaves the fan's direction ``n x z`` alone, the azimuth turns it."""
+    normals = np.stack([np.array([[0.0, 0.6826, 0.7308], [-0.6476, 0.0053, -0.762]])])
+    normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+    b = intrinsic_directions(normals)[0]
+    np.testing.assert_allclose(np.linalg.norm(b, axis=-1), 1.0, rtol=1e-12)
+    for direction, plane in zip(b, (0, 1, 1), strict=True):
+        assert abs(float(direction @ normals[0, plane])) < 1e-12
+    h = fan_directions(normals[0])
+    for direction, plane, turns in zip(b, (0, 1, 1), (False, False, True), strict=True):
+        moved = fan_directions(normals[0, plane] + 1e-6 * direction)
+        assert (float(np.linalg.norm(moved - h[plane])) > 1e-7) == turns

@@ -39,6 +39,13 @@ COVARIANCES = {
     "independent": np.diag(STD**2),
     "correlated": _CORRELATION * np.outer(STD, STD),
 }
+#: Stated 1-sigma of each transmitter's intrinsics (`INTRINSIC_NAMES`: n1 tilt, n2 tilt,
+#: n2 azimuth in rad, delta_d in mm), as a maker's certificate might; n2's tilt and
+#: delta_d correlated (-0.6), as a fit of both to the same data makes them.
+INTRINSIC_STD = np.array([*np.radians(np.array([2.0, 3.0, 4.0]) / 3600), 0.01])
+_INTRINSIC_CORRELATION = np.eye(4)
+_INTRINSIC_CORRELATION[1, 3] = _INTRINSIC_CORRELATION[3, 1] = -0.6
+INTRINSIC_COVARIANCE = _INTRINSIC_CORRELATION * np.outer(INTRINSIC_STD, INTRINSIC_STD)
 DRAWS = 300
 #: The mean of DRAWS squared Mahalanobis distances with P degrees of freedom has 1-sigma
 #: sqrt(2 P / DRAWS) (0.2 for a pose, 0.14 for a point): 4 sigma either side.
@@ -54,21 +61,28 @@ POINTS = SETUP.receivers_obj_mm @ R_TRUE.T + T_TRUE
 
 def stated(
     array: TransmitterArray,
-    covariance: FloatArray = COVARIANCES["independent"],
+    covariance: FloatArray | None = COVARIANCES["independent"],
     rng: np.random.Generator | None = None,
+    intrinsic: FloatArray | None = None,
 ) -> TransmitterArray:
-    """The transmitters with ``covariance`` stated, their extrinsics moved by an error
-    drawn from it (with ``rng``)."""
+    """The transmitters with ``covariance`` (extrinsics) and ``intrinsic`` (intrinsics)
+    stated, each part moved by an error drawn from its covariance (with ``rng``): an
+    intrinsic angle turns its initial normal along `intrinsic_directions`."""
     out = []
-    for t in array.transmitters:
-        R, T = t.R_tx2glob, t.T_tx2glob_mm
-        if rng is not None:
+    for k, t in enumerate(array.transmitters):
+        R, T, n1, n2, delta_d = t.R_tx2glob, t.T_tx2glob_mm, t.n1, t.n2, t.delta_d_mm
+        if rng is not None and covariance is not None:
             error = rng.multivariate_normal(np.zeros(6), covariance)
             R = Rotation.from_rotvec(error[:3]).as_matrix() @ R
             T = T + error[3:]
-        out.append(
-            dataclasses.replace(t, R_tx2glob=R, T_tx2glob_mm=T, extrinsic_covariance=covariance)
-        )
+        if rng is not None and intrinsic is not None:
+            a = rng.multivariate_normal(np.zeros(4), intrinsic)
+            b = array.intrinsic_directions_tx[k]
+            n1, n2, delta_d = n1 + a[0] * b[0], n2 + a[1] * b[1] + a[2] * b[2], delta_d + a[3]
+        out.append(dataclasses.replace(
+            t, R_tx2glob=R, T_tx2glob_mm=T, n1=n1, n2=n2, delta_d_mm=delta_d,
+            extrinsic_covariance=covariance, intrinsic_covariance=intrinsic,
+        ))  # fmt: skip
     return TransmitterArray(out)
 
 
@@ -130,6 +144,12 @@ def prior_at_truth() -> PoseSolution:
         ("six_point", "all_by_both", "independent", False),
         ("six_point", "paper_occlusion", "correlated", False),
         ("three_point", "paper_occlusion", "correlated", False),
+        # the intrinsics' uncertainty, alone and with the extrinsics'
+        ("all_planes", "all_by_both", "intrinsics", False),
+        ("all_planes", "single_fans_crossed", "intrinsics", False),
+        ("all_planes", "paper_occlusion", "both", True),
+        ("conventional", "all_by_both", "both", False),
+        ("six_point", "all_by_both", "intrinsics", False),
     ],
 )
 def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(
@@ -137,9 +157,11 @@ def test_pose_spread_under_drawn_calibrations_is_the_predicted_one(
 ) -> None:
     rng = np.random.default_rng(7)
     prior = prior_at_truth()
+    extrinsic = COVARIANCES.get("correlated" if stated_as == "both" else stated_as)
+    intrinsic = INTRINSIC_COVARIANCE if stated_as in ("intrinsics", "both") else None
     errors, covariances = [], []
     for _ in range(DRAWS):
-        array = stated(SETUP.array, COVARIANCES[stated_as], rng)
+        array = stated(SETUP.array, extrinsic, rng, intrinsic)
         planes = planes_through(array, PATTERNS[pattern], shared=shared)
         pose = solve_pose(planes, SETUP.receivers_obj_mm, method=method, prior=prior)
         assert isinstance(pose, PoseSolution), pose
@@ -208,11 +230,14 @@ def test_a_pose_from_one_transmitters_rows_moves_with_that_transmitter() -> None
                                atol=1e-6)  # fmt: skip
 
 
-def test_point_spread_under_drawn_calibrations_is_the_predicted_one() -> None:
+@pytest.mark.parametrize("intrinsic", [None, INTRINSIC_COVARIANCE])
+def test_point_spread_under_drawn_calibrations_is_the_predicted_one(
+    intrinsic: FloatArray | None,
+) -> None:
     rng = np.random.default_rng(8)
     errors, covariances = [], []
     for _ in range(DRAWS):
-        array = stated(SETUP.array, COVARIANCES["correlated"], rng)
+        array = stated(SETUP.array, COVARIANCES["correlated"], rng, intrinsic)
         planes = planes_through(array, [(0, tx, p) for tx in (1, 2) for p in (1, 2)])
         point = locate_point(planes)
         assert isinstance(point, PointSolution), point

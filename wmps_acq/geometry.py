@@ -173,6 +173,30 @@ def scan_angle(
     return np.where(valid, theta, np.nan)
 
 
+#: The intrinsics a calibration's uncertainty is stated for, per transmitter, in this order:
+#: the tilt of n1 and of n2 out of their fans' directions and the azimuth of n2 (rad, each
+#: a turn of the unit normal along `intrinsic_directions`), then delta_d (mm). The azimuth
+#: of n1 is the scan angle's origin (the strobe): no separate parameter.
+INTRINSIC_NAMES = ("n1_tilt_rad", "n2_tilt_rad", "n2_azimuth_rad", "delta_d_mm")
+_Z = np.array([0.0, 0.0, 1.0])
+
+
+def fan_directions(normals: FloatArray) -> FloatArray:
+    """``h_p = unit(n_p x z)``: where each fan points at the initial time, (..., 3)."""
+    h = np.cross(normals, _Z)
+    norm: FloatArray = h / np.linalg.norm(h, axis=-1, keepdims=True)
+    return norm
+
+
+def intrinsic_directions(normals: FloatArray) -> FloatArray:
+    """The unit perturbations of `INTRINSIC_NAMES`' three angles, (K, 3, 3) for normals
+    (K, 2, 3): n1's tilt ``h_1 x n_1``, n2's tilt ``h_2 x n_2`` and n2's azimuth ``h_2``
+    (each perpendicular to its normal, so ``unit(n + a b) = n + a b`` to first order)."""
+    h = fan_directions(normals)
+    tilt = np.cross(h, normals)
+    return np.stack([tilt[:, 0], tilt[:, 1], h[:, 1]], 1)
+
+
 @dataclass(frozen=True)
 class Transmitter:
     """One calibrated transmitter: intrinsics, extrinsics and nominal speed.
@@ -181,7 +205,9 @@ class Transmitter:
     ``offsets_tx[p]`` its offset d_p, in the transmitter frame.
     ``extrinsic_covariance`` is the 6x6 covariance of the extrinsics when the
     calibration states it: rotation about the global x, y, z axes (rad,
-    ``R <- exp([w]x) R``), then T (mm).
+    ``R <- exp([w]x) R``), then T (mm). ``intrinsic_covariance`` is the 4x4 one of
+    the intrinsics (`INTRINSIC_NAMES`) when their calibration (the maker's
+    certificate) states it, independent of the extrinsics'.
     """
 
     id: int
@@ -192,6 +218,7 @@ class Transmitter:
     T_tx2glob_mm: FloatArray
     speed_rpm: float | None = None
     extrinsic_covariance: FloatArray | None = None
+    intrinsic_covariance: FloatArray | None = None
     normals_tx: FloatArray = field(init=False, repr=False)
     offsets_tx: FloatArray = field(init=False, repr=False)
 
@@ -206,6 +233,9 @@ class Transmitter:
         if self.extrinsic_covariance is not None:
             covariance = covariance_matrix(self.extrinsic_covariance)
             object.__setattr__(self, "extrinsic_covariance", covariance)
+        if self.intrinsic_covariance is not None:
+            covariance = covariance_matrix(self.intrinsic_covariance, len(INTRINSIC_NAMES))
+            object.__setattr__(self, "intrinsic_covariance", covariance)
         object.__setattr__(self, "normals_tx", np.stack([self.n1, self.n2]))
         object.__setattr__(
             self, "offsets_tx", np.array([0.0, self.n2[2] * float(self.delta_d_mm)])
@@ -316,15 +346,27 @@ class TransmitterArray:
         self.offsets_tx = np.stack([t.offsets_tx for t in transmitters])  # (K, 2)
         self.R_tx2glob = np.stack([t.R_tx2glob for t in transmitters])  # (K, 3, 3)
         self.T_tx2glob_mm = np.stack([t.T_tx2glob_mm for t in transmitters])  # (K, 3)
+        self.delta_d_mm = np.array([float(t.delta_d_mm) for t in transmitters])
         self.omega_nominal_rad_s = np.array([t.omega_nominal_rad_s for t in transmitters])
-        #: (6K, 6K) A with ``A A^T`` the extrinsics' covariance (zero where none is stated);
-        #: None when none is (then no pose has a calibration uncertainty).
-        self.extrinsic_factor: FloatArray | None = None
+        #: (K, 3, 3) the perturbations of the intrinsics' angles (`intrinsic_directions`).
+        self.intrinsic_directions_tx = intrinsic_directions(self.normals_tx)
+        #: Calibration parameters per transmitter: its extrinsics (rotation about the global
+        #: x, y, z in rad, then T in mm), and its intrinsics (`INTRINSIC_NAMES`) where any
+        #: transmitter states their uncertainty.
+        intrinsics = any(t.intrinsic_covariance is not None for t in transmitters)
+        self.calibration_parameters = 6 + (len(INTRINSIC_NAMES) if intrinsics else 0)
+        #: (PK, PK) A with ``A A^T`` the calibration parameters' covariance, P of them per
+        #: transmitter (zero where none is stated); None when none is (then no pose has a
+        #: calibration uncertainty).
+        self.calibration_factor: FloatArray | None = None
         #: (K,) whether each transmitter's uncertainty is stated (its own, or in the joint
         #: covariance): a zero block there is exact (a gauge's reference), elsewhere unknown.
-        self.extrinsic_stated = np.array([t.extrinsic_covariance is not None for t in transmitters])
-        if joint_covariance is not None or self.extrinsic_stated.any():
-            self.extrinsic_factor = _square_root(self._extrinsic_covariance(joint_covariance))
+        self.calibration_stated = np.array([
+            t.extrinsic_covariance is not None or t.intrinsic_covariance is not None
+            for t in transmitters
+        ])  # fmt: skip
+        if joint_covariance is not None or self.calibration_stated.any():
+            self.calibration_factor = _square_root(self._calibration_covariance(joint_covariance))
         #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
         self._row_of_id: IntArray | None = None
         if all(0 <= tid < 256 for tid in ids):
@@ -334,24 +376,27 @@ class TransmitterArray:
     def __len__(self) -> int:
         return len(self.transmitters)
 
-    def _extrinsic_covariance(
+    def _calibration_covariance(
         self, joint: tuple[Sequence[int], ArrayLike] | None
     ) -> FloatArray:
-        """(6K, 6K): each transmitter's own block, the joint one over those it covers."""
-        K = len(self.transmitters)
-        out = np.zeros((6 * K, 6 * K))
+        """(PK, PK): each transmitter's own blocks, the joint extrinsic one over those it
+        covers."""
+        P, K = self.calibration_parameters, len(self.transmitters)
+        out = np.zeros((P * K, P * K))
         for k, t in enumerate(self.transmitters):
             if t.extrinsic_covariance is not None:
-                out[6 * k : 6 * k + 6, 6 * k : 6 * k + 6] = t.extrinsic_covariance
+                out[P * k : P * k + 6, P * k : P * k + 6] = t.extrinsic_covariance
+            if t.intrinsic_covariance is not None:
+                out[P * k + 6 : P * k + P, P * k + 6 : P * k + P] = t.intrinsic_covariance
         if joint is not None:
             ids, matrix = joint
             unknown = [i for i in ids if i not in self._index]
             if unknown or len(set(ids)) != len(ids):
                 raise GeometryError(f"a joint covariance of ids {list(ids)}: unknown or repeated")
             covered = np.array([self._index[i] for i in ids])
-            rows = (6 * covered[:, None] + np.arange(6)).ravel()
+            rows = (P * covered[:, None] + np.arange(6)).ravel()
             out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
-            self.extrinsic_stated[covered] = True
+            self.calibration_stated[covered] = True
         return out
 
     def index_of(self, transmitter_id: int) -> int:

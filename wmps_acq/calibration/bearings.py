@@ -16,12 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from wmps_acq.geometry import FloatArray
+from wmps_acq.geometry import FloatArray, fan_directions
 
 #: Planes closer to parallel than this (sin of their angle) give no usable line.
 MIN_PLANE_ANGLE_SIN = 1e-3
-
-_Z = np.array([0.0, 0.0, 1.0])
 
 
 @dataclass(frozen=True)
@@ -42,13 +40,6 @@ def rotated(vectors: FloatArray, theta: FloatArray) -> FloatArray:
     c, s = np.cos(theta), np.sin(theta)
     x, y, z = vectors[:, 0], vectors[:, 1], vectors[:, 2]
     return np.stack([c * x - s * y, s * x + c * y, z], -1)
-
-
-def fan_directions(normals: FloatArray) -> FloatArray:
-    """``h_p = unit(n_p x z)``: where each fan points at the initial time, (N, 3)."""
-    h = np.cross(normals, _Z)
-    norm: FloatArray = h / np.linalg.norm(h, axis=-1, keepdims=True)
-    return norm
 
 
 def bearing_rays(

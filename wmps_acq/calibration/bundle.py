@@ -34,12 +34,12 @@ from numpy.typing import NDArray
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from wmps_acq.calibration.bearings import fan_directions, rotated
+from wmps_acq.calibration.bearings import rotated
 from wmps_acq.calibration.chain import plane_normal_sums, planes_fix
 from wmps_acq.calibration.model import CalibrationProblem, Intrinsics
 from wmps_acq.calibration.sparse import assemble_blocks, leading_covariance
 from wmps_acq.errors import CalibrationError
-from wmps_acq.geometry import FloatArray, IntArray
+from wmps_acq.geometry import INTRINSIC_NAMES, FloatArray, IntArray, intrinsic_directions
 from wmps_acq.so3 import left_jacobian, skew
 
 #: Robust loss scale: residuals beyond this many sigma are down-weighted (soft L1).
@@ -60,8 +60,7 @@ MAX_SNOOPING_ROUNDS = 4
 #: Tolerance of the inner sparse solver: loose steps cost far more outer iterations.
 LSMR_TOL = 1e-12
 #: Intrinsic parameters per transmitter when refined.
-N_INTRINSIC = 4
-INTRINSIC_NAMES = ("n1_tilt_rad", "n2_tilt_rad", "n2_azimuth_rad", "delta_d_mm")
+N_INTRINSIC = len(INTRINSIC_NAMES)
 
 _Z = np.array([0.0, 0.0, 1.0])
 
@@ -101,14 +100,6 @@ class BundleResult:
         return out
 
 
-def intrinsic_basis(normals: FloatArray) -> FloatArray:
-    """Perturbation directions of the refined intrinsics, (K, 3, 3): n1 tilt, n2 tilt, n2
-    azimuth (each perpendicular to its normal)."""
-    h = fan_directions(normals.reshape(-1, 3)).reshape(normals.shape)
-    tilt = np.cross(h, normals)
-    return np.stack([tilt[:, 0], tilt[:, 1], h[:, 1]], 1)
-
-
 class _Adjustment:
     """The parameter layout, residuals and Jacobian of one problem (a private helper)."""
 
@@ -134,7 +125,7 @@ class _Adjustment:
         self.point_col[located] = n_fixed + 3 * np.arange(int(located.sum()))
         self.n_params = n_fixed + 3 * int(located.sum())
         self.n_fixed = n_fixed
-        self.basis = intrinsic_basis(problem.intrinsics.normals)
+        self.basis = intrinsic_directions(problem.intrinsics.normals)
         self.bar = np.flatnonzero(located[problem.bar_a] & located[problem.bar_b])
         self.control = (
             np.zeros(0, dtype=np.int64) if problem.control is None

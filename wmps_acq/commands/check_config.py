@@ -62,7 +62,7 @@ def _calibration_uncertainty(config: ServiceConfig) -> str:
     """Which transmitters' calibration uncertainty the poses carry (their own 1-sigmas or
     covariance, or the joint table's)."""
     array = config.transmitter_array()
-    stated = [str(tid) for tid, s in zip(array.ids.tolist(), array.extrinsic_stated, strict=True)
+    stated = [str(tid) for tid, s in zip(array.ids.tolist(), array.calibration_stated, strict=True)
               if s]  # fmt: skip
     if not stated:
         return "calibration uncertainty: none stated (poses carry their noise covariance only)"

@@ -270,7 +270,7 @@ class PoseEngine:
         motion and track; not a track-only pose). A paper method's pose carries its own
         response to its rows: the product with the rows' derivatives is all that is left,
         so only the least-squares fits' (a solve of their own) are remembered."""
-        if self.transmitters.extrinsic_factor is None or not isinstance(solution, PoseSolution):
+        if self.transmitters.calibration_factor is None or not isinstance(solution, PoseSolution):
             return None
         receivers = self.objects[name].receivers_obj_mm
         if solution.row_sensitivity is not None:

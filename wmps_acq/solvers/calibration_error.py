@@ -2,7 +2,7 @@
 
 A solver's covariance covers the scan angles' noise: the estimate's
 repeatability. The transmitters' poses in the global frame come from a
-calibration with its own covariance (`TransmitterArray.extrinsic_factor`: from the
+calibration with its own covariance (`TransmitterArray.calibration_factor`: from the
 calibration file's, or from ``rotation_std_deg`` and ``translation_std_mm``), and an
 error there is not noise: it moves every plane of that transmitter the same way
 every cycle, so a still body keeps the same error however many cycles are
@@ -65,7 +65,7 @@ def pose_calibration_covariance(
     of them states one or those rows alone leave the pose undetermined (the solver's
     test). A paper method's pose by its own ``row_sensitivity``, the least-squares fits'
     by their rows' weighing."""
-    if transmitters.extrinsic_factor is None:  # nothing stated: no work
+    if transmitters.calibration_factor is None:  # nothing stated: no work
         return None
     used = _used(planes, pose.plane_rows)
     if not _stated(used, transmitters):
@@ -95,7 +95,7 @@ def point_calibration_covariance(
     """The 3x3 covariance (mm^2) of a located point from the calibration of the
     transmitters whose rows it used (``point.plane_rows`` of ``planes``); None when none
     of them states one."""
-    if transmitters.extrinsic_factor is None:  # nothing stated: no work
+    if transmitters.calibration_factor is None:  # nothing stated: no work
         return None
     used = _used(planes, point.plane_rows)
     if not _stated(used, transmitters):
@@ -119,7 +119,7 @@ def _used(planes: PlaneSet, rows: IntArray) -> PlaneSet:
 def _stated(planes: PlaneSet, transmitters: TransmitterArray) -> bool:
     """Whether any transmitter of the rows states its uncertainty (zeros published for
     transmitters that state none would read as an exact calibration)."""
-    return bool(transmitters.extrinsic_stated[transmitters.indices_of(planes.transmitter)].any())
+    return bool(transmitters.calibration_stated[transmitters.indices_of(planes.transmitter)].any())
 
 
 def _weights(planes: PlaneSet, q: FloatArray) -> RowWeights:
@@ -148,19 +148,56 @@ def _derivatives(
     planes: PlaneSet, q: FloatArray, transmitters: TransmitterArray
 ) -> tuple[IntArray, FloatArray]:
     """Each row's transmitter (its index in ``transmitters``) and its residual's
-    derivatives by that transmitter's extrinsics, ``[n x (q - T_tx), -n]`` (N, 6), at
-    its receiver's point ``q``."""
+    derivatives by that transmitter's calibration parameters (N, P), at its receiver's
+    point ``q``: by the extrinsics ``[n x (q - T_tx), -n]``, then, where the intrinsics
+    count, `_intrinsic_derivatives`."""
     k = transmitters.indices_of(planes.transmitter)
     n = planes.normals
-    return k, np.hstack([_cross(n, q - transmitters.T_tx2glob_mm[k]), -n])
+    v = q - transmitters.T_tx2glob_mm[k]
+    extrinsic = np.hstack([_cross(n, v), -n])
+    if transmitters.calibration_parameters == 6:
+        return k, extrinsic
+    return k, np.hstack([extrinsic, _intrinsic_derivatives(planes, v, k, transmitters)])
+
+
+def _intrinsic_derivatives(
+    planes: PlaneSet, v: FloatArray, k: IntArray, transmitters: TransmitterArray
+) -> FloatArray:
+    """(N, 4): a row's residual ``r = n . v + d_p`` (``v = q - T_tx``, ``d_1 = 0``,
+    ``d_2 = n_2z delta_d``) by its transmitter's intrinsics (`INTRINSIC_NAMES`). An angle
+    turns the plane's initial normal by its direction b (`intrinsic_directions`), so
+    ``n = R Rz(theta) n_p`` moves by ``R Rz(theta) b`` and ``d_2`` by ``b_z delta_d``;
+    delta_d moves ``d_2`` by ``n_2z``. ``Rz(theta)`` is the row's own: the turn about z
+    that takes the initial normal to the row's, read from the two."""
+    R = transmitters.R_tx2glob[k]
+    second = planes.plane == 2
+    n_p = transmitters.normals_tx[k, second.astype(np.int64)]  # the row's initial normal
+    n_turned = np.einsum("nji,nj->ni", R, planes.normals)  # Rz(theta) n_p
+    v_tx = np.einsum("nji,nj->ni", R, v)
+    rho2 = n_p[:, 0] ** 2 + n_p[:, 1] ** 2
+    c = (n_p[:, 0] * n_turned[:, 0] + n_p[:, 1] * n_turned[:, 1]) / rho2
+    s = (n_p[:, 0] * n_turned[:, 1] - n_p[:, 1] * n_turned[:, 0]) / rho2
+    b = transmitters.intrinsic_directions_tx[k]  # (N, 3 directions, 3)
+    # Rz(theta) b . v_tx for each direction
+    along = (
+        (c[:, None] * b[..., 0] - s[:, None] * b[..., 1]) * v_tx[:, None, 0]
+        + (s[:, None] * b[..., 0] + c[:, None] * b[..., 1]) * v_tx[:, None, 1]
+        + b[..., 2] * v_tx[:, None, 2]
+    )
+    delta_d = transmitters.delta_d_mm[k]
+    out = np.zeros((len(k), 4))
+    out[:, 0] = np.where(second, 0.0, along[:, 0])
+    out[:, 1:3] = np.where(second[:, None], along[:, 1:3] + b[:, 1:3, 2] * delta_d[:, None], 0.0)
+    out[:, 3] = np.where(second, n_p[:, 2], 0.0)
+    return out
 
 
 def _spread(k: IntArray, derivatives: FloatArray, transmitters: TransmitterArray) -> FloatArray:
-    """``C A`` (N, 6 K): each row's six ``derivatives`` in its transmitter's columns (``k``),
-    zero elsewhere, in units of the extrinsics' joint covariance's square root A."""
-    factor = transmitters.extrinsic_factor
+    """``C A`` (N, P K): each row's P ``derivatives`` in its transmitter's columns (``k``),
+    zero elsewhere, in units of the calibration's joint covariance's square root A."""
+    factor = transmitters.calibration_factor
     assert factor is not None  # the callers return before
-    spread = np.zeros((len(k), len(transmitters), 6))
+    spread = np.zeros((len(k), len(transmitters), transmitters.calibration_parameters))
     spread[np.arange(len(k)), k] = derivatives
     out: FloatArray = spread.reshape(len(k), -1) @ factor
     return out
