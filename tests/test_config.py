@@ -418,6 +418,26 @@ def test_check_config_prints_a_summary_and_exits_0(
     assert main(["check-config", str(own)]) == 0
     out = capsys.readouterr().out
     assert "stated for transmitter(s) 2; calibration_covariance carried by every pose" in out
+    # the intrinsics' uncertainty alone, in degrees and mm: radians in the model
+    intrinsics = (
+        "delta_d_mm = 1.1920\nnormal_std_deg = [0.001, 0.002, 0.003]\ndelta_d_std_mm = 0.005"
+    )
+    text = replace("delta_d_mm = 1.1920", intrinsics)
+    path = write_config(tmp_path, text(base_text()), "e.toml")
+    assert main(["check-config", str(path)]) == 0
+    assert "stated for transmitter(s) 2, their intrinsics' for 2; " in capsys.readouterr().out
+    array = load_config(path).transmitter_array()
+    assert array.calibration_parameters == 10
+    assert array.calibration_factor is not None
+    parameters = array.calibration_factor @ array.calibration_factor.T
+    std = np.sqrt(np.diag(parameters)).reshape(2, 10)
+    np.testing.assert_allclose(std[1, 6:], [*np.radians([0.001, 0.002, 0.003]), 0.005])
+    assert not std[1, :6].any()  # the extrinsics exact, as nothing says otherwise
+    assert not std[0].any()  # transmitter 1 states nothing
+    bad = write_config(tmp_path, replace("delta_d_std_mm = 0.005", "delta_d_std_mm = -1")(
+        text(base_text())), "f.toml")  # fmt: skip
+    assert main(["check-config", str(bad)]) == 2
+    assert "transmitters[1].delta_d_std_mm" in capsys.readouterr().err
 
 
 def test_check_config_into_a_pipe_nobody_reads_ends_without_a_traceback() -> None:

@@ -7,6 +7,7 @@ import pytest
 
 from wmps_acq.errors import GeometryError
 from wmps_acq.geometry import (
+    FloatArray,
     Transmitter,
     TransmitterArray,
     covariance_matrix,
@@ -155,12 +156,15 @@ def test_a_stated_intrinsic_covariance_takes_its_place_beside_the_extrinsics() -
     extrinsics, then the four intrinsics, each transmitter's own blocks on the diagonal
     and the joint extrinsic covariance at the extrinsic rows."""
     intrinsic = np.diag(np.array([1e-5, 2e-5, 3e-5, 0.01]) ** 2)
-    base = dict(n1=np.array([0.0, 0.6826, 0.7308]), n2=np.array([-0.6476, 0.0053, -0.762]),
-                delta_d_mm=2.15, R_tx2glob=np.eye(3))  # fmt: skip
-    tx = [
-        Transmitter(id=1, T_tx2glob_mm=np.zeros(3), intrinsic_covariance=intrinsic, **base),
-        Transmitter(id=2, T_tx2glob_mm=np.full(3, 1000.0), **base),
-    ]
+
+    def transmitter(tid: int, covariance: FloatArray | None = None) -> Transmitter:
+        return Transmitter(
+            id=tid, n1=np.array([0.0, 0.6826, 0.7308]), n2=np.array([-0.6476, 0.0053, -0.762]),
+            delta_d_mm=2.15, R_tx2glob=np.eye(3), T_tx2glob_mm=np.full(3, 1000.0 * tid),
+            intrinsic_covariance=covariance,
+        )  # fmt: skip
+
+    tx = [transmitter(1, intrinsic), transmitter(2)]
     joint = np.diag(np.tile([1e-10, 1e-10, 1e-10, 1e-4, 1e-4, 1e-4], 2))
     array = TransmitterArray(tx, ((1, 2), joint))
     assert array.calibration_parameters == 10
@@ -174,7 +178,7 @@ def test_a_stated_intrinsic_covariance_takes_its_place_beside_the_extrinsics() -
     assert array.calibration_stated.tolist() == [True, True]
     assert TransmitterArray(tx[1:]).calibration_parameters == 6  # none states intrinsics
     with pytest.raises(GeometryError, match="4 rows of 4"):
-        Transmitter(id=1, T_tx2glob_mm=np.zeros(3), intrinsic_covariance=np.eye(6), **base)
+        transmitter(1, np.eye(6))
 
 
 def test_the_intrinsic_directions_turn_each_normal_within_its_own_constraints() -> None:

@@ -60,13 +60,16 @@ def summary(config: ServiceConfig, env_vars: list[str]) -> str:
 
 def _calibration_uncertainty(config: ServiceConfig) -> str:
     """Which transmitters' calibration uncertainty the poses carry (their own 1-sigmas or
-    covariance, or the joint table's)."""
+    covariance, or the joint table's; and their intrinsics')."""
     array = config.transmitter_array()
     stated = [str(tid) for tid, s in zip(array.ids.tolist(), array.calibration_stated, strict=True)
               if s]  # fmt: skip
     if not stated:
         return "calibration uncertainty: none stated (poses carry their noise covariance only)"
     joint = " (joint covariance)" if config.extrinsic_covariance is not None else ""
+    intrinsics = [str(t.id) for t in config.transmitters if t.intrinsic_covariance is not None]
+    if intrinsics:
+        joint += f", their intrinsics' for {', '.join(intrinsics)}"
     return (
         f"calibration uncertainty: stated for transmitter(s) {', '.join(stated)}{joint}; "
         "calibration_covariance carried by every pose its cycle fixes (not a track-only "

@@ -63,7 +63,7 @@ from wmps_acq.config.fields import (
 )
 from wmps_acq.config.problems import located_messages
 from wmps_acq.errors import ConfigError
-from wmps_acq.geometry import Transmitter, TransmitterArray
+from wmps_acq.geometry import FloatArray, Transmitter, TransmitterArray
 
 #: Tick rate of a processor neither configured nor announced by a HELLO (contract).
 DEFAULT_TICK_HZ = 100_000_000.0
@@ -227,12 +227,28 @@ class TransmitterConfig(_Section):
     rotation_std_deg: Std3 | None = None
     translation_std_mm: Std3 | None = None
     extrinsic_covariance: Covariance6 | None = None
+    #: The intrinsics' uncertainty, when their calibration (the maker's certificate) states
+    #: it: n1's tilt, n2's tilt and n2's azimuth (deg), and delta_d (mm); independent of
+    #: the extrinsics' (`geometry.INTRINSIC_NAMES`).
+    normal_std_deg: Std3 | None = None
+    delta_d_std_mm: Annotated[Real, Field(ge=0)] | None = None
     speed_rpm: Positive | None = None
 
     @model_validator(mode="after")
     def _stated_alike(self) -> TransmitterConfig:
         check_stated(type(self).__name__, self)
         return self
+
+    @property
+    def intrinsic_covariance(self) -> FloatArray | None:
+        """The stated intrinsics' 4x4 covariance (rad, rad, rad, mm; a part not stated
+        counts as exact), or None."""
+        if self.normal_std_deg is None and self.delta_d_std_mm is None:
+            return None
+        angles = np.radians(self.normal_std_deg or (0.0, 0.0, 0.0))
+        std = np.append(angles, self.delta_d_std_mm or 0.0)
+        out: FloatArray = np.diag(std * std)
+        return out
 
     def to_geometry(self) -> Transmitter:
         """The geometry model; ConfigError when the extrinsics are missing."""
@@ -249,6 +265,7 @@ class TransmitterConfig(_Section):
             extrinsic_covariance=stated_covariance(
                 self.rotation_std_deg, self.translation_std_mm, self.extrinsic_covariance
             ),
+            intrinsic_covariance=self.intrinsic_covariance,
         )
 
 

@@ -3,7 +3,8 @@
 A solver's covariance covers the scan angles' noise: the estimate's
 repeatability. The transmitters' poses in the global frame come from a
 calibration with its own covariance (`TransmitterArray.calibration_factor`: from the
-calibration file's, or from ``rotation_std_deg`` and ``translation_std_mm``), and an
+calibration file's, or from ``rotation_std_deg`` and ``translation_std_mm``; the
+intrinsics' from ``normal_std_deg`` and ``delta_d_std_mm``), and an
 error there is not noise: it moves every plane of that transmitter the same way
 every cycle, so a still body keeps the same error however many cycles are
 averaged. This is the part of the accuracy that the covariance leaves out
@@ -11,7 +12,8 @@ averaged. This is the part of the accuracy that the covariance leaves out
 
 To first order: with the calibration's parametrisation, ``R_tx <- exp([w]x) R_tx``
 (about the global axes) and ``T_tx <- T_tx + dT``, a row's residual
-``r = n . (q - T_tx) + d_tx`` moves by ``(n x (q - T_tx)) . w - n . dT``. The
+``r = n . (q - T_tx) + d_tx`` moves by ``(n x (q - T_tx)) . w - n . dT`` (and by an
+intrinsic's own derivative, `_intrinsic_derivatives`). The
 weighted least-squares estimate x with whitened Jacobian ``Jw`` then moves by
 ``dx = -(Jw^T Jw)^-1 Jw^T Cw dc``, ``Cw`` those derivatives whitened alike (the
 same weighing as the fit's: `revolution_noise`), and its covariance is
