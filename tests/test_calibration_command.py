@@ -347,6 +347,24 @@ def test_refined_intrinsics_are_written_and_read_back(
         n1 = np.array(N1[k]) / np.linalg.norm(N1[k])
         assert np.degrees(np.arccos(min(1.0, float(np.dot(t.n1, n1))))) < 0.01
         assert abs(t.delta_d_mm - DELTA_D[k]) < 1.0
+        assert t.normal_std_deg is not None  # their 1-sigmas beside them
+        assert t.delta_d_std_mm is not None
+        assert 0.0 < abs(t.delta_d_mm - DELTA_D[k]) < 5 * t.delta_d_std_mm
+    # with their joint covariance, the extrinsics' correlated with them, which a service
+    # configuration naming the file takes (ten calibration parameters per transmitter)
+    joint = read_calibration(out).extrinsic_covariance
+    assert joint is not None
+    assert joint.parameters == "extrinsics+intrinsics"
+    assert np.array(joint.matrix).shape == (40, 40)
+    service = write_config(tmp_path / "service.toml", 4, 'calibration = "calibration.toml"')
+    array = load_config(service).transmitter_array()
+    assert array.calibration_parameters == 10
+    assert array.calibration_factor is not None
+    covariance = array.calibration_factor @ array.calibration_factor.T
+    order = [array.index_of(tid) for tid in joint.transmitters]
+    rows = (10 * np.array(order)[:, None] + np.arange(10)).ravel()
+    np.testing.assert_allclose(covariance[np.ix_(rows, rows)], np.array(joint.matrix),
+                               rtol=1e-9, atol=1e-20)  # fmt: skip
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_angles, full_visibility
 from tests.seed_setup import load_seed_setup
-from tests.test_calibration_generator import make_scene, volume_rms_mm
+from tests.test_calibration_generator import Scene, make_scene, volume_rms_mm
 from wmps_acq.calibration import calibrate
 from wmps_acq.calibration.bundle import BundleResult
 from wmps_acq.calibration.report import format_report
@@ -78,6 +78,31 @@ def _measured(
     return pose, covariance
 
 
+def _plate_angles(
+    scene: Scene, result: BundleResult
+) -> tuple[FloatArray, list[tuple[int, int, int]], FloatArray]:
+    """The plate at the volume's centre in the calibration's gauge: the true scan angles
+    of its receivers, which transmitter sees which, and its true position."""
+    R_gauge, T_gauge = scene.truth_in_gauge()
+    truth = replace(result, R=R_gauge, T=T_gauge, intrinsics=scene.problem.intrinsics)
+    ref = scene.problem.reference
+    centre = (np.array([0.0, 0.0, 1000.0]) - scene.T_true[ref]) @ scene.R_true[ref]
+    T_plate = centre - R_PLATE @ RECEIVERS.mean(axis=0)
+    visibility = full_visibility(len(RECEIVERS), result.intrinsics.ids.tolist())
+    theta = exact_angles(_array(truth, None, None), RECEIVERS @ R_PLATE.T + T_plate, visibility)
+    return theta, visibility, T_plate
+
+
+def _error(pose: PoseSolution, T_plate: FloatArray) -> FloatArray:
+    w = Rotation.from_matrix(pose.R_obj2glob @ R_PLATE.T).as_rotvec()
+    return np.concatenate([w, pose.T_obj2glob_mm - T_plate])
+
+
+def _mean_nees(errors: FloatArray, covariances: list[FloatArray]) -> float:
+    pairs = zip(errors, covariances, strict=True)
+    return float(np.mean([e @ np.linalg.solve(C, e) for e, C in pairs]))
+
+
 @pytest.fixture(scope="module")
 def sessions() -> tuple[FloatArray, list[FloatArray], list[FloatArray]]:
     """Per session: the pose error (w, dT), and its predicted calibration covariance from
@@ -86,21 +111,12 @@ def sessions() -> tuple[FloatArray, list[FloatArray], list[FloatArray]]:
     for seed in range(SESSIONS):
         scene = make_scene(n_tx=4, n_positions=100, seed=100 + seed)
         result = calibrate(scene.problem).result
-        R_gauge, T_gauge = scene.truth_in_gauge()
-        truth = replace(result, R=R_gauge, T=T_gauge, intrinsics=scene.problem.intrinsics)
-        ref = scene.problem.reference
-        centre = (np.array([0.0, 0.0, 1000.0]) - scene.T_true[ref]) @ scene.R_true[ref]
-        T_plate = centre - R_PLATE @ RECEIVERS.mean(axis=0)
-        visibility = full_visibility(len(RECEIVERS), result.intrinsics.ids.tolist())
-        theta = exact_angles(
-            _array(truth, None, None), RECEIVERS @ R_PLATE.T + T_plate, visibility
-        )
+        theta, visibility, T_plate = _plate_angles(scene, result)
         pose, with_joint = _measured(_array(result, result.extrinsic_covariance, None), theta,
                                      visibility)  # fmt: skip
         diagonal = np.stack([np.diag(np.diag(c)) for c in result.covariance])
         _, with_sigmas = _measured(_array(result, None, diagonal), theta, visibility)
-        w = Rotation.from_matrix(pose.R_obj2glob @ R_PLATE.T).as_rotvec()
-        errors.append(np.concatenate([w, pose.T_obj2glob_mm - T_plate]))
+        errors.append(_error(pose, T_plate))
         joint.append(with_joint)
         sigmas.append(with_sigmas)
     return np.array(errors), joint, sigmas
@@ -110,8 +126,7 @@ def test_the_joint_covariance_predicts_the_pose_errors(
     sessions: tuple[FloatArray, list[FloatArray], list[FloatArray]],
 ) -> None:
     errors, joint, _ = sessions
-    nees = np.mean([e @ np.linalg.solve(C, e) for e, C in zip(errors, joint, strict=True)])
-    assert NEES_BOUNDS[0] < nees < NEES_BOUNDS[1]
+    assert NEES_BOUNDS[0] < _mean_nees(errors, joint) < NEES_BOUNDS[1]
     spread = np.sqrt(np.mean(errors**2, axis=0))
     predicted = np.sqrt(np.mean([np.diag(C) for C in joint], axis=0))
     # each within 3 of its sampling 1-sigmas (1 / sqrt(2 SESSIONS), 13 %) and the optimism
@@ -152,3 +167,35 @@ def test_the_reported_volume_uncertainty_is_the_volumes_error() -> None:
     assert "calibration 1-sigma of a point located where the bar went (200 points" in (
         format_report(cal.report)
     )
+
+
+def test_refined_intrinsics_count_with_their_correlation() -> None:
+    """Sessions of three transmitters calibrated with ``--refine-intrinsics``: the plate
+    measured with each refined calibration (extrinsics and intrinsics) misses by what
+    the joint covariance of both predicts (the file's ``parameters =
+    "extrinsics+intrinsics"``); the extrinsics' part alone understates it. Measured over
+    80 sessions: NEES 6.06 with both, 35.8 with the extrinsics' alone (4 transmitters
+    6.24 and 11.5; 2 transmitters 5.89, and the extrinsics' alone near singular); the
+    refined intrinsics leave 0.10-0.13 mm of position error, where the exact ones
+    leave ~0.005 (refine only intrinsics known to be off: docs/calibration.md)."""
+    errors, both, extrinsics = [], [], []
+    for seed in range(SESSIONS):
+        scene = make_scene(n_tx=3, n_positions=100, seed=100 + seed)
+        result = calibrate(scene.problem, refine_intrinsics=True).result
+        assert result.calibration_covariance is not None
+        theta, visibility, T_plate = _plate_angles(scene, result)
+        refined = result.intrinsics
+        pose, C = _measured(
+            refined.with_extrinsics(result.R, result.T, result.calibration_covariance), theta,
+            visibility,
+        )  # fmt: skip
+        _, C_extrinsics = _measured(
+            refined.with_extrinsics(result.R, result.T, result.extrinsic_covariance), theta,
+            visibility,
+        )  # fmt: skip
+        errors.append(_error(pose, T_plate))
+        both.append(C)
+        extrinsics.append(C_extrinsics)
+    errors_array = np.array(errors)
+    assert NEES_BOUNDS[0] < _mean_nees(errors_array, both) < NEES_BOUNDS[1]
+    assert _mean_nees(errors_array, extrinsics) > 2 * NEES_BOUNDS[1]

@@ -457,6 +457,42 @@ def test_a_joint_covariance_must_agree_with_the_transmitters(tmp_path: Path) -> 
         JointCovariance(transmitters=(1, 2), matrix=np.eye(6).tolist())
 
 
+def test_a_joint_covariance_with_the_intrinsics(tmp_path: Path) -> None:
+    """Ten parameters per transmitter: sized so, its intrinsic blocks the roots of the
+    transmitters' intrinsic 1-sigmas, and loaded as the service's ten per transmitter."""
+    B = np.random.default_rng(7).normal(size=(20, 4))
+    scale = np.tile([1e-5, 1e-5, 1e-5, 0.01, 0.01, 0.01, 1e-5, 1e-5, 1e-5, 0.01], 2)
+    matrix = (B @ B.T + 0.1 * np.eye(20)) * np.outer(scale, scale)
+    joint = JointCovariance(transmitters=(1, 2), parameters="extrinsics+intrinsics",
+                            matrix=matrix.tolist())  # fmt: skip
+    cal = []
+    for tid in (1, 2):
+        block = joint.block(tid)
+        assert block.shape == (10, 10)
+        rotation, translation = _roots(block[:6, :6])
+        std = np.sqrt(np.diag(block[6:, 6:]))
+        cal.append(calibrated(tid, seed=tid, rotation_std_deg=rotation,
+                              translation_std_mm=translation,
+                              normal_std_deg=np.degrees(std[:3]).tolist(),
+                              delta_d_std_mm=float(std[3])))  # fmt: skip
+    path = calibrated_config(tmp_path, cal)
+    write_calibration(tmp_path / "cal" / "cal.toml", header(), cal, joint)
+    assert read_calibration(tmp_path / "cal" / "cal.toml").extrinsic_covariance == joint
+    array = load_config(path).transmitter_array()
+    assert array.calibration_parameters == 10
+    assert array.calibration_factor is not None
+    np.testing.assert_allclose(array.calibration_factor @ array.calibration_factor.T, matrix,
+                               rtol=1e-9, atol=1e-20)  # fmt: skip
+    with pytest.raises(ValidationError, match="a covariance needs 20 rows of 20"):
+        JointCovariance(transmitters=(1, 2), parameters="extrinsics+intrinsics",
+                        matrix=matrix[:12, :12].tolist())  # fmt: skip
+    wrong = [cal[0], calibrated(2, seed=2, rotation_std_deg=_roots(joint.block(2)[:6, :6])[0],
+                                translation_std_mm=_roots(joint.block(2)[:6, :6])[1],
+                                delta_d_std_mm=0.5)]  # fmt: skip
+    with pytest.raises(ValidationError, match=r"transmitters\.1\.delta_d_std_mm"):
+        CalibrationFile(calibration=header(), transmitters=tuple(wrong), extrinsic_covariance=joint)
+
+
 def test_a_joint_covariance_in_both_places(tmp_path: Path) -> None:
     cal = [calibrated(t, seed=t, rotation_std_deg=None, translation_std_mm=None) for t in (1, 2)]
     path = calibrated_config(tmp_path, cal)

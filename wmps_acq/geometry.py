@@ -326,14 +326,20 @@ class TransmitterArray:
     ``joint_covariance`` is ``(ids, matrix)``: the joint covariance of those
     transmitters' extrinsics (6n x 6n, six per transmitter in the order of ``ids``, each
     six as `Transmitter.extrinsic_covariance`), with the correlations between them that
-    a calibration of them all gives; the others keep their own, independent of it.
+    a calibration of them all gives; the others keep their own, independent of it. With
+    ``joint_parameters = 10`` it holds their intrinsics too (a calibration that refined
+    them): per transmitter the six, then `INTRINSIC_NAMES`.
     """
 
     def __init__(
         self,
         transmitters: Sequence[Transmitter],
         joint_covariance: tuple[Sequence[int], ArrayLike] | None = None,
+        joint_parameters: int = 6,
     ) -> None:
+        if joint_parameters not in (6, 6 + len(INTRINSIC_NAMES)):
+            raise GeometryError(f"a joint covariance has 6 or 10 parameters a transmitter, "
+                                f"not {joint_parameters}")
         if not transmitters:
             raise GeometryError("at least one transmitter is needed")
         ids = [t.id for t in transmitters]
@@ -353,7 +359,9 @@ class TransmitterArray:
         #: Calibration parameters per transmitter: its extrinsics (rotation about the global
         #: x, y, z in rad, then T in mm), and its intrinsics (`INTRINSIC_NAMES`) where any
         #: transmitter states their uncertainty.
-        intrinsics = any(t.intrinsic_covariance is not None for t in transmitters)
+        intrinsics = joint_parameters > 6 or any(
+            t.intrinsic_covariance is not None for t in transmitters
+        )
         self.calibration_parameters = 6 + (len(INTRINSIC_NAMES) if intrinsics else 0)
         #: (PK, PK) A with ``A A^T`` the calibration parameters' covariance, P of them per
         #: transmitter (zero where none is stated); None when none is (then no pose has a
@@ -366,7 +374,9 @@ class TransmitterArray:
             for t in transmitters
         ])  # fmt: skip
         if joint_covariance is not None or self.calibration_stated.any():
-            self.calibration_factor = _square_root(self._calibration_covariance(joint_covariance))
+            self.calibration_factor = _square_root(
+                self._calibration_covariance(joint_covariance, joint_parameters)
+            )
         #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
         self._row_of_id: IntArray | None = None
         if all(0 <= tid < 256 for tid in ids):
@@ -377,10 +387,10 @@ class TransmitterArray:
         return len(self.transmitters)
 
     def _calibration_covariance(
-        self, joint: tuple[Sequence[int], ArrayLike] | None
+        self, joint: tuple[Sequence[int], ArrayLike] | None, joint_parameters: int
     ) -> FloatArray:
-        """(PK, PK): each transmitter's own blocks, the joint extrinsic one over those it
-        covers."""
+        """(PK, PK): each transmitter's own blocks, the joint one (its ``joint_parameters``
+        per transmitter) over those it covers."""
         P, K = self.calibration_parameters, len(self.transmitters)
         out = np.zeros((P * K, P * K))
         for k, t in enumerate(self.transmitters):
@@ -394,7 +404,7 @@ class TransmitterArray:
             if unknown or len(set(ids)) != len(ids):
                 raise GeometryError(f"a joint covariance of ids {list(ids)}: unknown or repeated")
             covered = np.array([self._index[i] for i in ids])
-            rows = (P * covered[:, None] + np.arange(6)).ravel()
+            rows = (P * covered[:, None] + np.arange(joint_parameters)).ravel()
             out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
             self.calibration_stated[covered] = True
         return out

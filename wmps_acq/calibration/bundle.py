@@ -72,10 +72,13 @@ class BundleResult:
     ``extrinsic_covariance`` is the joint covariance (6K x 6K) of every transmitter's
     (rotation about the gauge x, y, z axes in rad, translation in mm), six rows per
     transmitter in their order (zero for a fixed reference), and ``covariance[k]``
-    transmitter k's own 6x6 of it; ``intrinsic_std[k]`` the 1-sigma of `INTRINSIC_NAMES` (None when
-    not refined). ``angle_residuals`` are the crossings' scan-angle residuals
-    (rad) and ``distance_residuals`` the point-to-plane distances (mm), NaN for
-    crossings not adjusted; ``used`` marks the crossings kept (the rest were outliers).
+    transmitter k's own 6x6 of it; ``intrinsic_std[k]`` the 1-sigma of
+    `INTRINSIC_NAMES` (None when not refined), and ``calibration_covariance`` (10K x
+    10K, None when not refined) the joint one of both, per transmitter its six
+    extrinsics then its four intrinsics. ``angle_residuals`` are the crossings'
+    scan-angle residuals (rad) and ``distance_residuals`` the point-to-plane distances
+    (mm), NaN for crossings not adjusted; ``used`` marks the crossings kept (the rest
+    were outliers).
     ``sigma0`` is the a-posteriori standard deviation of unit weight.
     """
 
@@ -85,6 +88,7 @@ class BundleResult:
     points: FloatArray
     extrinsic_covariance: FloatArray
     intrinsic_std: FloatArray | None
+    calibration_covariance: FloatArray | None
     angle_residuals: FloatArray
     distance_residuals: FloatArray
     used: NDArray[np.bool_]
@@ -331,11 +335,12 @@ def adjust(
     rows = (6 * adj.free[:, None] + np.arange(6)).ravel()
     covariance = np.zeros((6 * K, 6 * K))
     covariance[np.ix_(rows, rows)] = cov_fixed[: rows.size, : rows.size]
-    intrinsic_std = None
+    intrinsic_std = joint = None
     normals, _, delta_d = adj.intrinsics_at(a)
     if refine_intrinsics:
         diag = np.sqrt(np.diag(cov_fixed)[6 * len(adj.free) :])
         intrinsic_std = diag.reshape(K, N_INTRINSIC)
+        joint = _joint_covariance(cov_fixed, adj.free, K)
     e = adj.evaluate(x)
     angle = np.full(len(problem.crossings), np.nan)
     angle[adj.rows] = e["f"] / e["g"]
@@ -346,6 +351,7 @@ def adjust(
     return BundleResult(
         R=adj.R0, T=T, intrinsics=Intrinsics(problem.intrinsics.ids, normals, delta_d),
         points=points, extrinsic_covariance=covariance, intrinsic_std=intrinsic_std,
+        calibration_covariance=joint,
         angle_residuals=angle, distance_residuals=distance, used=used, sigma0=sigma0,
         n_evaluations=n_eval,
     )
@@ -402,3 +408,18 @@ def _without_undetermined(adj: _Adjustment, x: FloatArray) -> tuple[_Adjustment,
     reduced = _Adjustment(adj.problem, adj.rotations(w), adj.refine, points)
     reduced.set_crossings(i[~lost[c.point[i]]])
     return reduced, reduced.pack(T, points, a)
+
+
+def _joint_covariance(cov_fixed: FloatArray, free: IntArray, K: int) -> FloatArray:
+    """(10K, 10K) of the adjustment's leading covariance (the free transmitters' six
+    each, then every transmitter's four intrinsics): per transmitter its six extrinsics
+    (zero for a fixed reference) then its intrinsics."""
+    P = 6 + N_INTRINSIC
+    source = np.concatenate([np.arange(6 * len(free)), 6 * len(free) + np.arange(N_INTRINSIC * K)])
+    target = np.concatenate([
+        (P * free[:, None] + np.arange(6)).ravel(),
+        (P * np.arange(K)[:, None] + 6 + np.arange(N_INTRINSIC)).ravel(),
+    ])  # fmt: skip
+    out = np.zeros((P * K, P * K))
+    out[np.ix_(target, target)] = cov_fixed[np.ix_(source, source)]
+    return out

@@ -70,7 +70,9 @@ class Intrinsics:
         self, R: FloatArray, T: FloatArray, covariance: FloatArray | None = None
     ) -> TransmitterArray:
         """These transmitters placed at (R, T) (K, 3, 3), (K, 3), as the service would use
-        them; ``covariance`` (6K x 6K) their extrinsics' joint one, in this order."""
+        them; ``covariance`` (6K x 6K) their extrinsics' joint one, in this order, or (10K x
+        10K) with their intrinsics' (`BundleResult.calibration_covariance`)."""
+        parameters = 6 if covariance is None else len(covariance) // len(self)
         return TransmitterArray(
             [
                 Transmitter(int(self.ids[k]), self.normals[k, 0], self.normals[k, 1],
@@ -78,6 +80,7 @@ class Intrinsics:
                 for k in range(len(self))
             ],
             None if covariance is None else (self.ids.tolist(), covariance),
+            parameters,
         )  # fmt: skip
 
     def index_of(self, transmitter_id: int) -> int:

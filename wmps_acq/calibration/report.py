@@ -184,8 +184,12 @@ def build_report(problem: CalibrationProblem, result: BundleResult) -> Calibrati
 
 def volume_uncertainty(problem: CalibrationProblem, result: BundleResult) -> VolumeUncertainty:
     """`VolumeUncertainty` of every point of ``problem`` (its crossings used) that its
-    planes locate, with the adjusted transmitters and their joint covariance."""
-    array = result.intrinsics.with_extrinsics(result.R, result.T, result.extrinsic_covariance)
+    planes locate, with the adjusted transmitters and their joint covariance (their
+    intrinsics' too, where refined)."""
+    joint = result.calibration_covariance
+    array = result.intrinsics.with_extrinsics(
+        result.R, result.T, result.extrinsic_covariance if joint is None else joint
+    )
     c = problem.crossings
     normals, offsets, tangents, pivots = array.planes(c.transmitter, c.plane, c.theta)
     order = np.argsort(c.point, kind="stable")

@@ -362,13 +362,16 @@ def _write(
     )
     transmitters = []
     for k, stats in enumerate(cal.report.transmitters):
-        intrinsics = {}
+        intrinsics: dict[str, object] = {}
         if stats.id in with_intrinsics:
             intrinsics = {
                 "n1": res.intrinsics.normals[k, 0].tolist(),
                 "n2": res.intrinsics.normals[k, 1].tolist(),
                 "delta_d_mm": float(res.intrinsics.delta_d_mm[k]),
             }
+        if res.intrinsic_std is not None:  # refined now: their 1-sigma beside them
+            intrinsics["normal_std_deg"] = np.degrees(res.intrinsic_std[k, :3]).tolist()
+            intrinsics["delta_d_std_mm"] = float(res.intrinsic_std[k, 3])
         transmitters.append(CalibratedTransmitter(
             id=stats.id,
             rotation=res.R[k].tolist(),
@@ -378,7 +381,10 @@ def _write(
             rms_residual_mm=stats.rms_mm,
             **intrinsics,
         ))
-    joint = JointCovariance(
-        transmitters=tuple(t.id for t in transmitters), matrix=res.extrinsic_covariance.tolist()
-    )
+    ids = tuple(t.id for t in transmitters)
+    if res.calibration_covariance is None:
+        joint = JointCovariance(transmitters=ids, matrix=res.extrinsic_covariance.tolist())
+    else:  # with the refined intrinsics, correlated with the extrinsics
+        joint = JointCovariance(transmitters=ids, parameters="extrinsics+intrinsics",
+                                matrix=res.calibration_covariance.tolist())  # fmt: skip
     write_calibration(args.output, header, transmitters, joint)

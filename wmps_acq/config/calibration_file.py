@@ -19,10 +19,13 @@ Format ``wmps-calibration/1`` (documented in docs/configuration.md)::
     translation_std_mm = [0.0, 0.0, 0.0]      # optional
     extrinsic_covariance = [[...], ...]       # optional, 6x6: rotation (rad), T (mm)
     n1 = [...]; n2 = [...]; delta_d_mm = ...  # optional refined intrinsics
+    normal_std_deg = [...]; delta_d_std_mm = ...  # optional, their 1-sigma
 
     [extrinsic_covariance]                    # optional: all transmitters' joint one
     transmitters = [1, 2]
+    parameters = "extrinsics"                 # or "extrinsics+intrinsics" (refined)
     matrix = [[...], ...]                     # 12 x 12, six per transmitter as above
+                                              # (20 x 20: then the four intrinsics each)
 
 Frames as everywhere: ``x_glob = R x_tx + T``. A configuration names the file
 with ``calibration = "PATH"``; `wmps_acq.config.loading` merges it.
@@ -95,6 +98,8 @@ class CalibratedTransmitter(_Strict):
     rotation_std_deg: Std3 | None = None
     translation_std_mm: Std3 | None = None
     extrinsic_covariance: Covariance6 | None = None
+    normal_std_deg: Std3 | None = None  # the refined intrinsics' (with n1, n2, delta_d_mm)
+    delta_d_std_mm: Real | None = Field(None, ge=0)
     rms_residual_mm: Real | None = Field(None, ge=0)
     n1: Normal | None = None
     n2: Normal | None = None

@@ -15,7 +15,7 @@ the 1-sigmas would overstate what the calibration does to a pose several-fold.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
@@ -42,6 +42,10 @@ class StatedUncertainty(Protocol):
     def translation_std_mm(self) -> Sequence[float] | None: ...
     @property
     def extrinsic_covariance(self) -> Sequence[Sequence[float]] | None: ...
+    @property
+    def normal_std_deg(self) -> Sequence[float] | None: ...
+    @property
+    def delta_d_std_mm(self) -> float | None: ...
 
 
 def stated_covariance(
@@ -61,47 +65,69 @@ def stated_covariance(
     return out
 
 
+#: The 1-sigma keys of a transmitter's extrinsics and of its intrinsics: each key, the
+#: parameters of its covariance it states, and whether they are angles (the key in
+#: degrees, the covariance in rad).
+EXTRINSIC_SIGMAS = (
+    ("rotation_std_deg", slice(0, 3), True), ("translation_std_mm", slice(3, 6), False)
+)
+INTRINSIC_SIGMAS = (
+    ("normal_std_deg", slice(0, 3), True), ("delta_d_std_mm", slice(3, 4), False)
+)
+
+
 def disagreements(
-    rotation_std_deg: Sequence[float] | None,
-    translation_std_mm: Sequence[float] | None,
-    covariance: Sequence[Sequence[float]] | None,
+    transmitter: StatedUncertainty,
+    covariance: Sequence[Sequence[float]] | FloatArray | None,
     covariance_name: str = "extrinsic_covariance",
+    sigmas: tuple[tuple[str, slice, bool], ...] = EXTRINSIC_SIGMAS,
 ) -> list[tuple[str, str]]:
-    """(key, problem) for each stated 1-sigma that is not its covariance's (named in the
-    problem as ``covariance_name``)."""
+    """(key, problem) for each 1-sigma of ``sigmas`` the transmitter states that is not
+    its covariance's (named in the problem as ``covariance_name``)."""
     if covariance is None:
         return []
     roots = np.sqrt(np.diag(np.array(covariance, dtype=np.float64)))
-    implied = {
-        "rotation_std_deg": np.degrees(roots[:3]),
-        "translation_std_mm": roots[3:],
-    }
     problems = []
-    for key, stated in (
-        ("rotation_std_deg", rotation_std_deg), ("translation_std_mm", translation_std_mm)
-    ):
+    for key, part, angle in sigmas:
+        stated = getattr(transmitter, key)
         if stated is None:
             continue
-        expected = implied[key]
-        if not np.allclose(stated, expected, rtol=AGREEMENT, atol=0.0):
+        expected = np.degrees(roots[part]) if angle else roots[part]
+        values = np.atleast_1d(np.asarray(stated, dtype=np.float64))
+        if not np.allclose(values, expected, rtol=AGREEMENT, atol=0.0):
             problems.append((
                 key,
-                f"{list(stated)} are not the roots of {covariance_name}'s diagonal "
+                f"{values.tolist()} are not the roots of {covariance_name}'s diagonal "
                 f"({expected.tolist()})",
             ))  # fmt: skip
     return problems
+
+
+#: ``parameters`` of a joint covariance, and how many each transmitter has: its
+#: extrinsics, or its extrinsics then its intrinsics (`geometry.INTRINSIC_NAMES`; a
+#: calibration that refined them).
+PARAMETERS = {"extrinsics": 6, "extrinsics+intrinsics": 10}
 
 
 class JointCovariance(BaseModel):
     """``[extrinsic_covariance]``: the joint covariance of several transmitters' extrinsics,
     with the correlations between them that a calibration of them all gives (`wmps-acq
     calibrate` writes it): ``matrix`` is 6n x 6n, six rows and columns per transmitter in
-    the order of ``transmitters`` (their ids), each six as `extrinsic_covariance`'s."""
+    the order of ``transmitters`` (their ids), each six as `extrinsic_covariance`'s. With
+    ``parameters = "extrinsics+intrinsics"`` (a calibration that refined the intrinsics)
+    it is 10n x 10n: per transmitter the six, then its intrinsics (n1 tilt, n2 tilt, n2
+    azimuth in rad, delta_d in mm)."""
 
     model_config = ConfigDict(extra="forbid", frozen=True)
 
     transmitters: tuple[Id8, ...] = Field(min_length=1)
+    parameters: Literal["extrinsics", "extrinsics+intrinsics"] = "extrinsics"
     matrix: tuple[tuple[Real, ...], ...]
+
+    @property
+    def per_transmitter(self) -> int:
+        """Parameters of each transmitter in ``matrix``: 6 or 10."""
+        return PARAMETERS[self.parameters]
 
     @field_validator("transmitters")
     @classmethod
@@ -112,15 +138,16 @@ class JointCovariance(BaseModel):
     @model_validator(mode="after")
     def _a_covariance(self) -> JointCovariance:
         try:
-            covariance_matrix(self.matrix, 6 * len(self.transmitters))
+            covariance_matrix(self.matrix, self.per_transmitter * len(self.transmitters))
         except (GeometryError, ValueError) as exc:
             raise_at(type(self).__name__, [("matrix", str(exc))])
         return self
 
     def block(self, transmitter_id: int) -> FloatArray:
-        """One transmitter's own 6x6."""
-        k = 6 * self.transmitters.index(transmitter_id)
-        out: FloatArray = np.array(self.matrix)[k : k + 6, k : k + 6]
+        """One transmitter's own block: 6x6, or 10x10 with its intrinsics."""
+        P = self.per_transmitter
+        k = P * self.transmitters.index(transmitter_id)
+        out: FloatArray = np.array(self.matrix)[k : k + P, k : k + P]
         return out
 
 
@@ -150,23 +177,18 @@ def joint_problems(
                 ("transmitters", k, "extrinsic_covariance"),
                 f"given here and in {table} (which holds this transmitter's)",
             ))  # fmt: skip
-        block = joint.block(tid).tolist()
+        block = joint.block(tid)
         name = f"this transmitter's block of {table}"
-        for key, message in disagreements(t.rotation_std_deg, t.translation_std_mm, block, name):
-            problems.append((("transmitters", k, key), message))
+        stated = disagreements(t, block[:6, :6], name)
+        if joint.per_transmitter > 6:
+            stated += disagreements(t, block[6:, 6:], name, INTRINSIC_SIGMAS)
+        problems += [(("transmitters", k, key), message) for key, message in stated]
     return problems
 
 
 def check_stated(title: str, transmitter: StatedUncertainty) -> None:
     """Raise (at the keys) where a transmitter's 1-sigmas are not its covariance's."""
-    raise_at(
-        title,
-        disagreements(
-            transmitter.rotation_std_deg,
-            transmitter.translation_std_mm,
-            transmitter.extrinsic_covariance,
-        ),
-    )
+    raise_at(title, disagreements(transmitter, transmitter.extrinsic_covariance))
 
 
 def check_joint(

@@ -263,8 +263,12 @@ def _from_calibration(path: object) -> str:
     return f"from the calibration file {path}"
 
 
-#: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
-_UNCERTAINTY_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
+#: The calibration's uncertainty of a transmitter's extrinsics (and refined intrinsics),
+#: taken with them.
+_UNCERTAINTY_KEYS = (
+    "rotation_std_deg", "translation_std_mm", "extrinsic_covariance",
+    "normal_std_deg", "delta_d_std_mm",
+)  # fmt: skip
 
 
 def _apply_calibration(

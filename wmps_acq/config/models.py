@@ -383,12 +383,14 @@ class SetupConfig(_Section):
         return [t.to_geometry() for t in self.transmitters]
 
     def transmitter_array(self) -> TransmitterArray:
-        """The transmitters stacked, with their extrinsics' joint covariance where
-        ``[extrinsic_covariance]`` states one (the others' own beside it)."""
+        """The transmitters stacked, with their extrinsics' (and intrinsics') joint
+        covariance where ``[extrinsic_covariance]`` states one (the others' own beside
+        it)."""
         joint = self.extrinsic_covariance
         return TransmitterArray(
             self.transmitter_models(),
             None if joint is None else (joint.transmitters, joint.matrix),
+            6 if joint is None else joint.per_transmitter,
         )
 
 
