@@ -21,6 +21,7 @@ from wmps_acq.geometry import FloatArray, PlaneSet, TransmitterArray
 from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers import PointSolution, PoseSolution, locate_point, solve_pose
 from wmps_acq.solvers.calibration_error import (
+    _derivatives,
     point_calibration_covariance,
     pose_calibration_covariance,
 )
@@ -207,6 +208,46 @@ def test_a_paper_methods_row_sensitivity_is_its_response_to_a_rows_offset(
         # within 1e-5 of each component's largest response (measured: 4e-7 to 1.1e-6)
         off = np.abs(response - H[:, column]) / largest
         assert off.max() < 1e-5, (row, off)
+
+
+def test_a_rows_derivatives_are_its_residuals_response_to_each_parameter() -> None:
+    """Against the planes built again with one calibration parameter of one transmitter
+    moved by a small step (its extrinsics as the covariance's ``R <- exp([w]x) R``,
+    ``T <- T + dT``; an intrinsic angle turning its initial normal along its direction,
+    delta_d added), each row's residual at its receiver's true point."""
+    array = stated(SETUP.array, COVARIANCES["independent"], None, INTRINSIC_COVARIANCE)
+    visibility = PATTERNS["all_by_both"]
+    planes = planes_through(array, visibility)
+    q = POINTS[planes.receiver]
+    k, derivatives = _derivatives(planes, q, array)
+    assert derivatives.shape == (len(planes), 10)
+    theta = exact_angles(SETUP.array, POINTS, visibility)
+    tx_rows = np.array([array.index_of(tx) for _, tx, _ in visibility])
+    fans = np.array([p - 1 for _, _, p in visibility])
+    steps = np.array([1e-7] * 3 + [1e-4] * 3 + [1e-7] * 3 + [1e-4])
+    for moved in range(2):
+        for parameter, step in enumerate(steps):
+            t = array.transmitters[moved]
+            R, T, n1, n2, delta_d = t.R_tx2glob, t.T_tx2glob_mm, t.n1, t.n2, t.delta_d_mm
+            if parameter < 3:
+                R = Rotation.from_rotvec(step * np.eye(3)[parameter]).as_matrix() @ R
+            elif parameter < 6:
+                T = T + step * np.eye(3)[parameter - 3]
+            elif parameter < 9:
+                b = array.intrinsic_directions_tx[moved, parameter - 6]
+                n1, n2 = (n1 + step * b, n2) if parameter == 6 else (n1, n2 + step * b)
+            else:
+                delta_d = delta_d + step
+            others = list(array.transmitters)
+            others[moved] = dataclasses.replace(
+                t, R_tx2glob=R, T_tx2glob_mm=T, n1=n1, n2=n2, delta_d_mm=delta_d
+            )
+            normals, offsets, _, _ = TransmitterArray(others).planes(tx_rows, fans, theta)
+            response = (np.einsum("ij,ij->i", normals, q) + offsets
+                        - (np.einsum("ij,ij->i", planes.normals, q) + planes.offsets)) / step
+            expected = np.where(k == moved, derivatives[:, parameter], 0.0)
+            scale = float(np.abs(derivatives[:, parameter]).max())
+            np.testing.assert_allclose(response, expected, rtol=0.0, atol=1e-5 * scale)
 
 
 def test_a_pose_from_one_transmitters_rows_moves_with_that_transmitter() -> None:
