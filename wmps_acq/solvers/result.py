@@ -35,8 +35,8 @@ class Insufficient:
 class PointSolution:
     """One receiver located from its planes (the wMPS location principle), global mm.
 
-    ``plane_rows`` index the input PlaneSet (the rows used; `locate.angle_sensitivity`
-    gives the point's response to their scan angles).
+    ``plane_rows`` index the input PlaneSet (the rows used; `locate.offset_sensitivity`
+    gives the point's response to their offsets).
     """
 
     position_mm: FloatArray  # (3,)
