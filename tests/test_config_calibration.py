@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import datetime as dt
+import json
 import tomllib
 from pathlib import Path
 
@@ -300,6 +301,57 @@ def test_a_problem_of_a_value_from_the_calibration_file_says_so(
     assert key == "transmitters[1].extrinsic_covariance"  # the configuration's own
     table = f"[extrinsic_covariance] of the calibration file {tmp_path / 'cal' / 'cal.toml'}"
     assert message == f"given here and in {table} (which holds this transmitter's)"
+
+
+def test_a_calibration_files_key_inside_an_environment_list_names_the_file(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """``WMPS_TRANSMITTERS`` sets the list whole, the calibration file fills each entry's
+    extrinsics and 1-sigmas in: a problem of the file's value names the file, the most
+    specific source, not the variable."""
+    cal = [calibrated(1, seed=1),
+           calibrated(2, seed=2, rotation_std_deg=[0.001] * 3, translation_std_mm=[0.01] * 3)]
+    path = calibrated_config(tmp_path, cal)
+    own = _correlated(np.array([*np.radians([0.002] * 3), 0.02, 0.02, 0.02]))
+    table = tomllib.loads(path.read_text(encoding="utf-8"))["transmitters"]
+    table[1]["extrinsic_covariance"] = own
+    monkeypatch.setenv("WMPS_TRANSMITTERS", json.dumps(table))
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    keys = [key for key, _ in caught.value.problems]
+    origin = f"(from the calibration file {tmp_path / 'cal' / 'cal.toml'})"
+    assert f"transmitters[1].rotation_std_deg {origin}" in keys
+
+
+def test_a_value_in_both_places_keeps_the_configurations_and_refined_ones_replace_it(
+    tmp_path: Path,
+) -> None:
+    """The configuration's value of a key the file states too stays (the conflict is
+    reported where it was given, so a later problem quotes the value that is there);
+    refined intrinsics and their 1-sigmas replace the configured (a maker's) ones."""
+    cal = [calibrated(1, seed=1),
+           calibrated(2, seed=2, n1=[0.0, 0.7423, 0.6701], n2=[-0.7068, 0.0003, -0.7074],
+                      delta_d_mm=1.19, normal_std_deg=[0.001] * 3, delta_d_std_mm=0.01)]
+    path = calibrated_config(tmp_path, cal)
+    text = path.read_text(encoding="utf-8")
+    maker = "delta_d_mm = 1.1920\nnormal_std_deg = [0.002, 0.002, 0.002]\ndelta_d_std_mm = 0.1"
+    path.write_text(text.replace("delta_d_mm = 1.1920", maker), encoding="utf-8")
+    second = load_config(path).transmitters[1]
+    assert (second.delta_d_mm, second.normal_std_deg, second.delta_d_std_mm) == (
+        1.19, (0.001, 0.001, 0.001), 0.01
+    )
+    # the configuration's own 1-sigmas and the covariance they are the roots of: only the
+    # two conflicts, no disagreement of the file's 1-sigmas with that covariance
+    own = np.diag([*np.radians([0.5] * 3) ** 2, 0.01, 0.01, 0.01]).tolist()
+    stated = (f"delta_d_mm = 1.1920\nrotation_std_deg = [0.5, 0.5, 0.5]\n"
+              f"translation_std_mm = [0.1, 0.1, 0.1]\nextrinsic_covariance = {own}")  # fmt: skip
+    path.write_text(text.replace("delta_d_mm = 1.1920", stated), encoding="utf-8")
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    assert [key for key, _ in caught.value.problems] == [
+        "transmitters[1].rotation_std_deg", "transmitters[1].translation_std_mm"
+    ]
+    assert all("given here and in the calibration file" in m for _, m in caught.value.problems)
 
 
 def test_calibration_ids_must_match(tmp_path: Path) -> None:

@@ -221,9 +221,9 @@ def _key(loc: Loc, sources: Sequence[tuple[Loc, str]]) -> str:
     """The printed key path, saying where its value came from where that is not the
     file (``sources``: key paths and where their values came from)."""
     text = format_loc(loc)
-    for prefix, origin in sources:
-        if loc[: len(prefix)] == prefix:
-            return f"{text} ({origin})"
+    matching = [(len(prefix), origin) for prefix, origin in sources if loc[: len(prefix)] == prefix]
+    if matching:  # the most specific: a calibration file's key inside an environment's list
+        return f"{text} ({max(matching)[1]})"
     return text
 
 
@@ -263,12 +263,11 @@ def _from_calibration(path: object) -> str:
     return f"from the calibration file {path}"
 
 
-#: The calibration's uncertainty of a transmitter's extrinsics (and refined intrinsics),
-#: taken with them.
-_UNCERTAINTY_KEYS = (
-    "rotation_std_deg", "translation_std_mm", "extrinsic_covariance",
-    "normal_std_deg", "delta_d_std_mm",
-)  # fmt: skip
+#: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
+_UNCERTAINTY_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
+#: Intrinsics a calibration refined, and their uncertainty: they replace the configured
+#: ones (a maker's values and certificate), which were what the refinement started from.
+_REFINED_KEYS = ("n1", "n2", "delta_d_mm", "normal_std_deg", "delta_d_std_mm")
 
 
 def _apply_calibration(
@@ -316,20 +315,21 @@ def _apply_calibration(
             (("transmitters", i, key), f"given here and in the calibration file {path}")
             for key in given
         ]
-        refined = [key for key in ("n1", "n2", "delta_d_mm") if getattr(cal, key) is not None]
+        refined = [key for key in _REFINED_KEYS if getattr(cal, key) is not None]
         for key in ("rotation", "translation_mm", *stated, *refined):
+            if key in given:  # reported; the configuration's value stays, where it was given
+                continue
             value = getattr(cal, key)
             t[key] = [list(row) for row in value] if key == "rotation" else value
-            if key not in given:  # a value given twice is reported where it was given
-                sources.append((("transmitters", i, key), origin))
+            sources.append((("transmitters", i, key), origin))
     joint = calibration.extrinsic_covariance
     # with ids that differ (reported above, or of no concern to calibrate) it is not taken
     if joint is not None and set(joint.transmitters) <= config_ids:
-        if "extrinsic_covariance" in data:
+        if "extrinsic_covariance" in data:  # reported; the configuration's stays
             problems.append(
                 (("extrinsic_covariance",), f"given here and in the calibration file {path}")
             )
         else:
             sources.append((("extrinsic_covariance",), origin))
-        data["extrinsic_covariance"] = joint.model_dump()
+            data["extrinsic_covariance"] = joint.model_dump()
     return problems
