@@ -367,6 +367,38 @@ def test_refined_intrinsics_are_written_and_read_back(
                                rtol=1e-9, atol=1e-20)  # fmt: skip
 
 
+def test_a_makers_intrinsics_uncertainty_is_held_and_considered(
+    sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
+) -> None:
+    """The configuration states transmitters' intrinsic 1-sigmas (a maker's certificate):
+    calibrate holds the intrinsics and writes the joint covariance of both, the
+    extrinsics' absorption of an intrinsic error in it (docs/calibration.md), whose
+    intrinsic blocks are the stated ones; the configuration naming the file loads it
+    (the 1-sigmas stay the configuration's), ten parameters per transmitter."""
+    recording, _, _ = sessions["3tx"]
+    stated = "normal_std_deg = [0.001, 0.001, 0.002]\ndelta_d_std_mm = 0.01\n"
+    text = write_config(tmp_path / "wmps.toml", 3, 'calibration = "calibration.toml"')
+    lines = text.read_text(encoding="utf-8").replace(
+        f"delta_d_mm = {DELTA_D[1]}\n", f"delta_d_mm = {DELTA_D[1]}\n{stated}"
+    )
+    text.write_text(lines, encoding="utf-8")
+    out = tmp_path / "calibration.toml"
+    assert calibrate_cli(recording, text, out) == 0
+    calibration = read_calibration(out)
+    assert all(t.normal_std_deg is None for t in calibration.transmitters)  # configured
+    joint = calibration.extrinsic_covariance
+    assert joint is not None
+    assert joint.parameters == "extrinsics+intrinsics"
+    second = joint.block(2)
+    np.testing.assert_allclose(np.sqrt(np.diag(second)[6:]),
+                               [*np.radians([0.001, 0.001, 0.002]), 0.01], rtol=1e-12)
+    assert not joint.block(1)[6:, 6:].any()  # transmitter 1 states none: exact
+    assert np.abs(second[:6, 6:]).max() > 0.0  # the extrinsics absorbed some of it
+    array = load_config(text).transmitter_array()
+    assert array.calibration_parameters == 10
+    assert array.calibration_stated.all()
+
+
 @pytest.mark.slow
 def test_shipped_scale_bar_scenario_calibrates_the_seed_paper_transmitters(
     tmp_path: Path, capsys: pytest.CaptureFixture[str],

@@ -22,11 +22,18 @@ from tests.exact_crossings import exact_angles, full_visibility
 from tests.seed_setup import load_seed_setup
 from tests.test_calibration_generator import Scene, make_scene, volume_rms_mm
 from wmps_acq.calibration import calibrate
-from wmps_acq.calibration.bundle import BundleResult
+from wmps_acq.calibration.bundle import BundleResult, _Adjustment
+from wmps_acq.calibration.model import Intrinsics
 from wmps_acq.calibration.report import format_report
-from wmps_acq.geometry import FloatArray, PlaneSet, Transmitter, TransmitterArray
+from wmps_acq.geometry import (
+    FloatArray,
+    PlaneSet,
+    Transmitter,
+    TransmitterArray,
+    intrinsic_directions,
+)
 from wmps_acq.solvers import PoseSolution, solve_pose
-from wmps_acq.solvers.calibration_error import pose_calibration_covariance
+from wmps_acq.solvers.calibration_error import _derivatives, pose_calibration_covariance
 
 SESSIONS = 30
 RECEIVERS = load_seed_setup().receivers_obj_mm
@@ -199,3 +206,85 @@ def test_refined_intrinsics_count_with_their_correlation() -> None:
     errors_array = np.array(errors)
     assert NEES_BOUNDS[0] < _mean_nees(errors_array, both) < NEES_BOUNDS[1]
     assert _mean_nees(errors_array, extrinsics) > 2 * NEES_BOUNDS[1]
+
+
+def test_intrinsics_held_uncertain_are_considered() -> None:
+    """Sessions whose configured intrinsics are off by a draw from their stated 1-sigma
+    (3 arcsec, 0.01 mm: a maker's certificate), calibrated with them held: the
+    extrinsics absorb part of each error, and the joint covariance with that absorption
+    (`bundle._considered`) predicts the plate's errors; the stated intrinsics taken as
+    independent of the extrinsics do not. Measured over 80 sessions: NEES 5.89 against
+    37.0 (4 transmitters 5.58 and 36.4, 2 transmitters 5.45 and 20.2)."""
+    std = np.array([*np.radians([3.0 / 3600] * 3), 0.01])
+    rng = np.random.default_rng(0)
+    errors, considered, independent = [], [], []
+    for seed in range(SESSIONS):
+        scene = make_scene(n_tx=3, n_positions=100, seed=300 + seed)
+        true = scene.problem.intrinsics
+        b = intrinsic_directions(true.normals)
+        a = rng.normal(size=(3, 4)) * std
+        normals = true.normals.copy()  # turned along n1 tilt, n2 tilt, n2 azimuth
+        normals[:, 0] = true.normals[:, 0] + a[:, 0:1] * b[:, 0]
+        normals[:, 1] = true.normals[:, 1] + a[:, 1:2] * b[:, 1] + a[:, 2:3] * b[:, 2]
+        normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
+        configured = Intrinsics(true.ids, normals, true.delta_d_mm + a[:, 3])
+        held = np.kron(np.eye(3), np.diag(std**2))
+        problem = replace(scene.problem, intrinsics=configured)
+        result = calibrate(problem, held_intrinsics=held).result
+        assert result.calibration_covariance is not None
+        theta, visibility, T_plate = _plate_angles(scene, result)
+        pose, C = _measured(
+            configured.with_extrinsics(result.R, result.T, result.calibration_covariance),
+            theta, visibility,
+        )  # fmt: skip
+        plain = calibrate(problem).result  # the same estimate, its noise covariance only
+        apart = TransmitterArray(
+            [replace(t, intrinsic_covariance=np.diag(std**2))
+             for t in configured.with_extrinsics(result.R, result.T).transmitters],
+            (true.ids.tolist(), plain.extrinsic_covariance),
+        )  # fmt: skip
+        _, C_apart = _measured(apart, theta, visibility)
+        errors.append(_error(pose, T_plate))
+        considered.append(C)
+        independent.append(C_apart)
+    errors_array = np.array(errors)
+    assert NEES_BOUNDS[0] < _mean_nees(errors_array, considered) < NEES_BOUNDS[1]
+    assert _mean_nees(errors_array, independent) > 2 * NEES_BOUNDS[1]
+
+
+def test_the_services_derivatives_are_the_adjustments() -> None:
+    """The service's derivatives of a row by its transmitter's ten parameters
+    (`calibration_error`) are the bundle adjustment's own Jacobian (divided by its row
+    scale), at a refined session's solution: the two parametrisations are one."""
+    scene = make_scene(n_tx=3, n_positions=60, seed=101)
+    result = calibrate(scene.problem, refine_intrinsics=True).result
+    problem = replace(scene.problem, intrinsics=result.intrinsics)  # refined: a = 0 there
+    adjustment = _Adjustment(problem, result.R, True, result.points)
+    x = adjustment.pack(result.T, result.points, np.zeros((3, 4)))
+    J = adjustment.jacobian(x).toarray()
+    e = adjustment.evaluate(x)
+    c, rows = problem.crossings, adjustment.rows
+    k = c.transmitter[rows]
+    bundle = np.zeros((len(rows), 10))
+    free = adjustment.tx_col[k] >= 0
+    bundle[free, :6] = np.take_along_axis(
+        J[: len(rows)][free], adjustment.tx_col[k][free][:, None] + np.arange(6), 1
+    )
+    bundle[:, 6:] = np.take_along_axis(
+        J[: len(rows)], adjustment.intr_col[k][:, None] + np.arange(4), 1
+    )
+    bundle *= (e["g"] * c.sigma_theta[rows])[:, None]  # the row scale out
+    array = result.intrinsics.with_extrinsics(result.R, result.T, result.calibration_covariance)
+    normals, offsets, tangents, pivots = array.planes(c.transmitter[rows], c.plane[rows],
+                                                      c.theta[rows])  # fmt: skip
+    n = len(rows)
+    planes = PlaneSet(
+        normals, offsets, tangents, pivots, receiver=c.point[rows],
+        transmitter=array.ids[c.transmitter[rows]], plane=c.plane[rows] + 1,
+        time_s=np.zeros(n), sigma_theta_rad=np.full(n, 1e-5),
+    )  # fmt: skip
+    _, service = _derivatives(planes, result.points[c.point[rows]], array)
+    scale = np.abs(bundle).max(axis=0)
+    scale[:6] = np.where(scale[:6] > 0, scale[:6], 1.0)
+    assert float((np.abs(service - bundle)[free] / scale).max()) < 1e-9
+    assert float((np.abs(service[:, 6:] - bundle[:, 6:]) / scale[6:]).max()) < 1e-9

@@ -207,7 +207,8 @@ class Transmitter:
     calibration states it: rotation about the global x, y, z axes (rad,
     ``R <- exp([w]x) R``), then T (mm). ``intrinsic_covariance`` is the 4x4 one of
     the intrinsics (`INTRINSIC_NAMES`) when their calibration (the maker's
-    certificate) states it, independent of the extrinsics'.
+    certificate) states it (its correlation with the extrinsics, where a calibration
+    made them correlated, is in `TransmitterArray`'s joint covariance).
     """
 
     id: int

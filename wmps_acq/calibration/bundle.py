@@ -37,7 +37,7 @@ from scipy.spatial.transform import Rotation
 from wmps_acq.calibration.bearings import rotated
 from wmps_acq.calibration.chain import plane_normal_sums, planes_fix
 from wmps_acq.calibration.model import CalibrationProblem, Intrinsics
-from wmps_acq.calibration.sparse import assemble_blocks, leading_covariance
+from wmps_acq.calibration.sparse import assemble_blocks, held_response, leading_covariance
 from wmps_acq.errors import CalibrationError
 from wmps_acq.geometry import INTRINSIC_NAMES, FloatArray, IntArray, intrinsic_directions
 from wmps_acq.so3 import left_jacobian, skew
@@ -74,11 +74,11 @@ class BundleResult:
     transmitter in their order (zero for a fixed reference), and ``covariance[k]``
     transmitter k's own 6x6 of it; ``intrinsic_std[k]`` the 1-sigma of
     `INTRINSIC_NAMES` (None when not refined), and ``calibration_covariance`` (10K x
-    10K, None when not refined) the joint one of both, per transmitter its six
-    extrinsics then its four intrinsics. ``angle_residuals`` are the crossings'
-    scan-angle residuals (rad) and ``distance_residuals`` the point-to-plane distances
-    (mm), NaN for crossings not adjusted; ``used`` marks the crossings kept (the rest
-    were outliers).
+    10K; None when the intrinsics were neither refined nor held uncertain) the joint
+    one of both, per transmitter its six extrinsics then its four intrinsics.
+    ``angle_residuals`` are the crossings' scan-angle residuals (rad) and
+    ``distance_residuals`` the point-to-plane distances (mm), NaN for crossings not
+    adjusted; ``used`` marks the crossings kept (the rest were outliers).
     ``sigma0`` is the a-posteriori standard deviation of unit weight.
     """
 
@@ -297,8 +297,15 @@ def adjust(
     points_init: FloatArray,
     *,
     refine_intrinsics: bool = False,
+    held_intrinsics: FloatArray | None = None,
 ) -> BundleResult:
     """Bundle-adjust a session from an initial solution in the gauge frame.
+
+    ``held_intrinsics`` (4K x 4K, `INTRINSIC_NAMES` per transmitter in order), where the
+    intrinsics are held (not refined) but uncertain (a maker's certificate, an earlier
+    refinement): the adjustment's extrinsics absorb part of an intrinsic error, so
+    `BundleResult.calibration_covariance` is then the joint covariance of both, that
+    absorption included (`_considered`), and the extrinsics' covariance includes it.
 
     Plain least squares from the initial solution, then a robust (soft L1)
     solve; then crossings beyond `OUTLIER_SIGMA` are set aside and the plain
@@ -330,6 +337,8 @@ def adjust(
     sigma0 = float(np.sqrt(residuals @ residuals / dof))
     J = adj.jacobian(x)
     cov_fixed = leading_covariance(J, adj.n_fixed) * max(1.0, sigma0**2)
+    if held_intrinsics is not None and not refine_intrinsics:
+        cov_fixed = _considered(adj, x, cov_fixed, held_intrinsics)
     K = len(problem.intrinsics)
     # the free transmitters' columns are the leading ones, six each in their order
     rows = (6 * adj.free[:, None] + np.arange(6)).ravel()
@@ -340,6 +349,7 @@ def adjust(
     if refine_intrinsics:
         diag = np.sqrt(np.diag(cov_fixed)[6 * len(adj.free) :])
         intrinsic_std = diag.reshape(K, N_INTRINSIC)
+    if refine_intrinsics or held_intrinsics is not None:
         joint = _joint_covariance(cov_fixed, adj.free, K)
     e = adj.evaluate(x)
     angle = np.full(len(problem.crossings), np.nan)
@@ -408,6 +418,32 @@ def _without_undetermined(adj: _Adjustment, x: FloatArray) -> tuple[_Adjustment,
     reduced = _Adjustment(adj.problem, adj.rotations(w), adj.refine, points)
     reduced.set_crossings(i[~lost[c.point[i]]])
     return reduced, reduced.pack(T, points, a)
+
+
+def _considered(
+    adj: _Adjustment, x: FloatArray, cov_extrinsics: FloatArray, held: FloatArray
+) -> FloatArray:
+    """The covariance of (the free extrinsics, every intrinsic) when the intrinsics were
+    held at values uncertain by ``held`` (a consider covariance): with ``M`` the
+    extrinsics' response to the held intrinsics (the points re-estimated too, from the
+    Jacobian of the same adjustment with the intrinsics free, at the same solution),
+    ``[[C_e + M S M^T, M S], [S M^T, S]]``. Over generated sessions with intrinsics off
+    by a draw from S this gave NEES 6.2-6.5 where S taken as independent of the
+    extrinsics gave 39-120 (docs/calibration.md)."""
+    free = _Adjustment(adj.problem, adj.R0, True, adj.unpack(x)[3])
+    free.set_crossings(adj.rows)
+    _, T, _, points = adj.unpack(x)
+    K = len(adj.problem.intrinsics)
+    J = free.jacobian(free.pack(T, points, np.zeros((K, N_INTRINSIC))))
+    n_extrinsic = 6 * len(adj.free)
+    M = held_response(J, n_extrinsic, free.n_fixed)
+    MS = M @ held
+    out = np.zeros((free.n_fixed, free.n_fixed))
+    out[:n_extrinsic, :n_extrinsic] = cov_extrinsics + MS @ M.T
+    out[:n_extrinsic, n_extrinsic:] = MS
+    out[n_extrinsic:, :n_extrinsic] = MS.T
+    out[n_extrinsic:, n_extrinsic:] = held
+    return out
 
 
 def _joint_covariance(cov_fixed: FloatArray, free: IntArray, K: int) -> FloatArray:

@@ -30,12 +30,47 @@ def assemble_blocks(
 
 def leading_covariance(J: sp.csr_matrix, n_fixed: int) -> FloatArray:
     """Covariance of the first ``n_fixed`` parameters (transmitters, intrinsics) from
-    ``(J^T J)^-1``, the points eliminated by the Schur complement.
+    ``(J^T J)^-1``, the points eliminated by the Schur complement (`_reduced`)."""
+    reduced, col = _reduced(J, n_fixed)
+    try:
+        factor = cho_factor(reduced)
+    except np.linalg.LinAlgError as exc:
+        raise _singular() from exc
+    cov: FloatArray = cho_solve(factor, np.eye(n_fixed)) / np.outer(col[:n_fixed], col[:n_fixed])
+    return cov
+
+
+def held_response(J: sp.csr_matrix, n_estimated: int, n_fixed: int) -> FloatArray:
+    """``d x_e / d x_h`` (n_estimated, n_fixed - n_estimated): how the estimate of the first
+    ``n_estimated`` parameters (and the points) absorbs an error of parameters
+    ``n_estimated..n_fixed`` held at their values, ``J`` the Jacobian of all of them
+    (``-H_ee^-1 H_eh`` of the reduced normal matrix, in the parameters' own units)."""
+    reduced, col = _reduced(J, n_fixed)
+    e = slice(0, n_estimated)
+    h = slice(n_estimated, n_fixed)
+    try:
+        scaled = -cho_solve(cho_factor(reduced[e, e]), reduced[e, h])
+    except np.linalg.LinAlgError as exc:
+        raise _singular() from exc
+    out: FloatArray = scaled * col[h][None, :] / col[e][:, None]
+    return out
+
+
+def _singular() -> CalibrationError:
+    return CalibrationError(
+        "the normal matrix is singular: the session does not determine every parameter "
+        "(too few views of some points, or intrinsics that the data cannot separate)"
+    )
+
+
+def _reduced(J: sp.csr_matrix, n_fixed: int) -> tuple[FloatArray, FloatArray]:
+    """The normal matrix of the first ``n_fixed`` parameters with the points eliminated,
+    and the columns' scales it is in.
 
     With ``N = [[A, B], [B^T, C]]`` (C: the points, block diagonal but for the bar
-    pairs, factorised sparse) the wanted block is ``(A - B C^-1 B^T)^-1``: memory and
-    time grow linearly with the bar positions. Columns are equilibrated first:
-    rotations (per rad) and points (per mm) differ by ~1e5 in scale.
+    pairs, factorised sparse) it is ``A - B C^-1 B^T``: memory and time grow linearly
+    with the bar positions. Columns are equilibrated first: rotations (per rad) and
+    points (per mm) differ by ~1e5 in scale.
     """
     col = np.sqrt(np.asarray(J.multiply(J).sum(axis=0)).ravel())
     if np.any(col == 0.0):
@@ -44,14 +79,9 @@ def leading_covariance(J: sp.csr_matrix, n_fixed: int) -> FloatArray:
     N = sp.csc_matrix(Js.T @ Js)
     A = N[:n_fixed, :n_fixed].toarray()
     B = N[:n_fixed, n_fixed:].toarray()
-    singular = CalibrationError(
-        "the normal matrix is singular: the session does not determine every parameter "
-        "(too few views of some points, or intrinsics that the data cannot separate)"
-    )
     try:
         C_inv_Bt = splu(sp.csc_matrix(N[n_fixed:, n_fixed:])).solve(B.T.copy())
-        factor = cho_factor(A - B @ C_inv_Bt)
-    except (RuntimeError, np.linalg.LinAlgError) as exc:
-        raise singular from exc
-    cov: FloatArray = cho_solve(factor, np.eye(n_fixed)) / np.outer(col[:n_fixed], col[:n_fixed])
-    return cov
+    except RuntimeError as exc:
+        raise _singular() from exc
+    reduced: FloatArray = A - B @ C_inv_Bt
+    return reduced, col

@@ -27,13 +27,16 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
+from scipy.linalg import block_diag
 
 from wmps_acq.errors import ConfigError, WmpsError
 
 if TYPE_CHECKING:
     from wmps_acq.calibration import Calibration, Intrinsics
+    from wmps_acq.calibration.bundle import BundleResult
     from wmps_acq.calibration.session import AngleSamples
     from wmps_acq.config import ServiceConfig
+    from wmps_acq.geometry import FloatArray
 
 #: Control receivers, their global coordinates (mm) and 1-sigma (mm).
 ControlTable = tuple[list[tuple[int, int]], NDArray[np.float64], NDArray[np.float64]]
@@ -313,13 +316,25 @@ def _calibrate(
         intrinsics, bar_avg, (0, 1), args.bar_length_mm, args.bar_sigma_mm,
         intrinsics.index_of(reference), options, control_obs,
     )
-    result = calibrate(problem, refine_intrinsics=args.refine_intrinsics, progress=_progress)
+    result = calibrate(problem, refine_intrinsics=args.refine_intrinsics,
+                       held_intrinsics=_held_intrinsics(config), progress=_progress)
     written = set(intrinsics.ids.tolist()) if args.refine_intrinsics else _refined_before(config)
     _write(args, result, reference if control is None else None, len(windows) - creeping,
            written)
     print(format_report(result.report))
     _progress(f"wrote {args.output}")
     return 0
+
+
+def _held_intrinsics(config: ServiceConfig) -> FloatArray | None:
+    """(4K x 4K): the configured transmitters' intrinsics' covariance (each one's stated
+    1-sigmas: a maker's, or an earlier refinement's from the calibration file), for an
+    adjustment that holds them; None when none states one."""
+    stated = [t.intrinsic_covariance for t in config.transmitters]
+    if all(c is None for c in stated):
+        return None
+    out: FloatArray = block_diag(*(np.zeros((4, 4)) if c is None else c for c in stated))
+    return out
 
 
 def _refined_before(config: ServiceConfig) -> set[int]:
@@ -336,6 +351,16 @@ def _refined_before(config: ServiceConfig) -> set[int]:
         return set()
     return {t.id for t in read_calibration(config.calibration).transmitters
             if (t.n1, t.n2, t.delta_d_mm) != (None, None, None)}
+
+
+def _intrinsic_std(res: BundleResult, k: int) -> FloatArray | None:
+    """Transmitter k's intrinsics' 1-sigmas in the joint covariance (refined or held),
+    None when they are not in it or all zero (not stated)."""
+    if res.calibration_covariance is None:
+        return None
+    rows = 10 * k + 6 + np.arange(4)
+    std = np.sqrt(np.diag(res.calibration_covariance)[rows])
+    return std if std.any() else None
 
 
 def _write(
@@ -369,9 +394,10 @@ def _write(
                 "n2": res.intrinsics.normals[k, 1].tolist(),
                 "delta_d_mm": float(res.intrinsics.delta_d_mm[k]),
             }
-        if res.intrinsic_std is not None:  # refined now: their 1-sigma beside them
-            intrinsics["normal_std_deg"] = np.degrees(res.intrinsic_std[k, :3]).tolist()
-            intrinsics["delta_d_std_mm"] = float(res.intrinsic_std[k, 3])
+        intrinsic_std = _intrinsic_std(res, k)
+        if stats.id in with_intrinsics and intrinsic_std is not None:  # beside them
+            intrinsics["normal_std_deg"] = np.degrees(intrinsic_std[:3]).tolist()
+            intrinsics["delta_d_std_mm"] = float(intrinsic_std[3])
         transmitters.append(CalibratedTransmitter(
             id=stats.id,
             rotation=res.R[k].tolist(),
@@ -384,7 +410,7 @@ def _write(
     ids = tuple(t.id for t in transmitters)
     if res.calibration_covariance is None:
         joint = JointCovariance(transmitters=ids, matrix=res.extrinsic_covariance.tolist())
-    else:  # with the refined intrinsics, correlated with the extrinsics
+    else:  # with the (refined or held) intrinsics, correlated with the extrinsics
         joint = JointCovariance(transmitters=ids, parameters="extrinsics+intrinsics",
                                 matrix=res.calibration_covariance.tolist())  # fmt: skip
     write_calibration(args.output, header, transmitters, joint)
