@@ -183,7 +183,7 @@ def test_refined_intrinsics_count_with_their_correlation() -> None:
     "extrinsics+intrinsics"``); the extrinsics' part alone understates it. Measured over
     80 sessions: NEES 6.06 with both, 35.8 with the extrinsics' alone (4 transmitters
     6.24 and 11.5; 2 transmitters 5.89, and the extrinsics' alone near singular); the
-    refined intrinsics leave 0.10-0.13 mm of position error, where the exact ones
+    refined intrinsics leave 0.10-0.14 mm of position error, where the exact ones
     leave ~0.005 (refine only intrinsics known to be off: docs/calibration.md)."""
     errors, both, extrinsics = [], [], []
     for seed in range(SESSIONS):

@@ -17,8 +17,9 @@ intrinsic's own derivative, `_intrinsic_derivatives`). The
 weighted least-squares estimate x with whitened Jacobian ``Jw`` then moves by
 ``dx = -(Jw^T Jw)^-1 Jw^T Cw dc``, ``Cw`` those derivatives whitened alike (the
 same weighing as the fit's: `revolution_noise`), and its covariance is
-``S Sigma S^T``, Sigma the extrinsics' covariance (`TransmitterArray`: the joint one a
-calibration of all transmitters gives, else each transmitter's own, independent).
+``S Sigma S^T``, Sigma the calibration parameters' covariance (`TransmitterArray`: the
+joint one a calibration of all transmitters gives, else each transmitter's own,
+independent; six extrinsics per transmitter, or ten with its intrinsics).
 The correlations matter: a bundle's rotation and translation errors largely cancel
 in the working volume (its 1-sigmas alone overstate a pose's position error there
 2.7-6.9x), and its transmitters' errors are correlated through the gauge
