@@ -176,6 +176,28 @@ def test_the_reported_volume_uncertainty_is_the_volumes_error() -> None:
     )
 
 
+def _measured_twice(
+    array: TransmitterArray,
+    other: TransmitterArray,
+    theta: FloatArray,
+    visibility: list[tuple[int, int, int]],
+    T_plate: FloatArray,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The plate's pose error with ``array``'s calibration, and its calibration covariance
+    from ``array``'s uncertainty and from ``other``'s (the same extrinsics)."""
+    pose, covariance = _measured(array, theta, visibility)
+    _, other_covariance = _measured(other, theta, visibility)
+    return _error(pose, T_plate), covariance, other_covariance
+
+
+def _assert_predicted_by_the_first(
+    errors: FloatArray, right: list[FloatArray], wrong: list[FloatArray]
+) -> None:
+    """The errors' NEES under ``right`` is a calibration's, under ``wrong`` far above it."""
+    assert NEES_BOUNDS[0] < _mean_nees(errors, right) < NEES_BOUNDS[1]
+    assert _mean_nees(errors, wrong) > 2 * NEES_BOUNDS[1]
+
+
 def test_refined_intrinsics_count_with_their_correlation() -> None:
     """Sessions of three transmitters calibrated with ``--refine-intrinsics``: the plate
     measured with each refined calibration (extrinsics and intrinsics) misses by what
@@ -192,20 +214,15 @@ def test_refined_intrinsics_count_with_their_correlation() -> None:
         assert result.calibration_covariance is not None
         theta, visibility, T_plate = _plate_angles(scene, result)
         refined = result.intrinsics
-        pose, C = _measured(
-            refined.with_extrinsics(result.R, result.T, result.calibration_covariance), theta,
-            visibility,
+        error, C, C_extrinsics = _measured_twice(
+            refined.with_extrinsics(result.R, result.T, result.calibration_covariance),
+            refined.with_extrinsics(result.R, result.T, result.extrinsic_covariance),
+            theta, visibility, T_plate,
         )  # fmt: skip
-        _, C_extrinsics = _measured(
-            refined.with_extrinsics(result.R, result.T, result.extrinsic_covariance), theta,
-            visibility,
-        )  # fmt: skip
-        errors.append(_error(pose, T_plate))
+        errors.append(error)
         both.append(C)
         extrinsics.append(C_extrinsics)
-    errors_array = np.array(errors)
-    assert NEES_BOUNDS[0] < _mean_nees(errors_array, both) < NEES_BOUNDS[1]
-    assert _mean_nees(errors_array, extrinsics) > 2 * NEES_BOUNDS[1]
+    _assert_predicted_by_the_first(np.array(errors), both, extrinsics)
 
 
 def test_intrinsics_held_uncertain_are_considered() -> None:
@@ -233,23 +250,20 @@ def test_intrinsics_held_uncertain_are_considered() -> None:
         result = calibrate(problem, held_intrinsics=held).result
         assert result.calibration_covariance is not None
         theta, visibility, T_plate = _plate_angles(scene, result)
-        pose, C = _measured(
-            configured.with_extrinsics(result.R, result.T, result.calibration_covariance),
-            theta, visibility,
-        )  # fmt: skip
         plain = calibrate(problem).result  # the same estimate, its noise covariance only
         apart = TransmitterArray(
             [replace(t, intrinsic_covariance=np.diag(std**2))
              for t in configured.with_extrinsics(result.R, result.T).transmitters],
             (true.ids.tolist(), plain.extrinsic_covariance),
         )  # fmt: skip
-        _, C_apart = _measured(apart, theta, visibility)
-        errors.append(_error(pose, T_plate))
+        error, C, C_apart = _measured_twice(
+            configured.with_extrinsics(result.R, result.T, result.calibration_covariance),
+            apart, theta, visibility, T_plate,
+        )  # fmt: skip
+        errors.append(error)
         considered.append(C)
         independent.append(C_apart)
-    errors_array = np.array(errors)
-    assert NEES_BOUNDS[0] < _mean_nees(errors_array, considered) < NEES_BOUNDS[1]
-    assert _mean_nees(errors_array, independent) > 2 * NEES_BOUNDS[1]
+    _assert_predicted_by_the_first(np.array(errors), considered, independent)
 
 
 def test_the_services_derivatives_are_the_adjustments() -> None:

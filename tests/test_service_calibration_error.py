@@ -15,6 +15,7 @@ from __future__ import annotations
 import datetime as dt
 import json
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -78,12 +79,14 @@ def _nees(pose: dict[str, Any], R_true: np.ndarray, T_true: np.ndarray) -> tuple
     return float(e @ np.linalg.solve(noise, e)), float(e @ np.linalg.solve(both, e))
 
 
-@pytest.mark.parametrize("method", ["auto", "conventional", "six_point"])
-def test_a_calibration_off_by_its_stated_sigma_is_covered(tmp_path: Path, method: str) -> None:
-    """The default estimator and two of the paper's methods (their poses' calibration
-    covariance is each method's own response)."""
+def _service_nees(
+    configured: Callable[[Path, Scenario], Path], directory: Path, method: str
+) -> tuple[list[float], list[float]]:
+    """The seed run's poses through the service with the configuration ``configured``
+    writes and ``method`` forced: each pose's NEES under its noise covariance alone, and
+    under the noise and calibration covariances together."""
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
-    loaded = load_config(_config_with_calibration(tmp_path, scenario))
+    loaded = load_config(configured(directory, scenario))
     config = loaded.model_copy(
         update={"solver": loaded.solver.model_copy(update={"method": method})}
     )
@@ -95,10 +98,17 @@ def test_a_calibration_off_by_its_stated_sigma_is_covered(tmp_path: Path, method
         pose = json.loads(payload.to_json())
         assert pose["method"] == ("all_planes" if method == "auto" else method)
         t_true = emulator.truth.clock(1).true_time(pose["t"])
-        R_true, T_true = emulator.truth.pose_at("target", t_true)
-        a, b = _nees(pose, R_true, T_true)
+        a, b = _nees(pose, *emulator.truth.pose_at("target", t_true))
         noise_only.append(a)
         with_calibration.append(b)
+    return noise_only, with_calibration
+
+
+@pytest.mark.parametrize("method", ["auto", "conventional", "six_point"])
+def test_a_calibration_off_by_its_stated_sigma_is_covered(tmp_path: Path, method: str) -> None:
+    """The default estimator and two of the paper's methods (their poses' calibration
+    covariance is each method's own response)."""
+    noise_only, with_calibration = _service_nees(_config_with_calibration, tmp_path, method)
     # measured: noise alone median 58 (conventional 47, six_point 38); with both 2.3 (2.6,
     # 2.0): the stated 1-sigma covers all six translations, and the error lies along one
     assert np.median(noise_only) > 30.0
@@ -134,21 +144,7 @@ def _config_with_intrinsics_off(directory: Path, scenario: Scenario) -> Path:
 
 @pytest.mark.parametrize("method", ["auto", "conventional"])
 def test_intrinsics_off_by_their_stated_sigma_are_covered(tmp_path: Path, method: str) -> None:
-    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
-    loaded = load_config(_config_with_intrinsics_off(tmp_path, scenario))
-    config = loaded.model_copy(
-        update={"solver": loaded.solver.model_copy(update={"method": method})}
-    )
-    emulator = Emulator(scenario)
-    poses, _ = offline_poses(config, list(emulator.datagrams(PLAYED_S)))
-    assert len(poses) >= 20
-    noise_only, with_calibration = [], []
-    for payload in poses:
-        pose = json.loads(payload.to_json())
-        t_true = emulator.truth.clock(1).true_time(pose["t"])
-        a, b = _nees(pose, *emulator.truth.pose_at("target", t_true))
-        noise_only.append(a)
-        with_calibration.append(b)
+    noise_only, with_calibration = _service_nees(_config_with_intrinsics_off, tmp_path, method)
     # measured: noise alone median 282 (conventional 195); with both 5.4 (5.3)
     assert np.median(noise_only) > 30.0
     assert np.median(with_calibration) < 12.0
