@@ -29,7 +29,7 @@ from tests.test_calibration_generator import (
     volume_rms_mm,
 )
 from wmps_acq.cli import main
-from wmps_acq.config import load_config, read_calibration
+from wmps_acq.config import load_config, read_calibration, write_calibration
 from wmps_acq.geometry import TransmitterArray, nearest_rotation
 
 BAR = "1:1,1:2"
@@ -370,33 +370,55 @@ def test_refined_intrinsics_are_written_and_read_back(
 def test_a_makers_intrinsics_uncertainty_is_held_and_considered(
     sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
 ) -> None:
-    """The configuration states transmitters' intrinsic 1-sigmas (a maker's certificate):
-    calibrate holds the intrinsics and writes the joint covariance of both, the
-    extrinsics' absorption of an intrinsic error in it (docs/calibration.md), whose
-    intrinsic blocks are the stated ones; the configuration naming the file loads it
-    (the 1-sigmas stay the configuration's), ten parameters per transmitter."""
+    """calibrate holds the configured intrinsics and writes how its extrinsics absorbed
+    an error of them (`[intrinsic_response]`); the service combines that with the
+    intrinsics' 1-sigmas the configuration states now (a maker's certificate), so a
+    certificate stated, changed or dropped after the calibration counts as it is."""
     recording, _, _ = sessions["3tx"]
-    stated = "normal_std_deg = [0.001, 0.001, 0.002]\ndelta_d_std_mm = 0.01\n"
-    text = write_config(tmp_path / "wmps.toml", 3, 'calibration = "calibration.toml"')
-    lines = text.read_text(encoding="utf-8").replace(
-        f"delta_d_mm = {DELTA_D[1]}\n", f"delta_d_mm = {DELTA_D[1]}\n{stated}"
-    )
-    text.write_text(lines, encoding="utf-8")
+    config = write_config(tmp_path / "wmps.toml", 3, 'calibration = "calibration.toml"')
+    text = config.read_text(encoding="utf-8")
     out = tmp_path / "calibration.toml"
-    assert calibrate_cli(recording, text, out) == 0
+    assert calibrate_cli(recording, config, out) == 0
     calibration = read_calibration(out)
-    assert all(t.normal_std_deg is None for t in calibration.transmitters)  # configured
-    joint = calibration.extrinsic_covariance
-    assert joint is not None
-    assert joint.parameters == "extrinsics+intrinsics"
-    second = joint.block(2)
-    np.testing.assert_allclose(np.sqrt(np.diag(second)[6:]),
-                               [*np.radians([0.001, 0.001, 0.002]), 0.01], rtol=1e-12)
-    assert not joint.block(1)[6:, 6:].any()  # transmitter 1 states none: exact
-    assert np.abs(second[:6, 6:]).max() > 0.0  # the extrinsics absorbed some of it
-    array = load_config(text).transmitter_array()
-    assert array.calibration_parameters == 10
-    assert array.calibration_stated.all()
+    response = calibration.intrinsic_response
+    assert response is not None
+    assert np.array(response.matrix).shape == (18, 12)
+    assert not np.array(response.matrix)[:6].any()  # the reference's extrinsics are fixed
+    assert calibration.extrinsic_covariance is not None
+    assert calibration.extrinsic_covariance.parameters == "extrinsics"
+    assert load_config(config).transmitter_array().calibration_parameters == 6  # none stated
+
+    def stated(normal_std_deg: list[float]) -> TransmitterArray:
+        line = f"normal_std_deg = {normal_std_deg}\ndelta_d_std_mm = 0.01\n"
+        config.write_text(text.replace(f"delta_d_mm = {DELTA_D[1]}\n",
+                                       f"delta_d_mm = {DELTA_D[1]}\n{line}"),
+                          encoding="utf-8")  # fmt: skip
+        loaded = load_config(config)
+        assert loaded.warnings() == []
+        return loaded.transmitter_array()
+
+    for std in ([0.001, 0.001, 0.002], [0.003, 0.003, 0.006]):  # a certificate changed
+        array = stated(std)
+        assert array.calibration_parameters == 10
+        assert array.calibration_factor is not None
+        covariance = array.calibration_factor @ array.calibration_factor.T
+        k = array.index_of(2)
+        intrinsic = 10 * k + 6 + np.arange(4)
+        np.testing.assert_allclose(np.sqrt(np.diag(covariance)[intrinsic]),
+                                   [*np.radians(std), 0.01], rtol=1e-9)  # fmt: skip
+        M = np.array(response.matrix)[6 * k : 6 * k + 6, 4 * k : 4 * k + 4]
+        S = covariance[np.ix_(intrinsic, intrinsic)]
+        np.testing.assert_allclose(covariance[np.ix_(10 * k + np.arange(6), intrinsic)],
+                                   M @ S, rtol=1e-6, atol=1e-30)  # fmt: skip
+        assert np.abs(M).max() > 0.0  # the extrinsics absorbed some of it
+    # an earlier calibrate's file (no response) beside stated intrinsics: warned of
+    write_calibration(out, calibration.calibration, calibration.transmitters,
+                      calibration.extrinsic_covariance)  # fmt: skip
+    config.write_text(text.replace(f"delta_d_mm = {DELTA_D[1]}\n",
+                                   f"delta_d_mm = {DELTA_D[1]}\ndelta_d_std_mm = 0.01\n"),
+                      encoding="utf-8")  # fmt: skip
+    [warning] = load_config(config).warnings()
+    assert "without [intrinsic_response]" in warning
 
 
 @pytest.mark.slow

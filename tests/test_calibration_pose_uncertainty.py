@@ -228,8 +228,8 @@ def test_refined_intrinsics_count_with_their_correlation() -> None:
 def test_intrinsics_held_uncertain_are_considered() -> None:
     """Sessions whose configured intrinsics are off by a draw from their stated 1-sigma
     (3 arcsec, 0.01 mm: a maker's certificate), calibrated with them held: the
-    extrinsics absorb part of each error, and the joint covariance with that absorption
-    (`bundle._considered`) predicts the plate's errors; the stated intrinsics taken as
+    extrinsics absorb part of each error, and the covariance with that absorption
+    (`bundle._intrinsic_response`) predicts the plate's errors; the stated intrinsics taken as
     independent of the extrinsics do not. Measured over 80 sessions: NEES 5.89 against
     37.0 (4 transmitters 5.58 and 36.4, 2 transmitters 5.45 and 20.2)."""
     std = np.array([*np.radians([3.0 / 3600] * 3), 0.01])
@@ -247,18 +247,14 @@ def test_intrinsics_held_uncertain_are_considered() -> None:
         configured = Intrinsics(true.ids, normals, true.delta_d_mm + a[:, 3])
         held = np.kron(np.eye(3), np.diag(std**2))
         problem = replace(scene.problem, intrinsics=configured)
-        result = calibrate(problem, held_intrinsics=held).result
-        assert result.calibration_covariance is not None
+        result = calibrate(problem).result
+        assert result.intrinsic_response is not None
         theta, visibility, T_plate = _plate_angles(scene, result)
-        plain = calibrate(problem).result  # the same estimate, its noise covariance only
-        apart = TransmitterArray(
-            [replace(t, intrinsic_covariance=np.diag(std**2))
-             for t in configured.with_extrinsics(result.R, result.T).transmitters],
-            (true.ids.tolist(), plain.extrinsic_covariance),
-        )  # fmt: skip
         error, C, C_apart = _measured_twice(
-            configured.with_extrinsics(result.R, result.T, result.calibration_covariance),
-            apart, theta, visibility, T_plate,
+            configured.with_extrinsics(result.R, result.T, result.extrinsic_covariance, held,
+                                       result.intrinsic_response),
+            configured.with_extrinsics(result.R, result.T, result.extrinsic_covariance, held),
+            theta, visibility, T_plate,
         )  # fmt: skip
         errors.append(error)
         considered.append(C)

@@ -635,7 +635,7 @@ def test_docs_list_every_key() -> None:
     models = [
         getattr(package, name)
         for name in package.__all__
-        if name.endswith(("Config", "Header", "Transmitter", "Covariance"))
+        if name.endswith(("Config", "Header", "Transmitter", "Covariance", "Response"))
         and name != "InputConfig"
     ]
 

@@ -208,7 +208,8 @@ class Transmitter:
     ``R <- exp([w]x) R``), then T (mm). ``intrinsic_covariance`` is the 4x4 one of
     the intrinsics (`INTRINSIC_NAMES`) when their calibration (the maker's
     certificate) states it (its correlation with the extrinsics, where a calibration
-    made them correlated, is in `TransmitterArray`'s joint covariance).
+    made them correlated, is `TransmitterArray`'s: the joint covariance of a refinement,
+    or the intrinsic response of a calibration that held them).
     """
 
     id: int
@@ -330,6 +331,13 @@ class TransmitterArray:
     a calibration of them all gives; the others keep their own, independent of it. With
     ``joint_parameters = 10`` it holds their intrinsics too (a calibration that refined
     them): per transmitter the six, then `INTRINSIC_NAMES`.
+
+    ``intrinsic_response`` is ``(ids, M)``: how a calibration that held those
+    transmitters' intrinsics absorbed an error of them into their extrinsics, ``de = M
+    di`` (6n x 4n, in the order of ``ids``). With the intrinsics' own covariance S (each
+    transmitter's `Transmitter.intrinsic_covariance`) the calibration's covariance is
+    then ``[[C_e + M S M^T, M S], [S M^T, S]]`` (a consider covariance): a certificate
+    stated, changed or dropped later counts as it is now.
     """
 
     def __init__(
@@ -337,6 +345,7 @@ class TransmitterArray:
         transmitters: Sequence[Transmitter],
         joint_covariance: tuple[Sequence[int], ArrayLike] | None = None,
         joint_parameters: int = 6,
+        intrinsic_response: tuple[Sequence[int], ArrayLike] | None = None,
     ) -> None:
         if joint_parameters not in (6, 6 + len(INTRINSIC_NAMES)):
             raise GeometryError(f"a joint covariance has 6 or 10 parameters a transmitter, "
@@ -375,9 +384,10 @@ class TransmitterArray:
             for t in transmitters
         ])  # fmt: skip
         if joint_covariance is not None or self.calibration_stated.any():
-            self.calibration_factor = _square_root(
-                self._calibration_covariance(joint_covariance, joint_parameters)
-            )
+            covariance = self._calibration_covariance(joint_covariance, joint_parameters)
+            if intrinsic_response is not None and self.calibration_parameters > 6:
+                self._consider(covariance, intrinsic_response)
+            self.calibration_factor = _square_root(covariance)
         #: Row of every 8-bit id (the wire's), -1 if unknown; None if an id is not 8-bit.
         self._row_of_id: IntArray | None = None
         if all(0 <= tid < 256 for tid in ids):
@@ -409,6 +419,26 @@ class TransmitterArray:
             out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
             self.calibration_stated[covered] = True
         return out
+
+    def _consider(
+        self, covariance: FloatArray, response: tuple[Sequence[int], ArrayLike]
+    ) -> None:
+        """Add to ``covariance`` (10K x 10K, in place) what the extrinsics absorbed of the
+        intrinsics' errors: ``M S M^T`` to the extrinsics', ``M S`` between them."""
+        ids, matrix = response
+        covered = np.array([self.index_of(i) for i in ids])
+        M = np.asarray(matrix, dtype=np.float64)
+        if M.shape != (6 * covered.size, 4 * covered.size) or not np.all(np.isfinite(M)):
+            raise GeometryError(f"an intrinsic response needs {6 * covered.size} rows of "
+                                f"{4 * covered.size} finite numbers, got {M.shape}")
+        P = self.calibration_parameters
+        extrinsic = (P * covered[:, None] + np.arange(6)).ravel()
+        intrinsic = (P * covered[:, None] + 6 + np.arange(4)).ravel()
+        S = covariance[np.ix_(intrinsic, intrinsic)]
+        MS = M @ S
+        covariance[np.ix_(extrinsic, extrinsic)] += MS @ M.T
+        covariance[np.ix_(extrinsic, intrinsic)] += MS
+        covariance[np.ix_(intrinsic, extrinsic)] += MS.T
 
     def index_of(self, transmitter_id: int) -> int:
         """Row of a transmitter id; raises KeyError for an unknown id."""

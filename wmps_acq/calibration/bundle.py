@@ -74,8 +74,9 @@ class BundleResult:
     transmitter in their order (zero for a fixed reference), and ``covariance[k]``
     transmitter k's own 6x6 of it; ``intrinsic_std[k]`` the 1-sigma of
     `INTRINSIC_NAMES` (None when not refined), and ``calibration_covariance`` (10K x
-    10K; None when the intrinsics were neither refined nor held uncertain) the joint
-    one of both, per transmitter its six extrinsics then its four intrinsics.
+    10K, None when not refined) the joint one of both, per transmitter its six
+    extrinsics then its four intrinsics. ``intrinsic_response`` (6K x 4K, None when
+    refined): how the extrinsics absorbed an error of the held intrinsics.
     ``angle_residuals`` are the crossings' scan-angle residuals (rad) and
     ``distance_residuals`` the point-to-plane distances (mm), NaN for crossings not
     adjusted; ``used`` marks the crossings kept (the rest were outliers).
@@ -89,6 +90,7 @@ class BundleResult:
     extrinsic_covariance: FloatArray
     intrinsic_std: FloatArray | None
     calibration_covariance: FloatArray | None
+    intrinsic_response: FloatArray | None
     angle_residuals: FloatArray
     distance_residuals: FloatArray
     used: NDArray[np.bool_]
@@ -297,15 +299,12 @@ def adjust(
     points_init: FloatArray,
     *,
     refine_intrinsics: bool = False,
-    held_intrinsics: FloatArray | None = None,
 ) -> BundleResult:
     """Bundle-adjust a session from an initial solution in the gauge frame.
 
-    ``held_intrinsics`` (4K x 4K, `INTRINSIC_NAMES` per transmitter in order), where the
-    intrinsics are held (not refined) but uncertain (a maker's certificate, an earlier
-    refinement): the adjustment's extrinsics absorb part of an intrinsic error, so
-    `BundleResult.calibration_covariance` is then the joint covariance of both, that
-    absorption included (`_considered`), and the extrinsics' covariance includes it.
+    Intrinsics held (not refined) are uncertain all the same (a maker's certificate, an
+    earlier refinement), and the adjusted extrinsics absorb part of their error:
+    `BundleResult.intrinsic_response` says how (`_intrinsic_response`).
 
     Plain least squares from the initial solution, then a robust (soft L1)
     solve; then crossings beyond `OUTLIER_SIGMA` are set aside and the plain
@@ -337,20 +336,19 @@ def adjust(
     sigma0 = float(np.sqrt(residuals @ residuals / dof))
     J = adj.jacobian(x)
     cov_fixed = leading_covariance(J, adj.n_fixed) * max(1.0, sigma0**2)
-    if held_intrinsics is not None and not refine_intrinsics:
-        cov_fixed = _considered(adj, x, cov_fixed, held_intrinsics)
     K = len(problem.intrinsics)
     # the free transmitters' columns are the leading ones, six each in their order
     rows = (6 * adj.free[:, None] + np.arange(6)).ravel()
     covariance = np.zeros((6 * K, 6 * K))
     covariance[np.ix_(rows, rows)] = cov_fixed[: rows.size, : rows.size]
-    intrinsic_std = joint = None
+    intrinsic_std = joint = response = None
     normals, _, delta_d = adj.intrinsics_at(a)
     if refine_intrinsics:
         diag = np.sqrt(np.diag(cov_fixed)[6 * len(adj.free) :])
         intrinsic_std = diag.reshape(K, N_INTRINSIC)
-    if refine_intrinsics or held_intrinsics is not None:
         joint = _joint_covariance(cov_fixed, adj.free, K)
+    else:
+        response = _intrinsic_response(adj, x)
     e = adj.evaluate(x)
     angle = np.full(len(problem.crossings), np.nan)
     angle[adj.rows] = e["f"] / e["g"]
@@ -361,7 +359,7 @@ def adjust(
     return BundleResult(
         R=adj.R0, T=T, intrinsics=Intrinsics(problem.intrinsics.ids, normals, delta_d),
         points=points, extrinsic_covariance=covariance, intrinsic_std=intrinsic_std,
-        calibration_covariance=joint,
+        calibration_covariance=joint, intrinsic_response=response,
         angle_residuals=angle, distance_residuals=distance, used=used, sigma0=sigma0,
         n_evaluations=n_eval,
     )
@@ -420,29 +418,22 @@ def _without_undetermined(adj: _Adjustment, x: FloatArray) -> tuple[_Adjustment,
     return reduced, reduced.pack(T, points, a)
 
 
-def _considered(
-    adj: _Adjustment, x: FloatArray, cov_extrinsics: FloatArray, held: FloatArray
-) -> FloatArray:
-    """The covariance of (the free extrinsics, every intrinsic) when the intrinsics were
-    held at values uncertain by ``held`` (a consider covariance): with ``M`` the
-    extrinsics' response to the held intrinsics (the points re-estimated too, from the
-    Jacobian of the same adjustment with the intrinsics free, at the same solution),
-    ``[[C_e + M S M^T, M S], [S M^T, S]]``. Over generated sessions with intrinsics off
-    by a draw from S this gave NEES 6.2-6.5 where S taken as independent of the
-    extrinsics gave 39-120 (docs/calibration.md)."""
-    free = _Adjustment(adj.problem, adj.R0, True, adj.unpack(x)[3])
-    free.set_crossings(adj.rows)
+def _intrinsic_response(adj: _Adjustment, x: FloatArray) -> FloatArray:
+    """(6K x 4K): how the adjusted extrinsics absorb an error of the held intrinsics,
+    ``de = M di`` (the points re-estimated too), per transmitter its six rows (zero for a
+    fixed reference) and its four columns; from the Jacobian of the same adjustment with
+    the intrinsics free, at the same solution. Over generated sessions with the
+    intrinsics off by a draw from their stated covariance S, ``[[C_e + M S M^T, M S],
+    [S M^T, S]]`` gave NEES 5.45-5.89 where S taken as independent of the extrinsics
+    gave 20-37 (docs/calibration.md)."""
     _, T, _, points = adj.unpack(x)
+    free = _Adjustment(adj.problem, adj.R0, True, points)
+    free.set_crossings(adj.rows)
     K = len(adj.problem.intrinsics)
     J = free.jacobian(free.pack(T, points, np.zeros((K, N_INTRINSIC))))
-    n_extrinsic = 6 * len(adj.free)
-    M = held_response(J, n_extrinsic, free.n_fixed)
-    MS = M @ held
-    out = np.zeros((free.n_fixed, free.n_fixed))
-    out[:n_extrinsic, :n_extrinsic] = cov_extrinsics + MS @ M.T
-    out[:n_extrinsic, n_extrinsic:] = MS
-    out[n_extrinsic:, :n_extrinsic] = MS.T
-    out[n_extrinsic:, n_extrinsic:] = held
+    M = held_response(J, 6 * len(adj.free), free.n_fixed)
+    out = np.zeros((6 * K, N_INTRINSIC * K))
+    out[(6 * adj.free[:, None] + np.arange(6)).ravel()] = M
     return out
 
 

@@ -59,8 +59,9 @@ def calibrate(
     """Estimate every transmitter's extrinsics (and optionally intrinsics) of a session.
 
     The gauge is the reference transmitter's frame, or with control points
-    their frame. ``held_intrinsics``: the covariance of intrinsics held uncertain
-    (`bundle.adjust`). ``progress`` receives one line per stage.
+    their frame. ``held_intrinsics`` (4K x 4K): the intrinsics' stated covariance, for
+    the report's uncertainty where they are held. ``progress`` receives one line per
+    stage.
     """
     ids = problem.intrinsics.ids.tolist()
     progress(f"initial orientation of transmitters {ids} from bearings")
@@ -85,10 +86,9 @@ def calibrate(
         progress(f"moving the gauge onto {len(problem.control)} control points")
         R, T, points = _to_control_frame(problem, R, T, points)
     progress(f"bundle adjustment over {len(problem.crossings)} plane crossings")
-    result = adjust(problem, R, T, points, refine_intrinsics=refine_intrinsics,
-                    held_intrinsics=None if refine_intrinsics else held_intrinsics)
+    result = adjust(problem, R, T, points, refine_intrinsics=refine_intrinsics)
     progress("report")
-    return Calibration(result, build_report(problem, result))
+    return Calibration(result, build_report(problem, result, held_intrinsics))
 
 
 def _check_scale(problem: CalibrationProblem, T: FloatArray, points: FloatArray) -> None:

@@ -148,8 +148,11 @@ def coverage(points: FloatArray, spread: FloatArray) -> Coverage:
     return Coverage(hi - lo, axes, visited / GRID**3, spread)
 
 
-def build_report(problem: CalibrationProblem, result: BundleResult) -> CalibrationReport:
-    """Statistics and warnings for an adjusted session."""
+def build_report(
+    problem: CalibrationProblem, result: BundleResult, held: FloatArray | None = None
+) -> CalibrationReport:
+    """Statistics and warnings for an adjusted session; ``held`` the held intrinsics'
+    stated covariance (4K x 4K), where one is."""
     c = problem.crossings
     stats = []
     for k, tid in enumerate(problem.intrinsics.ids.tolist()):
@@ -178,18 +181,23 @@ def build_report(problem: CalibrationProblem, result: BundleResult) -> Calibrati
     dist = result.distance_residuals[result.used]
     rms_mm = float(np.sqrt(np.mean(dist**2))) if dist.size else np.nan
     warnings = _warnings(stats, cov, result.sigma0)
-    volume = volume_uncertainty(used, result)
+    volume = volume_uncertainty(used, result, held)
     return CalibrationReport(stats, bar, cov, volume, result.sigma0, rms_mm, warnings)
 
 
-def volume_uncertainty(problem: CalibrationProblem, result: BundleResult) -> VolumeUncertainty:
+def volume_uncertainty(
+    problem: CalibrationProblem, result: BundleResult, held: FloatArray | None = None
+) -> VolumeUncertainty:
     """`VolumeUncertainty` of every point of ``problem`` (its crossings used) that its
     planes locate, with the adjusted transmitters and their joint covariance (their
-    intrinsics' too, where refined)."""
+    intrinsics' too: refined, or ``held`` with what the extrinsics absorbed of them)."""
     joint = result.calibration_covariance
-    array = result.intrinsics.with_extrinsics(
-        result.R, result.T, result.extrinsic_covariance if joint is None else joint
-    )
+    if joint is not None:
+        array = result.intrinsics.with_extrinsics(result.R, result.T, joint)
+    else:
+        array = result.intrinsics.with_extrinsics(
+            result.R, result.T, result.extrinsic_covariance, held, result.intrinsic_response
+        )
     c = problem.crossings
     normals, offsets, tangents, pivots = array.planes(c.transmitter, c.plane, c.theta)
     order = np.argsort(c.point, kind="stable")

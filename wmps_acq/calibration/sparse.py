@@ -44,8 +44,10 @@ def held_response(J: sp.csr_matrix, n_estimated: int, n_fixed: int) -> FloatArra
     """``d x_e / d x_h`` (n_estimated, n_fixed - n_estimated): how the estimate of the first
     ``n_estimated`` parameters (and the points) absorbs an error of parameters
     ``n_estimated..n_fixed`` held at their values, ``J`` the Jacobian of all of them
-    (``-H_ee^-1 H_eh`` of the reduced normal matrix, in the parameters' own units)."""
-    reduced, col = _reduced(J, n_fixed)
+    (``-H_ee^-1 H_eh`` of the reduced normal matrix, in the parameters' own units). A
+    held parameter no residual depends on (an n2 with no z component: delta_d does
+    nothing) is absorbed by nothing."""
+    reduced, col = _reduced(J, n_fixed, held=slice(n_estimated, n_fixed))
     e = slice(0, n_estimated)
     h = slice(n_estimated, n_fixed)
     try:
@@ -63,16 +65,20 @@ def _singular() -> CalibrationError:
     )
 
 
-def _reduced(J: sp.csr_matrix, n_fixed: int) -> tuple[FloatArray, FloatArray]:
+def _reduced(
+    J: sp.csr_matrix, n_fixed: int, held: slice = slice(0, 0)
+) -> tuple[FloatArray, FloatArray]:
     """The normal matrix of the first ``n_fixed`` parameters with the points eliminated,
     and the columns' scales it is in.
 
     With ``N = [[A, B], [B^T, C]]`` (C: the points, block diagonal but for the bar
     pairs, factorised sparse) it is ``A - B C^-1 B^T``: memory and time grow linearly
     with the bar positions. Columns are equilibrated first: rotations (per rad) and
-    points (per mm) differ by ~1e5 in scale.
+    points (per mm) differ by ~1e5 in scale. Parameters in ``held`` may be unobserved
+    (their rows and columns are then zero).
     """
     col = np.sqrt(np.asarray(J.multiply(J).sum(axis=0)).ravel())
+    col[held] = np.where(col[held] == 0.0, 1.0, col[held])
     if np.any(col == 0.0):
         raise CalibrationError("a parameter is not observed by any residual")
     Js = J @ sp.diags(1.0 / col)

@@ -33,9 +33,8 @@ from wmps_acq.errors import ConfigError, WmpsError
 
 if TYPE_CHECKING:
     from wmps_acq.calibration import Calibration, Intrinsics
-    from wmps_acq.calibration.bundle import BundleResult
     from wmps_acq.calibration.session import AngleSamples
-    from wmps_acq.config import ServiceConfig
+    from wmps_acq.config import ServiceConfig, TransmitterConfig
     from wmps_acq.geometry import FloatArray
 
 #: Control receivers, their global coordinates (mm) and 1-sigma (mm).
@@ -320,7 +319,7 @@ def _calibrate(
                        held_intrinsics=_held_intrinsics(config), progress=_progress)
     written = set(intrinsics.ids.tolist()) if args.refine_intrinsics else _refined_before(config)
     _write(args, result, reference if control is None else None, len(windows) - creeping,
-           written)
+           {t.id: _stated_intrinsic_std(t) for t in config.transmitters if t.id in written})
     print(format_report(result.report))
     _progress(f"wrote {args.output}")
     return 0
@@ -328,8 +327,8 @@ def _calibrate(
 
 def _held_intrinsics(config: ServiceConfig) -> FloatArray | None:
     """(4K x 4K): the configured transmitters' intrinsics' covariance (each one's stated
-    1-sigmas: a maker's, or an earlier refinement's from the calibration file), for an
-    adjustment that holds them; None when none states one."""
+    1-sigmas: a maker's, or an earlier refinement's from the calibration file), for the
+    report's uncertainty where the adjustment holds them; None when none states one."""
     stated = [t.intrinsic_covariance for t in config.transmitters]
     if all(c is None for c in stated):
         return None
@@ -353,25 +352,26 @@ def _refined_before(config: ServiceConfig) -> set[int]:
             if (t.n1, t.n2, t.delta_d_mm) != (None, None, None)}
 
 
-def _intrinsic_std(res: BundleResult, k: int) -> FloatArray | None:
-    """Transmitter k's intrinsics' 1-sigmas in the joint covariance (refined or held),
-    None when they are not in it or all zero (not stated)."""
-    if res.calibration_covariance is None:
-        return None
-    rows = 10 * k + 6 + np.arange(4)
-    std = np.sqrt(np.diag(res.calibration_covariance)[rows])
-    return std if std.any() else None
+def _stated_intrinsic_std(transmitter: TransmitterConfig) -> dict[str, object]:
+    """The intrinsics' 1-sigma keys a transmitter states (an earlier refinement's, from
+    the calibration file), to be written on with its intrinsics."""
+    keys = ("normal_std_deg", "delta_d_std_mm")
+    return {key: getattr(transmitter, key) for key in keys if getattr(transmitter, key) is not None}
 
 
 def _write(
     args: argparse.Namespace, cal: Calibration, reference: int | None, n_positions: int,
-    with_intrinsics: set[int],
+    with_intrinsics: dict[int, dict[str, object]],
 ) -> None:
     """The calibration file: header, then every transmitter with its 1-sigma, and the
-    intrinsics of the transmitters in ``with_intrinsics``."""
+    intrinsics of the transmitters in ``with_intrinsics`` with their 1-sigmas (refined
+    now: the adjustment's; carried on: those given, the earlier refinement's); the joint
+    covariance of the extrinsics (with the intrinsics where refined), and otherwise how
+    the extrinsics absorbed an error of the held intrinsics."""
     from wmps_acq.config import (
         CalibratedTransmitter,
         CalibrationHeader,
+        IntrinsicResponse,
         JointCovariance,
         write_calibration,
     )
@@ -394,10 +394,11 @@ def _write(
                 "n2": res.intrinsics.normals[k, 1].tolist(),
                 "delta_d_mm": float(res.intrinsics.delta_d_mm[k]),
             }
-        intrinsic_std = _intrinsic_std(res, k)
-        if stats.id in with_intrinsics and intrinsic_std is not None:  # beside them
-            intrinsics["normal_std_deg"] = np.degrees(intrinsic_std[:3]).tolist()
-            intrinsics["delta_d_std_mm"] = float(intrinsic_std[3])
+            if res.intrinsic_std is not None:  # refined now: their 1-sigmas beside them
+                intrinsics["normal_std_deg"] = np.degrees(res.intrinsic_std[k, :3]).tolist()
+                intrinsics["delta_d_std_mm"] = float(res.intrinsic_std[k, 3])
+            else:
+                intrinsics.update(with_intrinsics[stats.id])
         transmitters.append(CalibratedTransmitter(
             id=stats.id,
             rotation=res.R[k].tolist(),
@@ -408,9 +409,13 @@ def _write(
             **intrinsics,
         ))
     ids = tuple(t.id for t in transmitters)
+    response = None
     if res.calibration_covariance is None:
         joint = JointCovariance(transmitters=ids, matrix=res.extrinsic_covariance.tolist())
-    else:  # with the (refined or held) intrinsics, correlated with the extrinsics
+        if res.intrinsic_response is not None:
+            response = IntrinsicResponse(transmitters=ids,
+                                         matrix=res.intrinsic_response.tolist())  # fmt: skip
+    else:  # with the refined intrinsics, correlated with the extrinsics
         joint = JointCovariance(transmitters=ids, parameters="extrinsics+intrinsics",
                                 matrix=res.calibration_covariance.tolist())  # fmt: skip
-    write_calibration(args.output, header, transmitters, joint)
+    write_calibration(args.output, header, transmitters, joint, response)

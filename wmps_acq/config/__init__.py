@@ -13,7 +13,7 @@ from wmps_acq.config.calibration_file import (
     read_calibration,
     write_calibration,
 )
-from wmps_acq.config.extrinsic_uncertainty import JointCovariance
+from wmps_acq.config.extrinsic_uncertainty import IntrinsicResponse, JointCovariance
 from wmps_acq.config.loading import load_config, load_setup
 from wmps_acq.config.models import (
     DEFAULT_TICK_HZ,
@@ -42,6 +42,7 @@ __all__ = [
     "CalibrationHeader",
     "ConfigFileError",
     "InputConfig",
+    "IntrinsicResponse",
     "JointCovariance",
     "MqttConfig",
     "ObjectConfig",

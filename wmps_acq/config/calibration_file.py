@@ -23,9 +23,13 @@ Format ``wmps-calibration/1`` (documented in docs/configuration.md)::
 
     [extrinsic_covariance]                    # optional: all transmitters' joint one
     transmitters = [1, 2]
-    parameters = "extrinsics"                 # or "extrinsics+intrinsics" (refined)
+    parameters = "extrinsics"                 # or "extrinsics+intrinsics" (refined here)
     matrix = [[...], ...]                     # 12 x 12, six per transmitter as above
                                               # (20 x 20: then the four intrinsics each)
+
+    [intrinsic_response]                      # optional: intrinsics held, not refined
+    transmitters = [1, 2]
+    matrix = [[...], ...]                     # 12 x 8: d extrinsics / d intrinsics
 
 Frames as everywhere: ``x_glob = R x_tx + T``. A configuration names the file
 with ``calibration = "PATH"``; `wmps_acq.config.loading` merges it.
@@ -45,7 +49,12 @@ from pydantic import (
     model_validator,
 )
 
-from wmps_acq.config.extrinsic_uncertainty import JointCovariance, check_joint, check_stated
+from wmps_acq.config.extrinsic_uncertainty import (
+    IntrinsicResponse,
+    JointCovariance,
+    check_joint,
+    check_stated,
+)
 from wmps_acq.config.fields import (
     Covariance6,
     Id8,
@@ -117,10 +126,12 @@ class CalibrationFile(_Strict):
     calibration: CalibrationHeader
     transmitters: tuple[CalibratedTransmitter, ...] = Field(min_length=1)
     extrinsic_covariance: JointCovariance | None = None
+    intrinsic_response: IntrinsicResponse | None = None
 
     @model_validator(mode="after")
     def _joint_agrees(self) -> CalibrationFile:
-        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance)
+        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance,
+                    response=self.intrinsic_response)  # fmt: skip
         return self
 
     @field_validator("transmitters")
@@ -151,6 +162,7 @@ def write_calibration(
     header: CalibrationHeader,
     transmitters: Sequence[CalibratedTransmitter],
     extrinsic_covariance: JointCovariance | None = None,
+    intrinsic_response: IntrinsicResponse | None = None,
 ) -> None:
     """Write a calibration file that `read_calibration` reads back exactly.
 
@@ -161,6 +173,7 @@ def write_calibration(
         calibration=header,
         transmitters=tuple(transmitters),
         extrinsic_covariance=extrinsic_covariance,
+        intrinsic_response=intrinsic_response,
     )
     parts = [
         f"# wMPS transmitter calibration ({FORMAT}), written by wmps-acq calibrate.\n",
@@ -170,6 +183,10 @@ def write_calibration(
     if checked.extrinsic_covariance is not None:
         parts.append(
             toml_table("[extrinsic_covariance]", checked.extrinsic_covariance.model_dump())
+        )
+    if checked.intrinsic_response is not None:
+        parts.append(
+            toml_table("[intrinsic_response]", checked.intrinsic_response.model_dump())
         )
     target = Path(path)
     tmp = target.with_name(target.name + ".tmp")

@@ -155,6 +155,54 @@ class JointCovariance(BaseModel):
 JOINT_TABLE = "[extrinsic_covariance]"
 
 
+class IntrinsicResponse(BaseModel):
+    """``[intrinsic_response]``: how a calibration that held the transmitters' intrinsics
+    absorbed an error of them into their extrinsics, ``de = M di`` (`wmps-acq calibrate`
+    writes it): ``matrix`` is 6n x 4n, six rows per transmitter (its extrinsics, as
+    `extrinsic_covariance`'s) and four columns per transmitter (its intrinsics, as
+    ``normal_std_deg`` and ``delta_d_std_mm`` state them, in rad and mm), both in the
+    order of ``transmitters``. With the intrinsics' stated 1-sigmas it gives the poses
+    the correlation a calibration made between its extrinsics and them
+    (`geometry.TransmitterArray`)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    transmitters: tuple[Id8, ...] = Field(min_length=1)
+    matrix: tuple[tuple[Real, ...], ...]
+
+    @field_validator("transmitters")
+    @classmethod
+    def _unique(cls, ids: tuple[int, ...]) -> tuple[int, ...]:
+        check_unique(list(ids), "transmitter")
+        return ids
+
+    @model_validator(mode="after")
+    def _sized(self) -> IntrinsicResponse:
+        n = len(self.transmitters)
+        if len(self.matrix) != 6 * n or any(len(row) != 4 * n for row in self.matrix):
+            raise_at(type(self).__name__, [("matrix", f"needs {6 * n} rows of {4 * n} numbers")])
+        return self
+
+
+def response_problems(
+    transmitters: Sequence[StatedUncertainty],
+    joint: JointCovariance | None,
+    response: IntrinsicResponse,
+) -> list[tuple[Loc, str]]:
+    """Where an intrinsic response does not fit: ids not configured, or beside a joint
+    covariance that holds the intrinsics already (a refinement's)."""
+    configured = {t.id for t in transmitters}
+    problems: list[tuple[Loc, str]] = []
+    unknown = [i for i in response.transmitters if i not in configured]
+    if unknown:
+        problems.append((("intrinsic_response", "transmitters"),
+                         f"transmitter(s) {unknown} not in [[transmitters]]"))  # fmt: skip
+    if joint is not None and joint.per_transmitter > 6:
+        problems.append((("intrinsic_response",), "given beside an [extrinsic_covariance] "
+                         "that holds the intrinsics (refined): it is for held intrinsics"))
+    return problems
+
+
 def joint_problems(
     transmitters: Sequence[StatedUncertainty], joint: JointCovariance, table: str = JOINT_TABLE
 ) -> list[tuple[Loc, str]]:
@@ -196,7 +244,12 @@ def check_joint(
     transmitters: Sequence[StatedUncertainty],
     joint: JointCovariance | None,
     table: str = JOINT_TABLE,
+    response: IntrinsicResponse | None = None,
 ) -> None:
-    """Raise (at the keys) where a joint covariance and the transmitters disagree."""
-    if joint is not None:
-        raise_located(title, joint_problems(transmitters, joint, table))
+    """Raise (at the keys) where a joint covariance or an intrinsic response and the
+    transmitters disagree."""
+    problems = [] if joint is None else joint_problems(transmitters, joint, table)
+    if response is not None:
+        problems += response_problems(transmitters, joint, response)
+    if problems:
+        raise_located(title, problems)

@@ -322,14 +322,15 @@ def _apply_calibration(
             value = getattr(cal, key)
             t[key] = [list(row) for row in value] if key == "rotation" else value
             sources.append((("transmitters", i, key), origin))
-    joint = calibration.extrinsic_covariance
-    # with ids that differ (reported above, or of no concern to calibrate) it is not taken
-    if joint is not None and set(joint.transmitters) <= config_ids:
-        if "extrinsic_covariance" in data:  # reported; the configuration's stays
-            problems.append(
-                (("extrinsic_covariance",), f"given here and in the calibration file {path}")
-            )
+    # the tables of all transmitters; with ids that differ (reported above, or of no
+    # concern to calibrate) they are not taken
+    for key in ("extrinsic_covariance", "intrinsic_response"):
+        table = getattr(calibration, key)
+        if table is None or not set(table.transmitters) <= config_ids:
+            continue
+        if key in data:  # reported; the configuration's stays
+            problems.append(((key,), f"given here and in the calibration file {path}"))
         else:
-            sources.append((("extrinsic_covariance",), origin))
-            data["extrinsic_covariance"] = joint.model_dump()
+            sources.append(((key,), origin))
+            data[key] = table.model_dump()
     return problems

@@ -33,6 +33,7 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 from wmps_acq.config.cross_checks import cross_problems
 from wmps_acq.config.extrinsic_uncertainty import (
     JOINT_TABLE,
+    IntrinsicResponse,
     JointCovariance,
     check_joint,
     check_stated,
@@ -228,8 +229,9 @@ class TransmitterConfig(_Section):
     translation_std_mm: Std3 | None = None
     extrinsic_covariance: Covariance6 | None = None
     #: The intrinsics' uncertainty, when their calibration (the maker's certificate) states
-    #: it: n1's tilt, n2's tilt and n2's azimuth (deg), and delta_d (mm); independent of
-    #: the extrinsics' (`geometry.INTRINSIC_NAMES`).
+    #: it: n1's tilt, n2's tilt and n2's azimuth (deg), and delta_d (mm)
+    #: (`geometry.INTRINSIC_NAMES`); what a calibration's extrinsics absorbed of it is
+    #: ``[intrinsic_response]``'s.
     normal_std_deg: Std3 | None = None
     delta_d_std_mm: Annotated[Real, Field(ge=0)] | None = None
     speed_rpm: Positive | None = None
@@ -337,6 +339,7 @@ class SetupConfig(_Section):
     #: The joint covariance of the transmitters' extrinsics (a calibration file's, or
     #: given here); see `extrinsic_uncertainty`.
     extrinsic_covariance: JointCovariance | None = None
+    intrinsic_response: IntrinsicResponse | None = None
     objects: tuple[ObjectConfig, ...] = ()
     points: tuple[PointConfig, ...] = ()
 
@@ -344,7 +347,8 @@ class SetupConfig(_Section):
     def _joint_agrees(self, info: ValidationInfo) -> SetupConfig:
         context = info.context if isinstance(info.context, Mapping) else {}
         table = context.get(JOINT_TABLE_NAME, JOINT_TABLE)
-        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance, table)
+        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance, table,
+                    self.intrinsic_response)  # fmt: skip
         return self
 
     @model_validator(mode="wrap")
@@ -386,11 +390,12 @@ class SetupConfig(_Section):
         """The transmitters stacked, with their extrinsics' (and intrinsics') joint
         covariance where ``[extrinsic_covariance]`` states one (the others' own beside
         it)."""
-        joint = self.extrinsic_covariance
+        joint, response = self.extrinsic_covariance, self.intrinsic_response
         return TransmitterArray(
             self.transmitter_models(),
             None if joint is None else (joint.transmitters, joint.matrix),
             6 if joint is None else joint.per_transmitter,
+            None if response is None else (response.transmitters, response.matrix),
         )
 
 
@@ -439,7 +444,10 @@ class ServiceConfig(SetupConfig):
     def warnings(self) -> list[str]:
         """The setup's warnings, a solver pool larger than there is work to share, and a
         calibration file whose 1-sigmas come without their covariance."""
-        out = super().warnings() + self._unlisted_processors() + self._uncorrelated_calibration()
+        out = (
+            super().warnings() + self._unlisted_processors() + self._uncorrelated_calibration()
+            + self._unabsorbed_intrinsics()
+        )
         if self.solver.workers > self.solver_processes:
             out.append(
                 f"solver.workers = {self.solver.workers}, but "
@@ -468,6 +476,25 @@ class ServiceConfig(SetupConfig):
             "as uncorrelated; a bundle's are not (an earlier calibrate's file, without "
             f"[extrinsic_covariance] in {self.calibration}?), and so taken they overstate "
             "calibration_covariance several-fold: calibrate again to write the covariance"
+        ]
+
+    def _unabsorbed_intrinsics(self) -> list[str]:
+        """Intrinsics' 1-sigmas stated beside a calibration file without the response of
+        its extrinsics to them (an earlier calibrate's): a bundle that held those
+        intrinsics absorbed part of their error, which the poses then cannot carry."""
+        joint = self.extrinsic_covariance
+        if self.calibration is None or self.intrinsic_response is not None or (
+            joint is not None and joint.per_transmitter > 6
+        ):
+            return []
+        stated = [t.id for t in self.transmitters if t.intrinsic_covariance is not None]
+        if not stated:
+            return []
+        return [
+            f"transmitter(s) {stated}: intrinsics' 1-sigmas with extrinsics from "
+            f"{self.calibration} without [intrinsic_response] (an earlier calibrate's): "
+            "taken as independent of the extrinsics that absorbed part of their error, "
+            "they understate calibration_covariance several-fold: calibrate again"
         ]
 
     def _unlisted_processors(self) -> list[str]:
