@@ -324,7 +324,7 @@ def test_a_calibration_files_key_inside_an_environment_list_names_the_file(
 
 
 def test_a_value_in_both_places_keeps_the_configurations_and_refined_ones_replace_it(
-    tmp_path: Path,
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The configuration's value of a key the file states too stays (the conflict is
     reported where it was given, so a later problem quotes the value that is there);
@@ -336,9 +336,20 @@ def test_a_value_in_both_places_keeps_the_configurations_and_refined_ones_replac
     text = path.read_text(encoding="utf-8")
     maker = "delta_d_mm = 1.1920\nnormal_std_deg = [0.002, 0.002, 0.002]\ndelta_d_std_mm = 0.1"
     path.write_text(text.replace("delta_d_mm = 1.1920", maker), encoding="utf-8")
-    second = load_config(path).transmitters[1]
+    loaded = load_config(path)
+    second = loaded.transmitters[1]
     assert (second.delta_d_mm, second.normal_std_deg, second.delta_d_std_mm) == (
         1.19, (0.001, 0.001, 0.001), 0.01
+    )
+    # said, as the maker's values no longer count
+    refined = "n1, n2, delta_d_mm, normal_std_deg, delta_d_std_mm"
+    assert loaded.refined_from_calibration == (
+        f"transmitter 2: the calibration file's refined {refined} replace the configured "
+        f"{refined}",
+    )
+    assert main(["check-config", str(path)]) == 0
+    assert "intrinsics: transmitter 2: the calibration file's refined" in (
+        capsys.readouterr().out
     )
     # the configuration's own 1-sigmas and the covariance they are the roots of: only the
     # two conflicts, no disagreement of the file's 1-sigmas with that covariance

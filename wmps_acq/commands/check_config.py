@@ -52,6 +52,7 @@ def summary(config: ServiceConfig, env_vars: list[str]) -> str:
     ]
     if config.calibration:
         lines.append(f"calibration: {config.calibration}")
+        lines += [f"intrinsics: {note}" for note in config.refined_from_calibration]
     lines.append(_calibration_uncertainty(config))
     if env_vars:
         lines.append(f"from the environment: {', '.join(env_vars)}")

@@ -72,8 +72,9 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
         # may not exist yet: it is usually the very file being made.
         optional = key == ("calibration",) and not require_extrinsics
         _resolve(merged, key, base, located, optional=optional)
+    refined: list[str] = []
     if isinstance(merged.get("calibration"), str):
-        located += _apply_calibration(merged, require_extrinsics, sources)
+        located += _apply_calibration(merged, require_extrinsics, sources, refined)
     problems += [(_key(loc, sources), msg) for loc, msg in located]
     context: dict[str, object] = {REQUIRE_EXTRINSICS: require_extrinsics}
     calibration = merged.get("calibration")
@@ -92,6 +93,7 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
     ]
     if problems:
         raise ConfigFileError(source, problems)
+    config.note_refined(refined)
     return config
 
 
@@ -271,10 +273,15 @@ _REFINED_KEYS = ("n1", "n2", "delta_d_mm", "normal_std_deg", "delta_d_std_mm")
 
 
 def _apply_calibration(
-    data: dict[str, Any], require_extrinsics: bool, sources: list[tuple[Loc, str]]
+    data: dict[str, Any],
+    require_extrinsics: bool,
+    sources: list[tuple[Loc, str]],
+    refined_notes: list[str],
 ) -> list[tuple[Loc, str]]:
     """Fill the raw transmitters' extrinsics, their stated uncertainty (and refined
-    intrinsics) from the calibration, each key so filled added to ``sources``.
+    intrinsics) from the calibration, each key so filled added to ``sources``, and a
+    line to ``refined_notes`` for each transmitter whose configured intrinsics refined
+    ones replaced.
 
     Problems: the file itself, ids that differ between configuration and
     calibration (where extrinsics are required), extrinsics (or a std the file
@@ -316,6 +323,12 @@ def _apply_calibration(
             for key in given
         ]
         refined = [key for key in _REFINED_KEYS if getattr(cal, key) is not None]
+        replaced = [key for key in refined if key in t]
+        if replaced:
+            refined_notes.append(
+                f"transmitter {t['id']}: the calibration file's refined {', '.join(refined)} "
+                f"replace the configured {', '.join(replaced)}"
+            )
         for key in ("rotation", "translation_mm", *stated, *refined):
             if key in given:  # reported; the configuration's value stays, where it was given
                 continue

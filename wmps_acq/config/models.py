@@ -13,7 +13,7 @@ of a file instead of the first one.
 from __future__ import annotations
 
 import hashlib
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -22,6 +22,7 @@ from pydantic import (
     ConfigDict,
     Field,
     ModelWrapValidatorHandler,
+    PrivateAttr,
     SecretStr,
     ValidationError,
     ValidationInfo,
@@ -400,7 +401,14 @@ class SetupConfig(_Section):
 
 
 class ServiceConfig(SetupConfig):
-    """The whole service configuration (service contract section 2)."""
+    """The whole service configuration (service contract section 2).
+
+    ``refined_from_calibration``: what the calibration file's refined intrinsics replaced
+    of the configuration's own, one line per transmitter (set by the loader; check-config
+    prints it: the maker's values, kept in the file, no longer count).
+    """
+
+    _refined_notes: tuple[str, ...] = PrivateAttr(default=())
 
     calibration: str | None = Field(
         None, description="calibration file giving rotation/translation, relative to this file"
@@ -440,6 +448,14 @@ class ServiceConfig(SetupConfig):
         """Solver worker processes the service runs: ``[solver] workers``, at most one per
         object or point (0: it solves on a thread)."""
         return min(self.solver.workers, max(len(self.objects) + len(self.points), 1))
+
+    @property
+    def refined_from_calibration(self) -> tuple[str, ...]:
+        return self._refined_notes
+
+    def note_refined(self, notes: Sequence[str]) -> None:
+        """Record what the calibration file's refined intrinsics replaced (the loader)."""
+        self._refined_notes = tuple(notes)
 
     def warnings(self) -> list[str]:
         """The setup's warnings, a solver pool larger than there is work to share, and a
