@@ -109,7 +109,21 @@ def disagreements(
 PARAMETERS = {"extrinsics": 6, "extrinsics+intrinsics": 10}
 
 
-class JointCovariance(BaseModel):
+class _TransmittersTable(BaseModel):
+    """A table over several transmitters, named by their ids (unique) in its order."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+    transmitters: tuple[Id8, ...] = Field(min_length=1)
+
+    @field_validator("transmitters")
+    @classmethod
+    def _unique(cls, ids: tuple[int, ...]) -> tuple[int, ...]:
+        check_unique(list(ids), "transmitter")
+        return ids
+
+
+class JointCovariance(_TransmittersTable):
     """``[extrinsic_covariance]``: the joint covariance of several transmitters' extrinsics,
     with the correlations between them that a calibration of them all gives (`wmps-acq
     calibrate` writes it): ``matrix`` is 6n x 6n, six rows and columns per transmitter in
@@ -118,9 +132,6 @@ class JointCovariance(BaseModel):
     it is 10n x 10n: per transmitter the six, then its intrinsics (n1 tilt, n2 tilt, n2
     azimuth in rad, delta_d in mm)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    transmitters: tuple[Id8, ...] = Field(min_length=1)
     parameters: Literal["extrinsics", "extrinsics+intrinsics"] = "extrinsics"
     matrix: tuple[tuple[Real, ...], ...]
 
@@ -128,12 +139,6 @@ class JointCovariance(BaseModel):
     def per_transmitter(self) -> int:
         """Parameters of each transmitter in ``matrix``: 6 or 10."""
         return PARAMETERS[self.parameters]
-
-    @field_validator("transmitters")
-    @classmethod
-    def _unique(cls, ids: tuple[int, ...]) -> tuple[int, ...]:
-        check_unique(list(ids), "transmitter")
-        return ids
 
     @model_validator(mode="after")
     def _a_covariance(self) -> JointCovariance:
@@ -155,7 +160,7 @@ class JointCovariance(BaseModel):
 JOINT_TABLE = "[extrinsic_covariance]"
 
 
-class IntrinsicResponse(BaseModel):
+class IntrinsicResponse(_TransmittersTable):
     """``[intrinsic_response]``: how a calibration that held the transmitters' intrinsics
     absorbed an error of them into their extrinsics, ``de = M di`` (`wmps-acq calibrate`
     writes it): ``matrix`` is 6n x 4n, six rows per transmitter (its extrinsics, as
@@ -165,16 +170,7 @@ class IntrinsicResponse(BaseModel):
     the correlation a calibration made between its extrinsics and them
     (`geometry.TransmitterArray`)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
-
-    transmitters: tuple[Id8, ...] = Field(min_length=1)
     matrix: tuple[tuple[Real, ...], ...]
-
-    @field_validator("transmitters")
-    @classmethod
-    def _unique(cls, ids: tuple[int, ...]) -> tuple[int, ...]:
-        check_unique(list(ids), "transmitter")
-        return ids
 
     @model_validator(mode="after")
     def _sized(self) -> IntrinsicResponse:
