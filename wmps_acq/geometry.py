@@ -290,6 +290,12 @@ class PlaneSet:
     def __len__(self) -> int:
         return int(self.offsets.shape[0])
 
+    def is_every_row(self, rows: IntArray) -> bool:
+        """Whether ``rows`` (an estimate's ``plane_rows``) are all the rows, in order: the
+        usual case, where their arrays serve as they are, with no copy."""
+        n = rows.size
+        return n == len(self) and bool((rows == np.arange(n)).all())
+
     def select(self, mask: NDArray[np.bool_] | IntArray) -> PlaneSet:
         """The rows selected by a boolean mask or an index array."""
         return PlaneSet(

@@ -71,22 +71,23 @@ class Intrinsics:
         R: FloatArray,
         T: FloatArray,
         covariance: FloatArray | None = None,
-        held: FloatArray | None = None,
+        held: Sequence[FloatArray | None] = (),
         response: FloatArray | None = None,
     ) -> TransmitterArray:
         """These transmitters placed at (R, T) (K, 3, 3), (K, 3), as the service would use
         them; ``covariance`` (6K x 6K) their extrinsics' joint one, in this order, or (10K x
-        10K) with their intrinsics' (`BundleResult.calibration_covariance`); ``held``
-        (4K x 4K, block diagonal) the intrinsics' stated covariance and ``response`` (6K x
-        4K) how the extrinsics absorbed their errors (`BundleResult.intrinsic_response`)."""
+        10K) with their intrinsics' (`BundleResult.calibration_covariance`); ``held`` each
+        one's intrinsics' stated covariance (None, or none given: not stated) and
+        ``response`` (6K x 4K) how the extrinsics absorbed their errors
+        (`BundleResult.intrinsic_response`)."""
         parameters = 6 if covariance is None else len(covariance) // len(self)
+        stated = list(held) or [None] * len(self)
         ids = self.ids.tolist()
         return TransmitterArray(
             [
                 Transmitter(int(self.ids[k]), self.normals[k, 0], self.normals[k, 1],
                             float(self.delta_d_mm[k]), R[k], T[k],
-                            intrinsic_covariance=None if held is None
-                            else held[4 * k : 4 * k + 4, 4 * k : 4 * k + 4])
+                            intrinsic_covariance=stated[k])
                 for k in range(len(self))
             ],
             None if covariance is None else (ids, covariance),

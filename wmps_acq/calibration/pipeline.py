@@ -8,7 +8,7 @@ never rotated, too few control points.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -53,15 +53,15 @@ def calibrate(
     problem: CalibrationProblem,
     *,
     refine_intrinsics: bool = False,
-    held_intrinsics: FloatArray | None = None,
+    held_intrinsics: Sequence[FloatArray | None] = (),
     progress: Progress = _quiet,
 ) -> Calibration:
     """Estimate every transmitter's extrinsics (and optionally intrinsics) of a session.
 
     The gauge is the reference transmitter's frame, or with control points
-    their frame. ``held_intrinsics`` (4K x 4K): the intrinsics' stated covariance, for
-    the report's uncertainty where they are held. ``progress`` receives one line per
-    stage.
+    their frame. ``held_intrinsics``: each transmitter's intrinsics' stated covariance
+    (None: not stated), for the report's uncertainty where they are held. ``progress``
+    receives one line per stage.
     """
     ids = problem.intrinsics.ids.tolist()
     progress(f"initial orientation of transmitters {ids} from bearings")

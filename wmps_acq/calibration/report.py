@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -149,10 +150,10 @@ def coverage(points: FloatArray, spread: FloatArray) -> Coverage:
 
 
 def build_report(
-    problem: CalibrationProblem, result: BundleResult, held: FloatArray | None = None
+    problem: CalibrationProblem, result: BundleResult, held: Sequence[FloatArray | None] = ()
 ) -> CalibrationReport:
-    """Statistics and warnings for an adjusted session; ``held`` the held intrinsics'
-    stated covariance (4K x 4K), where one is."""
+    """Statistics and warnings for an adjusted session; ``held`` each transmitter's held
+    intrinsics' stated covariance, where one is."""
     c = problem.crossings
     stats = []
     for k, tid in enumerate(problem.intrinsics.ids.tolist()):
@@ -186,7 +187,7 @@ def build_report(
 
 
 def volume_uncertainty(
-    problem: CalibrationProblem, result: BundleResult, held: FloatArray | None = None
+    problem: CalibrationProblem, result: BundleResult, held: Sequence[FloatArray | None] = ()
 ) -> VolumeUncertainty:
     """`VolumeUncertainty` of every point of ``problem`` (its crossings used) that its
     planes locate, with the adjusted transmitters and their joint covariance (their

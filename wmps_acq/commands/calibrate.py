@@ -27,7 +27,6 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.linalg import block_diag
 
 from wmps_acq.errors import ConfigError, WmpsError
 
@@ -325,15 +324,11 @@ def _calibrate(
     return 0
 
 
-def _held_intrinsics(config: ServiceConfig) -> FloatArray | None:
-    """(4K x 4K): the configured transmitters' intrinsics' covariance (each one's stated
-    1-sigmas: a maker's, or an earlier refinement's from the calibration file), for the
-    report's uncertainty where the adjustment holds them; None when none states one."""
-    stated = [t.intrinsic_covariance for t in config.transmitters]
-    if all(c is None for c in stated):
-        return None
-    out: FloatArray = block_diag(*(np.zeros((4, 4)) if c is None else c for c in stated))
-    return out
+def _held_intrinsics(config: ServiceConfig) -> list[FloatArray | None]:
+    """Each configured transmitter's intrinsics' covariance, where stated (a maker's
+    1-sigmas, or an earlier refinement's from the calibration file), for the report's
+    uncertainty where the adjustment holds them."""
+    return [t.intrinsic_covariance for t in config.transmitters]
 
 
 def _refined_before(config: ServiceConfig) -> set[int]:
@@ -355,8 +350,10 @@ def _refined_before(config: ServiceConfig) -> set[int]:
 def _stated_intrinsic_std(transmitter: TransmitterConfig) -> dict[str, object]:
     """The intrinsics' 1-sigma keys a transmitter states (an earlier refinement's, from
     the calibration file), to be written on with its intrinsics."""
-    keys = ("normal_std_deg", "delta_d_std_mm")
-    return {key: getattr(transmitter, key) for key in keys if getattr(transmitter, key) is not None}
+    from wmps_acq.config.extrinsic_uncertainty import INTRINSIC_SIGMAS
+
+    stated = {key: getattr(transmitter, key) for key, _, _ in INTRINSIC_SIGMAS}
+    return {key: value for key, value in stated.items() if value is not None}
 
 
 def _write(

@@ -48,23 +48,6 @@ class StatedUncertainty(Protocol):
     def delta_d_std_mm(self) -> float | None: ...
 
 
-def stated_covariance(
-    rotation_std_deg: Sequence[float] | None,
-    translation_std_mm: Sequence[float] | None,
-    covariance: Sequence[Sequence[float]] | None,
-) -> FloatArray | None:
-    """The extrinsics' 6x6 covariance (rad, mm): the stated one, else the 1-sigmas'
-    (uncorrelated; a part not stated counts as exact), else None."""
-    if covariance is not None:
-        return np.array(covariance, dtype=np.float64)
-    if rotation_std_deg is None and translation_std_mm is None:
-        return None
-    rotation = np.radians(rotation_std_deg or (0.0, 0.0, 0.0))
-    std = np.concatenate([rotation, translation_std_mm or (0.0, 0.0, 0.0)])
-    out: FloatArray = np.diag(std * std)
-    return out
-
-
 #: The 1-sigma keys of a transmitter's extrinsics and of its intrinsics: each key, the
 #: parameters of its covariance it states, and whether they are angles (the key in
 #: degrees, the covariance in rad).
@@ -74,6 +57,32 @@ EXTRINSIC_SIGMAS = (
 INTRINSIC_SIGMAS = (
     ("normal_std_deg", slice(0, 3), True), ("delta_d_std_mm", slice(3, 4), False)
 )
+
+
+def sigmas_covariance(
+    transmitter: StatedUncertainty, sigmas: tuple[tuple[str, slice, bool], ...]
+) -> FloatArray | None:
+    """The diagonal covariance (rad, mm) the 1-sigma keys ``sigmas`` of a transmitter
+    state (uncorrelated; a part not stated counts as exact), or None when none is."""
+    std = np.zeros(sigmas[-1][1].stop)
+    stated = False
+    for key, part, angle in sigmas:
+        value = getattr(transmitter, key)
+        if value is not None:
+            std[part] = np.radians(value) if angle else value
+            stated = True
+    if not stated:
+        return None
+    out: FloatArray = np.diag(std * std)
+    return out
+
+
+def stated_covariance(transmitter: StatedUncertainty) -> FloatArray | None:
+    """The extrinsics' 6x6 covariance (rad, mm): the stated one, else the 1-sigmas'
+    (`sigmas_covariance`), else None."""
+    if transmitter.extrinsic_covariance is not None:
+        return np.array(transmitter.extrinsic_covariance, dtype=np.float64)
+    return sigmas_covariance(transmitter, EXTRINSIC_SIGMAS)
 
 
 def disagreements(

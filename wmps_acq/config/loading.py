@@ -223,9 +223,9 @@ def _key(loc: Loc, sources: Sequence[tuple[Loc, str]]) -> str:
     """The printed key path, saying where its value came from where that is not the
     file (``sources``: key paths and where their values came from)."""
     text = format_loc(loc)
-    matching = [(len(prefix), origin) for prefix, origin in sources if loc[: len(prefix)] == prefix]
+    matching = [(prefix, origin) for prefix, origin in sources if loc[: len(prefix)] == prefix]
     if matching:  # the most specific: a calibration file's key inside an environment's list
-        return f"{text} ({max(matching)[1]})"
+        return f"{text} ({max(matching, key=lambda m: len(m[0]))[1]})"
     return text
 
 

@@ -33,11 +33,13 @@ from pydantic_core import InitErrorDetails, PydanticCustomError
 
 from wmps_acq.config.cross_checks import cross_problems
 from wmps_acq.config.extrinsic_uncertainty import (
+    INTRINSIC_SIGMAS,
     JOINT_TABLE,
     IntrinsicResponse,
     JointCovariance,
     check_joint,
     check_stated,
+    sigmas_covariance,
     stated_covariance,
 )
 from wmps_acq.config.fields import (
@@ -246,12 +248,7 @@ class TransmitterConfig(_Section):
     def intrinsic_covariance(self) -> FloatArray | None:
         """The stated intrinsics' 4x4 covariance (rad, rad, rad, mm; a part not stated
         counts as exact), or None."""
-        if self.normal_std_deg is None and self.delta_d_std_mm is None:
-            return None
-        angles = np.radians(self.normal_std_deg or (0.0, 0.0, 0.0))
-        std = np.append(angles, self.delta_d_std_mm or 0.0)
-        out: FloatArray = np.diag(std * std)
-        return out
+        return sigmas_covariance(self, INTRINSIC_SIGMAS)
 
     def to_geometry(self) -> Transmitter:
         """The geometry model; ConfigError when the extrinsics are missing."""
@@ -265,9 +262,7 @@ class TransmitterConfig(_Section):
             R_tx2glob=np.array(self.rotation),
             T_tx2glob_mm=np.array(self.translation_mm),
             speed_rpm=self.speed_rpm,
-            extrinsic_covariance=stated_covariance(
-                self.rotation_std_deg, self.translation_std_mm, self.extrinsic_covariance
-            ),
+            extrinsic_covariance=stated_covariance(self),
             intrinsic_covariance=self.intrinsic_covariance,
         )
 

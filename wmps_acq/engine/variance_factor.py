@@ -66,8 +66,7 @@ class TransmitterMisfit:
         n = rows.size
         if n <= 6:
             return
-        every = n == len(planes) and bool((rows == np.arange(n)).all())
-        sel = slice(None) if every else rows  # every row used, in order: no copies
+        sel = slice(None) if planes.is_every_row(rows) else rows  # no copies
         at = receivers_obj_mm @ solution.R_obj2glob.T + solution.T_obj2glob_mm
         lever = np.einsum("ij,ij->i", at[planes.receiver[sel]] - planes.pivots[sel],
                           planes.tangents[sel])  # fmt: skip

@@ -113,10 +113,7 @@ def point_calibration_covariance(
 
 def _used(planes: PlaneSet, rows: IntArray) -> PlaneSet:
     """The rows an estimate used (all of them, in order: no copy)."""
-    n = rows.size
-    if n == len(planes) and bool((rows == np.arange(n)).all()):
-        return planes
-    return planes.select(rows)
+    return planes if planes.is_every_row(rows) else planes.select(rows)
 
 
 def _stated(planes: PlaneSet, transmitters: TransmitterArray) -> bool:
