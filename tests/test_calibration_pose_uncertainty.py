@@ -191,11 +191,13 @@ def _measured_twice(
 
 
 def _assert_predicted_by_the_first(
-    errors: FloatArray, right: list[FloatArray], wrong: list[FloatArray]
+    sessions: list[tuple[FloatArray, FloatArray, FloatArray]],
 ) -> None:
-    """The errors' NEES under ``right`` is a calibration's, under ``wrong`` far above it."""
-    assert NEES_BOUNDS[0] < _mean_nees(errors, right) < NEES_BOUNDS[1]
-    assert _mean_nees(errors, wrong) > 2 * NEES_BOUNDS[1]
+    """Over the sessions' `_measured_twice`, the errors' NEES under the first covariance is
+    a calibration's, under the second far above it."""
+    errors = np.array([error for error, _, _ in sessions])
+    assert NEES_BOUNDS[0] < _mean_nees(errors, [C for _, C, _ in sessions]) < NEES_BOUNDS[1]
+    assert _mean_nees(errors, [C for _, _, C in sessions]) > 2 * NEES_BOUNDS[1]
 
 
 def test_refined_intrinsics_count_with_their_correlation() -> None:
@@ -207,34 +209,30 @@ def test_refined_intrinsics_count_with_their_correlation() -> None:
     6.24 and 11.5; 2 transmitters 5.89, and the extrinsics' alone near singular); the
     refined intrinsics leave 0.10-0.14 mm of position error, where the exact ones
     leave ~0.005 (refine only intrinsics known to be off: docs/calibration.md)."""
-    errors, both, extrinsics = [], [], []
+    sessions = []
     for seed in range(SESSIONS):
         scene = make_scene(n_tx=3, n_positions=100, seed=100 + seed)
         result = calibrate(scene.problem, refine_intrinsics=True).result
         assert result.calibration_covariance is not None
-        theta, visibility, T_plate = _plate_angles(scene, result)
         refined = result.intrinsics
-        error, C, C_extrinsics = _measured_twice(
+        sessions.append(_measured_twice(  # both, then the extrinsics' part alone
             refined.with_extrinsics(result.R, result.T, result.calibration_covariance),
             refined.with_extrinsics(result.R, result.T, result.extrinsic_covariance),
-            theta, visibility, T_plate,
-        )  # fmt: skip
-        errors.append(error)
-        both.append(C)
-        extrinsics.append(C_extrinsics)
-    _assert_predicted_by_the_first(np.array(errors), both, extrinsics)
+            *_plate_angles(scene, result),
+        ))  # fmt: skip
+    _assert_predicted_by_the_first(sessions)
 
 
 def test_intrinsics_held_uncertain_are_considered() -> None:
     """Sessions whose configured intrinsics are off by a draw from their stated 1-sigma
     (3 arcsec, 0.01 mm: a maker's certificate), calibrated with them held: the
     extrinsics absorb part of each error, and the covariance with that absorption
-    (`bundle._intrinsic_response`) predicts the plate's errors; the stated intrinsics taken as
-    independent of the extrinsics do not. Measured over 80 sessions: NEES 5.89 against
+    (`bundle._intrinsic_response`) predicts the plate's errors; the stated intrinsics
+    taken as independent of the extrinsics do not. Measured over 80 sessions: NEES 5.89 against
     37.0 (4 transmitters 5.58 and 36.4, 2 transmitters 5.45 and 20.2)."""
     std = np.array([*np.radians([3.0 / 3600] * 3), 0.01])
     rng = np.random.default_rng(0)
-    errors, considered, independent = [], [], []
+    sessions = []
     for seed in range(SESSIONS):
         scene = make_scene(n_tx=3, n_positions=100, seed=300 + seed)
         true = scene.problem.intrinsics
@@ -245,21 +243,17 @@ def test_intrinsics_held_uncertain_are_considered() -> None:
         normals[:, 1] = true.normals[:, 1] + a[:, 1:2] * b[:, 1] + a[:, 2:3] * b[:, 2]
         normals /= np.linalg.norm(normals, axis=-1, keepdims=True)
         configured = Intrinsics(true.ids, normals, true.delta_d_mm + a[:, 3])
-        held = np.kron(np.eye(3), np.diag(std**2))
+        held = [np.diag(std**2)] * 3  # each transmitter's certificate
         problem = replace(scene.problem, intrinsics=configured)
         result = calibrate(problem).result
         assert result.intrinsic_response is not None
-        theta, visibility, T_plate = _plate_angles(scene, result)
-        error, C, C_apart = _measured_twice(
+        sessions.append(_measured_twice(  # considered, then taken as independent
             configured.with_extrinsics(result.R, result.T, result.extrinsic_covariance, held,
                                        result.intrinsic_response),
             configured.with_extrinsics(result.R, result.T, result.extrinsic_covariance, held),
-            theta, visibility, T_plate,
-        )  # fmt: skip
-        errors.append(error)
-        considered.append(C)
-        independent.append(C_apart)
-    _assert_predicted_by_the_first(np.array(errors), considered, independent)
+            *_plate_angles(scene, result),
+        ))  # fmt: skip
+    _assert_predicted_by_the_first(sessions)
 
 
 def test_the_services_derivatives_are_the_adjustments() -> None:
