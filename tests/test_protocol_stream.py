@@ -224,6 +224,9 @@ datagram_lists = st.lists(st.lists(pieces(), max_size=5), max_size=8)
 def test_datagram_keeps_frames_before_the_first_bad_one(groups: list[list[Piece]]) -> None:
     for group in groups:
         datagram = b"".join(p.data for p in group)
+        # a cut frame completed by the next piece's first bytes (its CRC's last byte is
+        # 0xA5) is a frame, not a bad piece: the coincidence the stream test sets aside too
+        assume(no_accidental_frame(group, datagram))
         expected: list[bytes] = []
         for p in group:
             if p.intact:
