@@ -156,25 +156,43 @@ def _read_record(
     """The record after ``tag``: its size and frame (None for a source declaration)."""
     if tag == _TAG_FRAME:
         host_time_s, source_id, length = _FRAME.unpack(_read_exact(file, _FRAME.size))
-        if length > MAX_FRAME:
-            raise _DamagedError(f"frame record of {length} bytes (WSP/1: <= {MAX_FRAME})")
-        if not math.isfinite(host_time_s):
-            raise _DamagedError(f"host time {host_time_s}")
+        if problem := _frame_record_problem(host_time_s, source_id, length, sources):
+            raise _DamagedError(problem)
         frame = _read_exact(file, length)
-        if source_id not in sources:
-            raise _DamagedError("frame from undeclared source")
         return 1 + _FRAME.size + length, RecordedFrame(host_time_s, sources[source_id], frame)
     if tag == _TAG_SOURCE:
         source_id, length = _SOURCE.unpack(_read_exact(file, _SOURCE.size))
         raw = _read_exact(file, length)
-        if source_id in sources:  # a writer declares each source once
-            raise _DamagedError(f"source {source_id} declared twice")
-        try:
-            sources[source_id] = raw.decode()
-        except UnicodeDecodeError:
-            raise _DamagedError("bad source name") from None
+        if problem := _source_record_problem(source_id, raw, sources):
+            raise _DamagedError(problem)
+        sources[source_id] = raw.decode()
         return 1 + _SOURCE.size + length, None
     raise _DamagedError(f"unknown record tag {tag!r}")
+
+
+def _frame_record_problem(
+    host_time_s: float, source_id: int, length: int, sources: dict[int, str] | set[int]
+) -> str:
+    """Why a frame record with these fields cannot be one a writer wrote ("" if it can)."""
+    if length > MAX_FRAME:
+        return f"frame record of {length} bytes (WSP/1: <= {MAX_FRAME})"
+    if not math.isfinite(host_time_s):
+        return f"host time {host_time_s}"
+    if source_id not in sources:
+        return "frame from undeclared source"
+    return ""
+
+
+def _source_record_problem(source_id: int, name: bytes, sources: dict[int, str]) -> str:
+    """Why a source declaration cannot be one a writer wrote ("" if it can): a writer
+    declares each source once, with a UTF-8 name."""
+    if source_id in sources:
+        return f"source {source_id} declared twice"
+    try:
+        name.decode()
+    except UnicodeDecodeError:
+        return "bad source name"
+    return ""
 
 
 def _frame_record_at(data: bytes, pos: int, sources: dict[int, str] | set[int]) -> int:
@@ -184,7 +202,7 @@ def _frame_record_at(data: bytes, pos: int, sources: dict[int, str] | set[int]) 
     if data[pos : pos + 1] != _TAG_FRAME or end > len(data):
         return 0
     host_time_s, source_id, length = _FRAME.unpack_from(data, pos + 1)
-    if source_id not in sources or not math.isfinite(host_time_s) or end + length > len(data):
+    if _frame_record_problem(host_time_s, source_id, length, sources) or end + length > len(data):
         return 0
     check, size = check_frame(data[end : end + length])
     return 1 + _FRAME.size + length if check is FrameCheck.OK and size == length else 0
@@ -199,11 +217,7 @@ def _resumes_at(data: bytes, pos: int, sources: dict[int, str]) -> bool:
     if data[pos : pos + 1] != _TAG_SOURCE or end > len(data):
         return False
     source_id, length = _SOURCE.unpack_from(data, pos + 1)
-    if source_id in sources:
-        return False
-    try:
-        data[end : end + length].decode()
-    except UnicodeDecodeError:
+    if _source_record_problem(source_id, data[end : end + length], sources):
         return False
     # the writer declares a source just before its first frame
     return _frame_record_at(data, end + length, {source_id}) > 0
