@@ -390,7 +390,8 @@ class TransmitterArray:
             for t in transmitters
         ])  # fmt: skip
         if joint_covariance is not None or self.calibration_stated.any():
-            covariance = self._calibration_covariance(joint_covariance, joint_parameters)
+            covariance, jointly = self._calibration_covariance(joint_covariance, joint_parameters)
+            self.calibration_stated[jointly] = True
             if intrinsic_response is not None and self.calibration_parameters > 6:
                 self._consider(covariance, intrinsic_response)
             self.calibration_factor = _square_root(covariance)
@@ -405,9 +406,10 @@ class TransmitterArray:
 
     def _calibration_covariance(
         self, joint: tuple[Sequence[int], ArrayLike] | None, joint_parameters: int
-    ) -> FloatArray:
+    ) -> tuple[FloatArray, IntArray]:
         """(PK, PK): each transmitter's own blocks, the joint one (its ``joint_parameters``
-        per transmitter) over those it covers."""
+        per transmitter) over those it covers; with the rows of the transmitters the
+        joint one covers."""
         P, K = self.calibration_parameters, len(self.transmitters)
         out = np.zeros((P * K, P * K))
         for k, t in enumerate(self.transmitters):
@@ -415,16 +417,16 @@ class TransmitterArray:
                 out[P * k : P * k + 6, P * k : P * k + 6] = t.extrinsic_covariance
             if t.intrinsic_covariance is not None:
                 out[P * k + 6 : P * k + P, P * k + 6 : P * k + P] = t.intrinsic_covariance
-        if joint is not None:
-            ids, matrix = joint
-            unknown = [i for i in ids if i not in self._index]
-            if unknown or len(set(ids)) != len(ids):
-                raise GeometryError(f"a joint covariance of ids {list(ids)}: unknown or repeated")
-            covered = np.array([self._index[i] for i in ids])
-            rows = (P * covered[:, None] + np.arange(joint_parameters)).ravel()
-            out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
-            self.calibration_stated[covered] = True
-        return out
+        if joint is None:
+            return out, np.zeros(0, dtype=np.int64)
+        ids, matrix = joint
+        unknown = [i for i in ids if i not in self._index]
+        if unknown or len(set(ids)) != len(ids):
+            raise GeometryError(f"a joint covariance of ids {list(ids)}: unknown or repeated")
+        covered = np.array([self._index[i] for i in ids], dtype=np.int64)
+        rows = (P * covered[:, None] + np.arange(joint_parameters)).ravel()
+        out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
+        return out, covered
 
     def _consider(
         self, covariance: FloatArray, response: tuple[Sequence[int], ArrayLike]

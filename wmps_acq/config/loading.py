@@ -265,6 +265,11 @@ def _from_calibration(path: object) -> str:
     return f"from the calibration file {path}"
 
 
+def _given_twice(path: object) -> str:
+    """The problem of a value given in the configuration and in the calibration file."""
+    return f"given here and in the calibration file {path}"
+
+
 #: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
 _UNCERTAINTY_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
 #: Intrinsics a calibration refined, and their uncertainty: they replace the configured
@@ -318,10 +323,7 @@ def _apply_calibration(
         cal = calibrated[t["id"]]
         stated = [key for key in _UNCERTAINTY_KEYS if getattr(cal, key) is not None]
         given = [key for key in ("rotation", "translation_mm", *stated) if key in t]
-        problems += [
-            (("transmitters", i, key), f"given here and in the calibration file {path}")
-            for key in given
-        ]
+        problems += [(("transmitters", i, key), _given_twice(path)) for key in given]
         refined = [key for key in _REFINED_KEYS if getattr(cal, key) is not None]
         replaced = [key for key in refined if key in t]
         if replaced:
@@ -342,7 +344,7 @@ def _apply_calibration(
         if table is None or not set(table.transmitters) <= config_ids:
             continue
         if key in data:  # reported; the configuration's stays
-            problems.append(((key,), f"given here and in the calibration file {path}"))
+            problems.append(((key,), _given_twice(path)))
         else:
             sources.append(((key,), origin))
             data[key] = table.model_dump()
