@@ -34,7 +34,6 @@ import argparse
 import asyncio
 import gc
 import multiprocessing as mp
-import resource
 import socket
 import time
 from collections.abc import Callable, Sequence
@@ -44,10 +43,10 @@ from typing import TypeVar
 import aiomqtt
 import numpy as np
 from host_speed import describe as host_speed
-from load import cell, measure, send  # bench/load.py: the same loads, sender, service
+from load import cell, cpu_s, measure, send  # bench/load.py: the loads, sender, service
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
-from stages import LOADS, _batches  # bench/stages.py: the UDP driver's decoding
+from stages import LOADS, decoded_batches  # bench/stages.py: the UDP driver's decoding
 
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
@@ -91,7 +90,7 @@ def cycles_of(scenario: Scenario, seconds: float) -> Cycles:
     ]
     pipeline = Pipeline(demo_config(scenario, ("127.0.0.1", 1883), 5005), "floor")
     frames: list[CycleFrame] = []
-    for batch in _batches(raw):
+    for batch in decoded_batches(raw):
         for arrival in batch:
             frames += [c for c in pipeline.ingest(arrival) if c.kind == "object"]
     posed = []
@@ -151,21 +150,16 @@ async def loop_floor(
     sender.start()
     await asyncio.to_thread(ready.wait, 60.0)
     await asyncio.sleep(max(start.value - time.monotonic(), 0.0))
-    cpu0, wall0 = _cpu_s(), time.monotonic()
+    cpu0, wall0 = cpu_s(), time.monotonic()
     objects = len(scenario.objects)
     publishing = asyncio.create_task(_publish(broker_port, messages, objects, rate_hz,
                                               wall0 + seconds))  # fmt: skip
     await asyncio.to_thread(sender.join)
     sent = await publishing
-    share = 100.0 * (_cpu_s() - cpu0) / (time.monotonic() - wall0)
+    share = 100.0 * (cpu_s() - cpu0) / (time.monotonic() - wall0)
     loop.remove_reader(sock.fileno())
     sock.close()
     return share, received, sent
-
-
-def _cpu_s() -> float:
-    usage = resource.getrusage(resource.RUSAGE_SELF)
-    return usage.ru_utime + usage.ru_stime
 
 
 def per_item_us(work: Sequence[T], call: Callable[[T], object]) -> float:

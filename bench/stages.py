@@ -65,7 +65,9 @@ class Stages:
         return out
 
 
-def _batches(raw: list[tuple[float, str, bytes]]) -> list[list[Arrival]]:
+def decoded_batches(raw: list[tuple[float, str, bytes]]) -> list[list[Arrival]]:
+    """The datagrams ``(host time, source, bytes)`` decoded as the UDP driver does, in the
+    batches of its 1 ms drains."""
     transport = UdpTransport("127.0.0.1:0")
     out: list[list[Arrival]] = []
     i = 0
@@ -93,7 +95,7 @@ def measure(scenario: Scenario, seconds: float) -> Stages:
     # (the service has no such heap); what the stages keep alive themselves still is.
     gc.collect()
     gc.freeze()
-    batches = st.timed("decode", lambda: _batches(raw))
+    batches = st.timed("decode", lambda: decoded_batches(raw))
     pipeline = Pipeline(demo_config(scenario, ("127.0.0.1", 1883), 5005), "bench")
     cycles: list[CycleFrame] = []
     t0 = time.process_time()
