@@ -21,11 +21,17 @@ the same run, so that the gap between the two is the service's own. Four parts:
   service's whole pose step on the same cycles).
 * **sum** of the three against the goal, and beside it the whole service's CPU
   (`bench/load.py`'s measurement, the same load, run right after it).
+* **latency** (the seed setup, as `bench/latency.py` measures the service): the bare
+  broker round trip, p50, and the same fit of one cycle woken once a revolution (its
+  caches as cold as a service's between cycles), p50. A pose's latency is at least
+  the fit plus one trip through the broker (a publish and a delivery: what a round
+  trip does), so its ratio to the round trip is at least ``1 + fit / RTT``; then
+  `bench/latency.py`'s measurement of the service in the same run.
 
 The process hop to the solver, the decoding and assembling, and everything the pose
 engine does beyond one fit are the service's, so none of them is in the floor.
 
-Run: .venv/bin/python bench/floor.py [--seconds 3] [--only small|large] [--repeat 2]
+Run: .venv/bin/python bench/floor.py [--seconds 3] [--only small|large|latency] [--repeat 2]
 """
 
 from __future__ import annotations
@@ -35,14 +41,18 @@ import asyncio
 import gc
 import multiprocessing as mp
 import socket
+import statistics
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from itertools import cycle, islice
 from typing import TypeVar
 
 import aiomqtt
 import numpy as np
 from host_speed import describe as host_speed
+from latency import aiomqtt_messages
+from latency import measure as measure_latency
 from load import cell, cpu_s, measure, send  # bench/load.py: the loads, sender, service
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
@@ -52,7 +62,7 @@ from simulator.emulator import Emulator
 from simulator.scenario import Scenario
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.demo.broker import free_udp_port, local_broker
-from wmps_acq.demo.run import demo_config
+from wmps_acq.demo.run import default_scenario, demo_config
 from wmps_acq.engine.cycle_planes import planes_from_cycle
 from wmps_acq.engine.pose_engine import PoseEngine
 from wmps_acq.geometry import FloatArray, PlaneSet
@@ -60,6 +70,8 @@ from wmps_acq.payloads import PosePayload
 from wmps_acq.service.pipeline import Pipeline
 
 T = TypeVar("T")
+#: A cycle's planes, its receivers' rows, the previous pose (R, T).
+FitProblem = tuple[PlaneSet, FloatArray, FloatArray, FloatArray]
 GOALS = {"small": 15.0, "large": 50.0}
 MAX_DATAGRAM = 65536
 #: The emulated span whose cycles the per-item parts (payload, solve) are timed on.
@@ -178,7 +190,7 @@ def payload_once(fields: dict[str, object]) -> bytes:
     return PosePayload.model_validate(fields).to_json()
 
 
-def fit_once(problem: tuple[PlaneSet, FloatArray, FloatArray, FloatArray]) -> FloatArray:
+def fit_once(problem: FitProblem) -> FloatArray:
     """One least_squares fit of the pose (rotation vector about R0, translation) that puts
     each receiver on its planes, weighted by the rows' a-priori sigma."""
     planes, p_rows, R0, T0 = problem
@@ -199,7 +211,7 @@ def fit_once(problem: tuple[PlaneSet, FloatArray, FloatArray, FloatArray]) -> Fl
     return fit.x
 
 
-def fit_problems(c: Cycles) -> list[tuple[PlaneSet, FloatArray, FloatArray, FloatArray]]:
+def fit_problems(c: Cycles) -> list[FitProblem]:
     """Each cycle's planes, its receivers' rows and the object's pose of the cycle before."""
     engine = c.engine
     previous: dict[str, tuple[FloatArray, FloatArray]] = {}
@@ -214,10 +226,45 @@ def fit_problems(c: Cycles) -> list[tuple[PlaneSet, FloatArray, FloatArray, Floa
     return out
 
 
+async def latency_floor(
+    broker: tuple[str, int], problems: list[FitProblem], rate_hz: float, seconds: float
+) -> tuple[float, float]:
+    """The p50 (ms) of one fit of a cycle and of the bare broker round trip (a pose-sized
+    message, QoS 0), taken in turn a revolution apart, so both see the host as it is."""
+    fits, rtts = [], []
+    async with aiomqtt.Client(*broker) as sub, aiomqtt.Client(*broker) as pub:
+        await sub.subscribe("floor/rtt")
+        messages = aiomqtt_messages(sub)
+        for problem in islice(cycle(problems), round(seconds * rate_hz / 2)):
+            await asyncio.sleep(1.0 / rate_hz)
+            t0 = time.perf_counter()
+            fit_once(problem)
+            fits.append(time.perf_counter() - t0)
+            await asyncio.sleep(1.0 / rate_hz)
+            t0 = time.perf_counter()
+            await pub.publish("floor/rtt", b"x" * 600)  # as bench/latency.py does
+            await anext(messages)
+            rtts.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(fits), 1e3 * statistics.median(rtts)
+
+
+def report_latency(broker: tuple[str, int], seconds: float) -> None:
+    """The latency floor of the seed setup, then the service's latency in the same run."""
+    scenario = Scenario.load(default_scenario())
+    rate_hz = min(t.rev_per_s for t in scenario.transmitters)
+    problems = fit_problems(cycles_of(scenario, max(seconds, 2.0)))
+    fit, rtt = asyncio.run(latency_floor(broker, problems, rate_hz, seconds))
+    print(f"latency, seed setup ({problems[0][0].normals.shape[0]} planes a cycle, "
+          f"{rate_hz:.0f} cycles/s): broker round trip p50 {rtt:.3f} ms, one fit after a "
+          f"revolution's sleep p50 {fit:.3f} ms: floor {(rtt + fit) / rtt:.2f}x the round "
+          f"trip (goal <= 2x); the service in the same run:")  # fmt: skip
+    asyncio.run(measure_latency(broker, seconds, 0, True, None, False))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=3.0)
-    parser.add_argument("--only", choices=list(LOADS))
+    parser.add_argument("--only", choices=[*LOADS, "latency"])
     parser.add_argument("--repeat", type=int, default=1)
     args = parser.parse_args()
     print(host_speed())
@@ -252,6 +299,9 @@ def main() -> None:
                       f"({payload_us:.0f} us/pose), solve {fit_pct:.1f} % "
                       f"({fit_us:.0f} us/cycle): floor {total:.1f} % of a core, the "
                       f"service {service:.1f} % (goal {GOALS[name]:.0f} %)")  # fmt: skip
+        if args.only in (None, "latency"):
+            for _ in range(args.repeat):
+                report_latency(("127.0.0.1", broker_port), args.seconds)
     print(host_speed())
 
 
