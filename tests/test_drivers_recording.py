@@ -180,6 +180,25 @@ def test_damage_inside_the_file_is_skipped_and_the_records_after_it_are_read(
     assert hit.start - 20 <= first <= offsets[31]
 
 
+def test_a_cut_frame_record_of_an_undeclared_source_is_damage_not_a_cut(
+    tmp_path: Path,
+) -> None:
+    """A writer writes no frame of an undeclared source, so such a record is damage even
+    where the file ends inside it: the reader does not report the file as cut."""
+    path = tmp_path / "run.wmpsrec"
+    frames = _frames(20)
+    _write(path, frames)
+    raw = bytearray(path.read_bytes())
+    last = _offsets(path)[-1]
+    _damage(raw, last, "undeclared source")
+    path.write_bytes(bytes(raw[:-3]))
+    reader = RecordingReader(path)
+    assert list(reader) == frames[:-1]
+    assert (reader.damaged, reader.truncated) == (1, False)
+    assert reader.damage is not None
+    assert "frame from undeclared source" in reader.damage
+
+
 def test_a_damaged_source_declaration_loses_only_that_source(tmp_path: Path) -> None:
     path = tmp_path / "run.wmpsrec"
     frames = _frames(30)  # frame 0 declares serial, frame 1 declares udp
