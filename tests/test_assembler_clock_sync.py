@@ -174,6 +174,29 @@ def test_a_wild_strobe_during_single_transmitter_acquisition_costs_nothing(proce
     assert asm.stats.sweeps_accepted >= clean.stats.sweeps_accepted
 
 
+def test_a_one_tick_period_field_during_acquisition_costs_a_revolution_at_most() -> None:
+    """One CRC-valid SWEEP of the reference processor whose period field is 1 tick.
+
+    Acquisition weighed every offset candidate within 0.1 s of the host clock's, one per
+    period: 2e7 of them for that sweep and each strobe after it while its residue was
+    kept, which held the event loop for minutes and took ~800 MB. Now that residue is
+    not weighed, and acquisition waits for the next strobe of the transmitter.
+    """
+    sched = two_processor_schedule()
+    arrivals = sched.arrivals(1.5)
+    i = next(i for i, a in enumerate(arrivals) if a.sweep.processor_id == 1 and a.tx == 1)
+    clean = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    run(clean, arrivals)
+    arrivals[i] = replace(arrivals[i], sweep=replace(arrivals[i].sweep, period=1))
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    run(asm, arrivals)
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    t2 = CLOCKS[2].ticks(1.4) / 1e8
+    assert abs(mapped(state, t2) - truth_to_ref(t2)) < 1e-6
+    assert asm.stats.sweeps_accepted >= clean.stats.sweeps_accepted - len(OBJECT)
+
+
 @pytest.mark.parametrize(("rates", "extra_latency"), [((25.0, 55.0), 0.0), ((30.0, 55.0), 0.004)])
 def test_a_single_shared_transmitter_is_aligned_when_the_reference_also_sees_a_faster_one(
     rates: tuple[float, float], extra_latency: float

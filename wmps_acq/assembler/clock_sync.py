@@ -56,6 +56,10 @@ ACQUIRE_SPAN_S = 0.05
 #: Acquisition: residue agreement (s) for the true offset, plus MAX_DRIFT per second apart.
 ACQUIRE_TOL_S = 2e-6
 MAX_DRIFT = 2e-4
+#: Acquisition: most offset candidates weighed for one residue. A revolution of tens of ms
+#: puts about ten in the window; a period field far shorter than any revolution (a
+#: corrupt but CRC-valid sweep) would put millions there, and hold the event loop.
+MAX_ACQUIRE_CANDIDATES = 1000
 #: Acquisition with a single shared transmitter, or still ambiguous: offers before the
 #: host clock decides.
 SINGLE_TX_OFFERS = 32
@@ -186,6 +190,10 @@ class ClockAligner:
         if coarse is None or period <= 0.0:
             return False
         residue = t_ref - t_proc  # = offset + k * period for an unknown integer k
+        lo = math.ceil((coarse - ACQUIRE_WINDOW_S - residue) / period)
+        hi = math.floor((coarse + ACQUIRE_WINDOW_S - residue) / period)
+        if hi - lo >= MAX_ACQUIRE_CANDIDATES:
+            return False  # no transmitter's period: neither weighed nor kept for others
         self._residues[tx] = (t_proc, residue, period)
         self._acquire_offers += 1
         others = [
@@ -193,8 +201,6 @@ class ClockAligner:
             for other, (t, d, p) in self._residues.items()
             if other != tx and abs(t - t_proc) <= ACQUIRE_SPAN_S
         ]
-        lo = math.ceil((coarse - ACQUIRE_WINDOW_S - residue) / period)
-        hi = math.floor((coarse + ACQUIRE_WINDOW_S - residue) / period)
         if others:
             candidates = [residue + m * period for m in range(lo, hi + 1)]
             found = [
