@@ -27,7 +27,7 @@ from tests.test_assembler_cycles import (
     schedule,
 )
 from tests.test_assembler_schedule import MASK32, Arrival, Schedule
-from wmps_acq.assembler import SWEEP_FIELDS, CycleFrame, FrameAssembler
+from wmps_acq.assembler import SWEEP_FIELDS, AssemblerConfig, CycleFrame, FrameAssembler
 from wmps_acq.assembler.periods import NEW, RevolutionTracker
 from wmps_acq.demo.run import demo_config
 from wmps_acq.protocol.batch import SWEEP_DTYPE
@@ -240,6 +240,36 @@ def test_arrival_permutations_within_the_deadline_give_the_same_cycles(
     late = [f for f in frames if f.t_start_s > 0.9]
     assert all(f.complete for f in late[:-3])
     assert len(late) > 20
+
+
+def test_a_cycle_whose_room_was_made_by_releasing_past_it_is_not_opened_below_the_floor() -> None:
+    """A network stall delivers 0.7 s of sweeps at one host time; one sweep of cycle j is
+    lost (j waits for its deadline, holding back the complete cycles after it), and the
+    sweeps of cycle j + 9 come after those of j + 16. Opening j + 9 with 16 cycles held
+    evicts j, which releases j + 1 .. j + 16 but j + 9: j + 9 was then opened below the
+    floor, came out after j + 16 and its twin sweep was counted late."""
+    sched = Schedule(receivers={(1, 1): (1, 2), (1, 2): (1, 2)})
+    arrivals = sched.arrivals(3.0)
+
+    def cycle_of(a: Arrival) -> int:
+        return math.floor((a.strobe_true_s - sched.phases[1]) * sched.rates[1] + 1e-9)
+
+    burst = [a for a in arrivals if 1.0 <= a.strobe_true_s < 1.7]
+    j = cycle_of(burst[0]) + 1
+    lost = next(a for a in burst if cycle_of(a) == j)
+    held = [a for a in burst if cycle_of(a) == j + 9]
+    others = [a for a in burst if a is not lost and a not in held]
+    cut = max(i for i, a in enumerate(others) if cycle_of(a) <= j + 16) + 1
+    stalled = [replace(a, host_s=burst[-1].host_s) for a in others[:cut] + held + others[cut:]]
+    asm = FrameAssembler(AssemblerConfig(objects={"a": [(1, 1), (1, 2)]}))
+    frames = run(asm, [a for a in arrivals if a.strobe_true_s < 1.0] + stalled
+                 + [a for a in arrivals if a.strobe_true_s >= 1.7])  # fmt: skip
+    indices = [f.index for f in frames]
+    assert indices == sorted(set(indices))
+    assert asm.stats.cycles_evicted >= 1
+    assert asm.stats.cycles_skipped >= 0
+    assert sum(f.n_sweeps for f in frames) == asm.stats.sweeps_accepted
+    assert asm.stats.late == len(held)  # j + 9's sweeps: too late once j + 16 was out
 
 
 def with_tx1_visible(

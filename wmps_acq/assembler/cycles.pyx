@@ -193,6 +193,9 @@ cdef class ObjectCycles:
         cyc = self._open.get(k)
         if cyc is None:
             cyc = self._create(out, k, host)
+            if cyc is None:  # making room released the cycles past k
+                self._late(rt)
+                return 0
         if cyc.closed:
             self._late(rt)
             return 0
@@ -374,6 +377,8 @@ cdef class ObjectCycles:
 
     # ------------------------------------------------------------------ cycles
     cdef OpenCycle _create(self, list out, long long k, double host):
+        """Open cycle ``k``, first closing the oldest open cycles while the bound on open
+        cycles is reached (released to ``out``); None where that released past ``k``."""
         cdef OpenCycle cyc, oldest
         cdef _Segment seg
         cdef Py_ssize_t i, n_segs = len(self._segs)
@@ -389,6 +394,10 @@ cdef class ObjectCycles:
             self._close(oldest, host, False)
             self._stats.cycles_evicted += 1
             out += self._release()
+        if k < self._floor:
+            # The eviction released complete cycles beyond k too: k's is too late to open
+            # (below the floor, it would come out after them, out of index order).
+            return None
         # (reference transmitter, start, end) of cycle k
         for i in range(n_segs - 1, -1, -1):
             seg = <_Segment> self._segs[i]
