@@ -300,12 +300,48 @@ def test_reference_transmitter_vanishing_hands_over_to_the_next_slowest() -> Non
     assert [f.index for f in a_frames] == list(range(len(a_frames)))
 
 
+@pytest.mark.parametrize("back_s", [1.2, 2.0, 3.0, 4.0])
+def test_an_occluded_object_keeps_its_reference_and_every_sweep(back_s: float) -> None:
+    """The object sees nothing in [1.0, back_s) s (someone walks by), then both
+    transmitters again. Where the faster one's strobe came back first, the reference was
+    taken for lost (gone 3 periods in data time, as everything was): the grid switched to
+    the faster transmitter and back, and a revolution was dropped as late."""
+    sched = Schedule(receivers={(1, 1): (1, 2), (1, 2): (1, 2)})
+    arrivals = [a for a in sched.arrivals(back_s + 1.0) if not 1.0 <= a.strobe_true_s < back_s]
+    asm = FrameAssembler(AssemblerConfig(objects={"a": [(1, 1), (1, 2)]}))
+    frames = run(asm, arrivals)
+    check_partition(frames, sched, arrivals)
+    st = asm.stats
+    assert (st.reference_switches, st.late) == (0, 0)
+    assert sum(f.n_sweeps for f in frames) + st.warmup_discards == len(arrivals)
+    assert {f.reference_transmitter for f in frames} == {1}
+
+
 def test_a_slower_transmitter_appearing_becomes_the_reference() -> None:
     _, _, _, a_frames = with_tx1_visible((0.9, 9.0), 2.0)
     assert a_frames[0].reference_transmitter == 2
     late = [f for f in a_frames if f.t_start_s > 0.5 + 1.2]
     assert {f.reference_transmitter for f in late} == {1}
     assert all(f.complete for f in late[3:-1])
+
+
+@pytest.mark.parametrize("appears_s", [0.93, 0.97])
+def test_a_slower_transmitter_appearing_costs_only_its_own_first_revolutions(
+    appears_s: float,
+) -> None:
+    """At the switch to the slower transmitter the old grid's last cycle, still open, is
+    cut or stretched to the new grid's first boundary; it kept the expectation of its old
+    span, so, stretched, it closed complete short of a revolution of the faster
+    transmitter in its new span, whose sweeps then came late. (Where that cycle had
+    closed before the switch, as for appears_s = 0.9, one such revolution still is.)"""
+    sched = schedule()
+    arrivals = sched.arrivals(2.0, visible={1: (appears_s, 9.0)})
+    frames = run(make(), arrivals)
+    used = {tuple(k) for f in frames for k in keys(f, sched)}
+    unused = [a for a in arrivals if a.strobe_true_s > 0.6 and (a.receiver, a.tx, a.n) not in used]
+    # the newcomer's sweeps until it is expected: its first two revolutions, nothing else
+    assert {a.tx for a in unused} == {1}
+    assert len({a.n for a in unused}) == 2
 
 
 def test_revolution_counter_wrap_keeps_the_strobe_period() -> None:

@@ -4,10 +4,10 @@ from wmps_acq.assembler.open_cycle cimport OpenCycle
 
 
 cdef class _TxPhase:
-    cdef double last_t, next_t, period
+    cdef double last_t, next_t, period, seen_from
     cdef long long n
 
-    cdef void advance(self, double t, double period) noexcept
+    cdef void advance(self, double t, double period, double gap) noexcept
 
 
 cdef class _Segment:
@@ -49,6 +49,7 @@ cdef class ObjectCycles:
     cdef void _maintain_reference(self, long long tx, double t, long long k) except *
     cdef void _switch(self, long long ref) except *
     cdef OpenCycle _create(self, list out, long long k, double host)
+    cdef void _expect(self, OpenCycle cyc) except *
     cdef object _strobes_in(self, long long tx, long long ref, double start, double end)
     cdef void _close(self, OpenCycle cyc, double host, bint complete) except *
     cdef list _release(self)

@@ -67,17 +67,21 @@ cdef inline bint _le(long long k, double x) noexcept:
 
 
 cdef class _TxPhase:
-    """The newest strobe (reference clock, s) and the period (s) of one transmitter."""
+    """The newest strobe (reference clock, s) and the period (s) of one transmitter, and
+    since when the object has seen it without a gap (`seen_from`)."""
 
     def __init__(self, double t, double period) -> None:
         self.n = 0
         self.period = 0.0
         self.last_t = self.next_t = -INF
-        self.advance(t, period)
+        self.advance(t, period, 0.0)
 
-    cdef void advance(self, double t, double period) noexcept:
-        """A newer revolution at t; strobes after next_t belong to a still newer one."""
+    cdef void advance(self, double t, double period, double gap) noexcept:
+        """A newer revolution at t; strobes after next_t belong to a still newer one. A
+        strobe more than ``gap`` (s) after the one before starts a new unbroken run."""
         cdef double half
+        if t - self.last_t > gap:
+            self.seen_from = t
         self.last_t = t
         self.n += 1
         if period > 0.0:
@@ -298,7 +302,8 @@ cdef class ObjectCycles:
         if ph is None:
             self._phase[tx] = _TxPhase(t, period_s)
         else:
-            ph.advance(t, period_s)
+            # a gap that would have the reference taken for lost were it the reference
+            ph.advance(t, period_s, self._reference_lost_periods * ph.period)
         if t > self._max_t:
             self._max_t = t
             self._max_tx = tx
@@ -338,7 +343,11 @@ cdef class ObjectCycles:
         ph = self._phase[tx]
         ref_ph = self._phase.get(seg.ref)
         lost_after = self._reference_lost_periods * seg.period
-        ref_lost = ref_ph is None or self._max_t - ref_ph.last_t > lost_after
+        # Lost: gone that long while this transmitter went on being seen. Where nothing was
+        # seen (the object occluded), the first strobe back is no sign of either.
+        ref_lost = ref_ph is None or (
+            self._max_t - ref_ph.last_t > lost_after and t - ph.seen_from > lost_after
+        )
         if ref_lost:
             visible = self._visible()
             if visible:
@@ -365,6 +374,8 @@ cdef class ObjectCycles:
             last = self._open.get(k0 - 1)
             if last is not None:
                 last.t_end = t_sw
+                if not last.closed:  # it waits for the strobes of its new span
+                    self._expect(last)
         else:
             k0 = self._floor
         self._seg = _Segment(ref, t_sw, k0, t_sw, k0, period)
@@ -414,15 +425,20 @@ cdef class ObjectCycles:
         cyc.deadline = host + self._deadline_s
         if cyc.deadline < self.next_due:
             self.next_due = cyc.deadline
-        n_expected = 0
-        for tx, n in self._per_tx.items():
-            n_expected += n * self._strobes_in(tx, ref, start, end)
-        cyc.set_expected(self._expected, n_expected)
+        self._expect(cyc)
         self._open[k] = cyc
         if k > self._k_max:
             self._k_max = k
             self._host_k_max = host
         return cyc
+
+    cdef void _expect(self, OpenCycle cyc) except *:
+        """The sweeps ``cyc`` waits for: each expected pair once per strobe of its
+        transmitter predicted in the cycle's span."""
+        n_expected = 0
+        for tx, n in self._per_tx.items():
+            n_expected += n * self._strobes_in(tx, cyc.ref, cyc.t_start, cyc.t_end)
+        cyc.set_expected(self._expected, n_expected)
 
     cdef object _strobes_in(self, long long tx, long long ref, double start, double end):
         """Predicted revolutions of `tx` whose strobe lies in [start, end)."""
