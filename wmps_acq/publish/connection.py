@@ -15,6 +15,7 @@ from collections.abc import Callable
 from typing import Any
 
 import aiomqtt
+import paho.mqtt.client as mqtt
 
 from wmps_acq.config import MqttConfig
 
@@ -92,6 +93,31 @@ class _FdRaceGuardedLoop:
             self._loop.add_writer(fd, callback)
         except (OSError, ValueError) as exc:
             log.debug("MQTT socket closed before its writer was registered: %s", exc)
+
+
+def close_now(client: aiomqtt.Client) -> None:
+    """End ``client``'s connection at once: a DISCONNECT written if the socket takes it
+    now, then the socket closed, without waiting for the broker.
+
+    For the two places aiomqtt 2.5.1 would otherwise keep it open. A connection attempt
+    whose CONNACK did not come fails with its socket open: a frozen broker that resumes
+    serves that CONNECT too, the next attempt takes the session over, and the broker
+    publishes its last will ('offline'); with the DISCONNECT behind the CONNECT, it
+    drops the will instead. And leaving the context after stop()'s budget queues the
+    DISCONNECT behind whatever paho still has to send and waits ``timeout`` for it,
+    which a broker that stopped reading never gives. paho's own close also unregisters
+    the socket from the event loop.
+    """
+    paho = client._client
+    try:
+        if paho.disconnect() == mqtt.MQTT_ERR_SUCCESS:
+            paho.loop_write()  # as much as the socket takes now (all of it: a new one)
+    except (OSError, RuntimeError, ValueError) as exc:  # the socket may be gone already
+        log.debug("MQTT disconnect on close: %s", exc)
+    try:
+        paho._sock_close()
+    except (OSError, RuntimeError, ValueError) as exc:
+        log.debug("MQTT socket close: %s", exc)
 
 
 def tls_context(config: MqttConfig) -> ssl.SSLContext | None:

@@ -61,7 +61,7 @@ from wmps_acq.payloads import (
     StatusPayload,
 )
 from wmps_acq.publish.backoff import Backoff, Outage, after_loss, restored_after
-from wmps_acq.publish.connection import make_client, tls_context
+from wmps_acq.publish.connection import close_now, make_client, tls_context
 from wmps_acq.publish.link import LinkStatus
 from wmps_acq.publish.outbox import Outbox, OutboxEntry, OutgoingMessage
 from wmps_acq.publish.topics import Topics
@@ -122,6 +122,8 @@ class MqttPublisher:
         self._backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
         self._tls = tls_context(config)
         self._task: asyncio.Task[None] | None = None
+        #: The client of the current connection attempt (stop() may have to close it).
+        self._client_now: aiomqtt.Client | None = None
         self._stop = asyncio.Event()
         self._link = LinkStatus()
         self._connections = 0
@@ -215,9 +217,11 @@ class MqttPublisher:
                 timeout_s,
                 len(self.outbox),
             )
+            if self._client_now is not None:
+                close_now(self._client_now)  # or leaving it waits for a DISCONNECT's turn
             task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+            # waited for, not awaited: a cancellation of stop() itself must go on up
+            await asyncio.wait({task})
 
     # ----------------------------------------------------------------- internals
 
@@ -258,8 +262,9 @@ class MqttPublisher:
         outage: Outage | None = None
         while True:
             up_since: float | None = None
+            client = self._client_now = self._client()
             try:
-                async with self._client() as client:
+                async with client:
                     up_since = time.monotonic()
                     if (lasted := restored_after(outage, up_since)) is not None:
                         log.info(
@@ -271,6 +276,8 @@ class MqttPublisher:
                     await self._serve(client)
                 return
             except* Exception as group:
+                if up_since is None:  # the attempt failed: nothing of it may stay open
+                    close_now(client)
                 # MqttError is the expected case; anything else is a bug that
                 # must not end publishing for the rest of the run either.
                 requeued = self.outbox.requeue()
