@@ -272,6 +272,37 @@ def test_a_cycle_whose_room_was_made_by_releasing_past_it_is_not_opened_below_th
     assert asm.stats.late == len(held)  # j + 9's sweeps: too late once j + 16 was out
 
 
+@pytest.mark.parametrize("ahead_s", [0.1, 0.2])
+def test_a_lone_sweep_with_a_wild_t_sync_a_few_cycles_ahead_costs_at_most_one_good_sweep(
+    ahead_s: float,
+) -> None:
+    """One CRC-valid SWEEP (a second receiver's, in the same datagram) whose t_sync is
+    3-6 cycles ahead, inside max_cycles_ahead. It opened that cycle at once, its deadline
+    (from that arrival) closed it, and releasing it skipped the real cycles before it:
+    their sweeps, arriving when due, were all late (21 of them at 0.2 s)."""
+
+    def assembled(wild: bool) -> FrameAssembler:
+        sched = Schedule(receivers={(1, 1): (1, 2), (1, 2): (1, 2)})
+        asm = FrameAssembler(AssemblerConfig(objects={"a": [(1, 1), (1, 2)]}))
+        frames: list[CycleFrame] = []
+        for a in sched.arrivals(5.0):
+            messages = [a.sweep]
+            if wild and a.strobe_true_s > 3.0 and a.tx == 2:
+                shift = round(ahead_s * 1e8)  # the schedule's processor counts 1e8 ticks/s
+                messages.append(replace(a.sweep, channel=2, t_sync=a.sweep.t_sync + shift))
+                wild = False
+            frames += asm.poll(a.host_s) + asm.feed_messages(messages, a.host_s)
+        frames += asm.poll(math.inf)
+        indices = [f.index for f in frames]
+        assert indices == list(range(indices[0], indices[0] + len(indices)))  # none skipped
+        return asm
+
+    clean, hit = assembled(False), assembled(True)
+    # the wild sweep is taken into the real cycle it names; one real one may come late
+    assert hit.stats.sweeps_accepted >= clean.stats.sweeps_accepted
+    assert hit.stats.late <= 1
+
+
 def with_tx1_visible(
     window: tuple[float, float], duration_s: float
 ) -> tuple[FrameAssembler, list[Arrival], list[CycleFrame], list[CycleFrame]]:

@@ -423,6 +423,13 @@ cdef class ObjectCycles:
                 break
         cyc = OpenCycle(k, ref, start, end, host)
         cyc.deadline = host + self._deadline_s
+        if k > self._k_max + 1 and self._host_k_max < INF:
+            # Ahead of the newest cycle: its deadline counts from when its data is due
+            # (the host clock since the newest cycle opened), or a lone sweep with a wild
+            # t_sync would close it at once and have the cycles before it skipped.
+            due = self._host_k_max + <double> (k - self._k_max) * seg.period
+            if due + self._deadline_s > cyc.deadline:
+                cyc.deadline = due + self._deadline_s
         if cyc.deadline < self.next_due:
             self.next_due = cyc.deadline
         self._expect(cyc)
