@@ -119,11 +119,8 @@ class QueuedTransport(Transport):
                     stats.bytes_skipped += len(data or b"")
                     continue
                 framer = self._framers[peer] = StreamFramer(stats)
-            if data is None:
-                framer.stats.bytes_skipped += framer.buffered
-                self._framers[peer] = StreamFramer(framer.stats)
-                continue
-            frames = framer.feed(data)
+            # a link break: what was held back is all that will come before it
+            frames = framer.flush() if data is None else framer.feed(data)
             if frames:
                 self._ready.append(self._arrival(host_time_s, peer, frames, framer.stats))
 

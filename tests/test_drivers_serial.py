@@ -255,6 +255,28 @@ async def test_socket_url_reconnects_when_the_device_server_drops() -> None:
         device.close()
 
 
+async def test_frames_behind_line_noise_that_looks_like_a_header_survive_a_link_break() -> None:
+    """Noise ``A5 5A 01 10 00 04`` claims a 1024-byte frame: the good frames behind it wait
+    for those bytes, which a link break means will never come. They were discarded with
+    the buffer, undecoded (counted only as skipped bytes); now they are decoded."""
+    device = _TcpDevice()
+    try:
+        transport = SerialTransport(
+            f"socket://127.0.0.1:{device.port}", backoff_initial_s=0.01, backoff_max_s=0.05
+        )
+        async with transport:
+            conn = await asyncio.to_thread(device.accept)
+            conn.sendall(b"\x00\x11\xa5\x5a\x01\x10\x00\x04" + b"".join(frames(5, 0, 3)))
+            conn.close()  # the device server restarts before the claimed bytes came
+            got = await receive(transport, 3)
+        assert [m.revolution for m in got] == [0, 1, 2]  # type: ignore[union-attr]
+        stats = transport.stats()["inputs"][transport.name]
+        assert (stats["frames_ok"], stats["truncated"]) == (3, 1)
+        assert stats["bytes_skipped"] == 8  # the noise: 2 bytes and the false header
+    finally:
+        device.close()
+
+
 class _SocketWriter:
     def __init__(self, conn: socket.socket) -> None:
         self.conn = conn

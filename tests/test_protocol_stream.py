@@ -147,6 +147,22 @@ def test_every_intact_frame_exactly_once_in_order(pieces_: list[Piece], cuts: li
 
 @PROPERTY
 @given(stream_pieces, st.lists(st.integers(0, 4000), max_size=8))
+def test_a_flush_gives_every_intact_frame_held_back(pieces_: list[Piece], cuts: list[int]) -> None:
+    """At a link break no more bytes come: flush() must give what waiting would have (the
+    junk-settled stream above), with no byte left unaccounted."""
+    data = b"".join(p.data for p in pieces_)
+    assume(no_accidental_frame(pieces_, data))
+    framer = StreamFramer()
+    got = feed_all(framer, [*split(data, cuts)]) + framer.flush()
+    assert got == [p.data for p in pieces_ if p.intact]
+    assert framer.buffered == 0
+    stats = framer.stats
+    assert stats.bytes_in == sum(map(len, got)) + stats.bytes_skipped
+    assert framer.flush() == []
+
+
+@PROPERTY
+@given(stream_pieces, st.lists(st.integers(0, 4000), max_size=8))
 def test_any_split_and_buffer_type_gives_identical_results(
     pieces_: list[Piece], cuts: list[int]
 ) -> None:

@@ -9,7 +9,9 @@ prefix. Recovery cases, exactly as the spec lists them:
   CRC fails is discarded: scanning resumes at the byte after its sync (the
   ``5A``, which cannot itself start a sync), so a real frame hidden behind a
   false sync is never lost;
-* a valid header whose frame is not complete yet waits for more bytes.
+* a valid header whose frame is not complete yet waits for more bytes; where no
+  more will come (`flush`, at a link break) it is discarded like a bad one, and the
+  frames behind it are kept.
 
 Each step of the loop either consumes at least one byte or stops with "need
 more", and the buffer never holds more than one maximal frame (1034 bytes):
@@ -64,6 +66,25 @@ class StreamFramer:
         frames: list[bytes] = []
         pos = self._scan(work, frames)
         self._pending = bytearray(work[pos:])
+        return frames
+
+    def flush(self) -> list[bytes]:
+        """The frames in what is held back, once no more bytes will come (the link broke).
+
+        A sync whose frame cannot complete (line noise that looks like a header, or a
+        frame cut by the break) would otherwise take the valid frames behind it down
+        with it: it is counted truncated, scanning resumes at the byte after its sync as
+        for any bad frame, and so on until nothing is left. The framer is empty after.
+        """
+        frames: list[bytes] = []
+        work = bytes(self._pending)
+        while len(work) > 1:
+            self.stats.truncated += 1
+            self.stats.bytes_skipped += 1
+            work = work[1:]
+            work = work[self._scan(work, frames) :]
+        self.stats.bytes_skipped += len(work)  # a lone final A5
+        self._pending = bytearray()
         return frames
 
     def _scan(self, work: bytes | bytearray, frames: list[bytes]) -> int:
