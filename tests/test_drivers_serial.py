@@ -233,48 +233,52 @@ async def test_socket_url() -> None:
         device.close()
 
 
-async def test_socket_url_reconnects_when_the_device_server_drops() -> None:
+@pytest.fixture
+async def device_server() -> AsyncIterator[tuple[_TcpDevice, SerialTransport]]:
+    """A device server (socket://) and an open transport on it that reconnects fast."""
     device = _TcpDevice()
     try:
         transport = SerialTransport(
             f"socket://127.0.0.1:{device.port}", backoff_initial_s=0.01, backoff_max_s=0.05
         )
         async with transport:
-            conn = await asyncio.to_thread(device.accept)
-            conn.sendall(b"".join(frames(5, 0, 3)))
-            assert len(await receive(transport, 3)) == 3
-            conn.close()  # the device server restarts
-            conn = await asyncio.to_thread(device.accept)
-            async with asyncio.timeout(TIMEOUT_S):
-                await transport.wait_state(LinkState.OPEN)
-            conn.sendall(b"".join(frames(5, 3, 3)))
-            got = await receive(transport, 3)
-        assert [m.revolution for m in got] == [3, 4, 5]  # type: ignore[union-attr]
-        assert (transport.losses, transport.connects) == (1, 2)
+            yield device, transport
     finally:
         device.close()
 
 
-async def test_frames_behind_line_noise_that_looks_like_a_header_survive_a_link_break() -> None:
+async def test_socket_url_reconnects_when_the_device_server_drops(
+    device_server: tuple[_TcpDevice, SerialTransport],
+) -> None:
+    device, transport = device_server
+    conn = await asyncio.to_thread(device.accept)
+    conn.sendall(b"".join(frames(5, 0, 3)))
+    assert len(await receive(transport, 3)) == 3
+    conn.close()  # the device server restarts
+    conn = await asyncio.to_thread(device.accept)
+    async with asyncio.timeout(TIMEOUT_S):
+        await transport.wait_state(LinkState.OPEN)
+    conn.sendall(b"".join(frames(5, 3, 3)))
+    got = await receive(transport, 3)
+    assert [m.revolution for m in got] == [3, 4, 5]  # type: ignore[union-attr]
+    assert (transport.losses, transport.connects) == (1, 2)
+
+
+async def test_frames_behind_line_noise_that_looks_like_a_header_survive_a_link_break(
+    device_server: tuple[_TcpDevice, SerialTransport],
+) -> None:
     """Noise ``A5 5A 01 10 00 04`` claims a 1024-byte frame: the good frames behind it wait
     for those bytes, which a link break means will never come. They were discarded with
     the buffer, undecoded (counted only as skipped bytes); now they are decoded."""
-    device = _TcpDevice()
-    try:
-        transport = SerialTransport(
-            f"socket://127.0.0.1:{device.port}", backoff_initial_s=0.01, backoff_max_s=0.05
-        )
-        async with transport:
-            conn = await asyncio.to_thread(device.accept)
-            conn.sendall(b"\x00\x11\xa5\x5a\x01\x10\x00\x04" + b"".join(frames(5, 0, 3)))
-            conn.close()  # the device server restarts before the claimed bytes came
-            got = await receive(transport, 3)
-        assert [m.revolution for m in got] == [0, 1, 2]  # type: ignore[union-attr]
-        stats = transport.stats()["inputs"][transport.name]
-        assert (stats["frames_ok"], stats["truncated"]) == (3, 1)
-        assert stats["bytes_skipped"] == 8  # the noise: 2 bytes and the false header
-    finally:
-        device.close()
+    device, transport = device_server
+    conn = await asyncio.to_thread(device.accept)
+    conn.sendall(b"\x00\x11\xa5\x5a\x01\x10\x00\x04" + b"".join(frames(5, 0, 3)))
+    conn.close()  # the device server restarts before the claimed bytes came
+    got = await receive(transport, 3)
+    assert [m.revolution for m in got] == [0, 1, 2]  # type: ignore[union-attr]
+    stats = transport.stats()["inputs"][transport.name]
+    assert (stats["frames_ok"], stats["truncated"]) == (3, 1)
+    assert stats["bytes_skipped"] == 8  # the noise: 2 bytes and the false header
 
 
 class _SocketWriter:
