@@ -99,6 +99,15 @@ def covariance_matrix(matrix: ArrayLike, size: int = 6) -> FloatArray:
     return symmetric
 
 
+def parameter_rows(blocks: ArrayLike, size: int, count: int, first: int = 0) -> IntArray:
+    """Indices of parameters ``first .. first + count - 1`` of each of ``blocks`` in a
+    vector of consecutive blocks of ``size`` (the calibration parameters of each
+    transmitter, one block each), block by block."""
+    b = np.asarray(blocks, dtype=np.int64)
+    out: IntArray = (size * b[:, None] + first + np.arange(count)).ravel()
+    return out
+
+
 def _square_root(covariance: FloatArray) -> FloatArray:
     """A with ``A A^T = covariance`` (PSD, possibly singular: a gauge's reference
     transmitter is exact), from the eigen-decomposition of its correlations: rotations
@@ -424,7 +433,7 @@ class TransmitterArray:
         if unknown or len(set(ids)) != len(ids):
             raise GeometryError(f"a joint covariance of ids {list(ids)}: unknown or repeated")
         covered = np.array([self._index[i] for i in ids], dtype=np.int64)
-        rows = (P * covered[:, None] + np.arange(joint_parameters)).ravel()
+        rows = parameter_rows(covered, P, joint_parameters)
         out[np.ix_(rows, rows)] = covariance_matrix(matrix, rows.size)
         return out, covered
 
@@ -436,12 +445,13 @@ class TransmitterArray:
         ids, matrix = response
         covered = np.array([self.index_of(i) for i in ids])
         M = np.asarray(matrix, dtype=np.float64)
-        if M.shape != (6 * covered.size, 4 * covered.size) or not np.all(np.isfinite(M)):
+        n_int = len(INTRINSIC_NAMES)
+        if M.shape != (6 * covered.size, n_int * covered.size) or not np.all(np.isfinite(M)):
             raise GeometryError(f"an intrinsic response needs {6 * covered.size} rows of "
-                                f"{4 * covered.size} finite numbers, got {M.shape}")
+                                f"{n_int * covered.size} finite numbers, got {M.shape}")
         P = self.calibration_parameters
-        extrinsic = (P * covered[:, None] + np.arange(6)).ravel()
-        intrinsic = (P * covered[:, None] + 6 + np.arange(4)).ravel()
+        extrinsic = parameter_rows(covered, P, 6)
+        intrinsic = parameter_rows(covered, P, n_int, first=6)
         S = covariance[np.ix_(intrinsic, intrinsic)]
         MS = M @ S
         covariance[np.ix_(extrinsic, extrinsic)] += MS @ M.T

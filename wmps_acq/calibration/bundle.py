@@ -39,7 +39,13 @@ from wmps_acq.calibration.chain import plane_normal_sums, planes_fix
 from wmps_acq.calibration.model import CalibrationProblem, Intrinsics
 from wmps_acq.calibration.sparse import assemble_blocks, held_response, leading_covariance
 from wmps_acq.errors import CalibrationError
-from wmps_acq.geometry import INTRINSIC_NAMES, FloatArray, IntArray, intrinsic_directions
+from wmps_acq.geometry import (
+    INTRINSIC_NAMES,
+    FloatArray,
+    IntArray,
+    intrinsic_directions,
+    parameter_rows,
+)
 from wmps_acq.so3 import left_jacobian, skew
 
 #: Robust loss scale: residuals beyond this many sigma are down-weighted (soft L1).
@@ -338,7 +344,7 @@ def adjust(
     cov_fixed = leading_covariance(J, adj.n_fixed) * max(1.0, sigma0**2)
     K = len(problem.intrinsics)
     # the free transmitters' columns are the leading ones, six each in their order
-    rows = (6 * adj.free[:, None] + np.arange(6)).ravel()
+    rows = parameter_rows(adj.free, 6, 6)
     covariance = np.zeros((6 * K, 6 * K))
     covariance[np.ix_(rows, rows)] = cov_fixed[: rows.size, : rows.size]
     intrinsic_std = joint = response = None
@@ -433,7 +439,7 @@ def _intrinsic_response(adj: _Adjustment, x: FloatArray) -> FloatArray:
     J = free.jacobian(free.pack(T, points, np.zeros((K, N_INTRINSIC))))
     M = held_response(J, 6 * len(adj.free), free.n_fixed)
     out = np.zeros((6 * K, N_INTRINSIC * K))
-    out[(6 * adj.free[:, None] + np.arange(6)).ravel()] = M
+    out[parameter_rows(adj.free, 6, 6)] = M
     return out
 
 
@@ -443,10 +449,9 @@ def _joint_covariance(cov_fixed: FloatArray, free: IntArray, K: int) -> FloatArr
     (zero for a fixed reference) then its intrinsics."""
     P = 6 + N_INTRINSIC
     source = np.concatenate([np.arange(6 * len(free)), 6 * len(free) + np.arange(N_INTRINSIC * K)])
-    target = np.concatenate([
-        (P * free[:, None] + np.arange(6)).ravel(),
-        (P * np.arange(K)[:, None] + 6 + np.arange(N_INTRINSIC)).ravel(),
-    ])  # fmt: skip
+    target = np.concatenate(
+        [parameter_rows(free, P, 6), parameter_rows(np.arange(K), P, N_INTRINSIC, first=6)]
+    )
     out = np.zeros((P * K, P * K))
     out[np.ix_(target, target)] = cov_fixed[np.ix_(source, source)]
     return out
