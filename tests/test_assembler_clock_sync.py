@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import random
+import tracemalloc
 from dataclasses import replace
 
 import numpy as np
@@ -189,7 +190,13 @@ def test_a_one_tick_period_field_during_acquisition_costs_a_revolution_at_most()
     run(clean, arrivals)
     arrivals[i] = replace(arrivals[i], sweep=replace(arrivals[i].sweep, period=1))
     asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
-    run(asm, arrivals)
+    tracemalloc.start()
+    try:
+        run(asm, arrivals)
+        peak_bytes = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert peak_bytes < 16 << 20  # 0.1 MB here; the candidates took ~800 MB
     state = asm.stats.clock_sync["2->1"]
     assert state.usable
     t2 = CLOCKS[2].ticks(1.4) / 1e8
