@@ -56,7 +56,7 @@ from latency import measure as measure_latency
 from load import cell, cpu_s, measure, send  # bench/load.py: the loads, sender, service
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
-from stages import LOADS, decoded_batches  # bench/stages.py: the UDP driver's decoding
+from stages import LOADS, decoded_batches, received_datagrams  # bench/stages.py
 
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
@@ -96,13 +96,9 @@ class Cycles:
 def cycles_of(scenario: Scenario, seconds: float) -> Cycles:
     """The load's cycles over ``seconds`` (decoded and assembled as the service does),
     each solved by a fresh service pipeline, with its pose payload."""
-    raw = [
-        (d.host_time_s, f"10.0.0.{d.processor_id}:5005", b"".join(d.frames))
-        for d in Emulator(scenario).datagrams(seconds)
-    ]
     pipeline = Pipeline(demo_config(scenario, ("127.0.0.1", 1883), 5005), "floor")
     frames: list[CycleFrame] = []
-    for batch in decoded_batches(raw):
+    for batch in decoded_batches(received_datagrams(scenario, seconds)):
         for arrival in batch:
             frames += [c for c in pipeline.ingest(arrival) if c.kind == "object"]
     posed = []

@@ -65,6 +65,15 @@ class Stages:
         return out
 
 
+def received_datagrams(scenario: Scenario, seconds: float) -> list[tuple[float, str, bytes]]:
+    """The emulator's datagrams over ``seconds`` as the UDP driver receives them: (host
+    time, source address, bytes)."""
+    return [
+        (d.host_time_s, f"10.0.0.{d.processor_id}:5005", b"".join(d.frames))
+        for d in Emulator(scenario).datagrams(seconds)
+    ]
+
+
 def decoded_batches(raw: list[tuple[float, str, bytes]]) -> list[list[Arrival]]:
     """The datagrams ``(host time, source, bytes)`` decoded as the UDP driver does, in the
     batches of its 1 ms drains."""
@@ -86,11 +95,7 @@ def decoded_batches(raw: list[tuple[float, str, bytes]]) -> list[list[Arrival]]:
 
 def measure(scenario: Scenario, seconds: float) -> Stages:
     st = Stages()
-    emulator = Emulator(scenario)
-    raw = [
-        (d.host_time_s, f"10.0.0.{d.processor_id}:5005", b"".join(d.frames))
-        for d in emulator.datagrams(seconds)
-    ]
+    raw = received_datagrams(scenario, seconds)
     # The emulator's objects must not be scanned by the collections the stages trigger
     # (the service has no such heap); what the stages keep alive themselves still is.
     gc.collect()
