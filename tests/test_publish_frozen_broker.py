@@ -68,7 +68,7 @@ async def test_a_connection_attempt_the_frozen_broker_never_answered_leaves_noth
         mosquitto.pause()
         try:
             publisher.start()
-            while publisher.publish_errors < 1:  # noqa: ASYNC110 - no event for a failure
+            while publisher.publish_errors < 2:  # noqa: ASYNC110 - no event for a failure
                 await asyncio.sleep(0.05)
             # the attempt under way holds one socket; the failed ones hold none
             assert open_fds() <= before + 1
