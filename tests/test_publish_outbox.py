@@ -10,6 +10,7 @@ from hypothesis import strategies as st
 
 from wmps_acq.publish import Backoff, Outbox, OutgoingMessage
 from wmps_acq.publish.backoff import STABLE_CONNECTION_S, after_loss, restored_after
+from wmps_acq.publish.outbox import MAX_STRIKES
 
 
 def msg(i: int, topic: str = "p/objects/a/pose") -> OutgoingMessage:
@@ -49,7 +50,7 @@ def test_overflow_spares_in_flight_messages_while_any_wait() -> None:
     assert in_flight is not None
     outbox.put(msg(3))  # full: "1", the oldest waiting, goes
     assert outbox.dropped == 1
-    assert outbox.requeue() == 1
+    assert outbox.requeue() == (1, None)
     assert drain(outbox) == [b"0", b"2", b"3"]
 
 
@@ -75,7 +76,7 @@ def test_requeue_puts_in_flight_back_in_front_in_original_order() -> None:
     taken = [outbox.take() for _ in range(4)]
     assert all(t is not None for t in taken)
     outbox.done(taken[1].key)  # type: ignore[union-attr]  # "1" was acknowledged
-    assert outbox.requeue() == 3
+    assert outbox.requeue() == (3, None)
     assert outbox.in_flight == 0
     assert drain(outbox) == [b"0", b"2", b"3", b"4", b"5"]
 
@@ -129,7 +130,8 @@ def test_outbox_invariants_under_any_operation_sequence(maxsize: int, ops: list[
     delivered = acked + rest
     assert len(delivered) == len(set(delivered))
     assert rest == sorted(rest)
-    assert len(delivered) + outbox.dropped == put
+    assert len(delivered) + outbox.dropped + outbox.rejected == put
+    assert not outbox.probing  # everything suspected was acknowledged or given up
 
 
 def test_an_in_flight_message_given_up_but_delivered_is_no_drop() -> None:
@@ -153,6 +155,49 @@ def test_an_in_flight_message_given_up_but_delivered_is_no_drop() -> None:
     outbox.done(second.key)  # (a late callback changes nothing)
     assert outbox.dropped == 1
     assert drain(outbox) == [b"2", b"3"]
+
+
+def test_a_message_that_takes_each_connection_down_alone_is_rejected_at_the_cap() -> None:
+    """After a loss the suspects go one at a time; the one in flight at every later loss
+    is struck, and given up at MAX_STRIKES; the others are delivered, in order."""
+    outbox = Outbox(10)
+    for i in range(4):
+        outbox.put(msg(i))
+    while outbox.take() is not None:
+        pass
+    assert outbox.requeue() == (4, None)  # all four in flight: nobody is struck
+    assert outbox.probing
+    first = outbox.take()
+    assert first is not None
+    outbox.done(first.key)  # "0" goes through alone
+    for _ in range(MAX_STRIKES - 1):
+        assert outbox.take() is not None  # "1", alone
+        assert outbox.requeue() == (1, None)
+    poison = outbox.take()
+    assert poison is not None
+    assert outbox.requeue() == (1, poison)
+    assert poison.message.payload == b"1"
+    assert (outbox.rejected, outbox.dropped) == (1, 0)
+    assert drain(outbox) == [b"2", b"3"]
+    assert not outbox.probing
+
+
+def test_losses_with_company_on_the_wire_or_at_stop_strike_nobody() -> None:
+    """Only a loss with a suspect alone on the wire counts: a message among others in
+    flight, or one cut off by our own stop, is never given up, however often."""
+    outbox = Outbox(10)
+    outbox.put(msg(0))
+    for _ in range(2 * MAX_STRIKES):
+        assert outbox.take() is not None
+        assert outbox.requeue(lost=False) == (1, None)
+    assert not outbox.probing  # a stop is no loss: nothing to probe
+    outbox.put(msg(1))
+    for _ in range(2 * MAX_STRIKES):
+        assert outbox.take() is not None
+        assert outbox.take() is not None
+        assert outbox.requeue() == (2, None)
+    assert outbox.rejected == 0
+    assert drain(outbox) == [b"0", b"1"]
 
 
 async def test_events_wake_the_pump_and_the_flush() -> None:

@@ -363,6 +363,11 @@ class PublisherStats(_Payload):
     connected: bool
     published: Count = Field(description="messages accepted by the broker (QoS 1: acked)")
     dropped: Count = Field(description="messages dropped from a full outbox, oldest first")
+    rejected: Count = Field(
+        0,
+        description="messages given up because the broker closed the connection each "
+        "time they were sent alone (over its packet size limit)",
+    )
     reconnects: Count = Field(description="connections established after the first one")
     publish_errors: Count = Field(description="connections lost or failed attempts")
     outbox_depth: Count = Field(description="messages waiting or in flight")

@@ -12,7 +12,9 @@ Lifecycle of one connection attempt:
    the socket close or a keepalive time out): every in-flight message goes back
    to the front of the outbox, the loss is logged once, and the loop waits a
    capped, jittered backoff before the next attempt; the recovery is logged
-   once.
+   once. The next connection sends those messages one at a time, so that one
+   the broker closes the connection over (too large for it) is found and given
+   up instead of taking every later connection down (outbox.py).
 
 Why a new Client per attempt (and not paho's requeue on the same one): with a
 new client, paho's internal queue dies with the connection, so the outbox is
@@ -63,7 +65,7 @@ from wmps_acq.payloads import (
 from wmps_acq.publish.backoff import Backoff, Outage, after_loss, restored_after
 from wmps_acq.publish.connection import close_now, make_client, tls_context
 from wmps_acq.publish.link import LinkStatus
-from wmps_acq.publish.outbox import Outbox, OutboxEntry, OutgoingMessage
+from wmps_acq.publish.outbox import MAX_STRIKES, Outbox, OutboxEntry, OutgoingMessage
 from wmps_acq.publish.topics import Topics
 
 log = logging.getLogger(__name__)
@@ -188,6 +190,7 @@ class MqttPublisher:
             connected=self.connected,
             published=self.published,
             dropped=self.outbox.dropped,
+            rejected=self.outbox.rejected,
             reconnects=self.reconnects,
             publish_errors=self.publish_errors,
             outbox_depth=len(self.outbox),
@@ -280,7 +283,16 @@ class MqttPublisher:
                     close_now(client)
                 # MqttError is the expected case; anything else is a bug that
                 # must not end publishing for the rest of the run either.
-                requeued = self.outbox.requeue()
+                requeued, rejected = self.outbox.requeue()
+                if rejected is not None:
+                    log.warning(
+                        "MQTT message on %s (%d bytes) given up: the broker closed the "
+                        "connection each of the %d times it was sent alone (over the "
+                        "broker's packet size limit?); counted in mqtt.rejected",
+                        rejected.message.topic,
+                        len(rejected.message.payload),
+                        MAX_STRIKES,
+                    )
                 self._set_connected(False)
                 self.publish_errors += 1
                 _, unexpected = group.split(aiomqtt.MqttError)
@@ -348,7 +360,7 @@ class MqttPublisher:
                     await self.outbox.wait_empty()
             pump.cancel()  # also cancels sends still waiting for an ack
             watcher.cancel()
-        self.outbox.requeue()  # whatever was cut off stays countable in outbox_depth
+        self.outbox.requeue(lost=False)  # what was cut off stays countable in outbox_depth
         await client.publish(
             self.topics.status, self._status("offline", "shutdown"), STATUS_QOS, retain=True
         )
@@ -400,6 +412,8 @@ class MqttPublisher:
         async with asyncio.TaskGroup() as sends:
             while True:
                 await window.acquire()
+                if self.outbox.probing:  # after a loss: one at a time, see outbox.py
+                    await self.outbox.wait_idle()
                 entry = self.outbox.take()
                 while entry is None:
                     await self.outbox.wait_waiting()
