@@ -119,8 +119,10 @@ class QueuedTransport(Transport):
                     stats.bytes_skipped += len(data or b"")
                     continue
                 framer = self._framers[peer] = StreamFramer(stats)
-            # a link break: what was held back is all that will come before it
-            frames = framer.flush() if data is None else framer.feed(data)
+            if data is None:  # a link break: what was held back will never complete
+                framer.end()
+                continue
+            frames = framer.feed(data)
             if frames:
                 self._ready.append(self._arrival(host_time_s, peer, frames, framer.stats))
 

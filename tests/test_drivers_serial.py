@@ -264,20 +264,20 @@ async def test_socket_url_reconnects_when_the_device_server_drops(
     assert (transport.losses, transport.connects) == (1, 2)
 
 
-async def test_frames_behind_line_noise_that_looks_like_a_header_survive_a_link_break(
+async def test_frames_behind_line_noise_that_looks_like_a_header_are_not_held_back(
     device_server: tuple[_TcpDevice, SerialTransport],
 ) -> None:
-    """Noise ``A5 5A 01 10 00 04`` claims a 1024-byte frame: the good frames behind it wait
-    for those bytes, which a link break means will never come. They were discarded with
-    the buffer, undecoded (counted only as skipped bytes); now they are decoded."""
+    """Noise ``A5 5A 01 10 00 04`` claims a 1024-byte frame. The good frames behind it
+    waited for those bytes (39 s on a link with only heartbeats), and a link break
+    before they came discarded them, undecoded. Now they come out at once."""
     device, transport = device_server
     conn = await asyncio.to_thread(device.accept)
     conn.sendall(b"\x00\x11\xa5\x5a\x01\x10\x00\x04" + b"".join(frames(5, 0, 3)))
-    conn.close()  # the device server restarts before the claimed bytes came
-    got = await receive(transport, 3)
+    got = await receive(transport, 3)  # the link stays up, nothing more is sent
+    conn.close()
     assert [m.revolution for m in got] == [0, 1, 2]  # type: ignore[union-attr]
     stats = transport.stats()["inputs"][transport.name]
-    assert (stats["frames_ok"], stats["truncated"]) == (3, 1)
+    assert (stats["frames_ok"], stats["crc_errors"]) == (3, 1)
     assert stats["bytes_skipped"] == 8  # the noise: 2 bytes and the false header
 
 

@@ -33,6 +33,7 @@ from wmps_acq.protocol import (
 )
 from wmps_acq.protocol import batch as batch_module
 from wmps_acq.protocol import datagram as datagram_module
+from wmps_acq.protocol.decode import FrameCheck, check_frame
 from wmps_acq.protocol.messages import MAX_FRAME, SYNC
 
 PROPERTY = settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow])
@@ -147,18 +148,20 @@ def test_every_intact_frame_exactly_once_in_order(pieces_: list[Piece], cuts: li
 
 @PROPERTY
 @given(stream_pieces, st.lists(st.integers(0, 4000), max_size=8))
-def test_a_flush_gives_every_intact_frame_held_back(pieces_: list[Piece], cuts: list[int]) -> None:
-    """At a link break no more bytes come: flush() must give what waiting would have (the
-    junk-settled stream above), with no byte left unaccounted."""
+def test_a_stream_that_ends_gives_every_intact_frame(pieces_: list[Piece], cuts: list[int]) -> None:
+    """At a link break no more bytes come: what was fed must already have given what
+    waiting would have (the junk-settled stream above), with no byte left unaccounted."""
     data = b"".join(p.data for p in pieces_)
     assume(no_accidental_frame(pieces_, data))
     framer = StreamFramer()
-    got = feed_all(framer, [*split(data, cuts)]) + framer.flush()
+    got = feed_all(framer, [*split(data, cuts)])
+    held = framer.buffered
+    framer.end()
     assert got == [p.data for p in pieces_ if p.intact]
     assert framer.buffered == 0
     stats = framer.stats
     assert stats.bytes_in == sum(map(len, got)) + stats.bytes_skipped
-    assert framer.flush() == []
+    assert stats.truncated >= (held > 0)
 
 
 @PROPERTY
@@ -201,6 +204,42 @@ def test_garbage_flood_keeps_the_buffer_bounded() -> None:
         framer.feed(claim * 3)
         assert framer.buffered <= MAX_BUFFER
     assert framer.stats.crc_errors > 0
+
+
+#: Line noise that passes for a header: sync, version 1, SWEEP, 1024 bytes claimed.
+NOISE_HEADER = bytes.fromhex("a55a011000040000")
+
+
+def test_a_whole_frame_after_a_noise_header_is_not_held_back() -> None:
+    """On a serial line a frame's bytes come back to back, so a header with a whole valid
+    frame inside the span it claims was none: the frame behind it comes out at once,
+    not once 1 KiB more has arrived (39 s of heartbeats on a quiet link)."""
+    sweep = encode_message(Sweep(3, 1, 2, 0, 1000, 5, 6, 7, 3, 9), 0)
+    framer = StreamFramer()
+    assert framer.feed(b"\x00\x11" + NOISE_HEADER) == []  # a header: it may be a frame
+    assert framer.feed(sweep[:20]) == []  # and may still be: nothing whole inside it yet
+    assert framer.feed(sweep[20:]) == [sweep]
+    assert framer.buffered == 0
+    assert framer.stats.crc_errors == 1  # the noise, as the CRC error it would be
+    assert framer.stats.bytes_skipped == 2 + len(NOISE_HEADER)
+
+
+@PROPERTY
+@given(stream_pieces, st.lists(st.integers(0, 4000), max_size=8))
+def test_nothing_whole_is_ever_held_behind_an_incomplete_frame(
+    pieces_: list[Piece], cuts: list[int]
+) -> None:
+    """What the framer holds back after any feed never contains a whole valid frame past
+    its first byte: a frame is held only for lack of bytes, never for a false header."""
+    data = b"".join(p.data for p in pieces_)
+    framer = StreamFramer()
+    fed = 0
+    for chunk in split(data, cuts):
+        framer.feed(chunk)
+        fed += len(chunk)
+        held = data[fed - framer.buffered : fed]
+        for start in range(1, len(held)):
+            assert check_frame(held, start)[0] is not FrameCheck.OK
 
 
 @pytest.mark.parametrize("length", [0, 1024])

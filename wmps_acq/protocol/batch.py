@@ -100,6 +100,11 @@ def _classify(b: U8) -> tuple[I64, npt.NDArray[np.int8], I64]:
         crc = rows[:, size - 2].astype(np.uint16) | (rows[:, size - 1].astype(np.uint16) << 8)
         good = crc16_rows(rows[:, 2 : size - 2]) == crc
         status[group if group is not None else complete] = np.where(good, _OK, _BAD_CRC)
+    # An incomplete frame with a whole valid one after it (inside its span) is rejected as
+    # a CRC error, as `StreamFramer` does, instead of waiting for its claimed length.
+    ok_at = pos[status == _OK]
+    if len(ok_at):
+        status[(status == _INCOMPLETE) & (pos < ok_at[-1])] = _BAD_CRC
     return pos.astype(np.int64), status, sizes
 
 

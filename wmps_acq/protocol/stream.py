@@ -9,9 +9,17 @@ prefix. Recovery cases, exactly as the spec lists them:
   CRC fails is discarded: scanning resumes at the byte after its sync (the
   ``5A``, which cannot itself start a sync), so a real frame hidden behind a
   false sync is never lost;
-* a valid header whose frame is not complete yet waits for more bytes; where no
-  more will come (`flush`, at a link break) it is discarded like a bad one, and the
-  frames behind it are kept.
+* a valid header whose frame is not complete yet waits for more bytes, unless a
+  whole valid frame already starts inside the span it claims: on a byte stream a
+  frame's bytes come back to back, so such a header was never a frame (line noise
+  that looks like one) or was cut short, and it is discarded like a bad one at
+  once instead of holding the frames behind it until its claimed length has gone
+  by (up to 1 KiB, which on a quiet link is a long time); it counts as the CRC
+  error it would be once its bytes were in. A real frame still
+  arriving is never taken for one: that would need its own payload to hold a
+  whole CRC-valid frame (a chance of about 2^-40 per byte of random payload);
+* where no more bytes will come (`end`, at a link break) the frame waiting for
+  them is counted truncated.
 
 Each step of the loop either consumes at least one byte or stops with "need
 more", and the buffer never holds more than one maximal frame (1034 bytes):
@@ -68,24 +76,16 @@ class StreamFramer:
         self._pending = bytearray(work[pos:])
         return frames
 
-    def flush(self) -> list[bytes]:
-        """The frames in what is held back, once no more bytes will come (the link broke).
+    def end(self) -> None:
+        """The stream ended (the link broke): what is held back will never complete.
 
-        A sync whose frame cannot complete (line noise that looks like a header, or a
-        frame cut by the break) would otherwise take the valid frames behind it down
-        with it: it is counted truncated, scanning resumes at the byte after its sync as
-        for any bad frame, and so on until nothing is left. The framer is empty after.
+        Nothing whole is ever held behind its head (the rule above), so all of it is a
+        frame cut short: counted truncated, its bytes skipped. The framer starts afresh.
         """
-        frames: list[bytes] = []
-        work = bytes(self._pending)
-        while len(work) > 1:
+        if self._pending:
             self.stats.truncated += 1
-            self.stats.bytes_skipped += 1
-            work = work[1:]
-            work = work[self._scan(work, frames) :]
-        self.stats.bytes_skipped += len(work)  # a lone final A5
-        self._pending = bytearray()
-        return frames
+            self.stats.bytes_skipped += len(self._pending)
+            self._pending = bytearray()
 
     def _scan(self, work: bytes | bytearray, frames: list[bytes]) -> int:
         """Decode from the start of ``work``; return where the unconsumed rest begins."""
@@ -106,12 +106,29 @@ class StreamFramer:
                 stats.frames_ok += 1
                 pos = start + size
             elif check is FrameCheck.NEED_MORE:
-                return start
+                if not _frame_inside(work, start):
+                    return start
+                # The CRC it would fail: its payload would hold a whole frame. Counted so
+                # whether or not its claimed length has arrived yet (split-independent).
+                stats.crc_errors += 1
+                stats.bytes_skipped += 1
+                pos = start + 1
             else:
                 count_reject(stats, check)
                 stats.bytes_skipped += 1
                 pos = start + 1
         return pos
+
+
+def _frame_inside(work: bytes | bytearray, start: int) -> bool:
+    """Whether a whole valid frame starts after the sync at ``start`` (whose own frame is
+    incomplete), i.e. inside the span that sync's header claims."""
+    pos = work.find(SYNC, start + 2)
+    while pos >= 0:
+        if check_frame(work, pos)[0] is FrameCheck.OK:
+            return True
+        pos = work.find(SYNC, pos + 1)
+    return False
 
 
 def frame_datagram(data: Buffer, stats: InputStats) -> list[bytes]:
