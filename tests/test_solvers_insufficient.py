@@ -47,6 +47,16 @@ def test_collinear_receivers() -> None:
     assert any("collinear" in r for r in reasons)
 
 
+def test_receivers_all_at_one_point() -> None:
+    """Placeholder coordinates (every receiver at the origin, which the configuration only
+    warns about): the layout test took them for fine (0 < 0 is false) and the solvers
+    raised LinAlgError, a solver fault per cycle instead of an insufficient one."""
+    one_point = np.zeros((6, 3))
+    planes = exact_planes(SETUP.array, one_point + T_TRUE, full_visibility(6, [1, 2]))
+    reasons = assert_insufficient_for_all((planes, one_point))
+    assert any("one point" in r for r in reasons)
+
+
 def test_two_receivers_fix_no_rotation_about_their_line() -> None:
     planes = exact_planes(SETUP.array, POINTS, full_visibility(2, [1, 2]))  # 8 planes, rank 5
     assert_insufficient_for_all((planes, SETUP.receivers_obj_mm))
@@ -80,6 +90,14 @@ def test_bad_input_is_refused_not_raised() -> None:
         Insufficient,
     )
     assert isinstance(solve_pose(planes, SETUP.receivers_obj_mm[:, :2]), Insufficient)
+    times = planes.time_s.copy()
+    times[5] = np.nan  # a pose stamped NaN failed the payload's validation, not the solve
+    for method in METHODS:
+        sol = solve_pose(
+            dataclasses.replace(planes, time_s=times), SETUP.receivers_obj_mm, method=method,
+            prior=PRIOR,
+        )  # fmt: skip
+        assert isinstance(sol, Insufficient), method
 
 
 @pytest.mark.parametrize("method", ["conventional", "six_point", "all_planes", "auto"])

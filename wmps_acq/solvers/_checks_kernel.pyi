@@ -12,6 +12,7 @@ def rows_defect(
     tangents: FloatArray,
     pivots: FloatArray,
     sigma_theta_rad: FloatArray,
+    time_s: FloatArray,
     receiver: IntArray,
     n_receivers: int,
 ) -> int: ...

@@ -29,7 +29,7 @@ def check_inputs(
     try:
         defect = rows_defect(
             planes.normals, planes.offsets, planes.tangents, planes.pivots,
-            planes.sigma_theta_rad, planes.receiver, len(receivers_obj_mm),
+            planes.sigma_theta_rad, planes.time_s, planes.receiver, len(receivers_obj_mm),
         )  # fmt: skip
     except ValueError as exc:  # wrong dimensions or lengths
         return Insufficient(method, f"malformed plane data: {exc}")
@@ -53,6 +53,8 @@ def _collinear(points_bytes: bytes, used: tuple[int, ...]) -> str | None:
     """Cached by layout: the same object and receiver subset recur cycle after cycle."""
     pts = np.frombuffer(points_bytes, dtype=np.float64).reshape(-1, 3)
     sv = np.linalg.svd(pts - pts.mean(0), compute_uv=False)
+    if not sv[0] > 0.0:
+        return f"receivers {list(used)} are at one point: no rotation is fixed"
     if sv[1] < COLLINEAR_RATIO * sv[0]:
         return f"receivers {list(used)} are collinear: the rotation about their line is free"
     return None
