@@ -166,3 +166,32 @@ def test_a_robust_fit_keeps_the_majority_pose(n_first: int, prior: bool) -> None
     np.testing.assert_array_equal(sol.outliers, np.arange(n_first, 24))
     error = sol.T_obj2glob_mm - T_TRUE
     assert float(error @ np.linalg.solve(sol.covariance[3:, 3:], error)) < 25.0
+
+
+def test_the_conventional_method_refuses_a_reflection_it_cannot_see_per_point() -> None:
+    """Receivers 5 and 6 lose one fan of transmitter 2: each is located from exactly three
+    planes, which it fits whatever their errors, so a 0.05 deg reflection on one of them
+    moved its point unchecked and Horn published the pulled pose (0.42 mm / 0.48 deg off
+    at a stated 0.04 mm). The body's fit to all the rows shows it; clean cycles pass."""
+    vis = [v for v in VIS if not (v[0] >= 4 and v[1:] == (2, 2))]
+    bad_row = vis.index((4, 2, 1))
+    rng = np.random.default_rng(3)
+    published = {"clean": 0, "reflection": 0}
+    for label, outlier in (("clean", 0.0), ("reflection", np.radians(0.05))):
+        for _ in range(20):
+            noise = rng.normal(0.0, SIGMA, len(vis))
+            noise[bad_row] += outlier
+            planes = exact_planes(
+                SETUP.array, POINTS, vis, sigma_theta_rad=SIGMA, theta_noise_rad=noise
+            )
+            sol = solve_pose(planes, SETUP.receivers_obj_mm, method="conventional")
+            if isinstance(sol, PoseSolution):
+                published[label] += 1
+                err = np.concatenate([
+                    Rotation.from_matrix(sol.R_obj2glob @ R_TRUE.T).as_rotvec(),
+                    sol.T_obj2glob_mm - T_TRUE,
+                ])  # fmt: skip
+                assert err @ np.linalg.solve(sol.covariance, err) < 30.0  # chi2_6: p ~ 4e-5
+            else:
+                assert "inconsistent with the noise model" in sol.reason
+    assert published == {"clean": 20, "reflection": 0}

@@ -8,7 +8,7 @@ import numpy as np
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.solvers._checks_kernel import NOT_FINITE, RECEIVER_OUT_OF_RANGE, rows_defect
-from wmps_acq.solvers.model import residuals
+from wmps_acq.solvers.model import VARIANCE_ALLOWANCE, chi2_gate, residuals, sigma_mm
 from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose, receivers_of
 
 #: Receivers whose object-frame layout has a second singular value below this fraction
@@ -65,6 +65,26 @@ def plane_residuals(
 ) -> FloatArray:
     """Point-to-plane residuals (mm) of every row at the pose (R, T)."""
     return residuals(planes, receivers_obj_mm[planes.receiver] @ R.T + T)
+
+
+def inconsistency(
+    method: str, planes: PlaneSet, receivers_obj_mm: FloatArray, R: FloatArray, T: FloatArray
+) -> Insufficient | None:
+    """The chi2 gate on a paper method's pose, over the rows it used: a wrong minimum or
+    a gross crossing fits them worse than the noise model allows, whatever the method's
+    own covariance (a first-order sensitivity) says; None when the pose passes."""
+    z = plane_residuals(planes, receivers_obj_mm, R, T) / sigma_mm(
+        planes, receivers_obj_mm[planes.receiver] @ R.T + T
+    )
+    dof = len(planes) - 6
+    chi2, gate = float(z @ z), chi2_gate(dof) * VARIANCE_ALLOWANCE
+    if chi2 <= gate:
+        return None
+    return Insufficient(
+        method,
+        f"residuals inconsistent with the noise model (chi2 {chi2:.3g} for {dof} "
+        f"degrees of freedom, gate {gate:.3g}): a wrong minimum or a bad crossing",
+    )
 
 
 def project_to_so3(M: FloatArray) -> FloatArray | None:

@@ -7,6 +7,12 @@ covariance. The pose's response to its rows is Horn's to the located points
 times theirs to the rows (`sensitivity`): points located in one cycle share each
 revolution's scan-angle error (and each transmitter's calibration error), so they
 are correlated, and the covariance is taken over all the rows at once.
+
+A pose whose rows fail the chi2 gate is refused: a point located from exactly
+three planes fits them whatever their errors, so one bad crossing (a reflection)
+or a wrong object model would otherwise be published with the small covariance
+of a good pose (0.42 mm / 0.48 deg off at a stated 0.04 mm, for one 0.05 deg
+reflection on the seed setup).
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ from __future__ import annotations
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.solvers.common import collinear_reason, pose_on_rows
+from wmps_acq.solvers.common import collinear_reason, inconsistency, pose_on_rows
 from wmps_acq.solvers.horn import horn, horn_sensitivity
 from wmps_acq.solvers.locate import locate_receivers, offset_sensitivity
 from wmps_acq.solvers.model import MAX_CONDITION, lever
@@ -43,6 +49,9 @@ def solve_conventional(
     R, T = horn(p, x, weights)
     rows = np.flatnonzero(np.isin(planes.receiver, used))
     sub = planes.select(rows)
+    refused = inconsistency(METHOD, sub, receivers_obj_mm, R, T)
+    if refused is not None:  # each point fits its planes; the body fits not all of them
+        return refused
     sensitivity = horn_sensitivity(R, T, p, weights) @ _points_sensitivity(sols, planes)[:, rows]
     located_at = x[np.searchsorted(used, sub.receiver)]
     cov = angle_covariance(sensitivity, sub, lever(sub, located_at))

@@ -36,16 +36,13 @@ from scipy.optimize import OptimizeResult, least_squares
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.solvers.common import (
     collinear_reason,
-    plane_residuals,
+    inconsistency,
     pose_on_rows,
     project_to_so3,
 )
 from wmps_acq.solvers.model import (
     MAX_CONDITION,
-    VARIANCE_ALLOWANCE,
-    chi2_gate,
     lever,
-    sigma_mm,
 )
 from wmps_acq.solvers.result import Insufficient, PoseSolution
 from wmps_acq.solvers.sensitivity import angle_covariance, row_sensitivity
@@ -129,15 +126,10 @@ def solve_six_point(
     if np.linalg.det(Rm) < 0:
         return Insufficient(METHOD, "the fit of Eqs. 9-11 is a reflection (det -1), no rotation")
     T = fit.x[9:]
+    refused = inconsistency(METHOD, planes, receivers_obj_mm, R, T)
+    if refused is not None:
+        return refused
     p_rows = receivers_obj_mm[planes.receiver]
-    z = plane_residuals(planes, receivers_obj_mm, R, T) / sigma_mm(planes, p_rows @ R.T + T)
-    chi2, gate = float(z @ z), chi2_gate(n - 6) * VARIANCE_ALLOWANCE
-    if not chi2 <= gate:
-        return Insufficient(
-            METHOD,
-            f"residuals inconsistent with the noise model (chi2 {chi2:.3g} for {n - 6} "
-            f"degrees of freedom, gate {gate:.3g}): a wrong minimum or a bad crossing",
-        )
     sensitivity = _to_pose(Rm) @ row_sensitivity(jac(fit.x), n)
     cov = angle_covariance(sensitivity, planes, lever(planes, p_rows @ Rm.T + T))
     return pose_on_rows(METHOD, R, T, sensitivity, cov, planes, np.arange(n), receivers_obj_mm)
