@@ -92,6 +92,7 @@ def test_bad_input_is_refused_not_raised() -> None:
     assert isinstance(solve_pose(planes, SETUP.receivers_obj_mm[:, :2]), Insufficient)
     times = planes.time_s.copy()
     times[5] = np.nan  # a pose stamped NaN failed the payload's validation, not the solve
+    assert isinstance(PRIOR, PoseSolution)
     for method in METHODS:
         sol = solve_pose(
             dataclasses.replace(planes, time_s=times), SETUP.receivers_obj_mm, method=method,
