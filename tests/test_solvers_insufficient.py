@@ -6,10 +6,12 @@ import dataclasses
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_planes, full_visibility
 from tests.seed_setup import load_seed_setup, seed_pose
 from wmps_acq.solvers import METHODS, Insufficient, PoseSolution, locate_point, solve_pose
+from wmps_acq.solvers.three_point import solve_three_point
 
 SETUP = load_seed_setup()
 R_TRUE, T_TRUE = seed_pose()
@@ -105,3 +107,56 @@ def test_bad_input_is_refused_not_raised() -> None:
 def test_empty_plane_set(method: str) -> None:
     planes = exact_planes(SETUP.array, POINTS, [])
     assert isinstance(solve_pose(planes, SETUP.receivers_obj_mm, method=method), Insufficient)
+
+
+def test_three_point_counts_a_fan_seen_twice_as_one_plane() -> None:
+    """Receiver 5 crossed twice by fan 1 of a faster transmitter: 6 rows but 5 distinct
+    planes, so with the 3 distances 8 equations for 9 unknowns. three_point took the rows
+    for planes and published poses 2.6 mm / 0.6 deg off at a stated 0.05 mm."""
+    vis = [(0, 1, 1), (0, 1, 2), (2, 2, 1), (2, 2, 2), (4, 1, 1), (4, 1, 1)]
+    planes = exact_planes(SETUP.array, POINTS, vis)
+    assert isinstance(PRIOR, PoseSolution)
+    sol = solve_pose(planes, SETUP.receivers_obj_mm, method="three_point", prior=PRIOR)
+    assert isinstance(sol, Insufficient)
+    assert "distinct planes" in sol.reason
+
+
+def test_three_point_refuses_points_its_equations_leave_undetermined() -> None:
+    """Random poses, three receivers with two planes each, one from each fan of either
+    transmitter: some layouts leave a direction of the nine coordinates free (a stated
+    1-sigma of 1e5-1e7 mm, measured without the bound). Those are refused; what is
+    published is determined, and its covariance honest."""
+    rng = np.random.default_rng(1)
+    sigma = np.radians(2.0 / 3600.0)
+    refused, published = 0, []
+    for _ in range(300):
+        R = Rotation.from_rotvec(np.radians(20.0) * rng.normal(size=3) / 1.7).as_matrix() @ R_TRUE
+        T = T_TRUE + 300.0 * rng.normal(size=3) / 1.7
+        tri = rng.choice(6, 3, replace=False)
+        vis = [(int(i), int(rng.integers(1, 3)), fan) for i in tri for fan in (1, 2)]
+        planes = exact_planes(
+            SETUP.array, SETUP.receivers_obj_mm @ R.T + T, vis, sigma_theta_rad=sigma,
+            theta_noise_rad=rng.normal(0.0, sigma, len(vis)),
+        )  # fmt: skip
+        prior = solve_pose(
+            exact_planes(SETUP.array, SETUP.receivers_obj_mm @ R.T + T, full_visibility(6, [1, 2])),
+            SETUP.receivers_obj_mm,
+        )
+        assert isinstance(prior, PoseSolution)
+        sol = solve_three_point(planes, SETUP.receivers_obj_mm, prior=prior)
+        if isinstance(sol, PoseSolution):
+            err = np.concatenate([
+                Rotation.from_matrix(sol.R_obj2glob @ R.T).as_rotvec(), sol.T_obj2glob_mm - T
+            ])  # fmt: skip
+            published.append(float(err @ np.linalg.solve(sol.covariance, err)))
+            assert sol.std_position_mm.max() < 100.0
+        elif "undetermined" in sol.reason:
+            refused += 1
+            free = solve_three_point(
+                planes, SETUP.receivers_obj_mm, prior=prior, max_condition=np.inf
+            )
+            assert isinstance(free, PoseSolution)
+            assert free.std_position_mm.max() > 1e4
+    assert refused >= 1
+    assert len(published) >= 250
+    assert 4.5 < np.mean(published) < 7.5  # chi2_6: mean 6

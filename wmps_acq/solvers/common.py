@@ -40,6 +40,15 @@ def check_inputs(
     return None
 
 
+def distinct_planes(planes: PlaneSet) -> tuple[IntArray, IntArray]:
+    """The receivers crossed and, for each, its planes counted once per (transmitter, fan):
+    a fan seen twice in one cycle (a faster transmitter's second revolution) is nearly the
+    same plane again, and adds little beyond the first crossing."""
+    identity = np.unique(planes.receiver * 1024 + planes.transmitter * 4 + planes.plane)
+    receivers, counts = np.unique(identity // 1024, return_counts=True)
+    return receivers, counts
+
+
 def collinear_reason(receivers_obj_mm: FloatArray, used: IntArray) -> str | None:
     """Why the receivers ``used`` cannot fix a rotation (fewer than 3, or collinear), or None."""
     if used.size < 3:

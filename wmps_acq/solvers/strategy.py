@@ -54,7 +54,9 @@ def solve_pose(
     if method == "conventional":
         return solve_conventional(planes, receivers_obj_mm, max_condition=max_condition)
     if method == "three_point":
-        return solve_three_point(planes, receivers_obj_mm, prior=prior)
+        return solve_three_point(
+            planes, receivers_obj_mm, prior=prior, max_condition=max_condition
+        )
     if method == "six_point":
         return solve_six_point(
             planes, receivers_obj_mm, penalty=penalty, max_condition=max_condition

@@ -8,7 +8,12 @@ ordered pairs i != j, unweighted as in Eq. 7, minimised by Levenberg–Marquardt
 pose is then Horn's from the three point pairs (equal weights).
 
 Data requirement: a previous pose, and three non-collinear receivers each crossed
-by >= 2 planes (with more receivers, the three spanning the largest triangle).
+by >= 2 distinct planes (a fan seen twice in one cycle counts once; with more
+receivers, the three spanning the largest triangle). Where Eq. 7 still leaves the
+nine coordinates undetermined (its row-scaled Jacobian's condition above
+`max_condition`), the pose is refused: LM ends somewhere along the free direction,
+and the minimum-norm sensitivity would then report a confident covariance that
+leaves that direction out.
 The covariance is this estimator's own (first-order, `sensitivity`: Eq. 7's response
 to its plane rows, then Horn's to the three points).
 """
@@ -21,9 +26,9 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.solvers.common import collinear_reason, pose_on_rows
+from wmps_acq.solvers.common import collinear_reason, distinct_planes, pose_on_rows
 from wmps_acq.solvers.horn import horn, horn_sensitivity
-from wmps_acq.solvers.model import lever
+from wmps_acq.solvers.model import MAX_CONDITION, lever
 from wmps_acq.solvers.result import Insufficient, PoseSolution
 from wmps_acq.solvers.sensitivity import angle_covariance, row_sensitivity
 
@@ -32,7 +37,7 @@ _PAIRS = [(i, j) for i in range(3) for j in range(3) if i != j]
 
 
 def _pick_three(planes: PlaneSet, receivers_obj_mm: FloatArray) -> list[int] | None:
-    ids, counts = np.unique(planes.receiver, return_counts=True)
+    ids, counts = distinct_planes(planes)  # a fan seen twice is one plane, not two
     cand = [int(i) for i in ids[counts >= 2]]
     best, area = None, 0.0
     for tri in combinations(cand, 3):
@@ -43,15 +48,30 @@ def _pick_three(planes: PlaneSet, receivers_obj_mm: FloatArray) -> list[int] | N
     return best
 
 
+def _conditioning(J: FloatArray) -> float:
+    """Condition of Eq. 7's Jacobian with each row scaled to unit norm (plane rows are
+    unitless, distance rows in mm): how much worse its worst-determined combination of
+    the nine coordinates is than its best, whatever the rows' units."""
+    sv = np.linalg.svd(J / np.linalg.norm(J, axis=1, keepdims=True), compute_uv=False)
+    return float(sv[0] / sv[-1]) if sv[-1] > 0.0 else np.inf
+
+
 def solve_three_point(
-    planes: PlaneSet, receivers_obj_mm: FloatArray, *, prior: PoseSolution | None
+    planes: PlaneSet,
+    receivers_obj_mm: FloatArray,
+    *,
+    prior: PoseSolution | None,
+    max_condition: float = MAX_CONDITION,
 ) -> PoseSolution | Insufficient:
-    """Eqs. 6-7 by LM from the prior's points, then Horn."""
+    """Eqs. 6-7 by LM from the prior's points, then Horn; refused where they leave the
+    points undetermined (condition above ``max_condition``)."""
     if prior is None:
         return Insufficient(METHOD, "needs a previous pose as its initial value (paper Sec. 3.2)")
     tri = _pick_three(planes, receivers_obj_mm)
     if tri is None:
-        return Insufficient(METHOD, "needs 3 non-collinear receivers crossed by >= 2 planes each")
+        return Insufficient(
+            METHOD, "needs 3 non-collinear receivers crossed by >= 2 distinct planes each"
+        )
     reason = collinear_reason(receivers_obj_mm, np.array(tri))
     if reason is not None:
         return Insufficient(METHOD, reason)
@@ -82,8 +102,16 @@ def solve_three_point(
     fit = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     if not fit.success:
         return Insufficient(METHOD, f"Levenberg-Marquardt did not converge: {fit.message}")
+    J = jac(fit.x)
+    condition = _conditioning(J)
+    if not condition <= max_condition:
+        return Insufficient(
+            METHOD,
+            f"Eqs. 6-7 leave the three points undetermined (condition {condition:.3g} > "
+            f"{max_condition:.3g}): too few distinct planes, or planes nearly parallel",
+        )
     X = fit.x.reshape(3, 3)
     R, T = horn(p, X, np.ones(3))
-    sensitivity = horn_sensitivity(R, T, p, np.ones(3)) @ row_sensitivity(jac(fit.x), n_rows)
+    sensitivity = horn_sensitivity(R, T, p, np.ones(3)) @ row_sensitivity(J, n_rows)
     cov = angle_covariance(sensitivity, sub, lever(sub, X[slot]))
     return pose_on_rows(METHOD, R, T, sensitivity, cov, planes, rows, receivers_obj_mm)

@@ -50,7 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
-from wmps_acq.solvers.common import check_inputs, collinear_reason
+from wmps_acq.solvers.common import check_inputs, collinear_reason, distinct_planes
 from wmps_acq.solvers.lm import Rows, refine
 from wmps_acq.solvers.model import (
     MAX_CONDITION,
@@ -570,10 +570,8 @@ class Tracker:
 
 
 def _distinct_planes(planes: PlaneSet) -> int:
-    """Planes counted once per (receiver, transmitter, fan): a fan seen twice in one cycle
-    (a faster transmitter's second revolution) adds little beyond the first crossing."""
-    identity = np.sort((planes.receiver * 256 + planes.transmitter) * 2 + planes.plane)
-    return int(np.count_nonzero(identity[1:] != identity[:-1])) + int(identity.size > 0)
+    """All the cycle's planes, each (receiver, transmitter, fan) counted once."""
+    return int(distinct_planes(planes)[1].sum())
 
 
 def _still(static: PoseSolution, rows: IntArray | None = None) -> TrackResult:
