@@ -35,7 +35,14 @@ from wmps_acq.config.models import (
     ServiceConfig,
     SetupConfig,
 )
-from wmps_acq.config.problems import ConfigFileError, Loc, Problem, format_loc, located_messages
+from wmps_acq.config.problems import (
+    ConfigFileError,
+    Loc,
+    Problem,
+    any_of,
+    format_loc,
+    located_messages,
+)
 from wmps_acq.config.toml_file import read_toml
 
 ENV_PREFIX = "WMPS_"
@@ -260,6 +267,14 @@ def _resolve(
     table[key[-1]] = str(file)
 
 
+def _integer_id(transmitter: object) -> int | None:
+    """A raw transmitter table's ``id`` where it is an integer, else None."""
+    if not isinstance(transmitter, dict):
+        return None
+    value = transmitter.get("id")
+    return value if any_of(value, (int,)) else None
+
+
 def _from_calibration(path: object) -> str:
     """Where a value merged from the calibration file ``path`` came from, as problems say."""
     return f"from the calibration file {path}"
@@ -305,8 +320,11 @@ def _apply_calibration(
     calibrated = calibration.by_id()
     origin = _from_calibration(path)
     problems: list[tuple[Loc, str]] = []
-    config_ids = {t.get("id") for t in transmitters if isinstance(t, dict)}
-    missing = sorted(i for i in config_ids if isinstance(i, int) and i not in calibrated)
+    # Only ids that are integers are matched (a list or table is unhashable, true is not
+    # 1): the model reports any other as the wrong type, at its key.
+    ids = [_integer_id(t) for t in transmitters]
+    config_ids = {i for i in ids if i is not None}
+    missing = sorted(i for i in config_ids if i not in calibrated)
     extra = sorted(set(calibrated) - config_ids)
     # Without required extrinsics (the calibrate command) a transmitter added to the cell
     # since the file was made is what the new calibration is for, not a mismatch.
@@ -317,10 +335,10 @@ def _apply_calibration(
         if extra:
             detail.append(f"in {path} but not configured: {extra}")
         problems.append((("calibration",), "transmitter ids do not match: " + "; ".join(detail)))
-    for i, t in enumerate(transmitters):
-        if not isinstance(t, dict) or t.get("id") not in calibrated:
+    for i, (t, tid) in enumerate(zip(transmitters, ids, strict=True)):
+        if tid is None or tid not in calibrated:
             continue
-        cal = calibrated[t["id"]]
+        cal = calibrated[tid]
         stated = [key for key in _UNCERTAINTY_KEYS if getattr(cal, key) is not None]
         given = [key for key in ("rotation", "translation_mm", *stated) if key in t]
         problems += [(("transmitters", i, key), _given_twice(path)) for key in given]
@@ -328,7 +346,7 @@ def _apply_calibration(
         replaced = [key for key in refined if key in t]
         if replaced:
             refined_notes.append(
-                f"transmitter {t['id']}: the calibration file's refined {', '.join(refined)} "
+                f"transmitter {tid}: the calibration file's refined {', '.join(refined)} "
                 f"replace the configured {', '.join(replaced)}"
             )
         for key in ("rotation", "translation_mm", *stated, *refined):
