@@ -82,3 +82,19 @@ def test_the_base_configuration_runs_past_loading(tmp_path: Path) -> None:
     """The harness itself: a valid file is not refused (check-config exits 0)."""
     done = wmps_acq("check-config", write_config(tmp_path, base_text()))
     assert done.returncode == 0, done.stderr
+
+
+# -- bug: a receive buffer the socket option cannot take ---------------------------------
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_receive_buffer_beyond_a_c_int_is_refused(tmp_path: Path, command: str) -> None:
+    """2^31 passed check-config; run then failed in setsockopt (TypeError, exit 1)."""
+    text = base_text().replace('bind = "0.0.0.0:5005"', 'bind = "127.0.0.1:0"')
+    path = write_config(tmp_path, text.replace(":0\"", ':0"\nrcvbuf_bytes = 2147483648', 1))
+    problems = refused(command, path)
+    assert said(
+        problems, "inputs[0].rcvbuf_bytes", "expected a number <= 2147483647, got 2147483648"
+    ), problems
+    largest = write_config(tmp_path, text.replace(":0\"", ':0"\nrcvbuf_bytes = 2147483647', 1))
+    assert wmps_acq("check-config", largest).returncode == 0

@@ -150,7 +150,8 @@ class UdpInputConfig(_Section):
     kind: Literal["udp"]
     bind: BindAddress
     allow_sources: tuple[AllowedSource, ...] = ()
-    rcvbuf_bytes: Integer = Field(8 * 1024 * 1024, ge=1)
+    #: At most a C int: the socket option takes one (a larger one failed at start).
+    rcvbuf_bytes: Integer = Field(8 * 1024 * 1024, ge=1, le=2**31 - 1)
 
     @property
     def host_port(self) -> tuple[str, int]:
