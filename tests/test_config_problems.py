@@ -13,6 +13,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.test_config import INPUTS, base_text, write_config
@@ -98,3 +99,100 @@ def test_a_receive_buffer_beyond_a_c_int_is_refused(tmp_path: Path, command: str
     ), problems
     largest = write_config(tmp_path, text.replace(":0\"", ':0"\nrcvbuf_bytes = 2147483647', 1))
     assert wmps_acq("check-config", largest).returncode == 0
+
+
+# -- bug: finite uncertainties whose variances are not ------------------------------------
+
+ONE_TRANSMITTER = INPUTS.replace("0.0.0.0:5005", "127.0.0.1:0") + INTRINSICS.split(
+    "[[transmitters]]\nid = 2"
+)[0].replace(
+    "speed_rpm = 1800",
+    "rotation = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]\n"
+    "translation_mm = [0.0, 0.0, 0.0]",
+)
+HUGE_SIGMAS = [
+    ("translation_std_mm", "[1e160, 0.0, 0.0]", "mm", "[1e+160, 0.0, 0.0]"),
+    ("rotation_std_deg", "[0.0, 1e160, 0.0]", "deg", "[0.0, 1e+160, 0.0]"),
+    ("normal_std_deg", "[0.0, 0.0, 1e160]", "deg", "[0.0, 0.0, 1e+160]"),
+    ("delta_d_std_mm", "1e200", "mm", "1e+200"),
+]
+
+
+def huge_covariance(off_diagonal: str = "1e308") -> str:
+    """A 6x6 covariance of finite elements whose sum with its transpose is not finite."""
+    rows = [["0.0"] * 6 for _ in range(6)]
+    for k in range(6):
+        rows[k][k] = "1.7e308"
+    rows[4][5], rows[5][4] = off_diagonal, "1e308"
+    return "[" + ", ".join("[" + ", ".join(row) + "]" for row in rows) + "]"
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize(
+    ("key", "value", "unit", "shown"), HUGE_SIGMAS, ids=[h[0] for h in HUGE_SIGMAS]
+)
+def test_a_1_sigma_whose_variance_overflows_is_refused_at_its_key(
+    tmp_path: Path, command: str, key: str, value: str, unit: str, shown: str
+) -> None:
+    """1e160 mm squares to inf: check-config said "valid", then the transmitter model (in
+    the summary, in run's pipeline) raised GeometryError with a traceback, exit 1."""
+    path = write_config(tmp_path, ONE_TRANSMITTER + f"{key} = {value}\n")
+    problems = refused(command, path)
+    bound = "1.341e+154 mm" if unit == "mm" else "7.682e+155 deg"  # sqrt(max float) mm, rad
+    message = (
+        f"expected 1-sigmas below {bound} (squared, a variance over 1.798e+308 is not a "
+        f"finite number), got {shown}"
+    )
+    assert problems == [(f"transmitters[0].{key}", message)], problems
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize(("key", "value", "unit", "shown"), HUGE_SIGMAS[:2], ids=["T", "R"])
+def test_a_1_sigma_whose_variance_overflows_in_the_calibration_file_names_it(
+    tmp_path: Path, command: str, key: str, value: str, unit: str, shown: str
+) -> None:
+    cal = tmp_path / "cal.toml"
+    write_calibration(cal, header(), [calibrated(1, seed=1)])
+    lines = [
+        line for line in cal.read_text(encoding="utf-8").splitlines()
+        if not line.startswith(("rotation_std_deg", "translation_std_mm"))
+    ]  # fmt: skip
+    cal.write_text("\n".join(lines) + f"\n{key} = {value}\n", encoding="utf-8")
+    text = 'calibration = "cal.toml"\n' + INPUTS + INTRINSICS.split("[[transmitters]]\nid = 2")[0]
+    problems = refused(command, write_config(tmp_path, text))
+    assert said(problems, "calibration", f"{cal}: transmitters[0].{key}: expected 1-sigmas below")
+    assert said(problems, "calibration", f"got {shown}"), problems
+
+
+def test_a_covariance_of_elements_near_the_largest_float_is_taken(tmp_path: Path) -> None:
+    """Elements ~1e308 are finite and make a covariance: made symmetric as (m + m^T) / 2,
+    its diagonal was inf (check-config "valid", then a GeometryError traceback)."""
+    from wmps_acq.config import load_config
+
+    for off_diagonal in ("1e308", "1.0000001e308"):  # symmetric, and to printed rounding
+        text = ONE_TRANSMITTER + f"extrinsic_covariance = {huge_covariance(off_diagonal)}\n"
+        path = write_config(tmp_path, text)
+        done = wmps_acq("check-config", path)
+        assert done.returncode == 0, done.stderr
+        assert "calibration uncertainty: stated for transmitter(s) 1" in done.stdout
+        array = load_config(path).transmitter_array()
+        assert array.calibration_factor is not None
+        assert np.all(np.isfinite(array.calibration_factor))
+        [transmitter] = array.transmitters
+        assert transmitter.extrinsic_covariance is not None
+        assert np.all(np.isfinite(transmitter.extrinsic_covariance))
+        assert transmitter.extrinsic_covariance[5, 4] == transmitter.extrinsic_covariance[4, 5]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_an_intrinsic_response_that_makes_the_covariance_overflow_is_refused(
+    tmp_path: Path, command: str
+) -> None:
+    """Each number finite, M S M^T is not: the square root of the poses' calibration
+    covariance failed at start (LinAlgError traceback; check-config exited 0)."""
+    row = "[" + ", ".join(["1e200"] * 4) + "]"
+    text = ONE_TRANSMITTER + "normal_std_deg = [1.0, 1.0, 1.0]\n\n[intrinsic_response]\n"
+    text += "transmitters = [1]\nmatrix = [" + ", ".join([row] * 6) + "]\n"
+    problems = refused(command, write_config(tmp_path, text))
+    assert said(problems, "intrinsic_response.matrix", "the calibration covariance the poses "
+                "carry has elements beyond the largest float 1.798e+308"), problems  # fmt: skip

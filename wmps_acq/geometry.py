@@ -88,7 +88,10 @@ def covariance_matrix(matrix: ArrayLike, size: int = 6) -> FloatArray:
     correlation = m[np.ix_(free, free)] / np.outer(roots, roots)
     if float(np.max(np.abs(correlation - correlation.T), initial=0.0)) > COVARIANCE_TOLERANCE:
         raise GeometryError("a covariance must be symmetric")
-    symmetric: FloatArray = 0.5 * (m + m.T)
+    # Halved before the sum: m + m.T overflows to inf above ~9e307, a finite covariance
+    # made infinite. An element already equal to its mirror stays bit for bit (halving a
+    # subnormal would round it).
+    symmetric: FloatArray = np.where(m == m.T, m, 0.5 * m + 0.5 * m.T)
     if correlation.size:
         lowest = float(np.linalg.eigvalsh(0.5 * (correlation + correlation.T))[0])
         if lowest < -COVARIANCE_TOLERANCE:

@@ -77,6 +77,41 @@ def sigmas_covariance(
     return out
 
 
+#: The largest finite float: a variance (a 1-sigma squared, in rad or mm) must not
+#: exceed it, or the covariance the poses carry is infinite.
+LARGEST_FLOAT = float(np.finfo(np.float64).max)
+
+
+def unsquarable(
+    transmitter: StatedUncertainty,
+    sigmas: tuple[tuple[str, slice, bool], ...] = EXTRINSIC_SIGMAS + INTRINSIC_SIGMAS,
+) -> list[tuple[str, str]]:
+    """(key, problem) for each 1-sigma key of ``sigmas`` whose variance (its square, in rad
+    or mm) is beyond the largest float: finite as written (``1e160``), it made the
+    covariance infinite, which the transmitter model refuses."""
+    problems = []
+    for key, _, angle in sigmas:
+        value = getattr(transmitter, key)
+        if value is None:
+            continue
+        std = np.atleast_1d(np.asarray(value, dtype=np.float64))
+        with np.errstate(over="ignore"):
+            in_model = np.radians(std) if angle else std
+            if np.all(np.isfinite(in_model * in_model)):
+                continue
+        bound = np.sqrt(LARGEST_FLOAT)
+        unit = "mm"
+        if angle:
+            bound, unit = np.degrees(bound), "deg"
+        shown = list(value) if isinstance(value, Sequence) else value
+        problems.append((
+            key,
+            f"expected 1-sigmas below {bound:.4g} {unit} (squared, a variance over "
+            f"{LARGEST_FLOAT:.4g} is not a finite number), got {shown!r}",
+        ))  # fmt: skip
+    return problems
+
+
 def stated_covariance(transmitter: StatedUncertainty) -> FloatArray | None:
     """The extrinsics' 6x6 covariance (rad, mm): the stated one, else the 1-sigmas'
     (`sigmas_covariance`), else None."""
@@ -240,8 +275,16 @@ def joint_problems(
 
 
 def check_stated(title: str, transmitter: StatedUncertainty) -> None:
-    """Raise (at the keys) where a transmitter's 1-sigmas are not its covariance's."""
-    raise_at(title, disagreements(transmitter, transmitter.extrinsic_covariance))
+    """Raise (at the keys) where a transmitter's 1-sigmas are no variance's (`unsquarable`)
+    or are not its covariance's."""
+    problems = unsquarable(transmitter)
+    beyond = {key for key, _ in problems}
+    problems += [
+        (key, message)
+        for key, message in disagreements(transmitter, transmitter.extrinsic_covariance)
+        if key not in beyond  # that they are not its roots follows
+    ]
+    raise_at(title, problems)
 
 
 def check_joint(

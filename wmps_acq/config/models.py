@@ -35,6 +35,7 @@ from wmps_acq.config.cross_checks import cross_problems
 from wmps_acq.config.extrinsic_uncertainty import (
     INTRINSIC_SIGMAS,
     JOINT_TABLE,
+    LARGEST_FLOAT,
     IntrinsicResponse,
     JointCovariance,
     check_joint,
@@ -65,8 +66,8 @@ from wmps_acq.config.fields import (
     raise_at,
     split_host_port,
 )
-from wmps_acq.config.problems import located_messages
-from wmps_acq.errors import ConfigError
+from wmps_acq.config.problems import Loc, located_messages
+from wmps_acq.errors import ConfigError, GeometryError
 from wmps_acq.geometry import FloatArray, Transmitter, TransmitterArray
 
 #: Tick rate of a processor neither configured nor announced by a HELLO (contract).
@@ -367,9 +368,41 @@ class SetupConfig(_Section):
                 for loc, message in located_messages(exc, frozenset(cls.model_fields))
             ] + details
             raise ValidationError.from_exception_data(cls.__name__, details) from None
+        details += [
+            InitErrorDetails(type=config_error("config", message), loc=loc, input=None)
+            for loc, message in validated._uncertainty_problems()
+        ]
         if details:
             raise ValidationError.from_exception_data(cls.__name__, details)
         return validated
+
+    def _uncertainty_problems(self) -> list[tuple[Loc, str]]:
+        """Where the calibration covariance the poses carry, as `run` builds it
+        (`transmitter_array`), is no covariance: sums and products of stated values that
+        are each finite (``[intrinsic_response]``'s ``M S M^T``) can overflow, and the
+        service would then fail at start. Each key's own values are checked where they
+        are (`check_stated`, `covariance_matrix`)."""
+        if any(t.rotation is None or t.translation_mm is None for t in self.transmitters):
+            return []  # the calibrate command: no array is built from these
+        problem = ""
+        try:
+            with np.errstate(all="ignore"):
+                factor = self.transmitter_array().calibration_factor
+            if factor is None or np.all(np.isfinite(factor)):
+                return []
+        except GeometryError as exc:
+            problem = f" ({exc})"
+        except np.linalg.LinAlgError:  # the square root of a matrix of inf and NaN
+            pass
+        where: Loc = ("transmitters",)
+        if self.intrinsic_response is not None:
+            where = ("intrinsic_response", "matrix")
+        elif self.extrinsic_covariance is not None:
+            where = ("extrinsic_covariance", "matrix")
+        return [(where, (
+            "with the transmitters' stated uncertainty, the calibration covariance the poses "
+            f"carry has elements beyond the largest float {LARGEST_FLOAT:.4g}{problem}"
+        ))]  # fmt: skip
 
     def warnings(self) -> list[str]:
         """Things that are valid but almost certainly not what was meant, one line each."""
