@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import random
+import sys
+from typing import Any
 
 import hypothesis.strategies as st
 from hypothesis import given, settings
@@ -274,3 +276,219 @@ def test_a_hello_beyond_the_window_either_way_is_still_a_restart() -> None:
         assert t.observe(hello_seq, is_hello=True) is SeqEvent.RESTART, hello_seq
         assert t.observe(hello_seq + 1) is SeqEvent.IN_ORDER, hello_seq
         assert (t.restarts, t.lost, t.duplicates) == (1, 0, 0), hello_seq
+
+
+class _ReferenceTracker:
+    """The sequence accounting's rules with the missing frames as a plain set of unwrapped
+    seqs, filled and trimmed to the window frame by frame (`SequenceTracker` keeps them as
+    bits; the counting must be the same whatever the seqs)."""
+
+    def __init__(self, window: int) -> None:
+        self.window = window
+        self.lost = self.late = self.duplicates = self.stale = self.restarts = 0
+        self.last: int | None = None
+        self.start = 0
+        self.repeated_start = False
+        self.missing: set[int] = set()
+
+    def counters(self) -> tuple[int, int, int, int, int, int | None]:
+        last = None if self.last is None else self.last % 65536
+        return (self.lost, self.late, self.duplicates, self.stale, self.restarts, last)
+
+    def _trim(self) -> None:
+        assert self.last is not None
+        self.missing = {s for s in self.missing if s >= self.last - self.window}
+
+    def _restart(self, last: int) -> None:
+        self.last = self.start = last
+        self.missing = set()
+        self.restarts += 1
+
+    def observe(self, seq: int, is_hello: bool = False) -> SeqEvent:
+        if self.last is None:
+            self.last = self.start = seq
+            return SeqEvent.FIRST
+        last = self.last
+        if seq == (last + 1) % 65536 and not self.missing and self.window > 0:  # in order
+            self.last = last + 1  # (a HELLO seq 0 just after 65535 too: no restart)
+            self.repeated_start = False
+            return SeqEvent.IN_ORDER
+        if self.repeated_start:
+            self.repeated_start = False
+            step = (seq - last) % 65536
+            behind = last + step - (65536 if step else 0)
+            if not 0 < step < 32768 and 0 < seq <= self.window and behind not in self.missing:
+                self.duplicates -= 1
+                self._restart(0)
+                last = 0
+        delta = (seq - last) % 65536
+        delta -= 65536 if delta >= 32768 else 0
+        if delta == 0:
+            self.duplicates += 1
+            return SeqEvent.DUPLICATE
+        absolute = last + delta
+        start_up = is_hello and seq == 0
+        if start_up and absolute == self.start and last - self.start <= self.window:
+            self.duplicates += 1
+            self.repeated_start = True
+            return SeqEvent.DUPLICATE
+        if delta < 0 and absolute in self.missing and not start_up:
+            self.missing.remove(absolute)
+            self.lost -= 1
+            self.late += 1
+            return SeqEvent.LATE
+        if start_up or (is_hello and abs(delta) > self.window):
+            self._restart(seq)
+            return SeqEvent.RESTART
+        if delta < 0:
+            if -delta <= self.window:
+                self.duplicates += 1
+                return SeqEvent.DUPLICATE
+            self.stale += 1
+            return SeqEvent.STALE
+        self.lost += delta - 1
+        self.missing |= set(range(last + 1, absolute))
+        self.last = absolute
+        self._trim()
+        return SeqEvent.GAP if delta > 1 else SeqEvent.IN_ORDER
+
+    def skip_in_order(self, count: int) -> None:
+        assert self.last is not None
+        self.last += count
+        self.repeated_start = False
+        self._trim()
+
+
+def _state(t: SequenceTracker) -> tuple[tuple[int, int, int, int, int, int | None], set[int]]:
+    """The counters, and the unwrapped seqs the tracker holds missing (its bit i: the frame
+    i + 1 before the newest)."""
+    counters = (t.lost, t.late, t.duplicates, t.stale, t.restarts, t.last_seq)
+    if t._last is None:
+        return counters, set()
+    return counters, {
+        t._last - 1 - i for i in range(t._missing.bit_length()) if t._missing >> i & 1
+    }
+
+
+def _compare_with_reference(window: int, steps: list[tuple[str, int]], start: int) -> None:
+    """Feed both trackers the frames ``steps`` describe, relative to a sender that starts at
+    ``start``: the same event for each frame and the same state after it."""
+    tracker, reference = SequenceTracker(window), _ReferenceTracker(window)
+    span = 2 * window + 3  # gaps and late frames on both sides of the window's edges
+    sender, sent = start, [start]
+    assert tracker.observe(start) is reference.observe(start) is SeqEvent.FIRST
+    for kind, p in steps:
+        seq, hello = sender, False
+        if kind == "next":
+            seq = sender = (sender + 1) & 0xFFFF
+        elif kind == "gap":
+            seq = sender = (sender + 1 + p % span) & 0xFFFF
+        elif kind == "behind":
+            seq = (sender - p % span) & 0xFFFF
+        elif kind == "again":  # a copy of any earlier frame
+            seq = sent[p % len(sent)]
+        elif kind == "random":
+            seq = sender = p & 0xFFFF
+        elif kind == "hello0":  # a start-up (or its copy)
+            seq, hello = 0, True
+            sender = 0 if p % 2 else sender
+        elif kind == "hello":
+            seq, hello = (sender + p % (2 * span) - span) & 0xFFFF, True
+        else:  # "skip": a run in order, as the batch paths count it
+            count = p % span
+            tracker.skip_in_order(count)
+            reference.skip_in_order(count)
+            sender = (sender + count) & 0xFFFF
+            assert _state(tracker) == (reference.counters(), reference.missing)
+            continue
+        sent.append(seq)
+        assert tracker.observe(seq, hello) is reference.observe(seq, hello), (kind, seq)
+        assert _state(tracker) == (reference.counters(), reference.missing), (kind, seq)
+        assert tracker._last == reference.last
+
+
+_STEP_KINDS = ["next", "gap", "behind", "again", "random", "hello0", "hello", "skip"]
+
+
+@settings(max_examples=300, deadline=None)
+@given(
+    window=st.sampled_from([0, 1, 2, 5, 64, 1024]),
+    start=st.one_of(st.integers(65500, 0xFFFF), st.integers(0, 0xFFFF)),
+    steps=st.lists(
+        st.tuples(
+            st.sampled_from(_STEP_KINDS),
+            st.integers(0, 0xFFFF),
+        ),
+        max_size=300,
+    ),
+)
+def test_tracker_counts_like_the_reference_model(
+    window: int, start: int, steps: list[tuple[str, int]]
+) -> None:
+    _compare_with_reference(window, steps, start)
+
+
+def test_tracker_counts_like_the_reference_model_on_long_random_streams() -> None:
+    """Mostly in order (wrapping several times) with every kind of trouble mixed in."""
+    for seed, window in enumerate([3, 64, 1024]):
+        rng = random.Random(seed)
+        kinds = ["next"] * 12 + _STEP_KINDS
+        steps = [(rng.choice(kinds), rng.randrange(65536)) for _ in range(4000)]
+        _compare_with_reference(window, steps, rng.randrange(65536))
+
+
+def _opcodes_per_frame(tracker: SequenceTracker, seqs: list[int]) -> list[int]:
+    """Bytecode instructions the interpreter executes for each ``observe`` (callees too)."""
+    counts: list[int] = []
+
+    def trace(frame: Any, event: str, arg: Any) -> Any:
+        frame.f_trace_opcodes = True
+        if event == "opcode":
+            counts[-1] += 1
+        return trace
+
+    previous = sys.gettrace()
+    try:
+        for seq in seqs:
+            counts.append(0)
+            sys.settrace(trace)
+            tracker.observe(seq)
+            sys.settrace(None)
+    finally:
+        sys.settrace(previous)
+    return counts
+
+
+def test_a_frame_costs_the_same_work_whatever_its_seq() -> None:
+    """Random seqs (a forged or confused sender: a gap, a stale or late frame each time)
+    cost a frame a bounded number of steps, as in-order ones do: one step per seq of the
+    gap, as before, was ~20,000 steps (~600 us) a frame and blocked the event loop at
+    1,000 frames/s. (~30 steps a frame in order, ~140 at most for random seqs.)"""
+    rng = random.Random(7)
+    seqs = [rng.randrange(65536) for _ in range(2000)]
+    for window in (8, 1024, 65536):
+        tracker = SequenceTracker(window)
+        steps = _opcodes_per_frame(tracker, seqs)
+        assert tracker.lost > 1_000_000, window  # the gaps were counted
+        assert max(steps) <= 300, (window, max(steps))
+
+
+def _state_bytes(tracker: SequenceTracker) -> int:
+    """Memory held by the tracker's attributes (and by their items, for containers)."""
+    total = 0
+    for value in vars(tracker).values():
+        total += sys.getsizeof(value)
+        if isinstance(value, dict | set | list | tuple):
+            total += sum(sys.getsizeof(item) for item in value)
+    return total
+
+
+def test_tracker_state_stays_one_bit_per_seq_of_the_window() -> None:
+    rng = random.Random(3)
+    for window in (64, 1024, 4096):
+        tracker = SequenceTracker(window)
+        for _ in range(100_000):
+            tracker.observe(rng.randrange(65536), rng.random() < 0.001)
+        tracker.observe((tracker.last_seq or 0) + 2 & 0xFFFF)  # a gap: bits held
+        assert tracker._missing
+        assert _state_bytes(tracker) <= 2 * window // 8 + 1024, window  # the bits, a mask

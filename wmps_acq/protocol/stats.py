@@ -83,8 +83,14 @@ class SequenceTracker:
     start-up's own first frame while that is within the window of the newest one
     (beyond, the same seq is a restart that came before the old sequence passed
     its start) and the frame after it goes on with the old sequence, nor when it
-    merely continues an unbroken sequence (nothing is lost either way). Memory
-    is O(window).
+    merely continues an unbroken sequence (nothing is lost either way).
+
+    The missing frames are one bit each of an integer `window` bits wide (bit i:
+    the frame i + 1 before the newest), so memory is ``window`` bits and a frame
+    costs a few operations on it whatever its seq: a gap is a shift and a mask,
+    a late frame clears its bit. (A set of the missing seqs, filled and emptied
+    one seq at a time, cost ~600 us a frame of random seqs: a forged or confused
+    sender's 1,000 frames a second blocked the event loop.)
     """
 
     def __init__(self, window: int = 1024) -> None:
@@ -99,7 +105,10 @@ class SequenceTracker:
         #: The last frame was a repeat of the start-up HELLO: a duplicate, or a restart
         #: that came before the sequence left the window (the next frame tells which).
         self._repeated_start = False
-        self._missing: dict[int, None] = {}  # unwrapped seqs, ascending (an ordered set)
+        #: Bit i set: the frame with unwrapped seq ``_last - 1 - i`` is missing (i < window).
+        self._missing = 0
+        self._bits = max(window, 0)
+        self._full = (1 << self._bits) - 1  # the window's bits
 
     @property
     def last_seq(self) -> int | None:
@@ -121,7 +130,7 @@ class SequenceTracker:
             if self._confirms_a_restart(seq, last):
                 self.duplicates -= 1
                 self._last = last = self._start = 0
-                self._missing.clear()
+                self._missing = 0
                 self.restarts += 1
         delta = (seq - last) % _SEQ_MOD
         if delta >= _HALF:
@@ -140,14 +149,14 @@ class SequenceTracker:
             self.duplicates += 1
             self._repeated_start = True
             return SeqEvent.DUPLICATE
-        if delta < 0 and absolute in self._missing and not start_up:
-            del self._missing[absolute]
+        if delta < 0 and not start_up and self._is_missing(absolute):
+            self._missing ^= 1 << (last - 1 - absolute)
             self.lost -= 1
             self.late += 1
             return SeqEvent.LATE
         if start_up or (is_hello and abs(delta) > self.window):
             self._last = self._start = seq
-            self._missing.clear()
+            self._missing = 0
             self.restarts += 1
             return SeqEvent.RESTART
         if delta < 0:
@@ -167,30 +176,33 @@ class SequenceTracker:
         if 0 < delta < _HALF:  # ahead of the newest: the old sequence goes on
             return False
         absolute = last + delta - (_SEQ_MOD if delta else 0)
-        return 0 < seq <= self.window and absolute not in self._missing
+        return 0 < seq <= self.window and not self._is_missing(absolute)
+
+    def _is_missing(self, absolute: int) -> bool:
+        """Whether the frame with unwrapped seq ``absolute`` is counted lost (and remembered)."""
+        assert self._last is not None
+        behind = self._last - 1 - absolute
+        return behind >= 0 and bool(self._missing >> behind & 1)
+
+    def _move_newest(self, count: int) -> None:
+        """The newest frame moves ``count`` (>= 0) frames ahead: the missing bits move
+        with it, those that leave the window are dropped."""
+        assert self._last is not None
+        self._last += count
+        self._missing = (self._missing << count) & self._full if count < self._bits else 0
 
     def _advance(self, absolute: int, delta: int) -> SeqEvent:
         assert self._last is not None
+        assert absolute == self._last + delta
         self.lost += delta - 1
-        for missing in range(max(self._last + 1, absolute - self.window), absolute):
-            self._missing[missing] = None
-        self._last = absolute
-        floor = absolute - self.window
-        while self._missing:
-            oldest = next(iter(self._missing))
-            if oldest >= floor:
-                break
-            del self._missing[oldest]
+        self._move_newest(delta)
+        self._missing |= (1 << min(delta - 1, self._bits)) - 1  # those skipped, within the window
         return SeqEvent.GAP if delta > 1 else SeqEvent.IN_ORDER
 
     def skip_in_order(self, count: int) -> None:
         """Advance over ``count`` frames known to be in order (the batch path's fast case)."""
-        assert self._last is not None
-        self._last += count
+        self._move_newest(count)
         self._repeated_start = False  # the old sequence goes on: that HELLO was a duplicate
-        floor = self._last - self.window
-        while self._missing and next(iter(self._missing)) < floor:
-            del self._missing[next(iter(self._missing))]
 
 
 @dataclass(slots=True)
