@@ -52,6 +52,7 @@ from wmps_acq.service.solving import (
     ThreadSolver,
     assign_objects,
     merge_stats,
+    stop_solvers,
 )
 
 log = logging.getLogger(__name__)
@@ -124,11 +125,15 @@ class Service:
         """Run until ``stop`` is set; then publish offline and disconnect.
 
         Raises `TransportError` (before READY) when an input cannot be opened.
+
+        The stop takes the publisher's budget (`MqttPublisher.stop`, 5 s) at most: the
+        solvers stop meanwhile, all at once (`stop_solvers`, 3 s at most), for what they
+        would still solve can no longer be published (the feeders are cancelled first).
         """
         try:
             async with contextlib.AsyncExitStack() as stack:
+                stack.push_async_callback(stop_solvers, self.solvers)  # a failed start too
                 for solver in self.solvers:
-                    stack.push_async_callback(solver.stop)
                     await solver.start()
                 for transport in self.transports:
                     await stack.enter_async_context(transport)
@@ -138,10 +143,18 @@ class Service:
                 finally:
                     log.info("wmps-acq stopping (run_id %s): offline, disconnect", self.run_id)
                     self._notifier.stopping()
-                    await self.publisher.stop()
+                    await self._stop()
                     log.info("wmps-acq stopped: %s", self.publisher.stats().model_dump_json())
         finally:
             self._notifier.close()
+
+    async def _stop(self) -> None:
+        """The publisher's stop (flush, offline, disconnect) and the solvers', together."""
+        solvers = asyncio.create_task(stop_solvers(self.solvers), name="stop-solvers")
+        try:
+            await self.publisher.stop()
+        finally:
+            await solvers
 
     async def _serve(self, stop: asyncio.Event) -> None:
         async with asyncio.TaskGroup() as group:

@@ -46,8 +46,15 @@ log = logging.getLogger(__name__)
 
 #: Longest wait for a new worker process to import and build its engine.
 START_TIMEOUT_S = 120.0
-#: Longest wait for a worker to exit after it was told to stop (then it is killed).
-STOP_TIMEOUT_S = 5.0
+#: Longest wait for an idle worker to exit after it was told to stop (then it is killed).
+#: An idle worker exits within milliseconds of the message; one that does not read it (a
+#: stopped process) holds the stop this long. Workers stop together (`stop_solvers`), and
+#: alongside the MQTT publisher's stop (5 s at most): the whole shutdown stays within
+#: systemd's TimeoutStopSec=10 (deploy/wmps-acq.service) in every state.
+STOP_TIMEOUT_S = 2.0
+#: Longest wait for a worker to be gone after SIGKILL; beyond, it is left to the kernel (a
+#: process in uninterruptible sleep) rather than holding the service's exit.
+KILL_WAIT_S = 1.0
 #: Bytes of the worker's replies buffered before the pipe is read on: a batch's reply
 #: (64 encoded poses at most) fits, so it is taken in one go.
 PIPE_LIMIT = 1 << 20
@@ -233,6 +240,9 @@ class ProcessSolver:
         #: Reads the worker's replies, each to the request waiting for it.
         self._receiver: asyncio.Task[None] | None = None
         self._reply: asyncio.Future[object] | None = None
+        #: Requests written to the worker and not answered yet (its configuration's too):
+        #: a worker stopped with one of them is killed at once, its answer of no use.
+        self._unanswered = 0
         self._broken = False
         #: Per object or point, the seq of the next payload (one past the last received).
         self._next_seq: dict[str, int] = {}
@@ -276,6 +286,7 @@ class ProcessSolver:
             raise
         reader, self._writer = await asyncio.open_unix_connection(sock=parent, limit=PIPE_LIMIT)
         self._broken = False
+        self._unanswered = 0
         self._receiver = asyncio.create_task(self._receive(reader), name=f"{self.name}-replies")
         try:
             async with asyncio.timeout(START_TIMEOUT_S):
@@ -328,13 +339,19 @@ class ProcessSolver:
         return merge_stats([self._ended_stats, self._state.stats])
 
     async def stop(self) -> None:
+        """Stop the worker: told to stop when idle, killed at once when it still has a
+        batch (or its start) in hand: what it would answer can no longer be published
+        (the caller has given up on it). Within `STOP_TIMEOUT_S` + `KILL_WAIT_S`."""
         await self._shutdown()
 
     async def _shutdown(self, *, kill: bool = False) -> int | None:
-        """Stop the worker (killed after `STOP_TIMEOUT_S`, or at once with ``kill``); its
-        exit status, None if none ran."""
+        """Stop the worker (killed after `STOP_TIMEOUT_S`, or at once with ``kill`` or when
+        a request is unanswered); its exit status, None if none ran (or if it had not
+        ended `KILL_WAIT_S` after SIGKILL)."""
         writer, receiver, process = self._writer, self._receiver, self._process
         self._writer = self._receiver = self._process = None
+        kill = kill or self._unanswered > 0
+        self._unanswered = 0
         if receiver is not None:
             receiver.cancel()
         if writer is not None:
@@ -346,17 +363,23 @@ class ProcessSolver:
         self._fail(SolverError(f"{self.name}: stopped"))
         if process is None:
             return None
-        if kill:
-            with contextlib.suppress(ProcessLookupError):  # it has exited already
-                process.kill()
-        try:
-            async with asyncio.timeout(STOP_TIMEOUT_S):
-                await process.wait()
-        except TimeoutError:
-            log.warning("%s did not exit within %g s: killed", self.name, STOP_TIMEOUT_S)
+        if not kill:
+            try:
+                async with asyncio.timeout(STOP_TIMEOUT_S):
+                    return await process.wait()
+            except TimeoutError:
+                log.warning("%s did not exit within %g s: killed", self.name, STOP_TIMEOUT_S)
+        with contextlib.suppress(ProcessLookupError):  # it has exited already
             process.kill()
-            await process.wait()
-        return process.returncode
+        try:
+            async with asyncio.timeout(KILL_WAIT_S):
+                return await process.wait()
+        except TimeoutError:
+            log.error(
+                "%s (pid %d) still there %g s after SIGKILL: left to the kernel",
+                self.name, process.pid, KILL_WAIT_S,
+            )  # fmt: skip
+            return None
 
     async def _request(self, message: object) -> object:
         """Send ``message`` (a batch, or at start the configuration) and await the reply."""
@@ -369,6 +392,7 @@ class ProcessSolver:
         reply = self._reply = asyncio.get_running_loop().create_future()
         try:
             write_message(writer, message)
+            self._unanswered += 1
             await writer.drain()  # a worker that stopped reading holds this, not the loop
             return await reply
         except OSError as exc:  # the worker is gone (a broken pipe, a reset)
@@ -383,6 +407,7 @@ class ProcessSolver:
         try:
             while True:
                 message = await read_message(reader)
+                self._unanswered = max(0, self._unanswered - 1)
                 if self._reply is not None and not self._reply.done():
                     self._reply.set_result(message)
         except (asyncio.IncompleteReadError, OSError):
@@ -393,6 +418,15 @@ class ProcessSolver:
         if self._reply is not None and not self._reply.done():
             self._reply.set_exception(error)
 
+
+async def stop_solvers(solvers: Sequence[Solver]) -> None:
+    """Stop every solver at once, under one deadline (`ProcessSolver.stop`: at most
+    `STOP_TIMEOUT_S` + `KILL_WAIT_S` in all, however many workers, where one after another
+    they took that each); a stop that fails is logged, the others go on."""
+    results = await asyncio.gather(*(solver.stop() for solver in solvers), return_exceptions=True)
+    for result in results:
+        if isinstance(result, Exception):
+            log.error("stopping a solver failed", exc_info=result)
 
 
 def _exit(code: int | None) -> str:
