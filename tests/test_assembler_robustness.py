@@ -356,23 +356,43 @@ def test_a_slower_transmitter_appearing_becomes_the_reference() -> None:
     assert all(f.complete for f in late[3:-1])
 
 
-@pytest.mark.parametrize("appears_s", [0.93, 0.97])
+@pytest.mark.parametrize(
+    ("rates", "appears_s"),
+    # 0.85..1.1 s: every phase of the switch against the grid, 0.9, 0.93, 0.97 and 1.01 too
+    [
+        pytest.param(None, round(0.85 + 0.01 * i, 2), id=f"30-35-{0.85 + 0.01 * i:.2f}")
+        for i in range(26)
+    ]
+    + [  # a reference 2.5x faster: the old grid's last cycle has always closed before the switch
+        pytest.param(
+            {1: 20.0, 2: 50.0}, round(0.85 + 0.023 * i, 3), id=f"20-50-{0.85 + 0.023 * i:.3f}"
+        )
+        for i in range(8)
+    ],
+)
 def test_a_slower_transmitter_appearing_costs_only_its_own_first_revolutions(
-    appears_s: float,
+    rates: dict[int, float] | None, appears_s: float
 ) -> None:
-    """At the switch to the slower transmitter the old grid's last cycle, still open, is
-    cut or stretched to the new grid's first boundary; it kept the expectation of its old
-    span, so, stretched, it closed complete short of a revolution of the faster
-    transmitter in its new span, whose sweeps then came late. (Where that cycle had
-    closed before the switch, as for appears_s = 0.9, one such revolution still is.)"""
-    sched = schedule()
+    """At the switch to the slower transmitter the old grid's last cycle is cut or stretched
+    to the new grid's first boundary. Stretched, it holds two (or more) revolutions of its
+    own reference, the faster transmitter: its expectation counted one, and (by the float
+    error of predicting the new reference's strobe at its end) counted that strobe or not,
+    so it closed complete short of the faster transmitter's last revolution in it, whose
+    sweeps came late (appears_s = 0.9, 1.01; 0.93, 0.97 only by the errors cancelling).
+    Where that cycle had closed before the switch (0.85, 1.05), stretching it made the
+    faster transmitter's next revolution late: the old grid's next cycle, cut at the
+    boundary, takes it."""
+    sched = schedule() if rates is None else Schedule(receivers=dict(RECEIVERS), rates=rates)
     arrivals = sched.arrivals(2.0, visible={1: (appears_s, 9.0)})
-    frames = run(make(), arrivals)
+    asm = make()
+    frames = run(asm, arrivals)
+    check_partition(frames, sched, arrivals)
     used = {tuple(k) for f in frames for k in keys(f, sched)}
     unused = [a for a in arrivals if a.strobe_true_s > 0.6 and (a.receiver, a.tx, a.n) not in used]
     # the newcomer's sweeps until it is expected: its first two revolutions, nothing else
     assert {a.tx for a in unused} == {1}
     assert len({a.n for a in unused}) == 2
+    assert asm.stats.cycles_skipped == 0
 
 
 def test_revolution_counter_wrap_keeps_the_strobe_period() -> None:

@@ -50,7 +50,9 @@ cdef class ObjectCycles:
     cdef void _switch(self, long long ref) except *
     cdef OpenCycle _create(self, list out, long long k, double host)
     cdef void _expect(self, OpenCycle cyc) except *
-    cdef object _strobes_in(self, long long tx, long long ref, double start, double end)
+    cdef object _strobes_in(
+        self, long long tx, long long ref, long long nxt, double start, double end
+    )
     cdef void _close(self, OpenCycle cyc, double host, bint complete) except *
     cdef list _release(self)
     cdef void _learn(self, frozenset seen) except *

@@ -364,22 +364,39 @@ cdef class ObjectCycles:
         cdef double j = floor((self._max_t - ph.last_t) / period) + 1.0
         cdef double t_sw = ph.last_t + j * period
         cdef long long k0
-        cdef OpenCycle last
+        cdef OpenCycle last = None
+        cdef _Segment old = self._seg
+        cdef double s_next
         if self._segs:
             # The cycle holding the newest placed strobe is the old grid's last; it ends at t_sw.
             if self._index_of(self._max_tx, self._max_t, &k0):
                 k0 += 1
+                last = self._open.get(k0 - 1)
+                if (last.closed if last is not None else k0 - 1 < self._floor):
+                    # Closed already (complete before the switch): stretched, it would have
+                    # the strobes of its new span come late. Where some are due in the old
+                    # grid's next cycle, cut at t_sw, that one is the old grid's last instead.
+                    if k0 <= old.k_from:
+                        s_next = old.t_from
+                    else:
+                        s_next = old.anchor_t + <double> (k0 - old.anchor_k) * old.period
+                    if s_next < t_sw and any(
+                        self._strobes_in(tx, old.ref, ref, s_next, t_sw) > 0
+                        for _, tx in self._visible()
+                    ):
+                        k0 += 1
+                        last = self._open.get(k0 - 1)
             else:
                 k0 = self._floor
-            last = self._open.get(k0 - 1)
-            if last is not None:
-                last.t_end = t_sw
-                if not last.closed:  # it waits for the strobes of its new span
-                    self._expect(last)
+                last = self._open.get(k0 - 1)
         else:
             k0 = self._floor
         self._seg = _Segment(ref, t_sw, k0, t_sw, k0, period)
         self._segs.append(self._seg)
+        if last is not None:
+            last.t_end = t_sw
+            if not last.closed:  # it waits for the strobes of its new span
+                self._expect(last)
         self._far_run = 0
         if len(self._segs) > MAX_SEGMENTS:
             del self._segs[: len(self._segs) - MAX_SEGMENTS]
@@ -441,21 +458,39 @@ cdef class ObjectCycles:
 
     cdef void _expect(self, OpenCycle cyc) except *:
         """The sweeps ``cyc`` waits for: each expected pair once per strobe of its
-        transmitter predicted in the cycle's span."""
+        transmitter predicted in the cycle (`_strobes_in`)."""
+        cdef _Segment seg
+        cdef long long nxt = -1  # the reference of the segment starting at the cycle's end
+        for seg in self._segs:
+            if seg.k_from == cyc.index + 1 and seg.t_from == cyc.t_end:
+                nxt = seg.ref
         n_expected = 0
         for tx, n in self._per_tx.items():
-            n_expected += n * self._strobes_in(tx, cyc.ref, cyc.t_start, cyc.t_end)
+            n_expected += n * self._strobes_in(tx, cyc.ref, nxt, cyc.t_start, cyc.t_end)
         cyc.set_expected(self._expected, n_expected)
 
-    cdef object _strobes_in(self, long long tx, long long ref, double start, double end):
-        """Predicted revolutions of `tx` whose strobe lies in [start, end)."""
+    cdef object _strobes_in(
+        self, long long tx, long long ref, long long nxt, double start, double end
+    ):
+        """Predicted revolutions of `tx` placed in the cycle [start, end) of reference `ref`:
+        those whose strobe lies in the span, a reference's by rounding. Within a segment the
+        cycle's reference has one (its strobe is the start); in the old grid's last cycle
+        before a switch (its end the strobe of `nxt`, the next segment's reference, which
+        is -1 otherwise) it has every one from half a period before the start to the end:
+        stretched, it holds two or more. The next reference's strobe at the end itself
+        (placed by rounding) is the next segment's, so its count ends half a period before;
+        counted up to the end, the float error of that strobe's prediction decided it."""
         cdef _TxPhase ph
         cdef double a, b
-        if tx == ref:
+        if tx == ref and nxt < 0:
             return 1
         ph = self._phase.get(tx)
         if ph is None or ph.period <= 0.0:
-            return 0
+            return 1 if tx == ref else 0
+        if tx == ref:
+            start -= 0.5 * ph.period
+        if tx == nxt:
+            end -= 0.5 * ph.period
         a = ceil((end - ph.last_t) / ph.period)
         b = ceil((start - ph.last_t) / ph.period)
         if fabs(a) < EXACT_INT and fabs(b) < EXACT_INT:
