@@ -196,3 +196,101 @@ def test_an_intrinsic_response_that_makes_the_covariance_overflow_is_refused(
     problems = refused(command, write_config(tmp_path, text))
     assert said(problems, "intrinsic_response.matrix", "the calibration covariance the poses "
                 "carry has elements beyond the largest float 1.798e+308"), problems  # fmt: skip
+
+
+# -- bug: check-config printed only some of the problems ---------------------------------
+
+COVARIANCE = "[" + ", ".join(
+    "[" + ", ".join("1e-06" if i == j else "0.0" for j in range(6)) + "]" for i in range(6)
+) + "]"  # fmt: skip
+SERIAL = 'kind = "serial"\nport = "COM3"\n'
+EVERY_PROBLEM: list[tuple[str, str, str, list[tuple[str, str]]]] = [
+    ("qos and a password without username", "", '[mqtt]\nqos = 5\npassword = "secret"', [
+        ("mqtt.qos", "expected a number <= 1, got 5"),
+        ("mqtt.password", "given without username"),
+    ]),
+    ("an unusable CA file and a deadline", "",
+     '[mqtt]\ntls = true\nca_file = "empty.pem"\n\n[assembler]\ndeadline_ms = 0', [
+        ("assembler.deadline_ms", "expected a number > 0, got 0"),
+        ("mqtt.ca_file", "not a usable CA certificate file"),
+    ]),
+    ("a serial baudrate and the reconnection delays", SERIAL + "baudrate = 1.5\n"
+     "reconnect_max_s = 0.1\n", "", [
+        ("inputs[0].baudrate", "expected an integer, got 1.5"),
+        ("inputs[0].reconnect_min_s", "0.5 s exceeds reconnect_max_s = 0.1 s"),
+    ]),
+    ("the mqtt delays and a key", "", "[mqtt]\nreconnect_min_s = 40\nhots = 1\nkeyfile = 'k'", [
+        ("mqtt.hots", "unknown key"),
+        ("mqtt.keyfile", "needs tls = true"),
+        ("mqtt.keyfile", "given without certfile"),
+        ("mqtt.reconnect_min_s", "40 s exceeds reconnect_max_s = 30 s"),
+    ]),
+    ("a normal and 1-sigmas that are not the covariance's", "",
+     f"translation_std_mm = [1.0, 1.0, 1.0]\nextrinsic_covariance = {COVARIANCE}\n"
+     "n1 = [0.0, 0.6826]", [
+        ("transmitters[0].n1", "expected 3 numbers, got 2"),
+        ("transmitters[0].translation_std_mm", "are not the roots of extrinsic_covariance's"),
+    ]),
+    ("a joint table of a transmitter not configured, and qos", "",
+     f"[mqtt]\nqos = 9\n\n[extrinsic_covariance]\ntransmitters = [7]\nmatrix = {COVARIANCE}", [
+        ("mqtt.qos", "expected a number <= 1, got 9"),
+        ("extrinsic_covariance.transmitters", "transmitter(s) [7] not in [[transmitters]]"),
+    ]),
+    ("a joint table of repeated ids and the wrong size", "",
+     f"[extrinsic_covariance]\ntransmitters = [1, 1]\nmatrix = {COVARIANCE}", [
+        ("extrinsic_covariance.transmitters", "duplicate transmitter id(s) [1]"),
+        ("extrinsic_covariance.matrix", "a covariance needs 12 rows of 12, got shape (6, 6)"),
+    ]),
+]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize(
+    ("what", "input_table", "appended", "expected"),
+    EVERY_PROBLEM,
+    ids=[e[0] for e in EVERY_PROBLEM],
+)
+def test_every_problem_is_printed_at_once(
+    tmp_path: Path, command: str, what: str, input_table: str, appended: str,
+    expected: list[tuple[str, str]],
+) -> None:  # fmt: skip
+    """A check across keys (a model's after validator, the TLS files) was skipped when any
+    other key of its table (or of the file) was wrong: one problem shown, the next one
+    only after it was fixed."""
+    (tmp_path / "empty.pem").write_text("", encoding="utf-8")
+    (tmp_path / "k").write_text("", encoding="utf-8")
+    text = ONE_TRANSMITTER
+    if input_table:
+        text = text.replace('kind = "udp"\nbind = "127.0.0.1:0"\n', input_table)
+    if appended.startswith(("translation_std_mm", "n1")):  # the transmitter's own keys
+        keys = appended.splitlines()
+        text = text.replace("n1 = [0.0, 0.6826, 0.7308]\n", "") + "\n".join(keys) + "\n"
+    elif appended:
+        text += "\n" + appended + "\n"
+    problems = refused(command, write_config(tmp_path, text))
+    assert len(problems) == len(expected), problems
+    for key, fragment in expected:
+        assert said(problems, key, fragment), (key, fragment, problems)
+
+
+def test_a_calibration_file_has_every_problem_printed_at_once(tmp_path: Path) -> None:
+    """Its transmitters' and joint table's checks across keys ran after validation too."""
+    from wmps_acq.config import ConfigFileError, read_calibration
+
+    cal = tmp_path / "cal.toml"
+    write_calibration(cal, header(), [calibrated(1, seed=1)])
+    text = cal.read_text(encoding="utf-8").replace("rms_residual_mm = 0.30000000000000004\n", "")
+    lines = [line for line in text.splitlines() if not line.startswith("translation_std_mm")]
+    lines += ["translation_std_mm = [1.0, 1.0, 1.0]", f"extrinsic_covariance = {COVARIANCE}"]
+    lines += ["", "[extrinsic_covariance]", "transmitters = [1, 1]", f"matrix = {COVARIANCE}"]
+    cal.write_text("\n".join(lines) + "\n", encoding="utf-8")
+    with pytest.raises(ConfigFileError) as caught:
+        read_calibration(cal)
+    keys = sorted(key for key, _ in caught.value.problems)
+    assert keys == [
+        "calibration.rms_residual_mm",  # required key missing
+        "extrinsic_covariance.matrix",  # 6 x 6 for two ids
+        "extrinsic_covariance.transmitters",  # repeated (so not compared with the others)
+        "transmitters[0].rotation_std_deg",  # not the roots of its covariance's diagonal
+        "transmitters[0].translation_std_mm",  # likewise
+    ], caught.value.problems

@@ -39,11 +39,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any, Self
 
 from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    ModelWrapValidatorHandler,
     ValidationError,
     field_validator,
     model_validator,
@@ -52,8 +54,9 @@ from pydantic import (
 from wmps_acq.config.extrinsic_uncertainty import (
     IntrinsicResponse,
     JointCovariance,
-    check_joint,
-    check_stated,
+    raw_table_problems,
+    stated_of,
+    stated_problems,
 )
 from wmps_acq.config.fields import (
     Covariance6,
@@ -66,6 +69,7 @@ from wmps_acq.config.fields import (
     Timestamp,
     Vector3,
     check_unique,
+    validated_beside,
 )
 from wmps_acq.config.problems import ConfigFileError, format_loc, located_messages
 from wmps_acq.config.toml_file import read_toml, toml_table
@@ -114,10 +118,13 @@ class CalibratedTransmitter(_Strict):
     n2: Normal | None = None
     delta_d_mm: Real | None = None
 
-    @model_validator(mode="after")
-    def _stated_alike(self) -> CalibratedTransmitter:
-        check_stated(type(self).__name__, self)
-        return self
+    @model_validator(mode="wrap")
+    @classmethod
+    def _stated_alike(
+        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
+    ) -> Self:
+        problems = stated_problems(stated_of(cls, data))
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
 
 class CalibrationFile(_Strict):
@@ -128,11 +135,15 @@ class CalibrationFile(_Strict):
     extrinsic_covariance: JointCovariance | None = None
     intrinsic_response: IntrinsicResponse | None = None
 
-    @model_validator(mode="after")
-    def _joint_agrees(self) -> CalibrationFile:
-        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance,
-                    response=self.intrinsic_response)  # fmt: skip
-        return self
+    @model_validator(mode="wrap")
+    @classmethod
+    def _joint_agrees(
+        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
+    ) -> Self:
+        # on the raw input, beside the other problems of the file (not after: skipped
+        # on any of them)
+        problems = raw_table_problems(CalibratedTransmitter, data)
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
     @field_validator("transmitters")
     @classmethod

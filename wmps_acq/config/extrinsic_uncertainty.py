@@ -14,16 +14,27 @@ the 1-sigmas would overstate what the calibration does to a pose several-fold.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import Literal, Protocol
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, fields
+from typing import Any, Literal, Protocol, Self, TypeVar
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ModelWrapValidatorHandler,
+    ValidationError,
+    field_validator,
+    model_validator,
+)
 
-from wmps_acq.config.fields import Id8, Real, check_unique, raise_at, raise_located
+from wmps_acq.config.fields import Id8, Real, check_unique, field_values, validated_beside
 from wmps_acq.config.problems import Loc
 from wmps_acq.errors import GeometryError
 from wmps_acq.geometry import FloatArray, covariance_matrix
+
+ModelT = TypeVar("ModelT", bound=BaseModel)
 
 #: Stated 1-sigmas may differ from the roots of the covariance's diagonal by this
 #: (relative). `calibrate` writes both with ``repr``, so they agree exactly; 1e-6 admits
@@ -32,10 +43,11 @@ AGREEMENT = 1e-6
 
 
 class StatedUncertainty(Protocol):
-    """What a transmitter's table (configuration or calibration file) states."""
+    """What a transmitter's table (configuration or calibration file) states (``id`` None:
+    not known, malformed)."""
 
     @property
-    def id(self) -> int: ...
+    def id(self) -> int | None: ...
     @property
     def rotation_std_deg(self) -> Sequence[float] | None: ...
     @property
@@ -46,6 +58,39 @@ class StatedUncertainty(Protocol):
     def normal_std_deg(self) -> Sequence[float] | None: ...
     @property
     def delta_d_std_mm(self) -> float | None: ...
+
+
+@dataclass(frozen=True)
+class Stated:
+    """What a raw transmitter table validly states (`stated_of`): a key that is malformed
+    (its own error says so) is None here, as one not stated."""
+
+    id: int | None = None
+    rotation_std_deg: Sequence[float] | None = None
+    translation_std_mm: Sequence[float] | None = None
+    extrinsic_covariance: Sequence[Sequence[float]] | None = None
+    normal_std_deg: Sequence[float] | None = None
+    delta_d_std_mm: float | None = None
+
+
+def stated_of(model: type[BaseModel], data: Any) -> Stated | None:
+    """What the raw table ``data`` of a transmitter ``model`` validly states; None when it
+    is no table. The checks across its keys run on it beside the keys' own checks (an
+    after validator was skipped on any error of the table)."""
+    if not isinstance(data, Mapping | model):
+        return None
+    return Stated(**field_values(model, data, [f.name for f in fields(Stated)]))
+
+
+def valid_or_none(model: type[ModelT], data: Any) -> ModelT | None:
+    """``data`` validated as ``model``, or None when absent or invalid (its own errors are
+    reported where it is validated as a field)."""
+    if data is None or isinstance(data, model):
+        return data
+    try:
+        return model.model_validate(data)
+    except ValidationError:
+        return None
 
 
 #: The 1-sigma keys of a transmitter's extrinsics and of its intrinsics: each key, the
@@ -184,13 +229,20 @@ class JointCovariance(_TransmittersTable):
         """Parameters of each transmitter in ``matrix``: 6 or 10."""
         return PARAMETERS[self.parameters]
 
-    @model_validator(mode="after")
-    def _a_covariance(self) -> JointCovariance:
-        try:
-            covariance_matrix(self.matrix, self.per_transmitter * len(self.transmitters))
-        except (GeometryError, ValueError) as exc:
-            raise_at(type(self).__name__, [("matrix", str(exc))])
-        return self
+    @model_validator(mode="wrap")
+    @classmethod
+    def _a_covariance(
+        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
+    ) -> Self:
+        values = field_values(cls, data, ("transmitters", "parameters", "matrix"))
+        problems: list[tuple[Loc, str]] = []
+        if len(values) == 3:  # not with one of them malformed
+            try:
+                size = PARAMETERS[values["parameters"]] * len(values["transmitters"])
+                covariance_matrix(values["matrix"], size)
+            except (GeometryError, ValueError) as exc:
+                problems.append((("matrix",), str(exc)))
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
     def block(self, transmitter_id: int) -> FloatArray:
         """One transmitter's own block: 6x6, or 10x10 with its intrinsics."""
@@ -216,25 +268,40 @@ class IntrinsicResponse(_TransmittersTable):
 
     matrix: tuple[tuple[Real, ...], ...]
 
-    @model_validator(mode="after")
-    def _sized(self) -> IntrinsicResponse:
-        n = len(self.transmitters)
-        if len(self.matrix) != 6 * n or any(len(row) != 4 * n for row in self.matrix):
-            raise_at(type(self).__name__, [("matrix", f"needs {6 * n} rows of {4 * n} numbers")])
-        return self
+    @model_validator(mode="wrap")
+    @classmethod
+    def _sized(
+        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
+    ) -> Self:
+        values = field_values(cls, data, ("transmitters", "matrix"))
+        problems: list[tuple[Loc, str]] = []
+        if len(values) == 2:
+            n, matrix = len(values["transmitters"]), values["matrix"]
+            if len(matrix) != 6 * n or any(len(row) != 4 * n for row in matrix):
+                problems.append((("matrix",), f"needs {6 * n} rows of {4 * n} numbers"))
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
+
+
+def _configured(transmitters: Sequence[StatedUncertainty | None]) -> tuple[dict[int, int], bool]:
+    """{id: position} of the transmitters whose id is known, and whether every one's is
+    (else an id a table names may be one of those: none is said not to be configured)."""
+    configured = {t.id: k for k, t in enumerate(transmitters) if t is not None and t.id is not None}
+    complete = all(t is not None and t.id is not None for t in transmitters)
+    return configured, complete
 
 
 def response_problems(
-    transmitters: Sequence[StatedUncertainty],
+    transmitters: Sequence[StatedUncertainty | None],
     joint: JointCovariance | None,
     response: IntrinsicResponse,
 ) -> list[tuple[Loc, str]]:
     """Where an intrinsic response does not fit: ids not configured, or beside a joint
-    covariance that holds the intrinsics already (a refinement's)."""
-    configured = {t.id for t in transmitters}
+    covariance that holds the intrinsics already (a refinement's). A transmitter None
+    (its table or id malformed) is not known."""
+    configured, complete = _configured(transmitters)
     problems: list[tuple[Loc, str]] = []
     unknown = [i for i in response.transmitters if i not in configured]
-    if unknown:
+    if unknown and complete:
         problems.append((("intrinsic_response", "transmitters"),
                          f"transmitter(s) {unknown} not in [[transmitters]]"))  # fmt: skip
     if joint is not None and joint.per_transmitter > 6:
@@ -244,22 +311,27 @@ def response_problems(
 
 
 def joint_problems(
-    transmitters: Sequence[StatedUncertainty], joint: JointCovariance, table: str = JOINT_TABLE
+    transmitters: Sequence[StatedUncertainty | None],
+    joint: JointCovariance,
+    table: str = JOINT_TABLE,
 ) -> list[tuple[Loc, str]]:
     """Where a joint covariance and the transmitters' own statements disagree: an id it
     names that is not configured, a transmitter's own covariance beside it, 1-sigmas that
     are not its blocks'. ``table`` names the joint covariance in the problems (another
-    file's, merged in, says so)."""
-    configured = {t.id: k for k, t in enumerate(transmitters)}
+    file's, merged in, says so). A transmitter None (its table or id malformed) is not
+    known."""
+    configured, complete = _configured(transmitters)
     problems: list[tuple[Loc, str]] = []
     unknown = [i for i in joint.transmitters if i not in configured]
-    if unknown:
+    if unknown and complete:
         where = ("extrinsic_covariance", "transmitters")
         problems.append((where, f"transmitter(s) {unknown} not in [[transmitters]]"))
     for tid in joint.transmitters:
         if tid not in configured:
             continue
-        k, t = configured[tid], transmitters[configured[tid]]
+        k = configured[tid]
+        t = transmitters[k]
+        assert t is not None  # configured holds only those
         if t.extrinsic_covariance is not None:
             problems.append((
                 ("transmitters", k, "extrinsic_covariance"),
@@ -274,9 +346,11 @@ def joint_problems(
     return problems
 
 
-def check_stated(title: str, transmitter: StatedUncertainty) -> None:
-    """Raise (at the keys) where a transmitter's 1-sigmas are no variance's (`unsquarable`)
-    or are not its covariance's."""
+def stated_problems(transmitter: StatedUncertainty | None) -> list[tuple[Loc, str]]:
+    """(key path in the transmitter's table, problem) where its 1-sigmas are no variance's
+    (`unsquarable`) or are not its covariance's."""
+    if transmitter is None:
+        return []
     problems = unsquarable(transmitter)
     beyond = {key for key, _ in problems}
     problems += [
@@ -284,20 +358,37 @@ def check_stated(title: str, transmitter: StatedUncertainty) -> None:
         for key, message in disagreements(transmitter, transmitter.extrinsic_covariance)
         if key not in beyond  # that they are not its roots follows
     ]
-    raise_at(title, problems)
+    return [((key,), message) for key, message in problems]
 
 
-def check_joint(
-    title: str,
-    transmitters: Sequence[StatedUncertainty],
+def table_problems(
+    transmitters: Sequence[StatedUncertainty | None] | None,
     joint: JointCovariance | None,
     table: str = JOINT_TABLE,
     response: IntrinsicResponse | None = None,
-) -> None:
-    """Raise (at the keys) where a joint covariance or an intrinsic response and the
-    transmitters disagree."""
+) -> list[tuple[Loc, str]]:
+    """Where a joint covariance or an intrinsic response and the transmitters disagree
+    (none known, their list malformed: nothing to compare)."""
+    if transmitters is None:
+        return []
     problems = [] if joint is None else joint_problems(transmitters, joint, table)
     if response is not None:
         problems += response_problems(transmitters, joint, response)
-    if problems:
-        raise_located(title, problems)
+    return problems
+
+
+def raw_table_problems(
+    model: type[BaseModel], data: Any, table: str = JOINT_TABLE
+) -> list[tuple[Loc, str]]:
+    """`table_problems` of the raw tables of a setup or calibration file ``data`` (``model``
+    its transmitters' model): the valid joint tables against what each transmitter validly
+    states, beside the problems of the rest."""
+    if isinstance(data, BaseModel):
+        data = dict(data)
+    if not isinstance(data, Mapping):
+        return []
+    raw = data.get("transmitters")
+    transmitters = [stated_of(model, t) for t in raw] if isinstance(raw, list | tuple) else None
+    joint = valid_or_none(JointCovariance, data.get("extrinsic_covariance"))
+    response = valid_or_none(IntrinsicResponse, data.get("intrinsic_response"))
+    return table_problems(transmitters, joint, table, response)

@@ -10,20 +10,24 @@ accepts exactly what the transmitter model accepts.
 from __future__ import annotations
 
 import datetime as dt
+import functools
 import ipaddress
 import numbers
 import re
-from collections.abc import Callable, Sequence
-from typing import Annotated, Any, Literal
+from collections.abc import Callable, Mapping, Sequence
+from typing import Annotated, Any, Literal, TypeVar, get_args
 
 import numpy as np
 from pydantic import (
     AfterValidator,
+    BaseModel,
     BeforeValidator,
     Field,
+    TypeAdapter,
     ValidationError,
 )
 from pydantic_core import InitErrorDetails, PydanticCustomError
+from pydantic_core.core_schema import ErrorType
 
 from wmps_acq import payloads
 from wmps_acq.errors import GeometryError
@@ -35,6 +39,7 @@ from wmps_acq.geometry import FloatArray, covariance_matrix, nearest_rotation, u
 EXACT_TOLERANCE = 1e-12
 
 _HOSTNAME_LABEL = re.compile(r"^(?!-)[A-Za-z0-9-]{1,63}(?<!-)$")
+T = TypeVar("T")
 
 
 def config_error(kind: str, message: str) -> PydanticCustomError:
@@ -108,6 +113,86 @@ def raise_located(title: str, problems: Sequence[tuple[tuple[str | int, ...], st
                 for loc, m in problems
             ],
         )
+
+
+#: pydantic's own error types: an error of one is raised again by its type and context
+#: (what `problems.located_messages` makes of it kept); any other is ours (some of ours
+#: share a name with one of pydantic's: ``int_type``).
+_PYDANTIC_ERRORS = frozenset(get_args(ErrorType))
+
+
+def _raised_again(exc: ValidationError) -> list[InitErrorDetails]:
+    """The errors of ``exc``, to be raised again beside others, each as it was."""
+    details = []
+    for error in exc.errors():
+        loc, given = error["loc"], error["input"]
+        if error["type"] in _PYDANTIC_ERRORS:
+            detail = InitErrorDetails(type=error["type"], loc=loc, input=given)
+            if "ctx" in error:
+                detail["ctx"] = error["ctx"]
+            again = ValidationError.from_exception_data("", [detail]).errors()[0]
+            if again["msg"] == error["msg"]:
+                details.append(detail)
+                continue
+        kind = config_error(error["type"], error["msg"])
+        details.append(InitErrorDetails(type=kind, loc=loc, input=given))
+    return details
+
+
+def validated_beside(
+    title: str, validate: Callable[[], T], problems: Sequence[tuple[tuple[str | int, ...], str]]
+) -> T:
+    """``validate()`` (a wrap validator's handler), with ``problems`` (checks across keys,
+    found on the raw input: `field_values`) raised beside any error of it.
+
+    pydantic skips a model's ``mode="after"`` validator when any of its fields failed, so a
+    check across keys written as one hid its problems behind any other of the table.
+    """
+    try:
+        validated = validate()
+    except ValidationError as exc:
+        if not problems:
+            raise
+        details = _raised_again(exc) + [
+            InitErrorDetails(type=config_error("config", m), loc=loc, input=None)
+            for loc, m in problems
+        ]
+        raise ValidationError.from_exception_data(title, details) from None
+    raise_located(title, problems)
+    return validated
+
+
+@functools.cache
+def _field_adapter(model: type[BaseModel], name: str) -> TypeAdapter[Any]:
+    """A field of a model on its own: its type with its constraints and validators."""
+    info = model.model_fields[name]
+    annotation: Any = info.annotation
+    if info.metadata:
+        annotation = Annotated.__class_getitem__((annotation, *info.metadata))  # type: ignore[attr-defined]
+    return TypeAdapter(annotation)
+
+
+def field_values(model: type[BaseModel], data: Any, names: Sequence[str]) -> dict[str, Any]:
+    """The fields ``names`` of ``model`` in raw ``data`` that validate on their own, as they
+    validate (environment text parsed); one not given has its default. A malformed one is
+    left out (its own error says what is wrong), as is everything of ``data`` that is no
+    table; an instance of ``model`` (constructed in code) gives its own values."""
+    if isinstance(data, model):
+        return {name: getattr(data, name) for name in names}
+    if not isinstance(data, Mapping):
+        return {}
+    values: dict[str, Any] = {}
+    for name in names:
+        info = model.model_fields[name]
+        if name not in data:
+            if not info.is_required():
+                values[name] = info.get_default(call_default_factory=True)
+            continue
+        try:
+            values[name] = _field_adapter(model, name).validate_python(data[name])
+        except ValidationError:
+            continue
+    return values
 
 
 class EnvText(str):

@@ -28,10 +28,11 @@ from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsError
 
 from wmps_acq.config.calibration_file import read_calibration
 from wmps_acq.config.extrinsic_uncertainty import JOINT_TABLE
-from wmps_acq.config.fields import EnvText
+from wmps_acq.config.fields import EnvText, field_values
 from wmps_acq.config.models import (
     JOINT_TABLE_NAME,
     REQUIRE_EXTRINSICS,
+    MqttConfig,
     ServiceConfig,
     SetupConfig,
 )
@@ -87,41 +88,46 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
     calibration = merged.get("calibration")
     if (("extrinsic_covariance",), _from_calibration(calibration)) in sources:  # merged in
         context[JOINT_TABLE_NAME] = f"{JOINT_TABLE} of the calibration file {calibration}"
+    config: ServiceConfig | None = None
     try:
         config = ServiceConfig.model_validate(merged, context=context)
     except ValidationError as exc:
         problems += [(_key(loc, sources), msg) for loc, msg in located_messages(exc)]
-        raise ConfigFileError(source, problems) from None
     missing = {loc for loc, _ in located}  # a TLS file not found is not also "unusable"
     problems += [
         (" / ".join(_key(loc, sources) for loc in locs), msg)
-        for locs, msg in _tls_problems(config)
+        for locs, msg in _tls_problems(merged.get("mqtt", {}))
         if not missing.intersection(locs)
     ]
-    if problems:
+    if problems or config is None:
         raise ConfigFileError(source, problems)
     config.note_refined(refined)
     return config
 
 
-def _tls_problems(config: ServiceConfig) -> list[tuple[tuple[Loc, ...], str]]:
+def _tls_problems(mqtt: object) -> list[tuple[tuple[Loc, ...], str]]:
     """The [mqtt] TLS files as `run` will load them: a file that exists but holds no
     certificate, or a key that does not match its certificate, is the file's problem
     (check-config reports it; `run` would otherwise fail at start with a traceback).
-    Each problem comes with the key path(s) it concerns."""
-    mqtt = config.mqtt
-    if not mqtt.tls:
+    Each problem comes with the key path(s) it concerns.
+
+    On the raw (merged) table, so that they are reported beside any other problem of the
+    configuration; keys that are malformed (their own problems) leave their checks out.
+    """
+    values = field_values(MqttConfig, mqtt, ("tls", "ca_file", "certfile", "keyfile"))
+    if not values.get("tls") or "ca_file" not in values:
         return []
     try:
-        context = ssl.create_default_context(cafile=mqtt.ca_file)
+        context = ssl.create_default_context(cafile=values["ca_file"])
     except (ssl.SSLError, OSError) as exc:
         return [((("mqtt", "ca_file"),), f"not a usable CA certificate file: {exc}")]
-    if mqtt.certfile:
+    certfile, keyfile = values.get("certfile"), values.get("keyfile")
+    if certfile and "keyfile" in values:
         try:
-            context.load_cert_chain(mqtt.certfile, mqtt.keyfile)
+            context.load_cert_chain(certfile, keyfile)
         except (ssl.SSLError, OSError) as exc:
             where: tuple[Loc, ...] = (("mqtt", "certfile"),)
-            if mqtt.keyfile is not None:
+            if keyfile is not None:
                 where += (("mqtt", "keyfile"),)
             return [(where, f"not a usable certificate and key: {exc}")]
     return []

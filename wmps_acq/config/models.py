@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Mapping, Sequence
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any, Literal, Self
 
 import numpy as np
 from pydantic import (
@@ -38,10 +38,11 @@ from wmps_acq.config.extrinsic_uncertainty import (
     LARGEST_FLOAT,
     IntrinsicResponse,
     JointCovariance,
-    check_joint,
-    check_stated,
+    raw_table_problems,
     sigmas_covariance,
     stated_covariance,
+    stated_of,
+    stated_problems,
 )
 from wmps_acq.config.fields import (
     AllowedSource,
@@ -63,8 +64,9 @@ from wmps_acq.config.fields import (
     Vector3,
     check_unique,
     config_error,
-    raise_at,
+    field_values,
     split_host_port,
+    validated_beside,
 )
 from wmps_acq.config.problems import Loc, located_messages
 from wmps_acq.errors import ConfigError, GeometryError
@@ -85,10 +87,41 @@ class _Section(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
-def _backoff_problems(min_s: float, max_s: float) -> list[tuple[str, str]]:
+def _backoff_problems(values: Mapping[str, Any]) -> list[tuple[Loc, str]]:
+    """The reconnection delays of a table's valid ``values`` (`field_values`)."""
+    if "reconnect_min_s" not in values or "reconnect_max_s" not in values:
+        return []  # one is malformed: its own error says so
+    min_s, max_s = values["reconnect_min_s"], values["reconnect_max_s"]
     if min_s > max_s:
-        return [("reconnect_min_s", f"{min_s:g} s exceeds reconnect_max_s = {max_s:g} s")]
+        return [(("reconnect_min_s",), f"{min_s:g} s exceeds reconnect_max_s = {max_s:g} s")]
     return []
+
+
+def _mqtt_problems(values: Mapping[str, Any]) -> list[tuple[Loc, str]]:
+    """The [mqtt] keys that need others, of the table's valid ``values`` (`field_values`):
+    a rule whose keys are not all there (malformed) is left to their own errors."""
+    problems: list[tuple[Loc, str]] = []
+
+    def known(*names: str) -> bool:
+        return all(name in values for name in names)
+
+    password = values.get("password")
+    if known("password", "username") and password is not None and values["username"] is None:
+        problems.append((("password",), "given without username"))
+    for key in ("ca_file", "certfile", "keyfile", "tls_insecure"):
+        if known(key, "tls") and values[key] and not values["tls"]:
+            problems.append(((key,), "needs tls = true"))
+    if known("keyfile", "certfile") and values["keyfile"] and not values["certfile"]:
+        problems.append((("keyfile",), "given without certfile"))
+    return problems + _backoff_problems(values)
+
+
+#: The keys each table's checks across keys read.
+_MQTT_RELATED = (
+    "password", "username", "tls", "ca_file", "certfile", "keyfile", "tls_insecure",
+    "reconnect_min_s", "reconnect_max_s",
+)
+_BACKOFF = ("reconnect_min_s", "reconnect_max_s")
 
 
 class MqttConfig(_Section):
@@ -112,19 +145,12 @@ class MqttConfig(_Section):
     outbox_size: Integer = Field(10000, ge=1)
     health_interval_s: Positive = Field(5.0, le=5.0)
 
-    @model_validator(mode="after")
-    def _consistent(self) -> MqttConfig:
-        problems = []
-        if self.password is not None and self.username is None:
-            problems.append(("password", "given without username"))
-        for key in ("ca_file", "certfile", "keyfile", "tls_insecure"):
-            if getattr(self, key) and not self.tls:
-                problems.append((key, "needs tls = true"))
-        if self.keyfile and not self.certfile:
-            problems.append(("keyfile", "given without certfile"))
-        problems += _backoff_problems(self.reconnect_min_s, self.reconnect_max_s)
-        raise_at(type(self).__name__, problems)
-        return self
+    @model_validator(mode="wrap")
+    @classmethod
+    def _consistent(cls, data: Any, handler: ModelWrapValidatorHandler[Self]) -> Self:
+        # on the raw input, beside the keys' own errors (not after: skipped on any of them)
+        problems = _mqtt_problems(field_values(cls, data, _MQTT_RELATED))
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
     @property
     def effective_client_id(self) -> str:
@@ -169,10 +195,13 @@ class SerialInputConfig(_Section):
     reconnect_min_s: Positive = 0.5
     reconnect_max_s: Positive = 10.0
 
-    @model_validator(mode="after")
-    def _backoff(self) -> SerialInputConfig:
-        raise_at(type(self).__name__, _backoff_problems(self.reconnect_min_s, self.reconnect_max_s))
-        return self
+    @model_validator(mode="wrap")
+    @classmethod
+    def _backoff(
+        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
+    ) -> Self:
+        problems = _backoff_problems(field_values(cls, data, _BACKOFF))
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
 
 InputConfig = Annotated[UdpInputConfig | SerialInputConfig, Field(discriminator="kind")]
@@ -241,10 +270,13 @@ class TransmitterConfig(_Section):
     delta_d_std_mm: Annotated[Real, Field(ge=0)] | None = None
     speed_rpm: Positive | None = None
 
-    @model_validator(mode="after")
-    def _stated_alike(self) -> TransmitterConfig:
-        check_stated(type(self).__name__, self)
-        return self
+    @model_validator(mode="wrap")
+    @classmethod
+    def _stated_alike(
+        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
+    ) -> Self:
+        problems = stated_problems(stated_of(cls, data))
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
     @property
     def intrinsic_covariance(self) -> FloatArray | None:
@@ -341,21 +373,17 @@ class SetupConfig(_Section):
     objects: tuple[ObjectConfig, ...] = ()
     points: tuple[PointConfig, ...] = ()
 
-    @model_validator(mode="after")
-    def _joint_agrees(self, info: ValidationInfo) -> SetupConfig:
-        context = info.context if isinstance(info.context, Mapping) else {}
-        table = context.get(JOINT_TABLE_NAME, JOINT_TABLE)
-        check_joint(type(self).__name__, self.transmitters, self.extrinsic_covariance, table,
-                    self.intrinsic_response)  # fmt: skip
-        return self
-
     @model_validator(mode="wrap")
     @classmethod
     def _cross_checks(
-        cls, data: Any, handler: ModelWrapValidatorHandler[SetupConfig], info: ValidationInfo
-    ) -> SetupConfig:
+        cls, data: Any, handler: ModelWrapValidatorHandler[Self], info: ValidationInfo
+    ) -> Self:
         context = info.context if isinstance(info.context, Mapping) else {}
         problems = cross_problems(data, require_extrinsics=context.get(REQUIRE_EXTRINSICS, True))
+        # the joint tables against the transmitters, on the raw input too (an after
+        # validator was skipped on any other error of the setup)
+        table = context.get(JOINT_TABLE_NAME, JOINT_TABLE)
+        problems += raw_table_problems(TransmitterConfig, data, table)
         details = [
             InitErrorDetails(type=config_error("config", message), loc=loc, input=None)
             for loc, message in problems
