@@ -11,8 +11,10 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import os
 import signal
+import sys
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +23,8 @@ import pytest
 from drivers.virtual import VirtualTransport
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker
-from tests.service_harness import SCENARIOS, exited, running, service_config
+from tests.notify_socket import notify_socket, pending, systemd_listening
+from tests.service_harness import SCENARIOS, exited, free_udp_port, running, service_config
 from wmps_acq.config import ServiceConfig, load_config
 from wmps_acq.service import solving
 from wmps_acq.service.runner import Service
@@ -120,3 +123,106 @@ async def test_stopping_idle_workers_stops_them_all(mosquitto: MosquittoBroker) 
     async with asyncio.timeout(STOP_BOUND_S):
         for pid in pids:
             await exited(pid)
+
+
+def _solver_workers(parent: int) -> list[int]:
+    """Pids of the solver worker processes whose parent is ``parent`` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:  # gone meanwhile
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and b"solver_worker" in cmdline:
+            out.append(int(entry.name))
+    return out
+
+
+async def test_a_stop_while_the_workers_start_ends_the_start_at_once_without_ready(
+    mosquitto: MosquittoBroker, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The stop comes while the first worker imports (its configuration just sent): the
+    starts, all under way together, end there (one after another, 12 workers took 16 s,
+    deaf to the stop, and READY=1 followed it); the workers still starting are killed."""
+    notify = systemd_listening(tmp_path, monkeypatch)
+    service = Service(_config(mosquitto, workers=3), transports=[VirtualTransport("start-up")])
+    stop = asyncio.Event()
+    first = service.solvers[0]
+    assert isinstance(first, ProcessSolver)
+    request = first._request
+
+    async def stopping_request(message: object) -> object:
+        stop.set()  # what SIGTERM does (commands/run.py)
+        return await request(message)
+
+    monkeypatch.setattr(first, "_request", stopping_request)
+    try:
+        async with asyncio.timeout(STOP_BOUND_S):
+            await service.run(stop)
+        seen = pending(notify)
+    finally:
+        notify.close()
+    assert stop.is_set()
+    assert not service.ready.is_set()
+    assert "READY=1" not in seen
+    assert "STOPPING=1" in seen
+    assert not service.publisher.running  # never connected: no online status to undo
+    assert _solver_workers(os.getpid()) == []  # none left behind
+    assert all(s.pid is None for s in service.solvers if isinstance(s, ProcessSolver))
+
+
+#: `wmps-acq run` with SIGINT or SIGTERM sent to itself at a chosen point of its start-up:
+#: "config" while the configuration loads, "imports" while the service's modules import.
+_SELF_STOPPED = """
+import builtins, os, signal, sys
+import wmps_acq.config
+when, signum = sys.argv[1], getattr(signal, sys.argv[2])
+if when == "config":
+    real_load = wmps_acq.config.load_config
+    def load_config(*args, **kwargs):
+        os.kill(os.getpid(), signum)
+        return real_load(*args, **kwargs)
+    wmps_acq.config.load_config = load_config
+else:
+    real_import = builtins.__import__
+    def checked_import(name, *args, **kwargs):
+        if name == "wmps_acq.service.runner":
+            builtins.__import__ = real_import
+            os.kill(os.getpid(), signum)
+        return real_import(name, *args, **kwargs)
+    builtins.__import__ = checked_import
+from wmps_acq.cli import main
+sys.exit(main(["run", "--config", sys.argv[3]]))
+"""
+
+
+@pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])
+@pytest.mark.parametrize("when", ["config", "imports"])
+async def test_a_stop_before_the_service_started_exits_0(
+    tmp_path: Path, when: str, signum: str
+) -> None:
+    """From the command's first line on, a stop is a clean exit (0, no traceback, no
+    READY=1): the handler was installed after the configuration and the imports, so
+    SIGTERM in that second or so ended the process with -15."""
+    notify = notify_socket(tmp_path)
+    env = os.environ | {
+        "WMPS_MQTT__PORT": str(free_udp_port()),  # never reached: nothing connects
+        "WMPS_INPUTS": json.dumps([{"kind": "udp", "bind": "127.0.0.1:0"}]),
+        "NOTIFY_SOCKET": str(tmp_path / "notify.sock"),
+    }
+    try:
+        proc = await asyncio.create_subprocess_exec(
+            sys.executable, "-c", _SELF_STOPPED, when, signum, str(DEPLOY_CONFIG),
+            env=env, stderr=asyncio.subprocess.PIPE,
+        )  # fmt: skip
+        async with asyncio.timeout(30):
+            _, err = await proc.communicate()
+        seen = pending(notify)
+    finally:
+        notify.close()
+    assert proc.returncode == 0, err.decode()
+    assert b"Traceback" not in err
+    assert "READY=1" not in seen

@@ -1,7 +1,9 @@
 """`wmps-acq run --config FILE`: the acquisition service in the foreground.
 
 Runs until SIGINT or SIGTERM; on either it publishes the offline status,
-disconnects cleanly and exits 0 (service contract section 1). A bad
+disconnects cleanly and exits 0 (service contract section 1), at any moment
+from the command's first line on (`EarlyStop`; one before anything connected
+just ends it, with 0). A bad
 configuration or an input that cannot be opened ends it with one clear line
 and a non-zero status before systemd is told READY.
 """
@@ -13,7 +15,10 @@ import asyncio
 import logging
 import signal
 import sys
-from typing import TYPE_CHECKING
+import threading
+from collections.abc import Callable
+from types import FrameType
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from wmps_acq.config import ServiceConfig
@@ -44,7 +49,50 @@ def configure_logging(level: str) -> None:
     )
 
 
+class EarlyStop:
+    """SIGINT and SIGTERM before the event loop takes them over: remembered, not fatal.
+
+    Installed first thing in `run`, before the configuration is loaded and the service's
+    modules are imported (numpy, scipy, aiomqtt: a second or two), where SIGTERM's default
+    action ended the process with -15 and SIGINT's a KeyboardInterrupt: the contract's
+    "exits 0" holds from then on. `_main` hands over to the loop's handlers and takes a
+    stop already asked for with it; `restore` puts the previous handlers back.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._previous: dict[signal.Signals, Callable[[int, FrameType | None], Any] | int] = {}
+        if threading.current_thread() is not threading.main_thread():
+            return  # only the main thread may set them (and asyncio's loop needs it too)
+        for signum in self.SIGNALS:
+            previous = signal.signal(signum, self._handle)
+            if previous is not None:  # None: not set from Python, so not to be restored
+                self._previous[signum] = previous
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def _handle(self, signum: int, frame: FrameType | None) -> None:
+        if self.signum is None:
+            self.signum = signum
+
+    def restore(self) -> None:
+        for signum, handler in self._previous.items():
+            signal.signal(signum, handler)
+
+
 def run(args: argparse.Namespace) -> int:
+    early = EarlyStop()
+    try:
+        return _run(args, early)
+    finally:
+        early.restore()
+
+
+def _run(args: argparse.Namespace, early: EarlyStop) -> int:
     from wmps_acq.config import load_config
     from wmps_acq.errors import SolverError, TransportError
 
@@ -52,23 +100,31 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config)
     for warning in config.warnings():
         logging.getLogger("wmps_acq").warning("%s: %s", args.config, warning)
+    if early.requested:
+        logging.getLogger("wmps_acq").info("wmps-acq stopped before it started")
+        return 0
     try:
-        asyncio.run(_main(config, args.record))
+        asyncio.run(_main(config, args.record, early))
     except (TransportError, SolverError) as exc:
         print(f"wmps-acq: {exc}", file=sys.stderr)
         return EXIT_START
     return 0
 
 
-async def _main(config: ServiceConfig, record: str | None) -> None:
+async def _main(config: ServiceConfig, record: str | None, early: EarlyStop) -> None:
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for signum in EarlyStop.SIGNALS:
+        loop.add_signal_handler(signum, stop.set)
+    if early.requested:  # before the loop took the signals over
+        stop.set()
+
     from wmps_acq.service.inputs import transport_for
     from wmps_acq.service.recorder import ArrivalRecorder, RecordingTap, recording_header
     from wmps_acq.service.runner import Service
 
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for signum in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(signum, stop.set)
+    if stop.is_set():  # during the imports: nothing has started
+        return
     if record is None:
         await Service(config).run(stop)
         return

@@ -124,7 +124,9 @@ class Service:
     async def run(self, stop: asyncio.Event) -> None:
         """Run until ``stop`` is set; then publish offline and disconnect.
 
-        Raises `TransportError` (before READY) when an input cannot be opened.
+        Raises `TransportError` (before READY) when an input cannot be opened, and
+        `SolverError` when a solver cannot be started. A stop during start-up ends it at
+        once (the solver workers still starting are killed), without READY.
 
         The stop takes the publisher's budget (`MqttPublisher.stop`, 5 s) at most: the
         solvers stop meanwhile, all at once (`stop_solvers`, 3 s at most), for what they
@@ -133,10 +135,14 @@ class Service:
         try:
             async with contextlib.AsyncExitStack() as stack:
                 stack.push_async_callback(stop_solvers, self.solvers)  # a failed start too
-                for solver in self.solvers:
-                    await solver.start()
-                for transport in self.transports:
-                    await stack.enter_async_context(transport)
+                started = await self._start_solvers(stop)
+                if started:
+                    for transport in self.transports:
+                        await stack.enter_async_context(transport)
+                if not started or stop.is_set():  # nothing connected yet: nothing to undo
+                    log.info("wmps-acq stopped during start-up (run_id %s)", self.run_id)
+                    self._notifier.stopping()
+                    return
                 self.publisher.start()
                 try:
                     await self._serve(stop)
@@ -147,6 +153,33 @@ class Service:
                     log.info("wmps-acq stopped: %s", self.publisher.stats().model_dump_json())
         finally:
             self._notifier.close()
+
+    async def _start_solvers(self, stop: asyncio.Event) -> bool:
+        """Start every solver at once (a worker takes seconds to import: one after another,
+        12 took 16 s, deaf to a stop meanwhile); False if ``stop`` came first (the starts
+        are then cancelled, their workers killed). Raises what the first failed start
+        raised, the others cancelled."""
+        if stop.is_set():
+            return False
+        starts = [asyncio.create_task(solver.start()) for solver in self.solvers]
+        stopping = asyncio.create_task(stop.wait(), name="stop-during-start-up")
+        try:
+            pending: set[asyncio.Task[object]] = set(starts)
+            while pending:
+                done, pending = await asyncio.wait(
+                    pending | {stopping}, return_when=asyncio.FIRST_COMPLETED
+                )
+                if stopping in done:
+                    return False
+                pending.discard(stopping)
+                for task in done:
+                    if (error := task.exception()) is not None:
+                        raise error
+            return True
+        finally:
+            for task in (*starts, stopping):
+                task.cancel()
+            await asyncio.gather(*starts, stopping, return_exceptions=True)
 
     async def _stop(self) -> None:
         """The publisher's stop (flush, offline, disconnect) and the solvers', together."""
@@ -173,13 +206,14 @@ class Service:
             # What exists now lives as long as the service: keep it out of the collector's
             # full scans (they would otherwise walk it every few seconds under load).
             gc.freeze()
-            self._notifier.ready(f"running, run_id {self.run_id}")
-            self.ready.set()
-            log.info(
-                "wmps-acq running (run_id %s), inputs: %s",
-                self.run_id,
-                ", ".join(t.name for t in self.transports),
-            )
+            if not stop.is_set():  # a stop already asked for is no start-up completed
+                self._notifier.ready(f"running, run_id {self.run_id}")
+                self.ready.set()
+                log.info(
+                    "wmps-acq running (run_id %s), inputs: %s",
+                    self.run_id,
+                    ", ".join(t.name for t in self.transports),
+                )
             await stop.wait()
             for task in tasks:
                 task.cancel()

@@ -284,19 +284,38 @@ class ProcessSolver:
         except BaseException:
             parent.close()
             raise
-        reader, self._writer = await asyncio.open_unix_connection(sock=parent, limit=PIPE_LIMIT)
-        self._broken = False
-        self._unanswered = 0
-        self._receiver = asyncio.create_task(self._receive(reader), name=f"{self.name}-replies")
         try:
-            async with asyncio.timeout(START_TIMEOUT_S):
-                reply = await self._request((self._config, self._run_id, dict(self._next_seq)))
+            reply = await self._handshake(parent)
         except TimeoutError as exc:
-            await self._shutdown()
+            await self._shutdown(kill=True)
             raise SolverError(f"{self.name}: no answer within {START_TIMEOUT_S:g} s") from exc
+        except OSError as exc:
+            await self._shutdown(kill=True)
+            raise SolverError(f"{self.name}: cannot talk to the worker: {exc}") from exc
+        except BaseException:
+            # cancelled (a stop during start-up) or failed: a worker still starting is of
+            # no use, and may take seconds more to import; killed at once, not waited for
+            await self._shutdown(kill=True)
+            raise
         if reply != _READY:
             await self._shutdown()
             raise SolverError(f"{self.name}: did not start: {reply}")
+
+    async def _handshake(self, parent: socket.socket) -> object:
+        """Connect to the new worker over ``parent`` and send it the configuration; its
+        answer (`_READY`, or why it cannot start)."""
+        try:
+            reader, self._writer = await asyncio.open_unix_connection(
+                sock=parent, limit=PIPE_LIMIT
+            )
+        except BaseException:
+            parent.close()
+            raise
+        self._broken = False
+        self._unanswered = 0
+        self._receiver = asyncio.create_task(self._receive(reader), name=f"{self.name}-replies")
+        async with asyncio.timeout(START_TIMEOUT_S):
+            return await self._request((self._config, self._run_id, dict(self._next_seq)))
 
     async def restart(self) -> None:
         """Replace a worker that died, or hangs, by a new one. It is killed first: a hung
