@@ -33,8 +33,8 @@ def wmps_acq(
     clean = {k: v for k, v in os.environ.items() if not k.upper().startswith("WMPS_")}
     clean.update(env or {})
     args = [str(path)] if command == "check-config" else ["--config", str(path)]
-    # a run that does start must not reach a broker someone else's test runs
-    clean.setdefault("WMPS_MQTT__PORT", "1")
+    if command == "run":  # one that does start must not reach a broker another test runs
+        clean.setdefault("WMPS_MQTT__PORT", "1")
     try:
         return subprocess.run(
             [sys.executable, "-m", "wmps_acq.cli", command, *args],
@@ -294,3 +294,69 @@ def test_a_calibration_file_has_every_problem_printed_at_once(tmp_path: Path) ->
         "transmitters[0].rotation_std_deg",  # not the roots of its covariance's diagonal
         "transmitters[0].translation_std_mm",  # likewise
     ], caught.value.problems
+
+
+# -- bug: a variable below a key that holds a value ---------------------------------------
+
+BELOW_A_VALUE = [
+    ("WMPS_SOLVER__METHOD__X", "1", "solver.method.x", "solver.method holds a value"),
+    ("WMPS_MQTT__TLS__CA_FILE", "ca.pem", "mqtt.tls.ca_file", "mqtt.tls holds a value"),
+    ("WMPS_CALIBRATION__X", "1", "calibration.x", "calibration holds a value"),
+    ("WMPS_MQTT__PORT__X__Y", "1", "mqtt.port.x.y", "mqtt.port holds a value"),
+    ("WMPS_MQTT__HOTS__X", "1", "mqtt.hots.x", ""),  # below an unknown key
+]
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize(
+    ("variable", "value", "key", "why"), BELOW_A_VALUE, ids=[b[0] for b in BELOW_A_VALUE]
+)
+def test_a_variable_below_a_value_is_an_unknown_key_named_as_the_variable(
+    tmp_path: Path, command: str, variable: str, value: str, key: str, why: str
+) -> None:
+    """pydantic-settings made a table of the value it goes below: the file's key was blamed
+    for it (``solver.method: Input should be 'auto', ...``; ``mqtt.tls: expected true or
+    false, got {...}``), or the value was said to be null (``WMPS_CALIBRATION__X=1``)."""
+    text = ONE_TRANSMITTER + '\n[solver]\nmethod = "auto"\n\n[mqtt]\ntls = false\nport = 1883\n'
+    problems = refused(command, write_config(tmp_path, text), {variable: value})
+    assert problems == [(key, f"unknown key (environment variable {variable})" + (
+        f": {why}, not a table" if why else ""))], problems  # fmt: skip
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_variable_below_a_value_set_too_is_still_an_unknown_key(
+    tmp_path: Path, command: str
+) -> None:
+    """``WMPS_MQTT__TLS=true`` beside it: pydantic-settings dropped the one below, and the
+    problem said it was set to null."""
+    env = {"WMPS_MQTT__TLS": "true", "WMPS_MQTT__TLS__CA_FILE": "ca.pem"}
+    problems = refused(command, write_config(tmp_path, ONE_TRANSMITTER), env)
+    message = (
+        "unknown key (environment variable WMPS_MQTT__TLS__CA_FILE): mqtt.tls holds a value, "
+        "not a table"
+    )
+    assert problems == [("mqtt.tls.ca_file", message)], problems
+
+
+def test_an_element_of_a_list_below_a_table_is_set_with_its_list(tmp_path: Path) -> None:
+    """As a top-level list's: only its whole list, as JSON (and no table is left behind,
+    empty, to be reported as missing its keys)."""
+    env = {"WMPS_EXTRINSIC_COVARIANCE__MATRIX__0": "1"}
+    problems = refused("check-config", write_config(tmp_path, ONE_TRANSMITTER), env)
+    assert problems == [(
+        "extrinsic_covariance.matrix",
+        "WMPS_EXTRINSIC_COVARIANCE__MATRIX__0: a list is set whole, as JSON in "
+        "WMPS_EXTRINSIC_COVARIANCE__MATRIX, not by element",
+    )], problems  # fmt: skip
+
+
+def test_a_table_variable_that_is_no_table_says_what_it_is(tmp_path: Path) -> None:
+    path = write_config(tmp_path, ONE_TRANSMITTER)
+    problems = refused("check-config", path, {"WMPS_MQTT": "null"})
+    assert problems == [("mqtt", "WMPS_MQTT: expected a table, as a JSON object {...}, got null")]
+    # one of its keys set as well is dropped with it (it said "expected a table ... null")
+    problems = refused("check-config", path, {"WMPS_MQTT": "null", "WMPS_MQTT__PORT": "1"})
+    assert sorted(problems) == [
+        ("mqtt", "WMPS_MQTT: expected a table, as a JSON object {...}, got null"),
+        ("mqtt.port", "WMPS_MQTT__PORT: not applied, as WMPS_MQTT sets mqtt"),
+    ], problems

@@ -21,9 +21,10 @@ import re
 import ssl
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import Any, cast, get_origin
+from types import UnionType
+from typing import Any, Union, cast, get_args, get_origin
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from pydantic_settings import BaseSettings, EnvSettingsSource, SettingsError
 
 from wmps_acq.config.calibration_file import read_calibration
@@ -155,18 +156,17 @@ def _environment() -> tuple[dict[str, Any], dict[str, Loc], list[Problem]]:
     env_vars: dict[str, Loc] = {}
     problems: list[Problem] = []
     fields = ServiceConfig.model_fields
+    #: variables whose key path goes below a key that holds no table, and that key's path
+    misplaced: dict[str, Loc] = {}
     for name in os.environ:
         if not name.upper().startswith(ENV_PREFIX):
             continue
         loc: Loc = tuple(name[len(ENV_PREFIX) :].lower().split(ENV_DELIMITER))
         env_vars[name] = loc
-        if loc[0] not in fields:
-            problems.append((format_loc(loc), f"unknown key (environment variable {name})"))
-        elif len(loc) > 1 and loc[0] in _LISTS:
-            whole = ENV_PREFIX + str(loc[0]).upper()
-            problems.append(
-                (str(loc[0]), f"{name}: a list is set whole, as JSON in {whole}, not by element")
-            )
+        found = _misplaced(name, loc)
+        if found is not None:
+            where, message, misplaced[name] = found
+            problems.append((where, message))
     # pydantic-settings reads only the fields of a class; any model class will do.
     source = EnvSettingsSource(
         cast(type[BaseSettings], ServiceConfig),
@@ -185,21 +185,104 @@ def _environment() -> tuple[dict[str, Any], dict[str, Loc], list[Problem]]:
     for key in _LISTS:  # set by element (reported above) or not to an array (below)
         if key in values and not isinstance(values[key], list):
             del values[key]
+    for name, below in misplaced.items():
+        # It sets nothing (reported above), and no problem of the file's value is its. What
+        # pydantic-settings made a table at the key is the misplaced variables' (a variable
+        # of that key itself, set as well, left its text there).
+        del env_vars[name]
+        for depth in range(len(below), 0, -1):  # and the tables it alone made, left empty
+            parent, key = _value_at(values, below[: depth - 1]), below[depth - 1]
+            if not isinstance(parent, dict) or not isinstance(parent.get(key), Mapping):
+                break
+            if depth < len(below) and parent[key]:
+                break
+            del parent[key]
+    applied = dict(env_vars)
     for name, loc in list(env_vars.items()):
         if loc[0] not in fields or _holds(values, loc):
             continue
         # A JSON null is dropped by pydantic-settings, so absent: the variable set nothing
         # (no problem of the file's value is its), and it is an error, not ignored.
         del env_vars[name]
-        if loc[0] in _LISTS and len(loc) == 1:
-            got = _json_kind(name)
+        got = _json_kind(name)
+        outer = sorted(other for other, at in applied.items() if _inside(loc, at))
+        if outer:  # a table around it, set as well (and dropped with it, if null)
+            message = f"{name}: not applied, as {outer[0]} sets {format_loc(applied[outer[0]])}"
+            problems.append((format_loc(loc), message))
+        elif loc[0] in _LISTS and len(loc) == 1:
             message = f"{name}: expected a list, as a JSON array [...], got {got}"
             problems.append((str(loc[0]), message))
         elif loc[0] not in _LISTS:
-            message = f"{name}: expected a table, as a JSON object {{...}}, got null"
-            problems.append((format_loc(loc), message))
+            expected = "a table, as a JSON object {...}" if _table_at(loc) else "a value"
+            problems.append((format_loc(loc), f"{name}: expected {expected}, got {got}"))
     _mark_text(values, env_vars.values())
     return values, env_vars, problems
+
+
+def _table(annotation: Any) -> tuple[type[BaseModel] | None, bool]:
+    """(the table a key's annotation holds, or None; whether it holds a list)."""
+    if get_origin(annotation) is tuple:
+        return None, True
+    options = get_args(annotation) if get_origin(annotation) in (Union, UnionType) else ()
+    for option in (*options, annotation):
+        if isinstance(option, type) and issubclass(option, BaseModel):
+            return option, False
+    return None, False
+
+
+def _table_at(loc: Loc) -> bool:
+    """Whether the key path ``loc`` (every key on it known) names a table."""
+    model: type[BaseModel] | None = ServiceConfig
+    for part in loc:
+        field = model.model_fields.get(str(part)) if model is not None else None
+        model = None if field is None else _table(field.annotation)[0]
+    return model is not None
+
+
+def _misplaced(name: str, loc: Loc) -> tuple[str, str, Loc] | None:
+    """(printed key path, problem, path of the key it goes below) of a variable whose key
+    path is not one: an unknown key above its last (or at the top), a key below one that
+    holds a value (``WMPS_SOLVER__METHOD__X``: a method is no table) or below a list (set
+    whole, as JSON); None for a path along tables (an unknown key last in a table is the
+    model's to report, with the variable). The model fields are walked along the path,
+    as pydantic-settings does not: it makes a table of any value a variable goes below."""
+    model: type[BaseModel] = ServiceConfig
+    for depth, part in enumerate(loc):
+        field = model.model_fields.get(str(part))
+        here = loc[: depth + 1]
+        if field is None:
+            if depth == 0 or depth < len(loc) - 1:
+                return format_loc(loc), f"unknown key (environment variable {name})", here
+            return None
+        if depth == len(loc) - 1:
+            return None
+        table, is_list = _table(field.annotation)
+        if is_list:
+            whole = ENV_PREFIX + ENV_DELIMITER.join(str(p) for p in here).upper()
+            message = f"{name}: a list is set whole, as JSON in {whole}, not by element"
+            return format_loc(here), message, here
+        if table is None:
+            return (
+                format_loc(loc),
+                f"unknown key (environment variable {name}): {format_loc(here)} holds a "
+                "value, not a table",
+                here,
+            )
+        model = table
+    return None
+
+
+def _inside(loc: Loc, table: Loc) -> bool:
+    """Whether key path ``loc`` lies inside (below) key path ``table``."""
+    return len(table) < len(loc) and loc[: len(table)] == table
+
+
+def _value_at(values: Mapping[str, Any], loc: Loc) -> Any:
+    """The nested ``values`` at key path ``loc``, or None."""
+    table: Any = values
+    for part in loc:
+        table = table.get(part) if isinstance(table, Mapping) else None
+    return table
 
 
 def _holds(values: Mapping[str, Any], loc: Loc) -> bool:
@@ -214,7 +297,10 @@ def _holds(values: Mapping[str, Any], loc: Loc) -> bool:
 
 def _json_kind(name: str) -> str:
     """What the JSON in environment variable `name` is, in JSON's words."""
-    value = json.loads(os.environ[name])  # pydantic-settings decoded it already
+    try:
+        value = json.loads(os.environ[name])  # pydantic-settings decoded it already
+    except ValueError:  # text that is no JSON (a value pydantic-settings left out)
+        return repr(os.environ[name])
     if isinstance(value, dict):
         return "a JSON object {...}"
     if isinstance(value, str):
