@@ -48,7 +48,7 @@ from scipy.spatial.transform import Rotation
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.solvers._information_kernel import worst_deleted_z
-from wmps_acq.solvers.common import collinear_reason
+from wmps_acq.solvers.common import collinear_reason, distinct_planes
 from wmps_acq.solvers.horn import horn
 from wmps_acq.solvers.lm import Fit, Rows, refine
 from wmps_acq.solvers.locate import locate_receivers
@@ -84,6 +84,18 @@ WEIGHT_DRIFT = 1e-2
 #: Cold start from located receivers: accepted without a multi-start when the gate keeps
 #: every located receiver within this fraction of the RMS radius of its located point.
 UNIQUE_REACH = 0.05
+#: A fit from the prior with fewer distinct planes than this (where other exact roots
+#: pass the gate: 6-7 planes, measured) is taken only if no receiver moved from the prior
+#: by more than `PRIOR_REACH` of the RMS radius; beyond it the cold start decides.
+LOW_REDUNDANCY_PLANES = 12
+#: How far (share of the RMS radius) a low-redundancy fit may move every receiver from
+#: the prior and still be the root the prior picks. Random poses with 6-8 planes: from a
+#: prior 1 deg / 10 mm off none of ~3,000 fits ended at a wrong root; from 3 deg / 30 mm,
+#: 15 did, 8-9 deg from the prior (with 6 and 7 planes; none with 8).
+PRIOR_REACH = 0.1
+#: Beyond that reach, the root nearest the prior is taken when the next nearest moves the
+#: body at least this many times as far.
+ROOT_MARGIN = 3.0
 #: Robust mode skips IRLS when every leave-one-out residual (sigma) is within this: below
 #: the outlier threshold by a margin for the shift of the estimate under the robust weights.
 CLEAN_MARGIN_SIGMA = 1.5
@@ -131,13 +143,73 @@ def _distinct_receivers(receiver_rows: IntArray) -> IntArray:
 
 
 def _from_prior(problem: _Problem, prior: PoseSolution) -> PoseSolution | Insufficient | None:
-    """The fit from the previous pose; None when it is not consistent with the noise model."""
+    """The fit from the previous pose; None when it is not consistent with the noise model,
+    or when it may be another root than the true one (`_beyond_reach`)."""
     fit = problem.refine(prior.R_obj2glob[None], prior.T_obj2glob_mm[None], lambda0=1e-6)
     if fit.weight_drift[0] > WEIGHT_DRIFT:
         fit = problem.refine(fit.R, fit.T, lambda0=1e-6)
     if fit.converged[0] and fit.fan_side_ok[0] and fit.chi2[0] <= problem.gate:
+        if _beyond_reach(problem, prior, fit):
+            return _nearest_root(problem, prior, fit)
         return problem.finish_fit(fit)
     return None
+
+
+def _moved(problem: _Problem, prior: PoseSolution, R: FloatArray, T: FloatArray) -> FloatArray:
+    """How far (mm) each pose (R (S, 3, 3), T (S, 3)) puts the receivers used from where
+    the prior has them: the largest displacement of one, per pose."""
+    p = problem.receivers[np.asarray(problem.receivers_used)]
+    d = np.einsum("sij,mj->smi", R - prior.R_obj2glob, p) + (T - prior.T_obj2glob_mm)[:, None]
+    out: FloatArray = np.sqrt(np.max(np.einsum("smi,smi->sm", d, d), axis=1))
+    return out
+
+
+def _beyond_reach(problem: _Problem, prior: PoseSolution, fit: Fit) -> bool:
+    """Whether a fit from the prior that passed the gate may be the wrong root.
+
+    With few planes several exact roots pass the gate, and LM from a prior the body has
+    moved away from (a jump while it was hidden, a stale prior) can end at any of them,
+    also past the true one: 8-9 deg off at a stated 0.2 deg. So a low-redundancy fit
+    that moved some receiver by more than `PRIOR_REACH` of the body's radius is checked
+    against every root (`_nearest_root`).
+    """
+    if _moved(problem, prior, fit.R, fit.T)[0] <= PRIOR_REACH * problem.radius:
+        return False
+    return int(distinct_planes(problem.planes)[1].sum()) < LOW_REDUNDANCY_PLANES
+
+
+def _nearest_root(problem: _Problem, prior: PoseSolution, near: Fit) -> PoseSolution | Insufficient:
+    """The root nearest the prior, when it is clearly the nearest.
+
+    Every root the multi-start finds (and the fit from the prior) that passes the gate is
+    a candidate; the prior picks the one that moves the body least from it, provided the
+    next one moves it `ROOT_MARGIN` times as far: the body more likely moved little than
+    much. Otherwise the prior does not decide, and neither do the data.
+    """
+    R0, T0 = seed_poses(problem.planes, problem.receivers)
+    ends = _end_points(problem, np.concatenate([near.R, R0]), np.concatenate([near.T, T0]))
+    if isinstance(ends, Insufficient):
+        return ends
+    fit, ok = ends
+    ok = ok[fit.chi2[ok] <= problem.gate]
+    if ok.size == 0:  # (the fit from the prior passed it: re-weighting moved it out)
+        return problem.finish_fit(near)
+    moved = _moved(problem, prior, fit.R[ok], fit.T[ok])
+    ok = ok[np.argsort(moved)]
+    best = problem.finish(fit.R[ok[0]], fit.T[ok[0]], fit.iterations)
+    if isinstance(best, Insufficient):
+        return best
+    roots = _distinct_roots(fit, [int(k) for k in ok], best)
+    if len(roots) > 1:
+        first, second = _moved(problem, prior, fit.R[roots[:2]], fit.T[roots[:2]])
+        if second < ROOT_MARGIN * first:
+            return Insufficient(
+                METHOD,
+                f"cannot decide between roots: the {len(problem.planes)} planes fit "
+                f"{len(roots)} poses, and the previous pose is {first:.3g} mm from one and "
+                f"{second:.3g} mm from another",
+            )
+    return best
 
 
 class _Problem:
@@ -254,19 +326,29 @@ def _from_located(problem: _Problem) -> PoseSolution | None:
     return best if isinstance(best, PoseSolution) else None
 
 
-def _multi_start(problem: _Problem) -> PoseSolution | Insufficient:
-    R0, T0 = seed_poses(problem.planes, problem.receivers)
+def _end_points(
+    problem: _Problem, R0: FloatArray, T0: FloatArray
+) -> tuple[Fit, IntArray] | Insufficient:
+    """Every start refined (twice: seeds far from the answer had their weights wrong too),
+    and the end points that converged in front of the fans."""
     first = problem.refine(R0, T0, lambda0=1e-3)
     ok = np.flatnonzero(first.converged & first.fan_side_ok & np.isfinite(first.chi2))
     if ok.size == 0:
         return Insufficient(
             METHOD, f"no start of {len(R0)} converged to a pose in front of the fans"
         )
-    # Seeds far from the answer had their weights wrong too: refine again from the ends.
     fit = problem.refine(first.R[ok], first.T[ok], lambda0=1e-6)
     ok = np.flatnonzero(fit.converged & fit.fan_side_ok & np.isfinite(fit.chi2))
     if ok.size == 0:
         return Insufficient(METHOD, "no start converged after re-weighting")
+    return fit, ok
+
+
+def _multi_start(problem: _Problem) -> PoseSolution | Insufficient:
+    ends = _end_points(problem, *seed_poses(problem.planes, problem.receivers))
+    if isinstance(ends, Insufficient):
+        return ends
+    fit, ok = ends
     ok = ok[np.argsort(fit.chi2[ok])]
     best = problem.finish(fit.R[ok[0]], fit.T[ok[0]], fit.iterations)
     if isinstance(best, Insufficient):
