@@ -8,17 +8,21 @@ two commands are run as processes, as an operator runs them.
 
 from __future__ import annotations
 
+import asyncio
 import os
 import subprocess
 import sys
 from pathlib import Path
 
+import aiomqtt
 import numpy as np
 import pytest
 
+from tests.broker import MosquittoBroker
 from tests.test_config import INPUTS, base_text, write_config
 from tests.test_config_calibration import INTRINSICS, calibrated, header
-from wmps_acq.config import write_calibration
+from wmps_acq.config import MqttConfig, write_calibration
+from wmps_acq.publish.topics import Topics
 
 #: The longest a bad configuration may take to be refused (a run that starts is a failure).
 REFUSAL_TIMEOUT_S = 30.0
@@ -360,3 +364,65 @@ def test_a_table_variable_that_is_no_table_says_what_it_is(tmp_path: Path) -> No
         ("mqtt", "WMPS_MQTT: expected a table, as a JSON object {...}, got null"),
         ("mqtt.port", "WMPS_MQTT__PORT: not applied, as WMPS_MQTT sets mqtt"),
     ], problems
+
+
+# -- bug: a topic prefix or client id longer than MQTT takes -----------------------------
+
+
+#: What MQTT takes (65535 bytes) less what the service adds to each (the commands/replay.py
+#: client id, a pose topic of a 128-character name: `Topics.pose`).
+REPLAY_CLIENT_SUFFIX = "-replay"
+TOPIC_PREFIX_BYTES = 65535 - len("/objects/") - 128 - len("/pose")
+CLIENT_ID_BYTES = 65535 - len(REPLAY_CLIENT_SUFFIX)
+
+
+def utf8_text(size: int) -> str:
+    """Text of exactly `size` bytes of UTF-8, fewer characters (2 bytes each, and 'a')."""
+    return "\u00e9" * (size // 2) + "a" * (size % 2)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize(
+    ("key", "limit", "why"),
+    [
+        ("topic_prefix", TOPIC_PREFIX_BYTES,
+         "MQTT's 65535 for a topic, less 142 for /objects/<name>/pose"),
+        ("client_id", CLIENT_ID_BYTES, "MQTT's 65535, less replay's '-replay'"),
+    ],
+)  # fmt: skip
+def test_a_prefix_or_client_id_longer_than_mqtt_takes_is_refused(
+    tmp_path: Path, command: str, key: str, limit: int, why: str
+) -> None:
+    """Counted in characters (or not at all for the prefix), they passed check-config and
+    run never connected: an ERROR traceback on every retry."""
+    path = write_config(tmp_path, ONE_TRANSMITTER)
+    variable = f"WMPS_MQTT__{key.upper()}"
+    problems = refused(command, path, {variable: utf8_text(limit + 1)})
+    assert said(problems, f"mqtt.{key} (from environment variable {variable})",
+                f"is {limit + 1} bytes of UTF-8: at most {limit} ({why}"), problems  # fmt: skip
+    assert all(len(message) < 400 for _, message in problems)  # not the whole value
+    done = wmps_acq("check-config", path, {variable: utf8_text(limit)})
+    assert done.returncode == 0, done.stderr[-2000:]
+
+
+async def test_the_longest_prefix_and_client_ids_are_what_a_broker_takes(
+    mosquitto: MosquittoBroker,
+) -> None:
+    """At the limits, the longest topic (a pose of a 128-character name) and client id
+    (derived from the prefix, and replay's) are MQTT's 65535 bytes, and a broker takes
+    them."""
+    prefix = "wmps-" + utf8_text(TOPIC_PREFIX_BYTES - 5)  # a "-": the id has its hash too
+    mqtt = MqttConfig(topic_prefix=prefix)
+    topic = Topics(prefix).pose("n" * 128)
+    assert len(topic.encode()) == 65535
+    derived = mqtt.effective_client_id + REPLAY_CLIENT_SUFFIX
+    assert len(derived.encode()) <= 65535
+    own = MqttConfig(client_id=utf8_text(CLIENT_ID_BYTES)).effective_client_id
+    assert len((own + REPLAY_CLIENT_SUFFIX).encode()) == 65535
+    for identifier in (derived, own + REPLAY_CLIENT_SUFFIX):
+        async with aiomqtt.Client(mosquitto.host, mosquitto.port, identifier=identifier) as c:
+            await c.subscribe(Topics(prefix).all_poses, qos=1)
+            await c.publish(topic, b"{}", qos=1)
+            async with asyncio.timeout(10.0):
+                message = await anext(aiter(c.messages))
+            assert message.topic.value == topic

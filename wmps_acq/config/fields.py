@@ -375,6 +375,49 @@ def _check_bind(value: str) -> str:
     return value
 
 
+#: MQTT's longest string (a topic, a client id): 65535 bytes of UTF-8.
+MQTT_STRING_BYTES = 65535
+#: The longest a topic of the service is beyond its prefix: ``{prefix}/objects/{name}/pose``
+#: (`wmps_acq.publish.topics.Topics.pose`) with a name of 128 characters (`Name`: ASCII).
+TOPIC_BEYOND_PREFIX_BYTES = len("/objects/") + 128 + len("/pose")
+#: The longest client id derived from the prefix beyond it (`MqttConfig.effective_client_id`:
+#: ``wmps-acq-``, then ``-`` and 8 hex digits), and what `replay` appends to a client id.
+CLIENT_ID_BEYOND_PREFIX_BYTES = len("wmps-acq-") + len("-01234567")
+REPLAY_CLIENT_SUFFIX = "-replay"
+#: The longest topic prefix and client id: what MQTT takes less what is added to them.
+TOPIC_PREFIX_BYTES = MQTT_STRING_BYTES - max(
+    TOPIC_BEYOND_PREFIX_BYTES, CLIENT_ID_BEYOND_PREFIX_BYTES + len(REPLAY_CLIENT_SUFFIX)
+)
+CLIENT_ID_BYTES = MQTT_STRING_BYTES - len(REPLAY_CLIENT_SUFFIX)
+
+
+def _mqtt_string_problem(value: str, limit: int, why: str) -> str | None:
+    """What keeps ``value`` from being an MQTT string of at most ``limit`` bytes (``why``:
+    what the rest of MQTT's 65535 is kept for), or None."""
+    if "\x00" in value:
+        return "must not contain a NUL character"
+    try:
+        size = len(value.encode("utf-8"))
+    except UnicodeEncodeError:  # a lone surrogate (an environment variable not UTF-8)
+        return "must be UTF-8 text"
+    if size > limit:
+        return f"is {size} bytes of UTF-8: at most {limit} ({why})"
+    return None
+
+
+def _check_client_id(value: str) -> str:
+    why = f"MQTT's {MQTT_STRING_BYTES}, less replay's {REPLAY_CLIENT_SUFFIX!r}"
+    problem = _mqtt_string_problem(value, CLIENT_ID_BYTES, why)
+    if problem:
+        raise config_error("client_id", f"{_shortened(value)} {problem}")
+    return value
+
+
+def _shortened(value: str, keep: int = 40) -> str:
+    """``repr(value)``, of its first ``keep`` characters where it is longer."""
+    return repr(value) if len(value) <= keep else repr(value[:keep]) + "..."
+
+
 def _check_topic_prefix(value: str) -> str:
     problem = None
     if not value:
@@ -385,10 +428,13 @@ def _check_topic_prefix(value: str) -> str:
         problem = "must not start or end with /"
     elif "" in value.split("/"):
         problem = "must not contain an empty level (//)"
-    elif "\x00" in value:
-        problem = "must not contain a NUL character"
+    else:
+        problem = _mqtt_string_problem(
+            value, TOPIC_PREFIX_BYTES, f"MQTT's {MQTT_STRING_BYTES} for a topic, less "
+            f"{TOPIC_BEYOND_PREFIX_BYTES} for /objects/<name>/pose, a name of 128 characters"
+        )  # fmt: skip
     if problem:
-        raise config_error("topic_prefix", f"{value!r} {problem}")
+        raise config_error("topic_prefix", f"{_shortened(value)} {problem}")
     return value
 
 
@@ -398,5 +444,8 @@ BindAddress = Annotated[str, AfterValidator(_check_bind)]
 Host = Annotated[str, AfterValidator(check_host)]
 #: A source `[[inputs]]` of kind udp accepts datagrams from: an address, or address:port.
 AllowedSource = Annotated[str, AfterValidator(check_allowed_source)]
-#: One or more MQTT topic levels without wildcards or a leading/trailing slash.
+#: One or more MQTT topic levels without wildcards or a leading/trailing slash, short enough
+#: for every topic under it (and the client id derived from it).
 TopicPrefix = Annotated[str, AfterValidator(_check_topic_prefix)]
+#: An MQTT client id, short enough for MQTT (and replay's, derived from it).
+ClientId = Annotated[str, AfterValidator(_check_client_id)]

@@ -47,6 +47,7 @@ from wmps_acq.config.extrinsic_uncertainty import (
 from wmps_acq.config.fields import (
     AllowedSource,
     BindAddress,
+    ClientId,
     Covariance6,
     Flag,
     Host,
@@ -131,7 +132,7 @@ class MqttConfig(_Section):
     port: Integer = Field(1883, ge=1, le=65535)
     topic_prefix: TopicPrefix = "wmps"
     qos: Integer = Field(0, ge=0, le=1, description="QoS of pose/point messages")
-    client_id: str | None = Field(None, min_length=1, max_length=65535)
+    client_id: ClientId | None = Field(None, min_length=1)
     username: str | None = None
     password: SecretStr | None = None
     tls: Flag = False
