@@ -15,20 +15,28 @@ import json
 import os
 import signal
 import sys
+import threading
 from pathlib import Path
-from typing import Any
+from types import SimpleNamespace
+from typing import Any, cast
 
 import pytest
 
 from drivers.virtual import VirtualTransport
+from simulator.emulator import Emulator
+from simulator.outputs import VirtualSink
+from simulator.runner import send
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker
 from tests.notify_socket import notify_socket, pending, systemd_listening
 from tests.service_harness import SCENARIOS, exited, free_udp_port, running, service_config
+from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig, load_config
+from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.service import solving
-from wmps_acq.service.runner import Service
-from wmps_acq.service.solving import ProcessSolver
+from wmps_acq.service.pipeline import Pipeline
+from wmps_acq.service.runner import SOLVE_BATCH_LIMIT, Service
+from wmps_acq.service.solving import ProcessSolver, ThreadSolver
 
 #: A generous bound on a whole shutdown: systemd's TimeoutStopSec=10 less a margin.
 STOP_BOUND_S = 9.0
@@ -226,3 +234,108 @@ async def test_a_stop_before_the_service_started_exits_0(
     assert proc.returncode == 0, err.decode()
     assert b"Traceback" not in err
     assert "READY=1" not in seen
+
+
+async def test_a_stop_never_waits_on_the_solver_thread_with_the_loop_blocked(
+    mosquitto: MosquittoBroker,
+) -> None:
+    """``workers = 0``: a batch that does not end (here: until the test lets it) held the
+    event loop in the thread pool's shutdown for as long (20 s measured), MQTT's offline
+    status with it. The stop returns while the solve still runs; the thread is left to
+    end by itself."""
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    emulator = Emulator(scenario)
+    config = service_config(scenario, mosquitto, UNUSED_INPUT, workers=0)
+    service = Service(config, transports=[VirtualTransport("thread-stop")])
+    busy, release = threading.Event(), threading.Event()
+    real_solve = service.pipeline.solve
+
+    def endless_solve(cycles: Any) -> Any:
+        busy.set()
+        release.wait()
+        return real_solve(cycles)
+
+    service.pipeline.solve = endless_solve  # type: ignore[method-assign]
+    # only so that the old behaviour fails this test instead of hanging it: a loop held
+    # by a blocked stop cannot even time out
+    valve = threading.Timer(3 * STOP_BOUND_S, release.set)
+    stop = asyncio.Event()
+    task = asyncio.create_task(service.run(stop))
+    datagrams = list(emulator.datagrams(1.5))
+    ticks = 0
+
+    async def ticking() -> None:
+        nonlocal ticks
+        while True:
+            await asyncio.sleep(0.01)
+            ticks += 1
+
+    ticker = asyncio.create_task(ticking())
+    try:
+        async with asyncio.timeout(30):
+            await service.ready.wait()
+            await service.publisher.wait_connected()
+        playing = asyncio.create_task(send(datagrams, [VirtualSink("thread-stop")]))
+        assert await asyncio.to_thread(busy.wait, 30)
+        playing.cancel()
+        valve.start()
+        ticks = 0
+        stop.set()
+        async with asyncio.timeout(STOP_BOUND_S):
+            await task
+        assert not release.is_set()  # returned while the solve still ran
+        assert ticks > 0  # and the loop ran all along
+    finally:
+        release.set()
+        valve.cancel()
+        ticker.cancel()
+        if not task.done():
+            task.cancel()
+        await asyncio.gather(task, ticker, return_exceptions=True)
+
+
+class _CountingPipeline:
+    """A stand-in for `Pipeline` that counts the cycles it solves (into nothing), and
+    stops at cycle ``hold_at`` until ``release`` is set."""
+
+    def __init__(self, hold_at: int = 0) -> None:
+        self.solved = 0
+        self.hold_at = hold_at
+        self.held, self.release = threading.Event(), threading.Event()
+        self.engine = SimpleNamespace(stats=EngineStats())
+
+    def solve(self, cycles: Any) -> Any:
+        self.solved += 1
+        if self.solved == self.hold_at:
+            self.held.set()
+            self.release.wait(30)
+        return SimpleNamespace(poses=[], points=[])
+
+
+def _cycles(n: int) -> list[CycleFrame]:
+    return cast(list[CycleFrame], [SimpleNamespace(index=k) for k in range(n)])
+
+
+async def test_the_solver_thread_takes_a_long_batch_in_parts_a_stop_waits_for_one() -> None:
+    """A replay hands the thread whatever has queued (714 cycles, 0.46 s measured), and a
+    stop cannot interrupt a thread: it waited for all of it. Now for the part in progress
+    (`SOLVE_BATCH_LIMIT` cycles) at most; a batch not stopped is solved whole."""
+    whole = _CountingPipeline()
+    solver = ThreadSolver(cast(Pipeline, whole))
+    try:
+        batch = await solver.solve(_cycles(3 * SOLVE_BATCH_LIMIT + 5))
+        assert (whole.solved, batch.failed, batch.messages) == (3 * SOLVE_BATCH_LIMIT + 5, 0, [])
+    finally:
+        await solver.stop()
+
+    held = _CountingPipeline(hold_at=10)
+    solver = ThreadSolver(cast(Pipeline, held))
+    solving_task = asyncio.create_task(solver.solve(_cycles(3 * SOLVE_BATCH_LIMIT + 5)))
+    try:
+        assert await asyncio.to_thread(held.held.wait, 30)
+        solving_task.cancel()  # what a stop does to the replay's solver task
+        await asyncio.gather(solving_task, return_exceptions=True)
+    finally:
+        held.release.set()
+        await solver.stop()
+    assert held.solved == SOLVE_BATCH_LIMIT  # the part in progress, and no more

@@ -47,6 +47,9 @@ from wmps_acq.service.health import (
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.solving import (
+    SOLVE_BATCH_LIMIT as SOLVE_BATCH_LIMIT,  # the feeders' (`_feed`), defined with the solvers
+)
+from wmps_acq.service.solving import (
     ProcessSolver,
     Solver,
     ThreadSolver,
@@ -60,12 +63,6 @@ log = logging.getLogger(__name__)
 #: Cycles waiting for one solver at most; beyond, the oldest are dropped and counted
 #: (a solver that cannot keep up must not eat the machine's memory).
 SOLVE_QUEUE_LIMIT = 4096
-#: Cycles handed to a solver at once at most. The batch is pickled and written to the
-#: worker on the event loop: a backlog of 1,376 large-load cycles (a worker's restart, two
-#: seconds of the large load) took 27 ms to pickle alone (11.6 MB). 64 of them take ~1.3 ms,
-#: and each batch's own cost (a round trip, a first cycle solved with cold caches) is then
-#: shared by enough cycles not to matter.
-SOLVE_BATCH_LIMIT = 64
 #: Pause before another attempt to replace a solver worker that could not be started,
 #: doubled after each failed attempt up to `RESTART_BACKOFF_MAX_S` (a fork the kernel
 #: refuses, or an interpreter gone with a package upgrade, is not repaired in a second).

@@ -22,18 +22,21 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import copy
+import functools
 import gc
 import logging
 import os
+import queue
 import socket
 import sys
+import threading
 import time
 import traceback
-from collections.abc import Sequence
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Sequence
+from concurrent.futures import Future
 from dataclasses import dataclass, field, fields, replace
 from multiprocessing.connection import Connection
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol, TypeVar
 
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig
@@ -43,6 +46,8 @@ from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.worker_pipe import read_message, write_message
 
 log = logging.getLogger(__name__)
+
+T = TypeVar("T")
 
 #: Longest wait for a new worker process to import and build its engine.
 START_TIMEOUT_S = 120.0
@@ -55,6 +60,13 @@ STOP_TIMEOUT_S = 2.0
 #: Longest wait for a worker to be gone after SIGKILL; beyond, it is left to the kernel (a
 #: process in uninterruptible sleep) rather than holding the service's exit.
 KILL_WAIT_S = 1.0
+#: Cycles handed to a solver at once at most. The batch is pickled and written to the
+#: worker on the event loop: a backlog of 1,376 large-load cycles (a worker's restart, two
+#: seconds of the large load) took 27 ms to pickle alone (11.6 MB). 64 of them take ~1.3 ms,
+#: and each batch's own cost (a round trip, a first cycle solved with cold caches) is then
+#: shared by enough cycles not to matter. A solver thread takes no longer batches either
+#: (`ThreadSolver`): a stop waits for the one in progress.
+SOLVE_BATCH_LIMIT = 64
 #: Bytes of the worker's replies buffered before the pipe is read on: a batch's reply
 #: (64 encoded poses at most) fits, so it is taken in one go.
 PIPE_LIMIT = 1 << 20
@@ -170,12 +182,68 @@ class _SolverState:
     stats: EngineStats = field(default_factory=EngineStats)
 
 
+class _SolverThread:
+    """One daemon thread that runs the calls handed to it, one at a time, in order.
+
+    Not a `ThreadPoolExecutor`: its threads are joined when the interpreter exits, so a
+    solve that does not end (a bug, a debugger) would hold the service's exit after a
+    stop for as long, past systemd's TimeoutStopSec. What this thread is doing when the
+    process exits is of no use to anyone (the caller gave up on it), so it is not
+    waited for."""
+
+    def __init__(self, name: str) -> None:
+        self._calls: queue.SimpleQueue[tuple[Future[Any], Callable[[], Any]] | None] = (
+            queue.SimpleQueue()
+        )
+        self._thread = threading.Thread(target=self._serve, name=name, daemon=True)
+        self._closed = False
+
+    def submit(self, call: Callable[[], T]) -> Future[T]:
+        if self._closed:
+            raise RuntimeError("the solver thread was stopped")
+        future: Future[T] = Future()
+        self._calls.put((future, call))
+        if self._thread.ident is None:
+            self._thread.start()  # on first use: a solver never used leaves no thread
+        return future
+
+    def close(self) -> None:
+        """No more calls; the one in progress (if any) runs to its end."""
+        if not self._closed:
+            self._closed = True
+            self._calls.put(None)
+
+    def join(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the thread to end (True: it ended, or never ran)."""
+        if self._thread.ident is None:
+            return True
+        self._thread.join(timeout_s)
+        return not self._thread.is_alive()
+
+    def _serve(self) -> None:
+        while (item := self._calls.get()) is not None:
+            future, call = item
+            if not future.set_running_or_notify_cancel():  # its caller gave up first
+                continue
+            try:
+                result = call()
+            except BaseException as exc:  # handed to the caller, as an executor does
+                future.set_exception(exc)
+            else:
+                future.set_result(result)
+            del future, call, item  # not kept alive while the thread waits
+
+
 class ThreadSolver:
-    """Solving on one thread of the service's process (``[solver] workers = 0``)."""
+    """Solving on one thread of the service's process (``[solver] workers = 0``).
+
+    A batch longer than `SOLVE_BATCH_LIMIT` (a replay hands over whatever has queued,
+    hundreds of cycles) is solved that many cycles at a time, so a stop, which cannot
+    interrupt a thread, waits for one such part at most, not for the whole batch."""
 
     def __init__(self, pipeline: Pipeline) -> None:
         self._pipeline = pipeline
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="wmps-solver")
+        self._thread = _SolverThread("wmps-solver")
         self._state = _SolverState()
 
     @property
@@ -190,14 +258,18 @@ class ThreadSolver:
         return None
 
     async def solve(self, cycles: list[CycleFrame]) -> SolvedBatch:
-        self._state.since = time.monotonic()
+        parts: list[SolvedBatch] = []
         try:
-            loop = asyncio.get_running_loop()
-            batch = await loop.run_in_executor(self._pool, self._solve, cycles)
+            for first in range(0, max(1, len(cycles)), SOLVE_BATCH_LIMIT):
+                part = cycles[first : first + SOLVE_BATCH_LIMIT]
+                self._state.since = time.monotonic()
+                future = self._thread.submit(functools.partial(self._solve, part))
+                parts.append(await asyncio.wrap_future(future))
         except Exception as exc:  # as a worker process reports it: the caller goes on
             raise SolverError(f"solving failed: {exc!r}") from exc
         finally:
             self._state.since = None
+        batch = _joined(parts)
         self._state.stats = batch.stats
         return batch
 
@@ -210,7 +282,29 @@ class ThreadSolver:
         return self._state.stats
 
     async def stop(self) -> None:
-        self._pool.shutdown(wait=True, cancel_futures=True)
+        """Release the thread, never blocking the event loop: the part of a batch still
+        being solved (its caller gave up on it) gets `STOP_TIMEOUT_S` to end, and is
+        then left to end by itself (a daemon thread: it does not hold the exit)."""
+        self._thread.close()
+        if not await asyncio.to_thread(self._thread.join, STOP_TIMEOUT_S):
+            log.warning(
+                "the solver thread is still solving %g s after the stop: left to end by "
+                "itself (it does not hold the exit)",
+                STOP_TIMEOUT_S,
+            )
+
+
+def _joined(parts: Sequence[SolvedBatch]) -> SolvedBatch:
+    """One batch of the parts one was solved in, in order (the counters: the last's)."""
+    if len(parts) == 1:
+        return parts[0]
+    return SolvedBatch(
+        [m for part in parts for m in part.messages],
+        parts[-1].stats,
+        parts[0].started_s,
+        sum(part.failed for part in parts),
+        next((part.failure for part in parts if part.failure), ""),
+    )
 
 
 class ProcessSolver:
