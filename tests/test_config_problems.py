@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -18,6 +19,7 @@ import aiomqtt
 import numpy as np
 import pytest
 
+from drivers.udp import parse_host_port
 from tests.broker import MosquittoBroker
 from tests.test_config import INPUTS, base_text, write_config
 from tests.test_config_calibration import INTRINSICS, calibrated, header
@@ -426,3 +428,87 @@ async def test_the_longest_prefix_and_client_ids_are_what_a_broker_takes(
             async with asyncio.timeout(10.0):
                 message = await anext(aiter(c.messages))
             assert message.topic.value == topic
+
+
+# -- bug: two inputs on one port ---------------------------------------------------------
+
+
+def kernel_takes_both(binds: tuple[str, str]) -> bool:
+    """Whether both binds succeed at once, each socket made as the UDP driver makes it."""
+    sockets = []
+    try:
+        for bind in binds:
+            host, port = parse_host_port(bind)
+            sockets.append(socket.socket(socket.AF_INET6 if ":" in host else socket.AF_INET,
+                                         socket.SOCK_DGRAM))  # fmt: skip
+            sockets[-1].bind((host, port))
+    except OSError:
+        return False
+    finally:
+        for s in sockets:
+            s.close()
+    return True
+
+
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as s:  # free for both families
+        s.bind(("::", 0))
+        port: int = s.getsockname()[1]
+    return port
+
+
+BIND_PAIRS = [
+    ("0.0.0.0", "127.0.0.1"), ("127.0.0.1", "0.0.0.0"), ("[::]", "0.0.0.0"),
+    ("0.0.0.0", "[::]"), ("[::]", "127.0.0.1"), ("[::1]", "[::]"), ("[::1]", "127.0.0.1"),
+    ("[::1]", "0.0.0.0"), ("127.0.0.1", "127.0.0.2"), ("[::ffff:127.0.0.1]", "127.0.0.1"),
+    ("0.0.0.0", "localhost"), ("127.0.0.1", "127.0.0.1"), ("[::]", "[::]"),
+]  # fmt: skip
+
+
+def inputs_text(*binds: str) -> str:
+    return "".join(f'[[inputs]]\nkind = "udp"\nbind = "{b}"\n\n' for b in binds)
+
+
+@pytest.mark.parametrize(("a", "b"), BIND_PAIRS)
+def test_two_inputs_are_refused_where_the_kernel_refuses_their_binds(
+    tmp_path: Path, a: str, b: str
+) -> None:
+    """A wildcard and an address on one port passed check-config, and run failed with
+    "Address already in use"; the verdict is the kernel's, dual-stack or not."""
+    from wmps_acq.config import ConfigFileError, load_config
+
+    port = free_udp_port()
+    binds = (f"{a}:{port}", f"{b}:{port}")
+    transmitter = ONE_TRANSMITTER.split("[[transmitters]]")[1]
+    path = write_config(tmp_path, inputs_text(*binds) + "[[transmitters]]" + transmitter)
+    if kernel_takes_both(binds):
+        load_config(path)
+        return
+    with pytest.raises(ConfigFileError) as caught:
+        load_config(path)
+    [(key, message)] = caught.value.problems
+    assert key == "inputs"
+    assert message.startswith(f"inputs[1] binds {binds[1]}")
+    assert "inputs[0]" in message
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+def test_a_wildcard_and_an_address_on_one_port_are_refused(tmp_path: Path, command: str) -> None:
+    port = free_udp_port()
+    transmitter = ONE_TRANSMITTER.split("[[transmitters]]")[1]
+    text = inputs_text(f"0.0.0.0:{port}", f"127.0.0.1:{port}") + "[[transmitters]]" + transmitter
+    problems = refused(command, write_config(tmp_path, text))
+    assert problems == [("inputs", (
+        f"inputs[1] binds 127.0.0.1:{port}, a port inputs[0] (0.0.0.0:{port}) takes already: "
+        "a wildcard address (0.0.0.0, [::]) listens on every address of its family"
+    ))], problems  # fmt: skip
+
+
+def test_inputs_on_port_0_each_get_a_port_of_their_own(tmp_path: Path) -> None:
+    """Port 0 lets the OS choose: two such inputs were refused as one port bound twice."""
+    transmitter = ONE_TRANSMITTER.split("[[transmitters]]")[1]
+    text = inputs_text("127.0.0.1:0", "127.0.0.1:0", "[::]:0", "0.0.0.0:0")
+    path = write_config(tmp_path, text + "[[transmitters]]" + transmitter)
+    done = wmps_acq("check-config", path)
+    assert done.returncode == 0, done.stderr
+    assert kernel_takes_both(("127.0.0.1:0", "127.0.0.1:0"))

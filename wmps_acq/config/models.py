@@ -12,7 +12,10 @@ of a file instead of the first one.
 
 from __future__ import annotations
 
+import functools
 import hashlib
+import ipaddress
+import socket
 from collections.abc import Mapping, Sequence
 from typing import Annotated, Any, Literal, Self
 
@@ -206,6 +209,49 @@ class SerialInputConfig(_Section):
 
 
 InputConfig = Annotated[UdpInputConfig | SerialInputConfig, Field(discriminator="kind")]
+
+
+@functools.cache
+def _dual_stack() -> bool:
+    """Whether an IPv6 socket here takes IPv4 too: the UDP driver leaves IPV6_V6ONLY as
+    the system has it (Linux: off, unless net.ipv6.bindv6only = 1), so that ``[::]:P``
+    listens on port P of every IPv4 address as well."""
+    try:
+        with socket.socket(socket.AF_INET6, socket.SOCK_DGRAM) as probe:
+            return not probe.getsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY)
+    except OSError:  # no IPv6 here: a [::] bind fails at start anyway
+        return False
+
+
+#: What a UDP bind listens on: (family, address), the address None for every one of the
+#: family, a host name (the driver binds it as IPv4) as its text.
+_Listening = frozenset[tuple[int, object]]
+
+
+def _listening(host: str) -> _Listening:
+    """The addresses a bind to ``host`` takes a port of, as the UDP driver binds it."""
+    try:
+        address = ipaddress.ip_address(host)
+    except ValueError:
+        return frozenset({(4, host.lower().rstrip("."))})
+    if isinstance(address, ipaddress.IPv6Address) and _dual_stack():
+        if address.is_unspecified:
+            return frozenset({(6, None), (4, None)})
+        if address.ipv4_mapped is not None:
+            address = address.ipv4_mapped
+    return frozenset({(address.version, None if address.is_unspecified else address)})
+
+
+def _wildcard_note(a: _Listening, b: _Listening) -> str:
+    """Why two binds that differ clash: a wildcard address among them."""
+    if (6, None) in a | b and (4, None) in a | b:
+        return "[::] listens on every IPv6 and (dual-stack, as here) every IPv4 address"
+    return "a wildcard address (0.0.0.0, [::]) listens on every address of its family"
+
+
+def _clash(a: _Listening, b: _Listening) -> bool:
+    return any(fa == fb and (xa is None or xb is None or xa == xb)
+               for fa, xa in a for fb, xb in b)  # fmt: skip
 
 
 class ProcessorConfig(_Section):
@@ -481,16 +527,37 @@ class ServiceConfig(SetupConfig):
     @field_validator("inputs")
     @classmethod
     def _distinct_inputs(cls, inputs: tuple[InputConfig, ...]) -> tuple[InputConfig, ...]:
-        seen: dict[object, int] = {}
+        """No two inputs on one port of an address (the second fails at start, "Address
+        already in use"): a wildcard address takes its port of every address of its
+        family (``[::]`` of IPv4 too, where dual-stack); port 0 lets the OS choose a free
+        one for each. No serial port opened twice."""
+        serial: dict[str, int] = {}
+        udp: list[tuple[int, int, _Listening]] = []
         for k, i in enumerate(inputs):
-            if isinstance(i, UdpInputConfig):
-                key: object = i.host_port
-                what = f"binds {i.bind}"
-            else:
-                key, what = i.port, f"opens {i.port}"
-            if key in seen:
-                raise config_error("duplicate", f"inputs[{k}] {what} like inputs[{seen[key]}]")
-            seen[key] = k
+            if isinstance(i, SerialInputConfig):
+                if i.port in serial:
+                    raise config_error(
+                        "duplicate", f"inputs[{k}] opens {i.port} like inputs[{serial[i.port]}]"
+                    )
+                serial[i.port] = k
+                continue
+            host, port = i.host_port
+            if port == 0:
+                continue
+            listening = _listening(host)
+            for j, other_port, other in udp:
+                if other_port != port or not _clash(listening, other):
+                    continue
+                first = inputs[j]
+                assert isinstance(first, UdpInputConfig)
+                if listening == other:
+                    raise config_error("duplicate", f"inputs[{k}] binds {i.bind} like inputs[{j}]")
+                raise config_error(
+                    "duplicate",
+                    f"inputs[{k}] binds {i.bind}, a port inputs[{j}] ({first.bind}) takes "
+                    f"already: {_wildcard_note(listening, other)}",
+                )
+            udp.append((k, port, listening))
         return inputs
 
     @field_validator("processors")
