@@ -18,12 +18,21 @@ from pathlib import Path
 import aiomqtt
 import numpy as np
 import pytest
+from pydantic import BaseModel
 
 from drivers.udp import parse_host_port
 from tests.broker import MosquittoBroker
 from tests.test_config import INPUTS, base_text, write_config
 from tests.test_config_calibration import INTRINSICS, calibrated, header
-from wmps_acq.config import MqttConfig, write_calibration
+from wmps_acq.config import (
+    AssemblerConfig,
+    MqttConfig,
+    SerialInputConfig,
+    SolverConfig,
+    TrackingConfig,
+    UdpInputConfig,
+    write_calibration,
+)
 from wmps_acq.publish.topics import Topics
 
 #: The longest a bad configuration may take to be refused (a run that starts is a failure).
@@ -73,7 +82,9 @@ def said(problems: list[tuple[str, str]], key: str, fragment: str) -> bool:
 
 
 @pytest.mark.parametrize("command", COMMANDS)
-@pytest.mark.parametrize(("value", "shown"), [("[1]", "[1]"), ("{ a = 1 }", "{'a': 1}")])
+@pytest.mark.parametrize(
+    ("value", "shown"), [("[1]", "a list [1]"), ("{ a = 1 }", "a table {'a': 1}")]
+)
 def test_an_id_that_is_a_list_or_table_beside_a_calibration_is_its_type_error(
     tmp_path: Path, command: str, value: str, shown: str
 ) -> None:
@@ -512,3 +523,93 @@ def test_inputs_on_port_0_each_get_a_port_of_their_own(tmp_path: Path) -> None:
     done = wmps_acq("check-config", path)
     assert done.returncode == 0, done.stderr
     assert kernel_takes_both(("127.0.0.1:0", "127.0.0.1:0"))
+
+
+# -- bug: a type error that did not say what was found -----------------------------------
+
+#: A value of each TOML type (as written in a file), and how a message names it.
+OF_EACH_TYPE = [
+    ("5", "got 5"), ("1.5", "got 1.5"), ("true", "got true"), ('"x"', "got the string 'x'"),
+    ("[1]", "got a list [1]"), ("{ a = 1 }", "got a table {'a': 1}"),
+    ("2026-01-01", "got the date 2026-01-01"),
+]  # fmt: skip
+TABLES: dict[str, type[BaseModel]] = {"mqtt": MqttConfig, "solver": SolverConfig,
+          "assembler": AssemblerConfig,
+          "tracking": TrackingConfig}  # fmt: skip
+
+
+@pytest.mark.parametrize("table", list(TABLES))
+def test_every_type_error_names_the_value_found(tmp_path: Path, table: str) -> None:
+    """docs/configuration.md: "The message names the type expected and the value found";
+    pydantic's own ("mqtt.host: Input should be a valid string") did not."""
+    from wmps_acq.config import ConfigFileError, load_config
+
+    for key in TABLES[table].model_fields:
+        for value, found in OF_EACH_TYPE:
+            text = ONE_TRANSMITTER + f"\n[{table}]\n{key} = {value}\n"
+            if key in ("password", "keyfile"):
+                text += 'username = "u"\n' if key == "password" else 'certfile = "c"\n'
+            try:
+                load_config(write_config(tmp_path, text))
+            except ConfigFileError as exc:
+                messages = [m for k, m in exc.problems if k == f"{table}.{key}"]
+            else:
+                continue
+            for message in messages:
+                if "file not found" in message or "needs tls" in message:
+                    continue  # a file name, or a key that needs another: valid as it is
+                assert "Input should" not in message, (key, value, message)
+                if key == "password":  # never printed
+                    assert value.strip('"') not in message.replace("(not shown", ""), message
+                    assert "(not shown: secret)" in message, message
+                else:
+                    assert found in message, (key, value, message)
+
+
+@pytest.mark.parametrize("command", COMMANDS)
+@pytest.mark.parametrize(
+    ("text", "env", "key", "message"),
+    [
+        (ONE_TRANSMITTER + "\n[mqtt]\nhost = 5\n", {}, "mqtt.host", "expected a string, got 5"),
+        (ONE_TRANSMITTER.replace("[[inputs]]", "[inputs]"), {}, "inputs",
+         "expected a list, got a table {'kind': 'udp', 'bind': '127.0.0.1:0'}: write each "
+         "entry as a [[inputs]] table ([inputs] is one table)"),
+        (ONE_TRANSMITTER, {"WMPS_MQTT__TLS": "maybe"},
+         "mqtt.tls (from environment variable WMPS_MQTT__TLS)", "expected true or false, got "
+         "'maybe'"),
+        (ONE_TRANSMITTER + '\n[solver]\nmethod = "fast"\n', {}, "solver.method",
+         "expected 'auto', 'conventional', 'three_point', 'six_point' or 'all_planes', got the "
+         "string 'fast'"),
+    ],
+    ids=["host", "inputs as a table", "a flag from the environment", "method"],
+)  # fmt: skip
+def test_a_type_error_names_the_value_found(
+    tmp_path: Path, command: str, text: str, env: dict[str, str], key: str, message: str
+) -> None:
+    problems = refused(command, write_config(tmp_path, text), env)
+    assert problems == [(key, message)], problems
+
+
+@pytest.mark.parametrize("kind", ["udp", "serial"])
+def test_every_type_error_of_an_input_names_the_value_found(tmp_path: Path, kind: str) -> None:
+    from wmps_acq.config import ConfigFileError, load_config
+
+    model: type[BaseModel] = UdpInputConfig if kind == "udp" else SerialInputConfig
+    own = 'kind = "udp"\nbind = "127.0.0.1:0"\n' if kind == "udp" else SERIAL
+    for key in model.model_fields:
+        if key == "kind":
+            continue
+        for value, found in OF_EACH_TYPE:
+            table = "\n".join(line for line in own.splitlines() if not line.startswith(key))
+            text = ONE_TRANSMITTER.replace('kind = "udp"\nbind = "127.0.0.1:0"\n',
+                                           f"{table}\n{key} = {value}\n")  # fmt: skip
+            try:
+                load_config(write_config(tmp_path, text))
+            except ConfigFileError as exc:
+                messages = [m for k, m in exc.problems if k == f"inputs[0].{key}"]
+            else:
+                continue
+            plain = found.replace("the string ", "")  # bind's own message: got 'x'
+            for message in messages:
+                assert "Input should" not in message, (key, value, message)
+                assert found in message or plain in message, (key, value, message)

@@ -208,13 +208,30 @@ class EnvText(str):
     __slots__ = ()
 
 
-def _shown(value: Any) -> str:
-    """A value as the operator wrote it: TOML's true/false, strings said to be strings."""
+def shown(value: Any, keep: int = 60) -> str:
+    """A value as the operator wrote it, for "expected ..., got <this>": TOML's true and
+    false, strings said to be strings (environment text as it is: all of it is text),
+    tables and lists said to be those, dates as TOML writes them; at most about ``keep``
+    characters of it."""
+
+    def cut(text: str) -> str:
+        return text if len(text) <= keep else text[:keep] + "..."
+
     if isinstance(value, bool):
         return str(value).lower()
+    if isinstance(value, EnvText):
+        return cut(repr(str(value)))
     if isinstance(value, str):
-        return f"the string {value!r}"
-    return repr(value)
+        return "the string " + cut(repr(value))
+    if isinstance(value, Mapping):
+        return "a table " + cut(repr(dict(value)))
+    if isinstance(value, list | tuple):
+        return "a list " + cut(repr(list(value)))
+    if isinstance(value, dt.datetime):
+        return "the date-time " + value.isoformat()
+    if isinstance(value, dt.date | dt.time):
+        return f"the {type(value).__name__} {value.isoformat()}"
+    return cut(repr(value))
 
 
 def _typed(kind: str, what: str, accepts: Callable[[Any], bool]) -> BeforeValidator:
@@ -228,7 +245,7 @@ def _typed(kind: str, what: str, accepts: Callable[[Any], bool]) -> BeforeValida
     def check(value: Any) -> Any:
         if isinstance(value, EnvText) or accepts(value):
             return value
-        raise config_error(kind, f"expected {what}, got {_shown(value)}")
+        raise config_error(kind, f"expected {what}, got {shown(value)}")
 
     return BeforeValidator(check)
 
@@ -269,7 +286,7 @@ def _number_or_auto(value: Any) -> Any:
             number = None
     if not _is_number(number) or not 0.0 <= number < float("inf"):
         raise config_error(
-            "number_or_auto", f'expected a number >= 0 or "auto", got {_shown(value)}'
+            "number_or_auto", f'expected a number >= 0 or "auto", got {shown(value)}'
         )
     return float(number)
 

@@ -7,12 +7,14 @@ problem of the file as a whole (missing, TOML syntax).
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Sequence
-from typing import Any
+from collections.abc import Iterable, Mapping, Sequence
+from typing import Any, get_args
 
 from pydantic import ValidationError
 from pydantic_core import ErrorDetails
+from pydantic_core.core_schema import ErrorType
 
+from wmps_acq.config.fields import shown
 from wmps_acq.errors import ConfigError
 
 Loc = tuple[int | str, ...]
@@ -69,7 +71,7 @@ def located_messages(
         if e["type"] == "extra_forbidden" and len(loc) > 1 and loc[-1] in top_level:
             out.append((loc, _MISPLACED))
             continue
-        out.append((loc, _message(e)))
+        out.append((loc, _message(e, loc)))
     return out
 
 
@@ -82,11 +84,49 @@ _BOUNDS = {
 }
 
 
-def _message(error: ErrorDetails) -> str:
+#: pydantic's type errors, and what the key takes in the words of the configuration's own
+#: messages (``expected an integer, got the string '1883'``, `fields`).
+_EXPECTED = {
+    "string_type": "a string",
+    "tuple_type": "a list", "list_type": "a list", "set_type": "a list",
+    "dict_type": "a table", "model_type": "a table", "model_attributes_type": "a table",
+    "dataclass_type": "a table",
+    "bool_type": "true or false", "bool_parsing": "true or false",
+    "int_type": "an integer", "int_from_float": "an integer",
+    "float_type": "a number", "float_parsing": "a number",
+    "datetime_type": "a TOML date-time", "datetime_parsing": "a TOML date-time",
+    "date_type": "a TOML date", "date_parsing": "a TOML date",
+}  # fmt: skip
+#: pydantic's own error types (ours, `fields.config_error`, carry their whole text).
+_PYDANTIC_ERRORS = frozenset(get_args(ErrorType))
+#: Errors whose value is not the point (a key that should not be there, or is not).
+_NO_VALUE = frozenset({"missing", "extra_forbidden"})
+
+
+#: Keys whose values are never printed (docs/configuration.md: the password).
+_SECRET_KEYS = frozenset({"password"})
+
+
+def _secret_message(error: ErrorDetails, given: Any) -> str:
+    """A problem of a secret's value, naming only its kind."""
+    if error["type"] in _NO_VALUE:
+        return _MESSAGES.get(error["type"], error["msg"])
+    kinds = ((bool, "a boolean"), (int, "an integer"), (float, "a number"),
+             (str, "a string"), (Mapping, "a table"), (list | tuple, "a list"))  # fmt: skip
+    kind = next((word for t, word in kinds if isinstance(given, t)), type(given).__name__)
+    return f"expected {_EXPECTED.get(error['type'], 'a string')}, got {kind} (not shown: secret)"
+
+
+def _message(error: ErrorDetails, loc: Loc = ()) -> str:
     """The problem in the words of the configuration's other messages (``expected ..., got
-    ...``), pydantic's own text where none is written."""
+    ...``), naming the value found; pydantic's own text only where none is written (with
+    the value found). ``loc``: where it is, for a hint."""
     ctx = error.get("ctx", {})
     given = error.get("input")
+    if "detail" in ctx or error["type"] not in _PYDANTIC_ERRORS:  # ours: written whole
+        return error["msg"]
+    if loc and loc[-1] in _SECRET_KEYS:
+        return _secret_message(error, given)
     if error["type"] in _BOUNDS:
         bound, relation = _BOUNDS[error["type"]]
         return f"expected a number {relation} {ctx.get(bound)}, got {given!r}"
@@ -100,9 +140,26 @@ def _message(error: ErrorDetails) -> str:
         return f"required key {ctx.get('discriminator', '')} missing (it selects the kind of table)"
     if error["type"] == "union_tag_invalid":
         return f"unknown kind {ctx.get('tag')!r}: expected one of {ctx.get('expected_tags', '')}"
+    if error["type"] in ("too_short", "string_too_short") and isinstance(given, str):
+        return f"expected at least {ctx.get('min_length')} character(s), got {shown(given)}"
+    if error["type"] in ("too_long", "string_too_long") and isinstance(given, str):
+        return f"expected at most {ctx.get('max_length')} characters, got {len(given)}"
     if error["type"] == "too_short" and "min_length" in ctx:
         return f"needs at least {ctx['min_length']} entries, got {ctx.get('actual_length', 0)}"
-    return _MESSAGES.get(error["type"], error["msg"])
+    if error["type"] in _EXPECTED:
+        message = f"expected {_EXPECTED[error['type']]}, got {shown(given)}"
+        if _EXPECTED[error["type"]] == "a list" and isinstance(given, Mapping) and len(loc) == 1:
+            message += f": write each entry as a [[{loc[0]}]] table ([{loc[0]}] is one table)"
+        return message
+    if error["type"] == "literal_error":
+        return f"expected {ctx.get('expected')}, got {shown(given)}"
+    if error["type"] == "value_error" and "error" in ctx:
+        return str(ctx["error"])  # the validator's own words, without "Value error, "
+    if error["type"] in _MESSAGES:
+        return _MESSAGES[error["type"]]
+    if error["type"] in _NO_VALUE:
+        return error["msg"]
+    return f"{error['msg']}, got {shown(given)}"
 
 
 class ConfigFileError(ConfigError):
