@@ -5,7 +5,9 @@ receive time and input name (docs/recording-format.md; the header holds the
 configuration in force, the software version and the start time). No solving.
 Ends on SIGINT/SIGTERM or after N seconds with exit status 0; progress (frames,
 bytes, seconds) on stderr. An input that cannot be opened ends it with status 1
-before the file is created, a file that cannot be written with status 1.
+before the file is created (an existing one is left alone), a file that cannot
+be created or written with status 1. A disk that stalls does not hold up the
+stop: what it has not taken within about 1.5 s is counted, said, and lost.
 """
 
 from __future__ import annotations
@@ -58,6 +60,9 @@ def run(args: argparse.Namespace) -> int:
     if summary.dropped_frames:
         print(f"wmps-acq record: {summary.dropped_frames} frames dropped (disk too slow)",
               file=sys.stderr)
+    if summary.unrecorded_frames:
+        print(f"wmps-acq record: {summary.unrecorded_frames} frames not recorded (the disk "
+              "stalled: it did not take them at the stop)", file=sys.stderr)
     return 0
 
 
