@@ -12,6 +12,8 @@ from __future__ import annotations
 import asyncio
 import json
 import logging
+import os
+import signal
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any, TypeVar
@@ -23,21 +25,28 @@ from drivers.base import Arrival
 from drivers.virtual import VirtualTransport
 from simulator.emulator import Emulator
 from simulator.outputs import VirtualSink
+from simulator.runner import send
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker, Subscriber
 from tests.notify_socket import systemd_listening, watchdog_pings_within
 from tests.service_harness import (
     SCENARIOS,
+    exited,
     play,
     pose_errors,
     poses_until,
     running,
     service_config,
 )
+from wmps_acq.assembler import CycleFrame
+from wmps_acq.config import load_config
+from wmps_acq.service import solving
 from wmps_acq.service.faults import StageFaults
 from wmps_acq.service.runner import Service
+from wmps_acq.service.solving import ProcessSolver, SolvedBatch
 
 PLAYED_S = 2.0
+DEPLOY_CONFIG = Path(__file__).resolve().parent.parent / "deploy" / "liu2013.toml"
 #: The configuration needs an input; the tests hand the service virtual transports instead.
 UNUSED_INPUT = [{"kind": "udp", "bind": "127.0.0.1:0"}]
 #: A pose is right within this many of its own stated 1-sigma (plus a small floor).
@@ -232,3 +241,96 @@ async def test_an_input_that_fails_withholds_the_watchdog_and_the_others_go_on(
         notify.close()
     assert service.faults.by_stage == {f"input {breaking.name}": 1}
     assert len(poses) >= 20
+
+
+@pytest.mark.parametrize("noticed", ["when its pipe closes", "by the next batch"])
+async def test_a_worker_killed_while_idle_is_replaced_and_no_cycle_is_lost(
+    mosquitto: MosquittoBroker, monkeypatch: pytest.MonkeyPatch, noticed: str
+) -> None:
+    """An idle worker's death went unnoticed until the next batch, which was counted lost
+    (`queue_drops.solver`) without ever reaching a worker. It is replaced as soon as its
+    pipe closes (`solver_restarts` says so before any more data comes), and a batch
+    that finds it gone all the same is handed to the replacement."""
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    emulator = Emulator(scenario)
+    clock = emulator.truth.clock(1)
+    config = service_config(scenario, mosquitto, UNUSED_INPUT, workers=1)
+    service = Service(config, transports=[VirtualTransport("faults-idle-death")])
+    solver = service.solvers[0]
+    assert isinstance(solver, ProcessSolver)
+    replaced = asyncio.Event()
+    restart = solver.restart
+
+    async def restart_noted() -> None:
+        await restart()
+        replaced.set()
+
+    monkeypatch.setattr(solver, "restart", restart_noted)
+    if noticed == "by the next batch":  # as if the closed pipe were seen too late
+        monkeypatch.setattr(solver, "_on_gone", None, raising=False)
+    # idle for sure: every cycle of the first stretch closed (at its deadline) and solved
+    sent, idle = False, asyncio.Event()
+    solve = solver.solve
+
+    async def solve_noted(cycles: list[CycleFrame]) -> SolvedBatch:
+        try:
+            return await solve(cycles)
+        finally:
+            open_cycles = service.pipeline.assembler.open_cycles()
+            if sent and not any(open_cycles.values()) and service.backlog == 0:
+                idle.set()
+
+    monkeypatch.setattr(solver, "solve", solve_noted)
+    datagrams = list(emulator.datagrams(PLAYED_S))
+    first = [d for d in datagrams if d.host_time_s < 0.8]
+    second = [d for d in datagrams if d.host_time_s >= 1.2]
+    sink = VirtualSink("faults-idle-death")
+    async with (
+        Subscriber(mosquitto, ["wmps/objects/+/pose"], client_id="faults-idle-death") as sub,
+        running(service),
+    ):
+        await send(first, [sink])
+        sent = True
+        async with asyncio.timeout(20):
+            await idle.wait()
+        pid = solver.pid
+        assert pid is not None
+        os.kill(pid, signal.SIGKILL)
+        async with asyncio.timeout(20):
+            await exited(pid)
+            if noticed == "when its pipe closes":  # before any more data comes
+                await replaced.wait()
+                assert service.health().engine["solver_restarts"] == 1
+        await send(second, [sink])
+        poses = await poses_until(sub, clock.seconds(PLAYED_S - 0.1))
+        assert replaced.is_set()
+    assert solver.restarts == 1
+    assert service.queue_drops["solver"] == 0  # no cycle lost: none was in its hands
+    assert service.health().queue_drops["solver"] == 0
+    assert service.faults.by_stage == {"solver-0": 1}  # the death, counted once
+    seqs = [p["seq"] for p in poses]
+    assert seqs == list(range(len(seqs)))  # numbered on across the replacement
+    assert max(p["t"] for p in poses) >= clock.seconds(PLAYED_S - 0.1)
+
+
+async def test_a_batch_a_dying_worker_never_read_is_handed_back_not_lost() -> None:
+    """The worker dies with the batch still queued to it, unread (Linux then resets the
+    pipe): the batch fails as not handed over, which the service gives the replacement
+    (`NotHandedOverError`), not as lost with the worker."""
+    solver = ProcessSolver(load_config(DEPLOY_CONFIG), "run-under-test", "solver-under-test")
+    await solver.start()
+    try:
+        pid = solver.pid
+        assert pid is not None
+        os.kill(pid, signal.SIGSTOP)  # it reads nothing more
+        solving_task = asyncio.create_task(solver.solve([]))
+        await asyncio.sleep(0)  # one step: the batch is written, its answer awaited
+        os.kill(pid, signal.SIGKILL)
+        async with asyncio.timeout(10):
+            with pytest.raises(solving.NotHandedOverError):
+                await solving_task
+        assert solver.broken
+        await solver.restart()
+        assert (await solver.solve([])).messages == []
+    finally:
+        await solver.stop()

@@ -50,6 +50,7 @@ from wmps_acq.service.solving import (
     SOLVE_BATCH_LIMIT as SOLVE_BATCH_LIMIT,  # the feeders' (`_feed`), defined with the solvers
 )
 from wmps_acq.service.solving import (
+    NotHandedOverError,
     ProcessSolver,
     Solver,
     ThreadSolver,
@@ -93,18 +94,21 @@ class Service:
         self._notifier = SdNotifier()
         self._started = clock()
         names = [o.name for o in config.objects] + [p.name for p in config.points]
+        solvers = config.solver_processes or 1
+        self._queues: list[deque[CycleFrame]] = [deque() for _ in range(solvers)]
+        #: Set when solver k has something to do: cycles queued, or its worker gone.
+        self._queued = [asyncio.Event() for _ in range(solvers)]
         self.solvers: list[Solver] = (
             [
-                ProcessSolver(config, self.run_id, f"wmps-solver-{k}")
-                for k in range(config.solver_processes)
+                # a worker that dies is replaced at once, not when the next batch finds it
+                ProcessSolver(config, self.run_id, f"wmps-solver-{k}", on_gone=queued.set)
+                for k, queued in enumerate(self._queued)
             ]
             if config.solver_processes
             else [ThreadSolver(self.pipeline)]
         )
         owned = assign_objects(names, len(self.solvers))
         self._owner = {name: k for k, group in enumerate(owned) for name in group}
-        self._queues: list[deque[CycleFrame]] = [deque() for _ in self.solvers]
-        self._queued = [asyncio.Event() for _ in self.solvers]
         self.queue_drops: dict[str, int] = {"solver": 0}
         self.faults = StageFaults()
         #: Names of the inputs whose transport stopped delivering (ended or failed).
@@ -255,22 +259,36 @@ class Service:
 
     async def _feed(self, k: int) -> None:
         """Hand solver ``k`` the cycles queued for it, in order, one batch (of at most
-        `SOLVE_BATCH_LIMIT`) at a time; publish."""
+        `SOLVE_BATCH_LIMIT`) at a time; publish. A worker that is gone (its pipe closed,
+        `ProcessSolver.broken`) is replaced first, idle or not; a batch it never took
+        goes to its replacement."""
         solver, queue, queued = self.solvers[k], self._queues[k], self._queued[k]
         stage = f"solver-{k}"
         while True:
             await queued.wait()
+            if isinstance(solver, ProcessSolver) and solver.broken:  # died while idle
+                self.faults.record(stage, "the solver worker died", solver.gone_error)
+                await self._replace(solver, stage)
+            if not queue:
+                if not (isinstance(solver, ProcessSolver) and solver.broken):
+                    queued.clear()
+                continue
             batch = [queue.popleft() for _ in range(min(len(queue), SOLVE_BATCH_LIMIT))]
             if not queue:
                 queued.clear()
             try:
                 solved = await solver.solve(batch)
+            except NotHandedOverError as exc:  # gone before it took the batch: nothing lost
+                self._requeue(k, batch)
+                self.faults.record(stage, "the solver worker died", exc)
+                if isinstance(solver, ProcessSolver):
+                    await self._replace(solver, stage)
+                continue
             except Exception as exc:  # counted and logged; the next batch is solved as usual
                 self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
+                self.queue_drops["solver"] += len(batch)  # lost (and counted)
                 if isinstance(solver, ProcessSolver) and solver.broken:  # died or hung
-                    await self._replace(solver, stage, len(batch))
-                else:  # the batch is lost (and counted), not the solver
-                    self.queue_drops["solver"] += len(batch)
+                    await self._replace(solver, stage)
                 continue
             if solved.failed:  # lost (and counted), the batch's other cycles published
                 self.queue_drops["solver"] += solved.failed
@@ -283,8 +301,18 @@ class Service:
             except Exception as exc:
                 self.faults.record("publish", "queueing a batch's payloads failed", exc)
 
-    async def _replace(self, solver: ProcessSolver, stage: str, lost_cycles: int) -> None:
-        """A worker died or hung mid-batch: count its batch as dropped and start a new one.
+    def _requeue(self, k: int, batch: list[CycleFrame]) -> None:
+        """Put ``batch`` back at the head of solver ``k``'s queue, in order (beyond
+        `SOLVE_QUEUE_LIMIT`, the oldest dropped and counted, as `_enqueue` does)."""
+        queue = self._queues[k]
+        queue.extendleft(reversed(batch))
+        while len(queue) > SOLVE_QUEUE_LIMIT:
+            queue.popleft()
+            self.queue_drops["solver"] += 1
+        self._queued[k].set()
+
+    async def _replace(self, solver: ProcessSolver, stage: str) -> None:
+        """A worker died (idle or mid-batch) or hung mid-batch: start a new one.
 
         A start that fails (any exception: a `SolverError`, or an `OSError` of the fork)
         is counted under ``"<stage> restart"``, logged once per kind, and tried again
@@ -293,7 +321,6 @@ class Service:
         queued for the worker wait, bounded (`SOLVE_QUEUE_LIMIT`, the oldest dropped and
         counted).
         """
-        self.queue_drops["solver"] += lost_cycles
         backoff_s = RESTART_BACKOFF_S
         failures = 0
         while True:

@@ -72,6 +72,11 @@ SOLVE_BATCH_LIMIT = 64
 PIPE_LIMIT = 1 << 20
 
 
+class NotHandedOverError(SolverError):
+    """A batch was not solved because the worker was gone before it was handed over
+    (never written to it): it can go to the worker's replacement, nothing of it is lost."""
+
+
 @dataclass(frozen=True, slots=True)
 class Encoded:
     """One payload ready for MQTT, from cycle ``cycle`` of ``name``, numbered ``seq``;
@@ -314,20 +319,35 @@ class ProcessSolver:
     The worker ignores SIGINT and SIGTERM (a Ctrl-C or systemd's stop reaches
     the whole process group; the service must publish what is solved and its
     offline status first) and exits when the pipe closes, so it never outlives
-    the service. A worker that dies is replaced by the next `solve` call's
-    caller (`restart`), and so is one that does not answer a batch in time
-    (`solve`); its batch in progress and its tracking state are lost, which the
-    service counts. The new worker numbers its payloads on from the last one
-    received (`seq` is the run's, not the worker's: a subscriber dropping
-    duplicates by ``run_id``/``seq`` would otherwise drop its poses), and its
-    counters add to those its predecessors reported (health counts the run: a
-    counter that fell back to zero would read as a reset, or as negative rates).
+    the service. A worker that dies is replaced by the caller (`restart`), told
+    at once (``on_gone``) when its pipe closes, busy or idle, and so is one that
+    does not answer a batch in time (`solve`); its batch in progress and its
+    tracking state are lost, which the service counts. A batch it never took
+    (written after it was gone, or left unread in the pipe when it died) fails
+    with `NotHandedOverError` instead, for its replacement to take. The new
+    worker numbers its payloads on from the last one received (`seq` is the
+    run's, not the worker's: a subscriber dropping duplicates by
+    ``run_id``/``seq`` would otherwise drop its poses), and its counters add
+    to those its predecessors reported (health counts the run: a counter that
+    fell back to zero would read as a reset, or as negative rates).
     """
 
-    def __init__(self, config: ServiceConfig, run_id: str, name: str) -> None:
+    def __init__(
+        self,
+        config: ServiceConfig,
+        run_id: str,
+        name: str,
+        *,
+        on_gone: Callable[[], None] | None = None,
+    ) -> None:
+        """``on_gone`` is called (on the loop) when the worker closes its end of the pipe
+        of its own accord (it died, or exited): `broken` is then True, busy or idle."""
         self._config = config
         self._run_id = run_id
         self.name = name
+        self._on_gone = on_gone
+        #: Why the worker is `broken` (a closed pipe, no answer in time).
+        self._gone = SolverError(f"{name}: the worker is gone")
         self._state = _SolverState()
         self._process: asyncio.subprocess.Process | None = None
         self._writer: asyncio.StreamWriter | None = None
@@ -358,8 +378,13 @@ class ProcessSolver:
 
     @property
     def broken(self) -> bool:
-        """The worker is gone (its pipe closed): `restart` must replace it."""
+        """The worker is gone (its pipe closed) or hung: `restart` must replace it."""
         return self._broken
+
+    @property
+    def gone_error(self) -> SolverError:
+        """What made the worker `broken` (the last time it was)."""
+        return self._gone
 
     async def start(self) -> None:
         # A fresh interpreter (`python -m`), not multiprocessing: nothing of the caller's
@@ -434,10 +459,11 @@ class ProcessSolver:
                 reply = await self._request(cycles)
         except TimeoutError:
             self._broken = True
-            raise SolverError(
+            self._gone = SolverError(
                 f"{self.name}: no answer to a batch of {len(cycles)} cycle(s) within "
                 f"{timeout_s:g} s ([solver] batch_timeout_s): the worker is taken for hung"
-            ) from None
+            )
+            raise self._gone from None
         finally:
             self._state.since = None
         if isinstance(reply, _Failed):
@@ -498,19 +524,27 @@ class ProcessSolver:
         """Send ``message`` (a batch, or at start the configuration) and await the reply."""
         writer = self._writer
         if writer is None:
-            raise SolverError(f"{self.name}: not running")
+            raise NotHandedOverError(f"{self.name}: not running")
         if self._broken:  # its end of the pipe closed (`_receive`): no reply will come
-            raise SolverError(f"{self.name}: the worker is gone")
+            raise NotHandedOverError(f"{self.name}: the worker is gone (before the request)")
         # made before the write: the reply may be read before `drain` returns
         reply = self._reply = asyncio.get_running_loop().create_future()
         try:
+            sent_before = writer.transport.get_write_buffer_size() == 0
             write_message(writer, message)
+            if sent_before and writer.transport.is_closing():
+                # The send failed at once (EPIPE: the worker's end closed, its EOF not read
+                # yet): none of the message reached it, which the replacement can take.
+                self._broken = True
+                self._gone = SolverError(f"{self.name}: the worker closed its pipe")
+                raise NotHandedOverError(f"{self.name}: the worker is gone (at the request)")
             self._unanswered += 1
             await writer.drain()  # a worker that stopped reading holds this, not the loop
             return await reply
         except OSError as exc:  # the worker is gone (a broken pipe, a reset)
             self._broken = True
-            raise SolverError(f"{self.name}: the worker is gone ({exc})") from exc
+            self._gone = SolverError(f"{self.name}: the worker is gone ({exc})")
+            raise self._gone from exc
         finally:
             if not reply.done():  # cancelled (a timeout) before the reply came
                 reply.cancel()
@@ -523,9 +557,17 @@ class ProcessSolver:
                 self._unanswered = max(0, self._unanswered - 1)
                 if self._reply is not None and not self._reply.done():
                     self._reply.set_result(message)
-        except (asyncio.IncompleteReadError, OSError):
+        except (asyncio.IncompleteReadError, OSError) as exc:
             self._broken = True
-            self._fail(SolverError(f"{self.name}: the worker closed its pipe"))
+            self._gone = SolverError(f"{self.name}: the worker closed its pipe")
+            if isinstance(exc, ConnectionResetError):
+                # Linux resets a unix socket closed with data unread: the worker died with
+                # (part of) the request still queued, so it never had it whole
+                self._fail(NotHandedOverError(f"{self.name}: the worker died before it read"))
+            else:
+                self._fail(self._gone)
+            if self._on_gone is not None:
+                self._on_gone()
 
     def _fail(self, error: SolverError) -> None:
         if self._reply is not None and not self._reply.done():
