@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import logging
 import os
 import signal
 import sys
@@ -237,7 +238,7 @@ async def test_a_stop_before_the_service_started_exits_0(
 
 
 async def test_a_stop_never_waits_on_the_solver_thread_with_the_loop_blocked(
-    mosquitto: MosquittoBroker,
+    mosquitto: MosquittoBroker, caplog: pytest.LogCaptureFixture
 ) -> None:
     """``workers = 0``: a batch that does not end (here: until the test lets it) held the
     event loop in the thread pool's shutdown for as long (20 s measured), MQTT's offline
@@ -281,10 +282,13 @@ async def test_a_stop_never_waits_on_the_solver_thread_with_the_loop_blocked(
         valve.start()
         ticks = 0
         stop.set()
-        async with asyncio.timeout(STOP_BOUND_S):
-            await task
+        with caplog.at_level(logging.WARNING, logger="wmps_acq.service.solving"):
+            async with asyncio.timeout(STOP_BOUND_S):
+                await task
         assert not release.is_set()  # returned while the solve still ran
         assert ticks > 0  # and the loop ran all along
+        left = [r for r in caplog.records if "left to end by itself" in r.getMessage()]
+        assert len(left) == 1  # waited for once (the service stops its solvers twice)
     finally:
         release.set()
         valve.cancel()

@@ -212,6 +212,10 @@ class _SolverThread:
             self._thread.start()  # on first use: a solver never used leaves no thread
         return future
 
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
     def close(self) -> None:
         """No more calls; the one in progress (if any) runs to its end."""
         if not self._closed:
@@ -289,7 +293,10 @@ class ThreadSolver:
     async def stop(self) -> None:
         """Release the thread, never blocking the event loop: the part of a batch still
         being solved (its caller gave up on it) gets `STOP_TIMEOUT_S` to end, and is
-        then left to end by itself (a daemon thread: it does not hold the exit)."""
+        then left to end by itself (a daemon thread: it does not hold the exit). Once:
+        a second call returns at once."""
+        if self._thread.closed:
+            return
         self._thread.close()
         if not await asyncio.to_thread(self._thread.join, STOP_TIMEOUT_S):
             log.warning(
