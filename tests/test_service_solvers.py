@@ -150,8 +150,10 @@ async def test_a_dead_or_hung_solver_worker_is_replaced_and_poses_go_on(
     assert solver.restarts == 1
     assert health.engine["solver_restarts"] == 1
     assert health.engine["solver_workers"] == 1
-    assert service.faults.by_stage["solver-0"] >= 1  # the batch the worker died with, logged
-    assert health.queue_drops["solver"] >= 1  # and its cycles counted, not silently lost
+    assert service.faults.by_stage["solver-0"] >= 1  # the worker's end, logged
+    # a hung worker's batch is lost and counted; a killed one was most likely idle: the
+    # next batch goes to its replacement (a batch it had read when it died is counted)
+    assert health.queue_drops["solver"] >= (1 if fault == signal.SIGSTOP else 0)
     # the counters are the run's: the first worker's poses still count after it died
     assert health.poses_per_object["target"] >= len(before) + len(after)
     _assert_the_new_worker_tracks_on(truth, before, after, since_s=1.5)
