@@ -11,6 +11,7 @@ import asyncio
 import contextlib
 import json
 import os
+import socket
 import time
 import tomllib
 from collections.abc import AsyncIterator, Callable
@@ -262,3 +263,31 @@ class StalledSolver:
 
     async def stop(self) -> None:
         return None
+
+
+def solver_workers(parent: int) -> list[int]:
+    """Pids of the solver worker processes whose parent is ``parent`` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            stat = (entry / "stat").read_text()
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:  # gone meanwhile
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and b"solver_worker" in cmdline:
+            out.append(int(entry.name))
+    return out
+
+
+async def wait_udp_bound(port: int) -> None:
+    """Until a process (the service in a subprocess) has bound UDP ``port`` on 127.0.0.1,
+    found by polling a bind of it."""
+    while True:
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+            try:
+                probe.bind(("127.0.0.1", port))
+            except OSError:
+                return
+        await asyncio.sleep(0.05)  # poll interval while the subprocess starts

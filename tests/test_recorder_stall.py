@@ -36,7 +36,7 @@ from simulator.runner import send
 from simulator.scenario import Scenario
 from simulator.service_config import service_config_toml
 from tests.broker import MosquittoBroker, Subscriber
-from tests.service_harness import SCENARIOS, free_udp_port
+from tests.service_harness import SCENARIOS, free_udp_port, wait_udp_bound
 from wmps_acq.cli import main
 from wmps_acq.errors import RecordingError, TransportError
 from wmps_acq.protocol import Sweep, encode_message
@@ -69,17 +69,6 @@ def _record_config(path: Path, port: int) -> Path:
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
     path.write_text(service_config_toml(scenario, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}]))
     return path
-
-
-async def _wait_udp_bound(port: int) -> None:
-    """Until a process has bound ``port`` (polling a bind)."""
-    while True:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            try:
-                probe.bind(("127.0.0.1", port))
-            except OSError:
-                return
-        await asyncio.sleep(0.05)  # poll interval while the subprocess starts
 
 
 async def _within(bound_s: float, close: Coroutine[Any, Any, None]) -> float:
@@ -143,7 +132,7 @@ async def test_record_onto_a_disk_that_hangs_exits_0_in_time_on_sigterm(tmp_path
     )  # fmt: skip
     try:
         async with asyncio.timeout(WAIT_S):
-            await _wait_udp_bound(port)  # the input is open: the file is being created
+            await wait_udp_bound(port)  # the input is open: the file is being created
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
             for k in range(10):
                 sock.sendto(encode_message(Sweep(1, 1, 2, k, 10 * k, 5, 6, 7, 3, 9), k),
@@ -186,7 +175,7 @@ async def test_run_record_on_a_stalled_disk_serves_and_exits_0_in_time_on_sigter
             )  # fmt: skip
             try:
                 async with asyncio.timeout(WAIT_S):
-                    await _wait_udp_bound(port)
+                    await wait_udp_bound(port)
                     sink = await UdpSink("127.0.0.1", port).open(processors)
                     try:
                         await send(datagrams, [sink], speed=5.0)

@@ -35,6 +35,8 @@ from tests.service_harness import (
     play,
     running,
     service_config,
+    solver_workers,
+    wait_udp_bound,
 )
 from wmps_acq.cli import main as cli_main
 from wmps_acq.config import load_config
@@ -153,7 +155,7 @@ async def test_sigterm_publishes_offline_exits_0_and_notifies_systemd(
                 online = StatusPayload.model_validate_json(_payload(await sub.messages.get()))
                 assert online.state == "online"
                 await notifications_until(notify, "WATCHDOG=1", seen)
-                workers = _solver_workers(proc.pid)
+                workers = solver_workers(proc.pid)
                 assert len(workers) == 1
                 proc.send_signal(signal.SIGTERM)
                 await notifications_until(notify, "STOPPING=1", seen)
@@ -241,22 +243,6 @@ async def test_the_watchdog_waits_out_the_batch_timeout_before_it_is_withheld(
         notify.close()
 
 
-def _solver_workers(parent: int) -> list[int]:
-    """Pids of the solver worker processes whose parent is ``parent`` (Linux /proc)."""
-    out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes()
-        except OSError:  # gone meanwhile
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and b"solver_worker" in cmdline:
-            out.append(int(entry.name))
-    return out
-
-
 async def test_the_solver_worker_does_not_outlive_a_killed_service(
     mosquitto: MosquittoBroker, tmp_path: Path
 ) -> None:
@@ -273,7 +259,7 @@ async def test_the_solver_worker_does_not_outlive_a_killed_service(
     try:
         async with asyncio.timeout(WAIT_S):
             await notifications_until(notify, "READY=1", [])
-            workers = _solver_workers(proc.pid)
+            workers = solver_workers(proc.pid)
             assert len(workers) == 1  # [solver] workers = 1 by default
             proc.kill()
             await proc.wait()
@@ -429,7 +415,7 @@ async def test_run_with_record_then_replay_gives_the_published_poses(
         )  # fmt: skip
         try:
             async with asyncio.timeout(WAIT_S):
-                await _wait_udp_bound(port)
+                await wait_udp_bound(port)
                 sink = await UdpSink("127.0.0.1", port).open([p.id for p in scenario.processors])
                 try:
                     await play(Emulator(scenario), [sink], 1.5)
@@ -458,12 +444,3 @@ async def test_run_with_record_then_replay_gives_the_published_poses(
         }
 
 
-async def _wait_udp_bound(port: int) -> None:
-    """Until the service in the subprocess has bound its UDP port (polling a bind)."""
-    while True:
-        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
-            try:
-                probe.bind(("127.0.0.1", port))
-            except OSError:
-                return
-        await asyncio.sleep(0.05)  # poll interval while the subprocess starts

@@ -30,7 +30,14 @@ from simulator.runner import send
 from simulator.scenario import Scenario
 from tests.broker import MosquittoBroker
 from tests.notify_socket import notify_socket, pending, systemd_listening
-from tests.service_harness import SCENARIOS, exited, free_udp_port, running, service_config
+from tests.service_harness import (
+    SCENARIOS,
+    exited,
+    free_udp_port,
+    running,
+    service_config,
+    solver_workers,
+)
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig, load_config
 from wmps_acq.engine.pose_engine import EngineStats
@@ -134,22 +141,6 @@ async def test_stopping_idle_workers_stops_them_all(mosquitto: MosquittoBroker) 
             await exited(pid)
 
 
-def _solver_workers(parent: int) -> list[int]:
-    """Pids of the solver worker processes whose parent is ``parent`` (Linux /proc)."""
-    out = []
-    for entry in Path("/proc").iterdir():
-        if not entry.name.isdigit():
-            continue
-        try:
-            stat = (entry / "stat").read_text()
-            cmdline = (entry / "cmdline").read_bytes()
-        except OSError:  # gone meanwhile
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and b"solver_worker" in cmdline:
-            out.append(int(entry.name))
-    return out
-
-
 async def test_a_stop_while_the_workers_start_ends_the_start_at_once_without_ready(
     mosquitto: MosquittoBroker, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -179,7 +170,7 @@ async def test_a_stop_while_the_workers_start_ends_the_start_at_once_without_rea
     assert "READY=1" not in seen
     assert "STOPPING=1" in seen
     assert not service.publisher.running  # never connected: no online status to undo
-    assert _solver_workers(os.getpid()) == []  # none left behind
+    assert solver_workers(os.getpid()) == []  # none left behind
     assert all(s.pid is None for s in service.solvers if isinstance(s, ProcessSolver))
 
 

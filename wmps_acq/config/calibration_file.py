@@ -54,9 +54,8 @@ from pydantic import (
 from wmps_acq.config.extrinsic_uncertainty import (
     IntrinsicResponse,
     JointCovariance,
+    StatedAlike,
     raw_table_problems,
-    stated_of,
-    stated_problems,
 )
 from wmps_acq.config.fields import (
     Covariance6,
@@ -102,7 +101,7 @@ class CalibrationHeader(_Strict):
         return value
 
 
-class CalibratedTransmitter(_Strict):
+class CalibratedTransmitter(_Strict, StatedAlike):
     """One transmitter's extrinsics, their 1-sigma uncertainty, refined intrinsics."""
 
     id: Id8
@@ -117,14 +116,6 @@ class CalibratedTransmitter(_Strict):
     n1: Normal | None = None
     n2: Normal | None = None
     delta_d_mm: Real | None = None
-
-    @model_validator(mode="wrap")
-    @classmethod
-    def _stated_alike(
-        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
-    ) -> Self:
-        problems = stated_problems(stated_of(cls, data))
-        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
 
 class CalibrationFile(_Strict):

@@ -346,6 +346,18 @@ def joint_problems(
     return problems
 
 
+class StatedAlike(BaseModel):
+    """A transmitter table's 1-sigmas checked against its covariance (`stated_problems`),
+    beside its other problems: the same rule in the configuration and the calibration
+    file."""
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _stated_alike(cls, data: Any, handler: ModelWrapValidatorHandler[Self]) -> Self:
+        problems = stated_problems(stated_of(cls, data))
+        return validated_beside(cls.__name__, lambda: handler(data), problems)
+
+
 def stated_problems(transmitter: StatedUncertainty | None) -> list[tuple[Loc, str]]:
     """(key path in the transmitter's table, problem) where its 1-sigmas are no variance's
     (`unsquarable`) or are not its covariance's."""

@@ -41,11 +41,10 @@ from wmps_acq.config.extrinsic_uncertainty import (
     LARGEST_FLOAT,
     IntrinsicResponse,
     JointCovariance,
+    StatedAlike,
     raw_table_problems,
     sigmas_covariance,
     stated_covariance,
-    stated_of,
-    stated_problems,
 )
 from wmps_acq.config.fields import (
     AllowedSource,
@@ -291,7 +290,7 @@ class TrackingConfig(_Section):
     max_rotation_std_deg: Positive = 0.05
 
 
-class TransmitterConfig(_Section):
+class TransmitterConfig(_Section, StatedAlike):
     """``[[transmitters]]``: intrinsics, extrinsics (x_g = R x_t + T), nominal speed.
 
     `rotation` and `translation_mm` are None only when the configuration was
@@ -316,14 +315,6 @@ class TransmitterConfig(_Section):
     normal_std_deg: Std3 | None = None
     delta_d_std_mm: Annotated[Real, Field(ge=0)] | None = None
     speed_rpm: Positive | None = None
-
-    @model_validator(mode="wrap")
-    @classmethod
-    def _stated_alike(
-        cls, data: Any, handler: ModelWrapValidatorHandler[Self]
-    ) -> Self:
-        problems = stated_problems(stated_of(cls, data))
-        return validated_beside(cls.__name__, lambda: handler(data), problems)
 
     @property
     def intrinsic_covariance(self) -> FloatArray | None:
