@@ -15,6 +15,7 @@ import json
 import logging
 import os
 import signal
+import subprocess
 import sys
 import threading
 from pathlib import Path
@@ -226,6 +227,19 @@ async def test_a_stop_before_the_service_started_exits_0(
     assert proc.returncode == 0, err.decode()
     assert b"Traceback" not in err
     assert "READY=1" not in seen
+
+
+def test_the_commands_load_before_any_configuration_code() -> None:
+    """Until `run` is reached, a SIGTERM has its default action (-15): the CLI loads every
+    command module first, and check-config's imported the configuration package at its
+    top (~0.3 s of the ~0.6 s before `run`'s first line). The rule of commands/__init__.py:
+    heavy imports inside ``run``."""
+    probe = (
+        "import sys; from wmps_acq.cli import build_parser; build_parser(); "
+        "print(sorted(m for m in sys.modules if m.startswith('wmps_acq.config')))"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, check=True)
+    assert out.stdout.decode().strip() == "[]"
 
 
 async def test_a_stop_never_waits_on_the_solver_thread_with_the_loop_blocked(

@@ -10,9 +10,10 @@ from __future__ import annotations
 
 import argparse
 import os
+from typing import TYPE_CHECKING
 
-from wmps_acq.config import ServiceConfig, UdpInputConfig, load_config
-from wmps_acq.config.loading import ENV_PREFIX
+if TYPE_CHECKING:
+    from wmps_acq.config import ServiceConfig
 
 HELP = "validate a configuration file (and the WMPS_ environment); exit 0 or 2"
 
@@ -25,7 +26,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def summary(config: ServiceConfig, env_vars: list[str]) -> str:
     """A few lines an operator reads to confirm the file says what they meant."""
     inputs = ", ".join(
-        f"udp {i.bind}" if isinstance(i, UdpInputConfig) else f"serial {i.port} @ {i.baudrate}"
+        f"udp {i.bind}" if i.kind == "udp" else f"serial {i.port} @ {i.baudrate}"
         for i in config.inputs
     )
     transmitters = ", ".join(
@@ -80,6 +81,9 @@ def _calibration_uncertainty(config: ServiceConfig) -> str:
 
 def run(args: argparse.Namespace) -> int:
     """Load the file; print the summary (0) or let the CLI print the problems (2)."""
+    from wmps_acq.config import load_config  # heavy: not at `wmps-acq --help`
+    from wmps_acq.config.loading import ENV_PREFIX
+
     config = load_config(args.file)
     env_vars = sorted(name for name in os.environ if name.upper().startswith(ENV_PREFIX))
     print(f"{args.file}: valid")
