@@ -171,6 +171,14 @@ def test_transmitter_that_never_saw_the_bar_is_named() -> None:
         calibrate(scene.problem)
 
 
+def test_a_reference_that_never_saw_the_bar_is_named() -> None:
+    """The message blamed the transmitters that did see the bar (each 'shares at most 0
+    bearings with the located transmitters [1]'); the one missing is the reference."""
+    scene = make_scene(n_tx=3, n_positions=50, blind=0)
+    with pytest.raises(CalibrationError, match="reference transmitter 1 never saw the bar"):
+        calibrate(scene.problem)
+
+
 def test_too_few_bar_positions_are_refused() -> None:
     scene = make_scene(n_tx=2, n_positions=8)
     with pytest.raises(CalibrationError, match="bar positions"):

@@ -4,6 +4,7 @@ with known dwell times."""
 from __future__ import annotations
 
 import dataclasses
+import warnings
 
 import numpy as np
 import pytest
@@ -82,6 +83,17 @@ def test_averages_count_every_sample_and_pool_the_noise() -> None:
     fitted = fit_noise(avg, StillOptions(sigma_single_rad=1.0))
     assert fitted.sigma_single_rad == pytest.approx(2 * ARCSEC, rel=0.2)
     assert fitted.period_jitter < 1e-6
+
+
+def test_no_still_stream_leaves_the_noise_as_configured_without_warnings() -> None:
+    """No still window at all (bar receivers not in the recording): numpy's median of an
+    empty array warned on stderr ('Mean of empty slice') before the command's message."""
+    samples = streams(seed=3)
+    avg = average(samples, [])
+    options = StillOptions(sigma_single_rad=1.0)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert fit_noise(avg, options) == options
 
 
 def test_period_jitter_is_fitted_and_averages_down_as_one_over_n() -> None:

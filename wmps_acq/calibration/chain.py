@@ -100,6 +100,14 @@ def _missing_message(
     problem: CalibrationProblem, table: BearingTable, located: list[int], pending: list[int]
 ) -> str:
     ids = problem.intrinsics.ids
+    if located == [problem.reference] and not np.any(
+        problem.crossings.transmitter == problem.reference
+    ):  # the others did see it: they are not what is missing
+        return (
+            f"cannot locate every transmitter: the reference transmitter {ids[problem.reference]} "
+            "never saw the bar (no plane crossings at all); choose another "
+            "(--reference-transmitter)"
+        )
     parts = []
     for j in pending:
         n_cross = int(np.count_nonzero(problem.crossings.transmitter == j))

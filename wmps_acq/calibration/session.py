@@ -360,6 +360,8 @@ def fit_noise(averages: Averages, options: StillOptions) -> StillOptions:
     20 degrees of freedom are available. Streams scattering more than five times
     the median (a bar still creeping) are left out.
     """
+    if len(averages.scatter_rad) == 0:  # no still stream at all (the median of none warns)
+        return options
     quiet = averages.scatter_rad <= 5.0 * float(np.median(averages.scatter_rad))
     dof = np.where(quiet, np.maximum(averages.count - 1, 0), 0).astype(np.float64)
     if dof.sum() < 20:
