@@ -9,12 +9,14 @@ into a service configuration. Degenerate sessions exit 1 saying what is missing.
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from drivers.recording import RecordingReader, RecordingWriter
 from simulator.scenario import Scenario
 from tests.test_calibration_generator import (
     CENTRE,
@@ -31,6 +33,8 @@ from tests.test_calibration_generator import (
 from wmps_acq.cli import main
 from wmps_acq.config import load_config, read_calibration, write_calibration
 from wmps_acq.geometry import TransmitterArray, nearest_rotation
+from wmps_acq.protocol import InputStats, Sweep, frame_datagram
+from wmps_acq.protocol.decode import decode_frame
 
 BAR = "1:1,1:2"
 #: Static control receivers of the 3-transmitter session (global mm).
@@ -165,6 +169,32 @@ def test_a_damaged_session_is_calibrated_from_what_is_around_the_damage_and_said
     assert calibrate_cli(damaged, write_config(tmp_path / "wmps.toml", 2), out) == 0
     assert "1 damaged stretch(es)" in capsys.readouterr().err
     assert read_calibration(out).calibration.bar_positions >= 45
+
+
+def test_the_header_counts_the_bar_positions_the_calibration_used(
+    sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """Transmitters 2 and 3 hidden for the session's first third: those dwells are still
+    windows, but one transmitter locates no bar end, so the adjustment cannot use them.
+    The header said 50 positions (the still windows) where the report said fewer."""
+    recording, _, _ = sessions["3tx"]
+    records = list(RecordingReader(recording))
+    t_third = records[0].host_time_s + (records[-1].host_time_s - records[0].host_time_s) / 3
+    part = tmp_path / "part.wmpsrec"
+    with RecordingWriter(part, {"scenario": "transmitters 2, 3 hidden at first"}) as writer:
+        for rec in records:
+            for frame in frame_datagram(rec.frame, InputStats()):
+                message = decode_frame(frame)
+                hidden = isinstance(message, Sweep) and message.transmitter_id != 1
+                if not (hidden and rec.host_time_s < t_third):
+                    writer.write(rec.host_time_s, rec.source, frame)
+    out = tmp_path / "calibration.toml"
+    assert calibrate_cli(part, write_config(tmp_path / "wmps.toml", 3), out) == 0
+    used = re.search(r"bar length error over (\d+) positions", capsys.readouterr().out)
+    assert used is not None
+    assert int(used.group(1)) < 45  # a third of the 50 were of no use
+    assert read_calibration(out).calibration.bar_positions == int(used.group(1))
 
 
 def test_calibration_file_loads_into_a_service_configuration(

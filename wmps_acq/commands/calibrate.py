@@ -317,7 +317,9 @@ def _calibrate(
     result = calibrate(problem, refine_intrinsics=args.refine_intrinsics,
                        held_intrinsics=_held_intrinsics(config), progress=_progress)
     written = set(intrinsics.ids.tolist()) if args.refine_intrinsics else _refined_before(config)
-    _write(args, result, reference if control is None else None, len(windows) - creeping,
+    # the positions the adjustment used: those whose ends two transmitters located
+    used = int(result.report.bar.errors_mm.size)
+    _write(args, result, reference if control is None else None, used,
            {t.id: _stated_intrinsic_std(t) for t in config.transmitters if t.id in written})
     print(format_report(result.report))
     _progress(f"wrote {args.output}")
