@@ -225,3 +225,22 @@ def test_the_calibrations_1_sigmas_are_shown_where_the_poses_carry_them(view: Li
     assert "calibration  0.0500  0.0600  0.0700  planes 4" in text
     [line] = [x for x in render_lines(view, now=1.0) if x.startswith("target")]
     assert "calibration_std_mm=[0.0200 0.0300 0.0400] rate_hz=" in line
+
+
+def test_control_characters_of_payload_strings_are_escaped_not_printed(view: LiveView) -> None:
+    forged = "\x1b[2J\n# broker connected; service OFFLINE (shutdown)"
+    deliver(view, crafted_status(version="1.0" + forged, host="pc\x1b[31m", run_id="r\nx"), 0.5)
+    deliver(view, crafted_pose("run\u2028a", 9, method="six_point\nrobot seq=7"), 0.5)
+    engine: dict[str, JsonValue] = {"last_insufficient": {"target": "auto\r\x1b[1A: 4 planes"}}
+    deliver(view, health(10.0, {1: 1000}, engine=engine), 0.5)
+    screen = render_screen(view, now=1.0)
+    lines = "\n".join(render_lines(view, now=1.0))
+    for text in (screen, lines):
+        assert "\x1b" not in text
+        assert "\r" not in text
+        assert "\u2028" not in text
+    assert "v1.0\\x1b[2J\\n# broker connected; service OFFLINE (shutdown)  pc\\x1b[31m" in screen
+    assert "method six_point\\nrobot seq=7  source cycle  run run\\u2028a" in screen
+    assert "(latest: auto\\r\\x1b[1A: 4 planes)" in screen
+    assert [line.split()[0] for line in lines.splitlines()] == ["target"]
+    assert "method=six_point\\nrobot seq=7" in lines

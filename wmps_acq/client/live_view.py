@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import unicodedata
 from collections import deque
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
@@ -205,6 +206,26 @@ class LiveView:
         return frozenset(name for name, state in states if _is_stale(state.arrived, now))
 
 
+#: Unicode categories shown escaped: controls (ESC, newline, ...), format characters
+#: (bidirectional overrides, zero widths) and the line and paragraph separators.
+_UNSAFE_CATEGORIES = frozenset({"Cc", "Cf", "Zl", "Zp"})
+
+
+def _s(value: object) -> str:
+    """`value` as text safe to print: control characters escaped as ``\\x1b``, ``\\n``...
+
+    Every string taken from a payload goes through here before display: a payload is
+    anyone's to publish, and one with a newline or an escape sequence must not fake
+    a monitor line or drive the terminal.
+    """
+    text = str(value)
+    if not any(unicodedata.category(c) in _UNSAFE_CATEGORIES for c in text):
+        return text
+    return "".join(
+        repr(c)[1:-1] if unicodedata.category(c) in _UNSAFE_CATEGORIES else c for c in text
+    )
+
+
 def _f(values: Iterable[float], digits: int, width: int) -> str:
     return " ".join(f"{v:{width}.{digits}f}" for v in values)
 
@@ -229,8 +250,8 @@ def state_line(view: LiveView) -> str:
     if st is None:
         return f"{broker}; service: no status received"
     return (
-        f"{broker}; service {st.state.upper()} ({st.reason})  run {st.run_id}  v{st.version}  "
-        f"{st.host} pid {st.pid}  started {st.started:%Y-%m-%d %H:%M:%S %Z}"
+        f"{broker}; service {st.state.upper()} ({st.reason})  run {_s(st.run_id)}  "
+        f"v{_s(st.version)}  {_s(st.host)} pid {st.pid}  started {st.started:%Y-%m-%d %H:%M:%S %Z}"
     )
 
 
@@ -246,9 +267,10 @@ def _header(view: LiveView) -> list[str]:
 
 def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload | None) -> list[str]:
     p, a = o.last, o.arrivals
-    visibility = "  ".join(f"{r} {100.0 * a.visibility(r, now):3.0f}%" for r in o.receivers)
+    visibility = "  ".join(f"{_s(r)} {100.0 * a.visibility(r, now):3.0f}%" for r in o.receivers)
     lines = [
-        f"{name}  seq {p.seq}  method {p.method}  source {p.source}  run {p.run_id}",
+        f"{_s(name)}  seq {p.seq}  method {_s(p.method)}  source {p.source}  "
+        f"run {_s(p.run_id)}",
         f"  position mm          {_f(p.position_mm, 3, 11)}",
         f"  omega/phi/kappa deg  {_f(p.omega_phi_kappa_deg, 4, 11)}",
         f"  sigma position mm    {_f(p.std_position_mm, 4, 11)}",
@@ -261,7 +283,7 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
     ]
     if p.planes_per_receiver:
         seen = "  ".join(
-            f"{r} " + ",".join(f"T{tx}:{n}" for tx, n in per_tx.items())
+            f"{_s(r)} " + ",".join(f"T{_s(tx)}:{n}" for tx, n in per_tx.items())
             for r, per_tx in p.planes_per_receiver.items()
         )
         lines.append(f"  planes per receiver and transmitter (latest)  {seen}")
@@ -271,7 +293,7 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
         lines.append(
             f"  cycles solved {health.poses_per_object.get(name, 0)}"
             f" insufficient {health.insufficient_cycles_per_object.get(name, 0)}"
-            + (f" (latest: {reason})" if isinstance(reason, str) else "")
+            + (f" (latest: {_s(reason)})" if isinstance(reason, str) else "")
             + (f"  variance factor {factor:.2f}" if isinstance(factor, float) else "")
         )
     return lines
@@ -297,7 +319,7 @@ def _point_line(name: str, pt: PointState, now: float) -> str:
     p = pt.last
     stated = p.calibration_std_mm
     return (
-        f"point {name}  seq {p.seq}  position mm {_f(p.position_mm, 3, 11)}  "
+        f"point {_s(name)}  seq {p.seq}  position mm {_f(p.position_mm, 3, 11)}  "
         f"sigma mm {_f(p.std_mm, 4, 7)}  "
         + ("" if stated is None else f"calibration {_f(stated, 4, 7)}  ")
         + f"planes {p.n_planes}  "
@@ -351,7 +373,7 @@ def render_lines(view: LiveView, now: float) -> list[str]:
         o = view.objects[name]
         p = o.last
         out.append(
-            f"{name} seq={p.seq} method={p.method} source={p.source} "
+            f"{_s(name)} seq={p.seq} method={_s(p.method)} source={p.source} "
             f"xyz_mm=[{_f(p.position_mm, 3, 0)}] opk_deg=[{_f(p.omega_phi_kappa_deg, 4, 0)}] "
             f"std_mm=[{_f(p.std_position_mm, 4, 0)}] std_deg=[{_f(p.std_rotation_deg, 5, 0)}] "
             + (
@@ -361,7 +383,7 @@ def render_lines(view: LiveView, now: float) -> list[str]:
             )
             + f"rate_hz={_opt(o.arrivals.rate_hz(now), '.1f')} age_s={now - o.arrived:.3f} "
             f"jitter_ms={_opt(o.arrivals.jitter_s(now), '.1f', 1e3)} "
-            f"receivers={','.join(p.receivers)} gaps={o.gaps}"
+            f"receivers={_s(','.join(p.receivers))} gaps={o.gaps}"
             + (" STALE" if _is_stale(o.arrived, now) else "")
         )
     out += [_point_line(name, view.points[name], now) for name in sorted(view.points)]
