@@ -6,7 +6,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from wmps_acq.client import Gap, NewRun, SequenceTracker, TopicParser, Verdict
-from wmps_acq.client.sequence import MAX_MISSING_RANGES
+from wmps_acq.client.sequence import MAX_MISSING_RANGES, MAX_RUNS_PER_STREAM
 
 
 def verdicts(tracker: SequenceTracker, seqs: list[int], run_id: str = "a") -> list[Verdict]:
@@ -68,6 +68,69 @@ def test_new_run_id_starts_a_new_sequence_not_a_gap() -> None:
     assert verdicts(tracker, [1, 2], run_id="b") == [Verdict.NEXT, Verdict.NEXT]
 
 
+def test_a_late_message_of_an_earlier_run_is_checked_against_that_run() -> None:
+    """A:9 arriving again after run B started is a repeat of run A, not a third
+    restart; and it leaves B's baseline alone, so B's gap 1..2 is still seen."""
+    tracker = SequenceTracker()
+    seen = [
+        tracker.observe("pose", "target", run_id, seq)
+        for run_id, seq in [("A", 8), ("A", 9), ("B", 0), ("A", 9), ("B", 3), ("B", 0), ("A", 9)]
+    ]
+    assert [s.verdict for s in seen] == [
+        Verdict.FIRST,
+        Verdict.NEXT,
+        Verdict.FIRST,
+        Verdict.DUPLICATE,
+        Verdict.GAP,
+        Verdict.DUPLICATE,
+        Verdict.DUPLICATE,
+    ]
+    assert seen[2].event == NewRun("pose", "target", "B", 0, previous_run_id="A")
+    assert seen[4].event == Gap("pose", "target", "B", expected_seq=1, got_seq=3)
+    assert tracker.last_seq("pose", "target") == ("B", 3)
+    assert tracker.missing("pose", "target") == 2
+    # The earlier run's own new messages are delivered, still without moving B.
+    assert tracker.observe("pose", "target", "A", 10).verdict is Verdict.NEXT
+    assert tracker.observe("pose", "target", "A", 12).event == Gap("pose", "target", "A", 11, 12)
+    assert tracker.observe("pose", "target", "B", 4).verdict is Verdict.NEXT
+    assert tracker.last_seq("pose", "target") == ("B", 4)
+
+
+def test_runs_remembered_per_stream_are_bounded() -> None:
+    tracker = SequenceTracker()
+    runs = [f"run-{i}" for i in range(MAX_RUNS_PER_STREAM + 3)]
+    for run_id in runs:
+        assert tracker.observe("pose", "target", run_id, 0).verdict is Verdict.FIRST
+    assert len(tracker._streams[("pose", "target")].runs) == MAX_RUNS_PER_STREAM
+    for run_id in runs[-MAX_RUNS_PER_STREAM:]:  # remembered: repeats
+        assert tracker.observe("pose", "target", run_id, 0).verdict is Verdict.DUPLICATE
+    forgotten = tracker.observe("pose", "target", runs[0], 0)
+    assert forgotten.event == NewRun("pose", "target", runs[0], 0, previous_run_id=runs[-1])
+    assert len(tracker._streams[("pose", "target")].runs) == MAX_RUNS_PER_STREAM
+
+
+@given(st.lists(st.tuples(st.sampled_from("abc"), st.integers(0, 30)), min_size=1, max_size=120))
+def test_interleaved_runs_each_deliver_every_seq_once(messages: list[tuple[str, int]]) -> None:
+    """Messages of a few runs mixed in any order: each run is checked on its own, so
+    every distinct (run, seq) at or after that run's first seq is delivered once,
+    and only a run's first message is a NewRun."""
+    tracker = SequenceTracker()
+    delivered: list[tuple[str, int]] = []
+    new_runs: list[str] = []
+    for run_id, seq in messages:
+        seen = tracker.observe("pose", "target", run_id, seq)
+        if seen.deliver:
+            delivered.append((run_id, seq))
+        if isinstance(seen.event, NewRun):
+            new_runs.append(run_id)
+    firsts: dict[str, int] = {}
+    for run_id, seq in messages:
+        firsts.setdefault(run_id, seq)
+    assert new_runs == list(firsts)
+    expected = {(r, s) for r, s in messages if s >= firsts[r]}
+    assert sorted(delivered) == sorted(expected)
+
+
 def test_streams_are_independent_per_kind_and_name() -> None:
     tracker = SequenceTracker()
     tracker.observe("pose", "target", "a", 10)
@@ -111,6 +174,24 @@ def test_missing_ranges_are_bounded() -> None:
     assert tracker.missing("pose", "target") == MAX_MISSING_RANGES
     assert tracker.observe("pose", "target", "a", 1).verdict is Verdict.DUPLICATE  # forgotten
     assert tracker.observe("pose", "target", "a", seqs[-1] - 1).verdict is Verdict.LATE
+
+
+def test_missing_ranges_stay_bounded_when_late_arrivals_split_one_gap() -> None:
+    """One big gap, then every other missing seq arrives late: each one splits a
+    range, and the list must still keep to its bound (it grew to one range per
+    late arrival, with a linear search in each)."""
+    tracker = SequenceTracker()
+    tracker.observe("pose", "target", "a", 0)
+    tracker.observe("pose", "target", "a", 10_001)  # 1..10000 missing
+    assert verdicts(tracker, list(range(2, 10_000, 2))) == [Verdict.LATE] * 4_999
+    # 63 single seqs and [9999, 10001) left; every older one forgotten.
+    assert tracker.missing("pose", "target") == MAX_MISSING_RANGES + 1
+    ranges = tracker._streams[("pose", "target")].runs["a"].missing
+    assert len(ranges) == MAX_MISSING_RANGES
+    assert ranges[-1] == (9_999, 10_001)
+    assert ranges == sorted(ranges)
+    assert tracker.observe("pose", "target", "a", 9_999).verdict is Verdict.LATE
+    assert tracker.observe("pose", "target", "a", 1).verdict is Verdict.DUPLICATE  # forgotten
 
 
 @given(st.lists(st.integers(0, 40), min_size=1, max_size=80))

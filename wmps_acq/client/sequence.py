@@ -12,8 +12,13 @@ Rules, per stream (one object's poses or one point's positions):
 
 - the first message seen of a run sets the baseline: a subscriber that joins a
   running service starts wherever the service is, which is not a gap;
-- a different ``run_id`` is a new service start: a new sequence begins
-  (reported as `NewRun`), never a gap;
+- a ``run_id`` never seen on the stream is a new service start: a new sequence
+  begins (reported as `NewRun`), never a gap. The last `MAX_RUNS_PER_STREAM`
+  runs are remembered, each with its own last seq and missing numbers, so a
+  message of an earlier run still in flight (a reordering path, a previous
+  process publishing its last poses) is checked against its own run: a repeat
+  is a duplicate, a gap in it is a gap of that run, and it never moves the
+  current run's baseline;
 - ``seq`` = last + 1 is the normal case; ``seq`` > last + 1 is a `Gap` (the
   skipped numbers are remembered, a bounded number of ranges);
 - ``seq`` <= last is a duplicate, unless it is one of the remembered missing
@@ -24,6 +29,7 @@ Rules, per stream (one object's poses or one point's positions):
 
 from __future__ import annotations
 
+from bisect import bisect_right
 from dataclasses import dataclass, field
 from enum import Enum
 from typing import Literal
@@ -34,6 +40,10 @@ StreamKind = Literal["pose", "point"]
 #: Missing-number ranges remembered per stream for late arrivals; older ones are
 #: forgotten (a late arrival from them then counts as a duplicate).
 MAX_MISSING_RANGES = 64
+
+#: Runs remembered per stream (the current one and the latest earlier ones); a
+#: message of a run forgotten since counts as a new run.
+MAX_RUNS_PER_STREAM = 4
 
 
 class Verdict(Enum):
@@ -81,20 +91,40 @@ class NewRun:
 
 
 @dataclass(slots=True)
-class _Stream:
-    run_id: str
+class _Run:
+    """One run of one stream: the highest seq seen and what is still missing."""
+
     last_seq: int
-    #: Half-open [lo, hi) ranges of missing seqs, oldest first.
+    #: Half-open [lo, hi) ranges of missing seqs, disjoint and ascending (each
+    #: new gap lies above every earlier one), so also oldest first.
     missing: list[tuple[int, int]] = field(default_factory=list)
+
+    def add_missing(self, lo: int, hi: int) -> None:
+        """Remember [lo, hi) as missing, forgetting the oldest ranges beyond the bound."""
+        self.missing.append((lo, hi))
+        del self.missing[:-MAX_MISSING_RANGES]
 
     def take_missing(self, seq: int) -> bool:
         """Remove `seq` from the missing ranges; True if it was missing."""
-        for i, (lo, hi) in enumerate(self.missing):
-            if lo <= seq < hi:
-                pieces = [(a, b) for a, b in ((lo, seq), (seq + 1, hi)) if a < b]
-                self.missing[i : i + 1] = pieces
-                return True
-        return False
+        i = bisect_right(self.missing, seq, key=lambda r: r[0]) - 1
+        if i < 0:
+            return False
+        lo, hi = self.missing[i]
+        if seq >= hi:
+            return False
+        self.missing[i : i + 1] = [(a, b) for a, b in ((lo, seq), (seq + 1, hi)) if a < b]
+        # A split adds a range: the bound holds here too (late arrivals out of
+        # order inside one big gap would otherwise grow the list without end).
+        del self.missing[:-MAX_MISSING_RANGES]
+        return True
+
+
+@dataclass(slots=True)
+class _Stream:
+    #: The latest new run seen: the one `last_seq` and `missing` report.
+    current: str
+    #: Remembered runs by run_id, least recently seen first (at most MAX_RUNS_PER_STREAM).
+    runs: dict[str, _Run]
 
 
 @dataclass(frozen=True, slots=True)
@@ -111,7 +141,9 @@ class Observation:
 
 
 class SequenceTracker:
-    """Per-stream state of (run_id, last seq, missing ranges), keyed by (kind, name).
+    """Per-stream state, keyed by (kind, name): the latest runs, each with its last
+    seq and missing ranges (memory bounded by `MAX_RUNS_PER_STREAM` and
+    `MAX_MISSING_RANGES` per stream).
 
     ``track_gaps=False`` keeps duplicate detection but never reports gaps: the
     right setting for a member of a shared subscription on a broker that
@@ -127,34 +159,45 @@ class SequenceTracker:
         self._streams: dict[tuple[StreamKind, str], _Stream] = {}
 
     def observe(self, kind: StreamKind, name: str, run_id: str, seq: int) -> Observation:
-        """Classify one received message and update the stream's state."""
+        """Classify one received message and update its run's state."""
         key = (kind, name)
         stream = self._streams.get(key)
-        if stream is None or stream.run_id != run_id:
-            previous = None if stream is None else stream.run_id
-            self._streams[key] = _Stream(run_id, seq)
+        if stream is None:
+            self._streams[key] = _Stream(run_id, {run_id: _Run(seq)})
+            return Observation(Verdict.FIRST, NewRun(kind, name, run_id, seq, None))
+        run = stream.runs.pop(run_id, None)
+        if run is None:
+            previous = stream.current
+            stream.current = run_id
+            stream.runs[run_id] = _Run(seq)
+            while len(stream.runs) > MAX_RUNS_PER_STREAM:
+                del stream.runs[next(iter(stream.runs))]  # the least recently seen
             return Observation(Verdict.FIRST, NewRun(kind, name, run_id, seq, previous))
-        if seq == stream.last_seq + 1:
-            stream.last_seq = seq
+        stream.runs[run_id] = run  # now the most recently seen
+        if seq == run.last_seq + 1:
+            run.last_seq = seq
             return Observation(Verdict.NEXT)
-        if seq > stream.last_seq:
-            expected = stream.last_seq + 1
-            stream.last_seq = seq
-            stream.missing.append((expected, seq))
-            del stream.missing[:-MAX_MISSING_RANGES]
+        if seq > run.last_seq:
+            expected = run.last_seq + 1
+            run.last_seq = seq
+            run.add_missing(expected, seq)
             if not self.track_gaps:
                 return Observation(Verdict.NEXT)
             return Observation(Verdict.GAP, Gap(kind, name, run_id, expected, seq))
-        if stream.take_missing(seq):
+        if run.take_missing(seq):
             return Observation(Verdict.LATE)
         return Observation(Verdict.DUPLICATE)
 
-    def last_seq(self, kind: StreamKind, name: str) -> tuple[str, int] | None:
-        """(run_id, highest seq) seen on a stream, or None if nothing was seen."""
+    def _current(self, kind: StreamKind, name: str) -> tuple[str, _Run] | None:
         stream = self._streams.get((kind, name))
-        return None if stream is None else (stream.run_id, stream.last_seq)
+        return None if stream is None else (stream.current, stream.runs[stream.current])
+
+    def last_seq(self, kind: StreamKind, name: str) -> tuple[str, int] | None:
+        """(current run_id, its highest seq) of a stream, or None if nothing was seen."""
+        current = self._current(kind, name)
+        return None if current is None else (current[0], current[1].last_seq)
 
     def missing(self, kind: StreamKind, name: str) -> int:
         """How many remembered seqs of a stream's current run are still missing."""
-        stream = self._streams.get((kind, name))
-        return 0 if stream is None else sum(hi - lo for lo, hi in stream.missing)
+        current = self._current(kind, name)
+        return 0 if current is None else sum(hi - lo for lo, hi in current[1].missing)
