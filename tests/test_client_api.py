@@ -26,6 +26,15 @@ from wmps_acq.client import WmpsClient
         ({"objects": ["+"]}, "object names"),
         ({"objects": "target"}, "list of object names"),  # would be objects t, a, r, ...
         ({"objects": [], "kinds": ["pose"]}, "subscribes to nothing"),
+        # Out of MQTT's ranges: paho refused every connection attempt (a traceback per
+        # retry, for ever), and a port above 65535 silently wrapped to another one.
+        ({"port": 0}, "port must be an integer in 1..65535"),
+        ({"port": -1}, "port"),
+        ({"port": 1883 + 65536}, "port"),
+        ({"keepalive_s": -1}, "keepalive_s"),
+        ({"keepalive_s": 70000}, "keepalive_s"),
+        ({"client_id": "x1", "persistent": True, "session_expiry_s": 2**32}, "session_expiry_s"),
+        ({"session_expiry_s": -1}, "session_expiry_s"),
     ],
 )
 def test_bad_arguments_are_refused_with_a_reason(kwargs: dict[str, object], message: str) -> None:

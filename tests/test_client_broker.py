@@ -259,3 +259,14 @@ async def test_connects_once_a_broker_down_at_start_comes_up(mosquitto: Mosquitt
         (pose,) = await take(client.poses(), 1)
     assert pose.seq == 0
     assert client.stats.connections == 1
+
+
+async def test_keepalive_0_means_no_keepalive_and_still_connects(
+    mosquitto: MosquittoBroker,
+) -> None:
+    """keepalive_s=0 (no keepalive) made the connect timeout 0 too: never connected."""
+    async with client_for(mosquitto, kinds=["pose"], keepalive_s=0) as client:
+        await connected(client)
+        await publish(mosquitto, poses("run-a", [0]))
+        (pose,) = await take(client.poses(), 1)
+    assert pose.seq == 0

@@ -271,3 +271,12 @@ async def test_command_rejects_a_wildcard_prefix_with_status_2() -> None:
     status, _, err = await run_monitor("--topic-prefix", "cell/#", "--seconds", "1")
     assert status == 2
     assert "wildcards" in err
+
+
+async def test_command_rejects_a_port_out_of_range_with_status_2() -> None:
+    """--port -1 printed a traceback at every retry, for ever; 65536 + P connected to P."""
+    for port in ("-1", "0", "65536"):
+        status, _, err = await run_monitor("--port", port, "--seconds", "5")
+        assert status == 2, err
+        assert "port must be an integer in 1..65535" in err
+        assert "Traceback" not in err

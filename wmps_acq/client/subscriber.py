@@ -162,6 +162,11 @@ class WmpsClient:
         if queue_size < 1:
             msg = f"queue_size must be >= 1, got {queue_size}"
             raise ValueError(msg)
+        # Out of the protocol's ranges, paho would refuse each connection attempt (a
+        # traceback per retry, for ever) or, for the port, silently wrap it modulo 2**16.
+        _check_range("port", port, 1, 65535)
+        _check_range("keepalive_s", keepalive_s, 0, 65535)
+        _check_range("session_expiry_s", session_expiry_s, 0, 2**32 - 1)
         _check_objects(objects, kinds)
         self.host = host
         self.port = port
@@ -302,7 +307,8 @@ class WmpsClient:
             password=password,
             tls_context=self._tls,
             keepalive=self.keepalive_s,
-            timeout=min(float(self.keepalive_s), ACK_TIMEOUT_S),  # the publisher's bound
+            # The publisher's bound; keepalive 0 means no keepalive, not a zero timeout.
+            timeout=min(float(self.keepalive_s or ACK_TIMEOUT_S), ACK_TIMEOUT_S),
             logger=log,
             socket_options=NO_DELAY,  # its acknowledgements are not held back either
         )
@@ -417,6 +423,13 @@ def _pick(event: Event, kind: type[T], field: str = "", name: str | None = None)
     if isinstance(event, kind) and (name is None or getattr(event, field) == name):
         return event
     return None
+
+
+def _check_range(name: str, value: int, low: int, high: int) -> None:
+    """Refuse a `value` that is not an integer in low..high (ValueError naming it)."""
+    if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= high:
+        msg = f"{name} must be an integer in {low}..{high}, got {value!r}"
+        raise ValueError(msg)
 
 
 def _check_objects(objects: Sequence[str] | None, kinds: Collection[Kind]) -> None:
