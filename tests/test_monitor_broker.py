@@ -280,3 +280,12 @@ async def test_command_rejects_a_port_out_of_range_with_status_2() -> None:
         assert status == 2, err
         assert "port must be an integer in 1..65535" in err
         assert "Traceback" not in err
+
+
+async def test_command_rejects_non_finite_or_non_positive_seconds_with_status_2() -> None:
+    """--seconds nan never ended and --window nan never pruned (NaN <= 0 is false)."""
+    for option in ("--refresh", "--window", "--seconds"):
+        for value in ("nan", "inf", "-inf", "0", "-1"):
+            status, _, err = await run_monitor("--seconds", "5", f"{option}={value}")
+            assert status == 2, (option, value, err)
+            assert f"{option} must be a positive number of seconds" in err

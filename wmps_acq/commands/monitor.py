@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import math
 import sys
 import time
 from collections.abc import Callable
@@ -103,9 +104,16 @@ def build(args: argparse.Namespace) -> tuple[WmpsClient, LiveView]:
     from wmps_acq.errors import ConfigError
     from wmps_acq.publish import tls_context
 
-    if args.refresh <= 0 or args.window <= 0 or (args.seconds is not None and args.seconds <= 0):
-        msg = "--refresh, --window and --seconds must be positive"
-        raise ConfigError(msg)
+    for option, value in (
+        ("--refresh", args.refresh),
+        ("--window", args.window),
+        ("--seconds", args.seconds),
+    ):
+        # `not value > 0` rather than `value <= 0`: NaN compares false either way, and
+        # --seconds nan never ended, --window nan never forgot an arrival.
+        if value is not None and not (math.isfinite(value) and value > 0):
+            msg = f"{option} must be a positive number of seconds, got {value}"
+            raise ConfigError(msg)
     expected: dict[str, list[str]] = {}
     settings: dict[str, object] = {"host": "127.0.0.1", "port": 1883, "topic_prefix": "wmps"}
     tls = None
