@@ -1,8 +1,21 @@
-"""MessageDecoder without a broker: models by topic, counters, points, late arrivals."""
+"""MessageDecoder without a broker: models by topic, strict validation, counters, points,
+late arrivals."""
 
 from __future__ import annotations
 
+import json
+import math
+from typing import Any
+
+import numpy as np
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from tests.test_payloads import make_pose, sample_payloads
 from wmps_acq.client import ClientStats, Gap, MessageDecoder, NewRun, TopicParser
+from wmps_acq.client.decoder import MAX_WARNED_TOPICS
 from wmps_acq.payloads import PointPayload
 
 
@@ -40,3 +53,119 @@ def test_wrong_model_for_the_topic_is_invalid_not_delivered() -> None:
     assert decoder.decode("wmps/points/probe", b"\xff\xfe") == []  # not UTF-8 JSON
     assert decoder.decode("elsewhere/points/probe", point(0)) == []
     assert stats == ClientStats(invalid=3, ignored=1)
+
+
+def pose_decoder() -> tuple[MessageDecoder, ClientStats]:
+    stats = ClientStats()
+    return MessageDecoder(TopicParser("wmps"), stats), stats
+
+
+TOPICS = {
+    "pose": "wmps/objects/target/pose",
+    "point": "wmps/points/probe1",
+    "status": "wmps/status",
+    "health": "wmps/health",
+}
+
+
+@pytest.mark.parametrize("name", ["pose", "point", "status", "health"])
+def test_strict_validation_still_takes_every_payload_the_service_emits(name: str) -> None:
+    """Health's int-keyed sweeps_per_transmitter (JSON object keys are strings),
+    status's datetime, tuples from JSON arrays: all pass strict JSON validation."""
+    payload = sample_payloads()[name]
+    decoder, stats = pose_decoder()
+    assert decoder.decode(TOPICS[name], payload.to_json())[-1] == payload
+    assert stats.invalid == 0
+
+
+def test_strict_validation_takes_a_pose_with_every_optional_field() -> None:
+    R = Rotation.from_euler("xyz", [10.0, -40.0, 170.0], degrees=True).as_matrix()
+    pose = make_pose(
+        R,
+        covariance=np.eye(6) * 1e-4,
+        velocity_mm_s=[1.0, 0.0, -2.5],
+        angular_rate_deg_s=[0.0, 0.1, 0.0],
+        planes_per_receiver={"1:1": {"3": 2, "4": 1}},
+        calibration_covariance=np.eye(6) * 1e-6,
+    )
+    decoder, stats = pose_decoder()
+    assert decoder.decode(TOPICS["pose"], pose.to_json())[-1] == pose
+    assert stats.invalid == 0
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"seq": "7"},
+        {"seq": True},
+        {"seq": 7.0},
+        {"t": "12.5"},
+        {"t": True},
+        {"n_planes": "12"},
+        {"position_mm": ["1", "2", "3"]},
+        {"method": 5},
+    ],
+    ids=repr,
+)
+def test_values_the_schemas_forbid_are_invalid_not_converted(change: dict[str, Any]) -> None:
+    """The shipped schemas say integer / number / string; lax validation turned
+    "7" into 7 and true into 1, accepting what the schemas reject."""
+    data = json.loads(make_pose(np.eye(3)).to_json()) | change
+    decoder, stats = pose_decoder()
+    assert decoder.decode(TOPICS["pose"], json.dumps(data).encode()) == []
+    assert stats == ClientStats(invalid=1)
+
+
+@pytest.mark.parametrize(
+    "change",
+    [
+        {"quaternion_wxyz": [math.sqrt(0.5), math.sqrt(0.5), 0.0, 0.0]},  # R is the identity
+        {"quaternion_wxyz": [0.0, 0.0, 0.0, 1.0]},
+        {"omega_phi_kappa_deg": [10.0, 20.0, 30.0]},
+        {"omega_phi_kappa_deg": [0.0, 0.0, 0.001]},
+    ],
+    ids=repr,
+)
+def test_a_pose_whose_quaternion_or_angles_are_not_its_rotation_is_invalid(
+    change: dict[str, Any],
+) -> None:
+    data = json.loads(make_pose(np.eye(3)).to_json()) | change
+    decoder, stats = pose_decoder()
+    assert decoder.decode(TOPICS["pose"], json.dumps(data).encode()) == []
+    assert stats == ClientStats(invalid=1)
+
+
+@given(
+    st.tuples(*[st.floats(-1.0, 1.0)] * 4).filter(lambda q: math.hypot(*q) > 0.1),
+    st.sampled_from([None, 90.0, -90.0, 89.9999999, -89.99999]),
+)
+def test_any_rotation_the_service_publishes_agrees_with_its_quaternion_and_angles(
+    q_xyzw: tuple[float, float, float, float], phi: float | None
+) -> None:
+    """Half turns (w = 0) and gimbal lock (kappa reported 0) included."""
+    R = Rotation.from_quat(q_xyzw).as_matrix()
+    if phi is not None:  # omega and kappa from q, phi at or next to the lock
+        omega, kappa = np.degrees(2.0 * np.arctan2(q_xyzw[:2], [q_xyzw[3] or 1.0] * 2))
+        R = Rotation.from_euler("xyz", [omega, phi, kappa], degrees=True).as_matrix()
+    decoder, stats = pose_decoder()
+    assert len(decoder.decode(TOPICS["pose"], make_pose(R).to_json())) == 2  # NewRun, pose
+    assert stats.invalid == 0
+
+
+@pytest.mark.parametrize("q", [[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0], [0.0, 0.6, 0.0, 0.8]])
+def test_half_turns_agree_whatever_the_quaternion_sign(q: list[float]) -> None:
+    R = Rotation.from_quat([*q[1:], q[0]]).as_matrix()
+    pose = json.loads(make_pose(R).to_json())
+    pose["quaternion_wxyz"] = [-v for v in pose["quaternion_wxyz"]]  # -q: w stays 0
+    pose["quaternion_wxyz"][0] = 0.0
+    decoder, stats = pose_decoder()
+    assert decoder.decode(TOPICS["pose"], json.dumps(pose).encode()) != []
+    assert stats.invalid == 0
+
+
+def test_topics_remembered_as_warned_about_are_bounded() -> None:
+    decoder, stats = pose_decoder()
+    for i in range(MAX_WARNED_TOPICS + 10):
+        decoder.decode(f"wmps/points/p{i}", point(0))  # each names another point
+    assert stats.invalid == MAX_WARNED_TOPICS + 10
+    assert len(decoder._warned_topics) <= MAX_WARNED_TOPICS

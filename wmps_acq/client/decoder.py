@@ -6,11 +6,18 @@ fails validation, or names another object than its topic, is counted and
 logged once per topic, never raised (bad input must not end a subscriber);
 poses and points then pass the ``(run_id, seq)`` checks of
 `wmps_acq.client.sequence`.
+
+Validation is strict, as the shipped JSON schemas are: a number in a string
+(``"seq": "5"``), a boolean for a number, a float for an integer are invalid,
+not converted. A pose's ``quaternion_wxyz`` and ``omega_phi_kappa_deg`` must
+also be its ``rotation`` (the contract defines both as R): here rather than in
+`PosePayload`, whose validation the service runs for every pose it builds.
 """
 
 from __future__ import annotations
 
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
@@ -28,6 +35,15 @@ from wmps_acq.payloads import (
 )
 
 log = logging.getLogger(__name__)
+
+#: Largest element of |R(quaternion_wxyz) - rotation| and of
+#: |R(omega_phi_kappa_deg) - rotation| accepted in a received pose: the angles
+#: the service publishes rebuild R to ~1e-15; a pose whose fields disagree does not.
+ROTATION_FIELDS_TOL = 1e-6
+
+#: Topics remembered as already warned about (then logged at DEBUG); beyond this
+#: many distinct bad topics the set starts over, so memory stays bounded.
+MAX_WARNED_TOPICS = 1024
 
 #: A validated payload, or an event the sequence checks derived from one.
 Event = PosePayload | PointPayload | StatusPayload | HealthPayload | Gap | NewRun
@@ -85,10 +101,15 @@ class MessageDecoder:
             return []
         kind, name = parsed
         try:
-            value = PAYLOAD_MODELS[kind].model_validate_json(payload)
+            value = PAYLOAD_MODELS[kind].model_validate_json(payload, strict=True)
         except ValidationError as exc:
             self._invalid(topic, f"{exc.error_count()} error(s): {exc.errors()[0]['msg']}")
             return []
+        if isinstance(value, PosePayload):
+            disagreement = _rotation_fields_disagree(value)
+            if disagreement is not None:
+                self._invalid(topic, disagreement)
+                return []
         if isinstance(value, PosePayload | PointPayload):
             return self._sequenced(topic, name, value)
         assert isinstance(value, StatusPayload | HealthPayload)  # PAYLOAD_MODELS by kind
@@ -126,5 +147,48 @@ class MessageDecoder:
     def _invalid(self, topic: str, why: str) -> None:
         self.stats.invalid += 1
         level = logging.DEBUG if topic in self._warned_topics else logging.WARNING
+        if len(self._warned_topics) >= MAX_WARNED_TOPICS and topic not in self._warned_topics:
+            self._warned_topics.clear()
         self._warned_topics.add(topic)
         log.log(level, "discarding invalid message on %s: %s", topic, why)
+
+
+def _max_difference(a: tuple[tuple[float, ...], ...], b: tuple[tuple[float, ...], ...]) -> float:
+    return max(
+        abs(x - y)
+        for row_a, row_b in zip(a, b, strict=True)
+        for x, y in zip(row_a, row_b, strict=True)
+    )
+
+
+def _rotation_fields_disagree(pose: PosePayload) -> str | None:
+    """Why a pose's quaternion or angles are not its rotation, or None if they are.
+
+    Compared as matrices (both rebuilt from their own field), not as numbers: so
+    q and -q (equal rotations, w = 0 at half turns) and the undetermined angles at
+    gimbal lock cost no special cases.
+    """
+    R = pose.rotation
+    w, x, y, z = pose.quaternion_wxyz
+    n = math.sqrt(w * w + x * x + y * y + z * z)  # validated as within 1e-6 of 1
+    w, x, y, z = w / n, x / n, y / n, z / n
+    from_q = (
+        (1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)),
+        (2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)),
+        (2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)),
+    )
+    err = _max_difference(from_q, R)
+    if err > ROTATION_FIELDS_TOL:
+        return f"quaternion_wxyz is not rotation: max |R(q) - R| = {err:.3g}"
+    omega, phi, kappa = (math.radians(a) for a in pose.omega_phi_kappa_deg)
+    so, co, sp, cp = math.sin(omega), math.cos(omega), math.sin(phi), math.cos(phi)
+    sk, ck = math.sin(kappa), math.cos(kappa)
+    from_opk = (  # Rz(kappa) Ry(phi) Rx(omega)
+        (ck * cp, ck * sp * so - sk * co, ck * sp * co + sk * so),
+        (sk * cp, sk * sp * so + ck * co, sk * sp * co - ck * so),
+        (-sp, cp * so, cp * co),
+    )
+    err = _max_difference(from_opk, R)
+    if err > ROTATION_FIELDS_TOL:
+        return f"omega_phi_kappa_deg is not rotation: max |R(angles) - R| = {err:.3g}"
+    return None
