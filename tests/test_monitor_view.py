@@ -244,3 +244,64 @@ def test_control_characters_of_payload_strings_are_escaped_not_printed(view: Liv
     assert "(latest: auto\\r\\x1b[1A: 4 planes)" in screen
     assert [line.split()[0] for line in lines.splitlines()] == ["target"]
     assert "method=six_point\\nrobot seq=7" in lines
+
+
+def test_objects_and_points_without_any_pose_show_their_insufficient_cycles() -> None:
+    """Every cycle insufficient: no pose, so the object did not show at all, not even
+    one named by the configuration, and a point's reasons were never shown."""
+    v = LiveView(expected_receivers={"target": ["1:1", "1:2"], "arm": ["2:1"]})
+    report = HealthPayload(
+        run_id="run-a",
+        time=datetime(2026, 1, 1, tzinfo=UTC),
+        uptime_s=10.0,
+        frames=500,
+        crc_errors=0,
+        lost_frames=0,
+        sweeps_per_transmitter={1: 100},
+        poses_per_object={"target": 0, "probe": 5},
+        insufficient_cycles_per_object={"target": 350, "probe": 7, "probe1": 350},
+        engine={
+            "last_insufficient": {
+                "target": "three_point: receiver 1:2 saw no transmitter",
+                "probe": "locate: 2 plane(s)",
+                "probe1": "locate: 1 plane(s)",
+            }
+        },
+    )
+    deliver(v, report, 0.0)
+    point = PointPayload(
+        name="probe",
+        run_id="run-a",
+        seq=3,
+        t=1.0,
+        position_mm=(1.0, 2.0, 3.0),
+        std_mm=(0.01, 0.02, 0.03),
+        n_planes=4,
+    )
+    deliver(v, point, 0.0)
+    text = render_screen(v, now=0.1)
+    assert (
+        "target  no pose received\n"
+        "  receivers  1:1   0%  1:2   0%\n"
+        "  cycles solved 0 insufficient 350"
+        " (latest: three_point: receiver 1:2 saw no transmitter)\n"
+    ) in text
+    assert (
+        "arm  no pose received\n  receivers  2:1   0%\n  cycles solved 0 insufficient 0\n" in text
+    )
+    assert (
+        "probe1  no pose received\n"
+        "  cycles solved 0 insufficient 350 (latest: locate: 1 plane(s))\n"
+        in text
+    )
+    assert "\n  cycles solved 5 insufficient 7 (latest: locate: 2 plane(s))\n" in text
+    assert "probe  no pose" not in text
+    lines = render_lines(v, now=0.1)
+    assert (
+        "target no_pose insufficient=350 latest: three_point: receiver 1:2 saw no transmitter"
+        in lines
+    )
+    assert "arm no_pose insufficient=0" in lines
+    # A pose arriving turns the block into the object's ordinary one.
+    deliver(v, crafted_pose("run-a", 0, name="target"), 0.1)
+    assert "target  no pose" not in render_screen(v, now=0.2)

@@ -287,16 +287,44 @@ def _object_block(name: str, o: ObjectState, now: float, health: HealthPayload |
             for r, per_tx in p.planes_per_receiver.items()
         )
         lines.append(f"  planes per receiver and transmitter (latest)  {seen}")
-    if health is not None:
-        reason = _engine_value(health, "last_insufficient", name)
-        factor = _engine_value(health, "variance_factor", name)
-        lines.append(
-            f"  cycles solved {health.poses_per_object.get(name, 0)}"
-            f" insufficient {health.insufficient_cycles_per_object.get(name, 0)}"
-            + (f" (latest: {_s(reason)})" if isinstance(reason, str) else "")
-            + (f"  variance factor {factor:.2f}" if isinstance(factor, float) else "")
-        )
-    return lines
+    return lines + _cycles_lines(name, health)
+
+
+def _cycles_lines(name: str, health: HealthPayload | None) -> list[str]:
+    """The health's solved and insufficient cycles of `name`, with the latest reason."""
+    if health is None:
+        return []
+    reason = _engine_value(health, "last_insufficient", name)
+    factor = _engine_value(health, "variance_factor", name)
+    return [
+        f"  cycles solved {health.poses_per_object.get(name, 0)}"
+        f" insufficient {health.insufficient_cycles_per_object.get(name, 0)}"
+        + (f" (latest: {_s(reason)})" if isinstance(reason, str) else "")
+        + (f"  variance factor {factor:.2f}" if isinstance(factor, float) else "")
+    ]
+
+
+def _no_pose_block(name: str, view: LiveView) -> list[str]:
+    """An object (or a point) known from the configuration or the health, never seen."""
+    receivers = "  ".join(f"{_s(r)}   0%" for r in view.expected.get(name, ()))
+    return [
+        f"{_s(name)}  no pose received",
+        *([f"  receivers  {receivers}"] if receivers else []),
+        *_cycles_lines(name, view.health),
+    ]
+
+
+def _unseen(view: LiveView) -> list[str]:
+    """Names expected (configuration) or counted (health) without a pose or position.
+
+    An object whose every cycle is insufficient publishes nothing: without this it
+    would not show at all, though the health says how often and why it failed.
+    """
+    named = set(view.expected)
+    if view.health is not None:
+        named |= set(view.health.poses_per_object)
+        named |= set(view.health.insufficient_cycles_per_object)
+    return sorted(named - set(view.objects) - set(view.points))
 
 
 def _calibration_lines(p: PosePayload) -> list[str]:
@@ -361,7 +389,12 @@ def render_screen(view: LiveView, now: float, title: str = "wmps-acq monitor") -
         lines.append("no pose received yet")
     for name in sorted(view.objects):
         lines += [*_object_block(name, view.objects[name], now, view.health), ""]
-    lines += [_point_line(name, view.points[name], now) for name in sorted(view.points)]
+    for name in _unseen(view):
+        lines += [*_no_pose_block(name, view), ""]
+    for name in sorted(view.points):
+        lines.append(_point_line(name, view.points[name], now))
+        if view.health is not None and name in view.health.insufficient_cycles_per_object:
+            lines += _cycles_lines(name, view.health)
     lines += _health_lines(view, now)
     return "\n".join(lines) + "\n"
 
@@ -385,6 +418,15 @@ def render_lines(view: LiveView, now: float) -> list[str]:
             f"jitter_ms={_opt(o.arrivals.jitter_s(now), '.1f', 1e3)} "
             f"receivers={_s(','.join(p.receivers))} gaps={o.gaps}"
             + (" STALE" if _is_stale(o.arrived, now) else "")
+        )
+    h = view.health
+    for name in _unseen(view):
+        reason = None if h is None else _engine_value(h, "last_insufficient", name)
+        failed = None if h is None else h.insufficient_cycles_per_object.get(name, 0)
+        out.append(
+            f"{_s(name)} no_pose"
+            + ("" if failed is None else f" insufficient={failed}")
+            + (f" latest: {_s(reason)}" if isinstance(reason, str) else "")
         )
     out += [_point_line(name, view.points[name], now) for name in sorted(view.points)]
     return out
