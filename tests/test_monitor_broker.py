@@ -6,14 +6,17 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import os
 import re
 import shlex
+import shutil
 import sys
 import time
 from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 
 import aiomqtt
+import pytest
 
 from simulator.emulator import Emulator
 from simulator.outputs import UdpSink
@@ -289,3 +292,21 @@ async def test_command_rejects_non_finite_or_non_positive_seconds_with_status_2(
             status, _, err = await run_monitor("--seconds", "5", f"{option}={value}")
             assert status == 2, (option, value, err)
             assert f"{option} must be a positive number of seconds" in err
+
+
+async def test_screen_frames_fit_the_terminal(
+    mosquitto: MosquittoBroker, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The redraw ignored the terminal size: frames taller or wider than it scrolled."""
+    monkeypatch.setattr(shutil, "get_terminal_size", lambda *_: os.terminal_size((50, 12)))
+    client, view = monitor_args(
+        "--host", mosquitto.host, "--port", str(mosquitto.port), "--topic-prefix", PREFIX
+    )
+    async with monitoring(client, view, tty=True) as frames:
+        await publish(mosquitto, poses("run-a", [0]) + poses("run-a", [0], name="tool"))
+        text = await frame_where(frames, lambda t: "more lines" in t)
+    lines = text.removeprefix(REDRAW).splitlines()
+    assert len(lines) == 11
+    assert max(map(len, lines)) <= 50
+    assert lines[0].startswith("wmps-acq monitor")
+    assert re.fullmatch(r"\.\.\. \d+ more lines", lines[-1])

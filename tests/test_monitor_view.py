@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 from datetime import UTC, datetime
 
 import numpy as np
@@ -305,3 +306,19 @@ def test_objects_and_points_without_any_pose_show_their_insufficient_cycles() ->
     # A pose arriving turns the block into the object's ordinary one.
     deliver(v, crafted_pose("run-a", 0, name="target"), 0.1)
     assert "target  no pose" not in render_screen(v, now=0.2)
+
+
+def test_the_screen_fits_the_terminal_size_keeping_the_header(view: LiveView) -> None:
+    """A 39-line, 166-column frame scrolled an 80x24 terminal at every redraw."""
+    for name in ("tool", "robot_flange"):
+        deliver(view, crafted_pose("run-a", 0, name=name), 0.5)
+    full = render_screen(view, now=1.0).splitlines()
+    assert len(full) > 23
+    fitted = render_screen(view, now=1.0, size=os.terminal_size((40, 24))).splitlines()
+    assert len(fitted) == 23  # the final newline takes the last line
+    assert fitted[:22] == [line[:40] for line in full[:22]]
+    assert fitted[-1] == f"... {len(full) - 22} more lines"
+    tiny = render_screen(view, now=1.0, size=os.terminal_size((80, 2))).splitlines()
+    assert tiny == [*[line[:80] for line in full[:4]], f"... {len(full) - 4} more lines"]
+    roomy = render_screen(view, now=1.0, size=os.terminal_size((500, 100))).splitlines()
+    assert roomy == full

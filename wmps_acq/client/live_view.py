@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import os
 import unicodedata
 from collections import deque
 from collections.abc import Iterable, Mapping
@@ -382,9 +383,21 @@ def _health_lines(view: LiveView, now: float) -> list[str]:
     return lines
 
 
-def render_screen(view: LiveView, now: float, title: str = "wmps-acq monitor") -> str:
-    """The full-screen text (no escape codes) of the view at monotonic instant `now`."""
+def render_screen(
+    view: LiveView,
+    now: float,
+    title: str = "wmps-acq monitor",
+    size: os.terminal_size | None = None,
+) -> str:
+    """The full-screen text (no escape codes) of the view at monotonic instant `now`.
+
+    With the terminal's `size` the text fits it: lines are cut to its width, and
+    below the header what does not fit in its height is left out with a
+    "... N more lines" line (a frame taller than the screen would scroll, and the
+    next redraw would start mid-frame).
+    """
     lines = [title, *_header(view), ""]
+    header = len(lines)
     if not view.objects and not view.points:
         lines.append("no pose received yet")
     for name in sorted(view.objects):
@@ -396,7 +409,18 @@ def render_screen(view: LiveView, now: float, title: str = "wmps-acq monitor") -
         if view.health is not None and name in view.health.insufficient_cycles_per_object:
             lines += _cycles_lines(name, view.health)
     lines += _health_lines(view, now)
+    if size is not None:
+        lines = _fit(lines, header, size)
     return "\n".join(lines) + "\n"
+
+
+def _fit(lines: list[str], header: int, size: os.terminal_size) -> list[str]:
+    """`lines` cut to the width, and to the height less one (the last newline)."""
+    width, height = max(size.columns, 1), max(size.lines - 1, header + 1)
+    if len(lines) > height:
+        keep = height - 1
+        lines = [*lines[:keep], f"... {len(lines) - keep} more lines"]
+    return [line[:width] for line in lines]
 
 
 def render_lines(view: LiveView, now: float) -> list[str]:

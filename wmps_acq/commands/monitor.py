@@ -24,6 +24,7 @@ import argparse
 import asyncio
 import contextlib
 import math
+import shutil
 import sys
 import time
 from collections.abc import Callable
@@ -180,7 +181,7 @@ async def watch(
         view.connected, view.client_stats = client.connected, client.stats
         now = time.monotonic()
         if tty:
-            write(REDRAW + render_screen(view, now, title))
+            write(REDRAW + render_screen(view, now, title, shutil.get_terminal_size()))
             return
         # A log gets lines only when something changed: state, new messages, or which
         # streams are stale (a stream that stopped would otherwise never show it).
