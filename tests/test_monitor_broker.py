@@ -310,3 +310,22 @@ async def test_screen_frames_fit_the_terminal(
     assert max(map(len, lines)) <= 50
     assert lines[0].startswith("wmps-acq monitor")
     assert re.fullmatch(r"\.\.\. \d+ more lines", lines[-1])
+
+
+async def test_command_piped_into_a_reader_that_left_ends_though_nothing_is_written(
+    mosquitto: MosquittoBroker,
+) -> None:
+    """Line mode writes only on a change: with a quiet stream no write met the closed
+    pipe, and `wmps-acq monitor | head -1` never ended. The pipe is polled at each
+    refresh: exit 0 soon after the reader left, no traceback."""
+    monitor = [sys.executable, "-m", "wmps_acq.cli", "monitor", "--refresh", "0.05"]
+    args = ["--host", mosquitto.host, "--port", str(mosquitto.port), "--topic-prefix", PREFIX]
+    reader = "grep -m 1 'broker connected'"  # leaves after the line, with nothing more to come
+    pipeline = f"{shlex.join([*monitor, *args, '--seconds', '20'])} | {reader}"
+    start = time.monotonic()
+    status, out, err = await run_process_argv("bash", "-c", f"{pipeline}; exit ${{PIPESTATUS[0]}}")
+    assert time.monotonic() - start < 10.0  # not the --seconds bound
+    assert out.startswith("# broker connected")
+    assert status == 0, err
+    assert "Traceback" not in err
+    assert "no pose received" not in err

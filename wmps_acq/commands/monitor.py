@@ -24,6 +24,7 @@ import argparse
 import asyncio
 import contextlib
 import math
+import select
 import shutil
 import sys
 import time
@@ -68,33 +69,70 @@ def run(args: argparse.Namespace) -> int:
     client, view = build(args)
     tty = sys.stdout.isatty()
     seconds = args.seconds if args.seconds is not None else (ONCE_DEFAULT_S if args.once else None)
+    reader_left = False
+
+    def left() -> None:
+        nonlocal reader_left
+        reader_left = True
+
+    def output_gone() -> bool:
+        if not reader_left and _stdout_gone():
+            left()
+        return reader_left
+
     seen = asyncio.run(
         watch(
             client,
             view,
-            _writer(),
+            _writer(left),
             tty=tty,
             refresh_s=args.refresh,
             seconds=seconds,
             once=args.once,
+            output_gone=output_gone,
         )
     )
+    if reader_left:
+        return 0  # the reader's choice, not a failure (nor "no pose": it did not wait)
     if not seen and seconds is not None:
         print("wmps-acq monitor: no pose received", file=sys.stderr)
         return EXIT_NO_POSE
     return 0
 
 
-def _writer() -> Callable[[str], None]:
+def _writer(on_broken_pipe: Callable[[], None]) -> Callable[[str], None]:
     def write(text: str) -> None:
         try:
             sys.stdout.write(text)
             sys.stdout.flush()
         except BrokenPipeError:  # the reader is gone (`wmps-acq monitor | head`)
             discard_stdout()
+            on_broken_pipe()
             raise
 
     return write
+
+
+def _stdout_gone() -> bool:
+    """True once stdout is a pipe whose reader closed it (`wmps-acq monitor | head -1`).
+
+    Line mode writes only when something changed, so with a quiet stream no write
+    would ever meet the BrokenPipeError that ends the monitor: the pipe is polled at
+    each refresh instead. Only errors and hang-ups are asked for (events 0), which a
+    terminal or a file never reports while usable.
+    """
+    if not hasattr(select, "poll"):
+        return False  # no poll (Windows): the next write's BrokenPipeError ends it
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):
+        return False
+    poller = select.poll()
+    poller.register(fd, 0)
+    if any(events & (select.POLLERR | select.POLLHUP) for _, events in poller.poll(0)):
+        discard_stdout()  # nothing may be written there any more, not even at exit
+        return True
+    return False
 
 
 def build(args: argparse.Namespace) -> tuple[WmpsClient, LiveView]:
@@ -155,12 +193,14 @@ async def watch(
     refresh_s: float,
     seconds: float | None = None,
     once: bool = False,
+    output_gone: Callable[[], bool] | None = None,
 ) -> bool:
     """Feed the view from the client and write a frame every `refresh_s`.
 
     Returns whether any pose arrived. Ends after `seconds` (if given), after
     the first frame with a pose when `once`, when `write` raises BrokenPipeError
-    (the reader of a pipe went away), or when cancelled (Ctrl-C).
+    or `output_gone` (asked at each refresh) is true (the reader of a pipe went
+    away), or when cancelled (Ctrl-C).
     """
     from wmps_acq.client.live_view import render_lines, render_screen, state_line
 
@@ -204,6 +244,8 @@ async def watch(
                         await first_pose.wait()
             else:
                 await asyncio.sleep(max(wait_s, 0.0))  # the redraw interval
+            if output_gone is not None and output_gone():
+                break  # as for BrokenPipeError below, without waiting for a write
             if view.has_pose or not once:
                 try:
                     frame()
