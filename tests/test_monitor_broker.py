@@ -42,6 +42,7 @@ from tests.test_client_broker import (
 )
 from tests.test_monitor_view import health
 from wmps_acq.cli import build_parser
+from wmps_acq.cli import main as cli_main
 from wmps_acq.client import WmpsClient
 from wmps_acq.client.live_view import LiveView
 from wmps_acq.commands.monitor import REDRAW, build, watch
@@ -285,11 +286,15 @@ async def test_command_rejects_a_port_out_of_range_with_status_2() -> None:
         assert "Traceback" not in err
 
 
-async def test_command_rejects_non_finite_or_non_positive_seconds_with_status_2() -> None:
-    """--seconds nan never ended and --window nan never pruned (NaN <= 0 is false)."""
+def test_command_rejects_non_finite_or_non_positive_seconds_with_status_2(
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """--seconds nan never ended and --window nan never pruned (NaN <= 0 is false).
+    (In-process: refused before anything connects; the port test runs the real CLI.)"""
     for option in ("--refresh", "--window", "--seconds"):
         for value in ("nan", "inf", "-inf", "0", "-1"):
-            status, _, err = await run_monitor("--seconds", "5", f"{option}={value}")
+            status = cli_main(["monitor", "--seconds", "5", f"{option}={value}"])
+            err = capsys.readouterr().err
             assert status == 2, (option, value, err)
             assert f"{option} must be a positive number of seconds" in err
 
