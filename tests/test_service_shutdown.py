@@ -44,8 +44,8 @@ from wmps_acq.config import ServiceConfig, load_config
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.service import solving
 from wmps_acq.service.pipeline import Pipeline
-from wmps_acq.service.runner import SOLVE_BATCH_LIMIT, Service
-from wmps_acq.service.solving import ProcessSolver, ThreadSolver
+from wmps_acq.service.runner import Service
+from wmps_acq.service.solving import SOLVE_BATCH_LIMIT, ProcessSolver, ThreadSolver
 
 #: A generous bound on a whole shutdown: systemd's TimeoutStopSec=10 less a margin.
 STOP_BOUND_S = 9.0

@@ -44,8 +44,9 @@ from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.errors import SolverError
 from wmps_acq.service import runner
 from wmps_acq.service.pipeline import Pipeline
-from wmps_acq.service.runner import SOLVE_BATCH_LIMIT, SOLVE_QUEUE_LIMIT, Service
+from wmps_acq.service.runner import SOLVE_QUEUE_LIMIT, Service
 from wmps_acq.service.solving import (
+    SOLVE_BATCH_LIMIT,
     ProcessSolver,
     SolvedBatch,
     ThreadSolver,

@@ -28,6 +28,7 @@ import logging
 import time
 from collections import deque
 from collections.abc import Callable
+from typing import TypeGuard
 
 from drivers.base import Transport
 from wmps_acq.assembler import AssemblerStats, CycleFrame
@@ -47,9 +48,7 @@ from wmps_acq.service.health import (
 from wmps_acq.service.inputs import transport_for
 from wmps_acq.service.pipeline import Pipeline
 from wmps_acq.service.solving import (
-    SOLVE_BATCH_LIMIT as SOLVE_BATCH_LIMIT,  # the feeders' (`_feed`), defined with the solvers
-)
-from wmps_acq.service.solving import (
+    SOLVE_BATCH_LIMIT,
     NotHandedOverError,
     ProcessSolver,
     Solver,
@@ -266,11 +265,11 @@ class Service:
         stage = f"solver-{k}"
         while True:
             await queued.wait()
-            if isinstance(solver, ProcessSolver) and solver.broken:  # died while idle
+            if _gone(solver):  # died while idle
                 self.faults.record(stage, "the solver worker died", solver.gone_error)
                 await self._replace(solver, stage)
             if not queue:
-                if not (isinstance(solver, ProcessSolver) and solver.broken):
+                if not _gone(solver):
                     queued.clear()
                 continue
             batch = [queue.popleft() for _ in range(min(len(queue), SOLVE_BATCH_LIMIT))]
@@ -287,7 +286,7 @@ class Service:
             except Exception as exc:  # counted and logged; the next batch is solved as usual
                 self.faults.record(stage, f"solving a batch of {len(batch)} cycles failed", exc)
                 self.queue_drops["solver"] += len(batch)  # lost (and counted)
-                if isinstance(solver, ProcessSolver) and solver.broken:  # died or hung
+                if _gone(solver):  # died or hung
                     await self._replace(solver, stage)
                 continue
             if solved.failed:  # lost (and counted), the batch's other cycles published
@@ -436,3 +435,8 @@ class Service:
                 withheld_for = reasons
             if not reasons:
                 self._notifier.watchdog()
+
+
+def _gone(solver: Solver) -> TypeGuard[ProcessSolver]:
+    """A worker process that died or hung, for `Service._replace` to replace."""
+    return isinstance(solver, ProcessSolver) and solver.broken
