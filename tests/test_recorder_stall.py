@@ -94,7 +94,7 @@ async def _stopped(proc: asyncio.subprocess.Process) -> tuple[int, float, str]:
     return rc, time.monotonic() - started, err.decode()
 
 
-# ------------------------------------------------------------------ bug 1: stalled disk
+# ------------------------------------------------------------------ a stalled disk
 async def test_a_close_on_a_stalled_disk_returns_in_time_and_counts_what_is_left(
     tmp_path: Path, caplog: pytest.LogCaptureFixture
 ) -> None:
@@ -151,7 +151,7 @@ async def test_record_onto_a_disk_that_hangs_exits_0_in_time_on_sigterm(tmp_path
 async def test_run_record_on_a_stalled_disk_serves_and_exits_0_in_time_on_sigterm(
     mosquitto: MosquittoBroker, tmp_path: Path
 ) -> None:
-    """`run --record` onto a disk that stops taking data (t17): poses go on being published,
+    """`run --record` onto a disk that stops taking data: poses go on being published,
     health shows the recording falling behind, and SIGTERM ends the service with status 0
     within TimeoutStopSec, the frames left unwritten counted and said."""
     scenario = Scenario.load(SCENARIOS / "liu2013.toml")
@@ -211,7 +211,7 @@ async def test_run_record_on_a_stalled_disk_serves_and_exits_0_in_time_on_sigter
     assert "Traceback" not in err
 
 
-# ------------------------------------------------------------------ bug 2: memory bound
+# ------------------------------------------------------------------ the memory bound
 async def test_frames_in_the_writer_threads_hands_count_toward_the_bound(tmp_path: Path) -> None:
     """The bound is on frames accepted and not yet written, the batch the stalled writer
     thread holds included (they were not counted: 1,125,889 frames held at a bound of 2^20)."""
@@ -280,7 +280,7 @@ async def test_the_pending_frames_take_little_more_than_their_bytes(
     assert held <= most * rec.bytes, f"{held / rec.bytes:.2f} bytes held per frame byte"
 
 
-# ------------------------------------------------------------------ bug 3: file creation
+# ------------------------------------------------------------------ creating the file
 def test_run_record_with_an_input_in_use_leaves_an_existing_recording_alone(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
 ) -> None:
