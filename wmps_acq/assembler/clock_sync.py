@@ -66,6 +66,10 @@ SINGLE_TX_OFFERS = 32
 #: Weight of a new innovation in the residual RMS.
 RESIDUAL_ALPHA = 0.05
 #: Host-latency minima older than this (host s) are replaced (tracks drift of the coarse map).
+#: A lag no strobe has fed for as long is unknown (the processor is silent or unlocked:
+#: host and processor clocks drift apart by up to 200 ppm, 0.1 s in 500 s), and so is a
+#: strobe older than this as a partner (the same revolution's arrives within the latency
+#: difference), and a seed or unlocked fit no pair has confirmed for as long.
 COARSE_WINDOW_S = 2.0
 #: Time spread (s^2 variance) below which the drift is not estimated.
 MIN_SPREAD_VAR = 1e-6
@@ -118,6 +122,8 @@ class ClockAligner:
         self._residues: dict[int, tuple[float, float, float]] = {}
         self._acquire_offers = 0
         self._seed: float | None = None  # offset found by acquisition, until pairs come
+        #: Processor s of the seed or of the newest pair while not locked (for its expiry).
+        self._pending_t = 0.0
         #: The fit as plain attributes for the hot path: t_ref = rate * t + intercept once usable.
         self.usable = False
         self.rate = 1.0  # d t_ref / d t_proc: scales durations (dt, period) to the reference
@@ -146,6 +152,12 @@ class ClockAligner:
         period_ref: tx's period on the reference clock (s). False when not accepted.
         """
         n = self.fit.n
+        pending = n < PAIRS_TO_LOCK and (n > 0 or self._seed is not None)
+        if pending and abs(t_proc - self._pending_t) > COARSE_WINDOW_S:
+            # A seed (or first pairs) nothing has confirmed for that long: the other
+            # processor went silent meanwhile, and drift has moved the offset since.
+            self._start_over()
+            n = 0
         if n == 0 and self._seed is None:
             return self._acquire(tx, t_proc, t_ref, period_ref)
         predicted = self.fit.predict(t_proc) if n else t_proc + (self._seed or 0.0)
@@ -164,6 +176,7 @@ class ClockAligner:
         if abs(innovation) > gate:
             return self._reject(tx)
         self._reject_runs[tx] = 0
+        self._pending_t = t_proc
         self.residual2 += RESIDUAL_ALPHA * (innovation * innovation - self.residual2)
         self.fit.update(t_proc, t_ref - t_proc)
         self._refresh()
@@ -224,19 +237,23 @@ class ClockAligner:
         # The seed is good to a few us (periods measured on different clocks): it only
         # selects same-revolution pairs, which alone enter the fit.
         self._seed = found[0]
+        self._pending_t = t_proc
         self._residues.clear()
         self._acquire_offers = 0
         return False
 
     def reset(self) -> None:
         """Forget the fit and acquire again (rejection run, processor restart)."""
+        self._start_over()
+        self.resets += 1
+
+    def _start_over(self) -> None:
         self.fit = LinearClockFit()
         self.residual2 = 0.0
         self._reject_runs.clear()
         self._residues.clear()
         self._acquire_offers = 0
         self._seed = None
-        self.resets += 1
         self._refresh()
 
     def state(self) -> ClockSyncState:
@@ -258,16 +275,25 @@ class ClockAligner:
 class _CoarseClock:
     """Minimum of (host arrival - processor time) over a recent host-time window."""
 
-    __slots__ = ("host", "value")
+    __slots__ = ("fed", "host", "value")
 
     def __init__(self) -> None:
         self.value = math.inf
         self.host = -math.inf
+        self.fed = -math.inf  # host time of the newest strobe that fed it
 
     def update(self, lag: float, host: float) -> None:
+        self.fed = host
         if lag <= self.value or host - self.host > COARSE_WINDOW_S:
             self.value = lag
             self.host = host
+
+    def at(self, host: float) -> float | None:
+        """The lag at host time `host`, or None when no strobe has fed it within
+        COARSE_WINDOW_S: a processor silent (or unlocked, its sweeps dropped) for long
+        leaves a minimum that host and processor drift move away from, 0.1 s in ~2000 s
+        at 50 ppm, and that stale value used to reject every pair of a correct fit."""
+        return self.value if host - self.fed <= COARSE_WINDOW_S else None
 
 
 class _TxStrobes:
@@ -276,12 +302,21 @@ class _TxStrobes:
     the strobe intervals, which are several periods where revolutions were not
     reported) and the host-clock lag of its strobes."""
 
-    __slots__ = ("lag", "period", "times")
+    __slots__ = ("hosts", "lag", "period", "times")
 
     def __init__(self) -> None:
         self.times: deque[float] = deque(maxlen=STROBE_HISTORY)
+        self.hosts: deque[float] = deque(maxlen=STROBE_HISTORY)  # their host arrival (s)
         self.period = 0.0
         self.lag = _CoarseClock()
+
+    def recent(self, host: float) -> list[float]:
+        """The strobes that arrived within COARSE_WINDOW_S of host time `host`: an older one
+        is never the same revolution as a strobe arriving now (that arrives within the
+        latency difference), and after an outage its residue is no offset at all (the
+        periods of the revolutions in between were never measured)."""
+        window = COARSE_WINDOW_S
+        return [t for t, h in zip(self.times, self.hosts, strict=True) if host - h <= window]
 
     def continues(self, t: float, period: float) -> bool:
         """`t` follows the newest strobe by at most the strobes kept (or nothing tells):
@@ -322,8 +357,9 @@ class ClockSync:
             seen.lag.update(host - t, host)
         seen.period = period_s
         if period_s > 0.0:
-            self._pair(processor, tx, t, period_s)
+            self._pair(processor, tx, t, period_s, host)
         seen.times.append(t)
+        seen.hosts.append(host)
 
     def restarted(self, processor: int) -> None:
         """`processor`'s ticks started over: its strobes, host-clock lags and fits are void."""
@@ -332,29 +368,34 @@ class ClockSync:
         for al in (*self._as_processor.get(processor, ()), *self._as_reference.get(processor, ())):
             al.reset()
 
-    def _pair(self, processor: int, tx: int, t: float, period: float) -> None:
-        """Offer `t` with its nearest counterpart on each processor it is aligned with."""
+    def _pair(self, processor: int, tx: int, t: float, period: float, host: float) -> None:
+        """Offer `t` with its nearest recent counterpart on each processor it is aligned with."""
         for al in self._as_processor.get(processor, ()):
             ref = self._seen.get((al.reference, tx))
-            self._refresh_coarse(al, tx)
+            self._refresh_coarse(al, tx, host)
             predicted = al.to_ref(t)
-            if ref is not None and ref.times and predicted is not None:
-                best = min(ref.times, key=lambda c: abs(c - predicted))
+            if ref is not None and predicted is not None and (times := ref.recent(host)):
+                best = min(times, key=lambda c: abs(c - predicted))
                 al.offer(tx, t, best, ref.period or period)
         for al in self._as_reference.get(processor, ()):
             other = self._seen.get((al.processor, tx))
-            self._refresh_coarse(al, tx)
+            self._refresh_coarse(al, tx, host)
             if other is not None:
-                mapped = [(abs(m - t), c) for c in other.times if (m := al.to_ref(c)) is not None]
+                mapped = [
+                    (abs(m - t), c) for c in other.recent(host) if (m := al.to_ref(c)) is not None
+                ]
                 if mapped:
                     al.offer(tx, min(mapped)[1], t, period)
 
-    def _refresh_coarse(self, al: ClockAligner, tx: int) -> None:
+    def _refresh_coarse(self, al: ClockAligner, tx: int, host: float) -> None:
         """The host-clock estimate of `al`'s offset from `tx`'s lags on both processors (the
-        same transmitter: the period its sweeps wait for cancels)."""
+        same transmitter: the period its sweeps wait for cancels); None (no contradiction
+        test, no acquisition) while either lag is stale."""
         p = self._seen.get((al.processor, tx))
         q = self._seen.get((al.reference, tx))
-        al.coarse_offset = p.lag.value - q.lag.value if p is not None and q is not None else None
+        lag_p = p.lag.at(host) if p is not None else None
+        lag_q = q.lag.at(host) if q is not None else None
+        al.coarse_offset = lag_p - lag_q if lag_p is not None and lag_q is not None else None
 
 
 def _lattice_distance(x: float, residue: float, period: float) -> float:
