@@ -22,6 +22,8 @@ bytes.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -30,6 +32,10 @@ from simulator.scenario import U32_TICKS, ProcessorSpec
 from simulator.scene import FloatArray, IntArray
 from wmps_acq.protocol import Heartbeat, Hello, Sweep, SweepFlags, encode_frame, encode_message
 from wmps_acq.protocol.messages import HeartbeatStatus
+
+#: Offsets (ticks) below which `Clock.ticks` sums in float64 as it always did: with a day
+#: of time added the sum's ulp is still under 2^-9 tick.
+_EXACT_FLOAT_TICKS = float(2**40)
 
 
 class Clock:
@@ -46,11 +52,30 @@ class Clock:
         self.epoch_s = epoch_s
         self._scale = spec.ticks_per_s()
         self._offset = spec.tick_hz * (spec.clock_offset_s if offset_s is None else offset_s)
+        # The offset split into whole ticks (an exact int) and the fraction of one (exact
+        # too: a float minus its floor), so that the float part of `ticks` stays small.
+        self._offset_ticks = math.floor(self._offset)
+        self._offset_frac = self._offset - self._offset_ticks
 
     def ticks(self, t: FloatArray) -> IntArray:
-        """Timer readings at true times t (s)."""
-        ticks: IntArray = np.floor(self._scale * (t - self.epoch_s) + self._offset).astype(np.int64)
-        return ticks
+        """Timer readings at true times t (s).
+
+        Only the time since the epoch and the offset's fraction of a tick are summed in
+        float64; the offset's whole ticks are added as integers. A float64 sum with the
+        whole offset is quantised to its ulp: 32 ticks at a Unix-epoch 100 MHz timer
+        (1.7e9 s), 1024 at the scenario's limit of 2^62 ticks, so 10 ns steps read 0 or
+        32 ticks and a 12.3 ms delay 1,230,016. Below 2^40 ticks (3 h at 100 MHz) the
+        float sum is kept as it was: its ulp is a small fraction of a tick there, and
+        rounding it the other way would change the floor of an odd reading, so every
+        scenario the emulator ran before still gives the same bytes.
+        """
+        if self._offset < _EXACT_FLOAT_TICKS:
+            ticks: IntArray = np.floor(self._scale * (t - self.epoch_s) + self._offset).astype(
+                np.int64
+            )
+            return ticks
+        since = np.floor(self._scale * (t - self.epoch_s) + self._offset_frac).astype(np.int64)
+        return since + np.int64(self._offset_ticks)
 
     def seconds(self, t: float) -> float:
         """The clock in seconds (ticks / tick_hz) at true time t, as the service sees it."""
