@@ -25,6 +25,7 @@ cdef class RevolutionTracker:
     cdef bint _has_doubted
     cdef int _implausible_run
     cdef double _change_var
+    cdef double _weight_sq
     cdef readonly long long jitter_samples
     cdef readonly double change_rms
 

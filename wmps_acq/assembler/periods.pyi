@@ -5,6 +5,7 @@ NEW: int
 RESTARTED: int
 DOUBTED: int
 JITTER_MIN_SAMPLES: int
+UNMEASURED_CHANGE_RMS: float
 
 class RevolutionTracker:
     @property

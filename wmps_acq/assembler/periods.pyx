@@ -22,16 +22,24 @@ cdef double PERIOD_ALPHA = 0.05
 #: A strobe this many periods before the newest one means the processor restarted.
 cdef double RESTART_PERIODS = 8.0
 #: Weight of a new squared period change in the jitter's exponential mean (about a
-#: 200-revolution memory: 4 s at 50 rev/s), and the samples before it is used and reported
-#: (a plain mean until then; from 30 changes its RMS is known to ~13 %, far better than the
-#: 100 % of leaving it out).
+#: 200-revolution memory: 4 s at 50 rev/s), and the samples before it is reported in
+#: health (a plain mean until then; from 30 changes its RMS is known to ~13 %).
 cdef double JITTER_ALPHA = 0.005
 cdef long long _JITTER_MIN_SAMPLES = 30
+#: Degrees of freedom per period change in the mean square: for white period jitter two
+#: consecutive changes share a period (correlation -1/2, their squares 1/4), so n changes
+#: weigh like 2n/3 independent ones (a chi-square with 2n/3 dof, Satterthwaite).
+cdef double JITTER_DOF_PER_SAMPLE = 2.0 / 3.0
+#: The planes weigh with the jitter's posterior mean only from this many dof on (the
+#: mean exists above 2, its variance above 4); before it, with the most that counts as
+#: jitter (`JITTER_MAX_CHANGE`): 7 changes, 8 revolutions of the transmitter.
+cdef double JITTER_MIN_DOF = 4.0
 #: Period changes beyond this many of the current sigma count as that many (a strobe seen
 #: late, a glitch; squared): the estimate follows the spin's jitter, not single faults.
 cdef double JITTER_CLIP_SIGMA_SQ = 5.0 * 5.0
 #: A relative change beyond this is no spin jitter but a missed or spurious strobe (a
-#: doubled or split period): left out.
+#: doubled or split period): left out. Also what `change_rms` is while too few changes
+#: were seen (the most the spin may jitter by this very rule: nothing smaller is known).
 cdef double JITTER_MAX_CHANGE = 1e-3
 #: A period sample (SWEEP's field, or a strobe interval) further than this from the
 #: measured period is no spin at all (a missed strobe's doubled period, a wild field):
@@ -41,8 +49,9 @@ cdef double PERIOD_TOLERANCE = 1e-2
 cdef int PERIOD_RESEED_AFTER = 3
 #: `RevolutionTracker.observe` results.
 OLD, NEW, RESTARTED, DOUBTED = REV_OLD, REV_NEW, REV_RESTARTED, REV_DOUBTED
-#: For Python callers (tests: when a jitter is reported).
+#: For Python callers (tests: when a jitter is reported, and what the planes take before).
 JITTER_MIN_SAMPLES = _JITTER_MIN_SAMPLES
+UNMEASURED_CHANGE_RMS = JITTER_MAX_CHANGE
 #: 2**64 as a double: a bound at or above it exceeds every tick difference.
 cdef double TWO_64 = 18446744073709551616.0
 
@@ -68,6 +77,21 @@ cdef class RevolutionTracker:
     ``sqrt(2)`` times the revolution-to-revolution jitter that ``[solver]
     period_jitter_ppm`` states (for white jitter), which `jitter_ppm` reports,
     measured, so that the configured value can be checked against the transmitter.
+
+    `change_rms`, what the planes weigh with (``period_jitter_ppm = "auto"``), is
+    never an understatement of a young estimate: the mean square ``s^2`` of n changes
+    is ``sigma^2 chi2_nu / nu`` with ``nu`` its degrees of freedom, and the variance
+    a crossing's error has, not knowing ``sigma``, is the posterior mean
+    ``s^2 nu / (nu - 2)`` (Jeffreys prior): 1.75 x at 7 changes, 1.11 x at 30, 1.008 x
+    in the steady state of the exponential mean (``nu`` from its weights, ~270), so
+    the poses of the first revolutions are as consistent as the later ones (a little
+    conservative over the first dozen changes: a revolution's own error shares a
+    period with the newest change in the mean). Before
+    `JITTER_MIN_DOF` (the first 8 revolutions) that mean has no stable value and the
+    change is taken as `JITTER_MAX_CHANGE`, the most that counts as jitter at all:
+    those revolutions' crossings still constrain a pose, but not its scale.
+    A processor restart (`forget`) or a speed change keeps the estimate: the jitter
+    is the transmitter's, relative to its period.
     """
 
     def __init__(self) -> None:
@@ -91,10 +115,12 @@ cdef class RevolutionTracker:
         self._has_doubted = False
         self._implausible_run = 0
         self._change_var = 0.0  # mean square of the relative period change
+        self._weight_sq = 1.0  # sum of its samples' squared weights (1 / effective n)
         self.jitter_samples = 0
-        #: RMS relative period change from one revolution to the next, 0 before
-        #: `JITTER_MIN_SAMPLES` consecutive revolutions (read for every sweep: kept ready).
-        self.change_rms = 0.0
+        #: RMS relative period change from one revolution to the next that a crossing's
+        #: error is weighed with: the posterior mean of the young estimate, the ceiling
+        #: before a few changes (class doc; read for every sweep: kept ready).
+        self.change_rms = JITTER_MAX_CHANGE
 
     @property
     def last_ticks(self) -> int:
@@ -107,7 +133,7 @@ cdef class RevolutionTracker:
         `JITTER_MIN_SAMPLES` consecutive revolutions."""
         if self.jitter_samples < _JITTER_MIN_SAMPLES:
             return None
-        return 1e6 * self.change_rms / sqrt(2.0)
+        return 1e6 * sqrt(self._change_var / 2.0)  # the estimate, not change_rms's bound
 
     cpdef void forget(self):
         """Drop the timing learnt so far (the processor restarted); counts and the jitter
@@ -212,8 +238,9 @@ cdef class RevolutionTracker:
         return period > 0.0 and t_sync > ticks and _within(t_sync - ticks, RESTART_PERIODS * period)
 
     cdef void _add_change(self, double change):
-        """One relative period change into the jitter's running mean square (clipped)."""
-        cdef double sq, bound
+        """One relative period change into the jitter's running mean square (clipped), and
+        `change_rms` from it: O(1), the hot path reads it for every sweep."""
+        cdef double sq, bound, dof
         cdef long long n
         if abs(change) > JITTER_MAX_CHANGE:
             return
@@ -221,10 +248,16 @@ cdef class RevolutionTracker:
         n = self.jitter_samples = self.jitter_samples + 1
         if n <= _JITTER_MIN_SAMPLES:  # plain mean until the exponential one takes over
             self._change_var += (sq - self._change_var) / n
+            self._weight_sq = 1.0 / n
         else:
             bound = JITTER_CLIP_SIGMA_SQ * self._change_var
             if bound < sq:
                 sq = bound
             self._change_var += JITTER_ALPHA * (sq - self._change_var)
-        if n >= _JITTER_MIN_SAMPLES:
-            self.change_rms = sqrt(self._change_var)
+            self._weight_sq = (
+                (1.0 - JITTER_ALPHA) * (1.0 - JITTER_ALPHA) * self._weight_sq
+                + JITTER_ALPHA * JITTER_ALPHA
+            )
+        dof = JITTER_DOF_PER_SAMPLE / self._weight_sq
+        if dof > JITTER_MIN_DOF:
+            self.change_rms = sqrt(self._change_var * dof / (dof - 2.0))

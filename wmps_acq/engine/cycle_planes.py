@@ -77,7 +77,9 @@ def planes_from_cycle(
     period_jitter * theta`` more, which is added to its noise; None takes the
     assembler's measurement of each transmitter instead (``period_change_rms``,
     the RMS of the relative period change, which is that ``sqrt(2) *
-    period_jitter``; 0 while a transmitter is not measured yet). That error is
+    period_jitter``; while a transmitter's measurement is young, never less than
+    it may be: `RevolutionTracker` gives the posterior mean, and the ceiling of
+    what counts as jitter before a few changes). That error is
     the same relative one for every crossing of the revolution, so the planes
     say which part of their noise each revolution shares (``PlaneSet.jitter``)
     and the estimators weigh them as correlated (`revolution_noise`).
