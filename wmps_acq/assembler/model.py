@@ -94,8 +94,9 @@ class CycleFrame:
     weak: BoolArray
     quality: UInt8Array
     #: Per row: the RMS relative change of its transmitter's period from one revolution to
-    #: the next, as measured when the sweep arrived (0 while unknown): the shared scan-angle
-    #: error of a revolution is this times theta (`revolution_noise`).
+    #: the next, as weighed when the sweep arrived (a young measurement's posterior mean, the
+    #: most that counts as jitter before a few revolutions: `periods.RevolutionTracker`): the
+    #: shared scan-angle error of a revolution is this times theta (`revolution_noise`).
     period_change_rms: FloatArray
     complete: bool
     #: Sweeps this cycle was expected to hold (0 while the object has no history yet).

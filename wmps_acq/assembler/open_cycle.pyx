@@ -21,7 +21,7 @@ from wmps_acq.assembler.model import CycleFrame
 
 #: Row layout of one accepted sweep inside an open cycle (converted to arrays on close).
 #: (receiver, transmitter, t_sync_s, dt1_ticks, dt2_ticks, s_per_tick, period_s, flags, quality,
-#: the transmitter's measured relative period change RMS, 0 while unknown)
+#: the transmitter's relative period change RMS as `periods.RevolutionTracker` weighs it)
 Row = tuple[int, int, float, int, int, float, float, int, int, float]
 
 #: Rows a cycle's buffer starts with (doubled when full); key slots are kept at >= 2x rows.
