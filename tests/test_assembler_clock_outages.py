@@ -11,9 +11,16 @@ from __future__ import annotations
 import heapq
 import math
 from collections.abc import Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
+import pytest
+
+from tests.test_assembler_clock_sync import CLOCKS, OBJECT, mapped, two_processor_schedule
+from tests.test_assembler_cycles import check_partition, run
+from tests.test_assembler_schedule import Arrival, Schedule
+from wmps_acq.assembler import AssemblerConfig, CycleFrame, FrameAssembler
 from wmps_acq.assembler.clock_sync import ClockAligner, ClockSync
+from wmps_acq.protocol.messages import Heartbeat, HeartbeatStatus
 
 HOST_OFFSET_S = 5000.0
 
@@ -103,3 +110,94 @@ def test_a_silent_reference_keeps_the_fit_past_its_stale_host_clock_lag() -> Non
     # and after the reference is back it is confirmed by its pairs, on the true offset
     assert all(err < 1e-7 for t, _, _, err in locked if t > 910.0)
     assert sync.aligners[(2, 1)].rejected == 0
+
+
+# --- clock steps smaller than half a period ------------------------------------------------
+
+
+def _stepped(
+    step_s: float, at_true_s: float, duration_s: float, **kw: object
+) -> tuple[Schedule, list[Arrival]]:
+    """Processor 2's clock steps by `step_s` at true time `at_true_s` (kw: Schedule's)."""
+    before = two_processor_schedule(**kw)
+    after = two_processor_schedule(**kw)
+    after.clocks[2] = replace(CLOCKS[2], offset_s=CLOCKS[2].offset_s + step_s)
+    arrivals = sorted(
+        [a for a in before.arrivals(duration_s) if a.strobe_true_s < at_true_s]
+        + [a for a in after.arrivals(duration_s) if a.strobe_true_s >= at_true_s],
+        key=lambda a: (a.host_s, a.receiver, a.tx),
+    )
+    return after, arrivals
+
+
+def _run_with_heartbeats(
+    asm: FrameAssembler, arrivals: list[Arrival], unlocked: tuple[float, float], host0: float
+) -> list[CycleFrame]:
+    """`run` with processor 2's HEARTBEATs every 0.1 s, its clock-unlocked bit set over the
+    true-time window `unlocked` (host0: host seconds of true time 0)."""
+    beats = [host0 + 0.1 * k for k in range(int((arrivals[-1].host_s - host0) / 0.1) + 1)]
+    out: list[CycleFrame] = []
+    i = 0
+    for a in arrivals:
+        while i < len(beats) and beats[i] <= a.host_s:
+            t_true = beats[i] - host0
+            status = HeartbeatStatus.CLOCK_UNLOCKED if unlocked[0] <= t_true < unlocked[1] else 0
+            out += asm.feed_heartbeat(Heartbeat(2, 0, int(status), 0), beats[i])
+            i += 1
+        out += asm.poll(a.host_s)
+        out += asm.feed_sweep(a.sweep, a.host_s)
+    return out + asm.poll(math.inf)
+
+
+def test_a_clock_step_under_half_a_period_places_no_sweep_with_the_old_map() -> None:
+    """Processor 2 steps +5 ms at 2 s: every strobe still finds its partner, 5 ms off the
+    fit. The aligner stayed usable through 16 rejections of one transmitter (~0.5 s), and
+    processor 2's sweeps, mapped 5 ms early, went into cycles of the revolution before."""
+    sched, arrivals = _stepped(0.005, 2.0, 4.0)
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    frames = run(asm, arrivals)
+    check_partition(frames, sched, arrivals)  # every cycle one truth revolution
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    assert state.resets == 1
+    t2 = sched.clocks[2].ticks(3.9) / 1e8
+    assert abs(mapped(state, t2) - (CLOCKS[1].offset_s + sched.clocks[2].true_time(t2))) < 1e-6
+    late = [f for f in frames if f.t_start_s > CLOCKS[1].offset_s + 3.0]
+    assert len(late) > 20
+    assert all(sorted(set(f.receiver.tolist())) == [0, 1, 2, 3] for f in late[:-1])
+
+
+# Either processor's strobe of a revolution arriving first: where processor 2's comes
+# first, its sweeps are placed before any pair could show the step.
+@pytest.mark.parametrize("slower", [1, 2])
+def test_a_clock_that_stepped_while_unlocked_is_confirmed_before_use(slower: int) -> None:
+    """Processor 2 is unlocked over [1.5, 2.5) s and steps +12.3 ms at 2 s (under half of
+    either period). Its first sweeps after the bit cleared were placed with the pre-step
+    map (the fit still 'usable'), in the cycles of the wrong revolution."""
+    sched, arrivals = _stepped(0.0123, 2.0, 4.0, extra_latency_s={slower: 0.003})
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    frames = _run_with_heartbeats(asm, arrivals, (1.5, 2.5), sched.host_offset_s)
+    check_partition(frames, sched, arrivals)
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    t2 = sched.clocks[2].ticks(3.9) / 1e8
+    assert abs(mapped(state, t2) - (CLOCKS[1].offset_s + sched.clocks[2].true_time(t2))) < 1e-6
+
+
+def test_an_unlocked_spell_without_a_step_costs_about_a_revolution() -> None:
+    """The doubt after an unlocked spell is lifted by the first pair that passes its gate."""
+    sched = two_processor_schedule()
+    arrivals = sched.arrivals(4.0)
+    clean = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    run(clean, [a for a in arrivals if not 1.5 <= a.strobe_true_s < 2.5 or a.receiver[0] != 2])
+    asm = FrameAssembler(AssemblerConfig(objects={"a": OBJECT}))
+    frames = _run_with_heartbeats(asm, arrivals, (1.5, 2.5), sched.host_offset_s)
+    check_partition(frames, sched, arrivals)
+    state = asm.stats.clock_sync["2->1"]
+    assert state.usable
+    assert state.resets == 0
+    assert state.rejected_pairs == 0
+    # at most a revolution of each transmitter on processor 2's two receivers (none where
+    # processor 1's strobe of it arrives first: its pair confirms the fit before the sweep)
+    extra = asm.stats.unsynced_discards - clean.stats.unsynced_discards
+    assert extra <= 2 * 2

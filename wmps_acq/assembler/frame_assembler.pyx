@@ -190,6 +190,10 @@ cdef class FrameAssembler:
         if proc is None:
             self._stats.heartbeats_unknown += 1
         else:
+            if proc.unlocked and not hb.clock_unlocked and self._sync.involves(proc.id):
+                # its clock may have stepped while unlocked, by less than a pair's absence
+                # shows: the fits it takes part in wait for a pair to confirm them
+                self._sync.relocked(proc.id)
             proc.unlocked = hb.clock_unlocked
         return []
 
