@@ -124,8 +124,9 @@ def test_three_point_counts_a_fan_seen_twice_as_one_plane() -> None:
 def test_three_point_refuses_points_its_equations_leave_undetermined() -> None:
     """Random poses, three receivers with two planes each, one from each fan of either
     transmitter: some layouts leave a direction of the nine coordinates free (a stated
-    1-sigma of 1e5-1e7 mm, measured without the bound). Those are refused; what is
-    published is determined, and its covariance honest."""
+    1-sigma of 1e5-1e7 mm, measured without the bound). Those are refused, also when the
+    conditioning bound is lifted (`common.undetermined_pose`); what is published is
+    determined, and its covariance honest."""
     rng = np.random.default_rng(1)
     sigma = np.radians(2.0 / 3600.0)
     refused, published = 0, []
@@ -154,9 +155,9 @@ def test_three_point_refuses_points_its_equations_leave_undetermined() -> None:
             refused += 1
             free = solve_three_point(
                 planes, SETUP.receivers_obj_mm, prior=prior, max_condition=np.inf
-            )
-            assert isinstance(free, PoseSolution)
-            assert free.std_position_mm.max() > 1e4
+            )  # without the relative bound, the absolute one (a 1-sigma of 1e5-1e7 mm)
+            assert isinstance(free, Insufficient)
+            assert "not a determined pose" in free.reason
     assert refused >= 1
     assert len(published) >= 250
     assert 4.5 < np.mean(published) < 7.5  # chi2_6: mean 6

@@ -155,6 +155,30 @@ def _from_prior(problem: _Problem, prior: PoseSolution) -> PoseSolution | Insuff
     return None
 
 
+def root_for_prior(
+    planes: PlaneSet,
+    receivers_obj_mm: FloatArray,
+    prior: PoseSolution,
+    R: FloatArray,
+    T: FloatArray,
+    *,
+    max_condition: float = MAX_CONDITION,
+) -> PoseSolution | Insufficient:
+    """The root of ``planes`` the prior picks, by this estimator's rule (`_nearest_root`):
+    every root the multi-start finds, plus the fit from another method's answer (R, T),
+    and the one nearest the prior when the next moves the body `ROOT_MARGIN` times as far;
+    `Insufficient` ("cannot decide between roots") otherwise.
+
+    For a paper method that takes the previous pose as its start (three_point): where
+    few planes leave several exact roots, its minimisation from the prior may end at any
+    of them, and only a look at all of them says whether the prior decides.
+    """
+    used = _distinct_receivers(planes.receiver)
+    problem = _Problem(planes, receivers_obj_mm, used, max_condition, VARIANCE_ALLOWANCE)
+    near = problem.refine(R[None], T[None], lambda0=1e-6)
+    return _nearest_root(problem, prior, near)
+
+
 def _moved(problem: _Problem, prior: PoseSolution, R: FloatArray, T: FloatArray) -> FloatArray:
     """How far (mm) each pose (R (S, 3, 3), T (S, 3)) puts the receivers used from where
     the prior has them: the largest displacement of one, per pose."""

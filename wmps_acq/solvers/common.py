@@ -8,12 +8,19 @@ import numpy as np
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.solvers._checks_kernel import NOT_FINITE, RECEIVER_OUT_OF_RANGE, rows_defect
-from wmps_acq.solvers.model import VARIANCE_ALLOWANCE, chi2_gate, residuals, sigma_mm
+from wmps_acq.solvers.model import VARIANCE_ALLOWANCE, chi2_gate, residuals, rms_radius, sigma_mm
 from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose, receivers_of
 
 #: Receivers whose object-frame layout has a second singular value below this fraction
 #: of the first (after centring) are treated as collinear: rotation about their line is free.
 COLLINEAR_RATIO = 1e-3
+#: A pose is determined only while its covariance keeps every receiver it used within this
+#: share of the body's RMS radius (1-sigma, worst direction), i.e. a rotation's 3-sigma
+#: within about a radian: a first-order covariance describes an uncertainty only where the
+#: model is nearly linear over it, and a turn by theta takes a point off the tangent the
+#: linear model moves it along by 1 - cos(theta) of its radius, about half its motion at a
+#: radian. Published three-point poses of 300 random seed-setup layouts state up to 0.086.
+DETERMINED_SHARE = 1.0 / 3.0
 
 
 def check_inputs(
@@ -93,6 +100,37 @@ def inconsistency(
         method,
         f"residuals inconsistent with the noise model (chi2 {chi2:.3g} for {dof} "
         f"degrees of freedom, gate {gate:.3g}): a wrong minimum or a bad crossing",
+    )
+
+
+def undetermined_pose(
+    method: str, covariance: FloatArray, R: FloatArray, p_used_obj_mm: FloatArray
+) -> Insufficient | None:
+    """Why a pose's covariance (contract order) is no determined pose, or None.
+
+    A paper method's conditioning test is relative (its worst direction against its best
+    one), so a pose can pass it and still state a 1-sigma of metres and hundreds of
+    degrees; this bound is absolute, in the body's own size: each used receiver's 1-sigma
+    motion (``dq = w x (R p) + dT``, worst direction) against `DETERMINED_SHARE` of the
+    receivers' RMS radius (at least 1 mm).
+    """
+    q = p_used_obj_mm @ R.T
+    J = np.zeros((len(q), 3, 6))
+    J[:, 0, 1], J[:, 0, 2] = q[:, 2], -q[:, 1]  # w x q = -[q]x w
+    J[:, 1, 0], J[:, 1, 2] = -q[:, 2], q[:, 0]
+    J[:, 2, 0], J[:, 2, 1] = q[:, 1], -q[:, 0]
+    J[:, :, 3:] = np.eye(3)
+    worst = np.linalg.eigvalsh(J @ covariance @ J.transpose(0, 2, 1))[:, -1]
+    radius = max(rms_radius(p_used_obj_mm), 1.0)
+    k = int(np.argmax(worst))
+    sigma = float(np.sqrt(max(worst[k], 0.0)))
+    if sigma <= DETERMINED_SHARE * radius:
+        return None
+    return Insufficient(
+        method,
+        f"not a determined pose: its covariance lets a receiver move {sigma:.3g} mm "
+        f"(1-sigma), more than {DETERMINED_SHARE:.2g} of the body's {radius:.3g} mm RMS radius, "
+        "where a first-order covariance no longer describes the uncertainty",
     )
 
 

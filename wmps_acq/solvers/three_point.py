@@ -16,17 +16,39 @@ and the minimum-norm sensitivity would then report a confident covariance that
 leaves that direction out.
 The covariance is this estimator's own (first-order, `sensitivity`: Eq. 7's response
 to its plane rows, then Horn's to the three points).
+
+Checks the paper does not state, which leave its pose unchanged where it is right.
+With two planes per receiver Eq. 7 has several exact roots, and LM from a prior the
+body moved away from (hidden, then seen again) ends at any of them: published at a
+tight covariance, a wrong root became the next cycle's prior (60 mm / 17 deg off at a
+stated 0.28 mm after a hidden 300 mm / 30 deg move, every cycle). So with fewer than
+`LOW_REDUNDANCY_PLANES` distinct planes the roots of the rows are compared
+(`all_planes.root_for_prior`): the prior must pick one by `ROOT_MARGIN`, else the
+cycle is refused; if LM went to another, Eq. 7 is solved again from the picked root.
+Every pose must pass the chi2 gate of the other methods on its rows
+(`common.inconsistency`) and have the covariance of a determined pose
+(`common.undetermined_pose`): the conditioning test is relative, and near a fold of
+the roots it passed poses stated to 1.3 m / 1173 deg.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from itertools import combinations
 
 import numpy as np
 from scipy.optimize import least_squares
+from scipy.spatial.transform import Rotation
 
-from wmps_acq.geometry import FloatArray, PlaneSet
-from wmps_acq.solvers.common import collinear_reason, distinct_planes, pose_on_rows
+from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
+from wmps_acq.solvers.all_planes import LOW_REDUNDANCY_PLANES, SAME_ROOT_SIGMA, root_for_prior
+from wmps_acq.solvers.common import (
+    collinear_reason,
+    distinct_planes,
+    inconsistency,
+    pose_on_rows,
+    undetermined_pose,
+)
 from wmps_acq.solvers.horn import horn, horn_sensitivity
 from wmps_acq.solvers.model import MAX_CONDITION, lever
 from wmps_acq.solvers.result import Insufficient, PoseSolution
@@ -64,7 +86,9 @@ def solve_three_point(
     max_condition: float = MAX_CONDITION,
 ) -> PoseSolution | Insufficient:
     """Eqs. 6-7 by LM from the prior's points, then Horn; refused where they leave the
-    points undetermined (condition above ``max_condition``)."""
+    points undetermined (condition above ``max_condition``), where the pose fails the
+    chi2 gate or its covariance is no determined pose's, and, with few planes, where the
+    prior does not pick one of the roots that fit them (`root_for_prior`)."""
     if prior is None:
         return Insufficient(METHOD, "needs a previous pose as its initial value (paper Sec. 3.2)")
     tri = _pick_three(planes, receivers_obj_mm)
@@ -77,8 +101,60 @@ def solve_three_point(
         return Insufficient(METHOD, reason)
     rows = np.flatnonzero(np.isin(planes.receiver, tri))
     sub = planes.select(rows)
-    slot = np.searchsorted(np.array(tri), sub.receiver)  # which of the 3 points each row is
     p = receivers_obj_mm[tri]
+    first = _eq7(sub, receivers_obj_mm, tri, _points(p, prior), max_condition)
+    if isinstance(first, Insufficient):
+        return first
+    if int(distinct_planes(sub)[1].sum()) >= LOW_REDUNDANCY_PLANES:  # one root fits them
+        return _published(first, planes, rows, receivers_obj_mm)
+    root = root_for_prior(
+        sub, receivers_obj_mm, prior, first.R, first.T, max_condition=max_condition
+    )
+    if isinstance(root, Insufficient):
+        return Insufficient(METHOD, f"its root against every root of its rows: {root.reason}")
+    if _same_root(first, root):
+        return _published(first, planes, rows, receivers_obj_mm)
+    # LM from the prior went to another root than the one nearest the prior: Eq. 7 again,
+    # started from that root's points (the method unchanged, its initial value the root's).
+    again = _eq7(sub, receivers_obj_mm, tri, _points(p, root), max_condition)
+    if isinstance(again, Insufficient):
+        return again
+    if not _same_root(again, root):
+        return Insufficient(
+            METHOD, "Eqs. 6-7 end at another root than the one nearest the previous pose, "
+            "also when started from that root",
+        )
+    return _published(again, planes, rows, receivers_obj_mm)
+
+
+def _points(p: FloatArray, pose: PoseSolution) -> FloatArray:
+    """The three receivers' global coordinates at ``pose``: Eq. 7's nine unknowns."""
+    out: FloatArray = (p @ pose.R_obj2glob.T + pose.T_obj2glob_mm).ravel()
+    return out
+
+
+@dataclass(frozen=True)
+class _Eq7:
+    """Eqs. 6-7 solved from one start, then Horn: the pose, its response to the rows of
+    the three receivers, and its covariance."""
+
+    R: FloatArray
+    T: FloatArray
+    sensitivity: FloatArray
+    covariance: FloatArray
+
+
+def _eq7(
+    sub: PlaneSet, receivers_obj_mm: FloatArray, tri: list[int], x0: FloatArray,
+    max_condition: float,
+) -> _Eq7 | Insufficient:
+    """LM on Eq. 7 from the nine coordinates ``x0``, then Horn; refused where Eq. 7 leaves
+    the points undetermined (relative: its conditioning; absolute: a covariance that is no
+    determined pose's, `undetermined_pose`), and where the pose fails the chi2 gate on the
+    rows used (a false minimum fits them worse than the noise allows, whatever the
+    method's own sensitivity says)."""
+    p = receivers_obj_mm[tri]
+    slot = np.searchsorted(np.array(tri), sub.receiver)  # which of the 3 points each row is
     L2 = np.array([np.sum((p[i] - p[j]) ** 2) for i, j in _PAIRS])
     n_rows = len(sub)
 
@@ -98,7 +174,6 @@ def solve_three_point(
             J[n_rows + m, 3 * j: 3 * j + 3] = -2 * (X[i] - X[j])
         return J
 
-    x0 = (p @ prior.R_obj2glob.T + prior.T_obj2glob_mm).ravel()
     fit = least_squares(fun, x0, jac=jac, method="lm", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     if not fit.success:
         return Insufficient(METHOD, f"Levenberg-Marquardt did not converge: {fit.message}")
@@ -114,4 +189,31 @@ def solve_three_point(
     R, T = horn(p, X, np.ones(3))
     sensitivity = horn_sensitivity(R, T, p, np.ones(3)) @ row_sensitivity(J, n_rows)
     cov = angle_covariance(sensitivity, sub, lever(sub, X[slot]))
-    return pose_on_rows(METHOD, R, T, sensitivity, cov, planes, rows, receivers_obj_mm)
+    refused = undetermined_pose(METHOD, cov, R, p) or inconsistency(
+        METHOD, sub, receivers_obj_mm, R, T
+    )
+    if refused is not None:
+        return refused
+    return _Eq7(R, T, sensitivity, cov)
+
+
+def _same_root(fit: _Eq7, root: PoseSolution) -> bool:
+    """Whether the three-point pose and the all-planes root are one answer: within
+    `SAME_ROOT_SIGMA` (Mahalanobis) in the three-point pose's covariance, the larger of
+    the two (both estimate the same pose from the same rows; distinct roots lie degrees
+    apart)."""
+    w = Rotation.from_matrix(fit.R @ root.R_obj2glob.T).as_rotvec()
+    d = np.concatenate([w, fit.T - root.T_obj2glob_mm])
+    try:
+        d2 = float(d @ np.linalg.solve(fit.covariance, d))
+    except np.linalg.LinAlgError:
+        return False
+    return d2 <= SAME_ROOT_SIGMA**2
+
+
+def _published(
+    fit: _Eq7, planes: PlaneSet, rows: IntArray, receivers_obj_mm: FloatArray
+) -> PoseSolution:
+    return pose_on_rows(
+        METHOD, fit.R, fit.T, fit.sensitivity, fit.covariance, planes, rows, receivers_obj_mm
+    )
