@@ -37,6 +37,7 @@ from wmps_acq.solvers.calibration_error import (
     pose_calibration_covariance,
 )
 from wmps_acq.tracking import Tracker, TrackerSettings
+from wmps_acq.tracking.point_track import PointTracker
 
 #: Strategies whose poses the tracker may replace (its model is the all-planes one).
 TRACKED_METHODS = ("auto", "all_planes")
@@ -98,7 +99,8 @@ class EngineStats:
     unknown_transmitter_planes: int = 0
     invalid_angle_planes: int = 0
     #: Tracking, per object: crossings rejected against the prediction, poses fused with
-    #: earlier cycles, poses of cycles that could not stand alone, still cycles, restarts.
+    #: earlier cycles, poses of cycles that could not stand alone, still cycles, restarts
+    #: (per point too: gated crossings, still cycles, restarts).
     gated_planes: dict[str, int] = field(default_factory=dict)
     track_poses: dict[str, int] = field(default_factory=dict)
     track_only_poses: dict[str, int] = field(default_factory=dict)
@@ -150,6 +152,10 @@ class PoseEngine:
             {o.name: Tracker(o.receivers_obj_mm, settings) for o in objects}
             if settings is not None and method in TRACKED_METHODS else {}
         )
+        #: Tracking settings of the points (a point's one method, `locate`, is tracked
+        #: whatever the objects' strategy); None: points located as still.
+        self._point_settings = settings
+        self._point_trackers: dict[str, PointTracker] = {}
 
     def solve_object(self, name: str, index: int, cycle: CycleObservations) -> CycleResult:
         """The pose of object ``name`` from one cycle (or why there is none)."""
@@ -250,18 +256,44 @@ class PoseEngine:
         )
 
     def locate(self, name: str, index: int, cycle: CycleObservations) -> CycleResult:
-        """The position of point ``name`` (a single receiver) from one cycle."""
+        """The position of point ``name`` (a single receiver) from one cycle.
+
+        With tracking, the point's `PointTracker` locates it with every crossing moved
+        to one instant by the point's motion (its crossings span up to a revolution: a
+        probe located as still at 30 mm/s was published 0.74 mm off at a stated
+        0.05 mm); without, it is located as still."""
         planes, discards = planes_from_cycle(
             cycle, self.transmitters, self.sigma_theta_rad, self.period_jitter
         )
         self._count_discards(discards)
-        solution = locate_point(planes)
+        velocity = None
+        solution: PointSolution | Insufficient
+        if self._point_settings is None:
+            solution = locate_point(planes)
+        else:
+            tracker = self._point_trackers.get(name)
+            if tracker is None:
+                tracker = self._point_trackers[name] = PointTracker(self._point_settings)
+            step = tracker.step(planes)
+            solution, velocity = step.solution, step.velocity_mm_s
+            stats = self.stats
+            for counter, hit in (
+                (stats.gated_planes, step.gated_rows.size),
+                (stats.still_cycles, int(step.still)),
+                (stats.track_restarts, int(step.restarted)),
+            ):
+                if hit:
+                    counter[name] = counter.get(name, 0) + hit
         self._count(name, solution)
         calibration = (
             point_calibration_covariance(planes, solution, self.transmitters)
             if isinstance(solution, PointSolution) else None
         )
-        return CycleResult(name, index, solution, discards, calibration_covariance=calibration)
+        return CycleResult(
+            name, index, solution, discards,
+            velocity_mm_s=velocity if isinstance(solution, PointSolution) else None,
+            calibration_covariance=calibration,
+        )
 
     def _calibration_of(
         self, name: str, planes: PlaneSet, solution: PoseSolution | Insufficient

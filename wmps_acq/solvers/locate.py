@@ -6,6 +6,18 @@ another). Each plane is weighted by its angular noise turned into a distance at
 the point (`model.sigma_mm`); as that depends on the point, the linear solve is
 repeated with the weights at the previous solution (the weights change by
 < 1e-3 relative per mm, so two passes reach the fixed point to rounding).
+
+A receiver that moves does not lie on one point: the crossings of one cycle happen
+at different instants (up to a revolution apart across transmitters, ~55 ms), so a
+probe at 30 mm/s blurs a still fit by up to ~1 mm against a 1-sigma of ~0.05 mm,
+and with 4 planes the chi2 test has one degree of freedom and misses most of it.
+With a `MotionPrior` (velocity, acceleration, ... at the instant wanted, with their
+covariance, from the point's track: `wmps_acq.tracking.point_track`) every crossing
+is evaluated at its own time, ``n_k . (x + s(tau_k)) + d_k = 0`` with
+``s(tau) = sum_i deriv[i] tau^(i+1) / (i+1)!``: position and motion are fitted
+together, the motion held by its prior and the position by this cycle's planes
+alone, so the point is still this cycle's, moved to one instant, and its covariance
+carries what the motion's uncertainty adds (`fit_with_prior`).
 """
 
 from __future__ import annotations
@@ -28,12 +40,58 @@ from wmps_acq.solvers.result import Insufficient, PointSolution
 
 METHOD = "locate"
 _REWEIGHT_PASSES = 3
+#: `fit_with_prior` starts from the planes' intersection with the receiver moved by the
+#: prior's motion (sub-mm from the weighted answer): one reweighting reaches the fixed
+#: point to ~1e-6 of a sigma, the second confirms it.
+_PRIOR_PASSES = 2
 #: Leave-one-out fits closer than this Mahalanobis distance (sigma) are one answer.
 SAME_POINT_SIGMA = 5.0
 
 
+@dataclass(frozen=True)
+class MotionPrior:
+    """What is known of a point's motion at ``t_s``, the instant its position is wanted.
+
+    ``deriv`` (K, 3): velocity, acceleration, ... (mm/s^k, global axes); ``cov``
+    (3K, 3K): their covariance, level-major (velocity x, y, z, acceleration x, ...).
+    """
+
+    t_s: float
+    deriv: FloatArray
+    cov: FloatArray
+
+    @property
+    def order(self) -> int:
+        return int(self.deriv.shape[0])
+
+    def information(self) -> tuple[FloatArray, FloatArray]:
+        """The prior as `fit_with_prior` takes it: mean of the state ``[x, deriv...]``
+        (x unused) and its information, zero on the position (the planes fix it)."""
+        k = self.order
+        mean = np.concatenate([np.zeros(3), self.deriv.ravel()])
+        info = np.zeros((3 * (k + 1), 3 * (k + 1)))
+        info[3:, 3:] = scaled_inverse(self.cov)
+        return mean, info
+
+
+@dataclass(frozen=True)
+class PriorFit:
+    """`fit_with_prior`'s answer: the state ``[x, deriv...]`` at ``t_s`` and its covariance,
+    the whitened normals (the planes' own conditioning), chi2 (rows and prior terms), and
+    each crossing's residual (mm) with its receiver where the state puts it then."""
+
+    z: FloatArray
+    cov: FloatArray
+    normals_w: FloatArray
+    chi2: float
+    r: FloatArray
+
+
 def locate_point(
-    planes: PlaneSet, *, max_condition: float = MAX_CONDITION
+    planes: PlaneSet,
+    *,
+    max_condition: float = MAX_CONDITION,
+    motion: MotionPrior | None = None,
 ) -> PointSolution | Insufficient:
     """Locate the one receiver crossed by ``planes`` (global frame, mm).
 
@@ -52,6 +110,11 @@ def locate_point(
     consistent must agree: with little redundancy, dropping another plane can
     absorb the wrong one). Otherwise the answer is `Insufficient`, never a point
     pulled off by an outlier.
+
+    With ``motion`` the point is located at ``motion.t_s`` with every crossing at its
+    own time (module docstring): the same tests, the chi2 then including the motion
+    prior's term (still ``n - 3`` degrees of freedom), the covariance the position's
+    marginal (the motion's uncertainty included) and ``t_s`` the prior's instant.
     """
     n = len(planes)
     if n < 3:
@@ -60,7 +123,7 @@ def locate_point(
         return Insufficient(METHOD, "the planes belong to several receivers; locate one at a time")
     if not (np.all(np.isfinite(planes.normals)) and np.all(np.isfinite(planes.offsets))):
         return Insufficient(METHOD, "non-finite plane coefficients")
-    fit = _fit(planes, np.arange(n), max_condition)
+    fit = _fit(planes, np.arange(n), max_condition, motion)
     while not isinstance(fit, Insufficient) and not fit.consistent:
         if len(fit.planes) <= 4:
             return Insufficient(
@@ -69,7 +132,7 @@ def locate_point(
                 "a wrong crossing (reflection?) that cannot be isolated",
             )
         candidates = [
-            _fit(fit.planes.select(keep), fit.rows[keep], max_condition)
+            _fit(fit.planes.select(keep), fit.rows[keep], max_condition, motion)
             for keep in (np.arange(len(fit.planes)) != k for k in range(len(fit.planes)))
         ]
         fits = [c for c in candidates if not isinstance(c, Insufficient)]
@@ -91,7 +154,7 @@ def locate_point(
         std_mm=np.sqrt(np.diag(fit.covariance)),
         n_planes=len(fit.planes),
         rms_residual_mm=fit.rms_mm,
-        t_s=float(np.mean(fit.planes.time_s)),
+        t_s=float(np.mean(fit.planes.time_s)) if motion is None else motion.t_s,
         plane_rows=fit.rows,
     )
 
@@ -121,10 +184,13 @@ def _agree(fits: list[_PointFit]) -> bool:
     return True
 
 
-def _fit(planes: PlaneSet, rows: IntArray, max_condition: float) -> _PointFit | Insufficient:
+def _fit(
+    planes: PlaneSet, rows: IntArray, max_condition: float, motion: MotionPrior | None = None
+) -> _PointFit | Insufficient:
     """The weighted least-squares intersection of ``planes`` (the rows ``rows`` of the
     receiver's) and its chi2 (generalised, with the rows whitened, where a revolution's
-    noise is shared: `revolution_noise`)."""
+    noise is shared: `revolution_noise`); with ``motion``, of the crossings each at its
+    own time (`_moving_fit`)."""
     n = len(planes)
     transmitters = np.unique(planes.transmitter)
     if transmitters.size < 2:
@@ -134,6 +200,8 @@ def _fit(planes: PlaneSet, rows: IntArray, max_condition: float) -> _PointFit | 
             "planes through a point share a line (its planes 1 and 2 of every revolution "
             "are the same two planes), so a point needs planes of >= 2 transmitters",
         )
+    if motion is not None:
+        return _moving_fit(planes, rows, max_condition, motion)
     A, b = planes.normals, -planes.offsets
     x = _lstsq(A, b)
     for _ in range(_REWEIGHT_PASSES):
@@ -163,10 +231,109 @@ def _fit(planes: PlaneSet, rows: IntArray, max_condition: float) -> _PointFit | 
     )
 
 
+def _moving_fit(
+    planes: PlaneSet, rows: IntArray, max_condition: float, motion: MotionPrior
+) -> _PointFit | Insufficient:
+    """`_fit` of a moving point: position and motion at ``motion.t_s`` with the motion's
+    prior (`fit_with_prior`); the covariance is the position's marginal, the condition
+    test the planes' own (the prior cannot fix a position the planes leave open)."""
+    n = len(planes)
+    mean, info = motion.information()
+    fit = fit_with_prior(planes, motion.t_s, mean, info)
+    if fit is None:
+        return Insufficient(METHOD, "a plane's transmitter lies on the point (zero lever)")
+    sv = np.linalg.svd(fit.normals_w, compute_uv=False)
+    if not sv[-1] > sv[0] / max_condition:
+        return Insufficient(
+            METHOD,
+            f"the {n} planes do not fix a point (they nearly share a line: "
+            f"condition {sv[0] / max(sv[-1], 1e-300):.3g})",
+        )
+    return _PointFit(
+        planes=planes,
+        rows=rows,
+        x=fit.z[:3].copy(),
+        covariance=np.ascontiguousarray(fit.cov[:3, :3]),
+        chi2=fit.chi2,
+        dof=n - 3,
+        rms_mm=float(np.sqrt(np.mean(fit.r**2))),
+    )
+
+
+def motion_design(planes: PlaneSet, t_s: float, order: int) -> tuple[FloatArray, FloatArray]:
+    """``H`` (n, 3 (order + 1)): each crossing's residual ``n_k . q_k + d_k`` is
+    ``H_k z + d_k`` for the state ``z = [x, deriv...]`` at ``t_s``; and ``basis``
+    (n, order + 1), ``tau_k^i / i!``, which moves ``z`` to each crossing's receiver
+    position ``q_k = sum_i basis[k, i] z_i``."""
+    tau = planes.time_s - t_s
+    basis = np.ones((len(planes), order + 1))
+    for i in range(1, order + 1):
+        basis[:, i] = basis[:, i - 1] * tau / i
+    H: FloatArray = (basis[:, :, None] * planes.normals[:, None, :]).reshape(len(planes), -1)
+    return H, basis
+
+
+def fit_with_prior(
+    planes: PlaneSet, t_s: float, mean: FloatArray, info: FloatArray
+) -> PriorFit | None:
+    """The state ``z = [x, velocity, acceleration, ...]`` of one receiver at ``t_s`` from
+    its crossings, each at its own time, and a Gaussian prior (``mean``, information
+    ``info``; zero information where nothing is known, e.g. the position of a point
+    located from this cycle alone). The model is linear in ``z``; only the rows' sigmas
+    depend on where the receiver was, so the solve is repeated with the weights there
+    (as the still fit's). None where a plane's transmitter lies on the point.
+
+    Minimises ``|W (H z + d)|^2 + (z - mean)^T info (z - mean)``; the normal matrix is
+    solved with its diagonal scaled away (the levels span ~12 orders of magnitude).
+    """
+    order = mean.size // 3 - 1
+    H, basis = motion_design(planes, t_s, order)
+    b = -planes.offsets
+    # the start: the prior, or where it leaves the position open, the planes' own
+    # intersection with the receiver moved by the prior's motion
+    z = mean.astype(np.float64, copy=True)
+    if not np.any(info[:3, :3]):
+        z[:3] = _lstsq(planes.normals, b - H[:, 3:] @ mean[3:])
+    for _ in range(_PRIOR_PASSES):
+        q = np.einsum("ki,ij->kj", basis, z.reshape(order + 1, 3))
+        weighed = _weighing_at(planes, q)
+        if weighed is None:
+            return None
+        weights = weighed[0]
+        Hw, bw = weights.jacobian(H), weights.residuals(b)
+        normal = Hw.T @ Hw + info
+        rhs = Hw.T @ bw + info @ mean
+        cov = scaled_inverse(normal)
+        z = cov @ rhs
+    q = np.einsum("ki,ij->kj", basis, z.reshape(order + 1, 3))
+    e = z - mean
+    rw = Hw @ z - bw
+    return PriorFit(
+        z=z,
+        cov=cov,
+        normals_w=weights.jacobian(planes.normals),
+        chi2=float(rw @ rw + e @ info @ e),
+        r=np.einsum("ij,ij->i", planes.normals, q) + planes.offsets,
+    )
+
+
+def scaled_inverse(a: FloatArray) -> FloatArray:
+    """The inverse of a symmetric positive-definite matrix whose diagonal spans many orders
+    of magnitude (state levels in mm/s^k): scaled to a unit diagonal, inverted, unscaled."""
+    d = 1.0 / np.sqrt(np.diag(a))
+    inv = np.linalg.inv(a * d[:, None] * d[None, :])
+    out: FloatArray = 0.5 * (inv + inv.T) * d[:, None] * d[None, :]
+    return out
+
+
 def _weighing(planes: PlaneSet, x: FloatArray) -> tuple[RowWeights, FloatArray] | None:
     """The rows' weighing at the point ``x`` and their levers there; None where a plane's
     transmitter lies on the point (zero lever)."""
-    q = x[None, :].repeat(len(planes), 0)
+    return _weighing_at(planes, x[None, :].repeat(len(planes), 0))
+
+
+def _weighing_at(planes: PlaneSet, q: FloatArray) -> tuple[RowWeights, FloatArray] | None:
+    """`_weighing` with each row's receiver at its own ``q[k]`` (a moving point)."""
     s = sigma_mm(planes, q)
     if not np.all(s > 0.0):
         return None
