@@ -7,7 +7,7 @@ the field checks report it.
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from typing import Any
 
 from pydantic import BaseModel
@@ -23,13 +23,19 @@ def _entries(data: Mapping[str, Any], key: str) -> list[tuple[int, Mapping[str, 
     return [(i, v) for i, v in enumerate(dumped) if isinstance(v, Mapping)]
 
 
-def cross_problems(data: Any, *, require_extrinsics: bool = True) -> list[tuple[Loc, str]]:
+def cross_problems(
+    data: Any, *, require_extrinsics: bool = True, pending: Collection[int] = ()
+) -> list[tuple[Loc, str]]:
     """Problems spanning several entries, found on raw (unvalidated) input.
 
     Tolerant of anything malformed (the field checks report that): duplicate
     transmitter ids, duplicate object/point names (one namespace, as both name
     health counters), a (processor, channel) in more than one object or point,
     and transmitters without extrinsics.
+
+    ``pending``: the indices of transmitters whose extrinsics a calibration file that
+    failed to load would have supplied: its own problems say what is wrong, and "missing"
+    beside them (one per transmitter and key) would bury the one line that matters.
     """
     if isinstance(data, BaseModel):
         data = dict(data)
@@ -49,7 +55,7 @@ def cross_problems(data: Any, *, require_extrinsics: bool = True) -> list[tuple[
             first_use(
                 ids, t["id"], ("transmitters", i, "id"), f"duplicate transmitter id {t['id']}"
             )
-        if require_extrinsics:
+        if require_extrinsics and i not in pending:
             for key in ("rotation", "translation_mm"):
                 if t.get(key) is None:
                     problems.append(

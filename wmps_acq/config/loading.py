@@ -31,6 +31,7 @@ from wmps_acq.config.calibration_file import read_calibration
 from wmps_acq.config.extrinsic_uncertainty import JOINT_TABLE
 from wmps_acq.config.fields import EnvText, field_values
 from wmps_acq.config.models import (
+    EXTRINSICS_PENDING,
     JOINT_TABLE_NAME,
     REQUIRE_EXTRINSICS,
     MqttConfig,
@@ -82,10 +83,14 @@ def load_config(path: str | Path, *, require_extrinsics: bool = True) -> Service
         optional = key == ("calibration",) and not require_extrinsics
         _resolve(merged, key, base, located, optional=optional)
     refined: list[str] = []
+    pending: set[int] = set()
     if isinstance(merged.get("calibration"), str):
-        located += _apply_calibration(merged, require_extrinsics, sources, refined)
+        located += _apply_calibration(merged, require_extrinsics, sources, refined, pending)
     problems += [(_key(loc, sources), msg) for loc, msg in located]
-    context: dict[str, object] = {REQUIRE_EXTRINSICS: require_extrinsics}
+    context: dict[str, object] = {
+        REQUIRE_EXTRINSICS: require_extrinsics,
+        EXTRINSICS_PENDING: frozenset(pending),
+    }
     calibration = merged.get("calibration")
     if (("extrinsic_covariance",), _from_calibration(calibration)) in sources:  # merged in
         context[JOINT_TABLE_NAME] = f"{JOINT_TABLE} of the calibration file {calibration}"
@@ -377,6 +382,23 @@ def _given_twice(path: object) -> str:
     return f"given here and in the calibration file {path}"
 
 
+def _failed_supplies(path: str, transmitters: list[Any]) -> set[int]:
+    """The indices of the configured ``transmitters`` whose extrinsics the calibration
+    file ``path``, which failed to validate, would have supplied: those whose id its
+    ``[[transmitters]]`` list, or all of them where it cannot be read that far (not
+    TOML, no list of tables): one bad value in the file is one problem, not also every
+    transmitter's rotation and translation "missing"."""
+    try:
+        raw = read_toml(path).get("transmitters")
+    except ConfigFileError:
+        raw = None
+    everyone = set(range(len(transmitters)))
+    if not isinstance(raw, list):
+        return everyone
+    listed = {_integer_id(t) for t in raw} - {None}
+    return {i for i, t in enumerate(transmitters) if _integer_id(t) in listed}
+
+
 #: The calibration's uncertainty of a transmitter's extrinsics, taken with them.
 _UNCERTAINTY_KEYS = ("rotation_std_deg", "translation_std_mm", "extrinsic_covariance")
 #: Intrinsics a calibration refined, and their uncertainty: they replace the configured
@@ -389,6 +411,7 @@ def _apply_calibration(
     require_extrinsics: bool,
     sources: list[tuple[Loc, str]],
     refined_notes: list[str],
+    pending: set[int],
 ) -> list[tuple[Loc, str]]:
     """Fill the raw transmitters' extrinsics, their stated uncertainty (and refined
     intrinsics) from the calibration, each key so filled added to ``sources``, and a
@@ -397,16 +420,20 @@ def _apply_calibration(
 
     Problems: the file itself, ids that differ between configuration and
     calibration (where extrinsics are required), extrinsics (or a std the file
-    states) given in both places.
+    states) given in both places. Where the file does not load, ``pending`` gets the
+    indices of the transmitters it would have supplied (`_failed_supplies`), whose
+    extrinsics are then not also reported missing.
     """
     path = data["calibration"]
     if not Path(path).is_file():
         return []  # reported by _resolve
+    transmitters = data.get("transmitters")
     try:
         calibration = read_calibration(path)
     except ConfigFileError as exc:
+        if isinstance(transmitters, list):
+            pending.update(_failed_supplies(path, transmitters))
         return [(("calibration",), line) for line in str(exc).splitlines()]
-    transmitters = data.get("transmitters")
     if not isinstance(transmitters, list):
         return []
     calibrated = calibration.by_id()

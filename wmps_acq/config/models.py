@@ -81,6 +81,9 @@ DEFAULT_TICK_HZ = 100_000_000.0
 COLLINEAR_TOLERANCE_MM = 0.01
 #: Validation context key: False lets transmitters lack extrinsics (calibrate command).
 REQUIRE_EXTRINSICS = "require_extrinsics"
+#: Validation context key: the indices of transmitters whose extrinsics would have come from
+#: a calibration file that failed to load (not reported missing: the file's problems are).
+EXTRINSICS_PENDING = "extrinsics_pending"
 #: Validation context key: how problems name ``[extrinsic_covariance]`` (the calibration
 #: file's, where it came from there).
 JOINT_TABLE_NAME = "joint_table_name"
@@ -417,7 +420,11 @@ class SetupConfig(_Section):
         cls, data: Any, handler: ModelWrapValidatorHandler[Self], info: ValidationInfo
     ) -> Self:
         context = info.context if isinstance(info.context, Mapping) else {}
-        problems = cross_problems(data, require_extrinsics=context.get(REQUIRE_EXTRINSICS, True))
+        problems = cross_problems(
+            data,
+            require_extrinsics=context.get(REQUIRE_EXTRINSICS, True),
+            pending=context.get(EXTRINSICS_PENDING, ()),
+        )
         # the joint tables against the transmitters, on the raw input too (an after
         # validator was skipped on any other error of the setup)
         table = context.get(JOINT_TABLE_NAME, JOINT_TABLE)

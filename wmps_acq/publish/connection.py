@@ -28,9 +28,9 @@ log = logging.getLogger(__name__)
 #: the broker needs the same (mosquitto: ``set_tcp_nodelay true``).
 NO_DELAY = ((socket.IPPROTO_TCP, socket.TCP_NODELAY, 1),)
 #: Longest wait for the CONNACK, the subscription's and the status messages' acks (s), if
-#: ``keepalive_s`` is longer. A broker answers in milliseconds; aiomqtt does not fail the
-#: CONNACK wait when the socket drops before it (a reset: a packet over the broker's
-#: limit), so without this bound a lost attempt would hold publishing for keepalive_s.
+#: ``keepalive_s`` is longer. A broker answers in milliseconds; this bounds a broker that
+#: stopped answering. A socket that closes before the CONNACK fails the attempt at once
+#: instead (`_FailConnectOnEarlyClose`).
 ACK_TIMEOUT_S = 5.0
 
 class _ErrorsAsWarnings(logging.Filter):
@@ -95,6 +95,60 @@ class _FdRaceGuardedLoop:
             log.debug("MQTT socket closed before its writer was registered: %s", exc)
 
 
+class _FailConnectOnEarlyClose:
+    """Fails a connection attempt as soon as its socket closes before the CONNACK, with why.
+
+    aiomqtt 2.5.1 ignores a disconnection before the CONNACK (its ``_on_disconnect``
+    returns early), so an attempt the broker resets at once (plain MQTT to a TLS
+    listener, a client certificate it rejects: measured, ``Connection reset by peer``
+    and ``TLSV1_ALERT_DECRYPT_ERROR``) sat out the whole CONNACK wait, ``ACK_TIMEOUT_S``,
+    per attempt whatever the backoff, and failed as "Operation timed out", the real
+    cause left in paho's own log line only. Here paho's disconnection callback fails
+    the CONNACK wait at once, with the socket error paho logged for this attempt (its
+    ``on_log`` hook, set only until the CONNACK: paho formats every packet's debug line
+    for it). paho calls both from the event loop's reader/writer callbacks (aiomqtt
+    drives the socket there); the future is still set through ``call_soon_threadsafe``,
+    which is right from any thread.
+    """
+
+    def __init__(self, client: aiomqtt.Client) -> None:
+        self._client = client
+        self._error: str | None = None
+        paho = client._client
+        self._aiomqtt_on_connect = client._on_connect  # what aiomqtt gave paho
+        self._aiomqtt_on_disconnect = client._on_disconnect
+        paho.on_log = self._on_log
+        paho.on_connect = self._on_connect
+        paho.on_disconnect = self._on_disconnect
+
+    def _on_log(self, paho: mqtt.Client, userdata: Any, level: int, buf: str) -> None:
+        if level == mqtt.MQTT_LOG_ERR:
+            self._error = buf
+
+    def _on_connect(self, paho: mqtt.Client, *args: Any) -> None:
+        paho.on_log = None  # the CONNACK came: nothing more to explain
+        self._aiomqtt_on_connect(paho, *args)
+
+    def _on_disconnect(self, paho: mqtt.Client, *args: Any) -> None:
+        self._aiomqtt_on_disconnect(paho, *args)
+        if not self._client._connected.done():
+            why = self._error or "no error on the socket: it was closed cleanly"
+            self._client._loop.call_soon_threadsafe(
+                self._fail, f"the broker closed the connection before its CONNACK: {why}"
+            )
+
+    def _fail(self, why: str) -> None:
+        """Fail the CONNACK wait of `__aenter__`, if it is still waiting.
+
+        While it waits it holds the client's lock and the CONNACK future is not done;
+        after its own timeout it has released the lock and left a fresh future
+        nobody awaits, which must stay untouched (an exception never retrieved).
+        """
+        connected = self._client._connected
+        if self._client._lock.locked() and not connected.done():
+            connected.set_exception(aiomqtt.MqttError(why))
+
+
 def close_now(client: aiomqtt.Client) -> None:
     """End ``client``'s connection at once: a DISCONNECT written if the socket takes it
     now, then the socket closed, without waiting for the broker.
@@ -153,7 +207,8 @@ def make_client(
     under a random id, never another client's; `will` is the last will, fixed at
     this connect; at most `window` QoS 1 messages in flight in paho. The CONNACK
     and status publishes wait at most ``keepalive_s`` or `ACK_TIMEOUT_S`,
-    whichever is shorter.
+    whichever is shorter; a socket closed before the CONNACK fails the attempt at
+    once, with the socket's error.
     """
     client = aiomqtt.Client(
         config.host,
@@ -172,4 +227,5 @@ def make_client(
     )
     client.pending_calls_threshold = window + 2  # our window, not a leak
     client._loop = _FdRaceGuardedLoop(client._loop)  # type: ignore[assignment]
+    _FailConnectOnEarlyClose(client)
     return client
