@@ -1,17 +1,126 @@
-"""One bad value in a calibration file is one problem, not also every transmitter's
-extrinsics "missing" (a mirrored rotation gave five problems, four of them "missing")."""
+"""Plausibility bounds of a transmitter's calibration, and one problem per bad value.
+
+Values of the right type that no wMPS cell has (a translation of 1e9 mm, a delta_d of
+1e12 mm, 1e300 rpm, two parallel fans) were accepted by check-config with exit 0, and
+the service then published poses as far off as the value, or failed every cycle. They
+are refused now at their key path (exit 2), while every shipped configuration and
+scenario stays valid. A calibration file with one bad value is that one problem, not
+also every transmitter's extrinsics "missing".
+"""
 
 from __future__ import annotations
 
+import math
+import tomllib
 from pathlib import Path
 
 import pytest
 
-from tests.test_config import TX2_ROTATION, base_text, problems_of, replace, write_config
+from simulator.scenario import Scenario
+from simulator.service_config import service_config_toml
+from tests.test_config import (
+    TX2_ROTATION,
+    Edit,
+    assert_refused,
+    base_text,
+    problems_of,
+    replace,
+    write_config,
+)
 from wmps_acq.cli import main
-from wmps_acq.config import load_config
+from wmps_acq.config import ServiceConfig, load_config
+from wmps_acq.config.fields import (
+    DELTA_D_RANGE_MM,
+    MIN_FAN_ANGLE_DEG,
+    SPEED_RANGE_RPM,
+    WORKING_RANGE_MM,
+)
 
+REPO = Path(__file__).resolve().parents[1]
 TX1_TRANSLATION = "translation_mm = [-702.5185, 2951.4057, -17.6213]"
+TX1_N1 = "n1 = [0.0, 0.6826, 0.7308]"
+TX1_N2 = "n2 = [-0.6476, 0.0053, -0.7620]"
+TX1_DELTA_D = "delta_d_mm = 2.1509"
+
+ABSURD = [
+    ("translation 1e9", replace(TX1_TRANSLATION, "translation_mm = [1e9, 0.0, 0.0]"),
+     "transmitters[0].translation_mm", "beyond 1 km"),
+    ("translation 1e15", replace(TX1_TRANSLATION, "translation_mm = [0.0, 1e15, 0.0]"),
+     "transmitters[0].translation_mm", "beyond 1 km"),
+    ("translation 1e300", replace(TX1_TRANSLATION, "translation_mm = [1e300, 1e300, 0.0]"),
+     "transmitters[0].translation_mm", "1.414e+300 mm from the origin"),
+    ("delta_d 1e12", replace(TX1_DELTA_D, "delta_d_mm = 1e12"),
+     "transmitters[0].delta_d_mm", "within the transmitter head"),
+    ("delta_d -1e300", replace(TX1_DELTA_D, "delta_d_mm = -1e300"),
+     "transmitters[0].delta_d_mm", "within the transmitter head"),
+    ("speed 1e300", replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = 1e300"),
+     "transmitters[0].speed_rpm", "spins at 60..60000 rpm"),
+    ("speed in rev/s", replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = 30"),
+     "transmitters[0].speed_rpm", "30 rev/s is 1800 rpm"),
+    ("n2 = n1", replace(TX1_N2, "n2 = [0.0, 0.6826, 0.7308]"),
+     "transmitters[0].n2", "0 deg from parallel"),
+    ("n2 = -n1", replace(TX1_N2, "n2 = [0.0, -0.6826, -0.7308]"),
+     "transmitters[0].n2", "0 deg from parallel"),
+    ("receiver 1e10 mm off", replace("position_mm = [74.8157, 207.2429, 0.0000]",
+                                     "position_mm = [74.8157, 1e10, 0.0000]"),
+     "objects[0].receivers[1].position_mm", "beyond 1 km"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize(("what", "edit", "key", "fragment"), ABSURD, ids=[a[0] for a in ABSURD])
+def test_absurd_calibration_is_refused_at_its_key(
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    what: str,
+    edit: Edit,
+    key: str,
+    fragment: str,
+) -> None:
+    assert_refused(write_config(tmp_path, edit(base_text())), key, fragment, capsys)
+
+
+def test_bounds_are_where_documented(tmp_path: Path) -> None:
+    """Just within each bound is valid, just beyond refused (the bounds, not the
+    reproducer's numbers, decide)."""
+    edge = WORKING_RANGE_MM / math.sqrt(2.0) * (1.0 - 1e-9)
+    low, high = SPEED_RANGE_RPM
+    tilt = math.radians(MIN_FAN_ANGLE_DEG)
+    n1 = (0.0, math.cos(math.radians(40.0)), math.sin(math.radians(40.0)))
+
+    def fans(angle: float) -> Edit:
+        """n1 at 40 deg, n2 that turned by ``angle`` about x: their planes ``angle`` apart."""
+        a = math.radians(40.0) + angle
+        new_n2 = replace(TX1_N2, f"n2 = [0.0, {math.cos(a)!r}, {math.sin(a)!r}]")
+        return lambda text: new_n2(replace(TX1_N1, f"n1 = {list(n1)}")(text))
+
+    within: list[Edit] = [
+        replace(TX1_TRANSLATION, f"translation_mm = [{edge!r}, {-edge!r}, 0.0]"),
+        replace(TX1_DELTA_D, f"delta_d_mm = {-DELTA_D_RANGE_MM!r}"),
+        replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {low!r}"),
+        replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {high!r}"),
+        fans(tilt * 1.001),
+    ]
+    beyond: list[Edit] = [
+        replace(TX1_TRANSLATION, f"translation_mm = [{edge * 1.001!r}, {-edge!r}, 0.0]"),
+        replace(TX1_DELTA_D, f"delta_d_mm = {-DELTA_D_RANGE_MM * 1.001!r}"),
+        replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {low * 0.999!r}"),
+        replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {high * 1.001!r}"),
+        fans(tilt * 0.999),
+    ]
+    for k, edit in enumerate(within):
+        load_config(write_config(tmp_path, edit(base_text()), f"within{k}.toml"))
+    for k, edit in enumerate(beyond):
+        problems = problems_of(write_config(tmp_path, edit(base_text()), f"beyond{k}.toml"))
+        assert len(problems) == 1, problems
+        assert problems[0][0].startswith("transmitters[0]."), problems
+
+
+def test_shipped_configurations_and_scenarios_stay_valid() -> None:
+    assert main(["check-config", str(REPO / "deploy" / "liu2013.toml")]) == 0
+    for path in sorted((REPO / "simulator" / "scenarios").glob("*.toml")):
+        scenario = Scenario.load(path)
+        text = service_config_toml(scenario, [{"kind": "udp", "bind": "127.0.0.1:5005"}], {})
+        ServiceConfig.model_validate(tomllib.loads(text))
 
 
 def _calibration_file(directory: Path, tx1_rotation: str) -> Path:

@@ -12,6 +12,7 @@ from __future__ import annotations
 import datetime as dt
 import functools
 import ipaddress
+import math
 import numbers
 import re
 from collections.abc import Callable, Mapping, Sequence
@@ -332,6 +333,87 @@ Id8 = Annotated[Integer, Field(ge=0, le=255)]
 Id16 = Annotated[Integer, Field(ge=0, le=65535)]
 #: A strictly positive, finite number.
 Positive = Annotated[Real, Field(gt=0)]
+
+
+# Plausibility bounds: values that pass every type check but that no wMPS cell has. A
+# cell spans tens of metres, a transmitter head a few decimetres, and rotary-laser
+# transmitters spin at 20-50 revolutions per second; far beyond these a value is a slip
+# (a unit, a digit, a calibration that diverged), and the solvers would take it as stated
+# (1e10 mm gave a pose 1e10 mm from the truth; 1e300 a singular matrix in every cycle).
+# The bounds are generous (a factor 20 or more beyond any cell) so that no real setup
+# meets them.
+
+#: The largest distance (mm) from the global origin of a transmitter or a receiver: 1 km,
+#: the working volume of any wMPS/iGPS cell (tens of metres) many times over.
+WORKING_RANGE_MM = 1_000_000.0
+#: The largest |delta_d| (mm): the second fan's offset lies within the transmitter head
+#: (millimetres in practice; a head is a few decimetres across).
+DELTA_D_RANGE_MM = 1000.0
+#: The spin rates (rpm) a rotary-laser transmitter can have: 1 to 1000 revolutions per
+#: second, about the 20-50 of wMPS/iGPS transmitters (a rate in revolutions per second
+#: typed as rpm, 30 for 1800, is below it).
+SPEED_RANGE_RPM = (60.0, 60_000.0)
+#: The smallest angle (deg) between a transmitter's two fan planes: parallel fans measure
+#: no elevation, and nearly parallel ones multiply its noise by 1 / sin(angle) (11.5 at
+#: 5 deg; built transmitters' fans are some 60-90 deg apart): ``n2 = n1`` copied by mistake.
+MIN_FAN_ANGLE_DEG = 5.0
+
+
+def _within_range(value: tuple[float, float, float]) -> tuple[float, float, float]:
+    distance = math.hypot(*value)  # without overflow: 1e300 is 1e300, not inf
+    if not distance <= WORKING_RANGE_MM:
+        raise config_error(
+            "implausible",
+            f"{distance:.4g} mm from the origin: beyond {WORKING_RANGE_MM / 1e6:g} km, no "
+            "wMPS cell is so large (a unit or a digit wrong, or a calibration that diverged?)",
+        )
+    return value
+
+
+def _delta_d(value: float) -> float:
+    if not abs(value) <= DELTA_D_RANGE_MM:
+        raise config_error(
+            "implausible",
+            f"{value:.4g} mm: the fans' offset lies within the transmitter head, "
+            f"|delta_d_mm| <= {DELTA_D_RANGE_MM:g} mm (a unit or a digit wrong?)",
+        )
+    return value
+
+
+def _speed(value: float) -> float:
+    low, high = SPEED_RANGE_RPM
+    if not low <= value <= high:
+        hint = f" (rev/s given for rpm? {value:g} rev/s is {value * 60:g} rpm)" if (
+            value < low and value * 60.0 >= low
+        ) else ""
+        raise config_error(
+            "implausible",
+            f"{value:g} rpm: a rotary-laser transmitter spins at {low:g}..{high:g} rpm "
+            f"(1..1000 revolutions per second){hint}",
+        )
+    return value
+
+
+#: A point of the cell (mm): three finite numbers within `WORKING_RANGE_MM` of the origin.
+Position = Annotated[Vector3, AfterValidator(_within_range)]
+#: A transmitter's fan offset (mm), within `DELTA_D_RANGE_MM`.
+DeltaD = Annotated[Real, AfterValidator(_delta_d)]
+#: A transmitter's nominal spin rate (rpm), within `SPEED_RANGE_RPM`.
+SpinRate = Annotated[Positive, AfterValidator(_speed)]
+
+
+def fan_angle_problem(n1: Sequence[float], n2: Sequence[float]) -> str | None:
+    """Why the two fan normals make no transmitter (their planes within
+    `MIN_FAN_ANGLE_DEG` of parallel, either orientation), or None."""
+    a, b = np.asarray(n1, dtype=np.float64), np.asarray(n2, dtype=np.float64)
+    sine = float(np.linalg.norm(np.cross(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
+    angle = float(np.degrees(np.arcsin(min(sine, 1.0))))
+    if angle >= MIN_FAN_ANGLE_DEG:
+        return None
+    return (
+        f"the fan planes of n1 and n2 are {angle:.3g} deg from parallel, at least "
+        f"{MIN_FAN_ANGLE_DEG:g} needed: parallel fans measure no elevation (n2 copied from n1?)"
+    )
 
 
 def check_host(host: str) -> str:

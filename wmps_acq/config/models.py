@@ -51,6 +51,7 @@ from wmps_acq.config.fields import (
     BindAddress,
     ClientId,
     Covariance6,
+    DeltaD,
     Flag,
     Host,
     Id8,
@@ -59,14 +60,16 @@ from wmps_acq.config.fields import (
     Name,
     NonNegativeOrAuto,
     Normal,
+    Position,
     Positive,
     Real,
     Rotation,
+    SpinRate,
     Std3,
     TopicPrefix,
-    Vector3,
     check_unique,
     config_error,
+    fan_angle_problem,
     field_values,
     split_host_port,
     validated_beside,
@@ -303,9 +306,9 @@ class TransmitterConfig(_Section, StatedAlike):
     id: Id8
     n1: Normal
     n2: Normal
-    delta_d_mm: Real
+    delta_d_mm: DeltaD
     rotation: Rotation | None = None
-    translation_mm: Vector3 | None = None
+    translation_mm: Position | None = None
     #: The extrinsics' uncertainty, when the calibration states it (the calibration file's,
     #: or given here; `extrinsic_uncertainty`): the poses then carry what it does to them.
     rotation_std_deg: Std3 | None = None
@@ -317,7 +320,18 @@ class TransmitterConfig(_Section, StatedAlike):
     #: ``[intrinsic_response]``'s.
     normal_std_deg: Std3 | None = None
     delta_d_std_mm: Annotated[Real, Field(ge=0)] | None = None
-    speed_rpm: Positive | None = None
+    speed_rpm: SpinRate | None = None
+
+    @model_validator(mode="wrap")
+    @classmethod
+    def _fans_apart(cls, data: Any, handler: ModelWrapValidatorHandler[Self]) -> Self:
+        """The two fans must not be (nearly) parallel: on the raw input, beside the
+        table's other problems (a refined n1 or n2 from the calibration file too)."""
+        values = field_values(cls, data, ("n1", "n2"))
+        problem = None if len(values) < 2 else fan_angle_problem(values["n1"], values["n2"])
+        return validated_beside(
+            cls.__name__, lambda: handler(data), [] if problem is None else [(("n2",), problem)]
+        )
 
     @property
     def intrinsic_covariance(self) -> FloatArray | None:
@@ -347,7 +361,7 @@ class ReceiverConfig(_Section):
 
     processor: Id16
     channel: Id8
-    position_mm: Vector3
+    position_mm: Position
 
 
 class ObjectConfig(_Section):
