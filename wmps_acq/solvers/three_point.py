@@ -107,19 +107,23 @@ def solve_three_point(
         return first
     if int(distinct_planes(sub)[1].sum()) >= LOW_REDUNDANCY_PLANES:  # one root fits them
         return _published(first, planes, rows, receivers_obj_mm)
+    if _same_root(first, prior, first.covariance + prior.covariance):
+        # Ended where the body was, within both poses' noise: no other root can be nearer
+        # the prior, so the search of every root (4-8 ms a cycle) would pick this one.
+        return _published(first, planes, rows, receivers_obj_mm)
     root = root_for_prior(
         sub, receivers_obj_mm, prior, first.R, first.T, max_condition=max_condition
     )
     if isinstance(root, Insufficient):
         return Insufficient(METHOD, f"its root against every root of its rows: {root.reason}")
-    if _same_root(first, root):
+    if _same_root(first, root, first.covariance):
         return _published(first, planes, rows, receivers_obj_mm)
     # LM from the prior went to another root than the one nearest the prior: Eq. 7 again,
     # started from that root's points (the method unchanged, its initial value the root's).
     again = _eq7(sub, receivers_obj_mm, tri, _points(p, root), max_condition)
     if isinstance(again, Insufficient):
         return again
-    if not _same_root(again, root):
+    if not _same_root(again, root, again.covariance):
         return Insufficient(
             METHOD, "Eqs. 6-7 end at another root than the one nearest the previous pose, "
             "also when started from that root",
@@ -197,15 +201,15 @@ def _eq7(
     return _Eq7(R, T, sensitivity, cov)
 
 
-def _same_root(fit: _Eq7, root: PoseSolution) -> bool:
-    """Whether the three-point pose and the all-planes root are one answer: within
-    `SAME_ROOT_SIGMA` (Mahalanobis) in the three-point pose's covariance, the larger of
-    the two (both estimate the same pose from the same rows; distinct roots lie degrees
-    apart)."""
-    w = Rotation.from_matrix(fit.R @ root.R_obj2glob.T).as_rotvec()
-    d = np.concatenate([w, fit.T - root.T_obj2glob_mm])
+def _same_root(fit: _Eq7, pose: PoseSolution, covariance: FloatArray) -> bool:
+    """Whether the three-point pose and ``pose`` (a root of all_planes, or the previous
+    pose) are one answer: within `SAME_ROOT_SIGMA` (Mahalanobis) in ``covariance`` (the
+    three-point pose's where both estimate the same pose from the same rows, the sum of
+    both where they are independent); distinct roots lie degrees apart."""
+    w = Rotation.from_matrix(fit.R @ pose.R_obj2glob.T).as_rotvec()
+    d = np.concatenate([w, fit.T - pose.T_obj2glob_mm])
     try:
-        d2 = float(d @ np.linalg.solve(fit.covariance, d))
+        d2 = float(d @ np.linalg.solve(covariance, d))
     except np.linalg.LinAlgError:
         return False
     return d2 <= SAME_ROOT_SIGMA**2
