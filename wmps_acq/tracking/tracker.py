@@ -9,8 +9,9 @@ instant the cycle's pose describes:
    alarm ``gate_alpha``); rejected rows (reflections, a wrong transmitter
    assignment) are reported and left out. If the rows that pass are
    inconsistent with the prediction *together* (a manoeuvre), the step's
-   process noise is scaled up and the gate re-run; if most rows fail, the
-   prediction is the suspect and the track restarts from this cycle alone.
+   process noise is scaled up and the gate re-run; if even the largest scale
+   leaves them inconsistent, or more gated than reflections explain, the
+   prediction is refuted and the track restarts from this cycle alone.
 2. **Update.** The remaining crossings, each at its own time, update the
    track by Gauss-Newton (an iterated Kalman update, `update.solve`). The
    published pose is the updated track at ``t`` with its covariance:
@@ -28,8 +29,9 @@ instant the cycle's pose describes:
 
 (Re)start: the static solver on the cycle; if it succeeds and its data do not
 contradict stillness (the motion fitted to every crossing is not significant,
-and the static fit discarded no more crossings than reflections explain) its
-pose is published and stillness presumed, else the motion fit
+the static fit discarded no more crossings than reflections explain, and the
+track it replaces, if any, was not moving) its pose is published and stillness
+presumed, else the motion fit
 (``all_planes_motion``) starts the track, from the static pose or, when the
 static solver refused (a moving body's crossings do not fit one pose), from its
 seeds. Either way pose and motion are fitted to this cycle alone, the motion
@@ -125,7 +127,6 @@ class TrackerSettings:
     manoeuvre, and the process-noise scales tried in turn.
     ``max_gap_s``: a cycle further than this from the track's instant restarts it.
     ``lose_factor``: a track-only 1-sigma this many times the bound drops the track.
-    ``restart_fraction``: more gated rows than this fraction restarts the track.
     ``still_cycles``, ``still_alpha``: the stillness window and its tests' false alarm.
     """
 
@@ -140,7 +141,6 @@ class TrackerSettings:
     manoeuvre_gated: float = 0.1
     max_gap_s: float = 0.5
     lose_factor: float = 10.0
-    restart_fraction: float = 0.5
     start_sigma: tuple[tuple[float, float], ...] = ((2.0, 1500.0), (10.0, 5000.0), (100.0, 5e4))
     still_cycles: int = 10
     still_alpha: float = 1e-5
@@ -216,12 +216,11 @@ class Tracker:
                 return held
             leaving = not self._was_still  # the body started to move: a manoeuvre
         centred = self._centred(planes)
-        pred, lin, keep, scale = self._gate(planes, centred, t, leaving)
+        pred, lin, keep, scale, consistent = self._gate(planes, centred, t, leaving)
         rows, gated = np.flatnonzero(keep), np.flatnonzero(~keep)
-        if gated.size > self.settings.restart_fraction * len(planes) or (
-            self._unconfirmed and scale > 1.0
-        ):
-            return self._start(planes, np.arange(len(planes)), static_solve)
+        if not consistent or (self._unconfirmed and scale > 1.0):
+            # The prediction is refuted even with the largest process noise: restart.
+            return self._start(planes, np.arange(len(planes)), static_solve, self._tracked_motion())
         if scale > 1.0:
             self._forget_stillness()  # a manoeuvre: the body is not still
         sub = planes
@@ -237,7 +236,7 @@ class Tracker:
     # ------------------------------------------------------------------ steps
     def _gate(
         self, planes: PlaneSet, centred: FloatArray, t: float, leaving_still: bool = False
-    ) -> tuple[MotionState, Linearised, NDArray[np.bool_], float]:
+    ) -> tuple[MotionState, Linearised, NDArray[np.bool_], float, bool]:
         """Prediction, its linearisation, the rows that pass the gate, and the noise scale
         (``centred``: each row's receiver relative to the reference point, object frame).
 
@@ -251,6 +250,13 @@ class Tracker:
         crossings failing is taken for the prediction's fault, not theirs. A
         body that has just left stillness is such a manoeuvre by definition: its
         gate starts at the second scale.
+
+        The last value says whether some scale made the crossings consistent with
+        the prediction. If none did, the prediction is refuted (the caller restarts):
+        the rows that pass a gate centred on a wrong prediction are the ones that
+        agree with it, and updating with them alone publishes its error (a stop
+        after a 50 mm move in 0.15 s: 12 of 24 clean crossings kept at the largest
+        scale, a track pose 3.8 mm off at a stated 0.23 mm).
         """
         s = self.settings
         lin: Linearised | None = None
@@ -265,9 +271,9 @@ class Tracker:
                 and n
                 and innovation_nis(lin, pred, keep) <= chi2_gate(n, s.manoeuvre_alpha)
             ):
-                break
+                return pred, lin, keep, scale, True
         assert lin is not None
-        return pred, lin, keep, scale
+        return pred, lin, keep, scale, False
 
     def _still_step(self, planes: PlaneSet, static_solve: StaticSolve) -> TrackResult | None:
         """A cycle of a still body: the static solver's pose, if the body is still still.
@@ -307,7 +313,9 @@ class Tracker:
             pred, static.R_obj2glob, static.T_obj2glob_mm, static.covariance, self.centre
         )
 
-    def _start(self, planes: PlaneSet, rows: IntArray, static_solve: StaticSolve) -> TrackResult:
+    def _start(
+        self, planes: PlaneSet, rows: IntArray, static_solve: StaticSolve, moved: bool = False
+    ) -> TrackResult:
         """(Re)start on one cycle (``rows``: its rows in the caller's PlaneSet).
 
         A static pose is published (and stillness presumed) only when the cycle's data
@@ -316,7 +324,11 @@ class Tracker:
         a pose millimetres off that states hundredths. So the motion is fitted to every
         crossing from the static pose: a consistent fit whose rate is significant
         (`_moving`), or a static fit that discarded more crossings than reflections
-        explain (``manoeuvre_gated``), makes this a moving start.
+        explain (``manoeuvre_gated``), makes this a moving start. So does a restart
+        within a track that knew the body to be moving (``moved``, `_tracked_motion`:
+        the prediction failed because the motion changed, e.g. a hard stop, and the
+        motion fit of a body braking to rest within the cycle need not show it: 0.18 mm
+        off at a stated 0.04 mm).
         """
         self.state = None
         self._unconfirmed = 0
@@ -332,19 +344,21 @@ class Tracker:
         else:
             seed = self._moving_seed(planes)
         est = None if seed is None else self._fit_motion(planes, *seed)
-        if isinstance(static, PoseSolution) and not (
-            self._beyond_reflections(static.outliers.size, len(planes))
-            or (est is not None and self._moving(est))
-        ):
-            return self._start_still(planes, rows, static, est)
+        if isinstance(static, PoseSolution):
+            discarded = static.outliers.size
+            if self._beyond_reflections(discarded, len(planes)):
+                refused = f"the static fit discarded {discarded} of {len(planes)} crossings"
+            elif moved:
+                refused = "the track it replaces was moving"
+            elif est is None or not self._moving(est.state):
+                return self._start_still(planes, rows, static, est)
+            else:
+                refused = "the cycle's motion is significant"
+        else:
+            refused = static.reason
         if est is None:
             if seed is None:  # the static solver refused and no motion fit was possible
                 return TrackResult(static)
-            refused = (
-                f"the static fit discarded {static.outliers.size} of {len(planes)} crossings"
-                if isinstance(static, PoseSolution)
-                else static.reason
-            )
             reason = "the motion fit is inconsistent with the noise model (outliers?)"
             return TrackResult(Insufficient(METHOD_CYCLE, f"{refused}; {reason}"))
         self.state, self._unconfirmed = est.state, MOVING_START_CONFIRM
@@ -357,18 +371,23 @@ class Tracker:
         stillness presumed; the track's motion is fitted to the static fit's crossings
         (``fitted``: the fit to all of the cycle's, the same when the static fit used them
         all)."""
-        R, T = static.R_obj2glob, static.T_obj2glob_mm
-        used = static.plane_rows
+        used, R, T = static.plane_rows, static.R_obj2glob, static.T_obj2glob_mm
         est = fitted if used.size == len(planes) else self._fit_motion(planes.select(used), R, T)
         if est is None:  # keep the static pose, no track
             return TrackResult(_reindex(static, rows))
         self.state = est.state
-        arm = R @ self.centre
-        self._still.reset(presumed=True)
-        self._still.add(R, arm + T, contract_covariance(static.covariance, -arm))
+        self._presume_still(static)
         self._was_still = True
         self._still_pose = static
         return replace(_still(static, rows), restarted=True)
+
+    def _presume_still(self, static: PoseSolution) -> None:
+        """Open the stillness window presumed still (it answers from two poses on) with a
+        start's static pose as its first."""
+        R, T = static.R_obj2glob, static.T_obj2glob_mm
+        arm = R @ self.centre
+        self._still.reset(presumed=True)
+        self._still.add(R, arm + T, contract_covariance(static.covariance, -arm))
 
     def _fit_motion(self, planes: PlaneSet, R: FloatArray, T: FloatArray) -> Estimate | None:
         """Pose and motion fitted to one cycle's crossings alone from the pose (R, T), with
@@ -393,15 +412,21 @@ class Tracker:
         (``manoeuvre_gated``, at least one): the gate's and a start's one rule."""
         return rejected > max(1.0, self.settings.manoeuvre_gated * n)
 
-    def _moving(self, est: Estimate) -> bool:
-        """Whether a fit's angular rate and velocity differ from zero beyond their
+    def _moving(self, state: MotionState) -> bool:
+        """Whether a state's angular rate and velocity differ from zero beyond their
         covariance (chi-square, 6 dof, the stillness test's false alarm)."""
-        rate = est.state.deriv[0]
+        rate = state.deriv[0]
         try:
-            chi2 = float(rate @ np.linalg.solve(est.state.cov[RATE, RATE], rate))
+            chi2 = float(rate @ np.linalg.solve(state.cov[RATE, RATE], rate))
         except np.linalg.LinAlgError:
             return False
         return chi2 > self._still.gate
+
+    def _tracked_motion(self) -> bool:
+        """Whether the track, before a restart within it, knew the body to be moving: its
+        motion confirmed (not a moving start still awaiting confirmation, whose motion
+        may be invented) and its rate significant."""
+        return self.state is not None and not self._unconfirmed and self._moving(self.state)
 
     def _moving_seed(self, planes: PlaneSet) -> tuple[FloatArray, FloatArray] | None:
         """Best static fit from the static solver's seeds, chi2 unchecked (blurred by motion).
@@ -445,7 +470,8 @@ class Tracker:
         post = self._solve(sub, pred, pred, pred.information, lin, centred)
         # The crossings' chi2 at the update has up to n dof (the prior fixes the pose too).
         if determined and (post is None or post.chi2 > self._chi2_gate(len(sub), 0)):
-            return self._start(sub, rows, static_solve)  # the prediction misled the fit
+            # the prediction misled the fit
+            return self._start(sub, rows, static_solve, self._tracked_motion())
         if post is None:
             self._forget_stillness()
             return TrackResult(Insufficient(METHOD_TRACK, "the track update failed"))
