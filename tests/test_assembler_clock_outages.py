@@ -201,3 +201,46 @@ def test_an_unlocked_spell_without_a_step_costs_about_a_revolution() -> None:
     # processor 1's strobe of it arrives first: its pair confirms the fit before the sweep)
     extra = asm.stats.unsynced_discards - clean.stats.unsynced_discards
     assert extra <= 2 * 2
+
+
+# --- strobe patterns that repeat in under 0.2 s ----------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("rates", "latency_difference_s", "limit_s", "host_decided"),
+    [
+        # 40 and 50 rev/s repeat every 0.1 s: offsets 0.1 s apart fit every residue alike,
+        # the host clock decides, right only for latency differences under 50 ms
+        ({1: 40.0, 2: 50.0}, 0.045, 0.05, 1),
+        ({1: 40.0, 2: 50.0}, -0.045, 0.05, 1),
+        # 25 and 50 rev/s every 40 ms
+        ({1: 25.0, 2: 50.0}, 0.015, 0.02, 1),
+        # 30 and 35 rev/s every 0.2 s: unique within the +-0.1 s searched
+        ({1: 30.0, 2: 35.0}, 0.07, 0.1, 0),
+        # a third shared transmitter (33 rev/s) breaks the 0.1 s repeat of 40 and 50
+        ({1: 40.0, 2: 50.0, 3: 33.0}, 0.06, 0.1, 0),
+    ],
+)
+def test_acquisition_reports_the_latency_difference_it_can_resolve(
+    rates: dict[int, float], latency_difference_s: float, limit_s: float, host_decided: int
+) -> None:
+    """The docs promised any latency difference under 0.1 s for distinct rates; where the
+    shared strobes repeat sooner than 0.2 s the limit is half that repeat period (40/50
+    rev/s and 60 ms locked 0.1 s off), and the aligner now says which limit its lock has."""
+    base = 0.01
+    strobes = Strobes(
+        clocks={
+            1: ProcClock(1234.5, 12e-6, latency_s=base + max(0.0, -latency_difference_s)),
+            2: ProcClock(10800.0, 50e-6, latency_s=base + max(0.0, latency_difference_s)),
+        },
+        rates=rates,
+        phases={tx: 0.0123 + 0.0071 * tx for tx in rates},
+    )
+    sync = ClockSync([(2, 1)])
+    samples = _feed(sync, strobes, 4.0)
+    al = sync.aligners[(2, 1)]
+    assert al.usable
+    assert al.resets == 0
+    assert all(err < 1e-7 for t, usable, _, err in samples if usable and t > 1.0)
+    assert al.latency_limit_s == pytest.approx(limit_s, rel=1e-4)
+    assert al.host_decided == host_decided

@@ -12,8 +12,11 @@ own). Acquisition: a strobe of transmitter k on p and any strobe of k on q give
 a residue d_k = t_q - t_p, equal to the offset modulo k's period P_k (measured on
 q). With two or more transmitters the offset is the one value, within
 ACQUIRE_WINDOW_S of the host-clock estimate, that is congruent to every recent
-residue within microseconds; distinct spin rates make it unique (for 30 and 35
-rev/s the pattern repeats only every 0.2 s). The host-clock estimate is, per
+residue within microseconds. Distinct spin rates make it unique only where the
+shared strobe pattern does not repeat within 2 * ACQUIRE_WINDOW_S (30 and 35 rev/s
+repeat every 0.2 s, 40 and 50 every 0.1 s): otherwise the host clock decides within
+just under half the joint repeat period, right only for a latency difference under
+that (`latency_limit_s`). The host-clock estimate is, per
 processor and transmitter, the minimum (host arrival - t_sync) over recent
 strobes; its difference between p and q for the same transmitter is the offset
 to within the difference of their network latencies (a revolution's sweeps go
@@ -137,6 +140,12 @@ class ClockAligner:
         self._seed: float | None = None  # offset found by acquisition, until pairs come
         #: Processor s of the seed or of the newest pair while not locked (for its expiry).
         self._pending_t = 0.0
+        #: Acquisitions the host clock decided among candidates one joint repeat period of
+        #: the shared transmitters apart (shorter than 0.2 s), and the latency difference
+        #: the latest acquisition is right under: 0.1 s, or half that repeat period. With
+        #: the lock, t_ref - t_proc - coarse_offset is the latency difference it implies.
+        self.host_decided = 0
+        self.latency_limit_s = ACQUIRE_WINDOW_S
         #: The fit as plain attributes for the hot path: t_ref = rate * t + intercept once usable.
         self.usable = False
         self.rate = 1.0  # d t_ref / d t_proc: scales durations (dt, period) to the reference
@@ -240,26 +249,42 @@ class ClockAligner:
             for other, (t, d, p) in self._residues.items()
             if other != tx and abs(t - t_proc) <= ACQUIRE_SPAN_S
         ]
-        if others:
-            candidates = [residue + m * period for m in range(lo, hi + 1)]
-            found = [
-                offset
-                for offset in candidates
+        tols = [ACQUIRE_TOL_S + MAX_DRIFT * abs(t - t_proc) for t, _, _ in others]
+        # The shortest shift after which every residue repeats (within tolerance): the
+        # joint repeat period of the transmitters shared (one period with one, 0.1 s for
+        # 40 and 50 rev/s, 0.2 s for 30 and 35). Candidates that far apart fit every residue
+        # alike: only the host clock tells them apart, and it is off by the latency
+        # difference, so the window is just under half of it (at most one candidate).
+        repeat = next(
+            (
+                m * period
+                for m in range(1, math.floor(2.0 * ACQUIRE_WINDOW_S / period) + 1)
                 if all(
-                    _lattice_distance(offset, d, p) <= ACQUIRE_TOL_S + MAX_DRIFT * abs(t - t_proc)
-                    for t, d, p in others
+                    _lattice_distance(m * period, 0.0, p) <= 2.0 * tol
+                    for (_, _, p), tol in zip(others, tols, strict=True)
                 )
-            ]
-        elif self._acquire_offers >= SINGLE_TX_OFFERS:
-            # Only one transmitter shared: the host clock has to pick the revolution.
-            found = [residue + round((coarse - residue) / period) * period]
-        else:
-            return False
-        if len(found) > 1 and self._acquire_offers >= SINGLE_TX_OFFERS:
-            # Still ambiguous (nearly equal rates): the host clock picks among the candidates.
-            found = [min(found, key=lambda offset: abs(offset - coarse))]
+            ),
+            math.inf,
+        )
+        window = ACQUIRE_WINDOW_S
+        if repeat < 2.0 * ACQUIRE_WINDOW_S:
+            if self._acquire_offers < SINGLE_TX_OFFERS:
+                return False  # wait: another shared transmitter may yet tell them apart
+            window = 0.5 * repeat - ACQUIRE_TOL_S
+        found = [
+            offset
+            for offset in (residue + m * period for m in range(lo, hi + 1))
+            if abs(offset - coarse) <= window
+            and all(
+                _lattice_distance(offset, d, p) <= tol
+                for (_, d, p), tol in zip(others, tols, strict=True)
+            )
+        ]
         if len(found) != 1:
-            return False  # none yet (a strobe from before a restart) or ambiguous: wait
+            return False  # none yet (a strobe from before a restart) or a tie: wait
+        if repeat < 2.0 * ACQUIRE_WINDOW_S:
+            self.host_decided += 1
+        self.latency_limit_s = min(ACQUIRE_WINDOW_S, 0.5 * repeat)
         # The seed is good to a few us (periods measured on different clocks): it only
         # selects same-revolution pairs, which alone enter the fit.
         self._seed = found[0]
