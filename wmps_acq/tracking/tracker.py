@@ -27,17 +27,21 @@ instant the cycle's pose describes:
    track only while its 1-sigma per axis is within the configured bounds; far
    beyond them (``lose_factor``) the track is dropped.
 
-(Re)start: the static solver on the cycle; if it succeeds and its data do not
-contradict stillness (the motion fitted to every crossing is not significant,
-the static fit discarded no more crossings than reflections explain, and the
-track it replaces, if any, was not moving) its pose is published and stillness
-presumed, else the motion fit
+(Re)start: the static solver on the cycle; if it succeeds and its data could
+show motion and do not (>= ``MOVING_START_PLANES`` distinct planes, the motion
+fitted to every crossing is not significant, the static fit discarded no more
+crossings than reflections explain, and the track it replaces, if any, was not
+moving) its pose is published and stillness presumed, else the motion fit
 (``all_planes_motion``) starts the track, from the static pose or, when the
 static solver refused (a moving body's crossings do not fit one pose), from its
 seeds. Either way pose and motion are fitted to this cycle alone, the motion
 with a broad prior; a moving start publishes nothing until
 ``MOVING_START_CONFIRM`` determined cycles have agreed with its prediction
 without a manoeuvre (one cycle's fit takes systematic model error for motion).
+A start on too few planes to show motion, on a consistent static fit, is such a
+moving start whose stillness window opens presumed still with the static pose:
+if the confirming cycles' poses have not moved from it, the static solver's pose
+is published from the last of them on, as for any still body.
 
 Pure maths and bookkeeping; no clock, no I/O.
 """
@@ -92,7 +96,9 @@ if TYPE_CHECKING:
 METHOD_CYCLE = "all_planes_motion"
 METHOD_TRACK = "track"
 
-#: Distinct planes a start on a moving body needs (its fit must expose a wrong root).
+#: Distinct planes of a start's cycle that can show motion: pose and rate are 12 unknowns.
+#: A start on a moving body needs them (its fit must expose a wrong root), and so does a
+#: stillness presumed from one cycle (with fewer, some rate is fixed by the prior alone).
 MOVING_START_PLANES = 12
 #: Determined cycles, each consistent with the track's prediction without a manoeuvre,
 #: that must follow a moving start before the track publishes (the last of them is its
@@ -319,7 +325,7 @@ class Tracker:
         """(Re)start on one cycle (``rows``: its rows in the caller's PlaneSet).
 
         A static pose is published (and stillness presumed) only when the cycle's data
-        do not contradict stillness: the static solver's robust loss can make a moving
+        could show motion and do not: the static solver's robust loss can make a moving
         body's blurred crossings fit one pose by discarding half of them as "outliers",
         a pose millimetres off that states hundredths. So the motion is fitted to every
         crossing from the static pose: a consistent fit whose rate is significant
@@ -328,7 +334,13 @@ class Tracker:
         within a track that knew the body to be moving (``moved``, `_tracked_motion`:
         the prediction failed because the motion changed, e.g. a hard stop, and the
         motion fit of a body braking to rest within the cycle need not show it: 0.18 mm
-        off at a stated 0.04 mm).
+        off at a stated 0.04 mm). So does a cycle of fewer than ``MOVING_START_PLANES``
+        distinct planes: with fewer, some rate is fixed by the fit's broad prior alone,
+        and a motion that is "not significant" is no evidence of stillness (a body at
+        250 mm/s restarting on 8 planes: its static fit, published as still, was 2.8 mm
+        off at a stated 0.07 mm); its stillness is left to the next cycles instead
+        (`_presume_still`: the window, opened with the static pose, answers from two
+        poses on), so a still body loses the start and the first confirming cycle.
         """
         self.state = None
         self._unconfirmed = 0
@@ -344,12 +356,16 @@ class Tracker:
         else:
             seed = self._moving_seed(planes)
         est = None if seed is None else self._fit_motion(planes, *seed)
+        pending = False  # a still body whose cycle cannot show it: the next cycles decide
         if isinstance(static, PoseSolution):
             discarded = static.outliers.size
             if self._beyond_reflections(discarded, len(planes)):
                 refused = f"the static fit discarded {discarded} of {len(planes)} crossings"
             elif moved:
                 refused = "the track it replaces was moving"
+            elif distinct < MOVING_START_PLANES:
+                refused = f"{distinct} distinct planes cannot show motion"
+                pending = True
             elif est is None or not self._moving(est.state):
                 return self._start_still(planes, rows, static, est)
             else:
@@ -362,6 +378,9 @@ class Tracker:
             reason = "the motion fit is inconsistent with the noise model (outliers?)"
             return TrackResult(Insufficient(METHOD_CYCLE, f"{refused}; {reason}"))
         self.state, self._unconfirmed = est.state, MOVING_START_CONFIRM
+        if pending:
+            assert isinstance(static, PoseSolution)
+            self._presume_still(static)
         return TrackResult(Insufficient(METHOD_CYCLE, _UNCONFIRMED), restarted=True)
 
     def _start_still(
