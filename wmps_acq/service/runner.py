@@ -38,6 +38,7 @@ from wmps_acq.errors import SolverError
 from wmps_acq.payloads import HealthPayload, new_run_id
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
+from wmps_acq.service.discard_warnings import DiscardWarnings, processor_sweeps
 from wmps_acq.service.faults import StageFaults
 from wmps_acq.service.health import (
     FitWarnings,
@@ -118,6 +119,7 @@ class Service:
         #: None with "auto": the solvers take the measured jitter, nothing to check
         self._jitter_check = None if stated == "auto" else PeriodJitterCheck(stated)
         self._fit_warnings = FitWarnings()
+        self._discards = DiscardWarnings(config, self._started)
         #: Set once every input is open and the publisher task runs (READY=1 was sent).
         self.ready = asyncio.Event()
 
@@ -363,12 +365,21 @@ class Service:
                 self.faults.record("health", "the health report could not be composed", exc)
 
     def _warn_of(self, assembler: AssemblerStats, engine: EngineStats) -> None:
-        """Log, once each, what the counters say the configuration understates."""
+        """Log, once each, what the counters say the configuration understates, and what
+        they say the service discards wholesale (unknown ids, sources not allowed, a HELLO
+        tick rate not the configured one, poses that stay away: `DiscardWarnings`), so
+        that a typo in the configuration is in the journal, not only nested in health."""
         warnings = self._fit_warnings.check(engine)
         if self._jitter_check is not None:
             warnings += self._jitter_check.check(assembler.tx_period_jitter_ppm)
         for warning in warnings:
             log.warning("%s", warning)
+        inputs = {t.name: t.stats() for t in self.transports}
+        sweeps = processor_sweeps(self.transports)
+        for level, message in self._discards.check(
+            assembler, engine, inputs, sweeps, self._clock()
+        ):
+            log.log(level, "%s", message)
 
     def health(
         self, assembler: AssemblerStats | None = None, engine: EngineStats | None = None
