@@ -371,6 +371,13 @@ class PublisherStats(_Payload):
     reconnects: Count = Field(description="connections established after the first one")
     publish_errors: Count = Field(description="connections lost or failed attempts")
     outbox_depth: Count = Field(description="messages waiting or in flight")
+    own_status_echoed: bool = Field(
+        True,
+        description="false while the broker has not sent the service's own retained "
+        "online status back to it (it subscribes to it): the broker's ACL refuses its "
+        "publishes (then every message is dropped, though acknowledged and counted in "
+        "published) or its reading them",
+    )
 
 
 class HealthPayload(_Payload):

@@ -6,8 +6,9 @@ Lifecycle of one connection attempt:
    (clean_session False) and the last will "offline / connection_lost"
    (retained, QoS 1), fixed at this connect as the contract requires;
 2. once connected: the retained "online" status and a subscription to it
-   (a stale last will arriving later is answered with "online" again), then
-   the outbox in order, up to `window` messages in flight at once;
+   (a stale last will arriving later is answered with "online" again; the
+   "online" itself must come back, or the broker drops what we publish: below),
+   then the outbox in order, up to `window` messages in flight at once;
 3. on loss (a watcher iterating `client.messages` raises as soon as paho sees
    the socket close or a keepalive time out): every in-flight message goes back
    to the front of the outbox, the loss is logged once, and the loop waits a
@@ -32,6 +33,19 @@ keeps what belongs to this client across our reconnects, and a restarted
 service takes its own session over instead of leaving a stale one behind. Two
 services must therefore never share a client id (the config derives it from
 the topic prefix).
+
+A broker whose ACL refuses our topics acknowledges every QoS 1 publish all the
+same (MQTT 3.1.1 has no negative PUBACK; mosquitto drops the message and logs
+"Denied PUBLISH"), so `published` alone cannot tell delivered from discarded.
+What can is our own status: subscribed to it, we must receive the retained
+"online" of this run. If it has not come within the client's ack timeout after
+the subscription's SUBACK (the broker sends retained messages right behind it),
+one warning names the topic and the two causes an ACL can have (it refuses our
+publishes: everything is lost; or only our reading them: deliveries are fine),
+and ``mqtt.own_status_echoed`` is false in health until the echo comes. MQTT 5
+would name the refusal in the PUBACK (0x87, measured with mosquitto 2.0.11),
+but aiomqtt 2.x's publish() returns nothing of it, and an MQTT 5 session ends
+at disconnect unless given an expiry, which the persistent session relies on.
 
 Nothing here blocks the event loop: `publish_*` only enqueue; the TCP/TLS
 connect runs in aiomqtt's executor thread.
@@ -130,6 +144,10 @@ class MqttPublisher:
         self._link = LinkStatus()
         self._connections = 0
         self._flush_until = math.inf
+        #: Set when this connection's own "online" came back from the broker (_watch).
+        self._echoed = asyncio.Event()
+        #: False while the broker has not echoed our online status (see the module doc).
+        self.own_status_echoed = True
         self.published = 0
         self.reconnects = 0
         self.publish_errors = 0
@@ -194,6 +212,7 @@ class MqttPublisher:
             reconnects=self.reconnects,
             publish_errors=self.publish_errors,
             outbox_depth=len(self.outbox),
+            own_status_echoed=self.own_status_echoed,
         )
 
     async def stop(self, timeout_s: float = DEFAULT_STOP_TIMEOUT_S) -> None:
@@ -336,6 +355,7 @@ class MqttPublisher:
         The last attempt made by stop() skips "online": it is there to flush and
         to replace a stale retained "online" with "offline", not to blink.
         """
+        self._echoed.clear()  # an echo counts for the connection it came on
         async with asyncio.TaskGroup() as tg:
             # Watching from the start: a connection lost while the online status or the
             # subscription waits for its acknowledgement is noticed at once (aiomqtt fails
@@ -353,6 +373,9 @@ class MqttPublisher:
                 )
             await client.subscribe(self.topics.status, STATUS_QOS)
             self._set_connected(True)
+            echo = None
+            if not self._stop.is_set():
+                echo = tg.create_task(self._expect_echo(client.timeout))
             pump = tg.create_task(self._pump(client))
             await self._stop.wait()
             with contextlib.suppress(TimeoutError):
@@ -360,6 +383,8 @@ class MqttPublisher:
                     await self.outbox.wait_empty()
             pump.cancel()  # also cancels sends still waiting for an ack
             watcher.cancel()
+            if echo is not None:
+                echo.cancel()
         self.outbox.requeue(lost=False)  # what was cut off stays countable in outbox_depth
         await client.publish(
             self.topics.status, self._status("offline", "shutdown"), STATUS_QOS, retain=True
@@ -386,6 +411,8 @@ class MqttPublisher:
                     status = StatusPayload.model_validate_json(message.payload)
                 except ValidationError:
                     continue  # not a status this version understands: not ours to judge
+                if status.state == "online" and status.run_id == self.run_id:
+                    self._echo_seen()
                 if status.state == "offline" and not self._stop.is_set():
                     log.info(
                         "stale offline status (run %s, %s) seen while connected: "
@@ -401,6 +428,49 @@ class MqttPublisher:
                             retain=True,
                         )
                     )
+
+    def _echo_seen(self) -> None:
+        """Our "online" came back: the broker stores and delivers what we publish."""
+        if self._echoed.is_set():
+            return  # a later copy (a republished online) tells nothing new
+        self._echoed.set()
+        if not self.own_status_echoed:
+            self.own_status_echoed = True
+            log.info("MQTT: own status on %s echoed by the broker now", self.topics.status)
+        else:
+            log.debug("MQTT: own status on %s echoed by the broker", self.topics.status)
+
+    async def _expect_echo(self, timeout_s: float) -> None:
+        """Warn once if our retained "online" does not come back within `timeout_s`.
+
+        Called once the SUBACK is in: the broker sends the topic's retained message
+        right behind it, and delivers our publish live to our own subscription, so
+        `timeout_s` (the client's bound on any acknowledgement) is ample. Either way
+        it is the ACL: no echo while it refuses our publishes (and then every pose,
+        point and health message is dropped though acknowledged) or only our reading
+        them (they are delivered; our status is not seen, and its repair of a stale
+        last will does not work). Logged on the change only, so a connection that
+        keeps dropping does not repeat it; health keeps the current state.
+        """
+        with contextlib.suppress(TimeoutError):
+            async with asyncio.timeout(timeout_s):
+                await self._echoed.wait()
+        if self._echoed.is_set() or not self.own_status_echoed:
+            return
+        self.own_status_echoed = False
+        user = self.config.username
+        log.warning(
+            "MQTT: the broker did not echo this service's retained online status on %s "
+            "within %.1f s of subscribing to it: its ACL refuses client %r%s publishing "
+            "on %s/# (then poses, points and health are dropped although acknowledged "
+            "and counted in mqtt.published), or refuses it reading them (then they are "
+            "delivered); mqtt.own_status_echoed is false until the echo comes",
+            self.topics.status,
+            timeout_s,
+            self.config.effective_client_id,
+            f" (user {user!r})" if user else "",
+            self.topics.prefix,
+        )
 
     async def _pump(self, client: aiomqtt.Client) -> None:
         """Hand outbox entries to paho in order, at most `window` unacknowledged.
