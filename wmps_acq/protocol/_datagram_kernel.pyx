@@ -116,7 +116,7 @@ def decode_each(datagrams, str source, accounting, stats):
                 else:
                     proc.frames[SWEEP_TYPE] += 1
                     tracker = proc.sequence
-                    tracker.observe(seq)
+                    tracker.observe(seq, False, _u64(f + 16))  # t_sync: may place it (outages)
                     last = tracker.last_seq
                     expect = -1 if last is None else (last + 1) & 0xFFFF
                 continue

@@ -35,11 +35,17 @@ from wmps_acq.protocol.messages import (
     MESSAGE_CLASSES,
     SYNC,
     VERSION,
+    Heartbeat,
     Message,
     MessageType,
     Sweep,
 )
-from wmps_acq.protocol.stats import FrameAccounting, InputStats
+from wmps_acq.protocol.stats import (
+    NEWEST_EVENTS,
+    FrameAccounting,
+    InputStats,
+    heartbeat_reading,
+)
 
 U8 = npt.NDArray[np.uint8]
 I64 = npt.NDArray[np.int64]
@@ -274,7 +280,7 @@ def decode_located(
     pids = np.take(b, starts + HEADER_SIZE).astype(np.int64)
     pids |= np.take(b, starts + HEADER_SIZE + 1).astype(np.int64) << 8
     seqs = np.take(b, starts + 6).astype(np.int64) | (np.take(b, starts + 7).astype(np.int64) << 8)
-    _account_vectorised(pids, types, seqs, source, accounting)
+    _account_vectorised(pids, types, seqs, source, accounting, result)
     return result
 
 
@@ -289,10 +295,40 @@ def _account_scalar(
             result.others.append((i, message))
 
 
+def _frame_ticks(result: BatchResult) -> list[int | None]:
+    """The processor timer each frame of ``result`` carries (SWEEP t_sync, HEARTBEAT ticks),
+    None for a HELLO: what `FrameAccounting.decode` gives `SequenceTracker.observe`."""
+    ticks: list[int | None] = [None] * result.frame_count
+    t_sync = result.sweeps["t_sync"].tolist()
+    for i, t in zip(result.sweep_frames.tolist(), t_sync, strict=True):
+        ticks[i] = t
+    for i, message in result.others:
+        if isinstance(message, Heartbeat):
+            ticks[i] = message.ticks
+    return ticks
+
+
+def _positions(sorted_frames: I64, wanted: I64) -> list[int]:
+    """Where the frame numbers ``wanted`` are in ``sorted_frames`` (those that are there;
+    a binary search each: there are few, one HEARTBEAT a second)."""
+    at = np.searchsorted(sorted_frames, wanted)
+    inside = at < len(sorted_frames)
+    at = at[inside]
+    found: list[int] = at[sorted_frames[at] == wanted[inside]].tolist()
+    return found
+
+
 def _account_vectorised(
-    pids: I64, types: U8, seqs: I64, source: str, accounting: FrameAccounting
+    pids: I64, types: U8, seqs: I64, source: str, accounting: FrameAccounting, result: BatchResult
 ) -> None:
-    """Per-processor accounting; an in-order run is checked with one array comparison."""
+    """Per-processor accounting; an in-order run is checked with one array comparison.
+
+    HEARTBEATs give their trackers their clock readings at their place in the sequence,
+    and the frames of a slow (frame by frame) run their timers, as `FrameAccounting.decode`
+    does: the readings place frames after a long outage."""
+    readings = {i: heartbeat_reading(m) for i, m in result.others if isinstance(m, Heartbeat)}
+    beat_frames = np.fromiter(readings, np.int64, len(readings))  # ascending, as `others`
+    frame_ticks: list[int | None] | None = None
     single = len(pids) > 0 and bool(np.all(pids == pids[0]))
     if single:
         order = [int(pids[0])]
@@ -302,6 +338,8 @@ def _account_vectorised(
     for pid in order:
         sel = slice(None) if single else np.flatnonzero(pids == pid)
         own_types, own = types[sel], seqs[sel]
+        # the frames' numbers in the batch
+        frame_no: I64 = np.arange(len(pids), dtype=np.int64) if isinstance(sel, slice) else sel
         stats = accounting.processor(pid)
         if stats is None:
             accounting.untracked_frames += len(own)
@@ -311,24 +349,38 @@ def _account_vectorised(
         stats.frames.update({t: int(counts[t]) for t in np.flatnonzero(counts).tolist()})
         tracker = stats.sequence
         if tracker.last_seq is None:
+            head = int(frame_no[0])
             tracker.observe(int(own[0]), int(own_types[0]) == MessageType.HELLO)
-            own_types, own = own_types[1:], own[1:]
+            if head in readings:  # FIRST: the newest frame
+                tracker.clock_reading(readings[head])
+            own_types, own, frame_no = own_types[1:], own[1:], frame_no[1:]
         last = tracker.last_seq
         assert last is not None
         steps = np.diff(own, prepend=last) % _SEQ_MOD
         start_up = (own_types == MessageType.HELLO) & (own == 0)  # may be a restart
         if bool(np.all((steps >= 1) & (steps <= tracker.window)) and not start_up.any()):
-            # only forward steps (a HELLO among them is no restart): bulk-skip the
-            # in-order runs, observe just the frames after a gap
+            # only forward steps (a HELLO among them is no restart), each within the
+            # window (no timer needed to place them): bulk-skip the in-order runs,
+            # observe just the frames after a gap, note each HEARTBEAT's reading
+            beats = _positions(frame_no, beat_frames) if len(beat_frames) else []
             done = 0
-            for g in np.flatnonzero(steps > 1).tolist():
+            for g in sorted({*np.flatnonzero(steps > 1).tolist(), *beats}):
                 tracker.skip_in_order(g - done)
-                tracker.observe(int(own[g]))
+                if steps[g] > 1:
+                    tracker.observe(int(own[g]))
+                else:
+                    tracker.skip_in_order(1)
                 done = g + 1
+                if (beat := int(frame_no[g])) in readings:
+                    tracker.clock_reading(readings[beat])
             tracker.skip_in_order(len(own) - done)
             continue
-        for seq, kind in zip(own.tolist(), own_types.tolist(), strict=True):
-            tracker.observe(seq, kind == MessageType.HELLO)
+        if frame_ticks is None:
+            frame_ticks = _frame_ticks(result)
+        for i, seq, kind in zip(frame_no.tolist(), own.tolist(), own_types.tolist(), strict=True):
+            event = tracker.observe(seq, kind == MessageType.HELLO, frame_ticks[i])
+            if i in readings and event in NEWEST_EVENTS:
+                tracker.clock_reading(readings[i])
 
 
 _SEQ_MOD = 1 << 16

@@ -22,7 +22,15 @@ from enum import Enum
 from typing import Any
 
 from wmps_acq.protocol.decode import Buffer, PayloadError, decode_payload, frame_fields
-from wmps_acq.protocol.messages import MESSAGE_CLASSES, Hello, Message, MessageType
+from wmps_acq.protocol.messages import (
+    MESSAGE_CLASSES,
+    Heartbeat,
+    HeartbeatStatus,
+    Hello,
+    Message,
+    MessageType,
+    Sweep,
+)
 
 _SEQ_MOD = 1 << 16
 _HALF = _SEQ_MOD // 2
@@ -66,6 +74,11 @@ class SeqEvent(Enum):
     RESTART = "restart"  # a HELLO that does not continue the sequence: tracking starts over
 
 
+#: Events after which the frame observed is the newest one (a HEARTBEAT's reading then
+#: dates the newest seq: `SequenceTracker.clock_reading`).
+NEWEST_EVENTS = frozenset((SeqEvent.FIRST, SeqEvent.IN_ORDER, SeqEvent.GAP))
+
+
 class SequenceTracker:
     """Lost/late/duplicate accounting for one processor's 16-bit, wrapping ``seq``.
 
@@ -91,6 +104,22 @@ class SequenceTracker:
     a late frame clears its bit. (A set of the missing seqs, filled and emptied
     one seq at a time, cost ~600 us a frame of random seqs: a forged or confused
     sender's 1,000 frames a second blocked the event loop.)
+
+    Outages longer than half a wrap: a seq is taken as the nearest unwrapped value
+    to the newest one, which is exact while fewer than 32,768 frames are missing
+    (10 s at 3,200 frames/s). After a longer outage the next frame looks behind
+    (stale) or a wrap short. So a frame whose seq is more than `window` from the
+    newest, and which carries the processor's timer (a SWEEP's t_sync, a HEARTBEAT's
+    ticks: ``ticks``), is placed by the processor's clock instead: its seq is
+    expected at the last HEARTBEAT's seq plus the frame rate since the HEARTBEAT
+    before (`clock_reading`) times the ticks since, and the wraps added are those
+    that bring it nearest that expectation. The count is exact while the rate
+    estimate is off by less than half a wrap over the outage (40 % over 25 s at
+    3,200 frames/s). Within the window the seq is taken at face value: it is where
+    reordering, duplicates and short gaps live, and a processor clock that steps
+    must not turn the next frame into 65,536 lost ones. A processor's own timer,
+    not the host's receive time: it counts only the processor's time (not a host
+    stall with frames buffered in the socket), and it is in the frames.
     """
 
     def __init__(self, window: int = 1024) -> None:
@@ -109,14 +138,19 @@ class SequenceTracker:
         self._missing = 0
         self._bits = max(window, 0)
         self._full = (1 << self._bits) - 1  # the window's bits
+        #: (unwrapped seq, ticks) of the newest HEARTBEAT, and the frames per tick from the
+        #: one before to it (0.0: not known, the clock is not used).
+        self._reading: tuple[int, int] | None = None
+        self._rate = 0.0
 
     @property
     def last_seq(self) -> int | None:
         """The newest sequence number seen (wrapped to 0..65535), None before the first."""
         return None if self._last is None else self._last % _SEQ_MOD
 
-    def observe(self, seq: int, is_hello: bool = False) -> SeqEvent:
-        """Account one valid frame with sequence number ``seq`` (0..65535)."""
+    def observe(self, seq: int, is_hello: bool = False, ticks: int | None = None) -> SeqEvent:
+        """Account one valid frame with sequence number ``seq`` (0..65535); ``ticks``: the
+        processor timer it carries (SWEEP t_sync, HEARTBEAT ticks), None when it has none."""
         last = self._last
         if last is None:
             self._last = self._start = seq
@@ -131,10 +165,13 @@ class SequenceTracker:
                 self.duplicates -= 1
                 self._last = last = self._start = 0
                 self._missing = 0
+                self._forget_clock()
                 self.restarts += 1
         delta = (seq - last) % _SEQ_MOD
         if delta >= _HALF:
             delta -= _SEQ_MOD
+        if ticks is not None and self._rate and (delta > self.window or -delta > self.window):
+            delta = self._by_clock(delta, ticks, last)
         if delta == 0:
             self.duplicates += 1
             return SeqEvent.DUPLICATE
@@ -157,6 +194,7 @@ class SequenceTracker:
         if start_up or (is_hello and abs(delta) > self.window):
             self._last = self._start = seq
             self._missing = 0
+            self._forget_clock()
             self.restarts += 1
             return SeqEvent.RESTART
         if delta < 0:
@@ -166,6 +204,34 @@ class SequenceTracker:
             self.stale += 1
             return SeqEvent.STALE
         return self._advance(absolute, delta)
+
+    def _by_clock(self, delta: int, ticks: int, last: int) -> int:
+        """``delta`` (a frame's nearest seq difference to the newest, beyond the window) plus
+        the whole wraps that bring it nearest to where the processor's clock puts it."""
+        assert self._reading is not None
+        at_seq, at_ticks = self._reading
+        expected = at_seq - last + self._rate * (ticks - at_ticks)  # frames after the newest
+        return delta + round((expected - delta) / _SEQ_MOD) * _SEQ_MOD
+
+    def clock_reading(self, ticks: int | None) -> None:
+        """A HEARTBEAT that `observe` has just made the newest frame read the processor
+        timer ``ticks``; None when it reports the clock unlocked (its timestamps cannot be
+        trusted: the readings so far are forgotten). Two readings give the frame rate that
+        places frames after an outage of more than half a wrap (class docstring)."""
+        if ticks is None or self._last is None:
+            self._forget_clock()
+            return
+        previous = self._reading
+        self._reading = (self._last, ticks)
+        if previous is None:
+            return
+        frames, elapsed = self._last - previous[0], ticks - previous[1]
+        # a timer that went back, or no frame since: no rate until the next reading
+        self._rate = frames / elapsed if frames > 0 and elapsed > 0 else 0.0
+
+    def _forget_clock(self) -> None:
+        self._reading = None
+        self._rate = 0.0
 
     def _confirms_a_restart(self, seq: int, last: int) -> bool:
         """Whether ``seq``, the frame after a repeat of the start-up HELLO, shows that the
@@ -231,6 +297,12 @@ class ProcessorStats:
         }
 
 
+def heartbeat_reading(heartbeat: Heartbeat) -> int | None:
+    """The timer reading a HEARTBEAT gives `SequenceTracker.clock_reading`: None while the
+    processor reports its clock unlocked."""
+    return None if heartbeat.status & HeartbeatStatus.CLOCK_UNLOCKED else heartbeat.ticks
+
+
 def _type_name(msg_type: int) -> str:
     try:
         return MessageType(msg_type).name.lower()
@@ -289,7 +361,14 @@ class FrameAccounting:
             return message
         self.note_source(source, message.processor_id)
         stats.frames[msg_type] += 1
-        stats.sequence.observe(seq, isinstance(message, Hello))
+        sequence = stats.sequence
+        if isinstance(message, Sweep):
+            sequence.observe(seq, False, message.t_sync)
+        elif isinstance(message, Heartbeat):
+            if sequence.observe(seq, False, message.ticks) in NEWEST_EVENTS:
+                sequence.clock_reading(heartbeat_reading(message))
+        else:
+            sequence.observe(seq, isinstance(message, Hello))
         return message
 
     def _count_undecoded(
