@@ -44,6 +44,11 @@ class Pattern:
     planes: tuple[int, int]  # n_planes range [lo, hi] while the pattern holds
     receivers: tuple[int, ...]  # channels used
     start_s: float = 0.0
+    #: ``[solver] robust``. Robust mode refuses a pose with a crossing no other checks
+    #: (redundancy < 0.1: tests/test_solvers_redundancy.py): the 6-plane minimal case and
+    #: four receivers by one transmitter each (a crossing at r = 0.012) are solved here
+    #: as a user who turns it off gets them.
+    robust: bool = True
 
 
 ALL = (1, 2, 3, 4, 5, 6)
@@ -87,6 +92,7 @@ PATTERNS = {
         "all_planes",
         (8, 12),
         (1, 2, 3, 4),
+        robust=False,
     ),
     # single fans only: plane 1 of transmitter 1 and plane 2 of transmitter 2
     "single-fans": Pattern(
@@ -100,6 +106,7 @@ PATTERNS = {
         (6, 6),
         (1, 3, 5),
         LATE_START_S,
+        robust=False,
     ),
     "three-receivers-prior-three-point": Pattern(
         _hidden_from(ONLY_135_BY_T1, LATE_START_S),
@@ -121,6 +128,9 @@ async def test_visibility_pattern_end_to_end(mosquitto: MosquittoBroker, name: s
     config = service_config(
         scenario, mosquitto, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}], method=pattern.method
     )
+    if not pattern.robust:
+        solver = config.solver.model_copy(update={"robust": False})
+        config = config.model_copy(update={"solver": solver})
     clock = emulator.truth.clock(1)
     async with (
         Subscriber(mosquitto, ["wmps/objects/+/pose"], client_id=f"pattern-{name}") as sub,

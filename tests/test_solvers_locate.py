@@ -16,8 +16,16 @@ POINT = TARGET_CENTRE_MM[None, :] + np.array([[120.0, -340.0, 455.0]])
 
 
 def test_point_from_four_planes_and_three_planes() -> None:
-    for vis in ([(0, 1, 1), (0, 1, 2), (0, 2, 1), (0, 2, 2)], [(0, 1, 1), (0, 1, 2), (0, 2, 2)]):
-        sol = locate_point(exact_planes(SETUP.array, POINT, vis, time_s=2.5))
+    """Three planes fix a point with no check of any of them (redundancy 0): refused by
+    default (tests/test_solvers_redundancy.py), located where the caller checks."""
+    three = [(0, 1, 1), (0, 1, 2), (0, 2, 2)]
+    refused = locate_point(exact_planes(SETUP.array, POINT, three))
+    assert isinstance(refused, Insufficient)
+    assert "redundancy 0" in refused.reason
+    for vis in ([(0, 1, 1), (0, 1, 2), (0, 2, 1), (0, 2, 2)], three):
+        sol = locate_point(
+            exact_planes(SETUP.array, POINT, vis, time_s=2.5), min_redundancy=0.0
+        )
         assert isinstance(sol, PointSolution)
         assert np.linalg.norm(sol.position_mm - POINT[0]) < 1e-8
         assert sol.n_planes == len(vis)

@@ -223,7 +223,9 @@ def test_a_located_point_is_the_generalised_least_squares_intersection() -> None
         planes = _correlated_planes(rng, SHARED_E)
         planes = planes.select(planes.receiver == 0)  # both transmitters' fans: 4 planes
         assert planes.jitter is not None
-        sol = locate_point(planes)
+        # (the maths of the intersection: under this shared noise two of the four crossings
+        # have redundancy ~0.04, a point the service would refuse: test_solvers_redundancy)
+        sol = locate_point(planes, min_redundancy=0.0)
         assert isinstance(sol, PointSolution)
         x = sol.position_mm
         if k < 5:
@@ -255,7 +257,7 @@ def test_a_located_points_sensitivity_is_its_response_to_a_scan_angle_error() ->
         ).select(own)
 
     def located(moved: FloatArray) -> PointSolution:
-        sol = locate_point(planes_of(moved))
+        sol = locate_point(planes_of(moved), min_redundancy=0.0)  # (as above)
         assert isinstance(sol, PointSolution)
         return sol
 

@@ -211,7 +211,9 @@ def volume_uncertainty(
             receiver=np.zeros(n, dtype=np.int64), transmitter=array.ids[c.transmitter[rows]],
             plane=c.plane[rows] + 1, time_s=np.zeros(n), sigma_theta_rad=c.sigma_theta[rows],
         )  # fmt: skip
-        point = locate_point(planes)
+        # the calibration's own exact crossings, located for their uncertainty alone: no
+        # reflection to guard against, so a crossing no other checks is kept
+        point = locate_point(planes, min_redundancy=0.0)
         if isinstance(point, PointSolution):
             covariance = point_calibration_covariance(planes, point, array)
             if covariance is not None:

@@ -54,9 +54,12 @@ from wmps_acq.solvers.lm import Fit, Rows, refine
 from wmps_acq.solvers.locate import locate_receivers
 from wmps_acq.solvers.model import (
     MAX_CONDITION,
+    MIN_REDUNDANCY,
     VARIANCE_ALLOWANCE,
     chi2_gate,
     information,
+    redundancy,
+    redundancy_note,
     rms_radius,
 )
 from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose
@@ -112,8 +115,13 @@ def solve_all_planes(
     outlier_sigma: float = OUTLIER_SIGMA,
     max_condition: float = MAX_CONDITION,
     variance_allowance: float = VARIANCE_ALLOWANCE,
+    min_redundancy: float = MIN_REDUNDANCY,
 ) -> PoseSolution | Insufficient:
-    """The ML pose from all rows of ``planes``, or `Insufficient` saying why not."""
+    """The ML pose from all rows of ``planes``, or `Insufficient` saying why not.
+
+    ``min_redundancy``: robust mode's bound on the redundancy number of every row kept
+    (`_unchecked`); 0 for a caller that checks the pose itself (a track's start, which
+    later cycles confirm)."""
     n = len(planes)
     if n < 6:
         return Insufficient(METHOD, f"{n} plane(s): a pose needs at least 6 independent planes")
@@ -124,12 +132,17 @@ def solve_all_planes(
     problem = _Problem(planes, receivers_obj_mm, used, max_condition, variance_allowance)
     quick = _from_prior(problem, prior) if prior is not None else _from_located(problem)
     if isinstance(quick, PoseSolution) and (
-        not robust or problem.worst_deleted_z() <= outlier_sigma - CLEAN_MARGIN_SIGMA
+        not robust
+        or (
+            problem.worst_deleted_z() <= outlier_sigma - CLEAN_MARGIN_SIGMA
+            and _unchecked(problem.planes, problem.redundancy(), quick.plane_rows, min_redundancy)
+            is None
+        )
     ):
         return quick
     if robust:
         start = prior if prior is not None or not isinstance(quick, PoseSolution) else quick
-        return _robust(problem, start, loss, robust_scale, outlier_sigma, prior)
+        return _robust(problem, start, loss, robust_scale, outlier_sigma, prior, min_redundancy)
     if quick is not None:  # the prior's fit passed the gate but leaves the pose undetermined
         return quick
     return _multi_start(problem) if prior is None else _cold_start(problem)
@@ -301,6 +314,14 @@ class _Problem:
         """`finish` at the end point of a one-start fit, reusing what it computed there."""
         return self.finish(fit.R[0], fit.T[0], fit.iterations, fit)
 
+    def redundancy(self) -> FloatArray:
+        """Each row's redundancy number (`model.redundancy`) at the last pose `finish` gave
+        (zeros before one: nothing is checked)."""
+        if self._finished is None:
+            return np.zeros(len(self.planes))
+        Jw, _, cov = self._finished
+        return redundancy(Jw, cov, self.planes.jitter)
+
     def worst_deleted_z(self) -> float:
         """The largest leave-one-out residual ``|z_i| / (1 - h_i)`` (sigma), h the leverages
         of the weighted Jacobian, at the last pose `finish` gave (inf before one, and when a
@@ -415,6 +436,7 @@ def _robust(
     robust_scale: float,
     outlier_sigma: float,
     prior: PoseSolution | None,
+    min_redundancy: float = MIN_REDUNDANCY,
 ) -> PoseSolution | Insufficient:
     """IRLS from ``start`` (the prior, or a cold start's fit that passed the gate but left a
     suspect row: a pose in the right basin either way), else from the best of the seeds;
@@ -454,7 +476,52 @@ def _robust(
         )
     if isinstance(sol, Insufficient):
         return Insufficient(METHOD, f"after rejecting {outliers.size} outlier(s): {sol.reason}")
-    return replace(sol, plane_rows=inliers[sol.plane_rows], outliers=outliers)
+    sol = replace(sol, plane_rows=inliers[sol.plane_rows], outliers=outliers)
+    unchecked = _unchecked(planes, _redundancy_at(problem, sol), sol.plane_rows, min_redundancy)
+    return sol if unchecked is None else unchecked
+
+
+def _redundancy_at(problem: _Problem, sol: PoseSolution) -> FloatArray:
+    """The redundancy numbers of the rows ``sol`` used (``sol.plane_rows`` of the problem's)
+    at its pose, weighted as its fit was."""
+    sub = problem.planes.select(sol.plane_rows)
+    rows = Rows(sub, problem.receivers[sub.receiver])
+    Jw, c, _, _ = rows.weighted_jacobian(sol.R_obj2glob, sol.T_obj2glob_mm)
+    info = information(Jw, c - sol.T_obj2glob_mm, problem.radius)
+    out = np.zeros(len(problem.planes))
+    out[sol.plane_rows] = redundancy(Jw, info.covariance_centred, sub.jitter)
+    return out
+
+
+def _unchecked(
+    planes: PlaneSet, r: FloatArray, used: IntArray, bound: float
+) -> Insufficient | None:
+    """Why robust mode cannot stand by a pose from the rows ``used`` of ``planes``: one has
+    a redundancy number (``r``, per row of ``planes``) below ``bound`` (`MIN_REDUNDANCY`,
+    `model`'s derivation), so a
+    reflection on it would pass every test (the fit absorbs it) and move the pose by up
+    to ``sqrt((1 - r) / r)`` times its minimal detectable bias in its own sigma; or None.
+
+    Robust mode promises that a reflection is rejected, not published: where a row
+    escapes every test that promise cannot be kept, and the pose is refused. Without
+    robust mode (and for the paper's methods, which have none) such poses are solved as
+    they always were."""
+    ru = r[used]
+    k = int(np.argmin(ru)) if ru.size else -1
+    if k < 0 or bound <= 0.0 or ru[k] >= bound:
+        return None
+    weak = used[ru < bound]
+    names = ", ".join(
+        f"{int(i)} (receiver {int(planes.receiver[i])}, transmitter "
+        f"{int(planes.transmitter[i])} fan {int(planes.plane[i])})"
+        for i in weak[:4]
+    ) + (f" and {weak.size - 4} more" if weak.size > 4 else "")
+    return Insufficient(
+        METHOD,
+        f"robust mode cannot check crossing(s) {names} "
+        f"({redundancy_note(max(float(ru[k]), 0.0), bound)} into the pose): the "
+        f"{used.size} planes kept fix the pose with too little to spare",
+    )
 
 
 def _inlier_fit(

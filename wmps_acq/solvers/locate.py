@@ -31,9 +31,12 @@ from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.revolution_noise import RowWeights, row_noise
 from wmps_acq.solvers.model import (
     MAX_CONDITION,
+    MIN_REDUNDANCY,
     VARIANCE_ALLOWANCE,
     chi2_gate,
     lever,
+    redundancy,
+    redundancy_note,
     sigma_mm,
 )
 from wmps_acq.solvers.result import Insufficient, PointSolution
@@ -92,6 +95,7 @@ def locate_point(
     *,
     max_condition: float = MAX_CONDITION,
     motion: MotionPrior | None = None,
+    min_redundancy: float = MIN_REDUNDANCY,
 ) -> PointSolution | Insufficient:
     """Locate the one receiver crossed by ``planes`` (global frame, mm).
 
@@ -111,10 +115,25 @@ def locate_point(
     absorb the wrong one). Otherwise the answer is `Insufficient`, never a point
     pulled off by an outlier.
 
+    Every crossing the point keeps must be checked by the others: its redundancy
+    number (`model.redundancy`, ``1 - h`` of the weighted leverage) at least
+    ``min_redundancy`` (`model.MIN_REDUNDANCY`, 0.1: a reflection of 22 sigma or more
+    is then detected with 80 % power). A crossing below it is fitted (nearly) exactly
+    whatever its error: 3 planes, or one transmitter's two fans in two revolutions
+    plus a single fan of another, whose fan then fixes one direction alone. Such a
+    point is `Insufficient` ("no crossing checks ..."): a 0.02 deg reflection on that
+    fan put it 2 mm off at a stated 0.07 mm, 1 deg 98 mm. ``min_redundancy=0`` turns
+    the test off, for a caller with a check of its own (a pose's starts and the
+    conventional method, whose pose faces the chi2 gate of all its rows).
+
     With ``motion`` the point is located at ``motion.t_s`` with every crossing at its
     own time (module docstring): the same tests, the chi2 then including the motion
     prior's term (still ``n - 3`` degrees of freedom), the covariance the position's
-    marginal (the motion's uncertainty included) and ``t_s`` the prior's instant.
+    marginal (the motion's uncertainty included) and ``t_s`` the prior's instant; the
+    redundancy test is the caller's there: a motion prior comes from a point's track,
+    which gates each crossing against its own prediction of the position before
+    (`tracking.point_track`), a check this cycle's planes cannot give (the prior
+    leaves the position to them, so 3 planes still fit exactly).
     """
     n = len(planes)
     if n < 3:
@@ -148,6 +167,10 @@ def locate_point(
         fit = min(consistent or fits, key=lambda c: c.chi2 / max(c.dof, 1))
     if isinstance(fit, Insufficient):
         return fit
+    if motion is None and fit.redundancy is not None:
+        unchecked = _unchecked(fit, min_redundancy)
+        if unchecked is not None:
+            return unchecked
     return PointSolution(
         position_mm=fit.x,
         covariance_mm2=fit.covariance,
@@ -168,10 +191,34 @@ class _PointFit:
     chi2: float
     dof: int
     rms_mm: float
+    #: Each plane's redundancy number (`model.redundancy`); None for a moving fit.
+    redundancy: FloatArray | None = None
 
     @property
     def consistent(self) -> bool:
+        """chi2 within the gate; with no degree of freedom trivially so: what that leaves
+        untested is `_unchecked`'s (the redundancy numbers), not this test's."""
         return self.dof == 0 or self.chi2 <= chi2_gate(self.dof) * VARIANCE_ALLOWANCE
+
+
+def _unchecked(fit: _PointFit, min_redundancy: float) -> Insufficient | None:
+    """Why ``fit`` is no checked point (a plane with redundancy below ``min_redundancy``),
+    or None."""
+    assert fit.redundancy is not None
+    k = int(np.argmin(fit.redundancy))
+    r = max(float(fit.redundancy[k]), 0.0)
+    if min_redundancy <= 0.0 or r >= min_redundancy:
+        return None
+    weak = fit.redundancy < min_redundancy
+    names = ", ".join(
+        f"transmitter {int(t)} fan {int(p)}"
+        for t, p in zip(fit.planes.transmitter[weak], fit.planes.plane[weak], strict=True)
+    )
+    return Insufficient(
+        METHOD,
+        f"no other crossing checks {names} ({redundancy_note(r, min_redundancy)} into the "
+        f"point): its {len(fit.planes)} planes fix that direction with none to spare",
+    )
 
 
 def _agree(fits: list[_PointFit]) -> bool:
@@ -220,14 +267,16 @@ def _fit(
         )
     r = A @ x - b
     rw = Aw @ x - bw
+    covariance = np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64)
     return _PointFit(
         planes=planes,
         rows=rows,
         x=x,
-        covariance=np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64),
+        covariance=covariance,
         chi2=float(rw @ rw),
         dof=n - 3,
         rms_mm=float(np.sqrt(np.mean(r**2))),
+        redundancy=redundancy(Aw, covariance, planes.jitter),
     )
 
 
@@ -366,11 +415,13 @@ def locate_receivers(
     planes: PlaneSet, *, max_condition: float = MAX_CONDITION
 ) -> dict[int, PointSolution]:
     """Every receiver of ``planes`` that can be located on its own, by receiver index
-    (``plane_rows`` index ``planes``)."""
+    (``plane_rows`` index ``planes``); a crossing no other checks is no reason to leave a
+    receiver out here (`locate_point`'s ``min_redundancy``): these are a pose's starts
+    and the conventional method's points, whose pose faces the chi2 gate of every row."""
     out: dict[int, PointSolution] = {}
     for receiver in np.unique(planes.receiver):
         own = np.flatnonzero(planes.receiver == receiver)
-        sol = locate_point(planes.select(own), max_condition=max_condition)
+        sol = locate_point(planes.select(own), max_condition=max_condition, min_redundancy=0.0)
         if isinstance(sol, PointSolution):
             out[int(receiver)] = dataclasses.replace(sol, plane_rows=own[sol.plane_rows])
     return out

@@ -22,6 +22,7 @@ import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
 from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers._information_kernel import contract_into, information_into, scaled_condition
 
 #: Default refusal threshold on the condition number of the scaled information matrix's
@@ -34,12 +35,72 @@ CHI2_ALPHA = 1e-6
 VARIANCE_ALLOWANCE = 4.0
 #: chi2 gate with no redundancy: an exact root fits to rounding, a false minimum does not.
 MINIMAL_GATE = 1e-6
+#: Smallest redundancy number ``r_i = 1 - h_i`` (`redundancy`) of a crossing that counts as
+#: checked by the others. A bias ``b`` (in the row's sigma) on row i shows in its residual
+#: only as ``r_i b``, its normalised (w-test) residual as ``sqrt(r_i) b``, so the minimal
+#: detectable bias (Baarda) is ``delta0 / sqrt(r_i)``: with robust mode's outlier threshold
+#: (6 sigma) and 80 % power (+0.84), ``delta0 = 6.84``, 21.6 sigma at r = 0.1 (0.012 deg
+#: at 2 arcsec; reflections are 0.02 deg and more); at r = 0 no bias is detectable. A bias
+#: just below it moves the estimate by up to ``sqrt((1 - r) / r) delta0`` of its own
+#: 1-sigma (20.5 at r = 0.1, unbounded as r -> 0): r < 0.1 is the conventional limit
+#: below which geodesy calls an observation uncontrolled.
+MIN_REDUNDANCY = 0.1
+#: ``delta0`` of `MIN_REDUNDANCY`'s derivation: outlier threshold plus the 80 % power quantile.
+DETECTION_DELTA = 6.0 + 0.8416
 
 
 @lru_cache(maxsize=256)
 def chi2_gate(dof: int, alpha: float = CHI2_ALPHA) -> float:
     """Largest chi2 consistent with the noise model at false-alarm rate ``alpha``."""
     return float(chi2_dist.isf(alpha, dof)) if dof > 0 else MINIMAL_GATE
+
+
+def redundancy(
+    Jw: FloatArray, cov: FloatArray, jitter: RevolutionJitter | None = None
+) -> FloatArray:
+    """Each row's redundancy number (Baarda): the share of an error on row i that the
+    residuals show, ``r_i = sigma_i^2 [C^-1 Q_e C^-1]_ii`` with ``Q_e = C - J N^-1 J^T``
+    the residuals' covariance, so that the minimal detectable bias on row i is
+    ``delta0 sigma_i / sqrt(r_i)`` (`MIN_REDUNDANCY`). ``Jw`` (N, K) is the weighted
+    (whitened, ``L J`` with ``L^T L = C^-1``) Jacobian at the a-priori sigmas and
+    ``cov = (Jw^T Jw)^-1``.
+
+    Rows each with its own noise: ``r_i = 1 - h_i``, h the leverage ``Jw_i cov Jw_i^T``;
+    ``sum r_i = N - K``. r = 0: the row alone fixes a direction, fitted exactly whatever
+    it says, so no test can expose an outlier on it. Where a revolution's noise is shared
+    (``jitter``), a whitened row mixes its revolution's and its leverage is no row's
+    own: then ``u_i = L e_i`` (the whitening's column i, rank-one per revolution:
+    `RevolutionJitter.at`) gives ``r_i = sigma_i^2 (|u_i|^2 - (Jw^T u_i)^T cov (Jw^T u_i))``,
+    with ``sigma_i^2 s_i^2 = 1 + rho_i^2`` (s the row's scaling), pose-independent.
+    """
+    if jitter is None:
+        out: FloatArray = 1.0 - np.einsum("ij,jk,ik->i", Jw, cov, Jw)
+        return out
+    rho, beta_rho = jitter.rank_one
+    members, rev = jitter.membership, jitter.revolution
+    # u_i / s_i = e_i - rho_i (beta rho) restricted to row i's revolution
+    per_rev = members.T @ (beta_rho[:, None] * Jw)  # (G, K)
+    g = Jw - rho[:, None] * per_rev[rev]
+    uu = 1.0 - 2.0 * beta_rho * rho + rho * rho * ((beta_rho * beta_rho) @ members)[rev]
+    shared: FloatArray = (1.0 + rho * rho) * (uu - np.einsum("ij,jk,ik->i", g, cov, g))
+    return shared
+
+
+def detectable_bias(r: float, delta0: float = DETECTION_DELTA) -> float:
+    """The minimal detectable bias (sigma of the row) on a row of redundancy ``r``: the
+    bias an outlier test finds with 80 % power (`MIN_REDUNDANCY`); inf at r <= 0."""
+    return delta0 / float(np.sqrt(r)) if r > 0.0 else float("inf")
+
+
+def redundancy_note(r: float, bound: float) -> str:
+    """What a refusal says of a row of redundancy ``r`` below ``bound``: that a reflection
+    on it goes unseen (any, at r ~ 0; else below its minimal detectable bias)."""
+    if r < 1e-6:
+        return "redundancy 0: any reflection on it goes unseen"
+    return (
+        f"redundancy {r:.2g} < {bound:g}: a reflection on it below "
+        f"{detectable_bias(r):.3g} sigma goes unseen"
+    )
 
 
 def residuals(planes: PlaneSet, q: FloatArray) -> FloatArray:
