@@ -248,6 +248,8 @@ class PoseEngine:
             stats.methods[res.solution.method] = stats.methods.get(res.solution.method, 0) + 1
             if res.source == "cycle":  # the static solver's (a track's chi2 has a prior)
                 self._note_static_fit(name, planes, res.solution)
+        if res.static_fit is not None:  # a still body's static fit the tracker withheld
+            self._note_static_fit(name, planes, res.static_fit)
         self._count(name, res.solution)
         return CycleResult(
             name, index, res.solution, discards, res.source,

@@ -74,6 +74,7 @@ from wmps_acq.tracking.state import (
     RATE,
     MotionState,
     cross,
+    log_so3,
     motion_slice,
     pose_update,
     predict,
@@ -182,6 +183,11 @@ class TrackResult:
     restarted: bool = False
     manoeuvre: bool = False
     determined: bool = True
+    #: The static solver's fit of this cycle when the tracker did not publish it although
+    #: the body's static fits show it still (`Tracker._unmoved`): a start whose motion is
+    #: unconfirmed, on the pose of the static fit before it. Not a pose to publish: what the
+    #: fit diagnostics (variance factor, transmitter misfit) take, as from a still cycle.
+    static_fit: PoseSolution | None = None
 
 
 class Tracker:
@@ -201,10 +207,23 @@ class Tracker:
         self._still_pose: PoseSolution | None = None
         #: Determined cycles still to confirm a moving start's motion (0: none due).
         self._unconfirmed = 0
+        #: The newest static fit of the body (a start's, or one published while still), to
+        #: tell whether the next start's static fit has moved from it (`_unmoved`).
+        self._static_ref: PoseSolution | None = None
+        #: (Re)starts since the tracker last published a pose, each within ``max_gap_s`` of
+        #: the one before (`_restless`), and the newest one's time.
+        self._idle_starts = 0
+        self._idle_t = -np.inf
 
     def step(self, planes: PlaneSet, static_solve: StaticSolve) -> TrackResult:
         """One cycle's crossings in, a result out; ``static_solve(planes, prior)`` is the
         service's static solver (strategy, robust loss), used at starts and when still."""
+        res = self._step(planes, static_solve)
+        if isinstance(res.solution, PoseSolution):
+            self._idle_starts = 0
+        return res
+
+    def _step(self, planes: PlaneSet, static_solve: StaticSolve) -> TrackResult:
         if len(planes) == 0:
             return TrackResult(Insufficient(METHOD_TRACK, "no valid plane crossing"))
         bad = check_inputs(METHOD_TRACK, planes, self.receivers)
@@ -302,6 +321,7 @@ class Tracker:
             self._forget_stillness()
             return None
         self.state, self._still_pose = post, static
+        self._static_ref = static
         return _still(static)
 
     def _pose_update(self, static: PoseSolution) -> MotionState:
@@ -341,20 +361,37 @@ class Tracker:
         off at a stated 0.07 mm); its stillness is left to the next cycles instead
         (`_presume_still`: the window, opened with the static pose, answers from two
         poses on), so a still body loses the start and the first confirming cycle.
+
+        A start that is not published still tells the fit diagnostics what a still
+        cycle would when its static fit has not moved from the body's previous one
+        (`_unmoved`): ``static_fit``. A calibration that no longer fits (a transmitter
+        knocked 3 mm) makes every start a moving start whose invented motion the next
+        cycle refutes, and the diagnostics, fed by still cycles only, starved exactly
+        where they should have spoken. Starts in a row that publish nothing say so in
+        their reason (`_restless`).
         """
+        start_value = self._start_value()
         self.state = None
         self._unconfirmed = 0
         self._forget_stillness()
+        t = float(planes.time_s.sum() / len(planes))
+        if not t - self._idle_t <= self.settings.max_gap_s:  # not in a row: a gap between
+            self._idle_starts = 0
+        self._idle_starts, self._idle_t = self._idle_starts + 1, t
         distinct = _distinct_planes(planes)
         if distinct < 6:  # no track to bridge with and too few planes for a pose
             return TrackResult(Insufficient(
                 METHOD_CYCLE, f"{distinct} distinct plane(s): a pose needs at least 6"
             ))
-        static = static_solve(planes, None)
+        static = static_solve(planes, start_value)
+        unmoved: PoseSolution | None = None
         if isinstance(static, PoseSolution):
             seed: tuple[FloatArray, FloatArray] | None = (static.R_obj2glob, static.T_obj2glob_mm)
+            if self._unmoved(static):
+                unmoved = _reindex(static, rows)
+            self._static_ref = static
         else:
-            seed = self._moving_seed(planes)
+            seed = self._moving_seed(planes, start_value)
         est = None if seed is None else self._fit_motion(planes, *seed)
         pending = False  # a still body whose cycle cannot show it: the next cycles decide
         if isinstance(static, PoseSolution):
@@ -376,12 +413,86 @@ class Tracker:
             if seed is None:  # the static solver refused and no motion fit was possible
                 return TrackResult(static)
             reason = "the motion fit is inconsistent with the noise model (outliers?)"
-            return TrackResult(Insufficient(METHOD_CYCLE, f"{refused}; {reason}"))
+            return TrackResult(
+                Insufficient(METHOD_CYCLE, self._restless(f"{refused}; {reason}", unmoved)),
+                static_fit=unmoved,
+            )
         self.state, self._unconfirmed = est.state, MOVING_START_CONFIRM
         if pending:
             assert isinstance(static, PoseSolution)
             self._presume_still(static)
-        return TrackResult(Insufficient(METHOD_CYCLE, _UNCONFIRMED), restarted=True)
+        return TrackResult(
+            Insufficient(METHOD_CYCLE, self._restless(_UNCONFIRMED, unmoved, refused)),
+            restarted=True, static_fit=unmoved,
+        )
+
+    def _start_value(self) -> PoseSolution | None:
+        """The start value of a restart's static solve: the track's newest pose (the
+        previous cycle's, refuted or not), None without a track (the caller's own prior
+        serves). The static solver checks a start value against every root it may hide
+        (it is no constraint); without one it searches them all, 10-40 ms a cycle where
+        the data misfit every pose (a calibration that no longer fits: every cycle a
+        restart, the solver fell behind the 34 ms cycles), ~1 ms from the last pose."""
+        st = self.state
+        if st is None:
+            return None
+        arm = st.R @ self.centre
+        return make_pose(
+            METHOD_TRACK, st.R, st.x_mm - arm, contract_covariance(st.cov[POSE, POSE], arm),
+            np.zeros(0), (), _NO_ROWS, st.t_s,
+        )
+
+    def _unmoved(self, static: PoseSolution) -> bool:
+        """Whether a start's static fit puts the body where its previous static fit did
+        (`_static_ref`, at most ``max_gap_s`` before): the difference of the two poses at
+        the reference point against their summed covariances, each scaled by its fit's
+        a-posteriori variance factor (chi2 / dof, at least 1), chi-square(6) at the
+        stillness test's false alarm.
+
+        The scaling is what keeps a misfit from reading as motion: a calibration off by
+        3-5 mm biases every static fit alike, so two fits of a still body differ by
+        their noise only, but the robust fit's rows and so its bias vary a little from
+        cycle to cycle (unscaled, 12-43 % of the pairs beyond the gate; scaled, none,
+        median 2 of a gate of 33). A body at 5 mm/s moves 0.17 mm a cycle: 63 % of its
+        pairs fail, and every pair of a faster one while it moves; at 1 mm/s the static
+        blur (~6 um) is nothing a diagnostic notices."""
+        ref = self._static_ref
+        if ref is None or not abs(static.t_s - ref.t_s) <= self.settings.max_gap_s:
+            return False
+        c = self.centre
+        arm_ref, arm = ref.R_obj2glob @ c, static.R_obj2glob @ c
+        e = np.concatenate([
+            log_so3(static.R_obj2glob @ ref.R_obj2glob.T),
+            (arm + static.T_obj2glob_mm) - (arm_ref + ref.T_obj2glob_mm),
+        ])
+        cov = (contract_covariance(static.covariance, -arm) * _fit_factor(static)
+               + contract_covariance(ref.covariance, -arm_ref) * _fit_factor(ref))  # fmt: skip
+        try:
+            chi2 = float(e @ np.linalg.solve(cov, e))
+        except np.linalg.LinAlgError:
+            return False
+        return chi2 <= self._still.gate
+
+    def _restless(
+        self, reason: str, unmoved: PoseSolution | None, refused: str | None = None
+    ) -> str:
+        """The reason of a start that publishes nothing: ``reason`` for the first in a row
+        (`_idle_starts`); after it, that the starts before were refuted, not confirmed, so
+        the body's data fit neither one pose nor a motion. Each said "a moving start"
+        where a knocked transmitter was the cause; when the static fits have not moved
+        (``unmoved``) that is what it says. ``refused``: why this start was no still one
+        (``reason`` when None)."""
+        n = self._idle_starts
+        if n < 2:
+            return reason
+        head = (f"{n} (re)starts in a row without a pose ({refused or reason}): the "
+                "crossings fit neither one pose nor a motion the next cycle confirms")  # fmt: skip
+        if unmoved is not None:
+            return (f"{head}; the static fits have not moved ({_fit_factor(unmoved):.2g}x "
+                    "the noise model's chi2): the transmitters' calibration (one moved?) or "
+                    "the noise model does not fit the data")  # fmt: skip
+        return (f"{head}: a calibration or noise model that does not fit the data, or a "
+                "motion faster than the model follows")
 
     def _start_still(
         self, planes: PlaneSet, rows: IntArray, static: PoseSolution, fitted: Estimate | None
@@ -447,22 +558,40 @@ class Tracker:
         may be invented) and its rate significant."""
         return self.state is not None and not self._unconfirmed and self._moving(self.state)
 
-    def _moving_seed(self, planes: PlaneSet) -> tuple[FloatArray, FloatArray] | None:
+    def _moving_seed(
+        self, planes: PlaneSet, start_value: PoseSolution | None = None
+    ) -> tuple[FloatArray, FloatArray] | None:
         """Best static fit from the static solver's seeds, chi2 unchecked (blurred by motion).
 
         Only with ``MOVING_START_PLANES`` distinct planes: the joint fit that follows
         must have the redundancy to reject a wrong root (the static solver, which
         refuses ambiguous roots, has already failed on this cycle).
+
+        With a ``start_value`` (the track's newest pose, `_start_value`) the fit from it
+        is taken when it ends within the body's RMS radius of it: the root nearest the
+        body's pose of a cycle ago is the body's, as the static solver takes the one
+        nearest its prior. Only when it ends farther do the seeds decide: refining all
+        of them cost 15 ms a cycle where a misfitting calibration made every cycle a
+        restart.
         """
         used = np.unique(planes.receiver)
         if _distinct_planes(planes) < MOVING_START_PLANES:
             return None
         if collinear_reason(self.receivers, used) is not None:
             return None
-        R0, T0 = seed_poses(planes, self.receivers)
+        rows = Rows(planes, self.receivers[planes.receiver])
         radius = max(rms_radius(self.receivers[used]), 1.0)
-        fit = refine(Rows(planes, self.receivers[planes.receiver]), R0, T0,
-                     radius_mm=radius, lambda0=1e-3)
+        if start_value is not None:
+            R1, T1 = start_value.R_obj2glob, start_value.T_obj2glob_mm
+            near = refine(rows, R1[None], T1[None], radius_mm=radius, lambda0=1e-3)
+            moved = (self.receivers[used] @ (near.R[0] - R1).T) + (near.T[0] - T1)
+            if (
+                near.converged[0] and near.fan_side_ok[0] and np.isfinite(near.chi2[0])
+                and float(np.max(np.linalg.norm(moved, axis=1))) <= self.radius
+            ):
+                return near.R[0], near.T[0]
+        R0, T0 = seed_poses(planes, self.receivers)
+        fit = refine(rows, R0, T0, radius_mm=radius, lambda0=1e-3)
         ok = np.flatnonzero(fit.converged & fit.fan_side_ok & np.isfinite(fit.chi2))
         if ok.size == 0:
             return None
@@ -519,7 +648,7 @@ class Tracker:
         if still:  # the track's pose is only the static solver's prior then
             static = static_solve(planes, sol)
             if isinstance(static, PoseSolution):
-                self._still_pose = static
+                self._still_pose = self._static_ref = static
                 return _still(static)
         return replace(self._motion_of(sol, "track"), manoeuvre=was_still and not still)
 
@@ -612,6 +741,14 @@ class Tracker:
             velocity_mm_s=st.v - cross(st.omega, arm),
             angular_rate_deg_s=np.degrees(st.omega),
         )
+
+
+def _fit_factor(fit: PoseSolution) -> float:
+    """A static fit's a-posteriori variance factor, chi2 over its ``n_planes - 6`` degrees
+    of freedom, at least 1 (1 without any: nothing to scale by)."""
+    dof = fit.n_planes - 6
+    factor = fit.chi2 / dof if dof > 0 else 1.0
+    return max(factor, 1.0) if np.isfinite(factor) else 1.0
 
 
 def _distinct_planes(planes: PlaneSet) -> int:
