@@ -44,11 +44,7 @@ class Pattern:
     planes: tuple[int, int]  # n_planes range [lo, hi] while the pattern holds
     receivers: tuple[int, ...]  # channels used
     start_s: float = 0.0
-    #: ``[solver] robust``. Robust mode refuses a pose with a crossing no other checks
-    #: (redundancy < 0.1: tests/test_solvers_redundancy.py): the 6-plane minimal case and
-    #: four receivers by one transmitter each (a crossing at r = 0.012) are solved here
-    #: as a user who turns it off gets them.
-    robust: bool = True
+    also_named: tuple[str, ...] = ()  # what some of its poses may name instead
 
 
 ALL = (1, 2, 3, 4, 5, 6)
@@ -85,28 +81,32 @@ PATTERNS = {
     "one-transmitter": Pattern(
         _hidden_from(dict.fromkeys(ALL, T2)), "auto", "all_planes", (12, 12), ALL
     ),
-    # four receivers, each by one transmitter (only ours applies)
+    # four receivers, each by one transmitter (only ours applies). A crossing of its 8
+    # planes has redundancy 0.012: robust mode (the default) will not stand by a static
+    # fit no test could expose a reflection on (tests/test_solvers_redundancy.py), so
+    # the poses are the track's, its prediction checking every crossing; a cycle that
+    # holds a transmitter's two revolutions checks itself.
     "four-receivers": Pattern(
         _hidden_from({1: T2, 2: T2, 3: T1, 4: T1, 5: EVERYTHING, 6: EVERYTHING}),
         "auto",
-        "all_planes",
+        "track",
         (8, 12),
         (1, 2, 3, 4),
-        robust=False,
+        also_named=("all_planes",),
     ),
     # single fans only: plane 1 of transmitter 1 and plane 2 of transmitter 2
     "single-fans": Pattern(
         _hidden_from({key: {(1, 2), (2, 1)} for key in ALL}), "auto", "all_planes", (12, 18), ALL
     ),
-    # receivers 1, 3, 5 each by one transmitter, with a prior from before the occlusion
+    # receivers 1, 3, 5 each by one transmitter, with a prior from before the occlusion:
+    # 6 planes for 6 unknowns, none checked by another, so the track's (as above)
     "three-receivers-prior-auto": Pattern(
         _hidden_from(ONLY_135_BY_T1, LATE_START_S),
         "auto",
-        "all_planes",
+        "track",
         (6, 6),
         (1, 3, 5),
         LATE_START_S,
-        robust=False,
     ),
     "three-receivers-prior-three-point": Pattern(
         _hidden_from(ONLY_135_BY_T1, LATE_START_S),
@@ -128,9 +128,6 @@ async def test_visibility_pattern_end_to_end(mosquitto: MosquittoBroker, name: s
     config = service_config(
         scenario, mosquitto, [{"kind": "udp", "bind": f"127.0.0.1:{port}"}], method=pattern.method
     )
-    if not pattern.robust:
-        solver = config.solver.model_copy(update={"robust": False})
-        config = config.model_copy(update={"solver": solver})
     clock = emulator.truth.clock(1)
     async with (
         Subscriber(mosquitto, ["wmps/objects/+/pose"], client_id=f"pattern-{name}") as sub,
@@ -154,7 +151,7 @@ async def test_visibility_pattern_end_to_end(mosquitto: MosquittoBroker, name: s
     full = [lo <= p["n_planes"] <= hi and sorted(p["receivers"]) == wanted for p in held]
     assert sum(full) >= 0.9 * len(held), [p["n_planes"] for p in held]
     for pose in held:
-        assert pose["method"] == pattern.named
+        assert pose["method"] in (pattern.named, *pattern.also_named)
         assert 6 <= pose["n_planes"] <= hi
         assert set(pose["receivers"]) <= set(wanted)
         # the pose says which transmitter each receiver was seen by: never a hidden one

@@ -62,7 +62,7 @@ from wmps_acq.solvers.model import (
     redundancy_note,
     rms_radius,
 )
-from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose
+from wmps_acq.solvers.result import Insufficient, PoseSolution, UncheckedPose, make_pose
 from wmps_acq.solvers.robust import irls, robust_cost
 from wmps_acq.solvers.seeds import seed_poses, translation_for
 
@@ -478,7 +478,7 @@ def _robust(
         return Insufficient(METHOD, f"after rejecting {outliers.size} outlier(s): {sol.reason}")
     sol = replace(sol, plane_rows=inliers[sol.plane_rows], outliers=outliers)
     unchecked = _unchecked(planes, _redundancy_at(problem, sol), sol.plane_rows, min_redundancy)
-    return sol if unchecked is None else unchecked
+    return sol if unchecked is None else UncheckedPose(METHOD, unchecked, sol)
 
 
 def _redundancy_at(problem: _Problem, sol: PoseSolution) -> FloatArray:
@@ -493,10 +493,9 @@ def _redundancy_at(problem: _Problem, sol: PoseSolution) -> FloatArray:
     return out
 
 
-def _unchecked(
-    planes: PlaneSet, r: FloatArray, used: IntArray, bound: float
-) -> Insufficient | None:
-    """Why robust mode cannot stand by a pose from the rows ``used`` of ``planes``: one has
+def _unchecked(planes: PlaneSet, r: FloatArray, used: IntArray, bound: float) -> str | None:
+    """Why robust mode cannot stand by a pose from the rows ``used`` of ``planes`` (its
+    `UncheckedPose` reason): one has
     a redundancy number (``r``, per row of ``planes``) below ``bound`` (`MIN_REDUNDANCY`,
     `model`'s derivation), so a
     reflection on it would pass every test (the fit absorbs it) and move the pose by up
@@ -516,11 +515,10 @@ def _unchecked(
         f"{int(planes.transmitter[i])} fan {int(planes.plane[i])})"
         for i in weak[:4]
     ) + (f" and {weak.size - 4} more" if weak.size > 4 else "")
-    return Insufficient(
-        METHOD,
+    return (
         f"robust mode cannot check crossing(s) {names} "
         f"({redundancy_note(max(float(ru[k]), 0.0), bound)} into the pose): the "
-        f"{used.size} planes kept fix the pose with too little to spare",
+        f"{used.size} planes kept fix the pose with too little to spare"
     )
 
 

@@ -81,6 +81,18 @@ class PoseSolution:
     row_sensitivity: FloatArray | None = None
 
 
+@dataclass(frozen=True)
+class UncheckedPose(Insufficient):
+    """A pose its rows fit that robust mode will not stand by: a row that no other row
+    checks (redundancy below `model.MIN_REDUNDANCY`), so a reflection on it would pass
+    every test. Published by no one as it is; ``solution`` is for a caller that checks it
+    otherwise: a track's (re)start, whose prediction the next cycles' crossings must
+    confirm before anything is published (without it a still body seen by four receivers,
+    one transmitter each, could never start a track)."""
+
+    solution: PoseSolution
+
+
 def receivers_of(receiver_rows: IntArray) -> tuple[int, ...]:
     """The distinct receiver indices of some plane rows, ascending."""
     return tuple(np.unique(receiver_rows).tolist())

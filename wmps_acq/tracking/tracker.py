@@ -66,7 +66,7 @@ from wmps_acq.solvers.model import (
     contract_covariance,
     rms_radius,
 )
-from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose
+from wmps_acq.solvers.result import Insufficient, PoseSolution, UncheckedPose, make_pose
 from wmps_acq.solvers.seeds import seed_poses
 from wmps_acq.tracking.state import (
     ORDER,
@@ -361,6 +361,9 @@ class Tracker:
         off at a stated 0.07 mm); its stillness is left to the next cycles instead
         (`_presume_still`: the window, opened with the static pose, answers from two
         poses on), so a still body loses the start and the first confirming cycle.
+        A static fit robust mode cannot check (`UncheckedPose`: a row no other checks)
+        starts the track the same way: its prediction must meet the next cycles'
+        crossings before a pose is published.
 
         A start that is not published still tells the fit diagnostics what a still
         cycle would when its static fit has not moved from the body's previous one
@@ -384,6 +387,11 @@ class Tracker:
                 METHOD_CYCLE, f"{distinct} distinct plane(s): a pose needs at least 6"
             ))
         static = static_solve(planes, start_value)
+        # A fit robust mode cannot check (a row no other row checks) may start the track
+        # all the same: the next cycles' crossings confirm it against its prediction.
+        unchecked = static.reason if isinstance(static, UncheckedPose) else None
+        if isinstance(static, UncheckedPose):
+            static = static.solution
         unmoved: PoseSolution | None = None
         if isinstance(static, PoseSolution):
             seed: tuple[FloatArray, FloatArray] | None = (static.R_obj2glob, static.T_obj2glob_mm)
@@ -400,8 +408,8 @@ class Tracker:
                 refused = f"the static fit discarded {discarded} of {len(planes)} crossings"
             elif moved:
                 refused = "the track it replaces was moving"
-            elif distinct < MOVING_START_PLANES:
-                refused = f"{distinct} distinct planes cannot show motion"
+            elif distinct < MOVING_START_PLANES or unchecked is not None:
+                refused = unchecked or f"{distinct} distinct planes cannot show motion"
                 pending = True
             elif est is None or not self._moving(est.state):
                 return self._start_still(planes, rows, static, est)
