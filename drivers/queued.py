@@ -6,11 +6,17 @@ queue drops the chunk and counts it (the reliability guide: a slow handler
 must not make the kernel drop datagrams silently, so the handler stays
 trivially cheap). `recv` decodes whatever is queued in one go, which lets UDP
 use the vectorised batch path when many datagrams are waiting.
+
+The accounting is told each chunk's host receive time (a processor id moves to a
+new input only after its old one has been silent: `ProcessorClaims`), and what it
+reports of processor ids (a second input sending a held id, an id moving) is
+logged here, once per event: the accounting itself does no I/O.
 """
 
 from __future__ import annotations
 
 import asyncio
+import logging
 import time
 from collections import deque
 from enum import Enum
@@ -19,8 +25,10 @@ from typing import Any
 from drivers.base import Arrival, Transport
 from wmps_acq.protocol.datagram import decode_datagrams
 from wmps_acq.protocol.messages import Message
-from wmps_acq.protocol.stats import InputStats
+from wmps_acq.protocol.stats import ClaimEvent, InputStats
 from wmps_acq.protocol.stream import StreamFramer
+
+log = logging.getLogger(__name__)
 
 #: Raw chunks decoded per `recv` wake-up at most (bounds the latency of one decoding pass).
 DRAIN_LIMIT = 4096
@@ -98,6 +106,33 @@ class QueuedTransport(Transport):
             self._decode_stream(items)
         else:
             self._decode_datagrams(items)
+        for event in self.accounting.take_events():
+            self._log_claim(event)
+
+    def _log_claim(self, event: ClaimEvent) -> None:
+        """One line for an event of `ProcessorClaims` (each is reported once)."""
+        pid = event.processor_id
+        if event.kind == "conflict":
+            log.warning(
+                "%s: processor %d is sent from two sources: %s (kept: it sent the id first)"
+                " and %s (its frames are discarded, counted in health processors.%d"
+                " conflict_frames); two processors configured with one processor_id?",
+                self.name,
+                pid,
+                event.source,
+                event.other,
+                pid,
+            )
+        else:
+            log.warning(
+                "%s: processor %d now sends from %s (its HELLO came after %.1f s without a"
+                " frame from %s): taken as the same processor restarted at a new address",
+                self.name,
+                pid,
+                event.source,
+                event.silent_s or 0.0,
+                event.other,
+            )
 
     def _stats_key(self, peer: str) -> str:
         """Counters key of ``peer``; senders beyond `MAX_PEERS` share one (spoofed source
@@ -130,6 +165,7 @@ class QueuedTransport(Transport):
         self, host_time_s: float, peer: str, frames: list[bytes], stats: InputStats
     ) -> Arrival:
         key = self._stats_key(peer)
+        self.accounting.set_time(host_time_s)
         messages: list[Message] = []
         for frame in frames:
             message = self.accounting.decode(frame, key, stats)
@@ -145,6 +181,7 @@ class QueuedTransport(Transport):
         for peer, indices in by_peer.items():
             key = self._stats_key(peer)
             datagrams = [items[i][2] or b"" for i in indices]
+            self.accounting.set_time(items[indices[0]][0])
             decoded = decode_datagrams(datagrams, key, self.accounting, self.input_stats(key))
             run: Arrival | None = None
             for i, (frames, messages) in zip(indices, decoded, strict=True):

@@ -67,6 +67,9 @@ def decode_each(datagrams, str source, accounting, stats):
     it, across datagrams too) and its in-order run are kept: `run` frames with the seqs
     after its tracker's newest one, not yet counted (`count_run` adds them, as that many
     in-order ``observe`` calls would; nothing else reads the counters before it does).
+    A run only follows a frame `FrameAccounting.admit` took (``source`` holds the id), and
+    every other frame asks it again: a SWEEP of an id another input holds is discarded
+    (kept in ``frames``, for recording, but not decoded) and counted, as ``decode`` does.
     """
     cdef list out = [], frames, messages
     cdef bytes data
@@ -75,6 +78,7 @@ def decode_each(datagrams, str source, accounting, stats):
     cdef Py_ssize_t end, pos, size
     cdef long long pid_cached = -1, expect = -1, pid, seq
     cdef long long run = 0
+    cdef bint noted = False
     cdef object proc = None, tracker, last, check, message
     for item in datagrams:
         data = item if type(item) is bytes else bytes(item)  # frames are slices of it
@@ -96,9 +100,9 @@ def decode_each(datagrams, str source, accounting, stats):
                 seq = _u16(f + 6)
                 pid = _u16(f + 8)
                 frames.append(data[pos : pos + SWEEP_FRAME_SIZE])
-                messages.append(_sweep(f))
-                pos += SWEEP_FRAME_SIZE
                 if seq == expect and pid == pid_cached:
+                    messages.append(_sweep(f))
+                    pos += SWEEP_FRAME_SIZE
                     run += 1
                     expect = (expect + 1) & 0xFFFF
                     continue
@@ -108,17 +112,24 @@ def decode_each(datagrams, str source, accounting, stats):
                 if pid != pid_cached:
                     pid_cached = pid
                     proc = accounting.processor(pid)
-                    if proc is not None:
-                        accounting.note_source(source, pid)
+                    noted = False
                 if proc is None:
+                    messages.append(_sweep(f))
                     accounting.untracked_frames += 1
                     expect = -1
+                elif not accounting.admit(proc, source, False):
+                    expect = -1  # another input holds this processor id: discarded, counted
                 else:
+                    if not noted:
+                        accounting.note_source(source, pid)
+                        noted = True
+                    messages.append(_sweep(f))
                     proc.frames[SWEEP_TYPE] += 1
                     tracker = proc.sequence
                     tracker.observe(seq, False, _u64(f + 16))  # t_sync: may place it (outages)
                     last = tracker.last_seq
                     expect = -1 if last is None else (last + 1) & 0xFFFF
+                pos += SWEEP_FRAME_SIZE
                 continue
             if run:  # the general path may account this processor too: count the run first
                 count_run(proc, run)

@@ -289,10 +289,24 @@ def _account_scalar(
 ) -> None:
     """Frame-by-frame accounting (the batch holds unknown types or short payloads)."""
     sweep_set = set(result.sweep_frames.tolist())
+    discarded: list[int] = []
     for i, frame in enumerate(result.frames()):
         message = accounting.decode(frame, source, stats)
-        if message is not None and i not in sweep_set:
+        if message is None:
+            if i in sweep_set:  # a whole SWEEP decodes: another input holds its id
+                discarded.append(i)
+        elif i not in sweep_set:
             result.others.append((i, message))
+    if discarded:
+        _drop_sweeps(result, np.array(discarded, dtype=np.int64))
+
+
+def _drop_sweeps(result: BatchResult, frame_numbers: I64) -> None:
+    """Take the SWEEPs of ``frame_numbers`` out of ``result``'s decoded messages (their
+    processor id is held by another input: `FrameAccounting.admit`); raw frames stay."""
+    keep = ~np.isin(result.sweep_frames, frame_numbers)
+    result.sweeps = result.sweeps[keep]
+    result.sweep_frames = result.sweep_frames[keep]
 
 
 def _frame_ticks(result: BatchResult) -> list[int | None]:
@@ -329,6 +343,7 @@ def _account_vectorised(
     readings = {i: heartbeat_reading(m) for i, m in result.others if isinstance(m, Heartbeat)}
     beat_frames = np.fromiter(readings, np.int64, len(readings))  # ascending, as `others`
     frame_ticks: list[int | None] | None = None
+    dropped: list[I64] = []
     single = len(pids) > 0 and bool(np.all(pids == pids[0]))
     if single:
         order = [int(pids[0])]
@@ -344,6 +359,14 @@ def _account_vectorised(
         if stats is None:
             accounting.untracked_frames += len(own)
             continue
+        # frames of an id another input holds are discarded, up to one that takes it over
+        if not accounting.admit(stats, source, int(own_types[0]) == MessageType.HELLO):
+            later = (own_types[1:] == MessageType.HELLO).tolist()
+            refused = 1 + accounting.admit_run(stats, source, later)
+            dropped.append(frame_no[:refused])
+            own_types, own, frame_no = own_types[refused:], own[refused:], frame_no[refused:]
+            if not len(own):
+                continue
         accounting.note_source(source, pid)
         counts = np.bincount(own_types, minlength=1)
         stats.frames.update({t: int(counts[t]) for t in np.flatnonzero(counts).tolist()})
@@ -381,6 +404,11 @@ def _account_vectorised(
             event = tracker.observe(seq, kind == MessageType.HELLO, frame_ticks[i])
             if i in readings and event in NEWEST_EVENTS:
                 tracker.clock_reading(readings[i])
+    if dropped:
+        gone = np.concatenate(dropped)
+        _drop_sweeps(result, gone)
+        gone_set = set(gone.tolist())
+        result.others = [(i, m) for i, m in result.others if i not in gone_set]
 
 
 _SEQ_MOD = 1 << 16

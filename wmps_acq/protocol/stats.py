@@ -10,16 +10,21 @@ Two owners, because two kinds of failure exist:
   short payloads, and the sequence accounting (`SequenceTracker`).
 
 `FrameAccounting` ties them together: it turns CRC-valid frames into typed
-messages and updates the counters. It is pure logic (no clock, no I/O).
+messages and updates the counters. `ProcessorClaims` keeps which input (UDP
+source address, serial port) each processor id is taken from: a second sender of
+one id (a copied processor configuration) is discarded and counted instead of
+being mixed into the first one's stream. It is pure logic (no I/O; the host
+time it needs for a processor that moves to a new address is given to it).
 """
 
 from __future__ import annotations
 
 import struct
-from collections import Counter
+from collections import Counter, deque
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from enum import Enum
-from typing import Any
+from typing import Any, Literal
 
 from wmps_acq.protocol.decode import Buffer, PayloadError, decode_payload, frame_fields
 from wmps_acq.protocol.messages import (
@@ -40,6 +45,15 @@ _PROCESSOR_ID = struct.Struct("<H")
 MAX_PROCESSORS = 256
 #: Inputs (UDP senders) remembered for attributing unknown types; same reason.
 MAX_SOURCES = 1024
+#: Host seconds without a frame of a processor id from the input that holds it after
+#: which a HELLO from another input takes the id over (the processor restarted at a new
+#: address): three HEARTBEAT periods (WSP/1: one a second), so that a processor that sends
+#: nothing but HEARTBEATs (no transmitter in view) and loses two of them is not silent.
+HANDOVER_SILENCE_S = 3.0
+#: Other inputs named per processor id (counters, log); beyond, only counted.
+MAX_RIVALS = 8
+#: Claim events kept until the transport takes them (`FrameAccounting.take_events`).
+MAX_EVENTS = 64
 
 
 @dataclass(slots=True)
@@ -265,10 +279,90 @@ class SequenceTracker:
         self._missing |= (1 << min(delta - 1, self._bits)) - 1  # those skipped, within the window
         return SeqEvent.GAP if delta > 1 else SeqEvent.IN_ORDER
 
+    def start_over(self) -> None:
+        """Another sender took this processor id over (`ProcessorClaims`): its sequence
+        has nothing to do with the old one, so tracking restarts at its next frame
+        (counted a restart, as a HELLO that does not continue the sequence is)."""
+        self._last = None
+        self._start = 0
+        self._repeated_start = False
+        self._missing = 0
+        self._forget_clock()
+        self.restarts += 1
+
     def skip_in_order(self, count: int) -> None:
         """Advance over ``count`` frames known to be in order (the batch path's fast case)."""
         self._move_newest(count)
         self._repeated_start = False  # the old sequence goes on: that HELLO was a duplicate
+
+
+@dataclass(slots=True)
+class Claim:
+    """Which input a processor id's frames are taken from (`ProcessorClaims`)."""
+
+    processor_id: int
+    source: str
+    #: Admitted frames (at least one a decoding pass): another input that sends the id
+    #: while this grows is a second processor with it, not the same one moved.
+    seen: int = 0
+    #: Host time of the last admitted frame; None when no time was given.
+    last_s: float | None = None
+    #: Other inputs that sent the id: ``seen`` at their first frame, and whether the
+    #: holder has sent since (then they are rivals: two processors with one id).
+    others: dict[str, tuple[int, bool]] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, slots=True)
+class ClaimEvent:
+    """What the transport logs once: a second input sending a held id (``conflict``:
+    ``source`` keeps it, ``other``'s frames are discarded), or the id moving (``moved``:
+    to ``source``, from ``other``, silent for ``silent_s``)."""
+
+    kind: Literal["conflict", "moved"]
+    processor_id: int
+    source: str
+    other: str
+    silent_s: float | None = None
+
+
+class ProcessorClaims:
+    """One input per processor id: the first input that sends the id holds it.
+
+    WSP/1 makes the processor id unique, and everything downstream (sequence
+    accounting, clock sync, the assembler's grid, the poses) is keyed by it alone.
+    Two processors sending one id (a copied configuration on the shop floor) would
+    otherwise be one stream with two sequences and two clocks: lost, stale and
+    restart counts that read like a network fault, doubted strobes, and the other
+    body's poses published as this one's. So a frame of a held id from another
+    input (another UDP source address, another serial port) is discarded and
+    counted on its processor, and the pair is reported once (`ClaimEvent`).
+
+    The first comer keeps the id, whichever body is the configured one: which is
+    right the service cannot know; the log names both inputs. A processor that
+    restarts at a new address (DHCP, a new source port) is still accepted: a HELLO
+    from the new input takes the id over once the holder has been silent for
+    `HANDOVER_SILENCE_S` of host time (the processor's own clock is of no use: the
+    two senders' clocks are unrelated), unless that input is a proven rival, i.e.
+    the holder went on sending after its first frame (a moved processor's old
+    address is silent from then on). Any HELLO, not only a start-up's seq 0, so
+    that a lost start-up HELLO costs one HELLO period (10 s), not the run. Without
+    a host time (`now` None) there is no handover.
+
+    One instance may be shared by the accountings of several transports (keyed by
+    input names, which are unique), so that an id seen on two serial ports is caught too.
+    """
+
+    def __init__(self) -> None:
+        #: Host receive time (s) of the frames being decoded; set by the transport.
+        self.now: float | None = None
+        self.claims: dict[int, Claim] = {}
+
+    def claim(self, processor_id: int, source: str) -> Claim:
+        """The claim of ``processor_id``; ``source`` holds it if nobody did."""
+        claim = self.claims.get(processor_id)
+        if claim is None:
+            claim = self.claims[processor_id] = Claim(processor_id, source)
+        return claim
 
 
 @dataclass(slots=True)
@@ -280,11 +374,23 @@ class ProcessorStats:
     unknown_types: int = 0
     short_payloads: int = 0
     sequence: SequenceTracker = field(default_factory=SequenceTracker)
+    #: Valid frames of this id from an input other than the one holding it, discarded
+    #: (`ProcessorClaims`), in all and by input (the first `MAX_RIVALS` inputs).
+    conflict_frames: int = 0
+    conflict_sources: dict[str, int] = field(default_factory=dict)
+    #: Times the id moved to another input here (a restart at a new address).
+    source_changes: int = 0
+    #: Who holds the id (None until its first frame here).
+    claim: Claim | None = None
 
     def as_dict(self) -> dict[str, Any]:
         seq = self.sequence
         return {
             "processor_id": self.processor_id,
+            "source": None if self.claim is None else self.claim.source,
+            "conflict_frames": self.conflict_frames,
+            "conflict_sources": dict(self.conflict_sources),
+            "source_changes": self.source_changes,
             "frames": {_type_name(t): n for t, n in sorted(self.frames.items())},
             "unknown_types": self.unknown_types,
             "short_payloads": self.short_payloads,
@@ -320,13 +426,88 @@ class FrameAccounting:
     Attributing it matters: its ``seq`` is part of the processor's sequence.
     """
 
-    def __init__(self, window: int = 1024, max_processors: int = MAX_PROCESSORS) -> None:
+    def __init__(
+        self,
+        window: int = 1024,
+        max_processors: int = MAX_PROCESSORS,
+        claims: ProcessorClaims | None = None,
+    ) -> None:
         self.window = window
         self.max_processors = max_processors
         self.processors: dict[int, ProcessorStats] = {}
         #: Valid frames of processors beyond `max_processors` (decoded, but not tracked).
         self.untracked_frames = 0
         self._by_source: dict[str, set[int]] = {}
+        #: Which input holds each processor id (share one between transports: see there).
+        self.claims = claims if claims is not None else ProcessorClaims()
+        self._events: deque[ClaimEvent] = deque(maxlen=MAX_EVENTS)
+
+    def set_time(self, host_time_s: float) -> None:
+        """The host receive time of the frames decoded next (for `ProcessorClaims`)."""
+        self.claims.now = host_time_s
+
+    def take_events(self) -> list[ClaimEvent]:
+        """The claim events since the last call (for the transport to log), oldest first."""
+        events = list(self._events)
+        self._events.clear()
+        return events
+
+    def admit(self, stats: ProcessorStats, source: str, is_hello: bool = False) -> bool:
+        """Whether a valid frame of ``stats``' processor from ``source`` is taken (its input
+        holds the id, or takes it over now); when not, it is counted discarded. Cheap for
+        the holder (the per-frame case): a comparison and two attribute writes."""
+        claim = stats.claim
+        if claim is not None and claim.source == source:
+            claim.seen += 1
+            claim.last_s = self.claims.now
+            return True
+        return self._admit_other(stats, source, is_hello)
+
+    def admit_run(self, stats: ProcessorStats, source: str, hellos: Sequence[bool]) -> int:
+        """How many of consecutive frames of ``stats``' processor from ``source`` (a HELLO
+        where ``hellos`` is true) are discarded: the leading ones, until one is taken
+        (then all after it are: they come from the input that holds the id)."""
+        for k, is_hello in enumerate(hellos):
+            if self.admit(stats, source, is_hello):
+                return k
+        return len(hellos)
+
+    def _admit_other(self, stats: ProcessorStats, source: str, is_hello: bool) -> bool:
+        claims = self.claims
+        claim = stats.claim = claims.claim(stats.processor_id, source)
+        now = claims.now
+        if claim.source == source:
+            claim.seen += 1
+            claim.last_s = now
+            return True
+        first = claim.others.get(source)
+        rival = False
+        if first is None:
+            if len(claim.others) < MAX_RIVALS:
+                claim.others[source] = (claim.seen, False)
+            else:  # not remembered: cannot be shown not to be a rival
+                rival = True
+        else:
+            rival = first[1] or claim.seen > first[0]
+            if rival and not first[1]:
+                claim.others[source] = (first[0], True)
+                self._events.append(
+                    ClaimEvent("conflict", stats.processor_id, claim.source, source)
+                )
+        silent = None if now is None or claim.last_s is None else now - claim.last_s
+        if is_hello and not rival and silent is not None and silent >= HANDOVER_SILENCE_S:
+            old = claim.source
+            claim.others.pop(source, None)
+            claim.source, claim.seen, claim.last_s = source, claim.seen + 1, now
+            stats.source_changes += 1
+            stats.sequence.start_over()
+            self._events.append(ClaimEvent("moved", stats.processor_id, source, old, silent))
+            return True
+        stats.conflict_frames += 1
+        counts = stats.conflict_sources
+        if source in counts or len(counts) < MAX_RIVALS:
+            counts[source] = counts.get(source, 0) + 1
+        return False
 
     def processor(self, processor_id: int) -> ProcessorStats | None:
         """The counters of ``processor_id``; None when that would exceed `max_processors`."""
@@ -349,7 +530,8 @@ class FrameAccounting:
             ids.add(processor_id)
 
     def decode(self, frame: Buffer, source: str, input_stats: InputStats) -> Message | None:
-        """Decode one CRC-valid frame from ``source``; None when it carries no known message."""
+        """Decode one CRC-valid frame from ``source``; None when it carries no known message
+        or another input holds its processor id (`admit`)."""
         msg_type, seq, payload = frame_fields(frame)
         message = decode_payload(msg_type, payload)
         if isinstance(message, PayloadError):
@@ -359,6 +541,9 @@ class FrameAccounting:
         if stats is None:
             self.untracked_frames += 1
             return message
+        is_hello = isinstance(message, Hello)
+        if not self.admit(stats, source, is_hello):
+            return None  # another input holds this processor id
         self.note_source(source, message.processor_id)
         stats.frames[msg_type] += 1
         sequence = stats.sequence
@@ -368,7 +553,7 @@ class FrameAccounting:
             if sequence.observe(seq, False, message.ticks) in NEWEST_EVENTS:
                 sequence.clock_reading(heartbeat_reading(message))
         else:
-            sequence.observe(seq, isinstance(message, Hello))
+            sequence.observe(seq, is_hello)
         return message
 
     def _count_undecoded(
@@ -385,6 +570,8 @@ class FrameAccounting:
             if stats is None:
                 self.untracked_frames += 1
                 return
+            if not self.admit(stats, source):  # a frame that cannot be read moves no id
+                return  # another input holds this processor id
         else:
             ids = self._by_source.get(source, ())
             stats = self.processors[next(iter(ids))] if len(ids) == 1 else None
