@@ -138,6 +138,7 @@ class ReplayTransport(Transport):
         stats = self.input_stats(source)
         frames: list[bytes] = []
         messages: list[Message] = []
+        self.accounting.set_time(group[0].host_time_s)  # as recorded: a moved id is handed over
         for record in group:
             valid = frame_datagram(record.frame, stats)
             frames.extend(valid)

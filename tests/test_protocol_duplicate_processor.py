@@ -19,11 +19,13 @@ import pytest
 from drivers.virtual import VirtualTransport
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
-from tests.service_harness import SCENARIOS
+from tests.broker import MosquittoBroker
+from tests.service_harness import SCENARIOS, service_config
 from wmps_acq.protocol import BatchDecoder, FrameAccounting, InputStats, Message, MessageType
 from wmps_acq.protocol.datagram import decode_each
 from wmps_acq.protocol.stats import HANDOVER_SILENCE_S, ProcessorClaims
 from wmps_acq.protocol.stream import StreamFramer, frame_datagram
+from wmps_acq.service.runner import Service
 
 SCENARIO = Scenario.load(SCENARIOS / "liu2013.toml")
 A, B = "udp:0.0.0.0:5005/10.0.0.7:40001", "udp:0.0.0.0:5005/10.0.0.9:40001"
@@ -203,3 +205,29 @@ async def test_transport_logs_the_conflict_once_naming_both_addresses(
     assert len(lines) == 1
     assert "10.0.0.7:40001" in lines[0]
     assert "10.0.0.9:40001" in lines[0]
+
+
+async def test_the_service_holds_each_processor_id_across_all_its_inputs(
+    mosquitto: MosquittoBroker,
+) -> None:
+    """Two serial-like inputs of one service (stream framing, one source each): the
+    second one's frames of processor 1 are discarded, where each input's own accounting
+    would have taken both streams."""
+    first = _stream(2013, "serial:/dev/ttyUSB0", 0.0, 2.0)
+    second = _stream(7, "serial:/dev/ttyUSB1", 0.5, 2.0)
+    port1 = VirtualTransport("claims-port-1", framing="stream")
+    port2 = VirtualTransport("claims-port-2", framing="stream")
+    config = service_config(SCENARIO, mosquitto, [{"kind": "udp", "bind": "127.0.0.1:0"}])
+    Service(config, transports=[port1, port2])
+    delivered: dict[str, list[Message]] = {"0": [], "1": []}
+    async with port1, port2:
+        for w in _merge(first, second):
+            port = port1 if w.source.endswith("0") else port2
+            port.inject(w.data, w.source)
+            while port._raw or port._ready:
+                arrival = await port.recv()
+                assert arrival is not None
+                delivered[w.source[-1]].extend(arrival.messages)
+    assert delivered["0"] == _alone(first)
+    assert delivered["1"] == []
+    assert port2.accounting.processors[1].conflict_frames == _frames(second)

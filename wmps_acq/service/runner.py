@@ -36,6 +36,7 @@ from wmps_acq.config import ServiceConfig
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.errors import SolverError
 from wmps_acq.payloads import HealthPayload, new_run_id
+from wmps_acq.protocol.stats import ProcessorClaims
 from wmps_acq.publish import MqttPublisher
 from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
 from wmps_acq.service.discard_warnings import DiscardWarnings, processor_sweeps
@@ -89,6 +90,11 @@ class Service:
         self.transports = (
             transports if transports is not None else [transport_for(c) for c in config.inputs]
         )
+        # One holder per processor id across every input, not per input: an id sent on
+        # two serial ports (one stream each), or on a port and by a UDP sender, is caught.
+        claims = ProcessorClaims()
+        for transport in self.transports:
+            transport.accounting.claims = claims
         self.publisher = MqttPublisher(config.mqtt, self.run_id)
         self._clock = clock
         self._notifier = SdNotifier()
