@@ -5,7 +5,10 @@ and >= 3 non-collinear receivers. Each residual is weighted by its angular noise
 (sigma_theta times |d r / d theta|) and the pose is optimised on SO(3) x R^3
 (`lm.refine`, no penalty terms). Every answer carries the 6x6 covariance from
 the weighted Jacobian at the a-priori sigma; a pose whose scaled information is
-nearly singular (condition > ``max_condition``) is refused, never guessed.
+nearly singular (condition > ``max_condition``) is refused, never guessed. Where
+that covariance grows across its own 1-sigma region (a near-critical minimal
+geometry: `_Problem.linearised`) it is inflated to bound it there, and the pose is
+refused when that takes more than `MAX_LINEARITY_FACTOR`.
 
 Weights: sigma is evaluated at the start of each `lm.refine` call and the fit is
 repeated from its result when sigma moved by more than ``WEIGHT_DRIFT``.
@@ -50,7 +53,7 @@ from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.solvers._information_kernel import worst_deleted_z
 from wmps_acq.solvers.common import collinear_reason, distinct_planes
 from wmps_acq.solvers.horn import horn
-from wmps_acq.solvers.lm import Fit, Rows, refine
+from wmps_acq.solvers.lm import Fit, Rows, exp_so3, refine
 from wmps_acq.solvers.locate import locate_receivers
 from wmps_acq.solvers.model import (
     MAX_CONDITION,
@@ -58,6 +61,7 @@ from wmps_acq.solvers.model import (
     VARIANCE_ALLOWANCE,
     chi2_gate,
     information,
+    nonlinearity_bound,
     redundancy,
     redundancy_note,
     rms_radius,
@@ -99,6 +103,22 @@ PRIOR_REACH = 0.1
 #: Beyond that reach, the root nearest the prior is taken when the next nearest moves the
 #: body at least this many times as far.
 ROOT_MARGIN = 3.0
+#: Linearity check (`_Problem.linearity_factor`, ~0.45 ms): run only where the cheap
+#: `nonlinearity_bound` allows the variance to change by more than this share across its
+#: own 1-sigma region (left uncorrected below: at most 12 % in sigma). The bound overstates
+#: the measured change 6-250x: 0.003-0.25 (factors 1.001-1.009) in every seed-setup pattern
+#: at the seed and the tracking start pose, 4.8-188 for the refused near-critical ones.
+LINEAR_GATE = 0.25
+#: The most a covariance may need inflating to bound the covariances across its own
+#: 1-sigma region (a 2x larger 1-sigma): the chi2 gate's own tolerance for sigma_theta
+#: (`VARIANCE_ALLOWANCE`). Beyond it the first-order covariance is no description of the
+#: uncertainty (measured: receivers 1, 3, 5 by one transmitter each at the tracking
+#: tests' start pose need 7.6-2e5, every well-determined pattern 1.002) and the pose is
+#: refused as not determined.
+MAX_LINEARITY_FACTOR = VARIANCE_ALLOWANCE
+#: The fixed point is reached when one more pass raises the factor by less than this ratio.
+LINEARITY_SETTLED = 1.05
+LINEARITY_ITERATIONS = 8
 #: Robust mode skips IRLS when every leave-one-out residual (sigma) is within this: below
 #: the outlier threshold by a margin for the shift of the estimate under the robust weights.
 CLEAN_MARGIN_SIGMA = 1.5
@@ -139,13 +159,13 @@ def solve_all_planes(
             is None
         )
     ):
-        return quick
-    if robust:
+        return problem.linearised(quick)
+    if robust:  # (its pose is the inlier fit's, this function's: checked there)
         start = prior if prior is not None or not isinstance(quick, PoseSolution) else quick
         return _robust(problem, start, loss, robust_scale, outlier_sigma, prior, min_redundancy)
     if quick is not None:  # the prior's fit passed the gate but leaves the pose undetermined
-        return quick
-    return _multi_start(problem) if prior is None else _cold_start(problem)
+        return problem.linearised(quick)
+    return problem.linearised(_multi_start(problem) if prior is None else _cold_start(problem))
 
 
 def _distinct_receivers(receiver_rows: IntArray) -> IntArray:
@@ -273,6 +293,11 @@ class _Problem:
         #: Of the last `finish` that gave a pose: (Jw, z, covariance_centred) there (weighted, or
         #: whitened where rows share noise).
         self._finished: tuple[FloatArray, FloatArray, FloatArray] | None = None
+        #: Of the last `finish` that gave a pose: (R, T, centroid, covariance_centred,
+        #: condition), what `linearised` starts from.
+        self._linear_inputs: (
+            tuple[FloatArray, FloatArray, FloatArray, FloatArray, float] | None
+        ) = None
 
     def refine(self, R0: FloatArray, T0: FloatArray, *, lambda0: float) -> Fit:
         return refine(self.rows, R0, T0, radius_mm=self.radius, lambda0=lambda0)
@@ -303,12 +328,85 @@ class _Problem:
                 f"nearly free (condition {info.condition:.3g} > {self.max_condition:.3g})",
             )
         self._finished = (Jw, z, info.covariance_centred)
+        self._linear_inputs = (R, T, c, info.covariance_centred, info.condition)
         rows = np.arange(len(self.planes))
         return make_pose(
             METHOD, R, T, info.covariance, r, self.receivers_used, rows,
             float(self.planes.time_s.sum()) / len(self.planes), chi2=float((z * z).sum()),
             iterations=iterations,
         )
+
+    def linearised(self, sol: PoseSolution | Insufficient) -> PoseSolution | Insufficient:
+        """The answer ``sol`` (a pose `finish` gave for all rows) with its covariance
+        checked over its own 1-sigma region: unchanged where the cheap bound allows no
+        change worth correcting (`LINEAR_GATE`), inflated by `linearity_factor` where the
+        covariance grows across it, refused where that needs more than
+        `MAX_LINEARITY_FACTOR`. Applied once, to the answer chosen: the root comparisons
+        before it use the covariances at the roots, as they always did."""
+        if not isinstance(sol, PoseSolution):
+            return sol
+        R, T = sol.R_obj2glob, sol.T_obj2glob_mm
+        last = self._linear_inputs
+        if last is not None and last[0] is R and last[1] is T:
+            _, _, c, cov_centred, cond = last
+        else:  # (not the last pose `finish` gave: evaluated again)
+            Jw, c, _, _ = self.rows.weighted_jacobian(R, T)
+            info = information(Jw, c - T, self.radius)
+            cov_centred, cond = info.covariance_centred, info.condition
+        if not nonlinearity_bound(cov_centred, cond, self.radius) > LINEAR_GATE:
+            return sol
+        factor = self.linearity_factor(R, T, c, cov_centred)
+        if not factor <= MAX_LINEARITY_FACTOR:
+            return Insufficient(
+                METHOD,
+                f"not determined to first order: across its own 1-sigma region the "
+                f"covariance of the {len(self.planes)} planes grows by a factor "
+                f"{factor:.3g} (> {MAX_LINEARITY_FACTOR:g}), so no covariance at the "
+                "estimate describes the pose's uncertainty (a near-critical geometry)",
+            )
+        cov = sol.covariance * factor
+        std = np.sqrt(np.maximum(cov.diagonal(), 0.0))
+        return replace(
+            sol, covariance=cov, std_position_mm=std[3:], std_rotation_deg=np.degrees(std[:3])
+        )
+
+    def linearity_factor(
+        self, R: FloatArray, T: FloatArray, c: FloatArray, cov_centred: FloatArray
+    ) -> float:
+        """The smallest factor f >= 1 such that f times the covariance at (R, T) bounds the
+        covariance at every point 1-sigma (of f times it) along its principal axes: the
+        fixed point of "inflate by the worst ratio found on the inflated region's axes";
+        inf (refused) where it exceeds `MAX_LINEARITY_FACTOR` on the way.
+
+        Why a fixed point and not the ratio at the estimate's own 1-sigma points: where
+        the information varies fast, estimates land preferentially where it is large
+        (the density of the estimate is that of the angles times 1 / |det J|), so the
+        estimate's own region is the stiff one and its neighbours look alike; only the
+        region the published covariance claims must be checked against it."""
+        scale = np.array([self.radius] * 3 + [1.0] * 3)
+        c0 = cov_centred * np.outer(scale, scale)  # mm of receiver motion everywhere
+        lam, V = np.linalg.eigh(c0)
+        if not lam[0] > 0.0:
+            return float("inf")
+        whiten = V / np.sqrt(lam)  # c0^(-1/2) up to a rotation
+        axes = V * np.sqrt(lam)  # columns: 1-sigma steps along the principal axes
+        factor = 1.0
+        for _ in range(LINEARITY_ITERATIONS):
+            steps = np.concatenate([axes, -axes], axis=1).T * np.sqrt(factor) / scale
+            worst = 1.0
+            for d in steps:
+                E = exp_so3(d[None, :3])[0]
+                R2, T2 = E @ R, E @ (T - c) + c + d[3:]
+                Jw, c2, _, _ = self.rows.weighted_jacobian(R2, T2)
+                cov2 = information(Jw, c2 - T2, self.radius).covariance_centred
+                w = whiten.T @ (cov2 * np.outer(scale, scale)) @ whiten
+                worst = max(worst, float(np.linalg.eigvalsh(w)[-1]))
+            if worst <= factor * LINEARITY_SETTLED:
+                return max(factor, worst)
+            factor = worst
+            if not factor <= MAX_LINEARITY_FACTOR:
+                return float("inf")
+        return float("inf")
 
     def finish_fit(self, fit: Fit) -> PoseSolution | Insufficient:
         """`finish` at the end point of a one-start fit, reusing what it computed there."""

@@ -153,6 +153,19 @@ def information(Jw: FloatArray, lever_arm: FloatArray, radius_mm: float) -> Info
     return Information(covariance, cond, covariance_centred)
 
 
+def nonlinearity_bound(cov_centred: FloatArray, condition: float, radius_mm: float) -> float:
+    """A cheap upper estimate of how much (relative) the covariance may change across its
+    own 1-sigma region, from quantities `information` gives: a receiver's 1-sigma motion
+    ``s`` (at most the root of the scaled covariance's trace) turns the Jacobian's rotation
+    columns by ``s / radius`` and changes the noise levers by less (transmitters are
+    farther than the body is wide), and a relative change ``e`` of the Jacobian moves its
+    smallest singular value by up to ``e`` times the condition number; the variance by twice
+    that. Well-determined poses give ~1e-4: the full check (`all_planes`) is not needed."""
+    c = cov_centred
+    trace = radius_mm * radius_mm * (c[0, 0] + c[1, 1] + c[2, 2]) + c[3, 3] + c[4, 4] + c[5, 5]
+    return 4.0 * condition * float(np.sqrt(max(trace, 0.0))) / radius_mm
+
+
 def condition(info: FloatArray, radius_mm: float) -> float:
     """`information`'s refusal measure alone, from an information block ``Jw^T Jw`` (6, 6)
     (no covariance: its eigenvalues only)."""
