@@ -56,6 +56,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
+from wmps_acq.solvers.all_planes import LINEAR_GATE, MAX_LINEARITY_FACTOR
 from wmps_acq.solvers.common import check_inputs, collinear_reason, distinct_planes
 from wmps_acq.solvers.lm import Rows, refine
 from wmps_acq.solvers.model import (
@@ -64,6 +65,7 @@ from wmps_acq.solvers.model import (
     chi2_gate,
     condition,
     contract_covariance,
+    nonlinearity_bound,
     rms_radius,
 )
 from wmps_acq.solvers.result import Insufficient, PoseSolution, UncheckedPose, make_pose
@@ -86,6 +88,7 @@ from wmps_acq.tracking.update import (
     innovation_chi2,
     innovation_nis,
     linearise,
+    linearity_factor,
     solve,
 )
 
@@ -631,6 +634,10 @@ class Tracker:
         if post is None:
             self._forget_stillness()
             return TrackResult(Insufficient(METHOD_TRACK, "the track update failed"))
+        checked = self._first_order(sub, centred, post, pred.information)
+        if isinstance(checked, Insufficient):
+            return TrackResult(checked)
+        post = checked
         if not determined:
             self.state = post.state
             self._forget_stillness()
@@ -650,7 +657,12 @@ class Tracker:
             # Leaving stillness is a manoeuvre the still track's small motion covariance
             # would lag behind: redo the update with the process noise scaled up.
             scaled = self._predict(pred.t_s, self.settings.manoeuvre_scales[1])
-            post = self._solve(sub, scaled, scaled, scaled.information, lin, centred) or post
+            redone = self._solve(sub, scaled, scaled, scaled.information, lin, centred)
+            if redone is not None:
+                checked = self._first_order(sub, centred, redone, scaled.information)
+                if isinstance(checked, Insufficient):
+                    return TrackResult(checked)
+                post = checked
         self.state = post.state
         sol = self._solution(post, used, rows, METHOD_TRACK)
         if still:  # the track's pose is only the static solver's prior then
@@ -659,6 +671,46 @@ class Tracker:
                 self._still_pose = self._static_ref = static
                 return _still(static)
         return replace(self._motion_of(sol, "track"), manoeuvre=was_still and not still)
+
+    def _first_order(
+        self, sub: PlaneSet, centred: FloatArray, post: Estimate, prior_info: FloatArray
+    ) -> Estimate | Insufficient:
+        """The update ``post`` with its covariance checked over its own 1-sigma region, as
+        the static solver checks a fit (`update.linearity_factor`, the same rule and limit:
+        `all_planes.MAX_LINEARITY_FACTOR`): unchanged where the cheap bound allows no change
+        worth correcting, the whole state covariance inflated by the factor where the
+        covariance grows across the region, and where that needs more than the limit, no
+        estimate: the track is dropped and the refusal is the cycle's answer.
+
+        Why the whole state and the track itself: the update's covariance is the next
+        cycle's prior. A covariance stated at an estimate that landed where a near-critical
+        geometry's information is large (receivers 1, 3, 5 by one transmitter each, 3.5 m
+        from both) made each prior too tight, the next update trusted it, and the track of
+        a still body drifted 1-3 mm at a stated 0.35-0.5 mm (NEES mean 50). A track whose
+        pose its crossings no longer fix to first order carries nothing a restart would not
+        rebuild honestly."""
+        st = post.state
+        cov = st.cov[POSE, POSE]
+        if not nonlinearity_bound(cov, _stiffness(post.lin.info, cov, self.radius),
+                                  self.radius) > LINEAR_GATE:  # fmt: skip
+            return post
+        factor = linearity_factor(
+            sub, centred, post, prior_info, self.radius, MAX_LINEARITY_FACTOR
+        )
+        if not factor <= MAX_LINEARITY_FACTOR:
+            self.state = None
+            self._unconfirmed = 0
+            self._forget_stillness()
+            return Insufficient(
+                METHOD_TRACK,
+                f"not determined to first order: across its own 1-sigma region the track's "
+                f"covariance from {len(sub)} planes grows by a factor {factor:.3g} "
+                f"(> {MAX_LINEARITY_FACTOR:g}), so no covariance at the estimate describes "
+                "the pose's uncertainty (a near-critical geometry); track dropped",
+            )
+        if factor > 1.0:
+            post = replace(post, state=replace(st, cov=st.cov * factor))
+        return post
 
     def _within_bounds(self, out: TrackResult, n_planes: int) -> TrackResult:
         """A track-only pose, or Insufficient when its 1-sigma exceeds the bounds."""
@@ -757,6 +809,20 @@ def _fit_factor(fit: PoseSolution) -> float:
     dof = fit.n_planes - 6
     factor = fit.chi2 / dof if dof > 0 else 1.0
     return max(factor, 1.0) if np.isfinite(factor) else 1.0
+
+
+def _stiffness(info: FloatArray, cov: FloatArray, radius_mm: float) -> float:
+    """`model.nonlinearity_bound`'s condition number for a filter update: the root of the
+    largest eigenvalue of the cycle's pose information times the largest of the posterior
+    pose covariance (both scaled as `model.information` scales them, rotation by the
+    radius). How far a relative change of the crossings' Jacobian can move the posterior's
+    smallest singular value; for a fit without prior (covariance the information's inverse)
+    it is the static condition number the bound takes."""
+    scale = np.array([radius_mm] * 3 + [1.0] * 3)
+    ratio = np.outer(scale, scale)
+    top_info = float(np.linalg.eigvalsh(info[POSE, POSE] / ratio)[-1])
+    top_cov = float(np.linalg.eigvalsh(cov * ratio)[-1])
+    return float(np.sqrt(max(top_info * top_cov, 0.0)))
 
 
 def _distinct_planes(planes: PlaneSet) -> int:
