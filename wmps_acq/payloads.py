@@ -408,7 +408,14 @@ class HealthPayload(_Payload):
     inputs: dict[str, dict[str, JsonValue]] = Field(default_factory=dict)
     processors: dict[str, dict[str, JsonValue]] = Field(default_factory=dict)
     assembler: dict[str, JsonValue] = Field(
-        default_factory=dict, description="frame assembler counters (duplicates, late, ...)"
+        default_factory=dict,
+        description=(
+            "frame assembler counters (duplicates, late, ...), and per processor pair"
+            ' ("p->q") its clock alignment (clock_sync), with the largest latency'
+            " difference its lock can resolve (latency_limit_s) and how many locks the"
+            " host clock alone decided (host_decided: each a repeat period off if the"
+            " latency difference exceeded the limit)"
+        ),
     )
     engine: dict[str, JsonValue] = Field(
         default_factory=dict,

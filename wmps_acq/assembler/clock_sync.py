@@ -310,6 +310,9 @@ class ClockAligner:
         self._refresh()
 
     def state(self) -> ClockSyncState:
+        """The alignment as health reports it, with the latency difference the lock can
+        resolve and how many locks the host clock decided: a lock a repeat period off
+        fits every residue, so only these tell an operator it may be wrong."""
         fit = self.fit
         return ClockSyncState(
             processor=self.processor,
@@ -322,6 +325,8 @@ class ClockAligner:
             matched_pairs=fit.n,
             rejected_pairs=self.rejected,
             resets=self.resets,
+            latency_limit_s=self.latency_limit_s,
+            host_decided=self.host_decided,
         )
 
 

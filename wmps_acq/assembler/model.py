@@ -180,6 +180,16 @@ class ClockSyncState:
     matched_pairs: int = 0
     rejected_pairs: int = 0
     resets: int = 0
+    #: The largest difference of the two processors' network/host latencies the latest
+    #: lock can resolve for the transmitters they share (s): 0.1 s, or half the joint
+    #: repeat period of their strobe pattern where that is under 0.2 s (40/50 rev/s:
+    #: 0.05 s). Beyond it the lock is one repeat period off and nothing downstream can
+    #: tell, so an operator has to compare it with the real latency difference.
+    latency_limit_s: float = 0.1
+    #: Locks the host clock alone decided between candidates one repeat period apart
+    #: (since start): each may be a whole repeat period off if the latency difference
+    #: exceeded `latency_limit_s`. 0 where the residues alone made the offset unique.
+    host_decided: int = 0
 
 
 @dataclass(slots=True)
