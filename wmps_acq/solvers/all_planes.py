@@ -61,6 +61,7 @@ from wmps_acq.solvers.model import (
     VARIANCE_ALLOWANCE,
     chi2_gate,
     information,
+    linearity_factor,
     nonlinearity_bound,
     redundancy,
     redundancy_note,
@@ -116,9 +117,6 @@ LINEAR_GATE = 0.25
 #: tests' start pose need 7.6-2e5, every well-determined pattern 1.002) and the pose is
 #: refused as not determined.
 MAX_LINEARITY_FACTOR = VARIANCE_ALLOWANCE
-#: The fixed point is reached when one more pass raises the factor by less than this ratio.
-LINEARITY_SETTLED = 1.05
-LINEARITY_ITERATIONS = 8
 #: Robust mode skips IRLS when every leave-one-out residual (sigma) is within this: below
 #: the outlier threshold by a margin for the shift of the estimate under the robust weights.
 CLEAN_MARGIN_SIGMA = 1.5
@@ -373,40 +371,17 @@ class _Problem:
     def linearity_factor(
         self, R: FloatArray, T: FloatArray, c: FloatArray, cov_centred: FloatArray
     ) -> float:
-        """The smallest factor f >= 1 such that f times the covariance at (R, T) bounds the
-        covariance at every point 1-sigma (of f times it) along its principal axes: the
-        fixed point of "inflate by the worst ratio found on the inflated region's axes";
-        inf (refused) where it exceeds `MAX_LINEARITY_FACTOR` on the way.
+        """`model.linearity_factor` of the covariance at (R, T), the planes re-linearised at
+        each point of its 1-sigma region; inf (refused) beyond `MAX_LINEARITY_FACTOR`."""
 
-        Why a fixed point and not the ratio at the estimate's own 1-sigma points: where
-        the information varies fast, estimates land preferentially where it is large
-        (the density of the estimate is that of the angles times 1 / |det J|), so the
-        estimate's own region is the stiff one and its neighbours look alike; only the
-        region the published covariance claims must be checked against it."""
-        scale = np.array([self.radius] * 3 + [1.0] * 3)
-        c0 = cov_centred * np.outer(scale, scale)  # mm of receiver motion everywhere
-        lam, V = np.linalg.eigh(c0)
-        if not lam[0] > 0.0:
-            return float("inf")
-        whiten = V / np.sqrt(lam)  # c0^(-1/2) up to a rotation
-        axes = V * np.sqrt(lam)  # columns: 1-sigma steps along the principal axes
-        factor = 1.0
-        for _ in range(LINEARITY_ITERATIONS):
-            steps = np.concatenate([axes, -axes], axis=1).T * np.sqrt(factor) / scale
-            worst = 1.0
-            for d in steps:
-                E = exp_so3(d[None, :3])[0]
-                R2, T2 = E @ R, E @ (T - c) + c + d[3:]
-                Jw, c2, _, _ = self.rows.weighted_jacobian(R2, T2)
-                cov2 = information(Jw, c2 - T2, self.radius).covariance_centred
-                w = whiten.T @ (cov2 * np.outer(scale, scale)) @ whiten
-                worst = max(worst, float(np.linalg.eigvalsh(w)[-1]))
-            if worst <= factor * LINEARITY_SETTLED:
-                return max(factor, worst)
-            factor = worst
-            if not factor <= MAX_LINEARITY_FACTOR:
-                return float("inf")
-        return float("inf")
+        def covariance_at(d: FloatArray) -> FloatArray:
+            E = exp_so3(d[None, :3])[0]
+            R2, T2 = E @ R, E @ (T - c) + c + d[3:]
+            Jw, c2, _, _ = self.rows.weighted_jacobian(R2, T2)
+            cov2: FloatArray = information(Jw, c2 - T2, self.radius).covariance_centred
+            return cov2
+
+        return linearity_factor(cov_centred, self.radius, covariance_at, MAX_LINEARITY_FACTOR)
 
     def finish_fit(self, fit: Fit) -> PoseSolution | Insufficient:
         """`finish` at the end point of a one-start fit, reusing what it computed there."""

@@ -15,6 +15,7 @@ about the object's origin in global axes: ``dT = dt + [c - T]x w``.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -164,6 +165,57 @@ def nonlinearity_bound(cov_centred: FloatArray, condition: float, radius_mm: flo
     c = cov_centred
     trace = radius_mm * radius_mm * (c[0, 0] + c[1, 1] + c[2, 2]) + c[3, 3] + c[4, 4] + c[5, 5]
     return 4.0 * condition * float(np.sqrt(max(trace, 0.0))) / radius_mm
+
+
+#: Linearity check (`linearity_factor`): the fixed point is reached when one more pass
+#: raises the factor by less than this ratio, within this many passes.
+LINEARITY_SETTLED = 1.05
+LINEARITY_ITERATIONS = 8
+
+
+def linearity_factor(
+    cov_centred: FloatArray,
+    radius_mm: float,
+    covariance_at: Callable[[FloatArray], FloatArray | None],
+    limit: float,
+) -> float:
+    """The smallest factor f >= 1 such that f times ``cov_centred`` (a pose's (w, dt)
+    covariance about its centre) bounds the covariance ``covariance_at(d)`` states at
+    every point ``d`` 1-sigma (of f times it) along its principal axes: the fixed point
+    of "inflate by the worst ratio found on the inflated region's axes"; inf where it
+    exceeds ``limit`` on the way, where the covariance is not positive definite, or where
+    ``covariance_at`` has none (None). The static solver (`all_planes`) and the
+    tracker's update ask it, each re-linearising its own equations at ``d``.
+
+    Why a fixed point and not the ratio at the estimate's own 1-sigma points: where the
+    information varies fast, estimates land preferentially where it is large (the
+    density of the estimate is that of the angles times 1 / |det J|), so the estimate's
+    own region is the stiff one and its neighbours look alike; only the region the
+    published covariance claims must be checked against it. Rotations count by the
+    receiver motion they cause (``radius_mm``), so the axes are those of receiver motion."""
+    scale = np.array([radius_mm] * 3 + [1.0] * 3)
+    c0 = cov_centred * np.outer(scale, scale)  # mm of receiver motion everywhere
+    lam, V = np.linalg.eigh(c0)
+    if not lam[0] > 0.0:
+        return float("inf")
+    whiten = V / np.sqrt(lam)  # c0^(-1/2) up to a rotation
+    axes = V * np.sqrt(lam)  # columns: 1-sigma steps along the principal axes
+    factor = 1.0
+    for _ in range(LINEARITY_ITERATIONS):
+        steps = np.concatenate([axes, -axes], axis=1).T * np.sqrt(factor) / scale
+        worst = 1.0
+        for d in steps:
+            cov2 = covariance_at(d)
+            if cov2 is None:
+                return float("inf")
+            w = whiten.T @ (cov2 * np.outer(scale, scale)) @ whiten
+            worst = max(worst, float(np.linalg.eigvalsh(w)[-1]))
+        if worst <= factor * LINEARITY_SETTLED:
+            return max(factor, worst)
+        factor = worst
+        if not factor <= limit:
+            return float("inf")
+    return float("inf")
 
 
 def condition(info: FloatArray, radius_mm: float) -> float:

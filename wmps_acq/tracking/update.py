@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter, RowWeights, row_noise
+from wmps_acq.solvers.model import linearity_factor as pose_linearity_factor
 from wmps_acq.tracking._motion_kernel import linearise_into
 from wmps_acq.tracking.state import MotionState
 
@@ -247,12 +248,6 @@ def _cost(lin: Linearised, x: MotionState, prior: MotionState, prior_info: Float
     return float(rw @ rw + e @ prior_info @ e)
 
 
-#: Linearity check of an update (`linearity_factor`): the fixed point is reached when one
-#: more pass raises the factor by less than this ratio, within this many passes.
-LINEARITY_SETTLED = 1.05
-LINEARITY_ITERATIONS = 8
-
-
 def linearity_factor(
     planes: PlaneSet,
     p_centred: FloatArray,
@@ -265,7 +260,8 @@ def linearity_factor(
     the pose covariance the same update would state at every point 1-sigma (of f times
     it) along its principal axes (the cycle's crossings re-linearised there, the prior's
     information unchanged): `solvers.all_planes`' check of a static fit, applied to the
-    filter's posterior. inf where it exceeds ``limit`` on the way.
+    filter's posterior (`model.linearity_factor`). inf where it exceeds ``limit`` on the
+    way, or where the re-linearised information is singular.
 
     Why: an iterated update states the covariance at its estimate, and where the cycle's
     crossings fix a direction only non-linearly (a near-critical minimal geometry) the
@@ -274,31 +270,16 @@ def linearity_factor(
     the estimate drifts (6 planes at 3.5 m: 2-3 mm off at a stated 0.35 mm)."""
     st = est.state
     pose = slice(0, 6)
-    scale = np.array([radius_mm] * 3 + [1.0] * 3)
-    c0 = st.cov[pose, pose] * np.outer(scale, scale)  # mm of receiver motion everywhere
-    lam, V = np.linalg.eigh(c0)
-    if not lam[0] > 0.0:
-        return float("inf")
-    whiten = V / np.sqrt(lam)
-    axes = V * np.sqrt(lam)
     dim = st.cov.shape[0]
-    factor = 1.0
-    for _ in range(LINEARITY_ITERATIONS):
-        steps = np.concatenate([axes, -axes], axis=1).T * np.sqrt(factor) / scale
-        worst = 1.0
-        for d in steps:
-            delta = np.zeros(dim)
-            delta[pose] = d
-            lin = linearise(st.boxplus(delta), planes, p_centred)
-            try:
-                cov2 = np.linalg.inv(lin.info + prior_info)[pose, pose]
-            except np.linalg.LinAlgError:
-                return float("inf")
-            w = whiten.T @ (cov2 * np.outer(scale, scale)) @ whiten
-            worst = max(worst, float(np.linalg.eigvalsh(w)[-1]))
-        if worst <= factor * LINEARITY_SETTLED:
-            return max(factor, worst)
-        factor = worst
-        if not factor <= limit:
-            return float("inf")
-    return float("inf")
+
+    def covariance_at(d: FloatArray) -> FloatArray | None:
+        delta = np.zeros(dim)
+        delta[pose] = d
+        lin = linearise(st.boxplus(delta), planes, p_centred)
+        try:
+            cov2 = np.asarray(np.linalg.inv(lin.info + prior_info)[pose, pose], dtype=np.float64)
+        except np.linalg.LinAlgError:
+            return None
+        return cov2
+
+    return pose_linearity_factor(st.cov[pose, pose], radius_mm, covariance_at, limit)
