@@ -16,7 +16,6 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from simulator.emulator import Emulator
-from simulator.scenario import Scenario
 from tests.service_harness import offline_poses
 from tests.tracking_scenes import moves, scenario
 from wmps_acq.assembler.periods import (
@@ -101,11 +100,7 @@ def test_the_first_second_of_poses_is_as_honest_as_the_rest() -> None:
     poses of the first second, while the jitter has been seen over only a few dozen
     revolutions, have a NEES of ~6 (chi-square, 6 dof) too (it was 79, 81 % of them
     beyond chi-square's 99.9 % quantile), and the still body is still to the tracker."""
-    sc = scenario(moves(0.0), 1.2)
-    data = sc.model_dump()
-    for tx in data["transmitters"]:
-        tx["rate_jitter"] = 1e-5
-    sc = Scenario.model_validate(data)
+    sc = scenario(moves(0.0), 1.2, rate_jitter=1e-5)
     emulator = Emulator(sc)
     config = demo_config(sc, ("127.0.0.1", 1883), 5005)
     config = config.model_copy(

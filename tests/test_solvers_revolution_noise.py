@@ -15,7 +15,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from simulator.emulator import Emulator
-from simulator.scenario import Scenario
 from tests.exact_crossings import exact_angles, exact_planes
 from tests.seed_setup import PATTERNS, fit_near_truth, load_seed_setup, seed_pose
 from tests.service_harness import offline_poses
@@ -173,11 +172,7 @@ def test_a_still_body_under_jittering_transmitters_stays_still_with_honest_poses
     the body still and its poses come from the static solver, not from a track that
     believes the body moves; with the jitter configured (the scenario's) or measured by
     the assembler (``"auto"``, from 30 revolutions on: the poses after 4 s)."""
-    sc = tracking_scenario(moves(0.0), 8.0)
-    data = sc.model_dump()
-    for tx in data["transmitters"]:
-        tx["rate_jitter"] = 1e-5
-    sc = Scenario.model_validate(data)
+    sc = tracking_scenario(moves(0.0), 8.0, rate_jitter=1e-5)
     emulator = Emulator(sc)
     config = demo_config(sc, ("127.0.0.1", 1883), 5005)
     if configured == "auto":

@@ -132,10 +132,12 @@ def moves(peak_speed_mm_s: float, n_moves: int = 2) -> dict[str, object]:
 
 
 def scenario(
-    motion: dict[str, object], duration_s: float, **noise: float
+    motion: dict[str, object], duration_s: float, *, rate_jitter: float | None = None,
+    **noise: float,
 ) -> Scenario:
     """The seed paper's scenario with the target's motion replaced, no obstacles.
 
+    ``rate_jitter``: every transmitter's relative period jitter instead of the scenario's;
     ``noise`` overrides keys of its ``[noise]`` table (e.g. reflections).
     """
     data = tomllib.loads(SCENARIO_PATH.read_text(encoding="utf-8"))
@@ -143,6 +145,9 @@ def scenario(
     data["obstacles"] = []
     data["duration_s"] = duration_s
     data["noise"].update(noise)
+    if rate_jitter is not None:
+        for tx in data["transmitters"]:
+            tx["rate_jitter"] = rate_jitter
     return Scenario.from_dict(data)
 
 
