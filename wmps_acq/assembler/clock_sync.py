@@ -52,15 +52,6 @@ LOCKED_GATE_S = 2e-5
 GATE_SIGMAS = 10.0
 #: Consecutive rejected pairs of one transmitter that restart acquisition.
 REJECTS_TO_RESET = 16
-#: Consecutive rejected pairs (of any transmitters) after which the fit is doubted: no
-#: sweep is placed with it until a pair passes the gate again. The gate is 10 sigma (at
-#: least 20 us): a pair beyond it is a real strobe the map disagrees with, a wild strobe
-#: at best, which costs a revolution's sweeps, or a clock that moved: a step smaller than
-#: half a period still finds every partner, each failing the gate, and the sweeps placed
-#: with the old map until REJECTS_TO_RESET went into the wrong revolution for ~0.5 s. A
-#: second rejection would come a revolution later: the sweeps of the first after the step
-#: (paired as they arrive) would already be in the wrong cycle.
-REJECTS_TO_DOUBT = 1
 #: Acquisition: the offset is searched within this distance (s) of the host-clock estimate.
 ACQUIRE_WINDOW_S = 0.1
 #: Acquisition: residues of different transmitters combined only when this close (s).
@@ -130,7 +121,6 @@ class ClockAligner:
         self.rejected = 0
         self.resets = 0
         self._reject_runs: dict[int, int] = {}  # consecutive rejections per transmitter
-        self._reject_streak = 0  # consecutive rejections, any transmitter
         #: The fit is in doubt (a rejection streak, a clock that was unlocked): not used
         #: to place sweeps until a pair passes its gate.
         self._doubted = False
@@ -198,7 +188,6 @@ class ClockAligner:
         if abs(innovation) > gate:
             return self._reject(tx)
         self._reject_runs[tx] = 0
-        self._reject_streak = 0
         self._doubted = False
         self._pending_t = t_proc
         self.residual2 += RESIDUAL_ALPHA * (innovation * innovation - self.residual2)
@@ -210,8 +199,7 @@ class ClockAligner:
         """A pair the estimate refuses (False); a run of them from one transmitter means a
         wrong lock or a clock step: acquire again."""
         self.rejected += 1
-        self._reject_streak += 1
-        if self._reject_streak >= REJECTS_TO_DOUBT and not self._doubted:
+        if not self._doubted:
             self.doubt()
         run = self._reject_runs[tx] = self._reject_runs.get(tx, 0) + 1
         if run >= REJECTS_TO_RESET:
@@ -219,10 +207,18 @@ class ClockAligner:
         return False
 
     def doubt(self) -> None:
-        """Stop placing sweeps with the fit until a pair passes its gate: after a streak
-        of rejections, or when either clock was unlocked (it may have stepped meanwhile
-        by less than the gate can tell from a partner's absence). A good fit is confirmed
-        by the next pair, within a revolution; a wrong one keeps failing and is reset."""
+        """Stop placing sweeps with the fit until a pair passes its gate: after a rejected
+        pair, or when either clock was unlocked (it may have stepped meanwhile by less
+        than the gate can tell from a partner's absence). A good fit is confirmed by the
+        next pair, within a revolution; a wrong one keeps failing and is reset.
+
+        One rejection, not a streak: the gate is 10 sigma (at least 20 us), so a pair
+        beyond it is a real strobe the map disagrees with, a wild strobe at best (a
+        revolution's sweeps lost), or a clock that moved: a step smaller than half a
+        period still finds every partner, each failing the gate, and the sweeps placed
+        with the old map until REJECTS_TO_RESET went into the wrong revolution for
+        ~0.5 s; a second rejection would come a revolution later, when the sweeps of the
+        first after the step (paired as they arrive) are already in the wrong cycle."""
         self._doubted = True
         self._refresh()
 
@@ -302,7 +298,6 @@ class ClockAligner:
         self.fit = LinearClockFit()
         self.residual2 = 0.0
         self._reject_runs.clear()
-        self._reject_streak = 0
         self._doubted = False
         self._residues.clear()
         self._acquire_offers = 0

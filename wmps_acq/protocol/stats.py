@@ -300,7 +300,6 @@ class SequenceTracker:
 class Claim:
     """Which input a processor id's frames are taken from (`ProcessorClaims`)."""
 
-    processor_id: int
     source: str
     #: Admitted frames (at least one a decoding pass): another input that sends the id
     #: while this grows is a second processor with it, not the same one moved.
@@ -361,7 +360,7 @@ class ProcessorClaims:
         """The claim of ``processor_id``; ``source`` holds it if nobody did."""
         claim = self.claims.get(processor_id)
         if claim is None:
-            claim = self.claims[processor_id] = Claim(processor_id, source)
+            claim = self.claims[processor_id] = Claim(source)
         return claim
 
 
