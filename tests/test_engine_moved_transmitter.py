@@ -99,8 +99,9 @@ def test_a_restart_gives_the_static_solver_the_tracks_last_pose(still: Run) -> N
         result = tracker.step(run.planes(cycle), static_solve)
         if result.restarted and had_track:
             restarts += 1
-            start = priors[before]
-            assert start is not None  # the restart's static solve had a start value
+            assert len(priors) > before
+            start = priors[-1]  # the restart's static solve is the step's last
+            assert start is not None  # and it had a start value
             _, T = run.pose_at(float(np.mean(run.planes(cycle).time_s)))
             assert np.linalg.norm(start.T_obj2glob_mm - T) < 20.0  # the body, 5 mm biased
     assert restarts > 0.5 * len(run.cycles)

@@ -139,3 +139,8 @@ def test_a_prediction_refuted_at_a_hard_stop_restarts_the_track() -> None:
     stop = [r for r in records if 1.2 <= r.t < 1.25]
     assert stop
     assert all(r.speed_mm_s < 1.0 for r in stop)
+    # the refuted prediction restarted the track as the body came to rest, and that
+    # restart (within a track that knew the body to be moving) presumed no stillness
+    restarts = [r for r in records if 1.1 <= r.t < 1.25 and r.result.restarted]
+    assert restarts
+    assert not any(r.result.still for r in restarts)
