@@ -165,7 +165,7 @@ class DiscardWarnings:
                     f"configured channels: {_ids(channels)}): a receiver missing from the "
                     "configuration, or a mistyped `channel`?"
                 )
-        unnamed += 1 if assembler.unknown_receivers_pooled and not self._receivers.capped else 0
+        unnamed += 1 if assembler.unknown_receivers_pooled else 0
         if self._receivers.beyond(unnamed):
             out.append(
                 "sweeps of further processors not configured are discarded as well: counted "

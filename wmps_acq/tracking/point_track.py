@@ -94,15 +94,13 @@ class PointState:
 class PointStep:
     """What one cycle gave: the point (or why none) and the track's velocity then.
 
-    ``restarted``: the track was (re)started on this cycle; ``manoeuvre``: the prediction's
-    process noise was scaled up to fit the cycle; ``still``: the point is still and the
-    solution is its static fix.
+    ``restarted``: the track was (re)started on this cycle; ``still``: the point is still
+    and the solution is its static fix.
     """
 
     solution: PointSolution | Insufficient
     velocity_mm_s: FloatArray | None = None
     restarted: bool = False
-    manoeuvre: bool = False
     still: bool = False
     gated_rows: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
 
@@ -187,17 +185,16 @@ class PointTracker:
 
     def _moving_step(self, planes: PlaneSet, t: float) -> PointStep:
         """The cycle located with the track's predicted motion, and the track's update."""
-        pred, keep, update, scale = self._gate(planes, t)
-        manoeuvre = scale > 1.0
+        pred, keep, update = self._gate(planes, t)
         if update is None:  # no prediction explains the cycle: the track is lost
-            return replace(self._start(planes, t), manoeuvre=manoeuvre)
+            return self._start(planes, t)
         rows = np.flatnonzero(keep)
         gated = np.flatnonzero(~keep)
         sub = planes if gated.size == 0 else planes.select(rows)
         sol = locate_point(sub, motion=motion_prior(pred))
         self.state = update  # the crossings agree with the track: it learns from them
         if isinstance(sol, Insufficient):  # too few planes for a point: the track bridges
-            return PointStep(sol, gated_rows=gated, manoeuvre=manoeuvre)
+            return PointStep(sol, gated_rows=gated)
         if sol.plane_rows.size != rows.size:  # the location dropped a crossing of its own
             again = self._update(pred, sub.select(sol.plane_rows))
             if again is not None:
@@ -213,15 +210,15 @@ class PointTracker:
                     f"the point's motion is not known well enough to compensate: its "
                     f"1-sigma {std:.3g} mm exceeds the bound ({bound} mm)",
                 ),
-                velocity, gated_rows=gated, manoeuvre=manoeuvre,
+                velocity, gated_rows=gated,
             )
-        return PointStep(sol, velocity, gated_rows=gated, manoeuvre=manoeuvre)
+        return PointStep(sol, velocity, gated_rows=gated)
 
     def _gate(
         self, planes: PlaneSet, t: float
-    ) -> tuple[PointState, NDArray[np.bool_], PointState | None, float]:
+    ) -> tuple[PointState, NDArray[np.bool_], PointState | None]:
         """The prediction to ``t``, the crossings that pass the gate against it, the track's
-        update with them, and the process-noise scale used (the objects' tracker's rules).
+        update with them (the objects' tracker's rules).
 
         Each crossing's innovation is tested with its predicted variance (``h P h^T +
         sigma^2``; chi-square, 1 dof, ``gate_alpha``): a reflection or a wrong transmitter
@@ -250,11 +247,11 @@ class PointTracker:
                 continue
             update = self._update(pred, planes if kept == n else planes.select(keep))
             if update is not None:
-                return pred, keep, update, scale
+                return pred, keep, update
         kept = int(np.count_nonzero(keep))
         if kept and n - kept <= HELD_FRACTION * n:  # a few bad crossings: no restart
-            return pred, keep, self._update(pred, planes.select(keep)), scale
-        return pred, keep, None, scale
+            return pred, keep, self._update(pred, planes.select(keep))
+        return pred, keep, None
 
     def _update(self, pred: PointState, planes: PlaneSet) -> PointState | None:
         """The track updated with ``planes`` (each crossing at its own time: a linear Kalman
