@@ -100,19 +100,20 @@ def test_bounds_are_where_documented(tmp_path: Path) -> None:
         replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {high!r}"),
         fans(tilt * 1.001),
     ]
-    beyond: list[Edit] = [
-        replace(TX1_TRANSLATION, f"translation_mm = [{edge * 1.001!r}, {-edge!r}, 0.0]"),
-        replace(TX1_DELTA_D, f"delta_d_mm = {-DELTA_D_RANGE_MM * 1.001!r}"),
-        replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {low * 0.999!r}"),
-        replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {high * 1.001!r}"),
-        fans(tilt * 0.999),
+    beyond: list[tuple[str, Edit]] = [  # each refused at its own key
+        ("translation_mm",
+         replace(TX1_TRANSLATION, f"translation_mm = [{edge * 1.001!r}, {-edge!r}, 0.0]")),
+        ("delta_d_mm", replace(TX1_DELTA_D, f"delta_d_mm = {-DELTA_D_RANGE_MM * 1.001!r}")),
+        ("speed_rpm", replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {low * 0.999!r}")),
+        ("speed_rpm", replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {high * 1.001!r}")),
+        ("n2", fans(tilt * 0.999)),
     ]
     for k, edit in enumerate(within):
         load_config(write_config(tmp_path, edit(base_text()), f"within{k}.toml"))
-    for k, edit in enumerate(beyond):
+    for k, (key, edit) in enumerate(beyond):
         problems = problems_of(write_config(tmp_path, edit(base_text()), f"beyond{k}.toml"))
         assert len(problems) == 1, problems
-        assert problems[0][0].startswith("transmitters[0]."), problems
+        assert problems[0][0] == f"transmitters[0].{key}", problems
 
 
 def test_shipped_configurations_and_scenarios_stay_valid() -> None:
