@@ -42,6 +42,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from functools import cache
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,6 +58,7 @@ from wmps_acq.solvers.locate import (
 )
 from wmps_acq.solvers.model import chi2_gate, sigma_mm
 from wmps_acq.solvers.result import Insufficient, PointSolution
+from wmps_acq.tracking.state import process_noise as body_process_noise
 from wmps_acq.tracking.tracker import TrackerSettings
 
 #: A cycle whose gate, at every process-noise scale, rejects more crossings than
@@ -118,14 +120,18 @@ def transition(dt: float, order: int) -> FloatArray:
 
 def process_noise(dt: float, order: int, psd: float) -> FloatArray:
     """Discrete process noise over ``dt`` s of white noise on the (order+1)-th derivative
-    with PSD ``psd`` per axis (the textbook Q of a chain of integrators)."""
-    dt = abs(dt)
-    q = np.zeros((order + 1, order + 1))
-    for i in range(order + 1):
-        for j in range(order + 1):
-            p = 2 * order + 1 - i - j
-            q[i, j] = psd * dt**p / (p * math.factorial(order - i) * math.factorial(order - j))
-    out: FloatArray = np.asarray(np.kron(q, np.eye(3)), dtype=np.float64)
+    with PSD ``psd`` per axis: the position part of the objects' tracker's
+    (`state.process_noise`, compiled), the rotation's left out."""
+    full = body_process_noise(abs(dt), order, psd, 0.0)
+    out: FloatArray = full[np.ix_(_positions(order), _positions(order))]
+    return out
+
+
+@cache
+def _positions(order: int) -> IntArray:
+    """Where the position components of each derivative level sit in the objects' state
+    (per level: rotation, then position)."""
+    out: IntArray = np.concatenate([np.arange(6 * k + 3, 6 * k + 6) for k in range(order + 1)])
     return out
 
 
