@@ -193,7 +193,9 @@ def test_redundancy_under_shared_revolution_noise_is_the_dense_formula() -> None
     Qe = C - planes.normals @ cov @ planes.normals.T
     dense = np.asarray(s * s * np.diag(Ci @ Qe @ Ci), dtype=np.float64)
     np.testing.assert_allclose(redundancy(Jw, cov, planes.jitter), dense, rtol=1e-9, atol=1e-12)
-    assert isinstance(locate_point(planes), Insufficient)
+    refused = locate_point(planes)
+    assert isinstance(refused, Insufficient)
+    assert "redundancy" in refused.reason, refused.reason  # refused as unchecked
 
 
 def test_a_caller_with_its_own_check_can_lift_the_bound() -> None:

@@ -66,7 +66,7 @@ def test_three_point_publishes_the_root_its_prior_picks_or_refuses() -> None:
     as far from either root, give "cannot decide between roots"."""
     planes = exact_planes(SETUP.array, POINTS, PATTERNS["three_by_one"])
     rng = np.random.default_rng(3)
-    published = 0
+    published = {1.0: 0, 5.0: 0}
     for deg, mm, n in ((1.0, 10.0, 6), (5.0, 50.0, 10)):
         for _ in range(n):
             sol = solve_pose(planes, SETUP.receivers_obj_mm, method="three_point",
@@ -78,8 +78,9 @@ def test_three_point_publishes_the_root_its_prior_picks_or_refuses() -> None:
             dT, dR = _error(sol)
             assert dT < 1e-6, (deg, mm, dT)
             assert dR < 1e-8, (deg, mm, np.degrees(dR))
-            published += 1
-    assert published >= 6  # every near prior decides
+            published[deg] += 1
+    assert published[1.0] == 6  # every near prior decides
+    assert published[5.0] < 10  # and some far ones cannot
 
 
 #: After the hidden move: receivers 1, 3, 5 each by both fans of transmitters 1, 2, 1.

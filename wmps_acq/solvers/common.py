@@ -7,6 +7,7 @@ from functools import lru_cache
 import numpy as np
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
+from wmps_acq.so3 import skew
 from wmps_acq.solvers._checks_kernel import NOT_FINITE, RECEIVER_OUT_OF_RANGE, rows_defect
 from wmps_acq.solvers.model import VARIANCE_ALLOWANCE, chi2_gate, residuals, rms_radius, sigma_mm
 from wmps_acq.solvers.result import Insufficient, PoseSolution, make_pose, receivers_of
@@ -116,9 +117,7 @@ def undetermined_pose(
     """
     q = p_used_obj_mm @ R.T
     J = np.zeros((len(q), 3, 6))
-    J[:, 0, 1], J[:, 0, 2] = q[:, 2], -q[:, 1]  # w x q = -[q]x w
-    J[:, 1, 0], J[:, 1, 2] = -q[:, 2], q[:, 0]
-    J[:, 2, 0], J[:, 2, 1] = q[:, 1], -q[:, 0]
+    J[:, :, :3] = -skew(q)  # w x q = -[q]x w
     J[:, :, 3:] = np.eye(3)
     worst = np.linalg.eigvalsh(J @ covariance @ J.transpose(0, 2, 1))[:, -1]
     radius = max(rms_radius(p_used_obj_mm), 1.0)
