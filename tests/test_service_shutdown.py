@@ -176,12 +176,19 @@ async def test_a_stop_while_the_workers_start_ends_the_start_at_once_without_rea
 
 
 #: `wmps-acq run` with SIGINT or SIGTERM sent to itself at a chosen point of its start-up:
-#: "config" while the configuration loads, "imports" while the service's modules import.
+#: "commands" while the CLI loads the command modules, "config" while the configuration
+#: loads, "imports" while the service's modules import.
 _SELF_STOPPED = """
 import builtins, os, signal, sys
-import wmps_acq.config
+import wmps_acq.cli, wmps_acq.config
 when, signum = sys.argv[1], getattr(signal, sys.argv[2])
-if when == "config":
+if when == "commands":
+    real_build = wmps_acq.cli.build_parser
+    def build_parser():
+        os.kill(os.getpid(), signum)
+        return real_build()
+    wmps_acq.cli.build_parser = build_parser
+elif when == "config":
     real_load = wmps_acq.config.load_config
     def load_config(*args, **kwargs):
         os.kill(os.getpid(), signum)
@@ -201,13 +208,14 @@ sys.exit(main(["run", "--config", sys.argv[3]]))
 
 
 @pytest.mark.parametrize("signum", ["SIGTERM", "SIGINT"])
-@pytest.mark.parametrize("when", ["config", "imports"])
+@pytest.mark.parametrize("when", ["commands", "config", "imports"])
 async def test_a_stop_before_the_service_started_exits_0(
     tmp_path: Path, when: str, signum: str
 ) -> None:
-    """From the command's first line on, a stop is a clean exit (0, no traceback, no
+    """From the CLI's first line on, a stop is a clean exit (0, no traceback, no
     READY=1): the handler was installed after the configuration and the imports, so
-    SIGTERM in that second or so ended the process with -15."""
+    SIGTERM in that second or so ended the process with -15; then at `run`'s first line,
+    after the CLI had loaded every command module (~0.35 s: SIGTERM -15, SIGINT 1)."""
     notify = notify_socket(tmp_path)
     env = os.environ | {
         "WMPS_MQTT__PORT": str(free_udp_port()),  # never reached: nothing connects
@@ -230,13 +238,14 @@ async def test_a_stop_before_the_service_started_exits_0(
 
 
 def test_the_commands_load_before_any_configuration_code() -> None:
-    """Until `run` is reached, a SIGTERM has its default action (-15): the CLI loads every
-    command module first, and check-config's imported the configuration package at its
-    top (~0.3 s of the ~0.6 s before `run`'s first line). The rule of commands/__init__.py:
-    heavy imports inside ``run``."""
+    """The CLI loads every command module before any command starts, so one module's heavy
+    import delays every command: check-config's imported the configuration package at its
+    top (~0.3 s), calibrate's numpy (~0.25 s). The rule of commands/__init__.py: heavy
+    imports inside ``run``."""
     probe = (
         "import sys; from wmps_acq.cli import build_parser; build_parser(); "
-        "print(sorted(m for m in sys.modules if m.startswith('wmps_acq.config')))"
+        "print(sorted(m for m in sys.modules"
+        " if m.startswith(('wmps_acq.config', 'numpy', 'scipy', 'pydantic'))))"
     )
     out = subprocess.run([sys.executable, "-c", probe], capture_output=True, check=True)
     assert out.stdout.decode().strip() == "[]"

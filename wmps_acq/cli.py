@@ -14,12 +14,14 @@ import sys
 from types import ModuleType
 
 from wmps_acq import commands
+from wmps_acq.commands._early_stop import EarlyStop
 from wmps_acq.commands._output import discard_stdout
 from wmps_acq.errors import ConfigError
 
 #: Exit status of a user error (bad configuration, bad arguments), as argparse uses it.
 EXIT_USAGE = 2
-#: Exit status of a Ctrl-C before any command started: whatever was asked was not done.
+#: Exit status of a SIGINT or SIGTERM before any command started (but `run`, which exits 0,
+#: as the contract has it): whatever was asked was not done.
 EXIT_INTERRUPTED_AT_START = 1
 #: Exit status when the reader of the output went away before it was all written.
 EXIT_OUTPUT_CLOSED = 1
@@ -48,18 +50,33 @@ def build_parser() -> argparse.ArgumentParser:
         # done its job when interrupted: it says so and fails; the others end with 0 (run,
         # record and monitor run until Ctrl-C).
         command.set_defaults(
-            run=module.run, exit_interrupted=getattr(module, "EXIT_INTERRUPTED", 0)
+            run=module.run,
+            exit_interrupted=getattr(module, "EXIT_INTERRUPTED", 0),
+            holds_early_stop=getattr(module, "HOLDS_EARLY_STOP", False),
         )
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     """Run the CLI; returns the process exit status."""
+    early = EarlyStop()  # before the command modules load (commands/_early_stop.py)
+    try:
+        return _parse_and_run(argv, early)
+    finally:
+        early.restore()
+
+
+def _parse_and_run(argv: list[str] | None, early: EarlyStop) -> int:
     try:
         args = build_parser().parse_args(argv)
     except KeyboardInterrupt:  # while the commands load: none has started
-        print("wmps-acq: interrupted before the command started", file=sys.stderr)
-        return EXIT_INTERRUPTED_AT_START
+        return _interrupted_at_start()
+    if args.holds_early_stop:
+        args.early_stop = early
+    elif early.requested:
+        return _interrupted_at_start()
+    else:
+        early.restore()
     try:
         status: int = args.run(args)
     except ConfigError as exc:  # every problem on a line of its own, each said to be ours
@@ -75,6 +92,11 @@ def main(argv: list[str] | None = None) -> int:
         discard_stdout()
         return EXIT_OUTPUT_CLOSED
     return status
+
+
+def _interrupted_at_start() -> int:
+    print("wmps-acq: interrupted before the command started", file=sys.stderr)
+    return EXIT_INTERRUPTED_AT_START
 
 
 if __name__ == "__main__":

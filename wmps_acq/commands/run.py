@@ -2,7 +2,7 @@
 
 Runs until SIGINT or SIGTERM; on either it publishes the offline status,
 disconnects cleanly and exits 0 (service contract section 1), at any moment
-from the command's first line on (`EarlyStop`; one before anything connected
+from the CLI's first line on (`EarlyStop`; one before anything connected
 just ends it, with 0). A bad
 configuration or an input that cannot be opened ends it with one clear line
 and a non-zero status before systemd is told READY.
@@ -13,17 +13,18 @@ from __future__ import annotations
 import argparse
 import asyncio
 import logging
-import signal
 import sys
-import threading
-from collections.abc import Callable
-from types import FrameType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING
+
+from wmps_acq.commands._early_stop import EarlyStop
 
 if TYPE_CHECKING:
     from wmps_acq.config import ServiceConfig
 
 HELP = "run the acquisition service until SIGINT/SIGTERM"
+
+#: `run` takes the CLI's `EarlyStop` over: a stop before the loop is a clean exit 0.
+HOLDS_EARLY_STOP = True
 
 #: Exit status when an input (UDP port, serial device) or a solver worker cannot be
 #: started (systemd's Restart=on-failure tries again).
@@ -49,50 +50,8 @@ def configure_logging(level: str) -> None:
     )
 
 
-class EarlyStop:
-    """SIGINT and SIGTERM before the event loop takes them over: remembered, not fatal.
-
-    Installed first thing in `run`, before the configuration is loaded and the service's
-    modules are imported (numpy, scipy, aiomqtt: a second or two), where SIGTERM's default
-    action ended the process with -15 and SIGINT's a KeyboardInterrupt: the contract's
-    "exits 0" holds from then on. `_main` hands over to the loop's handlers and takes a
-    stop already asked for with it; `restore` puts the previous handlers back.
-    """
-
-    SIGNALS = (signal.SIGINT, signal.SIGTERM)
-
-    def __init__(self) -> None:
-        self.signum: int | None = None
-        self._previous: dict[signal.Signals, Callable[[int, FrameType | None], Any] | int] = {}
-        if threading.current_thread() is not threading.main_thread():
-            return  # only the main thread may set them (and asyncio's loop needs it too)
-        for signum in self.SIGNALS:
-            previous = signal.signal(signum, self._handle)
-            if previous is not None:  # None: not set from Python, so not to be restored
-                self._previous[signum] = previous
-
-    @property
-    def requested(self) -> bool:
-        return self.signum is not None
-
-    def _handle(self, signum: int, frame: FrameType | None) -> None:
-        if self.signum is None:
-            self.signum = signum
-
-    def restore(self) -> None:
-        for signum, handler in self._previous.items():
-            signal.signal(signum, handler)
-
-
 def run(args: argparse.Namespace) -> int:
-    early = EarlyStop()
-    try:
-        return _run(args, early)
-    finally:
-        early.restore()
-
-
-def _run(args: argparse.Namespace, early: EarlyStop) -> int:
+    early: EarlyStop = args.early_stop  # installed by the CLI before any command loaded
     from wmps_acq.config import load_config
     from wmps_acq.errors import SolverError, TransportError
 
