@@ -8,6 +8,7 @@ import math
 from typing import Any
 
 import numpy as np
+import numpy.typing as npt
 import pytest
 from hypothesis import given
 from hypothesis import strategies as st
@@ -91,6 +92,51 @@ def test_strict_validation_takes_a_pose_with_every_optional_field() -> None:
     decoder, stats = pose_decoder()
     assert decoder.decode(TOPICS["pose"], pose.to_json())[-1] == pose
     assert stats.invalid == 0
+
+
+def _mixed_unit_covariance(seed: int) -> npt.NDArray[np.float64]:
+    """A positive definite 6x6 in the payload's units: rad^2 (~1e-10) beside mm^2 (~1e-4),
+    strongly correlated, as a fit's covariance is."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(6, 6)) + 2.0 * np.eye(6)
+    scale = np.array([1e-5, 1e-5, 1e-5, 1e-2, 1e-2, 1e-2])
+    C: npt.NDArray[np.float64] = (scale[:, None] * (A @ A.T)) * scale[None, :]
+    return C
+
+
+def _corrupted(C: npt.NDArray[np.float64], how: str) -> npt.NDArray[np.float64]:
+    out = C.copy()
+    if how == "negative variance":
+        out[1, 1] = -out[1, 1]  # a rotation variance, 1e-10: far below any rounding allowance
+    elif how == "asymmetric":
+        out[0, 4] += 1e-3 * math.sqrt(out[0, 0] * out[4, 4])
+    elif how == "correlation beyond 1":  # kept symmetric
+        out[2, 5] = out[5, 2] = 1.01 * math.sqrt(out[2, 2] * out[5, 5])
+    else:  # "not positive semi-definite": pairwise correlations all < 1, jointly impossible
+        unit = np.full((6, 6), -0.5) + 1.5 * np.eye(6)  # eigenvalues 1.5 and -1.0
+        s = np.sqrt(np.diag(C))
+        out = unit * np.outer(s, s)
+    return out
+
+
+@pytest.mark.parametrize("field", ["covariance", "calibration_covariance"])
+@pytest.mark.parametrize(
+    "how",
+    ["negative variance", "asymmetric", "correlation beyond 1", "not positive semi-definite"],
+)
+def test_a_matrix_that_is_no_covariance_is_invalid(field: str, how: str) -> None:
+    """A negative variance or an impossible correlation makes the 1-sigmas and every
+    Mahalanobis test a subscriber runs on them meaningless; the same matrix with rounding
+    in its last digits (asymmetric by 1e-13) is delivered."""
+    C = _mixed_unit_covariance(3)
+    wobble = 1.0 + 1e-13 * np.random.default_rng(4).uniform(-1.0, 1.0, (6, 6))
+    decoder, stats = pose_decoder()
+    rounded = make_pose(np.eye(3), **{field: C * wobble})
+    assert decoder.decode(TOPICS["pose"], rounded.to_json())[-1] == rounded
+    bad = make_pose(np.eye(3), seq=8, **{field: _corrupted(C, how)})
+    assert decoder.decode(TOPICS["pose"], bad.to_json()) == []
+    assert stats.invalid == 1
+    assert stats.delivered == 1
 
 
 @pytest.mark.parametrize(

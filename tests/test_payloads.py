@@ -192,43 +192,6 @@ def test_pose_validation_rejects_what_the_contract_forbids(
         PosePayload.model_validate(data)
 
 
-def _mixed_unit_covariance(seed: int) -> npt.NDArray[np.float64]:
-    """A positive definite 6x6 in the payload's units: rad^2 (~1e-10) beside mm^2 (~1e-4),
-    strongly correlated, as a fit's covariance is."""
-    rng = np.random.default_rng(seed)
-    A = rng.normal(size=(6, 6)) + 2.0 * np.eye(6)
-    scale = np.array([1e-5, 1e-5, 1e-5, 1e-2, 1e-2, 1e-2])
-    C: npt.NDArray[np.float64] = (scale[:, None] * (A @ A.T)) * scale[None, :]
-    return C
-
-
-def _corrupted(C: npt.NDArray[np.float64], how: str) -> npt.NDArray[np.float64]:
-    out = C.copy()
-    if how == "negative variance":
-        out[1, 1] = -out[1, 1]  # a rotation variance, 1e-10: below any rounding allowance
-    elif how == "asymmetric":
-        out[0, 4] += 1e-3 * math.sqrt(out[0, 0] * out[4, 4])
-    else:  # a correlation beyond 1, kept symmetric
-        out[2, 5] = out[5, 2] = 1.01 * math.sqrt(out[2, 2] * out[5, 5])
-    return out
-
-
-@pytest.mark.parametrize("field", ["covariance", "calibration_covariance"])
-@pytest.mark.parametrize("how", ["negative variance", "asymmetric", "correlation beyond 1"])
-def test_a_matrix_that_is_no_covariance_is_refused(field: str, how: str) -> None:
-    """A negative variance or a correlation beyond 1 makes the 1-sigmas and every
-    Mahalanobis test a subscriber runs on them meaningless; the same matrix with its
-    rounding (a symmetric one, as the service builds it) passes."""
-    C = _mixed_unit_covariance(3)
-    good = make_pose(np.eye(3), **{field: C})
-    wobble = 1.0 + 1e-13 * np.random.default_rng(4).uniform(-1.0, 1.0, (6, 6))
-    rounded = good.model_dump() | {field: (C * wobble).tolist()}  # asymmetric by rounding
-    assert getattr(PosePayload.model_validate(rounded), field) is not None
-    data = good.model_dump() | {field: _corrupted(C, how).tolist()}
-    with pytest.raises(ValidationError, match="not a covariance"):
-        PosePayload.model_validate(data)
-
-
 def test_unknown_fields_are_ignored_so_old_subscribers_keep_working() -> None:
     data = json.loads(make_pose(np.eye(3)).to_json())
     data["added_in_a_later_version"] = 1

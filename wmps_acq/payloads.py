@@ -49,13 +49,6 @@ ROTATION_TOL = 1e-6
 #: Largest deviation of |q| from 1 accepted in a received quaternion.
 QUATERNION_TOL = 1e-6
 
-#: A covariance's rounding allowance, relative: an asymmetry |C_ij - C_ji| and a
-#: correlation's excess |C_ij| - sqrt(C_ii C_jj) up to this times sqrt(C_ii C_jj), and a
-#: variance down to -this times the largest. The service's covariances are symmetric
-#: to rounding (~1e-16); a field whose variance is negative or whose correlation
-#: exceeds 1 is no covariance, and its 1-sigmas would be made up.
-COVARIANCE_TOL = 1e-9
-
 #: cos(phi) below which kappa counts as undetermined (gimbal lock) and is reported
 #: as 0; the R rebuilt from the angles then differs from R by less than this.
 #: Above it atan2 gives a kappa that, with omega solved for it, reproduces R to
@@ -191,7 +184,7 @@ class PosePayload(_Payload):
     covariance: Matrix6 | None = Field(
         default=None,
         description="6x6: rotation about global x, y, z (rad, left perturbation), then mm; "
-        "symmetric, variances >= 0, correlations within [-1, 1]",
+        "symmetric positive semi-definite",
     )
     velocity_mm_s: Vec3 | None = Field(default=None, description="mm/s, global frame")
     angular_rate_deg_s: Vec3 | None = Field(default=None, description="deg/s, global axes")
@@ -208,8 +201,8 @@ class PosePayload(_Payload):
     calibration_covariance: Matrix6 | None = Field(
         default=None,
         description="6x6 covariance from the transmitters' stated calibration uncertainty, "
-        "in covariance's order and with its properties; add it to covariance for the whole "
-        "first-order uncertainty",
+        "in covariance's order, symmetric positive semi-definite; add it to covariance for "
+        "the whole first-order uncertainty",
     )
     planes_per_receiver: dict[str, dict[str, Count]] | None = Field(
         default=None,
@@ -245,30 +238,6 @@ class PosePayload(_Payload):
             msg = f"quaternion w must be >= 0, got {q[0]}"
             raise ValueError(msg)
         return q
-
-    @field_validator("covariance", "calibration_covariance")
-    @classmethod
-    def _is_covariance(cls, C: Matrix6 | None) -> Matrix6 | None:
-        # Pure Python, as _is_rotation: 21 comparisons, ~3 us per published pose.
-        if C is None:
-            return C
-        diagonal = [C[i][i] for i in range(6)]
-        floor = -COVARIANCE_TOL * max(diagonal)
-        for i, variance in enumerate(diagonal):
-            if variance < floor:
-                msg = f"not a covariance: variance [{i}][{i}] = {variance!r} < 0"
-                raise ValueError(msg)
-        for i in range(6):
-            for j in range(i + 1, 6):
-                scale = math.sqrt(max(diagonal[i], 0.0) * max(diagonal[j], 0.0))
-                allowed = COVARIANCE_TOL * scale
-                if abs(C[i][j] - C[j][i]) > allowed or abs(C[i][j]) > scale + allowed:
-                    msg = (
-                        f"not a covariance: [{i}][{j}] = {C[i][j]!r}, [{j}][{i}] = "
-                        f"{C[j][i]!r} against sqrt(C_ii C_jj) = {scale!r}"
-                    )
-                    raise ValueError(msg)
-        return C
 
     @field_validator("omega_phi_kappa_deg")
     @classmethod

@@ -10,8 +10,10 @@ poses and points then pass the ``(run_id, seq)`` checks of
 Validation is strict, as the shipped JSON schemas are: a number in a string
 (``"seq": "5"``), a boolean for a number, a float for an integer are invalid,
 not converted. A pose's ``quaternion_wxyz`` and ``omega_phi_kappa_deg`` must
-also be its ``rotation`` (the contract defines both as R): here rather than in
-`PosePayload`, whose validation the service runs for every pose it builds.
+also be its ``rotation`` (the contract defines both as R), and its covariances
+must be covariances (symmetric positive semi-definite): here rather than in
+`PosePayload`, whose validation the service runs for every pose it builds (the
+covariance check alone would add ~25 us to each).
 """
 
 from __future__ import annotations
@@ -22,6 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
 from pydantic import ValidationError
 
 from wmps_acq.client.sequence import Gap, NewRun, SequenceTracker, Verdict
@@ -40,6 +43,13 @@ log = logging.getLogger(__name__)
 #: |R(omega_phi_kappa_deg) - rotation| accepted in a received pose: the angles
 #: the service publishes rebuild R to ~1e-15; a pose whose fields disagree does not.
 ROTATION_FIELDS_TOL = 1e-6
+
+#: Rounding allowed in a received covariance, relative: its asymmetry and its most
+#: negative eigenvalue once scaled to unit variances (a correlation matrix, so that
+#: rad^2 and mm^2 weigh alike), and a variance down to -this times the largest. The
+#: service's are symmetric positive semi-definite to ~1e-15; a negative variance or a
+#: correlation beyond 1 makes the 1-sigmas and any Mahalanobis test on them made up.
+COVARIANCE_TOL = 1e-9
 
 #: Topics remembered as already warned about (then logged at DEBUG); beyond this
 #: many distinct bad topics the set starts over, so memory stays bounded.
@@ -106,7 +116,7 @@ class MessageDecoder:
             self._invalid(topic, f"{exc.error_count()} error(s): {exc.errors()[0]['msg']}")
             return []
         if isinstance(value, PosePayload):
-            disagreement = _rotation_fields_disagree(value)
+            disagreement = _rotation_fields_disagree(value) or _not_a_covariance(value)
             if disagreement is not None:
                 self._invalid(topic, disagreement)
                 return []
@@ -191,4 +201,26 @@ def _rotation_fields_disagree(pose: PosePayload) -> str | None:
     err = _max_difference(from_opk, R)
     if err > ROTATION_FIELDS_TOL:
         return f"omega_phi_kappa_deg is not rotation: max |R(angles) - R| = {err:.3g}"
+    return None
+
+
+def _not_a_covariance(pose: PosePayload) -> str | None:
+    """Why a pose's covariance or calibration_covariance is none, or None if both are."""
+    for name in ("covariance", "calibration_covariance"):
+        matrix = getattr(pose, name)
+        if matrix is None:
+            continue
+        C = np.array(matrix)
+        variances = np.diag(C)
+        if variances.min() < -COVARIANCE_TOL * max(variances.max(), 0.0):
+            return f"{name} is no covariance: a variance is {variances.min():.3g}"
+        scale = np.sqrt(np.maximum(variances, 0.0))
+        scale[scale == 0.0] = 1.0  # such a row must be 0: the eigenvalues below show it
+        unit = C / np.outer(scale, scale)
+        asymmetry = float(np.abs(unit - unit.T).max())
+        if asymmetry > COVARIANCE_TOL:
+            return f"{name} is no covariance: asymmetric by {asymmetry:.3g} (relative)"
+        lowest = float(np.linalg.eigvalsh(unit).min())
+        if lowest < -COVARIANCE_TOL:
+            return f"{name} is no covariance: its correlation matrix has eigenvalue {lowest:.3g}"
     return None
