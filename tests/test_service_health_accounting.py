@@ -24,6 +24,7 @@ from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.payloads import HealthPayload, PublisherStats
 from wmps_acq.protocol import Hello, Sweep, encode_message
 from wmps_acq.protocol.decode import decode_frame
+from wmps_acq.protocol.stats import MAX_PROCESSORS
 from wmps_acq.service.health import compose_health
 from wmps_acq.service.pipeline import Pipeline
 
@@ -204,3 +205,26 @@ async def test_queue_drops_holds_every_bounded_queue() -> None:
         queue_drops={"solver": 1}, stage_errors={},
     )  # fmt: skip
     assert health.queue_drops == {"solver": 1, "mqtt": 4, "input virtual:full": 2}
+
+
+async def test_a_flood_of_processor_ids_is_reported_once_per_processor() -> None:
+    """A HELLO from each of 300 processor ids (a misconfigured neighbour, junk with valid
+    CRCs): the input tracks the first `MAX_PROCESSORS` and counts the rest untracked, and
+    the report holds each tracked processor's counters once, under ``processors``: they
+    stood under the input's entry too, doubling a ~130 kB report and its composition."""
+    transport = VirtualTransport("health-accounting")
+    flood = [encode_message(Hello(pid, 0x0100, 100_000_000, 6), 0) for pid in range(300)]
+    async with transport:
+        for frame in flood:
+            transport.inject(frame, PEER)
+            assert await transport.recv() is not None
+    health = compose_health(
+        run_id="run-under-test", uptime_s=1.0, transports=[transport],
+        assembler=AssemblerStats(), engine=EngineStats(), publisher=None,
+        queue_drops={}, stage_errors={},
+    )  # fmt: skip
+    text = health.to_json().decode()
+    assert len(health.processors) == MAX_PROCESSORS
+    assert health.inputs["virtual:health-accounting"]["untracked_frames"] == 300 - MAX_PROCESSORS
+    assert all(text.count(f'"processor_id":{pid},') == 1 for pid in range(MAX_PROCESSORS))
+    assert _processor(health, 17)["frames"] == {"hello": 1}

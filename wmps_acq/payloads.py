@@ -391,7 +391,8 @@ class HealthPayload(_Payload):
     Per-key dictionaries are keyed by transmitter id / object name / queue name.
     ``inputs`` and ``processors`` hold free-form per-input and per-processor
     statistics (keyed by input name and processor id) whose keys the drivers
-    and the assembler own.
+    and the assembler own; a processor's counters as an input saw them stand once,
+    under ``processors``, then the input's name.
     """
 
     run_id: RunId

@@ -73,7 +73,11 @@ def compose_health(
     processors: dict[str, dict[str, Any]] = {}
     crc_errors = lost = frames = 0
     for transport in transports:
+        # Its processors go under `processors` (by processor, then input), not here again:
+        # 256 of them (`MAX_PROCESSORS`, a flood of unknown ids) made the report ~130 kB
+        # and its composition 13-25 ms of the event loop.
         stats = transport.stats()
+        del stats["processors"]
         inputs[transport.name] = _jsonable(stats)
         if isinstance(stats.get("queue_drops"), int):
             drops[f"input {transport.name}"] = stats["queue_drops"]
@@ -81,7 +85,8 @@ def compose_health(
         crc_errors += sum(s.crc_errors for s in transport.inputs.values())
         for pid, proc in transport.accounting.processors.items():
             lost += proc.sequence.lost
-            processors.setdefault(str(pid), {})[transport.name] = _jsonable(proc.as_dict())
+            # as_dict is JSON already (str keys, ints): no `_jsonable` walk over it
+            processors.setdefault(str(pid), {})[transport.name] = proc.as_dict()
     assembler_dict = _jsonable(assembler)
     for pid in assembler.tick_hz:
         processors.setdefault(str(pid), {})["assembler"] = {
