@@ -144,6 +144,29 @@ def test_no_pose_while_sweeps_arrive_is_said_once_and_its_end_too() -> None:
     ]
 
 
+def test_no_pose_again_after_its_processors_paused_is_warned_of_again() -> None:
+    """Warned of, then its processors stop sending (switched off for a repair), then send
+    again, still without a pose: a new stretch, warned of again (it was not: the first
+    warning's flag outlived the pause); the first pose ends the whole silence."""
+    warnings = DiscardWarnings(_config(), started=0.0, no_pose_warn_s=10.0)
+    engine = EngineStats()
+    assert warnings.check(AssemblerStats(), engine, {}, {1: 100}, now=5.0) == []
+    [(level, first)] = warnings.check(AssemblerStats(), engine, {}, {1: 300}, now=10.5)
+    assert level == logging.WARNING
+    assert first.startswith("object target: no pose for 10 s")
+    for now in (15.0, 20.0):  # paused: no sweeps
+        assert warnings.check(AssemblerStats(), engine, {}, {1: 300}, now=now) == []
+    assert warnings.check(AssemblerStats(), engine, {}, {1: 400}, now=25.0) == []
+    [(level, again)] = warnings.check(AssemblerStats(), engine, {}, {1: 600}, now=31.0)
+    assert level == logging.WARNING
+    assert again.startswith("object target: no pose for 11 s")  # the stretch from 20 s
+    assert warnings.check(AssemblerStats(), engine, {}, {1: 800}, now=45.0) == []
+    posed = replace(engine, solved={"target": 1})
+    assert warnings.check(AssemblerStats(), posed, {}, {1: 900}, now=50.0) == [
+        (logging.INFO, "object target: poses again after 50 s without")
+    ]
+
+
 def test_no_pose_is_not_warned_of_while_its_processors_send_no_sweeps() -> None:
     """A processor switched off is not a discard: its own counters say so."""
     warnings = DiscardWarnings(_config(), started=0.0, no_pose_warn_s=1.0)

@@ -67,13 +67,20 @@ class NamedOnce(Generic[K]):
 @dataclass
 class _Silence:
     """One object's or point's poses and its processors' sweeps at the last check, and
-    since when sweeps arrive without a pose (None: poses come, or no sweeps do)."""
+    since when sweeps arrive without a pose (None: poses come, or no sweeps do).
+
+    ``warned_since``: the ``since`` of the last stretch warned of (None: none since the
+    last pose). A pause of its processors' sweeps ends a stretch, not the silence: when
+    they come back still without poses, that is a new stretch and warned of again, and
+    the first pose after either is reported as the end of the silence warned of, which
+    began at the first stretch's start (``silent_from``)."""
 
     poses: int = 0
     sweeps: int = 0
     insufficient: int = 0
     since: float | None = None
-    warned: bool = False
+    warned_since: float | None = None
+    silent_from: float | None = None
 
 
 def processor_sweeps(transports: Sequence[Transport]) -> dict[int, int]:
@@ -247,16 +254,19 @@ class DiscardWarnings:
             arrived = sum(sweeps.get(p, 0) for p in pids)
             insufficient = engine.insufficient.get(name, 0)
             if poses > state.poses:
-                if state.warned and state.since is not None:
+                if state.warned_since is not None and state.silent_from is not None:
                     out.append((logging.INFO, f"{kind} {name}: poses again after "
-                                f"{now - state.since:.0f} s without"))  # fmt: skip
-                state.since, state.warned = None, False
+                                f"{now - state.silent_from:.0f} s without"))  # fmt: skip
+                state.since = state.warned_since = state.silent_from = None
                 state.insufficient = insufficient
             elif arrived > state.sweeps:
                 if state.since is None:  # began after the last check, at most an interval ago
                     state.since, state.insufficient = self._last_check, insufficient
-                if not state.warned and now - state.since >= self._no_pose_warn_s:
-                    state.warned = True
+                    if state.silent_from is None:
+                        state.silent_from = state.since
+                due = state.warned_since != state.since
+                if due and now - state.since >= self._no_pose_warn_s:
+                    state.warned_since = state.since
                     out.append((logging.WARNING, self._silent(
                         kind, name, pids, now - state.since, engine,
                         insufficient - state.insufficient,
