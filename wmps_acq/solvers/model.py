@@ -72,18 +72,24 @@ def redundancy(
     (``jitter``), a whitened row mixes its revolution's and its leverage is no row's
     own: then ``u_i = L e_i`` (the whitening's column i, rank-one per revolution:
     `RevolutionJitter.at`) gives ``r_i = sigma_i^2 (|u_i|^2 - (Jw^T u_i)^T cov (Jw^T u_i))``,
-    with ``sigma_i^2 s_i^2 = 1 + rho_i^2`` (s the row's scaling), pose-independent.
+    with ``sigma_i^2 s_i^2 = 1 + rho_i^2`` (s the row's scaling), pose-independent, and
+    ``|u_i|^2 / s_i^2 = 1 - rho_i^2 / (1 + a)``, a the sum of rho^2 over row i's revolution
+    (``beta (2 - beta a) = 1 / (1 + a)``, `revolution_noise._beta`).
+
+    The quadratic forms are ``sum((X @ cov) * X, 1)``: numpy's three-operand einsum takes
+    three times as long on a cycle's ~100 rows.
     """
     if jitter is None:
-        out: FloatArray = 1.0 - np.einsum("ij,jk,ik->i", Jw, cov, Jw)
+        out: FloatArray = 1.0 - np.einsum("ij,ij->i", Jw @ cov, Jw)
         return out
     rho, beta_rho = jitter.rank_one
     members, rev = jitter.membership, jitter.revolution
     # u_i / s_i = e_i - rho_i (beta rho) restricted to row i's revolution
     per_rev = members.T @ (beta_rho[:, None] * Jw)  # (G, K)
     g = Jw - rho[:, None] * per_rev[rev]
-    uu = 1.0 - 2.0 * beta_rho * rho + rho * rho * ((beta_rho * beta_rho) @ members)[rev]
-    shared: FloatArray = (1.0 + rho * rho) * (uu - np.einsum("ij,jk,ik->i", g, cov, g))
+    rho2 = rho * rho
+    uu = 1.0 - rho2 / (1.0 + np.bincount(rev, weights=rho2)[rev])
+    shared: FloatArray = (1.0 + rho2) * (uu - np.einsum("ij,ij->i", g @ cov, g))
     return shared
 
 
