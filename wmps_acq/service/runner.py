@@ -27,8 +27,8 @@ import gc
 import logging
 import time
 from collections import deque
-from collections.abc import Callable
-from typing import TypeGuard
+from collections.abc import Callable, Mapping
+from typing import Any, TypeGuard
 
 from drivers.base import Transport
 from wmps_acq.assembler import AssemblerStats, CycleFrame
@@ -365,22 +365,29 @@ class Service:
             await asyncio.sleep(health_sleep_s(self.config.mqtt.health_interval_s))
             try:
                 assembler, engine = self.pipeline.assembler.stats, self.engine_stats()
-                self._warn_of(assembler, engine)
-                self.publisher.publish_health(self.health(assembler, engine))
+                health = self.health(assembler, engine)
+                self._warn_of(assembler, engine, health.inputs)
+                self.publisher.publish_health(health)
             except Exception as exc:  # the next report is due in one interval
                 self.faults.record("health", "the health report could not be composed", exc)
 
-    def _warn_of(self, assembler: AssemblerStats, engine: EngineStats) -> None:
+    def _warn_of(
+        self,
+        assembler: AssemblerStats,
+        engine: EngineStats,
+        inputs: Mapping[str, Mapping[str, Any]],
+    ) -> None:
         """Log, once each, what the counters say the configuration understates, and what
         they say the service discards wholesale (unknown ids, sources not allowed, a HELLO
         tick rate not the configured one, poses that stay away: `DiscardWarnings`), so
-        that a typo in the configuration is in the journal, not only nested in health."""
+        that a typo in the configuration is in the journal, not only nested in health.
+        ``inputs``: the inputs' counters as the health report just composed has them (a
+        second `Transport.stats` snapshot would walk every tracked processor again)."""
         warnings = self._fit_warnings.check(engine)
         if self._jitter_check is not None:
             warnings += self._jitter_check.check(assembler.tx_period_jitter_ppm)
         for warning in warnings:
             log.warning("%s", warning)
-        inputs = {t.name: t.stats() for t in self.transports}
         sweeps = processor_sweeps(self.transports)
         for level, message in self._discards.check(
             assembler, engine, inputs, sweeps, self._clock()
