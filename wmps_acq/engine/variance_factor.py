@@ -17,6 +17,7 @@ import numpy as np
 
 from wmps_acq.geometry import FloatArray, PlaneSet
 from wmps_acq.solvers import PoseSolution
+from wmps_acq.solvers.model import sigma_mm
 
 #: Static fits the variance factor remembers: each new fit weighs 1 / this (an
 #: exponentially weighted mean over about the last 100 fits).
@@ -61,19 +62,21 @@ class TransmitterMisfit:
 
     def add(self, planes: PlaneSet, receivers_obj_mm: FloatArray, solution: PoseSolution) -> None:
         """Take one static fit of ``planes`` (its rows: ``solution.plane_rows``, whose
-        residuals it holds); per static cycle, so a few vector operations."""
+        residuals it holds, and their sigmas where the fit gives them:
+        ``solution.residual_sigma_mm``, else evaluated at the pose here); per static cycle,
+        so a few vector operations."""
         rows = solution.plane_rows
         n = rows.size
         if n <= 6:
             return
-        sel = slice(None) if planes.is_every_row(rows) else rows  # no copies
-        at = receivers_obj_mm @ solution.R_obj2glob.T + solution.T_obj2glob_mm
-        lever = np.einsum("ij,ij->i", at[planes.receiver[sel]] - planes.pivots[sel],
-                          planes.tangents[sel])  # fmt: skip
-        z = solution.residuals_mm / (planes.sigma_theta_rad[sel] * lever)
+        sigma = solution.residual_sigma_mm
+        if sigma is None:
+            at = receivers_obj_mm @ solution.R_obj2glob.T + solution.T_obj2glob_mm
+            sigma = sigma_mm(planes.select(rows), at[planes.receiver[rows]])
+        z = solution.residuals_mm / sigma
         if not np.isfinite(z).all():  # a row without noise: nothing to weigh it by
             return
-        tx = planes.transmitter[sel]
+        tx = planes.transmitter[rows]
         squares = np.bincount(tx, weights=z * z) * (n / (n - 6))
         counts = np.bincount(tx)
         for t in np.flatnonzero(counts).tolist():

@@ -314,10 +314,13 @@ class _Problem:
         """
         if fit is not None and fit.end_system is not None:
             Jw, c, z = fit.end_system
-            r = fit.r[0]
+            r, lever = fit.r[0], fit.lever[0]
         else:
-            evaluated = None if fit is None else (fit.q, fit.r, fit.lever)
+            evaluated = self.rows.evaluate(R[None], T[None]) if fit is None else (
+                fit.q, fit.r, fit.lever
+            )
             Jw, c, r, z = self.rows.weighted_jacobian(R, T, evaluated)
+            lever = evaluated[2][0]
         info = information(Jw, c - T, self.radius)
         if not info.condition <= self.max_condition:
             return Insufficient(
@@ -331,7 +334,7 @@ class _Problem:
         return make_pose(
             METHOD, R, T, info.covariance, r, self.receivers_used, rows,
             float(self.planes.time_s.sum()) / len(self.planes), chi2=float((z * z).sum()),
-            iterations=iterations,
+            iterations=iterations, residual_sigma_mm=self.rows.sigma(lever),
         )
 
     def linearised(self, sol: PoseSolution | Insufficient) -> PoseSolution | Insufficient:

@@ -60,7 +60,10 @@ class PoseSolution:
     a paper method's: the pose's first-order response (the covariance's order) to an
     offset of each used row's residual (mm), what carries a transmitter's calibration
     error into the pose (`calibration_error`); None for a least-squares fit of the
-    planes, whose response follows from its rows.
+    planes, whose response follows from its rows. ``residual_sigma_mm`` (n_planes,), the
+    all-planes fit's: the a-priori 1-sigma of each residual at the pose (what its chi2
+    divides by where every row's noise is its own), which the fit diagnostics
+    (`TransmitterMisfit`) read; None where the solver did not evaluate it.
     """
 
     method: str
@@ -79,6 +82,7 @@ class PoseSolution:
     chi2: float = float("nan")
     iterations: int = 0
     row_sensitivity: FloatArray | None = None
+    residual_sigma_mm: FloatArray | None = None
 
 
 @dataclass(frozen=True)
@@ -112,6 +116,7 @@ def make_pose(
     chi2: float = float("nan"),
     iterations: int = 0,
     row_sensitivity: FloatArray | None = None,
+    residual_sigma_mm: FloatArray | None = None,
 ) -> PoseSolution:
     """Assemble a PoseSolution, deriving the 1-sigma values and the RMS residual."""
     rms = float(np.sqrt(residuals_mm @ residuals_mm / residuals_mm.size)) if rows.size else 0.0
@@ -133,4 +138,5 @@ def make_pose(
         chi2=chi2,
         iterations=iterations,
         row_sensitivity=row_sensitivity,
+        residual_sigma_mm=residual_sigma_mm,
     )
