@@ -213,8 +213,8 @@ def root_for_prior(
 def _moved(problem: _Problem, prior: PoseSolution, R: FloatArray, T: FloatArray) -> FloatArray:
     """How far (mm) each pose (R (S, 3, 3), T (S, 3)) puts the receivers used from where
     the prior has them: the largest displacement of one, per pose."""
-    p = problem.receivers[np.asarray(problem.receivers_used)]
-    d = np.einsum("sij,mj->smi", R - prior.R_obj2glob, p) + (T - prior.T_obj2glob_mm)[:, None]
+    dR = (R - prior.R_obj2glob).transpose(0, 2, 1)
+    d = problem.used_points @ dR + (T - prior.T_obj2glob_mm)[:, None]
     out: FloatArray = np.sqrt(np.max(np.einsum("smi,smi->sm", d, d), axis=1))
     return out
 
@@ -283,7 +283,9 @@ class _Problem:
         self.p_rows = receivers_obj_mm[planes.receiver]
         self.rows = Rows(planes, self.p_rows)
         self.receivers_used = tuple(used.tolist())
-        self.radius = _radius(np.ascontiguousarray(receivers_obj_mm[used]).tobytes())
+        #: (M, 3) the object-frame positions of the receivers used.
+        self.used_points = receivers_obj_mm[used]
+        self.radius = _radius(np.ascontiguousarray(self.used_points).tobytes())
         self.dof = len(planes) - 6
         self.gate = chi2_gate(self.dof) * (variance_allowance if self.dof > 0 else 1.0)
         self.max_condition = max_condition
