@@ -31,6 +31,7 @@ from wmps_acq.cli import main
 from wmps_acq.config import ServiceConfig, load_config
 from wmps_acq.config.fields import (
     DELTA_D_RANGE_MM,
+    MIN_ELEVATION_GAIN,
     MIN_FAN_ANGLE_DEG,
     SPEED_RANGE_RPM,
     WORKING_RANGE_MM,
@@ -61,6 +62,13 @@ ABSURD = [
      "transmitters[0].n2", "0 deg from parallel"),
     ("n2 = -n1", replace(TX1_N2, "n2 = [0.0, -0.6826, -0.7308]"),
      "transmitters[0].n2", "0 deg from parallel"),
+    ("vertical fans", lambda text: replace(TX1_N2, "n2 = [1.0, 0.0, 0.0]")(
+        replace(TX1_N1, "n1 = [0.0, 1.0, 0.0]")(text)),
+     "transmitters[0].n2", "elevation gain |tan(tilt1) - tan(tilt2)| is 0"),
+    ("fans tilted alike", replace(TX1_N2, "n2 = [-0.6826, 0.0, 0.7308]"),
+     "transmitters[0].n2", "tilted alike, measure no elevation"),
+    ("n1 near the spin axis", replace(TX1_N1, "n1 = [0.0, 0.05, 0.9987]"),
+     "transmitters[0].n1", "2.87 deg from the spin axis"),
     ("receiver 1e10 mm off", replace("position_mm = [74.8157, 207.2429, 0.0000]",
                                      "position_mm = [74.8157, 1e10, 0.0000]"),
      "objects[0].receivers[1].position_mm", "beyond 1 km"),
@@ -93,12 +101,27 @@ def test_bounds_are_where_documented(tmp_path: Path) -> None:
         new_n2 = replace(TX1_N2, f"n2 = [0.0, {math.cos(a)!r}, {math.sin(a)!r}]")
         return lambda text: new_n2(replace(TX1_N1, f"n1 = {list(n1)}")(text))
 
+    def gain(value: float) -> Edit:
+        """n2 a quarter turn from n1 in azimuth, its tilt's tangent ``value`` below n1's:
+        that elevation gain, its planes far from parallel."""
+        k = math.tan(math.radians(40.0)) - value
+        h = 1.0 / math.hypot(1.0, k)
+        return lambda text: replace(TX1_N2, f"n2 = [{-h!r}, 0.0, {k * h!r}]")(
+            replace(TX1_N1, f"n1 = {list(n1)}")(text)
+        )
+
+    def off_axis(angle: float) -> Edit:
+        """n1 ``angle`` from the spin axis (n2 stays, far from it and from n1)."""
+        return replace(TX1_N1, f"n1 = [0.0, {math.sin(angle)!r}, {math.cos(angle)!r}]")
+
     within: list[Edit] = [
         replace(TX1_TRANSLATION, f"translation_mm = [{edge!r}, {-edge!r}, 0.0]"),
         replace(TX1_DELTA_D, f"delta_d_mm = {-DELTA_D_RANGE_MM!r}"),
         replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {low!r}"),
         replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {high!r}"),
         fans(tilt * 1.001),
+        gain(MIN_ELEVATION_GAIN * 1.001),
+        off_axis(tilt * 1.001),
     ]
     beyond: list[tuple[str, Edit]] = [  # each refused at its own key
         ("translation_mm",
@@ -107,6 +130,8 @@ def test_bounds_are_where_documented(tmp_path: Path) -> None:
         ("speed_rpm", replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {low * 0.999!r}")),
         ("speed_rpm", replace(TX1_DELTA_D, f"{TX1_DELTA_D}\nspeed_rpm = {high * 1.001!r}")),
         ("n2", fans(tilt * 0.999)),
+        ("n2", gain(MIN_ELEVATION_GAIN * 0.999)),
+        ("n1", off_axis(tilt * 0.999)),
     ]
     for k, edit in enumerate(within):
         load_config(write_config(tmp_path, edit(base_text()), f"within{k}.toml"))

@@ -357,6 +357,14 @@ SPEED_RANGE_RPM = (60.0, 60_000.0)
 #: no elevation, and nearly parallel ones multiply its noise by 1 / sin(angle) (11.5 at
 #: 5 deg; built transmitters' fans are some 60-90 deg apart): ``n2 = n1`` copied by mistake.
 MIN_FAN_ANGLE_DEG = 5.0
+#: The smallest elevation gain of a transmitter's fans, ``|tan(tilt1) - tan(tilt2)|``
+#: (tilt: a fan normal's angle out of the plane perpendicular to the spin axis, signed by
+#: the fan's side): a receiver's elevation changes the time between the two crossings by
+#: this many radians of scan angle per radian, at the horizon. Fans both parallel to the
+#: spin axis (vertical fans) or tilted alike measure no elevation however far apart they
+#: are; the seed paper's have 2.25, vertical fans tilted +-30 deg 1.15. At 0.1 a
+#: receiver's elevation is ~14x noisier than its azimuth.
+MIN_ELEVATION_GAIN = 0.1
 
 
 def _within_range(value: tuple[float, float, float]) -> tuple[float, float, float]:
@@ -402,18 +410,39 @@ DeltaD = Annotated[Real, AfterValidator(_delta_d)]
 SpinRate = Annotated[Positive, AfterValidator(_speed)]
 
 
-def fan_angle_problem(n1: Sequence[float], n2: Sequence[float]) -> str | None:
-    """Why the two fan normals make no transmitter (their planes within
-    `MIN_FAN_ANGLE_DEG` of parallel, either orientation), or None."""
-    a, b = np.asarray(n1, dtype=np.float64), np.asarray(n2, dtype=np.float64)
-    sine = float(np.linalg.norm(np.cross(a, b)) / (np.linalg.norm(a) * np.linalg.norm(b)))
-    angle = float(np.degrees(np.arcsin(min(sine, 1.0))))
-    if angle >= MIN_FAN_ANGLE_DEG:
-        return None
-    return (
-        f"the fan planes of n1 and n2 are {angle:.3g} deg from parallel, at least "
-        f"{MIN_FAN_ANGLE_DEG:g} needed: parallel fans measure no elevation (n2 copied from n1?)"
-    )
+def fan_problems(n1: Sequence[float], n2: Sequence[float]) -> list[tuple[str, str]]:
+    """Why the two fan normals make no transmitter, as (key, problem) pairs: a fan within
+    `MIN_FAN_ANGLE_DEG` of perpendicular to the spin axis (it sweeps nothing, or only a
+    thin band about the horizon), their planes within it of parallel (either
+    orientation), or an elevation gain below `MIN_ELEVATION_GAIN`."""
+    a, b = (unit_normal(n) for n in (n1, n2))
+    out: list[tuple[str, str]] = []
+    for key, n in (("n1", a), ("n2", b)):
+        off_axis = float(np.degrees(np.arcsin(min(float(np.hypot(n[0], n[1])), 1.0))))
+        if off_axis < MIN_FAN_ANGLE_DEG:
+            out.append((key, (
+                f"the normal is {off_axis:.3g} deg from the spin axis (z), at least "
+                f"{MIN_FAN_ANGLE_DEG:g} needed: a fan perpendicular to the spin axis sweeps "
+                "no receiver (a normal given in another frame?)"
+            )))  # fmt: skip
+    if out:
+        return out
+    angle = float(np.degrees(np.arcsin(min(float(np.linalg.norm(np.cross(a, b))), 1.0))))
+    if angle < MIN_FAN_ANGLE_DEG:
+        return [("n2", (
+            f"the fan planes of n1 and n2 are {angle:.3g} deg from parallel, at least "
+            f"{MIN_FAN_ANGLE_DEG:g} needed: parallel fans measure no elevation (n2 copied "
+            "from n1?)"
+        ))]  # fmt: skip
+    gain = abs(a[2] / np.hypot(a[0], a[1]) - b[2] / np.hypot(b[0], b[1]))
+    if gain < MIN_ELEVATION_GAIN:
+        return [("n2", (
+            f"the fans' elevation gain |tan(tilt1) - tan(tilt2)| is {gain:.3g}, at least "
+            f"{MIN_ELEVATION_GAIN:g} needed: fans parallel to the spin axis, or tilted "
+            "alike, measure no elevation (tilts of n1, n2: "
+            f"{np.degrees(np.arcsin(a[2])):.3g}, {np.degrees(np.arcsin(b[2])):.3g} deg)"
+        ))]  # fmt: skip
+    return []
 
 
 def check_host(host: str) -> str:

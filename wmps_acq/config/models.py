@@ -69,7 +69,7 @@ from wmps_acq.config.fields import (
     TopicPrefix,
     check_unique,
     config_error,
-    fan_angle_problem,
+    fan_problems,
     field_values,
     split_host_port,
     validated_beside,
@@ -325,12 +325,13 @@ class TransmitterConfig(_Section, StatedAlike):
     @model_validator(mode="wrap")
     @classmethod
     def _fans_apart(cls, data: Any, handler: ModelWrapValidatorHandler[Self]) -> Self:
-        """The two fans must not be (nearly) parallel: on the raw input, beside the
+        """The two fans must make a transmitter (`fan_problems`: neither perpendicular to
+        the spin axis, not parallel, an elevation gain): on the raw input, beside the
         table's other problems (a refined n1 or n2 from the calibration file too)."""
         values = field_values(cls, data, ("n1", "n2"))
-        problem = None if len(values) < 2 else fan_angle_problem(values["n1"], values["n2"])
+        problems = [] if len(values) < 2 else fan_problems(values["n1"], values["n2"])
         return validated_beside(
-            cls.__name__, lambda: handler(data), [] if problem is None else [(("n2",), problem)]
+            cls.__name__, lambda: handler(data), [((key,), why) for key, why in problems]
         )
 
     @property
