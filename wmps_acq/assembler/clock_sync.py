@@ -418,14 +418,18 @@ class ClockSync:
         """`processor`'s ticks started over: its strobes, host-clock lags and fits are void."""
         for key in [k for k in self._seen if k[0] == processor]:
             del self._seen[key]
-        for al in (*self._as_processor.get(processor, ()), *self._as_reference.get(processor, ())):
+        for al in self._aligners_of(processor):
             al.reset()
 
     def relocked(self, processor: int) -> None:
         """`processor`'s clock is locked again after a HEARTBEAT said unlocked: the fits it
         takes part in are doubted until a pair confirms them (`ClockAligner.doubt`)."""
-        for al in (*self._as_processor.get(processor, ()), *self._as_reference.get(processor, ())):
+        for al in self._aligners_of(processor):
             al.doubt()
+
+    def _aligners_of(self, processor: int) -> tuple[ClockAligner, ...]:
+        """The alignments `processor` takes part in, as the aligned one or the reference."""
+        return (*self._as_processor.get(processor, ()), *self._as_reference.get(processor, ()))
 
     def _pair(self, processor: int, tx: int, t: float, period: float, host: float) -> None:
         """Offer `t` with its nearest recent counterpart on each processor it is aligned with."""
