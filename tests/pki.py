@@ -36,3 +36,16 @@ def make_pki(directory: Path, server_name: str) -> Path:
     _issue("server", server_name, f"DNS:{server_name}", directory)
     _issue("client", "wmps-acq", None, directory)
     return directory
+
+
+def tls_listener(pki: Path, port: int) -> list[str]:
+    """mosquitto configuration lines of a TLS listener on 127.0.0.1:``port`` with the
+    server certificate of ``pki`` (`make_pki`), requiring a client certificate its CA
+    signed."""
+    return [
+        f"listener {port} 127.0.0.1",
+        f"cafile {pki / 'ca.crt'}",
+        f"certfile {pki / 'server.crt'}",
+        f"keyfile {pki / 'server.key'}",
+        "require_certificate true",
+    ]

@@ -24,7 +24,7 @@ import aiomqtt
 import pytest
 
 from tests.broker import MosquittoBroker
-from tests.pki import make_pki
+from tests.pki import make_pki, tls_listener
 from tests.test_publish_mqtt import STOP_S, WAIT_S, pose
 from wmps_acq.config import MqttConfig
 from wmps_acq.demo.broker import find_mosquitto, free_tcp_port
@@ -58,13 +58,7 @@ def tls_only(tmp_path: Path) -> Any:
     pki = make_pki(tmp_path / "pki", "localhost")
     foreign = make_pki(tmp_path / "foreign", "localhost")  # a CA the broker does not trust
     tls_port = free_tcp_port()
-    extra = "\n".join([
-        f"listener {tls_port} 127.0.0.1",
-        f"cafile {pki / 'ca.crt'}",
-        f"certfile {pki / 'server.crt'}",
-        f"keyfile {pki / 'server.key'}",
-        "require_certificate true",
-    ])  # fmt: skip
+    extra = "\n".join(tls_listener(pki, tls_port))
     broker = MosquittoBroker(tmp_path / "mosquitto", extra_config=extra)
     broker.start()
     try:

@@ -18,7 +18,7 @@ from typing import Any
 import pytest
 
 from tests.broker import MosquittoBroker, Subscriber
-from tests.pki import make_pki
+from tests.pki import make_pki, tls_listener
 from tests.test_publish_mqtt import STOP_S, WAIT_S, status_of
 from wmps_acq.config import MqttConfig
 from wmps_acq.demo.broker import find_mosquitto, free_tcp_port
@@ -53,14 +53,7 @@ def tls_broker(tmp_path: Path) -> Any:
     subprocess.run(["mosquitto_passwd", "-b", "-c", str(passwd), USER, PASSWORD], check=True,
                    capture_output=True, timeout=30)  # fmt: skip
     tls_port = free_tcp_port()
-    extra = "\n".join([
-        f"password_file {passwd}",
-        f"listener {tls_port} 127.0.0.1",
-        f"cafile {pki / 'ca.crt'}",
-        f"certfile {pki / 'server.crt'}",
-        f"keyfile {pki / 'server.key'}",
-        "require_certificate true",
-    ])  # fmt: skip
+    extra = "\n".join([f"password_file {passwd}", *tls_listener(pki, tls_port)])
     broker = MosquittoBroker(tmp_path / "mosquitto", extra_config=extra)
     broker.start()
     try:
