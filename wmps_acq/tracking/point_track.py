@@ -249,7 +249,7 @@ class PointTracker:
             var = np.einsum("ij,jk,ik->i", H, pred.cov, H) + sigma_mm(planes, q) ** 2
             keep = r * r <= chi2_gate(1, s.gate_alpha) * var
             kept = int(np.count_nonzero(keep))
-            if kept == 0 or n - kept > max(1.0, s.manoeuvre_gated * n):
+            if kept == 0 or s.beyond_reflections(n - kept, n):
                 continue
             update = self._update(pred, planes if kept == n else planes.select(keep))
             if update is not None:

@@ -155,6 +155,12 @@ class TrackerSettings:
     still_cycles: int = 10
     still_alpha: float = 1e-5
 
+    def beyond_reflections(self, rejected: int, n: int) -> bool:
+        """More of a cycle's ``n`` crossings rejected than reflections explain
+        (``manoeuvre_gated``, at least one): the one rule of the gate and a start, the
+        objects' (`Tracker`) and a point's (`point_track.PointTracker`)."""
+        return rejected > max(1.0, self.manoeuvre_gated * n)
+
     @classmethod
     def from_config(cls, config: TrackingConfig) -> TrackerSettings | None:
         """Settings from the ``[tracking]`` section; None when tracking is disabled."""
@@ -295,7 +301,7 @@ class Tracker:
             keep = innovation_chi2(lin, pred.cov) <= chi2_gate(1, s.gate_alpha)
             n = int(np.count_nonzero(keep))
             if (
-                not self._beyond_reflections(len(planes) - n, len(planes))
+                not self.settings.beyond_reflections(len(planes) - n, len(planes))
                 and n
                 and innovation_nis(lin, pred, keep) <= chi2_gate(n, s.manoeuvre_alpha)
             ):
@@ -407,7 +413,7 @@ class Tracker:
         pending = False  # a still body whose cycle cannot show it: the next cycles decide
         if isinstance(static, PoseSolution):
             discarded = static.outliers.size
-            if self._beyond_reflections(discarded, len(planes)):
+            if self.settings.beyond_reflections(discarded, len(planes)):
                 refused = f"the static fit discarded {discarded} of {len(planes)} crossings"
             elif moved:
                 refused = "the track it replaces was moving"
@@ -547,11 +553,6 @@ class Tracker:
         if est is None or est.chi2 > self._chi2_gate(len(planes)):
             return None
         return est
-
-    def _beyond_reflections(self, rejected: int, n: int) -> bool:
-        """More of a cycle's ``n`` crossings rejected than reflections explain
-        (``manoeuvre_gated``, at least one): the gate's and a start's one rule."""
-        return rejected > max(1.0, self.settings.manoeuvre_gated * n)
 
     def _moving(self, state: MotionState) -> bool:
         """Whether a state's angular rate and velocity differ from zero beyond their
