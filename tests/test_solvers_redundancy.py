@@ -198,14 +198,20 @@ def test_redundancy_under_shared_revolution_noise_is_the_dense_formula() -> None
     assert "redundancy" in refused.reason, refused.reason  # refused as unchecked
 
 
-def test_a_caller_with_its_own_check_can_lift_the_bound() -> None:
-    """`solve_all_planes(min_redundancy=0)`: the robust pose of a minimal cycle, for a
-    caller that confirms it by other means (a track's start)."""
+def test_a_caller_with_its_own_check_takes_the_unchecked_pose() -> None:
+    """Robust mode's refusal of a minimal cycle (`UncheckedPose`) carries the pose, for a
+    caller that confirms it by other means (a track's start, `Tracker._start`): the true
+    pose within its covariance, on all six rows."""
     from wmps_acq.solvers.all_planes import solve_all_planes
+    from wmps_acq.solvers.result import UncheckedPose
 
     vis = PATTERNS["three_by_one"]
-    planes = exact_planes(SETUP.array, POINTS, vis, sigma_theta_rad=SIGMA)
-    sol = solve_all_planes(
-        planes, SETUP.receivers_obj_mm, prior=_prior(), robust=True, min_redundancy=0.0
+    noise = np.random.default_rng(3).normal(0.0, SIGMA, len(vis))
+    planes = exact_planes(
+        SETUP.array, POINTS, vis, sigma_theta_rad=SIGMA, theta_noise_rad=noise
     )
-    assert isinstance(sol, PoseSolution), sol
+    sol = solve_all_planes(planes, SETUP.receivers_obj_mm, prior=_prior(), robust=True)
+    assert isinstance(sol, UncheckedPose), sol
+    assert "redundancy" in sol.reason
+    assert sol.solution.plane_rows.tolist() == list(range(len(vis)))
+    assert _nees_pose(sol.solution) < NEES_6

@@ -133,13 +133,12 @@ def solve_all_planes(
     outlier_sigma: float = OUTLIER_SIGMA,
     max_condition: float = MAX_CONDITION,
     variance_allowance: float = VARIANCE_ALLOWANCE,
-    min_redundancy: float = MIN_REDUNDANCY,
 ) -> PoseSolution | Insufficient:
     """The ML pose from all rows of ``planes``, or `Insufficient` saying why not.
 
-    ``min_redundancy``: robust mode's bound on the redundancy number of every row kept
-    (`_unchecked`); 0 for a caller that checks the pose itself (a track's start, which
-    later cycles confirm)."""
+    Robust mode refuses a pose with a row whose redundancy number is below
+    `MIN_REDUNDANCY` (`_unchecked`) as an `UncheckedPose`, which carries the pose for a
+    caller that checks it itself (a track's start, which later cycles confirm)."""
     n = len(planes)
     if n < 6:
         return Insufficient(METHOD, f"{n} plane(s): a pose needs at least 6 independent planes")
@@ -153,14 +152,13 @@ def solve_all_planes(
         not robust
         or (
             problem.worst_deleted_z() <= outlier_sigma - CLEAN_MARGIN_SIGMA
-            and _unchecked(problem.planes, problem.redundancy(), quick.plane_rows, min_redundancy)
-            is None
+            and _unchecked(problem.planes, problem.redundancy(), quick.plane_rows) is None
         )
     ):
         return problem.linearised(quick)
     if robust:  # (its pose is the inlier fit's, this function's: checked there)
         start = prior if prior is not None or not isinstance(quick, PoseSolution) else quick
-        return _robust(problem, start, loss, robust_scale, outlier_sigma, prior, min_redundancy)
+        return _robust(problem, start, loss, robust_scale, outlier_sigma, prior)
     if quick is not None:  # the prior's fit passed the gate but leaves the pose undetermined
         return problem.linearised(quick)
     return problem.linearised(_multi_start(problem) if prior is None else _cold_start(problem))
@@ -514,7 +512,6 @@ def _robust(
     robust_scale: float,
     outlier_sigma: float,
     prior: PoseSolution | None,
-    min_redundancy: float = MIN_REDUNDANCY,
 ) -> PoseSolution | Insufficient:
     """IRLS from ``start`` (the prior, or a cold start's fit that passed the gate but left a
     suspect row: a pose in the right basin either way), else from the best of the seeds;
@@ -555,7 +552,7 @@ def _robust(
     if isinstance(sol, Insufficient):
         return Insufficient(METHOD, f"after rejecting {outliers.size} outlier(s): {sol.reason}")
     sol = replace(sol, plane_rows=inliers[sol.plane_rows], outliers=outliers)
-    unchecked = _unchecked(planes, _redundancy_at(problem, sol), sol.plane_rows, min_redundancy)
+    unchecked = _unchecked(planes, _redundancy_at(problem, sol), sol.plane_rows)
     return sol if unchecked is None else UncheckedPose(METHOD, unchecked, sol)
 
 
@@ -571,11 +568,11 @@ def _redundancy_at(problem: _Problem, sol: PoseSolution) -> FloatArray:
     return out
 
 
-def _unchecked(planes: PlaneSet, r: FloatArray, used: IntArray, bound: float) -> str | None:
+def _unchecked(planes: PlaneSet, r: FloatArray, used: IntArray) -> str | None:
     """Why robust mode cannot stand by a pose from the rows ``used`` of ``planes`` (its
     `UncheckedPose` reason): one has
-    a redundancy number (``r``, per row of ``planes``) below ``bound`` (`MIN_REDUNDANCY`,
-    `model`'s derivation), so a
+    a redundancy number (``r``, per row of ``planes``) below `MIN_REDUNDANCY` (`model`'s
+    derivation), so a
     reflection on it would pass every test (the fit absorbs it) and move the pose by up
     to ``sqrt((1 - r) / r)`` times its minimal detectable bias in its own sigma; or None.
 
@@ -585,9 +582,9 @@ def _unchecked(planes: PlaneSet, r: FloatArray, used: IntArray, bound: float) ->
     they always were."""
     ru = r[used]
     k = int(np.argmin(ru)) if ru.size else -1
-    if k < 0 or bound <= 0.0 or ru[k] >= bound:
+    if k < 0 or ru[k] >= MIN_REDUNDANCY:
         return None
-    weak = used[ru < bound]
+    weak = used[ru < MIN_REDUNDANCY]
     names = ", ".join(
         f"{int(i)} (receiver {int(planes.receiver[i])}, transmitter "
         f"{int(planes.transmitter[i])} fan {int(planes.plane[i])})"
@@ -595,7 +592,7 @@ def _unchecked(planes: PlaneSet, r: FloatArray, used: IntArray, bound: float) ->
     ) + (f" and {weak.size - 4} more" if weak.size > 4 else "")
     return (
         f"robust mode cannot check crossing(s) {names} "
-        f"({redundancy_note(max(float(ru[k]), 0.0), bound)} into the pose): the "
+        f"({redundancy_note(max(float(ru[k]), 0.0), MIN_REDUNDANCY)} into the pose): the "
         f"{used.size} planes kept fix the pose with too little to spare"
     )
 
