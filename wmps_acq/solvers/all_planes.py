@@ -64,8 +64,8 @@ from wmps_acq.solvers.model import (
     linearity_factor,
     nonlinearity_bound,
     redundancy,
-    redundancy_note,
     rms_radius,
+    unchecked_rows,
 )
 from wmps_acq.solvers.result import Insufficient, PoseSolution, UncheckedPose, make_pose
 from wmps_acq.solvers.robust import irls, robust_cost
@@ -580,11 +580,10 @@ def _unchecked(planes: PlaneSet, r: FloatArray, used: IntArray) -> str | None:
     escapes every test that promise cannot be kept, and the pose is refused. Without
     robust mode (and for the paper's methods, which have none) such poses are solved as
     they always were."""
-    ru = r[used]
-    k = int(np.argmin(ru)) if ru.size else -1
-    if k < 0 or ru[k] >= MIN_REDUNDANCY:
+    found = unchecked_rows(r[used], MIN_REDUNDANCY)
+    if found is None:
         return None
-    weak = used[ru < MIN_REDUNDANCY]
+    weak, note = used[found[0]], found[1]
     names = ", ".join(
         f"{int(i)} (receiver {int(planes.receiver[i])}, transmitter "
         f"{int(planes.transmitter[i])} fan {int(planes.plane[i])})"
@@ -592,7 +591,7 @@ def _unchecked(planes: PlaneSet, r: FloatArray, used: IntArray) -> str | None:
     ) + (f" and {weak.size - 4} more" if weak.size > 4 else "")
     return (
         f"robust mode cannot check crossing(s) {names} "
-        f"({redundancy_note(max(float(ru[k]), 0.0), MIN_REDUNDANCY)} into the pose): the "
+        f"({note} into the pose): the "
         f"{used.size} planes kept fix the pose with too little to spare"
     )
 

@@ -36,8 +36,8 @@ from wmps_acq.solvers.model import (
     chi2_gate,
     lever,
     redundancy,
-    redundancy_note,
     sigma_mm,
+    unchecked_rows,
 )
 from wmps_acq.solvers.result import Insufficient, PointSolution
 
@@ -205,18 +205,17 @@ def _unchecked(fit: _PointFit, min_redundancy: float) -> Insufficient | None:
     """Why ``fit`` is no checked point (a plane with redundancy below ``min_redundancy``),
     or None."""
     assert fit.redundancy is not None
-    k = int(np.argmin(fit.redundancy))
-    r = max(float(fit.redundancy[k]), 0.0)
-    if min_redundancy <= 0.0 or r >= min_redundancy:
+    found = unchecked_rows(fit.redundancy, min_redundancy)
+    if found is None:
         return None
-    weak = fit.redundancy < min_redundancy
+    weak, note = found
     names = ", ".join(
         f"transmitter {int(t)} fan {int(p)}"
         for t, p in zip(fit.planes.transmitter[weak], fit.planes.plane[weak], strict=True)
     )
     return Insufficient(
         METHOD,
-        f"no other crossing checks {names} ({redundancy_note(r, min_redundancy)} into the "
+        f"no other crossing checks {names} ({note} into the "
         f"point): its {len(fit.planes)} planes fix that direction with none to spare",
     )
 

@@ -22,7 +22,7 @@ from functools import lru_cache
 import numpy as np
 from scipy.stats import chi2 as chi2_dist
 
-from wmps_acq.geometry import FloatArray, PlaneSet
+from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
 from wmps_acq.solvers._information_kernel import contract_into, information_into, scaled_condition
 
@@ -108,6 +108,21 @@ def redundancy_note(r: float, bound: float) -> str:
         f"redundancy {r:.2g} < {bound:g}: a reflection on it below "
         f"{detectable_bias(r):.3g} sigma goes unseen"
     )
+
+
+def unchecked_rows(r: FloatArray, bound: float) -> tuple[IntArray, str] | None:
+    """The rows (indices into ``r``, their redundancy numbers) below ``bound`` and what a
+    refusal says of the weakest (`redundancy_note`); None when every row is checked, and
+    always for ``bound <= 0`` (a caller with a check of its own). The one rule of a located
+    point's refusal (`locate`) and robust mode's (`all_planes`), which name the rows each
+    in its own terms."""
+    if bound <= 0.0 or r.size == 0:
+        return None
+    k = int(np.argmin(r))
+    if r[k] >= bound:
+        return None
+    weak: IntArray = np.flatnonzero(r < bound)
+    return weak, redundancy_note(max(float(r[k]), 0.0), bound)
 
 
 def residuals(planes: PlaneSet, q: FloatArray) -> FloatArray:
