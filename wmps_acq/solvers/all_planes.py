@@ -492,17 +492,27 @@ def _multi_start(problem: _Problem) -> PoseSolution | Insufficient:
 
 def _distinct_roots(fit: Fit, plausible: list[int], best: PoseSolution) -> list[int]:
     """One end point per distinct root (Mahalanobis distance > SAME_ROOT_SIGMA apart)."""
-    cov_inv = np.linalg.inv(best.covariance)
     roots: list[int] = []
     rest = np.array(plausible, dtype=np.int64)
     while rest.size:
         k = int(rest[0])
         roots.append(k)
-        w = Rotation.from_matrix(fit.R[rest] @ fit.R[k].T).as_rotvec()
-        delta = np.hstack([w, fit.T[rest] - fit.T[k]])
-        d2 = np.einsum("si,ij,sj->s", delta, cov_inv, delta)
+        d2 = root_distance2(fit.R[rest], fit.T[rest], fit.R[k], fit.T[k], best.covariance)
         rest = rest[d2 > SAME_ROOT_SIGMA**2]
     return roots
+
+
+def root_distance2(
+    R: FloatArray, T: FloatArray, R0: FloatArray, T0: FloatArray, covariance: FloatArray
+) -> FloatArray:
+    """The squared Mahalanobis distance of each pose (R (S, 3, 3), T (S, 3)) from (R0, T0)
+    in ``covariance`` (contract order: the rotation vector of ``R R0^T``, then ``T - T0``):
+    within `SAME_ROOT_SIGMA` two poses are one answer (distinct roots lie degrees apart).
+    Raises `numpy.linalg.LinAlgError` where ``covariance`` is singular."""
+    w = Rotation.from_matrix(R @ R0.T).as_rotvec()
+    delta = np.hstack([w, T - T0])
+    out: FloatArray = np.einsum("si,is->s", delta, np.linalg.solve(covariance, delta.T))
+    return out
 
 
 def _robust(

@@ -38,10 +38,14 @@ from itertools import combinations
 
 import numpy as np
 from scipy.optimize import least_squares
-from scipy.spatial.transform import Rotation
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
-from wmps_acq.solvers.all_planes import LOW_REDUNDANCY_PLANES, SAME_ROOT_SIGMA, root_for_prior
+from wmps_acq.solvers.all_planes import (
+    LOW_REDUNDANCY_PLANES,
+    SAME_ROOT_SIGMA,
+    root_distance2,
+    root_for_prior,
+)
 from wmps_acq.solvers.common import (
     collinear_reason,
     distinct_planes,
@@ -205,14 +209,15 @@ def _same_root(fit: _Eq7, pose: PoseSolution, covariance: FloatArray) -> bool:
     """Whether the three-point pose and ``pose`` (a root of all_planes, or the previous
     pose) are one answer: within `SAME_ROOT_SIGMA` (Mahalanobis) in ``covariance`` (the
     three-point pose's where both estimate the same pose from the same rows, the sum of
-    both where they are independent); distinct roots lie degrees apart."""
-    w = Rotation.from_matrix(fit.R @ pose.R_obj2glob.T).as_rotvec()
-    d = np.concatenate([w, fit.T - pose.T_obj2glob_mm])
+    both where they are independent): `all_planes.root_distance2`, the measure its own
+    roots are told apart by."""
     try:
-        d2 = float(d @ np.linalg.solve(covariance, d))
+        d2 = root_distance2(
+            fit.R[None], fit.T[None], pose.R_obj2glob, pose.T_obj2glob_mm, covariance
+        )
     except np.linalg.LinAlgError:
         return False
-    return d2 <= SAME_ROOT_SIGMA**2
+    return bool(d2[0] <= SAME_ROOT_SIGMA**2)
 
 
 def _published(
