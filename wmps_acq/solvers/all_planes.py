@@ -291,11 +291,9 @@ class _Problem:
         #: Of the last `finish` that gave a pose: (Jw, z, covariance_centred) there (weighted, or
         #: whitened where rows share noise).
         self._finished: tuple[FloatArray, FloatArray, FloatArray] | None = None
-        #: Of the last `finish` that gave a pose: (R, T, centroid, covariance_centred,
-        #: condition), what `linearised` starts from.
-        self._linear_inputs: (
-            tuple[FloatArray, FloatArray, FloatArray, FloatArray, float] | None
-        ) = None
+        #: Of the last `finish` that gave a pose: (R, centroid, covariance_centred,
+        #: condition), what `linearised` starts from (the answer is always that pose).
+        self._linear_inputs: tuple[FloatArray, FloatArray, FloatArray, float] | None = None
 
     def refine(self, R0: FloatArray, T0: FloatArray, *, lambda0: float) -> Fit:
         return refine(self.rows, R0, T0, radius_mm=self.radius, lambda0=lambda0)
@@ -329,7 +327,7 @@ class _Problem:
                 f"nearly free (condition {info.condition:.3g} > {self.max_condition:.3g})",
             )
         self._finished = (Jw, z, info.covariance_centred)
-        self._linear_inputs = (R, T, c, info.covariance_centred, info.condition)
+        self._linear_inputs = (R, c, info.covariance_centred, info.condition)
         rows = np.arange(len(self.planes))
         return make_pose(
             METHOD, R, T, info.covariance, r, self.receivers_used, rows,
@@ -338,7 +336,7 @@ class _Problem:
         )
 
     def linearised(self, sol: PoseSolution | Insufficient) -> PoseSolution | Insufficient:
-        """The answer ``sol`` (a pose `finish` gave for all rows) with its covariance
+        """The answer ``sol`` (the pose `finish` gave last, for all rows) with its covariance
         checked over its own 1-sigma region: unchanged where the cheap bound allows no
         change worth correcting (`LINEAR_GATE`), inflated by `linearity_factor` where the
         covariance grows across it, refused where that needs more than
@@ -348,12 +346,10 @@ class _Problem:
             return sol
         R, T = sol.R_obj2glob, sol.T_obj2glob_mm
         last = self._linear_inputs
-        if last is not None and last[0] is R and last[1] is T:
-            _, _, c, cov_centred, cond = last
-        else:  # (not the last pose `finish` gave: evaluated again)
-            Jw, c, _, _ = self.rows.weighted_jacobian(R, T)
-            info = information(Jw, c - T, self.radius)
-            cov_centred, cond = info.covariance_centred, info.condition
+        # every answer is the pose `finish` gave last (its roots compared, nothing after)
+        assert last is not None
+        assert last[0] is R
+        _, c, cov_centred, cond = last
         if not nonlinearity_bound(cov_centred, cond, self.radius) > LINEAR_GATE:
             return sol
         factor = self.linearity_factor(R, T, c, cov_centred)
