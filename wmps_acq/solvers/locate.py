@@ -257,13 +257,9 @@ def _fit(
         weights, _ = weighed
         Aw, bw = weights.jacobian(A), weights.residuals(b)
         x = _lstsq(Aw, bw)
-    sv = np.linalg.svd(Aw, compute_uv=False)
-    if not sv[-1] > sv[0] / max_condition:
-        return Insufficient(
-            METHOD,
-            f"the {n} planes do not fix a point (they nearly share a line: "
-            f"condition {sv[0] / max(sv[-1], 1e-300):.3g})",
-        )
+    unfixed = _unfixed(Aw, max_condition)
+    if unfixed is not None:
+        return unfixed
     r = A @ x - b
     rw = Aw @ x - bw
     covariance = np.asarray(np.linalg.inv(Aw.T @ Aw), dtype=np.float64)
@@ -290,13 +286,9 @@ def _moving_fit(
     fit = fit_with_prior(planes, motion.t_s, mean, info)
     if fit is None:
         return Insufficient(METHOD, "a plane's transmitter lies on the point (zero lever)")
-    sv = np.linalg.svd(fit.normals_w, compute_uv=False)
-    if not sv[-1] > sv[0] / max_condition:
-        return Insufficient(
-            METHOD,
-            f"the {n} planes do not fix a point (they nearly share a line: "
-            f"condition {sv[0] / max(sv[-1], 1e-300):.3g})",
-        )
+    unfixed = _unfixed(fit.normals_w, max_condition)
+    if unfixed is not None:
+        return unfixed
     return _PointFit(
         planes=planes,
         rows=rows,
@@ -305,6 +297,21 @@ def _moving_fit(
         chi2=fit.chi2,
         dof=n - 3,
         rms_mm=float(np.sqrt(np.mean(fit.r**2))),
+    )
+
+
+def _unfixed(normals_w: FloatArray, max_condition: float) -> Insufficient | None:
+    """Why the whitened plane normals ``normals_w`` (n, 3) do not fix a point (their
+    condition above ``max_condition``: parallel planes, or planes sharing one line), or
+    None; the test of a still and of a moving fit alike (a motion prior cannot fix a
+    position the planes leave open)."""
+    sv = np.linalg.svd(normals_w, compute_uv=False)
+    if sv[-1] > sv[0] / max_condition:
+        return None
+    return Insufficient(
+        METHOD,
+        f"the {len(normals_w)} planes do not fix a point (they nearly share a line: "
+        f"condition {sv[0] / max(sv[-1], 1e-300):.3g})",
     )
 
 
