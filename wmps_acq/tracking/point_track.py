@@ -21,10 +21,16 @@ or a restart) has no motion to go by and publishes nothing until the track knows
 
 A still point is best located as still (no motion states to estimate: the motion
 prior adds ~40 % (15-70 %) to a still probe's 1-sigma on the seed setup): while the
-point's static fixes of the last ``still_cycles`` cycles do not move
-(`PointStillness`, the objects' stillness test in 3-D), the static fix itself is
-published, exactly what the service gave before; the track is still updated every
-cycle, ready for the point to move.
+point's static fixes of the last ``still_cycles`` cycles do not move (the objects'
+`StillnessTest` on positions: has the newest moved from the mean of the others, or
+the mean of the newer half from the older half; chi-square, 3 dof, ``still_alpha``
+each), the static fix itself is published, exactly what the service gave before; the
+track is still updated every cycle, ready for the point to move. That test answers
+"still" only with a full window: one cycle's few crossings cannot tell a moving point
+from a still one, and two fixes only catch ~10 mm/s on the seed setup (fixes of
+~0.05 mm 1-sigma, 33 ms apart), where a still fit is blurred by ~4 sigma; ten catch
+~1 mm/s (blur ~0.4 sigma). The fixes of a moving point are blurred but their mean
+follows it, which is all the test needs.
 
 Each crossing is gated against the prediction (the objects' tracker's rules,
 `PointTracker._gate`): a reflection is left out and the point located from the
@@ -59,6 +65,7 @@ from wmps_acq.solvers.locate import (
 from wmps_acq.solvers.model import chi2_gate, sigma_mm
 from wmps_acq.solvers.result import Insufficient, PointSolution
 from wmps_acq.tracking.state import process_noise as body_process_noise
+from wmps_acq.tracking.stillness import StillnessTest
 from wmps_acq.tracking.tracker import TrackerSettings
 
 #: A cycle whose gate, at every process-noise scale, rejects more crossings than
@@ -157,7 +164,7 @@ class PointTracker:
         self.settings = settings
         self.order = settings.order
         self.state: PointState | None = None
-        self._still = PointStillness(settings.still_cycles, settings.still_alpha)
+        self._still = StillnessTest(settings.still_cycles, settings.still_alpha, rotation=False)
 
     def step(self, planes: PlaneSet) -> PointStep:
         """One cycle's crossings of the point in, its position out: the static fix while the
@@ -179,7 +186,7 @@ class PointTracker:
             self.state = None  # unseen for a while: it may have moved meanwhile
             self._still.reset()
         moving = self._start(planes, t) if self.state is None else self._moving_step(planes, t)
-        if isinstance(static, PointSolution) and self._still.add(
+        if isinstance(static, PointSolution) and self._still.add_point(
             static.position_mm, static.covariance_mm2
         ):
             # the static fix had every crossing (its own outlier test decides)
@@ -286,52 +293,3 @@ class PointTracker:
             return PointStep(Insufficient(METHOD, "a plane's transmitter lies on the point"))
         self.state = PointState(t, fit.z, fit.cov)
         return PointStep(Insufficient(METHOD, START_REASON), restarted=True)
-
-
-class PointStillness:
-    """Is a point standing still? The objects' stillness test (`tracking.stillness`) on the
-    point's static fixes (position, 3x3 covariance): over the last ``cycles`` fixes, has
-    the newest moved from the mean of the others, or the mean of the newer half from the
-    older half (chi-square, 3 dof, false alarm ``alpha`` each, cycles independent)?
-
-    Answers "still" only with a full window: one cycle's few crossings cannot tell a
-    moving point from a still one, and two fixes only catch ~10 mm/s on the seed setup
-    (fixes of ~0.05 mm 1-sigma, 33 ms apart), where a still fit is blurred by ~4 sigma;
-    ten catch ~1 mm/s (blur ~0.4 sigma). The
-    fixes of a moving point are blurred but their mean follows it, which is all the test
-    needs.
-    """
-
-    def __init__(self, cycles: int, alpha: float) -> None:
-        self.cycles = max(int(cycles), 2)
-        self.gate = chi2_gate(3, alpha)
-        self._x = np.empty((self.cycles, 3))
-        self._cov = np.empty((self.cycles, 3, 3))
-        self._n = 0
-
-    def reset(self) -> None:
-        """Forget every fix (after a gap: the point may have moved unseen)."""
-        self._n = 0
-
-    def add(self, x_mm: FloatArray, cov: FloatArray) -> bool:
-        """Add a static fix; still?"""
-        n = self._n
-        if n == self.cycles:  # full: the oldest leaves
-            self._x[:-1], self._cov[:-1] = self._x[1:], self._cov[1:]
-            n -= 1
-        self._x[n], self._cov[n] = x_mm, cov
-        self._n = n = n + 1
-        if n < self.cycles:
-            return False
-        return self._shift(n - 1) <= self.gate and self._shift(n // 2) <= self.gate
-
-    def _shift(self, split: int) -> float:
-        """Chi-square of the mean of the fixes ``[split:]`` minus that of ``[:split]``."""
-        x, c = self._x[: self._n], self._cov[: self._n]
-        na, nb = self._n - split, split
-        d = x[split:].mean(axis=0) - x[:split].mean(axis=0)
-        C = c[split:].sum(axis=0) / na**2 + c[:split].sum(axis=0) / nb**2
-        try:
-            return float(d @ np.linalg.solve(C, d))
-        except np.linalg.LinAlgError:
-            return math.inf

@@ -16,6 +16,9 @@ each, cycles taken as independent):
 A window that was opened *presumed still* (the track started on a static fit
 consistent with the noise) answers from two poses on; otherwise it must be
 full first. Any "moving" answer ends the presumption.
+
+The same test serves a single receiver's static fixes (``rotation=False``,
+`point_track`): positions and their 3x3 covariances, 3 dof.
 """
 
 from __future__ import annotations
@@ -29,41 +32,69 @@ from wmps_acq.tracking.state import log_so3
 
 
 class StillnessTest:
-    """Sliding window of poses ``(R, x, cov)``; `add` answers "still?" after each.
+    """Sliding window of poses ``(R, x, cov)`` (`add`), or with ``rotation=False`` of
+    points ``(x, cov)`` (`add_point`); each answers "still?".
 
     The window is kept in two arrays, oldest first (a full window shifts by one), so
-    a test reads slices of them instead of stacking the poses anew every cycle.
+    a test reads slices of them instead of stacking the poses anew every cycle. They
+    hold 6-vectors (rotation, position) for points too, for the compiled `shift_chi2`:
+    a point's rotation part is zero with a unit covariance uncoupled from its position,
+    which its elimination solves to zero exactly, so the chi-square is the position's
+    alone, and the gate has 3 dof.
     """
 
-    def __init__(self, cycles: int, alpha: float) -> None:
+    def __init__(self, cycles: int, alpha: float, *, rotation: bool = True) -> None:
         self.cycles = cycles
-        self.gate = chi2_gate(6, alpha)
-        self._errors = np.empty((cycles, 6))
-        self._covs = np.empty((cycles, 6, 6))
+        self.rotation = rotation
+        self.gate = chi2_gate(6 if rotation else 3, alpha)
+        self._errors = np.zeros((cycles, 6))
+        self._covs = np.zeros((cycles, 6, 6))
+        if not rotation:
+            self._covs[:, :3, :3] = np.eye(3)
         self._n = 0
-        self._reference: tuple[FloatArray, FloatArray] | None = None
+        self._R0: FloatArray | None = None
+        self._x0: FloatArray | None = None
         self.presumed = False
 
     def reset(self, *, presumed: bool = False) -> None:
         """Forget every pose (after a manoeuvre, a gap, a restart)."""
         self._n = 0
-        self._reference = None
+        self._R0 = self._x0 = None
         self.presumed = presumed
 
     def add(self, R: FloatArray, x_mm: FloatArray, cov: FloatArray) -> bool:
         """Add a pose (rotation, reference point, 6x6 covariance in that order); still?"""
-        if self._reference is None:
-            self._reference = (R, x_mm)
-        R0, x0 = self._reference
+        assert self.rotation
+        if self._R0 is None:
+            self._R0 = R
+        n = self._slot(x_mm)
+        self._errors[n, :3] = log_so3(R @ self._R0.T)
+        self._covs[n] = cov
+        return self._test(n + 1)
+
+    def add_point(self, x_mm: FloatArray, cov: FloatArray) -> bool:
+        """Add a point (position, 3x3 covariance) to a test without rotation; still?"""
+        assert not self.rotation
+        n = self._slot(x_mm)
+        self._covs[n, 3:, 3:] = cov
+        return self._test(n + 1)
+
+    def _slot(self, x_mm: FloatArray) -> int:
+        """The row the new entry takes (the oldest leaves a full window), its position
+        error from the window's reference (the first position since the reset) written."""
+        if self._x0 is None:
+            self._x0 = x_mm
         n = self._n
         if n == self.cycles:  # full: the oldest leaves
             self._errors[:-1] = self._errors[1:]
             self._covs[:-1] = self._covs[1:]
             n -= 1
-        self._errors[n, :3] = log_so3(R @ R0.T)
-        self._errors[n, 3:] = x_mm - x0
-        self._covs[n] = cov
-        self._n = n = n + 1
+        self._errors[n, 3:] = x_mm - self._x0
+        return n
+
+    def _test(self, n: int) -> bool:
+        """The window's verdict with ``n`` entries (module docstring)."""
+        self._n = n
         if n < (2 if self.presumed else self.cycles):
             return False
         e, c = self._errors[:n], self._covs[:n]
