@@ -91,9 +91,10 @@ def test_published_covariances_are_honest_over_a_whole_stream(name: str) -> None
         assert len(e) >= 0.97 * closed[obj], (obj, len(e), closed[obj])
         assert 4.5 < e.mean() < 7.5, (obj, e.mean())
         assert np.mean(e > NEES_TAIL) < 0.01, (obj, np.mean(e > NEES_TAIL))
-    for point, values in z.items():
-        zz = np.array(values)
-        assert len(zz) >= 100, point
-        assert np.all(np.abs(np.sqrt((zz**2).mean(axis=0)) - 1.0) < 0.2), (point, zz)
-        assert np.mean(np.abs(zz) > 3.29) < 0.01, point
+    for name_of_point, errors in z.items():
+        zz = np.array(errors)
+        assert len(zz) >= 100, name_of_point
+        rms = np.sqrt((zz**2).mean(axis=0))
+        assert np.all(np.abs(rms - 1.0) < 0.2), (name_of_point, rms)
+        assert np.mean(np.abs(zz) > 3.29) < 0.01, name_of_point
     assert (name == "cell-occlusion") == bool(z)  # the cell's probes were checked
