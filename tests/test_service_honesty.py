@@ -12,6 +12,8 @@ only: each axis's error over its 1-sigma has an RMS of 1.
 
 Measured on the full scenarios (cell-occlusion 30 s, moving-robot 40 s): NEES means
 5.0-6.2 per object, at most 0.17 % beyond the quantile; the probes' z RMS 0.96-1.03.
+The seed paper's scenario (liu2013: its locations each seen clear, then behind the
+board) gave 5.5-7.0 per phase over its ten locations.
 The bounds below leave room for the shorter runs and for successive track poses being
 correlated (fewer independent draws than poses).
 """
@@ -61,7 +63,7 @@ def _played(
     return scenario, emulator, objects, published.poses, published.points
 
 
-@pytest.mark.parametrize("name", ["cell-occlusion", "moving-robot"])
+@pytest.mark.parametrize("name", ["liu2013", "cell-occlusion", "moving-robot"])
 def test_published_covariances_are_honest_over_a_whole_stream(name: str) -> None:
     scenario, emulator, cycles, poses, points = _played(name)
     truth = emulator.truth
