@@ -55,6 +55,16 @@ def test_printed_rotation_projected_and_typo_rejected() -> None:
         nearest_rotation(np.array([[1, 0.1, 0], [0, 1, 0], [0, 0, 1]]))
 
 
+def test_huge_values_are_a_clear_error_or_a_normal_not_a_numpy_overflow() -> None:
+    """A configuration's 1e308 (a typo, a fuzzer's value) overflowed the norm and R^T R:
+    a RuntimeWarning on stderr beside the configuration error (pytest makes it fail)."""
+    np.testing.assert_allclose(unit_normal([1e308, -1e308, 1e308]), np.array([1, -1, 1]) / 3**0.5)
+    with pytest.raises(GeometryError, match="beyond 1"):
+        nearest_rotation(np.diag([1e308, 1e308, 1.0]))
+    with pytest.raises(GeometryError, match="beyond 1"):
+        nearest_rotation([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 2.0]])
+
+
 def test_planes_match_paper_equations_by_hand() -> None:
     R = rot_z(0.3) @ np.array([[1, 0, 0], [0, 0, -1], [0, 1, 0]], dtype=float)
     T = np.array([100.0, -50.0, 20.0])

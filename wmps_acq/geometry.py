@@ -51,10 +51,11 @@ def unit_normal(vector: ArrayLike) -> FloatArray:
     n = np.asarray(vector, dtype=np.float64)
     if n.shape != (3,):
         raise GeometryError(f"a normal needs 3 components, got shape {n.shape}")
-    norm = float(np.linalg.norm(n))
-    if not np.isfinite(norm) or norm == 0.0:
+    largest = float(np.max(np.abs(n)))  # scaled by it first: 1e308s would overflow the norm
+    if not np.isfinite(largest) or largest == 0.0:
         raise GeometryError("a normal must be a finite non-zero vector")
-    n = n / norm
+    n = n / largest
+    n = n / float(np.linalg.norm(n))
     if float(np.hypot(n[0], n[1])) < MIN_NORMAL_TILT:
         raise GeometryError(
             f"normal {n.tolist()} lies within {MIN_NORMAL_TILT} of the spin axis z"
@@ -138,6 +139,9 @@ def nearest_rotation(matrix: ArrayLike) -> FloatArray:
         raise GeometryError(f"a rotation needs 3 rows of 3, got shape {m.shape}")
     if not np.all(np.isfinite(m)):
         raise GeometryError("a rotation must have finite elements")
+    largest = float(np.max(np.abs(m)))
+    if largest > 1.0 + MAX_ROTATION_DEVIATION:  # (and its products could overflow)
+        raise GeometryError(f"not a rotation: an element is {largest:.3g}, beyond 1")
     if np.linalg.det(m) <= 0.0:
         raise GeometryError("a rotation must have a positive determinant")
     deviation = float(np.max(np.abs(m.T @ m - np.eye(3))))
