@@ -572,6 +572,26 @@ def pki(tmp_path: Path) -> Path:
     return make_pki(tmp_path / "pki", "broker.test")
 
 
+@pytest.mark.parametrize(
+    ("name", "why"),
+    [("a" * 400, "File name too long"), ("~nosuchuser/ca.pem", "home directory")],
+    ids=["too long", "unknown user"],
+)
+def test_an_unusable_file_name_is_a_problem_at_its_key(
+    tmp_path: Path, name: str, why: str
+) -> None:
+    """A file name the system refuses (longer than NAME_MAX, ``~`` of a user that does not
+    exist) raised OSError or RuntimeError out of the path check: a traceback where a
+    configuration problem belongs, for the calibration file too."""
+    text = f'calibration = "{name}"\n' + append(f'[mqtt]\ntls = true\nca_file = "{name}"')(
+        base_text()
+    )
+    problems = dict(problems_of(write_config(tmp_path, text)))
+    for key in ("mqtt.ca_file", "calibration"):
+        assert problems[key].startswith("not a usable file name (")
+        assert why in problems[key]
+
+
 def test_tls_files_resolve_relative_to_the_config_file(tmp_path: Path, pki: Path) -> None:
     shutil.copy(pki / "ca.crt", tmp_path / "ca.pem")
     text = append(

@@ -357,11 +357,24 @@ def _resolve(
         table = table.get(part) if isinstance(table, dict) else None
     if not isinstance(table, dict) or not isinstance(table.get(key[-1]), str):
         return
-    file = (base / Path(table[key[-1]]).expanduser()).resolve()
-    if not file.is_file() and not optional:
-        what = "a directory, not a file" if file.is_dir() else "file not found"
+    try:
+        file = (base / Path(table[key[-1]]).expanduser()).resolve()
+        found, directory = file.is_file(), file.is_dir()
+    except (OSError, RuntimeError) as exc:  # a name too long, ~nosuchuser: no such file
+        problems.append((key, f"not a usable file name ({exc}): {table[key[-1]]!r}"))
+        return
+    if not found and not optional:
+        what = "a directory, not a file" if directory else "file not found"
         problems.append((key, f"{what}: {file}"))
     table[key[-1]] = str(file)
+
+
+def _is_file(path: str) -> bool:
+    """Whether ``path`` names a file (False where the name itself is unusable)."""
+    try:
+        return Path(path).is_file()
+    except OSError:
+        return False
 
 
 def _integer_id(transmitter: object) -> int | None:
@@ -425,7 +438,7 @@ def _apply_calibration(
     extrinsics are then not also reported missing.
     """
     path = data["calibration"]
-    if not Path(path).is_file():
+    if not _is_file(path):
         return []  # reported by _resolve
     transmitters = data.get("transmitters")
     try:
