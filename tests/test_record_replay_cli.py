@@ -424,6 +424,25 @@ async def test_a_recording_that_cannot_be_written_ends_record_with_an_error(
         await Recorder(config, tmp_path / "no" / "such" / "dir.wmpsrec").run(asyncio.Event(), 1.0)
 
 
+@pytest.mark.parametrize("where", ["missing directory", "directory", "name too long"])
+def test_run_refuses_a_recording_it_cannot_write_before_it_starts(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], where: str
+) -> None:
+    """`run --record` with a file that cannot be written: the service ran on, logged the
+    writer's error and said it again only at its stop (and a name longer than NAME_MAX
+    the same); now one line and exit 2 before anything is opened or connected."""
+    record = {
+        "missing directory": tmp_path / "no" / "such" / "x.wmpsrec",
+        "directory": tmp_path,
+        "name too long": tmp_path / ("a" * 400),
+    }[where]
+    config = _config(tmp_path / "c.toml", free_udp_port())
+    assert main(["run", "--config", str(config), "--record", str(record)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"wmps-acq: --record {record}: ")
+    assert len(err.splitlines()) == 1
+
+
 def test_progress_is_rate_limited_and_ends_with_the_final_line() -> None:
     now = [0.0]
     stream = io.StringIO()

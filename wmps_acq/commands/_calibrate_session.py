@@ -21,6 +21,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from numpy.typing import NDArray
 
+from wmps_acq.commands._output import check_output_file
 from wmps_acq.errors import ConfigError, WmpsError
 
 if TYPE_CHECKING:
@@ -159,15 +160,6 @@ def _samples(
     )  # fmt: skip
 
 
-def _check_output(path: Path) -> None:
-    """Refuse an output that cannot be written before the work, not after it."""
-    if path.is_dir():
-        raise ConfigError(f"-o {path}: is a directory")
-    directory = path.resolve().parent
-    if not directory.is_dir():
-        raise ConfigError(f"-o {path}: no such directory {directory}")
-
-
 def run(args: argparse.Namespace) -> int:
     """Calibrate; see `wmps_acq.commands.calibrate` for the exit status."""
     from wmps_acq.config import load_config
@@ -185,7 +177,7 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(value) and value > 0):  # inf passed `> 0`: a wrong calibration
             option = "--" + name.replace("_", "-")
             raise ConfigError(f"{option} must be a finite number > 0, got {value}")
-    _check_output(args.output)
+    check_output_file(args.output, "-o")
     control = None
     if args.control_points is not None:
         control = read_control_points(args.control_points)

@@ -4,8 +4,9 @@ Runs until SIGINT or SIGTERM; on either it publishes the offline status,
 disconnects cleanly and exits 0 (service contract section 1), at any moment
 from the CLI's first line on (`EarlyStop`; one before anything connected
 just ends it, with 0). A bad
-configuration or an input that cannot be opened ends it with one clear line
-and a non-zero status before systemd is told READY.
+configuration, a ``--record`` file that cannot be written (exit 2, before anything
+is opened) or an input that cannot be opened ends it with one clear line and a
+non-zero status before systemd is told READY.
 """
 
 from __future__ import annotations
@@ -14,9 +15,11 @@ import argparse
 import asyncio
 import logging
 import sys
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from wmps_acq.commands._early_stop import EarlyStop
+from wmps_acq.commands._output import check_output_file
 
 if TYPE_CHECKING:
     from wmps_acq.config import ServiceConfig
@@ -56,6 +59,8 @@ def run(args: argparse.Namespace) -> int:
     from wmps_acq.errors import SolverError, TransportError
 
     configure_logging(args.log_level)
+    if args.record is not None:
+        check_output_file(Path(args.record), "--record")
     config = load_config(args.config)
     for warning in config.warnings():
         logging.getLogger("wmps_acq").warning("%s: %s", args.config, warning)
