@@ -41,6 +41,10 @@ COVARIANCE_TOLERANCE = 1e-6
 TWO_PI = 2.0 * np.pi
 
 
+#: Largest element a vector's norm is taken of as it is (its square stays finite).
+_NORM_SAFE = 1e150
+
+
 def unit_normal(vector: ArrayLike) -> FloatArray:
     """Normalise a laser-plane normal without re-orienting it.
 
@@ -51,10 +55,11 @@ def unit_normal(vector: ArrayLike) -> FloatArray:
     n = np.asarray(vector, dtype=np.float64)
     if n.shape != (3,):
         raise GeometryError(f"a normal needs 3 components, got shape {n.shape}")
-    largest = float(np.max(np.abs(n)))  # scaled by it first: 1e308s would overflow the norm
+    largest = float(np.max(np.abs(n)))
     if not np.isfinite(largest) or largest == 0.0:
         raise GeometryError("a normal must be a finite non-zero vector")
-    n = n / largest
+    if largest > _NORM_SAFE:  # (1e308s would overflow the norm; others keep their digits)
+        n = n / largest
     n = n / float(np.linalg.norm(n))
     if float(np.hypot(n[0], n[1])) < MIN_NORMAL_TILT:
         raise GeometryError(
