@@ -54,6 +54,7 @@ def configure_logging(level: str) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    """The service until a stop; the module docstring gives the exit status."""
     early: EarlyStop = args.early_stop  # installed by the CLI before any command loaded
     from wmps_acq.config import load_config
     from wmps_acq.errors import SolverError, TransportError
