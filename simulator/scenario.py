@@ -35,8 +35,23 @@ from wmps_acq.errors import ConfigError
 #: The one format version this module reads.
 FORMAT = "wmps-sim/1"
 
-Vec3 = Annotated[list[float], Field(min_length=3, max_length=3)]
+#: Largest magnitude of a coordinate, angle or direction component (mm, deg): 1000 km,
+#: beyond any cell, and small enough that the emulator's products of them stay finite
+#: (1e308 overflowed its norms: numpy warnings, then NaN crossings, where an error belongs).
+MAX_COORDINATE = 1e9
+Coordinate = Annotated[float, Field(ge=-MAX_COORDINATE, le=MAX_COORDINATE)]
+Vec3 = Annotated[list[Coordinate], Field(min_length=3, max_length=3)]
 Mat3 = Annotated[list[Vec3], Field(min_length=3, max_length=3)]
+
+
+def _nonzero(vector: list[float]) -> list[float]:
+    if not any(vector):
+        raise ValueError("a direction must not be the zero vector")
+    return vector
+
+
+#: A direction (normalised where used): three coordinates, not all zero.
+Direction = Annotated[Vec3, AfterValidator(_nonzero)]
 Probability = Annotated[float, Field(ge=0.0, le=1.0)]
 Positive = Annotated[float, Field(gt=0.0)]
 NonNegative = Annotated[float, Field(ge=0.0)]
@@ -72,9 +87,9 @@ class TransmitterSpec(_Strict):
     """One transmitter: calibration (as the service will know it) plus emulation choices."""
 
     id: Id8
-    n1: Vec3
-    n2: Vec3
-    delta_d_mm: float
+    n1: Direction
+    n2: Direction
+    delta_d_mm: Coordinate
     rotation: Mat3
     translation_mm: Vec3
     rev_per_s: Positive = Field(description="nominal spin rate; distinct per transmitter")
@@ -145,7 +160,7 @@ class ReceiverSpec(_Strict):
     processor: Id16
     channel: Id8
     position_mm: Vec3
-    normal: Vec3 | None = None
+    normal: Direction | None = None
     cone_half_angle_deg: Annotated[float, Field(gt=0.0, le=180.0)] | None = None
 
 
@@ -205,7 +220,7 @@ class ObjectSpec(_Strict):
     """A rigid body (or a probe: one receiver) and its motion."""
 
     name: Annotated[str, Field(pattern=r"^[A-Za-z0-9_-]+$")]
-    normal: Vec3 = Field([0.0, 0.0, 1.0], description="default receiver normal, object frame")
+    normal: Direction = Field([0.0, 0.0, 1.0], description="default receiver normal, object frame")
     cone_half_angle_deg: Annotated[float, Field(gt=0.0, le=180.0)] = 60.0
     receivers: Annotated[list[ReceiverSpec], Field(min_length=1)]
     motion: Motion
@@ -222,7 +237,7 @@ class BoxSpec(_Strict):
 class CylinderSpec(_Strict):
     type: Literal["cylinder"]
     base_mm: Vec3
-    axis: Vec3 = [0.0, 0.0, 1.0]
+    axis: Direction = [0.0, 0.0, 1.0]
     radius_mm: Positive
     length_mm: Positive
     present_s: list[Window] | None = None

@@ -78,6 +78,12 @@ def _variant(path: str, value: Any) -> dict[str, Any]:
         ("processors.0.clock_offset_s", 1e11, "processors[0]: Value error, clock_offset_s"),
         ("transmitters.0.delta_d_mm", float("nan"), "transmitters[0].delta_d_mm"),
         ("objects.0.receivers.2.position_mm", [0.0, math.inf, 0.0], "position_mm[1]"),
+        # finite but absurd: the emulator's norms overflowed (numpy warnings, NaN crossings)
+        ("objects.0.receivers.2.position_mm", [0.0, 1e308, 0.0], "position_mm[1]"),
+        ("transmitters.0.translation_mm", [1e300, 0.0, 0.0], "translation_mm[0]"),
+        ("transmitters.0.delta_d_mm", -1e300, "transmitters[0].delta_d_mm"),
+        ("transmitters.0.n2", [0.0, 0.0, 0.0], "transmitters[0].n2"),
+        ("objects.0.receivers.2.normal", [0.0, 0.0, 0.0], "the zero vector"),
     ],
 )
 def test_invalid_scenarios_name_the_key(path: str, value: Any, message: str) -> None:
