@@ -77,16 +77,15 @@ def compose_health(
         # 256 of them (`MAX_PROCESSORS`, a flood of unknown ids) made the report ~130 kB
         # and its composition 13-25 ms of the event loop.
         stats = transport.stats()
-        del stats["processors"]
+        # `FrameAccounting.as_dict` is JSON already (str keys, ints): no `_jsonable` walk
+        for pid, counters in stats.pop("processors").items():
+            processors.setdefault(pid, {})[transport.name] = counters
         inputs[transport.name] = _jsonable(stats)
         if isinstance(stats.get("queue_drops"), int):
             drops[f"input {transport.name}"] = stats["queue_drops"]
         frames += transport.frames
         crc_errors += sum(s.crc_errors for s in transport.inputs.values())
-        for pid, proc in transport.accounting.processors.items():
-            lost += proc.sequence.lost
-            # as_dict is JSON already (str keys, ints): no `_jsonable` walk over it
-            processors.setdefault(str(pid), {})[transport.name] = proc.as_dict()
+        lost += sum(proc.sequence.lost for proc in transport.accounting.processors.values())
     assembler_dict = _jsonable(assembler)
     for pid in assembler.tick_hz:
         processors.setdefault(str(pid), {})["assembler"] = {
