@@ -56,12 +56,13 @@ class NamedOnce(Generic[K]):
         self._said.update(named)
         return named, len(fresh) - len(named)
 
-    def beyond(self, unnamed: int) -> bool:
-        """Whether to say (once) that ``unnamed`` keys were left out."""
+    def rest(self, unnamed: int, message: str) -> list[str]:
+        """``[message]`` (that the keys beyond the limit are only counted) the first time
+        ``unnamed`` keys were left out, else nothing: it is said once."""
         if unnamed <= 0 or self.capped:
-            return False
+            return []
         self.capped = True
-        return True
+        return [message]
 
 
 @dataclass
@@ -173,11 +174,11 @@ class DiscardWarnings:
                     "configuration, or a mistyped `channel`?"
                 )
         unnamed += 1 if assembler.unknown_receivers_pooled else 0
-        if self._receivers.beyond(unnamed):
-            out.append(
-                "sweeps of further processors not configured are discarded as well: counted "
-                "in health only (assembler.unknown_receivers, unknown_receivers_pooled)"
-            )
+        out += self._receivers.rest(
+            unnamed,
+            "sweeps of further processors not configured are discarded as well: counted "
+            "in health only (assembler.unknown_receivers, unknown_receivers_pooled)",
+        )
         return out
 
     def _unknown_transmitters(self, assembler: AssemblerStats) -> list[str]:
@@ -189,11 +190,11 @@ class DiscardWarnings:
             "a mistyped `id`?"
             for tx in named
         ]
-        if self._unknown_tx.beyond(unnamed):
-            out.append(
-                "sweeps of further transmitters not configured are discarded as well: "
-                "counted in health only (assembler.unknown_transmitters)"
-            )
+        out += self._unknown_tx.rest(
+            unnamed,
+            "sweeps of further transmitters not configured are discarded as well: "
+            "counted in health only (assembler.unknown_transmitters)",
+        )
         return out
 
     def _foreign_sources(self, inputs: Mapping[str, Mapping[str, Any]]) -> list[str]:
@@ -218,11 +219,11 @@ class DiscardWarnings:
                 f"input {name}: datagrams from {peer} are discarded ({count} so far): "
                 f"{host} is not in {listed}: a processor's address mistyped there?"
             )
-        if self._foreign.beyond(unnamed + (1 if unlisted > 0 else 0)):
-            out.append(
-                "datagrams from further sources not in allow_sources are discarded as well: "
-                "counted in health only (inputs.*.foreign_datagrams, foreign_sources)"
-            )
+        out += self._foreign.rest(
+            unnamed + (1 if unlisted > 0 else 0),
+            "datagrams from further sources not in allow_sources are discarded as well: "
+            "counted in health only (inputs.*.foreign_datagrams, foreign_sources)",
+        )
         return out
 
     def _tick_mismatches(self, assembler: AssemblerStats) -> list[str]:
@@ -237,11 +238,11 @@ class DiscardWarnings:
                 f"timing) are off by a factor {hz / used:.6g} if the processor is right; "
                 "correct tick_hz, or leave it out to take the HELLO's"
             )
-        if self._ticks.beyond(unnamed):
-            out.append(
-                "further HELLO tick rates disagree with [[processors]] tick_hz: counted in "
-                "health only (processors.*.assembler.hello_tick_hz_mismatch)"
-            )
+        out += self._ticks.rest(
+            unnamed,
+            "further HELLO tick rates disagree with [[processors]] tick_hz: counted in "
+            "health only (processors.*.assembler.hello_tick_hz_mismatch)",
+        )
         return out
 
     def _no_poses(
