@@ -15,9 +15,9 @@ import socket
 import time
 import tomllib
 from collections.abc import AsyncIterator, Callable
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -28,7 +28,7 @@ from simulator.outputs import Sink
 from simulator.runner import send as send_datagrams
 from simulator.scenario import Scenario
 from simulator.service_config import service_config_toml
-from tests.broker import MosquittoBroker, Subscriber
+from tests.broker import Subscriber
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.config import ServiceConfig
 from wmps_acq.demo.broker import free_udp_port
@@ -71,9 +71,36 @@ async def play(emulator: Emulator, sinks: list[Sink], seconds: float) -> int:
     return await send_datagrams(list(emulator.datagrams(seconds)), sinks)
 
 
+class BrokerAddress(Protocol):
+    """Where a configuration points MQTT (a `MosquittoBroker`, or `NOWHERE`)."""
+
+    @property
+    def host(self) -> str: ...
+
+    @property
+    def port(self) -> int: ...
+
+
+@dataclass(frozen=True)
+class _Address:
+    host: str
+    port: int
+
+
+#: A broker address nothing listens on: for configurations that publish nothing
+#: (`offline_pipeline`, health composed in the test).
+NOWHERE = _Address("127.0.0.1", 1)
+
+
+def offline_config(scenario: Scenario) -> ServiceConfig:
+    """`service_config` of ``scenario`` for `offline_pipeline`: one UDP input, MQTT
+    `NOWHERE`."""
+    return service_config(scenario, NOWHERE, [{"kind": "udp", "bind": "127.0.0.1:0"}])
+
+
 def service_config(
     scenario: Scenario,
-    broker: MosquittoBroker,
+    broker: BrokerAddress,
     inputs: list[dict[str, Any]],
     *,
     method: str = "auto",

@@ -18,7 +18,7 @@ from typing import Any
 from drivers.virtual import VirtualTransport
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
-from tests.service_harness import SCENARIOS, service_config
+from tests.service_harness import SCENARIOS, offline_config
 from wmps_acq.assembler import AssemblerStats, CycleFrame
 from wmps_acq.engine.pose_engine import EngineStats
 from wmps_acq.payloads import HealthPayload, PublisherStats
@@ -41,17 +41,8 @@ class Sent:
     valid: list[bytes]
 
 
-class _NoBroker:
-    """Where the configuration points MQTT: nothing is published here."""
-
-    host = "127.0.0.1"
-    port = 1883
-
-
 SCENARIO = Scenario.load(SCENARIOS / "liu2013.toml")
-CONFIG = service_config(
-    SCENARIO, _NoBroker(), [{"kind": "udp", "bind": "127.0.0.1:0"}]  # type: ignore[arg-type]
-)
+CONFIG = offline_config(SCENARIO)
 
 
 def _clean() -> list[Sent]:

@@ -30,20 +30,13 @@ from scipy.stats import chi2
 
 from simulator.emulator import Emulator
 from simulator.scenario import Scenario
-from tests.service_harness import SCENARIOS, offline_pipeline, service_config
+from tests.service_harness import SCENARIOS, offline_config, offline_pipeline
 from wmps_acq.assembler import CycleFrame
 from wmps_acq.payloads import PointPayload, PosePayload
 
 PLAYED_S = 12.0
 #: Beyond chi2(6)'s 99.9 % quantile: 0.1 % expected.
 NEES_TAIL = float(chi2.ppf(0.999, 6))
-
-
-class _NoBroker:
-    """Where the configuration points MQTT: nothing is published in these tests."""
-
-    host = "127.0.0.1"
-    port = 1
 
 
 def _played(
@@ -54,10 +47,7 @@ def _played(
     scenario = Scenario.load(SCENARIOS / f"{name}.toml")
     emulator = Emulator(scenario)
     datagrams = list(emulator.datagrams(PLAYED_S))
-    config = service_config(
-        scenario, _NoBroker(), [{"kind": "udp", "bind": "127.0.0.1:0"}]  # type: ignore[arg-type]
-    )
-    pipeline, cycles, _ = offline_pipeline(config, datagrams)
+    pipeline, cycles, _ = offline_pipeline(offline_config(scenario), datagrams)
     published = pipeline.solve(cycles)
     objects = [c for c in cycles if c.kind == "object"]
     return scenario, emulator, objects, published.poses, published.points
