@@ -44,6 +44,7 @@ from wmps_acq.protocol.stats import (
     NEWEST_EVENTS,
     FrameAccounting,
     InputStats,
+    SequenceTracker,
     heartbeat_reading,
 )
 
@@ -332,6 +333,39 @@ def _positions(sorted_frames: I64, wanted: I64) -> list[int]:
     return found
 
 
+class _Readings:
+    """The HEARTBEATs' clock readings of one batch, by frame number, and the timers every
+    frame carries (made once, only if a run has to be observed frame by frame)."""
+
+    def __init__(self, result: BatchResult) -> None:
+        self._result = result
+        self.at: dict[int, int | None] = {
+            i: heartbeat_reading(m) for i, m in result.others if isinstance(m, Heartbeat)
+        }
+        self.frames: I64 = np.fromiter(self.at, np.int64, len(self.at))  # ascending
+        self._ticks: list[int | None] | None = None
+
+    def note(self, tracker: SequenceTracker, frame: int) -> None:
+        """Give ``tracker`` the reading of ``frame`` (just made its newest), if it is a
+        HEARTBEAT."""
+        if frame in self.at:
+            tracker.clock_reading(self.at[frame])
+
+    def ticks(self) -> list[int | None]:
+        if self._ticks is None:
+            self._ticks = _frame_ticks(self._result)
+        return self._ticks
+
+
+def _by_processor(pids: I64) -> list[tuple[int, slice | I64]]:
+    """Each processor id of a batch with its frames (a slice where there is one id), in
+    order of first appearance, as the scalar path creates their trackers."""
+    if len(pids) and bool(np.all(pids == pids[0])):
+        return [(int(pids[0]), slice(None))]
+    unique, first = np.unique(pids, return_index=True)
+    return [(pid, np.flatnonzero(pids == pid)) for pid in unique[np.argsort(first)].tolist()]
+
+
 def _account_vectorised(
     pids: I64, types: U8, seqs: I64, source: str, accounting: FrameAccounting, result: BatchResult
 ) -> None:
@@ -340,18 +374,9 @@ def _account_vectorised(
     HEARTBEATs give their trackers their clock readings at their place in the sequence,
     and the frames of a slow (frame by frame) run their timers, as `FrameAccounting.decode`
     does: the readings place frames after a long outage."""
-    readings = {i: heartbeat_reading(m) for i, m in result.others if isinstance(m, Heartbeat)}
-    beat_frames = np.fromiter(readings, np.int64, len(readings))  # ascending, as `others`
-    frame_ticks: list[int | None] | None = None
+    readings = _Readings(result)
     dropped: list[I64] = []
-    single = len(pids) > 0 and bool(np.all(pids == pids[0]))
-    if single:
-        order = [int(pids[0])]
-    else:  # processors in order of first appearance, as the scalar path creates them
-        unique, first = np.unique(pids, return_index=True)
-        order = unique[np.argsort(first)].tolist()
-    for pid in order:
-        sel = slice(None) if single else np.flatnonzero(pids == pid)
+    for pid, sel in _by_processor(pids):
         own_types, own = types[sel], seqs[sel]
         # the frames' numbers in the batch
         frame_no: I64 = np.arange(len(pids), dtype=np.int64) if isinstance(sel, slice) else sel
@@ -371,44 +396,56 @@ def _account_vectorised(
         counts = np.bincount(own_types, minlength=1)
         stats.frames.update({t: int(counts[t]) for t in np.flatnonzero(counts).tolist()})
         tracker = stats.sequence
-        if tracker.last_seq is None:
-            head = int(frame_no[0])
+        if tracker.last_seq is None:  # FIRST: the newest frame
             tracker.observe(int(own[0]), int(own_types[0]) == MessageType.HELLO)
-            if head in readings:  # FIRST: the newest frame
-                tracker.clock_reading(readings[head])
+            readings.note(tracker, int(frame_no[0]))
             own_types, own, frame_no = own_types[1:], own[1:], frame_no[1:]
-        last = tracker.last_seq
-        assert last is not None
-        steps = np.diff(own, prepend=last) % _SEQ_MOD
-        start_up = (own_types == MessageType.HELLO) & (own == 0)  # may be a restart
-        if bool(np.all((steps >= 1) & (steps <= tracker.window)) and not start_up.any()):
-            # only forward steps (a HELLO among them is no restart), each within the
-            # window (no timer needed to place them): bulk-skip the in-order runs,
-            # observe just the frames after a gap, note each HEARTBEAT's reading
-            beats = _positions(frame_no, beat_frames) if len(beat_frames) else []
-            done = 0
-            for g in sorted({*np.flatnonzero(steps > 1).tolist(), *beats}):
-                tracker.skip_in_order(g - done)
-                if steps[g] > 1:
-                    tracker.observe(int(own[g]))
-                else:
-                    tracker.skip_in_order(1)
-                done = g + 1
-                if (beat := int(frame_no[g])) in readings:
-                    tracker.clock_reading(readings[beat])
-            tracker.skip_in_order(len(own) - done)
-            continue
-        if frame_ticks is None:
-            frame_ticks = _frame_ticks(result)
-        for i, seq, kind in zip(frame_no.tolist(), own.tolist(), own_types.tolist(), strict=True):
-            event = tracker.observe(seq, kind == MessageType.HELLO, frame_ticks[i])
-            if i in readings and event in NEWEST_EVENTS:
-                tracker.clock_reading(readings[i])
+        if not _observe_in_order(tracker, own_types, own, frame_no, readings):
+            _observe_each(tracker, own_types, own, frame_no, readings)
     if dropped:
         gone = np.concatenate(dropped)
         _drop_sweeps(result, gone)
         gone_set = set(gone.tolist())
         result.others = [(i, m) for i, m in result.others if i not in gone_set]
+
+
+def _observe_in_order(
+    tracker: SequenceTracker, own_types: U8, own: I64, frame_no: I64, readings: _Readings
+) -> bool:
+    """Account a run of one processor's frames that only steps forward (a HELLO among them
+    is no restart), each step within the window (no timer needed to place them): the
+    in-order stretches are bulk-skipped, only the frames after a gap observed, each
+    HEARTBEAT's reading noted. False, with nothing accounted, for any other run."""
+    last = tracker.last_seq
+    assert last is not None
+    steps = np.diff(own, prepend=last) % _SEQ_MOD
+    start_up = (own_types == MessageType.HELLO) & (own == 0)  # may be a restart
+    if not bool(np.all((steps >= 1) & (steps <= tracker.window))) or start_up.any():
+        return False
+    beats = _positions(frame_no, readings.frames) if len(readings.frames) else []
+    done = 0
+    for g in sorted({*np.flatnonzero(steps > 1).tolist(), *beats}):
+        tracker.skip_in_order(g - done)
+        if steps[g] > 1:
+            tracker.observe(int(own[g]))
+        else:
+            tracker.skip_in_order(1)
+        done = g + 1
+        readings.note(tracker, int(frame_no[g]))
+    tracker.skip_in_order(len(own) - done)
+    return True
+
+
+def _observe_each(
+    tracker: SequenceTracker, own_types: U8, own: I64, frame_no: I64, readings: _Readings
+) -> None:
+    """Account a run frame by frame, as `FrameAccounting.decode` does (with each frame's
+    timer, and a HEARTBEAT's reading where it became the newest frame)."""
+    ticks = readings.ticks()
+    for i, seq, kind in zip(frame_no.tolist(), own.tolist(), own_types.tolist(), strict=True):
+        event = tracker.observe(seq, kind == MessageType.HELLO, ticks[i])
+        if event in NEWEST_EVENTS:
+            readings.note(tracker, i)
 
 
 _SEQ_MOD = 1 << 16
