@@ -64,15 +64,24 @@ async def test_replay_as_fast_as_possible_reproduces_arrivals(tmp_path: Path) ->
 
 
 async def test_replay_paces_at_scaled_speed(tmp_path: Path) -> None:
+    """At speed 8 the arrivals recorded 0.1 s apart come 12.5 ms apart: none before its
+    scaled time, and the last long before the 0.4 s the recording spans (a replay at 1x,
+    which a lower bound alone let pass, takes those 0.4 s; the margin is 0.25 s of
+    scheduling delay, the lateness of one sleep: pacing is against the first arrival,
+    it does not add up)."""
     path = tmp_path / "s.wmpsrec"
-    write_session(path)
-    replay = ReplayTransport(path, speed=4.0)
-    start = time.monotonic()
-    async with replay:
-        got = await drain(replay)
-    elapsed = time.monotonic() - start
-    assert len(got) == 5
-    assert elapsed >= 0.4 / 4.0  # the recording spans 0.4 s
+    recorded = write_session(path)
+    speed = 8.0
+    replay = ReplayTransport(path, speed=speed)
+    arrived: list[float] = []
+    async with asyncio.timeout(TIMEOUT_S), replay:
+        async for _ in replay:
+            arrived.append(time.monotonic())
+    assert len(arrived) == 5
+    scaled = [(t - recorded[0][0]) / speed for t, _, _ in recorded]
+    for k, at in enumerate(arrived):
+        assert at - arrived[0] >= scaled[k] - 1e-3, k  # (asyncio may wake one clock tick early)
+    assert arrived[-1] - arrived[0] < 0.75 * (recorded[-1][0] - recorded[0][0])
 
 
 async def test_truncated_recording_replays_what_is_whole(tmp_path: Path) -> None:
