@@ -100,6 +100,22 @@ def test_a_requeued_report_yields_to_a_newer_one() -> None:
     assert drain(outbox) == [b"101"]
 
 
+def test_a_requeued_report_with_none_newer_goes_back_and_is_conflated_again() -> None:
+    """Only a newer report retires a requeued one: alone, it goes back in its place
+    (a lost connection must not lose the last health report), and the next report
+    replaces it there, ahead of the pose queued after it."""
+    outbox = Outbox(10)
+    outbox.put(msg(0))
+    outbox.put(msg(100, "p/health"), conflate=True)
+    assert outbox.take() is not None  # pose 0 in flight
+    assert outbox.take() is not None  # report 100 in flight
+    assert outbox.requeue() == (2, None)
+    assert len(outbox) == 2
+    outbox.put(msg(1))
+    outbox.put(msg(101, "p/health"), conflate=True)  # replaces 100 in its place
+    assert drain(outbox) == [b"0", b"101", b"1"]
+
+
 @given(
     maxsize=st.integers(1, 8),
     ops=st.lists(st.sampled_from(["put", "take", "ack", "requeue"]), max_size=80),
