@@ -95,11 +95,14 @@ def test_lengths_up_to_the_maximum_are_frames(length: int) -> None:
 def test_length_over_the_maximum_is_rejected_from_the_header(length: int) -> None:
     header = struct.pack("<2sBBHH", b"\xa5\x5a", 1, 0x10, length, 0)
     assert check_frame(header) == (FrameCheck.BAD_LENGTH, 0)
+    # as soon as the length field is in, before the sequence number after it
+    assert check_frame(header[:6]) == (FrameCheck.BAD_LENGTH, 0)
 
 
 def test_header_rejections_in_arrival_order() -> None:
     good = encode_message(MESSAGES[0], 4)
     assert check_frame(good[:1]) == (FrameCheck.NEED_MORE, 0)
+    assert check_frame(b"\x00") == (FrameCheck.NO_SYNC, 0)  # one byte is enough to tell
     assert check_frame(good[:2]) == (FrameCheck.NEED_MORE, 0)
     assert check_frame(b"\xa5\x5a\x02") == (FrameCheck.BAD_VERSION, 0)
     assert check_frame(good[:5]) == (FrameCheck.NEED_MORE, 0)
