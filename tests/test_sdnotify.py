@@ -6,6 +6,7 @@ import logging
 import os
 import secrets
 import socket
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -15,6 +16,8 @@ from wmps_acq.sdnotify import SdNotifier, watchdog_interval_s
 
 #: Bound on waiting for a datagram (s): it is local, so this only trips on bugs.
 RECV_TIMEOUT_S = 2.0
+#: Datagrams sent at most into a receiver that never reads (its queue holds ~10).
+FILL_LIMIT = 100_000
 
 
 def receiver(address: str | bytes) -> socket.socket:
@@ -82,6 +85,39 @@ def test_unreachable_socket_never_raises_and_warns_once(
     notifier.close()
     assert notifier.failures == 2
     assert len(caplog.records) == 1
+
+
+def test_a_full_receiver_queue_fails_the_notification_instead_of_blocking(
+    path_socket: socket.socket, caplog: pytest.LogCaptureFixture
+) -> None:
+    """systemd reading late must not stall the service (its event loop sends the
+    watchdog pings): once the receiver's queue is full a notification fails at once,
+    counted and warned about once, and the next one after the queue drained is sent."""
+    notifier = SdNotifier()
+    sent: list[bool] = []
+
+    def fill() -> None:  # in a thread: a blocking send is then seen, not a hung test
+        while len(sent) < FILL_LIMIT and (not sent or sent[-1]):
+            sent.append(notifier.watchdog())
+
+    filler = threading.Thread(target=fill)
+    with caplog.at_level(logging.WARNING, logger="wmps_acq.sdnotify"):
+        filler.start()
+        filler.join(RECV_TIMEOUT_S)
+        blocked = filler.is_alive()
+        if blocked:  # the receiver gone, the blocked send returns (refused)
+            path_socket.close()
+            filler.join()
+        assert not blocked, f"notify blocked on a full queue after {len(sent)} datagrams"
+    assert sent[-1] is False
+    assert sent.count(True) == len(sent) - 1 > 0  # the queue held some
+    assert notifier.failures == 1
+    assert len(caplog.records) == 1
+    for _ in sent[:-1]:
+        assert path_socket.recv(4096) == b"WATCHDOG=1"
+    assert notifier.watchdog()
+    assert path_socket.recv(4096) == b"WATCHDOG=1"
+    notifier.close()
 
 
 def test_unsupported_address_is_ignored(caplog: pytest.LogCaptureFixture) -> None:
