@@ -25,6 +25,7 @@ from tests.test_assembler_cycles import (
     make,
     run,
     schedule,
+    truth_cycle,
 )
 from tests.test_assembler_schedule import MASK32, Arrival, Schedule
 from wmps_acq.assembler import SWEEP_FIELDS, AssemblerConfig, CycleFrame, FrameAssembler
@@ -267,7 +268,13 @@ def test_a_cycle_whose_room_was_made_by_releasing_past_it_is_not_opened_below_th
     indices = [f.index for f in frames]
     assert indices == sorted(set(indices))
     assert asm.stats.cycles_evicted >= 1
-    assert asm.stats.cycles_skipped >= 0
+    # j + 9's sweeps all came late, so its index is never released: the one gap in
+    # the numbering, between the cycles either side of it, and counted as skipped
+    index_of = {truth_cycle(sched, 1, k): f.index for f in frames for k in keys(f, sched)}
+    assert j + 9 not in index_of
+    assert set(range(indices[0], indices[-1] + 1)) - set(indices) == {index_of[j + 8] + 1}
+    assert index_of[j + 10] == index_of[j + 8] + 2
+    assert asm.stats.cycles_skipped == 1
     assert sum(f.n_sweeps for f in frames) == asm.stats.sweeps_accepted
     assert asm.stats.late == len(held)  # j + 9's sweeps: too late once j + 16 was out
 
