@@ -50,7 +50,8 @@ def test_a_non_finite_number_anywhere_is_refused(name: str, value: float) -> Non
 def test_a_sigma_that_is_not_positive_is_refused(sigma: float) -> None:
     s = PLANES.sigma_theta_rad.copy()
     s[-1] = sigma
-    assert verdict(dataclasses.replace(PLANES, sigma_theta_rad=s)) is not None
+    reason = verdict(dataclasses.replace(PLANES, sigma_theta_rad=s))
+    assert reason == "non-finite plane data or sigma <= 0"
 
 
 @pytest.mark.parametrize("index", [-1, 6, 100])
@@ -59,7 +60,8 @@ def test_a_receiver_outside_the_list_is_refused(index: int) -> None:
     receiver[3] = index
     reason = verdict(dataclasses.replace(PLANES, receiver=receiver))
     assert reason == "a plane names a receiver outside the object's receiver list"
-    assert verdict(PLANES, m=int(PLANES.receiver.max())) is not None  # one receiver short
+    short = verdict(PLANES, m=int(PLANES.receiver.max()))  # one receiver short
+    assert short == "a plane names a receiver outside the object's receiver list"
 
 
 def test_malformed_rows_are_refused_not_raised() -> None:
