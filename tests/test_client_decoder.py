@@ -4,6 +4,7 @@ late arrivals."""
 from __future__ import annotations
 
 import json
+import logging
 import math
 from typing import Any
 
@@ -209,9 +210,20 @@ def test_half_turns_agree_whatever_the_quaternion_sign(q: list[float]) -> None:
     assert stats.invalid == 0
 
 
-def test_topics_remembered_as_warned_about_are_bounded() -> None:
+def test_invalid_messages_warn_once_per_topic_and_the_topics_remembered_are_bounded(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """A topic's first invalid message is a warning, its next ones debug lines; the
+    memory of topics warned about never holds more than its bound, not only at the end
+    (beyond it the memory starts over: an early topic then warns again)."""
     decoder, stats = pose_decoder()
-    for i in range(MAX_WARNED_TOPICS + 10):
-        decoder.decode(f"wmps/points/p{i}", point(0))  # each names another point
-    assert stats.invalid == MAX_WARNED_TOPICS + 10
-    assert len(decoder._warned_topics) <= MAX_WARNED_TOPICS
+    with caplog.at_level(logging.DEBUG, logger="wmps_acq.client.decoder"):
+        for _ in range(2):
+            decoder.decode("wmps/points/p0", point(0))  # names another point
+        for i in range(1, MAX_WARNED_TOPICS + 10):
+            decoder.decode(f"wmps/points/p{i}", point(0))
+            assert len(decoder._warned_topics) <= MAX_WARNED_TOPICS
+        decoder.decode("wmps/points/p0", point(0))  # forgotten when the memory started over
+    assert stats.invalid == MAX_WARNED_TOPICS + 12
+    levels = [r.levelno for r in caplog.records]
+    assert levels == [logging.WARNING, logging.DEBUG] + [logging.WARNING] * (MAX_WARNED_TOPICS + 10)
