@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import asyncio
-import contextlib
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -131,16 +130,20 @@ def run(args: argparse.Namespace) -> int:
             write_truth_jsonl(emulator.truth, args.truth, duration, TRUTH_RATE_HZ)
         except OSError as exc:  # a user error, as with --write-config
             raise ConfigError(f"--truth {args.truth}: {exc}") from exc
-    datagrams = 0
+    interrupted = ""
     try:
-        with contextlib.suppress(KeyboardInterrupt):
-            datagrams = asyncio.run(_run(args, emulator))
+        asyncio.run(_run(args, emulator))
+    except KeyboardInterrupt:
+        interrupted = " (interrupted)"
     except TransportError as exc:
         print(f"wmps-acq sim: {exc}", file=sys.stderr)
         return 1
     stats = emulator.stats
+    # The emulator's own count, as its frame counts are: the run's return value is lost
+    # on Ctrl-C, which printed "0 datagrams" beside the thousands of frames they held.
+    datagrams = sum(stats.datagrams_by_processor.values())
     print(
-        f"{scenario.name}: {datagrams} datagrams, {stats.frames_sent} frames "
+        f"{scenario.name}{interrupted}: {datagrams} datagrams, {stats.frames_sent} frames "
         f"({stats.sweeps_sent} sweeps), lost {stats.frames_lost_network}, "
         f"duplicated {stats.frames_duplicated}, reordered {stats.frames_reordered}, "
         f"dropped in processors {stats.sweeps_dropped_in_processor}",

@@ -438,9 +438,12 @@ def _apply_calibration(
     extrinsics are then not also reported missing.
     """
     path = data["calibration"]
-    if not _is_file(path):
-        return []  # reported by _resolve
     transmitters = data.get("transmitters")
+    if not _is_file(path):
+        # reported by _resolve; a file not there cannot say which it would supply
+        if isinstance(transmitters, list):
+            pending.update(range(len(transmitters)))
+        return []
     try:
         calibration = read_calibration(path)
     except ConfigFileError as exc:

@@ -82,6 +82,12 @@ from wmps_acq.geometry import FloatArray, Transmitter, TransmitterArray
 DEFAULT_TICK_HZ = 100_000_000.0
 #: Receivers closer than this (mm) to one straight line cannot fix a rotation about it.
 COLLINEAR_TOLERANCE_MM = 0.01
+#: An object whose receivers all lie within this (mm) of one another, or two transmitters
+#: whose origins are this close (mm), reads as lengths typed in metres, not a cell: a
+#: target's receivers stand tens to hundreds of millimetres apart and transmitter heads
+#: metres apart, while in metres a 0.5 m target spans 0.5 "mm" and a 6 m cell 6 "mm".
+MIN_OBJECT_SPAN_MM = 10.0
+MIN_TRANSMITTER_SPACING_MM = 100.0
 #: Validation context key: False lets transmitters lack extrinsics (calibrate command).
 REQUIRE_EXTRINSICS = "require_extrinsics"
 #: Validation context key: the indices of transmitters whose extrinsics would have come from
@@ -469,9 +475,15 @@ class SetupConfig(_Section):
         (`transmitter_array`), is no covariance: sums and products of stated values that
         are each finite (``[intrinsic_response]``'s ``M S M^T``) can overflow, and the
         service would then fail at start. Each key's own values are checked where they
-        are (`check_stated`, `covariance_matrix`)."""
+        are (`check_stated`, `covariance_matrix`).
+
+        Not with a transmitter id used twice: no array can be built then, and that is
+        already reported at the second id (`cross_problems`); the array's refusal was
+        reported beside it as an overflow of an uncertainty no transmitter stated."""
         if any(t.rotation is None or t.translation_mm is None for t in self.transmitters):
             return []  # the calibrate command: no array is built from these
+        if len({t.id for t in self.transmitters}) < len(self.transmitters):
+            return []
         problem = ""
         try:
             with np.errstate(all="ignore"):
@@ -498,7 +510,44 @@ class SetupConfig(_Section):
             f"objects[{k}] ({o.name!r}): {o.pose_problem}"
             for k, o in enumerate(self.objects)
             if o.pose_problem is not None
+        ] + self._metres_for_millimetres()
+
+    def _metres_for_millimetres(self) -> list[str]:
+        """Lengths that read as metres typed where millimetres belong. Each value is
+        within its bounds, so nothing refuses it, and the service then ran with a target
+        of 0.4 "mm" (every cycle insufficient, "a moving body untracked, a wrong
+        calibration?", after 10 s) or transmitters 6 "mm" apart."""
+        out: list[str] = []
+        for k, o in enumerate(self.objects):
+            if len(o.receivers) < 2 or o.pose_problem is not None:
+                continue  # its own warning says more
+            p = np.array([r.position_mm for r in o.receivers])
+            span = float(np.max(np.linalg.norm(p[:, None] - p[None], axis=-1)))
+            if span < MIN_OBJECT_SPAN_MM:
+                out.append(
+                    f"objects[{k}] ({o.name!r}): its receivers span only {span:.3g} mm "
+                    f"(under {MIN_OBJECT_SPAN_MM:g} mm): position_mm in metres?"
+                )
+        placed = [
+            (i, np.array(t.translation_mm))
+            for i, t in enumerate(self.transmitters)
+            if t.translation_mm is not None
         ]
+        pairs = [
+            (float(np.linalg.norm(a - b)), i, j)
+            for n, (i, a) in enumerate(placed)
+            for j, b in placed[n + 1 :]
+        ]
+        close = [pair for pair in pairs if pair[0] < MIN_TRANSMITTER_SPACING_MM]
+        if close:
+            distance, i, j = min(close)
+            ids = self.transmitters[i].id, self.transmitters[j].id
+            out.append(
+                f"transmitters[{i}] and transmitters[{j}] (ids {ids[0]}, {ids[1]}): "
+                f"translation_mm {distance:.3g} mm apart (under {MIN_TRANSMITTER_SPACING_MM:g} "
+                f"mm; {len(close)} such pair(s)): in metres, or one copied?"
+            )
+        return out
 
     def transmitter_models(self) -> list[Transmitter]:
         """The validated transmitters as `wmps_acq.geometry.Transmitter` objects."""
