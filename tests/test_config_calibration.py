@@ -381,11 +381,19 @@ def test_a_transmitter_added_since_the_calibration_is_no_problem_for_calibrate(
     """The cell gained transmitter 2 after the file (of transmitter 1) was made: `run`
     refuses the configuration, `calibrate` (no extrinsics required) loads it, with
     transmitter 1's extrinsics from the file and none for the new one (it exited 2)."""
-    path = calibrated_config(tmp_path, [calibrated(1, seed=1)])
-    with pytest.raises(ConfigFileError):
+    first = calibrated(1, seed=1)
+    path = calibrated_config(tmp_path, [first])
+    with pytest.raises(ConfigFileError) as caught:
         load_config(path)
+    cal = tmp_path / "cal" / "cal.toml"
+    assert caught.value.problems == [
+        ("calibration", f"transmitter ids do not match: not calibrated in {cal}: [2]"),
+        ("transmitters[1].rotation", "missing (give it here or in the calibration file)"),
+        ("transmitters[1].translation_mm", "missing (give it here or in the calibration file)"),
+    ]
     config = load_config(path, require_extrinsics=False)
-    assert config.transmitters[0].rotation is not None
+    assert config.transmitters[0].rotation == first.rotation
+    assert config.transmitters[0].translation_mm == first.translation_mm
     assert config.transmitters[1].rotation is None
 
 
@@ -407,8 +415,11 @@ def test_missing_or_broken_calibration_file(tmp_path: Path) -> None:
 
 def test_calibrate_command_may_load_a_config_without_extrinsics(tmp_path: Path) -> None:
     path = write_config(tmp_path, INPUTS + INTRINSICS)
-    with pytest.raises(ConfigFileError):
+    with pytest.raises(ConfigFileError) as caught:
         load_config(path)
+    assert [key for key, _ in caught.value.problems] == [
+        f"transmitters[{i}].{name}" for i in (0, 1) for name in ("rotation", "translation_mm")
+    ]
     config = load_config(path, require_extrinsics=False)
     assert config.transmitters[1].rotation is None
     with pytest.raises(ConfigError, match="no extrinsics"):
