@@ -12,6 +12,7 @@ import signal
 import socket
 import subprocess
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -105,6 +106,37 @@ def test_the_seed_setup_and_a_small_real_target_are_not_warned_about(tmp_path: P
         "]"
     )
     assert load_config(write_config(tmp_path, append(probe)(base_text()))).warnings() == []
+
+
+UNKNOWN = "unknown key (a typo? every key is listed in docs/configuration.md)"
+
+
+@pytest.mark.parametrize(
+    ("edit", "key", "hint"),
+    [
+        # a required key misspelt: its "missing" beside says which, this says why
+        (replace("position_mm = [0.0000, 0.0000, 0.0000]", "postion_mm = [0.0, 0.0, 0.0]"),
+         "objects[0].receivers[0].postion_mm", "; did you mean position_mm?"),
+        (append('[mqtt]\nhots = "broker"'), "mqtt.hots", "; did you mean host?"),
+        (append("[solver]\nwrkers = 2"), "solver.wrkers", "; did you mean workers?"),
+        (append('[[inputs]]\nkind = "udp"\nbind = "0.0.0.0:6000"\nalow_sources = []'),
+         "inputs[1].alow_sources", "; did you mean allow_sources?"),
+        # a right key in the wrong table
+        (append("[solver]\ndeadline_ms = 40"), "solver.deadline_ms",
+         "; it is a key of [assembler]"),
+        (lambda text: 'topic_prefix = "cell7"\n' + text, "topic_prefix",
+         "; it is a key of [mqtt]"),
+        # nothing like any key: no guess
+        (lambda text: "colour = 1\n" + text, "colour", ""),
+    ],
+)
+def test_an_unknown_key_is_named_with_the_key_it_is_close_to(
+    tmp_path: Path, edit: Callable[[str], str], key: str, hint: str
+) -> None:
+    """``objects[0].receivers[1].postion_mm: unknown key (a typo? ...)`` left the user
+    to compare it letter by letter with the docs' tables."""
+    problems = problems_of(write_config(tmp_path, edit(base_text())))
+    assert (key, UNKNOWN + hint) in problems, problems
 
 
 def test_sim_stopped_with_ctrl_c_counts_the_datagrams_it_sent() -> None:

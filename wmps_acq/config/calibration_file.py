@@ -155,7 +155,9 @@ def read_calibration(path: str | Path) -> CalibrationFile:
     try:
         return CalibrationFile.model_validate(data)
     except ValidationError as exc:
-        problems = [(format_loc(loc), msg) for loc, msg in located_messages(exc)]
+        problems = [
+            (format_loc(loc), msg) for loc, msg in located_messages(exc, model=CalibrationFile)
+        ]
         raise ConfigFileError(str(path), problems) from None
 
 

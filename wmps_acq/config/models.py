@@ -459,7 +459,7 @@ class SetupConfig(_Section):
         except ValidationError as exc:
             details = [
                 InitErrorDetails(type=config_error("config", message), loc=loc, input=None)
-                for loc, message in located_messages(exc, frozenset(cls.model_fields))
+                for loc, message in located_messages(exc, frozenset(cls.model_fields), cls)
             ] + details
             raise ValidationError.from_exception_data(cls.__name__, details) from None
         details += [

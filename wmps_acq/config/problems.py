@@ -7,10 +7,12 @@ problem of the file as a whole (missing, TOML syntax).
 
 from __future__ import annotations
 
+import difflib
+import types
 from collections.abc import Iterable, Mapping, Sequence
-from typing import Any, get_args
+from typing import Annotated, Any, Literal, Union, get_args, get_origin
 
-from pydantic import ValidationError
+from pydantic import BaseModel, ValidationError
 from pydantic_core import ErrorDetails
 from pydantic_core.core_schema import ErrorType
 
@@ -49,8 +51,78 @@ def clean_loc(loc: Sequence[int | str]) -> Loc:
     return tuple(parts)
 
 
+def _alternatives(annotation: Any) -> list[Any]:
+    """The types an annotation allows: ``Annotated`` unwrapped, unions flattened."""
+    if get_origin(annotation) is Annotated:
+        return _alternatives(get_args(annotation)[0])
+    if get_origin(annotation) in (Union, types.UnionType):
+        return [t for member in get_args(annotation) for t in _alternatives(member)]
+    return [annotation]
+
+
+def _follow(annotation: Any, part: int | str) -> Any:
+    """The annotation one step of a pydantic location further in (a list position, a
+    key, or the tag pydantic puts in the location of a tagged table), None where it
+    leads nowhere."""
+    models = []
+    for t in _alternatives(annotation):
+        if isinstance(part, int) and get_origin(t) in (tuple, list):
+            return next((a for a in get_args(t) if a is not Ellipsis), None)
+        if isinstance(t, type) and issubclass(t, BaseModel):
+            models.append(t)
+    if isinstance(part, int):
+        return None
+    for m in models:
+        if part in m.model_fields:
+            return m.model_fields[part].annotation
+    for m in models:  # a tag: the table whose ``kind`` it is
+        kind = m.model_fields.get("kind")
+        if kind is not None and get_origin(kind.annotation) is Literal and part in get_args(
+            kind.annotation
+        ):
+            return m
+    return None
+
+
+def _table_keys(model: type[BaseModel], loc: Sequence[int | str]) -> list[str]:
+    """The keys the table at pydantic's location ``loc`` inside ``model`` takes (empty
+    where the location cannot be followed)."""
+    annotation: Any = model
+    for part in loc:
+        annotation = _follow(annotation, part)
+    tables = [
+        t for t in _alternatives(annotation) if isinstance(t, type) and get_origin(t) is None
+    ]
+    return [k for t in tables if issubclass(t, BaseModel) for k in t.model_fields]
+
+
+def _did_you_mean(model: type[BaseModel] | None, loc: Sequence[int | str]) -> str:
+    """``; did you mean KEY?`` for an unknown key ``loc[-1]`` close to one its table
+    takes (``postion_mm``, ``topic_prefx``, ``bnid``), else ``; it is a key of [TABLE]``
+    for one that another top-level table takes (``deadline_ms`` under ``[solver]``),
+    else nothing."""
+    if model is None or not loc or not isinstance(loc[-1], str):
+        return ""
+    key = loc[-1]
+    close = difflib.get_close_matches(key, _table_keys(model, loc[:-1]), n=1, cutoff=0.7)
+    if close:
+        return f"; did you mean {close[0]}?"
+
+    def takes(name: str) -> bool:
+        return key in _table_keys(model, (name,)) or key in _table_keys(model, (name, 0))
+
+    owners = [
+        f"[[{name}]]" if get_origin(field.annotation) in (tuple, list) else f"[{name}]"
+        for name, field in model.model_fields.items()
+        if name != loc[0] and takes(name)
+    ]
+    return f"; it is a key of {' and '.join(owners)}" if owners else ""
+
+
 def located_messages(
-    exc: ValidationError, top_level: frozenset[str] = frozenset()
+    exc: ValidationError,
+    top_level: frozenset[str] = frozenset(),
+    model: type[BaseModel] | None = None,
 ) -> list[tuple[Loc, str]]:
     """(location, message) of every error, without consequential noise.
 
@@ -58,7 +130,8 @@ def located_messages(
     failed is not a problem of its own: that error is dropped when an error
     inside the list explains it. An unknown key of a table that is one of the
     ``top_level`` keys was written below a ``[table]`` header, where TOML puts it
-    into that table: the message says so (a typo it is not).
+    into that table: the message says so (a typo it is not). An unknown key close
+    to one its table takes in ``model`` (the validated model) is named with it.
     """
     errors = [(clean_loc(e["loc"]), e) for e in exc.errors()]
     out = []
@@ -71,7 +144,8 @@ def located_messages(
         if e["type"] == "extra_forbidden" and len(loc) > 1 and loc[-1] in top_level:
             out.append((loc, _MISPLACED))
             continue
-        out.append((loc, _message(e, loc)))
+        hint = _did_you_mean(model, e["loc"]) if e["type"] == "extra_forbidden" else ""
+        out.append((loc, _message(e, loc) + hint))
     return out
 
 
