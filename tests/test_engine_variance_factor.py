@@ -8,6 +8,7 @@ from __future__ import annotations
 import tomllib
 from dataclasses import replace
 
+import numpy as np
 import pytest
 
 from simulator.emulator import Emulator
@@ -18,7 +19,11 @@ from tests.test_tracking_engine import _engine, _results
 from tests.tracking_scenes import Run, moves, scenario, simulate
 from wmps_acq.config.models import ServiceConfig, TrackingConfig
 from wmps_acq.engine.pose_engine import EngineStats
-from wmps_acq.engine.variance_factor import TransmitterMisfit, transmitter_factors
+from wmps_acq.engine.variance_factor import (
+    TransmitterMisfit,
+    VarianceFactor,
+    transmitter_factors,
+)
 from wmps_acq.service.health import (
     VARIANCE_FACTOR_WARN,
     FitWarnings,
@@ -28,6 +33,7 @@ from wmps_acq.service.health import (
 )
 from wmps_acq.service.solving import merge_stats
 from wmps_acq.solvers import PoseSolution, solve_pose
+from wmps_acq.solvers.result import make_pose
 
 
 def _scaled(run: Run, ppm: float) -> Run:
@@ -76,6 +82,34 @@ def test_a_tracked_moving_target_gives_one() -> None:
     _results(run, engine)
     assert engine.stats.track_poses["target"] > 50
     assert engine.stats.variance_factor["target"] == pytest.approx(1.0, abs=0.2)
+
+
+def _fit(n_planes: int, chi2: float) -> PoseSolution:
+    """A static fit with only what the factor reads: its plane count and chi2."""
+    return make_pose("all_planes", np.eye(3), np.zeros(3), np.eye(6), np.zeros(n_planes), (0,),
+                     np.arange(n_planes), 0.0, chi2=chi2)  # fmt: skip
+
+
+def test_the_factor_is_a_mean_over_about_the_last_hundred_fits() -> None:
+    """Each fit weighs 1/100, the ones before it 0.99 times what they weighed. By hand:
+    fits of 18 dof sum to 1800 (1 - 0.99^n) dof, the 200 the factor needs after n = 12
+    (11.7); 300 fits at chi2/dof 1, then 100 at 2, weigh w_old = 0.99^100 (1 - 0.99^300)
+    and w_new = 1 - 0.99^100: the factor is (w_old + 2 w_new) / (w_old + w_new). A fit
+    with no redundancy (6 planes) changes nothing."""
+    factor = VarianceFactor()
+    reported = [factor.add(_fit(24, 18.0)) for _ in range(12)]
+    assert reported[:11] == [None] * 11
+    assert reported[11] == pytest.approx(1.0, rel=1e-12)
+    for _ in range(300 - 12):
+        factor.add(_fit(24, 18.0))
+    for _ in range(100):
+        last = factor.add(_fit(24, 36.0))
+    w_old, w_new = 0.99**100 * (1.0 - 0.99**300), 1.0 - 0.99**100
+    assert last == pytest.approx((w_old + 2.0 * w_new) / (w_old + w_new), rel=1e-9)
+    assert factor.dof == pytest.approx(1800.0 * (1.0 - 0.99**400), rel=1e-9)
+    before = (factor.chi2, factor.dof)
+    assert factor.add(_fit(6, 0.0)) == last
+    assert (factor.chi2, factor.dof) == before
 
 
 def test_the_check_warns_once_per_object_beyond_the_threshold() -> None:
