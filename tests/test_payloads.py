@@ -176,6 +176,8 @@ def test_optional_pose_fields_are_left_out_when_absent() -> None:
         ("omega_phi_kappa_deg", (-180.0, 0.0, 0.0), "outside"),
         ("omega_phi_kappa_deg", (0.0, 90.5, 0.0), "outside"),
         ("rotation", ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, -1.0)), "not a rotation"),
+        # a shear: det 1, so only the orthogonality test refuses it
+        ("rotation", ((1.0, 0.01, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0)), "not a rotation"),
         ("position_mm", (float("nan"), 0.0, 0.0), "finite"),
         ("receivers", ("1-1",), "pattern"),
         ("object", "bad name", "pattern"),
