@@ -29,6 +29,7 @@ from pydantic import (
     ValidationError,
     model_validator,
 )
+from pydantic_core import ErrorDetails
 
 from wmps_acq.errors import ConfigError
 
@@ -333,13 +334,17 @@ class Scenario(_Strict):
     @classmethod
     def from_dict(cls, data: dict[str, object], source: str = "<scenario>") -> Scenario:
         """Validate an already parsed scenario (tests build variants this way)."""
+        if "format" not in data:
+            raise ConfigError(f"{source}: format: required key missing (format = {FORMAT!r})")
         if data.get("format") != FORMAT:
             raise ConfigError(f"{source}: format must be {FORMAT!r}, got {data.get('format')!r}")
         try:
             return cls.model_validate(data)
         except ValidationError as exc:
-            problems = "; ".join(f"{_key_path(err['loc'])}: {err['msg']}" for err in exc.errors())
-            raise ConfigError(f"{source}: {problems}") from exc
+            # one problem a line, each naming the file, as the service configuration's are
+            # (they were joined by "; " into one line, in pydantic's words)
+            problems = [f"{source}: {_key_path(e['loc'])}: {_message(e)}" for e in exc.errors()]
+            raise ConfigError("\n".join(problems)) from exc
 
 
 def _unique(what: str, values: Sequence[object]) -> None:
@@ -348,6 +353,14 @@ def _unique(what: str, values: Sequence[object]) -> None:
         if v in seen:
             raise ValueError(f"duplicate {what} {v!r}")
         seen.add(v)
+
+
+#: pydantic's wording of a key missing or unknown, in the service configuration's words.
+_MESSAGES = {"missing": "required key missing", "extra_forbidden": "unknown key (a typo?)"}
+
+
+def _message(error: ErrorDetails) -> str:
+    return _MESSAGES.get(error["type"], error["msg"])
 
 
 def _key_path(loc: tuple[int | str, ...]) -> str:
