@@ -41,6 +41,9 @@ MAX_SCATTER_FACTOR = 3.0
 #: A change of angle is motion (or a spike) beyond this many sigma of its noise, where that
 #: is more than the motion threshold (with 2 arcsec and no jitter: 14.1 < 15 arcsec).
 MOTION_SIGMAS = 5.0
+#: A stream's comparison with its sample `lag_s` later spans at most this many lags; one
+#: further away spans a gap of that stream (its receiver hidden from that transmitter).
+MAX_LAG_SPAN = 2.0
 
 
 @dataclass(frozen=True)
@@ -227,9 +230,13 @@ def still_windows(samples: AngleSamples, options: StillOptions) -> list[tuple[fl
     i = np.flatnonzero(ok)
     j = later[i]
     moving = np.abs(_wrap(th[j] - th[i])) > motion_thresholds(th[i], options)
-    starts, ends = t[i[moving]], t[j[moving]]
+    across = (t[j] - t[i]) > MAX_LAG_SPAN * options.lag_s
+    starts, ends = t[i[moving & ~across]], t[j[moving & ~across]]
+    cuts = list(zip(starts.tolist(), ends.tolist(), strict=True))
+    cuts += _silences_moved_across(samples.time_s, t[i[moving & across]], t[j[moving & across]],
+                                   MAX_LAG_SPAN * options.lag_s)
     t0, t1 = float(samples.time_s.min()), float(samples.time_s.max())
-    cuts = sorted(zip(starts.tolist(), ends.tolist(), strict=True))
+    cuts.sort()
     windows = []
     cursor = t0
     for a, b in [*cuts, (t1, t1)]:
@@ -239,6 +246,25 @@ def still_windows(samples: AngleSamples, options: StillOptions) -> list[tuple[fl
                 windows.append((lo, hi))
         cursor = max(cursor, b)
     return windows
+
+
+def _silences_moved_across(
+    time_s: FloatArray, starts: FloatArray, ends: FloatArray, gap_s: float
+) -> list[tuple[float, float]]:
+    """The silences of the whole session (no sample of any stream for more than ``gap_s``)
+    inside a gap of a stream that moved across its gap (``starts``, ``ends``).
+
+    A stream's gap (its receiver hidden from that transmitter while the bar dwells) does
+    not say when it moved: the streams seen meanwhile do, and cutting the whole gap lost
+    the dwells inside it (3 of 40 positions in a four-transmitter cell). Only where no
+    stream was seen (a recording's damaged stretch) can the bar have moved unseen.
+    """
+    t = np.sort(time_s)
+    quiet = np.flatnonzero(np.diff(t) > gap_s)
+    lo, hi = t[quiet], t[quiet + 1]
+    inside = (starts[:, None] <= lo) & (ends[:, None] >= hi)
+    hit = np.any(inside, axis=0)
+    return list(zip(lo[hit].tolist(), hi[hit].tolist(), strict=True))
 
 
 @dataclass(frozen=True)
