@@ -22,7 +22,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from wmps_acq.commands._output import check_output_file
-from wmps_acq.errors import ConfigError, WmpsError
+from wmps_acq.errors import CalibrationError, ConfigError, WmpsError
 
 if TYPE_CHECKING:
     from wmps_acq.calibration import Calibration, Intrinsics
@@ -240,6 +240,7 @@ def _calibrate(
               f"receivers (dropped: {collected.skipped_unlocked} sweeps with the clock "
               f"unlocked, {unknown} sweeps of unconfigured transmitters, {invalid} invalid "
               f"scan angles)")
+    _check_bar_crossed(samples.receiver, bar, args.recording)
     jitter = config.solver.period_jitter  # None: "auto", measured from the periods
     if jitter is None:
         jitter = measured_period_jitter(collected.array)
@@ -281,6 +282,22 @@ def _calibrate(
     print(format_report(result.report))
     _progress(f"wrote {args.output}")
     return 0
+
+
+def _check_bar_crossed(
+    receiver: NDArray[np.integer], bar: tuple[tuple[int, int], tuple[int, int]], recording: str
+) -> None:
+    """Both bar receivers must have crossings (``receiver``: each crossing's index into
+    the watched receivers, the bar's two first). A ``--bar`` naming a channel that is not
+    on the bar otherwise ended in "cannot locate every transmitter: transmitter 12 shares
+    at most 20 bearings ...", as if the session had been too short."""
+    names = [f"{p}:{c}" for p, c in bar]
+    silent = [name for k, name in enumerate(names) if not np.any(receiver == k)]
+    if silent:
+        raise CalibrationError(
+            f"--bar {','.join(names)}: no crossing of {' or '.join(silent)} in {recording} "
+            "(a receiver not on the bar, or one no transmitter saw?)"
+        )
 
 
 def _held_intrinsics(config: ServiceConfig) -> list[FloatArray | None]:
