@@ -63,6 +63,15 @@ def calibrate(
     (None: not stated), for the report's uncertainty where they are held. ``progress``
     receives one line per stage.
     """
+    crossed = np.zeros(problem.n_points, dtype=bool)
+    crossed[problem.crossings.point] = True
+    still = int(np.count_nonzero(crossed[problem.bar_a] & crossed[problem.bar_b]))
+    if still < MIN_BAR_POSITIONS:  # else said as a transmitter pair's too few bearings
+        raise CalibrationError(
+            f"only {still} still bar positions with both ends seen; at least "
+            f"{MIN_BAR_POSITIONS} are needed (50 to 200 are typical: hold the bar still "
+            f"0.5 s or more at each)"
+        )
     ids = problem.intrinsics.ids.tolist()
     progress(f"initial orientation of transmitters {ids} from bearings")
     R, T = initial_extrinsics(problem)

@@ -47,8 +47,23 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("-o", "--output", required=True, type=Path, help="calibration file")
 
 
+def refuse_special_output(path: Path) -> None:
+    """Refuse an output that exists and is no regular file (``/dev/null`` for a dry run, a
+    FIFO, ``/dev/stdout``): the file is written beside it and renamed over it, so the
+    device or pipe itself was replaced by a regular file after the whole calibration (as
+    root, ``-o /dev/full`` left ``/dev/full`` a 17 kB text file)."""
+    from wmps_acq.errors import ConfigError
+
+    if path.exists() and not path.is_file() and not path.is_dir():  # a directory: _output's
+        raise ConfigError(
+            f"-o {path}: not a regular file (the calibration file would replace it); "
+            "give a file name"
+        )
+
+
 def run(args: argparse.Namespace) -> int:
     """Calibrate; the module docstring gives the exit status."""
     from wmps_acq.commands._calibrate_session import run as calibrate
 
+    refuse_special_output(args.output)
     return calibrate(args)
