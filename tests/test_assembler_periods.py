@@ -16,7 +16,7 @@ from simulator.emulator import Emulator
 from simulator.scenario import Scenario
 from tests.service_harness import offline_pipeline
 from tests.tracking_scenes import moves, scenario
-from wmps_acq.assembler.periods import JITTER_MIN_SAMPLES, RevolutionTracker
+from wmps_acq.assembler.periods import JITTER_MIN_SAMPLES, NEW, RevolutionTracker
 from wmps_acq.demo.run import demo_config
 from wmps_acq.service.health import PeriodJitterCheck
 
@@ -67,6 +67,23 @@ def test_missed_strobes_and_a_gap_are_not_jitter() -> None:
     assert clean.jitter_ppm is not None
     assert faulty.jitter_ppm is not None
     assert faulty.jitter_ppm == pytest.approx(clean.jitter_ppm, rel=0.15)
+
+
+def test_without_a_period_field_the_period_is_the_interval_of_two_consecutive_strobes() -> None:
+    """SWEEP's period 0 (not measured by the processor): the first strobe gives no period
+    (there is no strobe before it: -1, not tick 0), the next one's interval does. A
+    restart (`forget`) starts the timing over the same way, the counts stay."""
+    period = 2_000_000
+    tracker = RevolutionTracker()
+    assert tracker.last_ticks == -1
+    for start in (5_000_000_123, 1_000):  # the boot, then the restart's ticks near 0
+        assert tracker.observe(0, start, 0.0) == NEW
+        assert (tracker.last_ticks, tracker.period_ticks) == (start, 0.0)
+        assert tracker.observe(1, start + period, 0.0) == NEW
+        assert tracker.period_ticks == period
+        tracker.forget()
+        assert (tracker.last_ticks, tracker.period_ticks) == (-1, 0.0)
+    assert tracker.revolutions == 4
 
 
 def test_the_health_report_carries_each_transmitters_jitter() -> None:
