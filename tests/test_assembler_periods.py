@@ -51,6 +51,11 @@ def test_the_measured_jitter_is_the_transmitters(jitter_ppm: float) -> None:
     _strobes(tracker, jitter_ppm * 1e-6, JITTER_MIN_SAMPLES, rng)
     too_early = tracker.jitter_ppm  # not yet: one change fewer than revolutions
     assert too_early is None
+    for n in (JITTER_MIN_SAMPLES + 1, JITTER_MIN_SAMPLES + 2):  # either side of the bound
+        fresh = RevolutionTracker()
+        _strobes(fresh, jitter_ppm * 1e-6, n, np.random.default_rng(1))
+        assert fresh.jitter_samples == n - 2  # the first two strobes give no change
+        assert (fresh.jitter_ppm is not None) == (n - 2 >= JITTER_MIN_SAMPLES)
     _strobes(tracker, jitter_ppm * 1e-6, 3000, rng)
     measured = tracker.jitter_ppm
     assert measured is not None
