@@ -8,6 +8,8 @@ inputs are not permitted"), and a scenario without ``format`` said "got None".
 from __future__ import annotations
 
 import copy
+import itertools
+import json
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -58,3 +60,41 @@ def test_the_command_prints_each_problem_on_a_line_of_its_own(
         f"wmps-acq: {path}: transmitters[0].rev_per_s: required key missing",
         f"wmps-acq: {path}: transmitters[0].rev_per_sec: unknown key (a typo?)",
     ]
+
+
+def test_a_bar_session_cut_short_by_its_duration_is_noted(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The shipped session's 30 positions need 168 s; written with 20 s (the dwells alone,
+    30 x 1.5 s, would take 45) it recorded a handful, which `calibrate` then refused as
+    too few, with nothing said while recording."""
+    shipped = SEED.with_name("scale-bar.toml")
+    path = tmp_path / "bar.toml"
+    path.write_text(
+        shipped.read_text(encoding="utf-8").replace("duration_s = 168.0", "duration_s = 20.0"),
+        encoding="utf-8",
+    )
+    truth = tmp_path / "truth.jsonl"
+    assert main(["sim", str(path), "--fast", "--truth", str(truth)]) == 0
+    # the positions held to the end of their 1.5 s dwell, counted from the truth samples
+    # (50 Hz): runs of unchanged bar positions a dwell long (to 1.5 samples), by 20 s
+    rows = [json.loads(line) for line in truth.read_text().splitlines()[1:]]
+    dwell = 1.5 - 1.5 / 50
+    held, run_start = 0, rows[0]
+    for previous, row in itertools.pairwise(rows):
+        if row["position_mm"] != previous["position_mm"]:
+            held += previous["t"] - run_start["t"] >= dwell
+            run_start = row
+    held += rows[-1]["t"] - run_start["t"] >= dwell
+    assert 0 < held < 30
+    notes = [line for line in capsys.readouterr().err.splitlines() if "note:" in line]
+    assert len(notes) == 1
+    assert notes[0].startswith(
+        f"wmps-acq sim: note: scale_bar: {held} of its 30 positions are held within the "
+        "run's 20 s"
+    )
+
+
+def test_a_session_that_fits_its_duration_says_nothing(capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", str(SEED.with_name("scale-bar.toml")), "--fast"]) == 0
+    assert "note:" not in capsys.readouterr().err

@@ -114,6 +114,26 @@ def _write_config(args: argparse.Namespace, emulator: Emulator, serial: str | No
         raise ConfigError(f"--write-config {args.write_config}: {exc}") from exc
 
 
+def _unheld_bar_positions(emulator: Emulator, duration_s: float) -> list[str]:
+    """A scale-bar session the run ends before its last position is held, one line per
+    bar: the moves take as long as the speed limits make them (40 positions in a 4 m
+    box at the default 250 mm/s and 30 deg/s: some 750 s), and a ``duration_s`` written
+    for the dwells alone recorded 4 of 40, which `calibrate` then refused as too few."""
+    notes = []
+    for o in emulator.scenario.objects:
+        if o.motion.type != "scale_bar":
+            continue
+        windows = emulator.truth.static_windows(o.name)
+        held = sum(1 for t0, t1 in windows if min(t1, t0 + o.motion.dwell_s) <= duration_s)
+        if held < o.motion.count:
+            notes.append(
+                f"{o.name}: {held} of its {o.motion.count} positions are held within the "
+                f"run's {duration_s:g} s (the last from {windows[-1][0]:.0f} s at its speed "
+                "limits): give duration_s (or --seconds) that, or raise the limits"
+            )
+    return notes
+
+
 def run(args: argparse.Namespace) -> int:
     """Load the scenario, run it into the outputs, print a summary line."""
     from simulator import Emulator, Scenario, write_truth_jsonl
@@ -124,8 +144,10 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f"--seconds must be positive, got {args.seconds}")
     scenario = Scenario.load(args.scenario)
     emulator = Emulator(scenario, seed=args.seed)
+    duration = scenario.duration_s if args.seconds is None else args.seconds
+    for note in _unheld_bar_positions(emulator, duration):
+        print(f"wmps-acq sim: note: {note}", file=sys.stderr)
     if args.truth:
-        duration = scenario.duration_s if args.seconds is None else args.seconds
         try:
             write_truth_jsonl(emulator.truth, args.truth, duration, TRUTH_RATE_HZ)
         except OSError as exc:  # a user error, as with --write-config
