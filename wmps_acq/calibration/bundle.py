@@ -342,6 +342,7 @@ def adjust(
     sigma0 = float(np.sqrt(residuals @ residuals / dof))
     J = adj.jacobian(x)
     cov_fixed = leading_covariance(J, adj.n_fixed) * max(1.0, sigma0**2)
+    cov_fixed += _bar_length_covariance(adj, J)
     K = len(problem.intrinsics)
     # the free transmitters' columns are the leading ones, six each in their order
     rows = parameter_rows(adj.free, 6, 6)
@@ -441,6 +442,27 @@ def _intrinsic_response(adj: _Adjustment, x: FloatArray) -> FloatArray:
     out = np.zeros((6 * K, N_INTRINSIC * K))
     out[parameter_rows(adj.free, 6, 6)] = M
     return out
+
+
+def _bar_length_covariance(adj: _Adjustment, J: sp.csr_matrix) -> FloatArray:
+    """What the bar length's own 1-sigma (its certificate, shared by every position) does
+    to the leading parameters: ``m m^T std^2``, m their response to the length (the points
+    re-estimated), from J with the length as one more column held between them and the
+    points. The per-position sigma averages down over the positions, this does not: a
+    1200 mm bar 0.01 mm off (8 ppm) put transmitters 6 m away 9 of their sigmas off
+    (NEES 126 for 18 parameters, four transmitters and 40 positions)."""
+    pr = adj.problem
+    if pr.bar_length_std_mm == 0.0 or not len(adj.bar):
+        return np.zeros((adj.n_fixed, adj.n_fixed))
+    bar_rows = len(adj.rows) + np.arange(len(adj.bar))  # `residuals`: after the crossings
+    d_length = sp.csr_matrix(
+        (np.full(len(adj.bar), -1.0 / pr.bar_sigma_mm), (bar_rows, np.zeros(len(adj.bar)))),
+        shape=(J.shape[0], 1),
+    )
+    held = sp.hstack([J[:, : adj.n_fixed], d_length, J[:, adj.n_fixed :]], format="csr")
+    m = held_response(held, adj.n_fixed, adj.n_fixed + 1)
+    covariance: FloatArray = (m @ m.T) * pr.bar_length_std_mm**2
+    return covariance
 
 
 def _joint_covariance(cov_fixed: FloatArray, free: IntArray, K: int) -> FloatArray:

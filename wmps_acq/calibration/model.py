@@ -154,7 +154,9 @@ class CalibrationProblem:
 
     ``bar_a[j], bar_b[j]`` are the points of the two bar ends at bar position j,
     ``bar_length_mm`` their calibrated distance and ``bar_sigma_mm`` the 1-sigma
-    of one position's length (receiver centring, bar flexing). ``reference``
+    of one position's length (receiver centring, bar flexing), independent from
+    position to position; ``bar_length_std_mm`` the 1-sigma of ``bar_length_mm`` itself
+    (its certificate), the one error every position shares. ``reference``
     is the row of the reference transmitter; with ``control`` given the gauge is
     the control points' frame instead.
     """
@@ -168,10 +170,13 @@ class CalibrationProblem:
     bar_sigma_mm: float
     reference: int
     control: ControlPoints | None = None
+    bar_length_std_mm: float = 0.0
 
     def __post_init__(self) -> None:
         if not self.bar_length_mm > 0.0 or not self.bar_sigma_mm > 0.0:
             raise CalibrationError("the bar length and its sigma must be positive")
+        if not 0.0 <= self.bar_length_std_mm < np.inf:
+            raise CalibrationError("the bar length's 1-sigma must be finite and >= 0")
         if not 0 <= self.reference < len(self.intrinsics):
             raise CalibrationError(f"reference transmitter row {self.reference} out of range")
         c = self.crossings

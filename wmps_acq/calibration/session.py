@@ -422,8 +422,10 @@ def build_problem(
     reference: int,
     options: StillOptions,
     control: ControlObservations | None = None,
+    bar_length_std_mm: float = 0.0,
 ) -> CalibrationProblem:
-    """The calibration problem of averaged bar windows (and control receivers).
+    """The calibration problem of averaged bar windows (and control receivers);
+    ``bar_length_std_mm`` the bar length's own 1-sigma (`CalibrationProblem`).
 
     Points: window w gives points 2w (first bar receiver) and 2w+1; control
     receiver i (the ``receiver`` index of ``control``) gives point 2W + i.
@@ -465,4 +467,5 @@ def build_problem(
         bar_sigma_mm=bar_sigma_mm,
         reference=reference,
         control=ctl,
+        bar_length_std_mm=bar_length_std_mm,
     )

@@ -177,6 +177,10 @@ def run(args: argparse.Namespace) -> int:
         if not (math.isfinite(value) and value > 0):  # inf passed `> 0`: a wrong calibration
             option = "--" + name.replace("_", "-")
             raise ConfigError(f"{option} must be a finite number > 0, got {value}")
+    if not (math.isfinite(args.bar_length_std_mm) and args.bar_length_std_mm >= 0):
+        raise ConfigError(
+            f"--bar-length-std-mm must be a finite number >= 0, got {args.bar_length_std_mm}"
+        )
     check_output_file(args.output, "-o")
     control = None
     if args.control_points is not None:
@@ -270,7 +274,7 @@ def _calibrate(
         control_obs = ControlObservations(average(ctl, span, options), control[1], control[2])
     problem = build_problem(
         intrinsics, bar_avg, (0, 1), args.bar_length_mm, args.bar_sigma_mm,
-        intrinsics.index_of(reference), options, control_obs,
+        intrinsics.index_of(reference), options, control_obs, args.bar_length_std_mm,
     )
     result = calibrate(problem, refine_intrinsics=args.refine_intrinsics,
                        held_intrinsics=_held_intrinsics(config), progress=_progress)

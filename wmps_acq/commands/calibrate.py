@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="calibrated distance of the two bar receivers (mm)")
     parser.add_argument("--bar-sigma-mm", type=float, default=0.005,
                         help="1-sigma of one position's bar length (mm; default 0.005)")
+    parser.add_argument("--bar-length-std-mm", type=float, default=0.0,
+                        help="1-sigma of --bar-length-mm itself, its certificate's (mm; "
+                             "default 0: exact), carried into the covariance")
     parser.add_argument("--reference-transmitter", type=int, metavar="ID",
                         help="transmitter whose frame is the global frame (default: the first)")
     parser.add_argument("--control-points", type=Path, metavar="CSV",
