@@ -161,6 +161,18 @@ def test_a_lone_strobe_far_back_is_doubted_then_forgotten() -> None:
     assert trk.last_ticks == 21 * PERIOD
 
 
+def test_the_newest_strobe_under_another_revolution_number_is_old() -> None:
+    """A sweep of the newest strobe whose revolution counter was misread (one ahead) is
+    no new revolution: at the same ticks, it is the newest's (OLD), and the real next
+    revolution is still new when it comes."""
+    trk = RevolutionTracker()
+    for k in range(1, 20):
+        trk.observe(k, k * PERIOD, PERIOD)
+    assert trk.observe(20, 19 * PERIOD, PERIOD) == OLD
+    assert (trk.last_revolution, trk.last_ticks) == (19, 19 * PERIOD)
+    assert trk.observe(20, 20 * PERIOD, PERIOD) == NEW
+
+
 def test_a_lone_strobe_far_ahead_is_given_up_for_the_one_before_it() -> None:
     trk = RevolutionTracker()
     for k in range(1, 20):
