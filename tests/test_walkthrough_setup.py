@@ -169,3 +169,28 @@ def test_sim_stopped_with_ctrl_c_counts_the_datagrams_it_sent() -> None:
     # every datagram sent arrived on loopback; the one being built when the signal came
     # counts as its frames do
     assert received <= int(match[1]) <= received + 1
+
+
+@pytest.mark.parametrize(
+    ("text", "hint"),
+    [
+        # one processor as [processors], the next as [[processors]] (either order)
+        ("[processors]\nid = 1\n\n[[processors]]\nid = 2\n",
+         ": [processors] and [[processors]] are mixed (lines 1 and 4): "
+         "write every entry as a [[processors]] table"),
+        ("[[processors]]\nid = 1\n\n[processors]\nid = 2\n",
+         ": [processors] and [[processors]] are mixed (lines 1 and 4): "
+         "write every entry as a [[processors]] table"),
+        ('[mqtt]\nhost = "a"\n\n[mqtt]  # the port\nport = 1\n',
+         ": [mqtt] is given twice (lines 1 and 4): one table holds all its keys"),
+        ("x = = 1\n", ""),  # not about headers: tomllib's words alone
+    ],
+)
+def test_a_toml_error_between_two_headers_names_both(
+    tmp_path: Path, text: str, hint: str
+) -> None:
+    """tomllib says only "Cannot overwrite a value (at line 4, column 13)" at the second."""
+    [(key, message)] = problems_of(write_config(tmp_path, text))
+    assert key == ""
+    assert message.startswith("TOML syntax error: ")
+    assert message.endswith(")" + hint)

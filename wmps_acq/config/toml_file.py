@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import datetime as dt
 import math
+import re
 import tomllib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -29,10 +30,41 @@ def read_toml(path: str | Path) -> dict[str, Any]:
     except OSError as exc:
         message = f"cannot read: {exc.strerror or exc}"
     except tomllib.TOMLDecodeError as exc:
-        message = f"TOML syntax error: {exc}"
+        message = f"TOML syntax error: {exc}{_header_hint(path, str(exc))}"
     except UnicodeDecodeError as exc:
         message = f"not UTF-8 text: {exc.reason} at byte {exc.start}"
     raise ConfigFileError(str(path), [("", message)])
+
+
+#: A table header, ``[name]`` or ``[[name]]`` (group 1 the brackets, 2 the name).
+_HEADER = re.compile(r"^\s*(\[\[?)\s*([A-Za-z0-9_.-]+)\s*\]\]?\s*(?:#.*)?$")
+
+
+def _header_hint(path: str | Path, error: str) -> str:
+    """Why a header TOML refuses ("Cannot overwrite a value", "Cannot declare ('mqtt',)
+    twice") clashes, where another header of that name says it: ``[processors]`` written
+    for one entry and ``[[processors]]`` for the next, or one table given twice."""
+    at = re.search(r"at line (\d+)", error)
+    try:
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError):
+        return ""
+    where = int(at[1]) - 1 if at else -1
+    here = _HEADER.match(lines[where]) if 0 <= where < len(lines) else None
+    if here is None:
+        return ""
+    brackets, name = here.groups()
+    for number, line in enumerate(lines[:where], start=1):
+        other = _HEADER.match(line)
+        if other is None or other[2] != name:
+            continue
+        if other[1] != brackets:
+            return (f": [{name}] and [[{name}]] are mixed (lines {number} and {where + 1}): "
+                    f"write every entry as a [[{name}]] table")
+        if brackets == "[":
+            return (f": [{name}] is given twice (lines {number} and {where + 1}): "
+                    "one table holds all its keys")
+    return ""
 
 
 def _string(text: str) -> str:
