@@ -31,8 +31,10 @@ MIN_BAR_POSITIONS = 10
 #: Control points must span a triangle with at least this smallest singular value (mm).
 MIN_CONTROL_SPREAD_MM = 10.0
 #: No rotary-laser transmitter measures closer than this (mm; they work from ~0.5 m): bar
-#: ends nearer than this, in the median, mean a bar length not given in millimetres.
-MIN_RANGE_MM = 100.0
+#: ends nearer than this, in the median, mean a bar length not given in millimetres (at
+#: 100 mm a 1200 mm bar typed in centimetres, 120, put a 4 m cell at 0.42 m and was
+#: written, sigma0 6 and 60 % of the crossings rejected).
+MIN_RANGE_MM = 500.0
 
 Progress = Callable[[str], None]
 
@@ -110,7 +112,7 @@ def _check_scale(problem: CalibrationProblem, T: FloatArray, points: FloatArray)
         raise CalibrationError(
             f"with a {problem.bar_length_mm:g} mm bar the bar ends come out {distance:.1f} mm "
             f"from the transmitters (median), closer than any transmitter measures: the "
-            f"bar length must be given in millimetres"
+            f"bar length must be given in millimetres (not metres, not centimetres)"
         )
 
 

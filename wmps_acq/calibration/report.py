@@ -38,7 +38,9 @@ MIN_DIRECTION_SPREAD = 0.02
 
 @dataclass(frozen=True)
 class TransmitterStats:
-    """Per transmitter: crossings used and rejected, scan-angle residuals (arcsec),
+    """Per transmitter: crossings used and rejected, the median distance of the bar ends
+    it saw (mm: a cell the engineer knows, so a bar length ten times off shows as a cell
+    ten times too large, which the residuals hardly do), scan-angle residuals (arcsec),
     point-to-plane residuals (mm) and the 1-sigma of its extrinsics (degrees about the
     gauge axes, mm). With refined intrinsics, ``intrinsic_std`` holds the 1-sigma of the
     n1 tilt, n2 tilt, n2 azimuth (rad) and delta_d (mm), ``delta_d_mm`` its estimate."""
@@ -46,6 +48,7 @@ class TransmitterStats:
     id: int
     n_crossings: int
     n_outliers: int
+    range_mm: float
     rms_arcsec: float
     max_arcsec: float
     rms_mm: float
@@ -161,10 +164,13 @@ def build_report(
         res = result.angle_residuals[mine & result.used] * RAD_TO_ARCSEC
         dist = result.distance_residuals[mine & result.used]
         std = np.sqrt(np.diag(result.covariance[k]))
+        ranges = np.linalg.norm(result.points[c.point[mine & result.used]] - result.T[k], axis=1)
+        ranges = ranges[np.isfinite(ranges)]  # a bar end left out as undetermined is NaN
         stats.append(TransmitterStats(
             id=tid,
             n_crossings=int(res.size),
             n_outliers=int(np.count_nonzero(mine & ~result.used)),
+            range_mm=float(np.median(ranges)) if ranges.size else np.nan,
             rms_arcsec=float(np.sqrt(np.mean(res**2))) if res.size else np.nan,
             max_arcsec=float(np.max(np.abs(res))) if res.size else np.nan,
             rms_mm=float(np.sqrt(np.mean(dist**2))) if dist.size else np.nan,
@@ -252,12 +258,13 @@ def _warnings(stats: list[TransmitterStats], cov: Coverage, sigma0: float) -> li
 def format_report(report: CalibrationReport) -> str:
     """The report as text for the terminal (units in every column header)."""
     lines = [f"sigma0 (a-posteriori, 1 = as stated): {report.sigma0:.3f}",
-             "transmitter  crossings  outliers  rms[arcsec]  max[arcsec]  rms[mm]  "
+             "transmitter  crossings  outliers  range[m]  rms[arcsec]  max[arcsec]  rms[mm]  "
              "rot_std[arcsec x,y,z]       trans_std[mm x,y,z]"]
     for s in report.transmitters:
         rot = " ".join(f"{v * 3600:6.2f}" for v in s.rotation_std_deg)
         tra = " ".join(f"{v:7.4f}" for v in s.translation_std_mm)
-        lines.append(f"{s.id:>11}  {s.n_crossings:>9}  {s.n_outliers:>8}  {s.rms_arcsec:>11.2f}  "
+        lines.append(f"{s.id:>11}  {s.n_crossings:>9}  {s.n_outliers:>8}  "
+                     f"{s.range_mm / 1000:>8.2f}  {s.rms_arcsec:>11.2f}  "
                      f"{s.max_arcsec:>11.2f}  {s.rms_mm:7.4f}  {rot}   {tra}")
     for s in report.transmitters:
         if s.intrinsic_std is not None:
