@@ -145,6 +145,16 @@ def test_screen_shows_the_latest_pose_numbers(view: LiveView) -> None:
     assert "target  seq 4  method six_point  source cycle  run run-a" in text
     assert "no status received" in text
     assert "health: none received yet" in text
+    assert "no pose received yet" not in text  # (the empty screen's placeholder)
+
+
+def test_only_an_empty_screen_says_no_pose_was_received() -> None:
+    empty = LiveView(window_s=5.0)
+    assert "\nno pose received yet\n" in render_screen(empty, now=0.0)
+    point = PointPayload(name="probe", run_id="run-a", seq=0, t=0.0, position_mm=(1.0, 2.0, 3.0),
+                         std_mm=(0.01, 0.01, 0.01), n_planes=4)  # fmt: skip
+    deliver(empty, point, 0.0)  # a point is news too
+    assert "no pose received yet" not in render_screen(empty, now=0.0)
 
 
 def test_gaps_are_counted_per_object(view: LiveView) -> None:
