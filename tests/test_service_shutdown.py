@@ -251,6 +251,19 @@ def test_the_commands_load_before_any_configuration_code() -> None:
     assert out.stdout.decode().strip() == "[]"
 
 
+def test_neither_the_service_nor_a_solver_worker_imports_scipy_stats() -> None:
+    """What the service and each solver worker import, they import before they listen:
+    scipy.stats (for one chi2 quantile, which scipy.special gives) was ~0.4 s of both
+    starts, ~0.8 s of a `run` with one worker in which its inputs were not yet open."""
+    probe = (
+        "import sys; import wmps_acq.commands.run, wmps_acq.service.solving, "
+        "wmps_acq.service.pipeline; print(sorted(m for m in sys.modules"
+        " if m.startswith('scipy.stats')))"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, check=True)
+    assert out.stdout.decode().strip() == "[]"
+
+
 async def test_a_stop_never_waits_on_the_solver_thread_with_the_loop_blocked(
     mosquitto: MosquittoBroker, caplog: pytest.LogCaptureFixture
 ) -> None:

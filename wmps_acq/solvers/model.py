@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.stats import chi2 as chi2_dist
+from scipy.special import chdtri
 
 from wmps_acq.geometry import FloatArray, IntArray, PlaneSet
 from wmps_acq.revolution_noise import RevolutionJitter
@@ -52,8 +52,12 @@ DETECTION_DELTA = 6.0 + 0.8416
 
 @lru_cache(maxsize=256)
 def chi2_gate(dof: int, alpha: float = CHI2_ALPHA) -> float:
-    """Largest chi2 consistent with the noise model at false-alarm rate ``alpha``."""
-    return float(chi2_dist.isf(alpha, dof)) if dof > 0 else MINIMAL_GATE
+    """Largest chi2 consistent with the noise model at false-alarm rate ``alpha``.
+
+    ``scipy.special.chdtri`` is what ``scipy.stats.chi2.isf`` computes; importing
+    ``scipy.stats`` for it cost every process (the service and each solver worker) ~0.4 s
+    of its start (its distributions), which the service spends deaf to its inputs."""
+    return float(chdtri(dof, alpha)) if dof > 0 else MINIMAL_GATE
 
 
 def redundancy(
