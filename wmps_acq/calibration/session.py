@@ -41,9 +41,10 @@ MAX_SCATTER_FACTOR = 3.0
 #: A change of angle is motion (or a spike) beyond this many sigma of its noise, where that
 #: is more than the motion threshold (with 2 arcsec and no jitter: 14.1 < 15 arcsec).
 MOTION_SIGMAS = 5.0
-#: A stream's comparison with its sample `lag_s` later spans at most this many lags; one
-#: further away spans a gap of that stream (its receiver hidden from that transmitter).
-MAX_LAG_SPAN = 2.0
+#: A stream's comparison with its sample `lag_s` later spans a gap of that stream (its
+#: receiver hidden from that transmitter) when it spans more than the lag plus this many
+#: of the stream's typical steps (its revolution period, at ~30 rev/s 0.1 s more).
+GAP_STEPS = 3.0
 
 
 @dataclass(frozen=True)
@@ -230,11 +231,11 @@ def still_windows(samples: AngleSamples, options: StillOptions) -> list[tuple[fl
     i = np.flatnonzero(ok)
     j = later[i]
     moving = np.abs(_wrap(th[j] - th[i])) > motion_thresholds(th[i], options)
-    across = (t[j] - t[i]) > MAX_LAG_SPAN * options.lag_s
+    across = (t[j] - t[i]) > options.lag_s + GAP_STEPS * _typical_steps(t, st)[st[i]]
     starts, ends = t[i[moving & ~across]], t[j[moving & ~across]]
     cuts = list(zip(starts.tolist(), ends.tolist(), strict=True))
     cuts += _silences_moved_across(samples.time_s, t[i[moving & across]], t[j[moving & across]],
-                                   MAX_LAG_SPAN * options.lag_s)
+                                   options.lag_s)
     t0, t1 = float(samples.time_s.min()), float(samples.time_s.max())
     cuts.sort()
     windows = []
@@ -248,11 +249,23 @@ def still_windows(samples: AngleSamples, options: StillOptions) -> list[tuple[fl
     return windows
 
 
+def _typical_steps(t: FloatArray, stream: IntArray) -> FloatArray:
+    """Per stream id, the median time between its successive samples (``t`` sorted by
+    stream, then time): its revolution period where it is seen."""
+    same = stream[1:] == stream[:-1]
+    step, owner = np.diff(t)[same], stream[1:][same]
+    typical = np.zeros(int(stream.max()) + 1)
+    for s in np.unique(owner):
+        typical[s] = np.median(step[owner == s])
+    return typical
+
+
 def _silences_moved_across(
     time_s: FloatArray, starts: FloatArray, ends: FloatArray, gap_s: float
 ) -> list[tuple[float, float]]:
-    """The silences of the whole session (no sample of any stream for more than ``gap_s``)
-    inside a gap of a stream that moved across its gap (``starts``, ``ends``).
+    """The silences of the whole session (no sample of any stream for more than ``gap_s``,
+    the motion test's lag) inside a gap of a stream that moved across its gap (``starts``,
+    ``ends``).
 
     A stream's gap (its receiver hidden from that transmitter while the bar dwells) does
     not say when it moved: the streams seen meanwhile do, and cutting the whole gap lost
