@@ -84,13 +84,24 @@ def test_a_mistyped_processor_id_names_the_processor_sent() -> None:
     assert _messages(warnings, stats, EngineStats(), {}, {1: 2}, now=2.0) == []
 
 
-def test_a_channel_nobody_names_is_told_apart_from_an_unknown_processor() -> None:
-    config = _config()
-    stats = AssemblerStats(unknown_receivers={1: 7})
+def test_a_channel_nobody_names_is_named_and_told_apart_from_an_unknown_processor() -> None:
+    """The object's last receiver left out of the configuration (its processor sends it):
+    the warning names that channel, not only the configured ones (it named none, and the
+    engineer had to guess which of the processor's channels the configuration lacks)."""
+    [obj] = _config().objects
+    kept, [left_out] = obj.receivers[:-1], obj.receivers[-1:]
+    config = _config(objects=[obj.model_dump() | {"receivers": [r.model_dump() for r in kept]}])
+    pipeline, _, _ = offline_pipeline(config, list(Emulator(SCENE, seed=1).datagrams(0.5)))
+    stats = pipeline.assembler.stats
+    assert stats.unknown_channels == {left_out.processor: [left_out.channel]}
     [message] = _messages(DiscardWarnings(config, 0.0), stats, EngineStats(), {}, {})
-    channels = sorted(r.channel for r in config.objects[0].receivers)
-    assert message.startswith("processor 1: sweeps of channels no [[objects]] receiver")
-    assert f"(7 so far; its configured channels: {', '.join(map(str, channels))})" in message
+    channels = ", ".join(str(c) for c in sorted(r.channel for r in kept))
+    assert message == (
+        f"processor {left_out.processor}: sweeps of channel(s) {left_out.channel}, which no "
+        "[[objects]] receiver or [[points]] entry names, are discarded "
+        f"({stats.unknown_receivers[left_out.processor]} so far; its configured channels: "
+        f"{channels}): a receiver missing from the configuration, or a mistyped `channel`?"
+    )
 
 
 def test_a_flood_of_unknown_ids_names_the_first_few_and_counts_the_rest() -> None:

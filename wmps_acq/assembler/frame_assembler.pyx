@@ -14,6 +14,7 @@ three attributes per sweep), HEARTBEAT, HELLO, restarts and the health snapshot
 remain Python-level work. The sweep counter is a C counter, put into the snapshot.
 """
 
+import bisect
 import copy
 import math
 from collections.abc import Sequence
@@ -291,7 +292,7 @@ cdef class FrameAssembler:
         cdef int status
         route = self._routes.get((p << 8) | ch)
         if route is None:
-            self._unknown(p)
+            self._unknown(p, ch)
             return 0
         obj = route.obj
         proc = route.proc
@@ -361,12 +362,16 @@ cdef class FrameAssembler:
             if obj.reference_processor == proc.id:
                 out += obj.reset()
 
-    cdef void _unknown(self, long long p) except *:
+    cdef void _unknown(self, long long p, long long ch) except *:
         counts = self._stats.unknown_receivers
         if p in counts or len(counts) < self._cfg.max_unknown_processors:
             counts[p] = counts.get(p, 0) + 1
         else:
             self._stats.unknown_receivers_pooled += 1
+        if p in self._procs:  # a configured processor: which of its channels is missing
+            channels = self._stats.unknown_channels.setdefault(p, [])
+            if ch not in channels:  # at most 256 (the channel is one byte)
+                bisect.insort(channels, ch)
 
     # ------------------------------------------------------------------ health
     def open_cycles(self) -> dict[str, int]:

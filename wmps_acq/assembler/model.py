@@ -202,6 +202,10 @@ class AssemblerStats:
     late: int = 0
     unknown_receivers: dict[int, int] = field(default_factory=dict)
     unknown_receivers_pooled: int = 0
+    #: The channels of those sweeps, ascending, per processor that the configuration has
+    #: receivers on (the channel missing from it, or a mistyped one: the warning names
+    #: them); at most 256 each.
+    unknown_channels: dict[int, list[int]] = field(default_factory=dict)
     #: Sweeps of configured receivers from a transmitter not configured, per its id (at most
     #: 256 keys: the id is one byte): not used.
     unknown_transmitters: dict[int, int] = field(default_factory=dict)

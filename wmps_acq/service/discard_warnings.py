@@ -167,11 +167,12 @@ class DiscardWarnings:
                     f"name processor(s) {_ids(self._channels)}): a mistyped `processor` id?"
                 )
             else:
+                missing = assembler.unknown_channels.get(pid, [])
                 out.append(
-                    f"processor {pid}: sweeps of channels no [[objects]] receiver or "
-                    f"[[points]] entry names are discarded ({counts[pid]} so far; its "
-                    f"configured channels: {_ids(channels)}): a receiver missing from the "
-                    "configuration, or a mistyped `channel`?"
+                    f"processor {pid}: sweeps of channel(s) {_ids(missing)}, which no "
+                    f"[[objects]] receiver or [[points]] entry names, are discarded "
+                    f"({counts[pid]} so far; its configured channels: {_ids(channels)}): a "
+                    "receiver missing from the configuration, or a mistyped `channel`?"
                 )
         unnamed += 1 if assembler.unknown_receivers_pooled else 0
         out += self._receivers.rest(
