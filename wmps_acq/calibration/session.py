@@ -275,8 +275,15 @@ def _silences_moved_across(
     t = np.sort(time_s)
     quiet = np.flatnonzero(np.diff(t) > gap_s)
     lo, hi = t[quiet], t[quiet + 1]
-    inside = (starts[:, None] <= lo) & (ends[:, None] >= hi)
-    hit = np.any(inside, axis=0)
+    if not len(starts) or not len(lo):
+        return []
+    # a silence is inside a gap when a gap that starts no later ends no earlier: the latest
+    # end among the gaps started by then (sorted, not the all-pairs table: a slow cell has
+    # a silence every revolution)
+    order = np.argsort(starts)
+    latest_end = np.maximum.accumulate(ends[order])
+    k = np.searchsorted(starts[order], lo, side="right") - 1
+    hit = (k >= 0) & (latest_end[np.maximum(k, 0)] >= hi)
     return list(zip(lo[hit].tolist(), hi[hit].tolist(), strict=True))
 
 
