@@ -89,9 +89,14 @@ def test_window_forgets_old_arrivals() -> None:
 
 
 def test_a_stopped_stream_loses_its_rate_and_is_marked_stale(view: LiveView) -> None:
-    assert "STALE" not in render_screen(view, now=0.5 + STALE_AFTER_S)
+    """Its rate and jitter go when it turns stale, not only once its arrivals have left
+    the window: 'rate 8.0 Hz ... STALE' read as a live stream for up to 5 s."""
+    fresh = render_screen(view, now=0.5 + STALE_AFTER_S)
+    assert "rate 8.0 Hz  age 1.000 s  " in fresh
+    assert "STALE" not in fresh
     text = render_screen(view, now=0.5 + STALE_AFTER_S + 0.001)
-    assert "rate 8.0 Hz  age 1.001 s STALE" in text
+    assert "rate - Hz  age 1.001 s STALE" in text
+    assert "jitter - ms" in text
     later = render_screen(view, now=0.5 + view.window_s + 0.1)  # nothing in the window
     assert "rate - Hz" in later
     assert "jitter - ms" in later

@@ -54,8 +54,9 @@ HEALTH_STALE_AFTER_S = 10.0
 class _Arrivals:
     """Arrival instants (s, monotonic) of the last window, with the receivers used.
 
-    Every figure is taken over the window ending at the instant asked for, so
-    a stream that stopped shows no rate rather than its last one.
+    Every figure is taken over the window ending at the instant asked for, and a
+    stream whose newest message is older than `STALE_AFTER_S` has no rate and no
+    jitter: it stopped, and its last rate (kept until the window empties) read as live.
     """
 
     window_s: float
@@ -70,6 +71,8 @@ class _Arrivals:
             self.receivers.popleft()
 
     def _recent(self, now: float) -> list[float]:
+        if not self.times or _is_stale(self.times[-1], now):
+            return []
         return [t for t in self.times if t >= now - self.window_s]
 
     def rate_hz(self, now: float) -> float | None:
