@@ -9,6 +9,7 @@ answer what can no longer be published is killed at once.
 
 from __future__ import annotations
 
+import ast
 import asyncio
 import contextlib
 import json
@@ -237,31 +238,36 @@ async def test_a_stop_before_the_service_started_exits_0(
     assert "READY=1" not in seen
 
 
+def _loaded_after(statement: str, prefixes: tuple[str, ...]) -> list[str]:
+    """The modules starting with one of ``prefixes`` that a fresh interpreter holds after
+    running ``statement``."""
+    probe = (
+        f"import sys; {statement}; "
+        f"print(sorted(m for m in sys.modules if m.startswith({prefixes!r})))"
+    )
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, check=True)
+    loaded: list[str] = ast.literal_eval(out.stdout.decode().strip())
+    return loaded
+
+
 def test_the_commands_load_before_any_configuration_code() -> None:
     """The CLI loads every command module before any command starts, so one module's heavy
     import delays every command: check-config's imported the configuration package at its
     top (~0.3 s), calibrate's numpy (~0.25 s). The rule of commands/__init__.py: heavy
     imports inside ``run``."""
-    probe = (
-        "import sys; from wmps_acq.cli import build_parser; build_parser(); "
-        "print(sorted(m for m in sys.modules"
-        " if m.startswith(('wmps_acq.config', 'numpy', 'scipy', 'pydantic'))))"
-    )
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, check=True)
-    assert out.stdout.decode().strip() == "[]"
+    statement = "from wmps_acq.cli import build_parser; build_parser()"
+    assert _loaded_after(statement, ("wmps_acq.config", "numpy", "scipy", "pydantic")) == []
 
 
 def test_neither_the_service_nor_a_solver_worker_imports_scipy_stats() -> None:
     """What the service and each solver worker import, they import before they listen:
     scipy.stats (for one chi2 quantile, which scipy.special gives) was ~0.4 s of both
     starts, ~0.8 s of a `run` with one worker in which its inputs were not yet open."""
-    probe = (
-        "import sys; import wmps_acq.commands.run, wmps_acq.service.solving, "
-        "wmps_acq.service.pipeline; print(sorted(m for m in sys.modules"
-        " if m.startswith('scipy.stats')))"
+    statement = (
+        "import wmps_acq.commands.run, wmps_acq.service.solving, wmps_acq.service.pipeline"
     )
-    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, check=True)
-    assert out.stdout.decode().strip() == "[]"
+    assert "scipy.special" in _loaded_after(statement, ("scipy.special",))  # the probe works
+    assert _loaded_after(statement, ("scipy.stats",)) == []
 
 
 async def test_a_stop_never_waits_on_the_solver_thread_with_the_loop_blocked(
