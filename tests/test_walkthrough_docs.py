@@ -3,7 +3,7 @@
 A new user copies these lines first; an option renamed or dropped in the code while
 a page still shows it would fail them at the first step. The lines are taken from the
 fenced blocks of the README, deploy/README.md and docs/*.md; a placeholder value
-(``N``, ``X``, ``ID``) is given a number and an optional ``[--flag ...]`` is kept.
+(``N``, ``X``, ``ID``, ``MM``) is given a number and an optional ``[--flag ...]`` is kept.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from wmps_acq.cli import build_parser
 ROOT = Path(__file__).resolve().parents[1]
 PAGES = [ROOT / "README.md", ROOT / "deploy" / "README.md", *sorted((ROOT / "docs").glob("*.md"))]
 #: Placeholders the pages write for a number.
-NUMBERS = {"N": "1", "X": "1", "ID": "1"}
+NUMBERS = {"N": "1", "X": "1", "ID": "1", "MM": "1"}
 
 
 def documented_commands() -> list[tuple[str, str]]:
