@@ -171,6 +171,31 @@ def test_a_damaged_session_is_calibrated_from_what_is_around_the_damage_and_said
     assert read_calibration(out).calibration.bar_positions >= 45
 
 
+def test_the_file_says_which_bar_it_assumed_and_a_stale_temporary_is_no_obstacle(
+    sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A calibration is traceable to its bar only if the file names the bar, its length
+    and the uncertainties assumed; it named the recording alone. And the file is written
+    under a temporary name of its own: a fixed ``OUT.tmp`` (here left behind as a
+    directory; as well another run's file) made the write fail."""
+    recording, _, _ = sessions["2tx"]
+    out = tmp_path / "calibration.toml"
+    (tmp_path / "calibration.toml.tmp").mkdir()
+    extra = ("--bar-sigma-mm", "0.004", "--bar-length-std-mm", "0.002")
+    status = calibrate_cli(recording, write_config(tmp_path / "wmps.toml", 2), out, *extra)
+    assert status == 0, capsys.readouterr().err
+    header = read_calibration(out).calibration
+    assert header.bar_receivers == tuple(BAR.split(","))
+    assert (header.bar_length_mm, header.bar_sigma_mm, header.bar_length_std_mm) == (
+        1200.0, 0.004, 0.002
+    )
+    assert header.control_points is None
+    assert sorted(p.name for p in tmp_path.iterdir()) == [
+        "calibration.toml", "calibration.toml.tmp", "wmps.toml"
+    ]  # nothing of its own left beside it
+
+
 def test_the_header_counts_the_bar_positions_the_calibration_used(
     sessions: dict[str, tuple[Path, np.ndarray, np.ndarray]], tmp_path: Path,
     capsys: pytest.CaptureFixture[str],
@@ -355,7 +380,8 @@ def test_control_points_give_the_global_frame_directly(
     out = tmp_path / "calibration.toml"
     config = write_config(tmp_path / "wmps.toml", 3)
     assert calibrate_cli(recording, config, out, "--control-points", str(csv)) == 0
-    assert read_calibration(out).calibration.reference_transmitter is None
+    header = read_calibration(out).calibration
+    assert (header.reference_transmitter, header.control_points) == (None, "control.csv")
     z, R_est, T_est = file_errors(out, R_true, T_true)  # every transmitter is free here
     assert z.size == 3 * 6
     assert np.max(np.abs(z)) < 4.5

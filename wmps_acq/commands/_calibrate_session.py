@@ -202,7 +202,9 @@ def run(args: argparse.Namespace) -> int:
         print(f"wmps-acq calibrate: {exc}", file=sys.stderr)
         return 1
     except OSError as exc:  # writing the output (disk full, permissions)
-        print(f"wmps-acq calibrate: cannot write {args.output}: {exc}", file=sys.stderr)
+        # the reason alone: the exception names the temporary file written beside it
+        print(f"wmps-acq calibrate: cannot write {args.output}: {exc.strerror or exc}",
+              file=sys.stderr)  # fmt: skip
         return 1
 
 
@@ -361,6 +363,11 @@ def _write(
         bar_positions=n_positions,
         reference_transmitter=reference,
         rms_residual_mm=cal.report.rms_mm,
+        bar_receivers=tuple(t.strip() for t in str(args.bar).split(",")),
+        bar_length_mm=args.bar_length_mm,
+        bar_sigma_mm=args.bar_sigma_mm,
+        bar_length_std_mm=args.bar_length_std_mm,
+        control_points=None if args.control_points is None else Path(args.control_points).name,
     )
     transmitters = []
     for k, stats in enumerate(cal.report.transmitters):

@@ -10,6 +10,11 @@ Format ``wmps-calibration/1`` (documented in docs/configuration.md)::
     bar_positions = 150
     reference_transmitter = 1
     rms_residual_mm = 0.0041
+    bar_receivers = ["1:1", "1:2"]            # optional: the session's bar, as given
+    bar_length_mm = 1200.0                    # optional
+    bar_sigma_mm = 0.005                      # optional
+    bar_length_std_mm = 0.0                   # optional
+    control_points = "control.csv"            # optional, instead of reference_transmitter
 
     [[transmitters]]
     id = 1
@@ -37,9 +42,12 @@ with ``calibration = "PATH"``; `wmps_acq.config.loading` merges it.
 
 from __future__ import annotations
 
+import contextlib
+import os
+import secrets
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Self
+from typing import Annotated, Any, Self
 
 from pydantic import (
     BaseModel,
@@ -80,6 +88,10 @@ class _Strict(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True)
 
 
+#: A receiver as "processor:channel".
+ReceiverId = Annotated[str, Field(pattern=r"^[0-9]+:[0-9]+$")]
+
+
 class CalibrationHeader(_Strict):
     """``[calibration]``: what produced the file, from which data, how well."""
 
@@ -92,6 +104,22 @@ class CalibrationHeader(_Strict):
         None, description="transmitter fixing the gauge; None when control points fix it"
     )
     rms_residual_mm: Real = Field(ge=0)
+    #: The session's scale bar as the command was given it (absent in files written before
+    #: it was recorded): a calibration is traceable to its bar's certificate only if the
+    #: file says which bar, which length and which uncertainties it assumed.
+    bar_receivers: tuple[ReceiverId, ReceiverId] | None = Field(
+        None, description='the bar\'s two receivers, "processor:channel"'
+    )
+    bar_length_mm: Annotated[Real, Field(gt=0)] | None = None
+    bar_sigma_mm: Annotated[Real, Field(gt=0)] | None = Field(
+        None, description="1-sigma of one position's bar length (centring, flexing)"
+    )
+    bar_length_std_mm: Annotated[Real, Field(ge=0)] | None = Field(
+        None, description="1-sigma of the bar length itself (its certificate)"
+    )
+    control_points: str | None = Field(
+        None, description="name of the control-point file that fixed the gauge"
+    )
 
     @field_validator("format")
     @classmethod
@@ -193,6 +221,15 @@ def write_calibration(
             toml_table("[intrinsic_response]", checked.intrinsic_response.model_dump())
         )
     target = Path(path)
-    tmp = target.with_name(target.name + ".tmp")
-    tmp.write_text("\n".join(parts), encoding="utf-8")
-    tmp.replace(target)
+    # a name of its own beside the target: two runs writing one output no longer write
+    # into each other's temporary file (created as any file is: the umask's mode, which
+    # the service's user must be able to read)
+    tmp = target.with_name(f".{target.name}.{os.getpid()}.{secrets.token_hex(4)}.tmp")
+    try:
+        with tmp.open("x", encoding="utf-8") as file:
+            file.write("\n".join(parts))
+        tmp.replace(target)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
