@@ -72,6 +72,25 @@ def test_robust_without_outliers_flags_nothing_and_matches_the_plain_estimate() 
 
 
 @pytest.mark.parametrize("loss", ["soft_l1", "cauchy"])
+def test_the_robust_cost_is_scipys_and_the_weights_are_its_derivative(loss: str) -> None:
+    """The cost that picks the robust fit's start among the seeds is scipy's
+    (``least_squares`` reports half of it as ``cost``, here of residuals that do not
+    depend on x), and the IRLS weights are its derivative: d cost / d z = 2 z w."""
+    from scipy.optimize import least_squares
+
+    from wmps_acq.solvers.robust import loss_weights, robust_cost
+
+    z, scale, h = np.array([3.0, -1.5, 0.2, 40.0]), 3.0, 1e-6
+    scipys = least_squares(lambda x: z + 0.0 * x[0], [0.0], loss=loss, f_scale=scale, max_nfev=1)
+    assert robust_cost(z, loss, scale) == pytest.approx(2.0 * scipys.cost, rel=1e-12)
+    slope = [
+        (robust_cost(z + h * e, loss, scale) - robust_cost(z - h * e, loss, scale)) / (2.0 * h)
+        for e in np.eye(z.size)
+    ]
+    np.testing.assert_allclose(slope, 2.0 * z * loss_weights(z, loss, scale), rtol=1e-7)
+
+
+@pytest.mark.parametrize("loss", ["soft_l1", "cauchy"])
 def test_irls_fixed_point_is_the_least_squares_robust_optimum(loss: str) -> None:
     from wmps_acq.solvers.lm import Rows
     from wmps_acq.solvers.model import rms_radius
