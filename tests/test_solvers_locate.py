@@ -141,15 +141,19 @@ def test_a_reflected_crossing_is_never_absorbed_into_the_point() -> None:
     for wrong in (0, 2):  # a plane seen in both revolutions, and one seen once
         reflected = noise.copy()
         reflected[wrong] += np.radians(0.5)
-        solutions[wrong] = locate_point(
-            exact_planes(SETUP.array, POINT, vis, sigma_theta_rad=SIGMA, theta_noise_rad=reflected)
+        planes = exact_planes(
+            SETUP.array, POINT, vis, sigma_theta_rad=SIGMA, theta_noise_rad=reflected
         )
-    isolated, detected = solutions[0], solutions[2]
-    assert isinstance(isolated, PointSolution)
-    assert isolated.n_planes == 5
-    assert np.all(np.abs(isolated.position_mm - POINT[0]) < 5 * isolated.std_mm)
-    assert isinstance(detected, Insufficient)
-    assert "reflection" in detected.reason
+        # also for a caller with a check of its own (no redundancy bound): the gate's
+        # verdict, not the redundancy test's (whose refusal speaks of reflections too)
+        solutions[wrong] = [locate_point(planes), locate_point(planes, min_redundancy=0.0)]
+    for isolated in solutions[0]:
+        assert isinstance(isolated, PointSolution)
+        assert isolated.n_planes == 5
+        assert np.all(np.abs(isolated.position_mm - POINT[0]) < 5 * isolated.std_mm)
+    for detected in solutions[2]:
+        assert isinstance(detected, Insufficient)
+        assert "several planes could be it" in detected.reason
     four = noise[:4].copy()
     four[2] += np.radians(0.5)
     sol = locate_point(
