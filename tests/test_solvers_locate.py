@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from tests.exact_crossings import exact_planes
@@ -104,6 +107,19 @@ def test_planes_of_several_receivers_are_refused() -> None:
     sol = locate_point(exact_planes(SETUP.array, points, vis))
     assert isinstance(sol, Insufficient)
     assert "several receivers" in sol.reason
+
+
+@pytest.mark.parametrize("name", ["normals", "offsets"])
+def test_a_non_finite_plane_is_refused_not_raised(name: str) -> None:
+    """A NaN in any plane's normal or offset (either array alone) is an Insufficient;
+    let through, the least-squares fit raised LinAlgError (a solver fault per cycle)."""
+    planes = exact_planes(SETUP.array, POINT, [(0, 1, 1), (0, 1, 2), (0, 2, 1), (0, 2, 2)])
+    for row in range(len(planes)):
+        values = getattr(planes, name).copy()
+        values[row] = np.nan
+        sol = locate_point(dataclasses.replace(planes, **{name: values}), min_redundancy=0.0)
+        assert isinstance(sol, Insufficient)
+        assert sol.reason == "non-finite plane coefficients"
 
 
 def test_horn_recovers_a_known_transform_with_weights() -> None:
