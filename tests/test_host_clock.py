@@ -101,12 +101,12 @@ def test_a_restart_starts_the_fit_over_on_the_new_clock() -> None:
     rng = np.random.default_rng(1)
     fit = HostClockFit(1)
     _feed(fit, np.arange(50.0), rng)
-    assert fit.mapping is not None
+    assert fit.state().usable
     # the processor restarts at t = 60: its timer counts from 0 again
     restart_offset = -60.0 * (1.0 + DRIFT)
     after = 60.0 + np.arange(float(WINDOW))
     _feed(fit, after[:1], rng, offset_s=restart_offset)
-    assert fit.mapping is None
+    assert not fit.state().usable
     assert fit.state().samples == 1
     assert fit.state().resets == 1
     _feed(fit, after[1:], rng, offset_s=restart_offset)
@@ -117,9 +117,9 @@ def test_an_unlocked_heartbeat_resets_the_fit_and_is_not_used() -> None:
     rng = np.random.default_rng(2)
     fit = HostClockFit(1)
     _feed(fit, np.arange(20.0), rng)
-    assert fit.mapping is not None
+    assert fit.state().usable
     fit.observe(_ticks(20.0), TICK_HZ, HOST_OFFSET_S + 20.0, True)
-    assert fit.mapping is None
+    assert not fit.state().usable
     state = fit.state()
     assert (state.samples, state.resets, state.usable) == (0, 1, False)
     # locked again, with the clock stepped by 3 ms: the fit follows the new clock only
@@ -132,9 +132,9 @@ def test_a_tick_hz_change_resets_the_fit() -> None:
     fit = HostClockFit(1)
     for t in range(5):
         fit.observe(_ticks(t), TICK_HZ, HOST_OFFSET_S + t, False)
-    assert fit.mapping is not None
+    assert fit.state().usable
     fit.observe(_ticks(5.0) // 2, TICK_HZ / 2, HOST_OFFSET_S + 5.0, False)
-    assert fit.mapping is None
+    assert not fit.state().usable
     assert fit.state().resets == 1
     assert fit.state().samples == 1
 
