@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from tests.exact_crossings import exact_planes, full_visibility
 from tests.seed_setup import load_seed_setup, seed_pose
 from wmps_acq.solvers import METHODS, Insufficient, PoseSolution, locate_point, solve_pose
+from wmps_acq.solvers.common import undetermined_pose
 from wmps_acq.solvers.three_point import solve_three_point
 
 SETUP = load_seed_setup()
@@ -119,6 +120,23 @@ def test_three_point_counts_a_fan_seen_twice_as_one_plane() -> None:
     sol = solve_pose(planes, SETUP.receivers_obj_mm, method="three_point", prior=PRIOR)
     assert isinstance(sol, Insufficient)
     assert "distinct planes" in sol.reason
+
+
+def test_the_absolute_bound_is_on_the_receiver_the_covariance_moves_most() -> None:
+    """By hand: receivers at the origin and 300 mm along x and along y (RMS radius 200 mm,
+    the bound a third of it: 66.7 mm); a 1-sigma turn about z of 0.3 rad moves the two
+    off the axis by 90 mm (refused, though the one on the axis does not move), of 0.2 rad
+    by 60 mm (a determined pose)."""
+    p = np.array([[0.0, 0.0, 0.0], [300.0, 0.0, 0.0], [0.0, 300.0, 0.0]])
+
+    def verdict(turn_rad: float) -> Insufficient | None:
+        covariance = np.diag([0.0, 0.0, turn_rad**2, 0.0, 0.0, 0.0])
+        return undetermined_pose("m", covariance, np.eye(3), p)
+
+    refused = verdict(0.3)
+    assert isinstance(refused, Insufficient)
+    assert "move 90 mm (1-sigma), more than 0.33 of the body's 200 mm" in refused.reason
+    assert verdict(0.2) is None
 
 
 def test_three_point_refuses_points_its_equations_leave_undetermined() -> None:
