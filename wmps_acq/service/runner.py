@@ -1,17 +1,18 @@
 """The live service: transports, the solver pool, MQTT, health and systemd, wired.
 
-Task ownership (all children of one `asyncio.TaskGroup`, cancelled together):
+Task ownership (`Service.run` owns them all; each is cancelled and awaited there):
 
-* one reader per transport: arrival -> `Pipeline.ingest` (cheap) -> the solve
-  queue of the solver that owns the cycle's object;
-* the deadline ticker: `Pipeline.tick` on the host clock, so a lost packet never
-  stalls a cycle for longer than the deadline;
-* one feeder per solver (`solving`: a worker process each, or one thread): takes
-  the cycles queued for it (all of them, up to `SOLVE_BATCH_LIMIT`), has them
-  solved off the loop and publishes the encoded payloads; a solver owns its
-  objects, so each object's cycles stay in order and its tracking state has one
-  owner;
-* health reports and the systemd watchdog.
+* from the moment the inputs are open, while the solver workers still start
+  (seconds: their imports), acquisition: one reader per transport: arrival ->
+  `Pipeline.ingest` (cheap) -> the solve queue of the solver that owns the
+  cycle's object; and the deadline ticker: `Pipeline.tick` on the host clock,
+  so a lost packet never stalls a cycle for longer than the deadline;
+* once the solvers run, the children of one `asyncio.TaskGroup`, cancelled
+  together: one feeder per solver (`solving`: a worker process each, or one
+  thread): takes the cycles queued for it (all of them, up to
+  `SOLVE_BATCH_LIMIT`), has them solved off the loop and publishes the encoded
+  payloads; a solver owns its objects, so each object's cycles stay in order
+  and its tracking state has one owner; health reports and the systemd watchdog.
 
 The MQTT publisher runs its own connection task (`MqttPublisher`). A failure in
 one stage (one arrival, one tick, one batch, one report) is counted and logged
@@ -143,11 +144,19 @@ class Service:
         try:
             async with contextlib.AsyncExitStack() as stack:
                 stack.push_async_callback(stop_solvers, self.solvers)  # a failed start too
+                for transport in self.transports:
+                    await stack.enter_async_context(transport)
+                # Acquiring from here on: a worker takes seconds to start (its imports),
+                # and what arrives meanwhile is assembled and queued for it (bounded), not
+                # left unread (UDP sent before the socket was bound is lost).
+                acquiring = self._acquire()
+                stack.push_async_callback(_cancelled, acquiring)
+                log.info(
+                    "wmps-acq reading %s; starting %d solver(s)",
+                    ", ".join(t.name for t in self.transports), len(self.solvers),
+                )
                 started = await self._start_solvers(stop)
-                if started:
-                    for transport in self.transports:
-                        await stack.enter_async_context(transport)
-                if not started or stop.is_set():  # nothing connected yet: nothing to undo
+                if not started or stop.is_set():  # nothing published yet: nothing to undo
                     log.info("wmps-acq stopped during start-up (run_id %s)", self.run_id)
                     self._notifier.stopping()
                     return
@@ -157,10 +166,20 @@ class Service:
                 finally:
                     log.info("wmps-acq stopping (run_id %s): offline, disconnect", self.run_id)
                     self._notifier.stopping()
+                    await _cancelled(acquiring)
                     await self._stop()
                     log.info("wmps-acq stopped: %s", self.publisher.stats().model_dump_json())
         finally:
             self._notifier.close()
+
+    def _acquire(self) -> list[asyncio.Task[None]]:
+        """Start the readers (one per input) and the deadline ticker; their exceptions are
+        counted where they happen (`StageFaults`), so none of them ends by raising."""
+        tasks = [
+            asyncio.create_task(self._read(t), name=f"read:{t.name}") for t in self.transports
+        ]
+        tasks.append(asyncio.create_task(self._tick(), name="deadline-ticker"))
+        return tasks
 
     async def _start_solvers(self, stop: asyncio.Event) -> bool:
         """Start every solver at once (a worker takes seconds to import: one after another,
@@ -198,12 +217,10 @@ class Service:
             await solvers
 
     async def _serve(self, stop: asyncio.Event) -> None:
+        """The solvers' feeders, health and the watchdog, until ``stop`` (the readers and
+        the ticker run already: `_acquire`)."""
         async with asyncio.TaskGroup() as group:
             tasks = [
-                group.create_task(self._read(t), name=f"read:{t.name}") for t in self.transports
-            ]
-            tasks += [
-                group.create_task(self._tick(), name="deadline-ticker"),
                 *(
                     group.create_task(self._feed(k), name=f"solver-{k}")
                     for k in range(len(self.solvers))
@@ -464,3 +481,10 @@ class Service:
 def _gone(solver: Solver) -> TypeGuard[ProcessSolver]:
     """A worker process that died or hung, for `Service._replace` to replace."""
     return isinstance(solver, ProcessSolver) and solver.broken
+
+
+async def _cancelled(tasks: list[asyncio.Task[None]]) -> None:
+    """Cancel ``tasks`` and wait for them to end (idempotent)."""
+    for task in tasks:
+        task.cancel()
+    await asyncio.gather(*tasks, return_exceptions=True)
