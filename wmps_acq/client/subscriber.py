@@ -21,7 +21,7 @@ The connection runs in a background task that only queues raw messages (with
 their arrival time); parsing and sequence checks happen when the consumer
 takes them. A consumer slower than the stream therefore fills a bounded
 queue, whose oldest messages are dropped (counted) and show up as gaps, the
-same as any other loss.
+same as any other loss; statuses are spared (no gap would reveal a lost one).
 
 Limitation: paho acknowledges a QoS 1 message when it arrives, not when the
 consumer has used it; messages still in this process's queue when it dies
@@ -189,7 +189,8 @@ class WmpsClient:
         )
         self.keepalive_s = keepalive_s
         self._backoff = Backoff(reconnect_min_s, reconnect_max_s)
-        self._queue: deque[tuple[str, bytes, float]] = deque(maxlen=queue_size)
+        self._queue: deque[tuple[str, bytes, float]] = deque()
+        self._queue_size = queue_size
         self._wakeup = asyncio.Event()
         self._link = LinkStatus()
         self._task: asyncio.Task[None] | None = None
@@ -389,10 +390,25 @@ class WmpsClient:
 
     def _enqueue(self, message: aiomqtt.Message) -> None:
         self.stats.received += 1
-        if len(self._queue) == self._queue.maxlen:
-            self.stats.overflow += 1  # deque drops the oldest; seq checks see the gap
+        if len(self._queue) >= self._queue_size:
+            self.stats.overflow += 1
+            self._drop_oldest()
         self._queue.append((message.topic.value, message.payload, time.monotonic()))
         self._wakeup.set()
+
+    def _drop_oldest(self) -> None:
+        """Make room in a full queue: drop its oldest message that is not a status.
+
+        A lost pose or point shows up as a gap (its stream's seq), a lost health
+        report is followed by the next within 5 s; but nothing would ever reveal a
+        lost status: the retained message is not sent again, so a consumer that fell
+        behind when the service went offline would take it for online until the
+        service next changed state. Only a queue holding nothing but statuses (they
+        are rare, one per connect or exit) gives up its oldest.
+        """
+        status = self.parser.topics.status
+        index = next((i for i, (topic, _, _) in enumerate(self._queue) if topic != status), 0)
+        del self._queue[index]
 
 
 T = TypeVar("T")
