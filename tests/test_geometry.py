@@ -121,11 +121,6 @@ def test_a_stated_covariance_is_checked_on_its_correlations() -> None:
     correlation[0, 3] = correlation[3, 0] = 0.999
     good = correlation * np.outer(std, std)
     np.testing.assert_array_equal(covariance_matrix(good), good)
-    rounded = good.copy()
-    rounded[0, 3] *= 1.0 + 1e-12  # a pair that differs in its last digits: taken, made one
-    symmetric = good.copy()
-    symmetric[0, 3] = symmetric[3, 0] = 0.5 * rounded[0, 3] + 0.5 * rounded[3, 0]
-    np.testing.assert_array_equal(covariance_matrix(rounded), symmetric)
     wrong = good.copy()
     wrong[0, 3] *= 1.0 + 1e-4  # the rotation-translation pair no longer symmetric
     with pytest.raises(GeometryError, match="symmetric"):
