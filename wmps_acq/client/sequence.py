@@ -188,6 +188,26 @@ class SequenceTracker:
             return Observation(Verdict.LATE)
         return Observation(Verdict.DUPLICATE)
 
+    def resume(self, kind: StreamKind, name: str, run_id: str, last_seq: int) -> None:
+        """Start a stream where an earlier process left it: its run and last used seq.
+
+        Why: a restarted consumer knows nothing of the seqs before, so its first
+        message is a baseline and whatever its predecessor lost goes unreported, in
+        particular the messages that were still in the predecessor's queue when it
+        died (the MQTT library acknowledged them on arrival, so the broker does not
+        send them again). Resumed from the (run_id, seq) that process used last, they
+        are a `Gap`, a message it had used is a duplicate, and a service restart
+        meanwhile is a `NewRun` naming `run_id` as the previous run.
+        """
+        key = (kind, name)
+        if key in self._streams:
+            msg = f"{kind} stream {name!r} is already tracked: resume it before any message"
+            raise ValueError(msg)
+        if last_seq < 0:
+            msg = f"last_seq must be >= 0, got {last_seq}"
+            raise ValueError(msg)
+        self._streams[key] = _Stream(run_id, {run_id: _Run(last_seq)})
+
     def _current(self, kind: StreamKind, name: str) -> tuple[str, _Run] | None:
         stream = self._streams.get((kind, name))
         return None if stream is None else (stream.current, stream.runs[stream.current])

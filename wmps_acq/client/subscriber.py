@@ -48,7 +48,7 @@ from paho.mqtt.subscribeoptions import SubscribeOptions
 from pydantic import TypeAdapter, ValidationError
 
 from wmps_acq.client.decoder import ClientStats, Event, MessageDecoder
-from wmps_acq.client.sequence import Gap
+from wmps_acq.client.sequence import Gap, StreamKind
 from wmps_acq.client.topics import Kind, TopicParser
 from wmps_acq.config.fields import TopicPrefix
 from wmps_acq.errors import exception_leaves
@@ -231,6 +231,16 @@ class WmpsClient:
 
     def _set_connected(self, up: bool) -> None:
         self._link.set(up)
+
+    def resume(self, kind: StreamKind, name: str, run_id: str, last_seq: int) -> None:
+        """Continue the duplicate and gap checks of a stream from an earlier process.
+
+        A consumer that stores the (run_id, seq) of the last pose (or point) it used
+        passes it here before iterating: poses its predecessor received but never
+        used (still queued in it when it died) are then reported as a gap, as those
+        lost to the broker are (`SequenceTracker.resume`).
+        """
+        self.decoder.tracker.resume(kind, name, run_id, last_seq)
 
     def subscriptions(self) -> list[str]:
         """The topic filters this client subscribes to."""
