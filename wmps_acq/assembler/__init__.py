@@ -6,6 +6,7 @@ from wmps_acq.assembler.model import (
     AssemblerStats,
     ClockSyncState,
     CycleFrame,
+    HostClockState,
     ReceiverId,
 )
 
@@ -16,5 +17,6 @@ __all__ = [
     "ClockSyncState",
     "CycleFrame",
     "FrameAssembler",
+    "HostClockState",
     "ReceiverId",
 ]

@@ -12,6 +12,10 @@ route, processor, tracker and cycle grid are reached without a Python call; only
 the clock alignment (per new revolution of a multi-processor object, and its fit's
 three attributes per sweep), HEARTBEAT, HELLO, restarts and the health snapshot
 remain Python-level work. The sweep counter is a C counter, put into the snapshot.
+
+Each HEARTBEAT also feeds its processor's host-clock fit (`host_clock.py`), and every
+frame released carries its reference processor's mapping then (`CycleFrame.host_clock`):
+one attribute set per frame, on the way out of the public feed and poll calls.
 """
 
 import bisect
@@ -27,6 +31,7 @@ from wmps_acq.assembler.periods cimport REV_DOUBTED, REV_OLD, REV_RESTARTED, Rev
 from wmps_acq.protocol.sweep cimport Sweep
 
 from wmps_acq.assembler.clock_sync import ClockSync
+from wmps_acq.assembler.host_clock import HostClockFit
 from wmps_acq.assembler.model import (
     DEFAULT_TICK_HZ,
     AssemblerConfig,
@@ -99,7 +104,7 @@ cdef class FrameAssembler:
     cdef object _cfg, _stats, _sync
     cdef unsigned char _known_tx[256]  # 1 where a transmitter id is configured
     cdef double _next_due
-    cdef dict _procs, _routes
+    cdef dict _procs, _routes, _host_clocks
     cdef list _objects
     cdef long long _sweeps_in
 
@@ -141,12 +146,14 @@ cdef class FrameAssembler:
                     proc = self._procs[p] = _Processor(p, config.tick_hz.get(p))
                 aligner = self._sync.aligners.get((p, obj.reference_processor))
                 self._routes[(p << 8) | ch] = _Route(obj, r, proc, aligner)
+        self._host_clocks: dict[int, HostClockFit] = {p: HostClockFit(p) for p in self._procs}
 
     # ------------------------------------------------------------------ inputs
     def feed_sweep(self, sweep: Sweep, host_time_s: float) -> list[CycleFrame]:
         """One decoded SWEEP and its host receive time (s)."""
         cdef list out = []
         self._feed_one(out, sweep, host_time_s)
+        self._stamp(out)
         return out
 
     def feed_messages(self, messages: Sequence[Message], host_time_s: float) -> list[CycleFrame]:
@@ -161,9 +168,10 @@ cdef class FrameAssembler:
             if isinstance(m, Sweep):  # (a subclass has the same fields)
                 self._feed_one(out, m, host)
             elif isinstance(m, Heartbeat):
-                out += self.feed_heartbeat(m, host_time_s)
+                self.feed_heartbeat(m, host_time_s)  # (it closes no frames)
             elif isinstance(m, Hello):
-                out += self.feed_hello(m, host_time_s)
+                self._hello(out, m)
+        self._stamp(out)
         return out
 
     def feed_sweeps(
@@ -180,10 +188,12 @@ cdef class FrameAssembler:
         for row, host in zip(rows, hosts, strict=True):
             self._feed_fields(out, row[0], row[1], row[2], row[3], row[4], row[5], row[6],
                               row[7], row[8], row[9], host)  # fmt: skip
+        self._stamp(out)
         return out
 
     def feed_heartbeat(self, hb: Heartbeat, host_time_s: float) -> list[CycleFrame]:
-        """HEARTBEAT: its clock-unlocked bit gates that processor's sweeps until cleared.
+        """HEARTBEAT: its clock-unlocked bit gates that processor's sweeps until cleared;
+        its ticks and ``host_time_s`` feed the processor's host-clock fit.
 
         Returns no frames (deadlines are `poll`'s job); the list keeps the feed API uniform.
         """
@@ -196,6 +206,9 @@ cdef class FrameAssembler:
                 # shows: the fits it takes part in wait for a pair to confirm them
                 self._sync.relocked(proc.id)
             proc.unlocked = hb.clock_unlocked
+            self._host_clocks[proc.id].observe(
+                hb.ticks, proc.tick_hz, host_time_s, hb.clock_unlocked
+            )
         return []
 
     def feed_hello(self, hello: Hello, host_time_s: float) -> list[CycleFrame]:
@@ -205,10 +218,16 @@ cdef class FrameAssembler:
         timing state starts over as after a restart; the frames this closes are returned.
         """
         cdef list out = []
+        self._hello(out, hello)
+        self._stamp(out)
+        return out
+
+    cdef void _hello(self, list out, hello: Hello) except *:
+        """`feed_hello`'s work, the frames it closes added to ``out`` (not yet stamped)."""
         cdef _Processor proc = self._procs.get(hello.processor_id)
         cdef RevolutionTracker trk
         if proc is None or hello.tick_hz <= 0:
-            return out
+            return
         tick_hz = float(hello.tick_hz)
         if proc.tick_source == "config":
             if tick_hz != proc.tick_hz:
@@ -217,9 +236,10 @@ cdef class FrameAssembler:
             changed = tick_hz != proc.tick_hz
             proc.tick_hz = tick_hz
             proc.tick_source = "hello"
+            if changed:  # the fit's processor seconds were of the old rate
+                self._host_clocks[proc.id].reset()
             if changed and any((<RevolutionTracker> trk).revolutions for trk in proc.revs.values()):
                 self._restarted(out, proc, None)
-        return out
 
     def poll(self, host_time_s: float) -> list[CycleFrame]:
         """Close every cycle whose deadline (host clock, s) has passed."""
@@ -234,7 +254,18 @@ cdef class FrameAssembler:
             if obj.next_due < due:
                 due = obj.next_due
         self._next_due = due
+        self._stamp(out)
         return out
+
+    cdef void _stamp(self, list out) except *:
+        """Give each frame about to be released its reference processor's host-clock
+        mapping. The frame is frozen for its consumers; it is completed here, before
+        any of them holds it (set in place, 0.1-0.2 us: a copy by `dataclasses.replace`
+        measured 6-10 us per frame, on the event loop)."""
+        for frame in out:
+            object.__setattr__(
+                frame, "host_clock", self._host_clocks[frame.reference_processor].mapping
+            )
 
     # ------------------------------------------------------------------ hot path
     cdef int _feed_one(self, list out, Sweep s, double host) except -1:
@@ -358,6 +389,7 @@ cdef class FrameAssembler:
                 trk.forget()
         if self._sync.involves(proc.id):
             self._sync.restarted(proc.id)
+        self._host_clocks[proc.id].reset()  # before its next heartbeat shows it
         for obj in self._objects:
             if obj.reference_processor == proc.id:
                 out += obj.reset()
@@ -405,4 +437,5 @@ cdef class FrameAssembler:
                     jitter_samples[tx] = trk.jitter_samples
         for (p, q), al in self._sync.aligners.items():
             snap.clock_sync[f"{p}->{q}"] = al.state()
+        snap.host_clock = {p: fit.state() for p, fit in self._host_clocks.items()}
         return snap

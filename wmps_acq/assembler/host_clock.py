@@ -22,12 +22,14 @@ from __future__ import annotations
 
 import statistics
 from collections import deque
-from dataclasses import dataclass
+
+from wmps_acq.assembler.model import HostClockState
 
 #: Heartbeats kept per processor (1 per second: about 4 minutes). The line's error at the
-#: window's newest end, where the cycles are, shrinks about as 1/WINDOW: with exponential
-#: delays of mean 2 ms, the worst of 30 runs was 0.43 ms at 64, 0.28 ms at 128 and 0.15 ms
-#: at 256 (tests/test_host_clock.py); a fit costs ~0.2 ms of Python per heartbeat at 256.
+#: window's newest end, where the cycles are, shrinks about as 1/WINDOW: with the delays
+#: of tests/test_host_clock.py (exponential, mean 2 ms, 5 % 50 ms spikes) the worst of 30
+#: seeds was 0.43 ms at 64, 0.28 ms at 128 and 0.15 ms at 256. A fit at 256 costs ~0.2-0.3
+#: ms of Python per heartbeat (one a second per processor).
 WINDOW = 256
 #: Heartbeats before a mapping is given: one alone is as late as its own delay was; the
 #: fastest of a few is close to the minimum (exponential delays of mean 2 ms: 0.5 ms).
@@ -36,26 +38,6 @@ MIN_SAMPLES = 4
 #: delay jitter is a large part of the change drift makes, and the slope of the hull
 #: edge is noise; the mapping is then offset-only (drift 0).
 MIN_DRIFT_SPAN_S = 10.0
-
-
-@dataclass(frozen=True, slots=True)
-class HostClockState:
-    """One processor's host-clock fit, for health.
-
-    host_monotonic_s ~= processor_s + offset_s + drift_ppm * 1e-6 * (processor_s - at_s),
-    at_s the newest heartbeat's processor time. delay_spread_s: the median height of the
-    window's pairs above the fitted line (their typical delay beyond the fastest).
-    """
-
-    processor: int
-    samples: int = 0
-    span_s: float = 0.0
-    usable: bool = False
-    offset_s: float = 0.0
-    at_s: float = 0.0
-    drift_ppm: float = 0.0
-    delay_spread_s: float = 0.0
-    resets: int = 0
 
 
 class HostClockFit:

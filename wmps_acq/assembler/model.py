@@ -111,6 +111,11 @@ class CycleFrame:
     #: Host clock: first sweep arrival and the moment the cycle closed (latency accounting).
     host_first_s: float = 0.0
     host_closed_s: float = 0.0
+    #: The reference processor's clock on the host's monotonic clock when the cycle was
+    #: released: host_monotonic_s ~= a + b * t as (a, b), from its HEARTBEATs
+    #: (`host_clock.HostClockFit`), or None while it has none (too few heartbeats since
+    #: start, a restart or an unlocked clock).
+    host_clock: tuple[float, float] | None = None
 
     @property
     def n_sweeps(self) -> int:
@@ -192,6 +197,30 @@ class ClockSyncState:
     host_decided: int = 0
 
 
+@dataclass(frozen=True, slots=True)
+class HostClockState:
+    """One processor's clock on the host's monotonic clock (`host_clock.HostClockFit`).
+
+    host_monotonic_s ~= processor_s + offset_s + drift_ppm * 1e-6 * (processor_s - at_s),
+    at_s the newest heartbeat's processor time (drift_ppm: host seconds per processor
+    second, less 1: about -30 for a processor 30 ppm fast). usable: a mapping is given.
+    span_s: the processor time the window's heartbeats cover (drift is fitted from 10 s).
+    delay_spread_s: the median height of the window's heartbeats above the fitted line
+    (their typical delay beyond the fastest one's). resets: fits started over (restart,
+    unlocked clock, tick_hz change).
+    """
+
+    processor: int
+    samples: int = 0
+    span_s: float = 0.0
+    usable: bool = False
+    offset_s: float = 0.0
+    at_s: float = 0.0
+    drift_ppm: float = 0.0
+    delay_spread_s: float = 0.0
+    resets: int = 0
+
+
 @dataclass(slots=True)
 class AssemblerStats:
     """Counters; a snapshot is returned by `FrameAssembler.stats` (dataclasses.asdict works)."""
@@ -248,3 +277,6 @@ class AssemblerStats:
     clock_unlocked: dict[int, bool] = field(default_factory=dict)
     #: "processor->reference_processor" -> alignment state.
     clock_sync: dict[str, ClockSyncState] = field(default_factory=dict)
+    #: Processor -> its clock on the host's monotonic clock, from its HEARTBEATs (a pose's
+    #: t_unix comes from its reference processor's).
+    host_clock: dict[int, HostClockState] = field(default_factory=dict)
