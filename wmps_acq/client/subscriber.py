@@ -83,10 +83,13 @@ DEFAULT_SESSION_EXPIRY_S = 24 * 3600
 class Delivery:
     """One event with the topic and the local arrival time of the message behind it.
 
-    ``arrived`` is `time.monotonic()` when the message reached this process
-    (the pose's own ``t`` is on the signal processor's clock, which this host
-    does not share); a `Gap` or `NewRun` carries the time of the message that
-    revealed it.
+    ``arrived`` is `time.monotonic()` when the client's connection task read the
+    message (the pose's own ``t`` is on the signal processor's clock, which this
+    host does not share); a `Gap` or `NewRun` carries the time of the message that
+    revealed it. A consumer that blocks the event loop delays that reading too:
+    after a 2 s ``time.sleep`` the ~60 poses that came meanwhile (1.9 s of ``t``)
+    all read within 54 ms of its waking, so ``arrived`` understates their age;
+    block in a thread (``asyncio.to_thread``), not in the loop.
     """
 
     event: Event
