@@ -9,10 +9,13 @@ time describes, computed from the clock's own definition.
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 
 from wmps_acq.assembler.host_clock import MIN_DRIFT_SPAN_S, MIN_SAMPLES, WINDOW, HostClockFit
+from wmps_acq.service.payload_builder import t_unix
 
 TICK_HZ = 100e6
 DRIFT = 30e-6
@@ -148,3 +151,15 @@ def test_a_duplicated_heartbeat_is_ignored_and_memory_is_bounded() -> None:
     assert state.samples == WINDOW
     assert state.resets == 0
     assert state.delay_spread_s == pytest.approx(0.0, abs=1e-9)  # the copies were not kept
+
+
+def test_t_unix_is_the_wall_time_of_the_mapped_monotonic_instant() -> None:
+    """A processor time mapped to the monotonic clock's now is the wall clock's now."""
+    t = 5000.0
+    b = 1.0 + 30e-6
+    before = time.time()
+    stamp = t_unix(t, (time.monotonic() - b * t, b))
+    after = time.time()
+    assert stamp is not None
+    assert before - 1e-3 < stamp < after + 1e-3
+    assert t_unix(t, None) is None

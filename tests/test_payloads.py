@@ -270,6 +270,7 @@ def test_pose_schema_requires_every_contract_field() -> None:
     schema = payload_schemas()["pose"]
     assert set(schema["required"]) == CONTRACT_POSE_FIELDS
     assert {"covariance", "velocity_mm_s", "angular_rate_deg_s"} <= schema["properties"].keys()
+    assert "t_unix" in schema["properties"].keys() & payload_schemas()["point"]["properties"].keys()
 
 
 @pytest.mark.parametrize("directory", [SCHEMA_DIR, Path(__file__).parents[1] / "docs" / "schemas"])

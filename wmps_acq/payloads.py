@@ -71,6 +71,18 @@ Matrix6 = tuple[Row6, Row6, Row6, Row6, Row6, Row6]
 Quaternion = tuple[float, float, float, float]
 
 
+def _t_unix_field() -> Any:
+    """`t_unix` of pose and point payloads (the same field in both)."""
+    return Field(
+        default=None,
+        description="the instant t describes as UNIX time (s) on the clock of the host running "
+        "the service, mapped from the processor clock by its HEARTBEATs' fastest arrivals: "
+        "late by the delay every heartbeat has (emission, the network's minimum); absent "
+        "until a few heartbeats arrived since start, restart or an unlocked clock, and in "
+        "replay",
+    )
+
+
 def new_run_id() -> str:
     """A random run id, chosen once per service start (16 hex digits)."""
     return secrets.token_hex(8)
@@ -210,6 +222,7 @@ class PosePayload(_Payload):
         "1 = one fan, 2 = both fans (2 per revolution; a receiver or transmitter left out "
         "gave none)",
     )
+    t_unix: float | None = _t_unix_field()
 
     @field_validator("rotation")
     @classmethod
@@ -270,6 +283,7 @@ class PosePayload(_Payload):
         angular_rate_deg_s: npt.ArrayLike | None = None,
         planes_per_receiver: dict[str, dict[str, int]] | None = None,
         calibration_covariance: npt.ArrayLike | None = None,
+        t_unix: float | None = None,
     ) -> Self:
         """A pose whose rotation, quaternion and angles all come from one R, and whose
         calibration 1-sigmas come from its ``calibration_covariance``.
@@ -309,6 +323,7 @@ class PosePayload(_Payload):
                     None if angular_rate_deg_s is None else _floats(angular_rate_deg_s)
                 ),
                 "planes_per_receiver": planes_per_receiver,
+                "t_unix": t_unix,
                 **calibration,
             }
         )
@@ -340,6 +355,7 @@ class PointPayload(_Payload):
         description="1-sigma of position_mm from the transmitters' stated calibration "
         "uncertainty, mm: a bias, the same every cycle (not in std_mm)",
     )
+    t_unix: float | None = _t_unix_field()
 
 
 class StatusPayload(_Payload):
@@ -417,7 +433,9 @@ class HealthPayload(_Payload):
             ' ("p->q") its clock alignment (clock_sync), with the largest latency'
             " difference its lock can resolve (latency_limit_s) and how many locks the"
             " host clock alone decided (host_decided: each a repeat period off if the"
-            " latency difference exceeded the limit)"
+            " latency difference exceeded the limit), and per processor id its clock on the"
+            " host's monotonic one from its heartbeats (host_clock: samples, span_s, offset_s,"
+            " drift_ppm, delay_spread_s; what t_unix comes from)"
         ),
     )
     engine: dict[str, JsonValue] = Field(

@@ -117,8 +117,11 @@ async def _solve(
     methods: tuple[str, ...],
     progress: ProgressHook | None,
 ) -> SolvedRecording:
-    assembly = Pipeline(method_config(config, "auto"), "report")
-    solvers = {m: Pipeline(method_config(config, m), "report") for m in methods}
+    # recorded host times: no t_unix (`Pipeline`)
+    assembly = Pipeline(method_config(config, "auto"), "report", live_host_times=False)
+    solvers = {
+        m: Pipeline(method_config(config, m), "report", live_host_times=False) for m in methods
+    }
     objects = {
         o.name: ObjectRuns(
             o.name,

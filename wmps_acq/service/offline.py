@@ -192,7 +192,7 @@ class Replay:
         self.path = Path(path)
         self.run_id = run_id or new_run_id()
         self.transport = ReplayTransport(self.path, speed)
-        self.pipeline = Pipeline(config, self.run_id)
+        self.pipeline = Pipeline(config, self.run_id, live_host_times=False)  # recorded times
         self.sink = sink
         self.progress = progress
         self._queue: asyncio.Queue[list[CycleFrame] | None] = asyncio.Queue(SOLVE_QUEUE_BATCHES)

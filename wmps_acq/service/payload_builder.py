@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import time
 from collections.abc import Mapping
 
 from wmps_acq.engine.pose_engine import CycleResult
@@ -44,8 +45,13 @@ class PayloadBuilder:
         self._seq[name] = seq + 1
         return seq
 
-    def pose(self, result: CycleResult) -> PosePayload | None:
-        """The pose payload of a solved cycle; None when the pose was not determined."""
+    def pose(
+        self, result: CycleResult, host_clock: tuple[float, float] | None = None
+    ) -> PosePayload | None:
+        """The pose payload of a solved cycle; None when the pose was not determined.
+
+        ``host_clock``: the cycle's `CycleFrame.host_clock` where its host times are this
+        machine's monotonic clock (else None: no t_unix)."""
         s = result.solution
         if not isinstance(s, PoseSolution):
             return None
@@ -78,10 +84,14 @@ class PayloadBuilder:
                 }
             ),
             calibration_covariance=result.calibration_covariance,
+            t_unix=t_unix(s.t_s, host_clock),
         )
 
-    def point(self, result: CycleResult) -> PointPayload | None:
-        """The point payload of a located receiver; None when it was not located."""
+    def point(
+        self, result: CycleResult, host_clock: tuple[float, float] | None = None
+    ) -> PointPayload | None:
+        """The point payload of a located receiver; None when it was not located
+        (``host_clock`` as for `pose`)."""
         s = result.solution
         if not isinstance(s, PointSolution):
             return None
@@ -96,7 +106,22 @@ class PayloadBuilder:
             calibration_std_mm=(
                 None if (C := result.calibration_covariance) is None else _three(std_of(C))
             ),
+            t_unix=t_unix(s.t_s, host_clock),
         )
+
+
+def t_unix(t: float, host_clock: tuple[float, float] | None) -> float | None:
+    """UNIX time (s) of processor time ``t`` by its mapping onto this host's monotonic clock,
+    ``host_monotonic = a + b t``, or None without one.
+
+    The monotonic clock moves to UNIX time by their difference now (this process runs on
+    the machine whose monotonic clock stamped the heartbeats: CLOCK_MONOTONIC is one per
+    machine): so an NTP step or slew of the wall clock since the heartbeats shows at once.
+    """
+    if host_clock is None:
+        return None
+    a, b = host_clock
+    return a + b * t + (time.time() - time.monotonic())
 
 
 def _three(values: list[float]) -> tuple[float, float, float]:

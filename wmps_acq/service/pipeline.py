@@ -61,9 +61,21 @@ class Pipeline:
     """Arrivals -> cycles (`ingest`, `tick`) and cycles -> payloads (`solve`)."""
 
     def __init__(
-        self, config: ServiceConfig, run_id: str, first_seq: Mapping[str, int] | None = None
+        self,
+        config: ServiceConfig,
+        run_id: str,
+        first_seq: Mapping[str, int] | None = None,
+        *,
+        live_host_times: bool = True,
     ) -> None:
-        """``first_seq``: where the payloads' numbering starts (`PayloadBuilder`)."""
+        """``first_seq``: where the payloads' numbering starts (`PayloadBuilder`).
+
+        ``live_host_times``: the arrivals' host times are this machine's
+        ``time.monotonic()`` now (`run`, and its solver workers), so the cycles' host-clock
+        mappings give payloads a ``t_unix``; False for recorded ones (`replay`, `report`:
+        another run's, maybe another machine's, monotonic clock), whose payloads have none.
+        """
+        self.live_host_times = live_host_times
         self.assembler = FrameAssembler(assembler_config(config))
         objects = object_models(config)
         self.engine = PoseEngine(
@@ -104,12 +116,17 @@ class Pipeline:
         poses: list[PosePayload] = []
         points: list[PointPayload] = []
         for cycle in cycles:
+            host_clock = cycle.host_clock if self.live_host_times else None
             if cycle.kind == "point":
-                point = self.builder.point(self.engine.locate(cycle.object, cycle.index, cycle))
+                point = self.builder.point(
+                    self.engine.locate(cycle.object, cycle.index, cycle), host_clock
+                )
                 if point is not None:
                     points.append(point)
             else:
-                pose = self.builder.pose(self.engine.solve_object(cycle.object, cycle.index, cycle))
+                pose = self.builder.pose(
+                    self.engine.solve_object(cycle.object, cycle.index, cycle), host_clock
+                )
                 if pose is not None:
                     poses.append(pose)
         return Published(poses, points)
