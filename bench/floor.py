@@ -96,7 +96,9 @@ class Cycles:
 def cycles_of(scenario: Scenario, seconds: float) -> Cycles:
     """The load's cycles over ``seconds`` (decoded and assembled as the service does),
     each solved by a fresh service pipeline, with its pose payload."""
-    pipeline = Pipeline(demo_config(scenario, ("127.0.0.1", 1883), 5005), "floor")
+    pipeline = Pipeline(
+        demo_config(scenario, ("127.0.0.1", 1883), 5005), "floor", live_host_times=False
+    )
     frames: list[CycleFrame] = []
     for batch in decoded_batches(received_datagrams(scenario, seconds)):
         for arrival in batch:

@@ -101,7 +101,9 @@ def measure(scenario: Scenario, seconds: float) -> Stages:
     gc.collect()
     gc.freeze()
     batches = st.timed("decode", lambda: decoded_batches(raw))
-    pipeline = Pipeline(demo_config(scenario, ("127.0.0.1", 1883), 5005), "bench")
+    pipeline = Pipeline(
+        demo_config(scenario, ("127.0.0.1", 1883), 5005), "bench", live_host_times=False
+    )
     cycles: list[CycleFrame] = []
     t0 = time.process_time()
     for batch in batches:

@@ -235,7 +235,7 @@ def offline_pipeline(
     """The service's datagram decoding and pipeline fed ``datagrams`` in one process and
     without timing (deterministic: the same input closes the same cycles): the pipeline,
     every cycle it closed (flushed at the end) and the input counters."""
-    pipeline = Pipeline(config, "run-under-test")
+    pipeline = Pipeline(config, "run-under-test", live_host_times=False)  # emulated times
     accounting, stats = FrameAccounting(), InputStats()
     cycles = []
     for d in datagrams:

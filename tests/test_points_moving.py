@@ -205,7 +205,9 @@ def test_moving_probe_payloads_are_within_their_std_mm() -> None:
     text = service_config_toml(
         sc, [{"kind": "udp", "bind": "127.0.0.1:9"}], {"host": "127.0.0.1", "port": 1883}
     )
-    pipeline = Pipeline(ServiceConfig.model_validate(tomllib.loads(text)), "run")
+    pipeline = Pipeline(
+        ServiceConfig.model_validate(tomllib.loads(text)), "run", live_host_times=False
+    )
     points = []
     for host_s, frames in emulator.events(seconds=sc.duration_s):
         msgs = [m for m in map(decode_frame, frames) if isinstance(m, Sweep | Heartbeat | Hello)]

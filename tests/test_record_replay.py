@@ -57,8 +57,9 @@ from wmps_acq.service.runner import Service
 #: Simulated seconds played: 1 s unoccluded, then 0.6 s behind the board.
 PLAYED_S = 1.6
 
-#: Fields that legitimately differ between two runs of the same data.
-RUN_FIELDS = ("run_id", "seq")
+#: Fields that legitimately differ between two runs of the same data (a replay has no
+#: wall time: its host times are the recording's, docs/record-replay.md).
+RUN_FIELDS = ("run_id", "seq", "t_unix")
 
 
 def _udp_setup(broker: MosquittoBroker) -> tuple[Scenario, Emulator, int, ServiceConfig]:
@@ -83,6 +84,7 @@ def assert_same_poses(live: list[dict[str, Any]], replayed: list[dict[str, Any]]
     assert len(replayed) >= len(live)
     assert len(replayed) - len(live) <= 5, "replay produced far more poses than live"
     offset = replayed[0]["seq"] - live[0]["seq"]
+    assert not any("t_unix" in p for p in replayed)
     for i, (a, b) in enumerate(zip(live, replayed, strict=False)):
         assert _comparable(a) == _comparable(b), f"pose {i} differs"
         assert b["seq"] - a["seq"] == offset, f"pose {i}: seq offset changed"

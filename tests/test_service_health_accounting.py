@@ -61,7 +61,7 @@ def _sweeps(frames: list[bytes]) -> int:
 async def _decoded(wire: list[Sent]) -> tuple[HealthPayload, AssemblerStats, list[CycleFrame]]:
     """The health report of ``wire`` once every cycle is closed and solved, the
     assembler's counters and the cycles."""
-    pipeline = Pipeline(CONFIG, "run-under-test")
+    pipeline = Pipeline(CONFIG, "run-under-test", live_host_times=False)
     transport = VirtualTransport("health-accounting")
     cycles: list[CycleFrame] = []
     async with transport:

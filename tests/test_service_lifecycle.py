@@ -437,10 +437,12 @@ async def test_run_with_record_then_replay_gives_the_published_poses(
         assert await replay.wait() == 0
     replayed = {p["seq"]: p for p in map(json.loads, out.read_text().splitlines())}
     offset = live[0]["seq"] - min(replayed)
+    differing = ("run_id", "seq", "t_unix")  # a replay has no wall time (docs/record-replay.md)
     for pose in live:
         again = replayed[pose["seq"] - offset]
-        assert {k: v for k, v in again.items() if k not in ("run_id", "seq")} == {
-            k: v for k, v in pose.items() if k not in ("run_id", "seq")
+        assert "t_unix" not in again
+        assert {k: v for k, v in again.items() if k not in differing} == {
+            k: v for k, v in pose.items() if k not in differing
         }
 
 

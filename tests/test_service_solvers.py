@@ -249,7 +249,7 @@ async def test_a_cycle_that_raises_is_reported_and_the_solver_goes_on(kind: str)
     solver: ProcessSolver | ThreadSolver = (
         ProcessSolver(config, "run-under-test", "solver-under-test")
         if kind == "process"
-        else ThreadSolver(Pipeline(config, "run-under-test"))
+        else ThreadSolver(Pipeline(config, "run-under-test", live_host_times=False))
     )
     await solver.start()
     try:
@@ -407,8 +407,10 @@ def test_a_cycle_whose_solve_raises_is_counted_and_the_rest_of_its_batch_goes_ou
     """A bug in one cycle's solve lost the whole batch, with the poses of the cycles
     solved before it (counted as poses in health, never published)."""
     config, cycles = _liu2013(1.0)
-    pipeline = Pipeline(config, "run-under-test")
-    expected = len(solve_batch(Pipeline(config, "run-under-test"), cycles[:6]).messages)
+    pipeline = Pipeline(config, "run-under-test", live_host_times=False)
+    expected = len(
+        solve_batch(Pipeline(config, "run-under-test", live_host_times=False), cycles[:6]).messages
+    )
     solve_object = pipeline.engine.solve_object
     calls = 0
 

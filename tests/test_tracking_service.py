@@ -40,7 +40,7 @@ def test_service_tracks_a_fast_robot_move_against_truth() -> None:
     config = ServiceConfig.model_validate(tomllib.loads(service_config_toml(
         sc, [{"kind": "udp", "bind": "127.0.0.1:9"}], {"host": "127.0.0.1", "port": 1883}
     )))
-    pipeline = Pipeline(config, "run")
+    pipeline = Pipeline(config, "run", live_host_times=False)
     poses = _play(emulator, pipeline, 2.85)
     truth, clock = emulator.truth, emulator.truth.clock(1)
     assert len(poses) >= 75

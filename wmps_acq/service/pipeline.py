@@ -66,7 +66,7 @@ class Pipeline:
         run_id: str,
         first_seq: Mapping[str, int] | None = None,
         *,
-        live_host_times: bool = True,
+        live_host_times: bool,
     ) -> None:
         """``first_seq``: where the payloads' numbering starts (`PayloadBuilder`).
 

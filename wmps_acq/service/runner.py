@@ -87,7 +87,7 @@ class Service:
     ) -> None:
         self.config = config
         self.run_id = new_run_id()
-        self.pipeline = Pipeline(config, self.run_id)
+        self.pipeline = Pipeline(config, self.run_id, live_host_times=True)
         self.transports = (
             transports if transports is not None else [transport_for(c) for c in config.inputs]
         )

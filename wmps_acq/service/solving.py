@@ -636,7 +636,7 @@ def serve(conn: Connection) -> None:
     yield_to_event_loop()
     try:
         config, run_id, first_seq = conn.recv()
-        pipeline = Pipeline(config, run_id, first_seq)
+        pipeline = Pipeline(config, run_id, first_seq, live_host_times=True)
     except (EOFError, OSError):
         return
     except Exception:  # a configuration this process cannot build: the service says why
