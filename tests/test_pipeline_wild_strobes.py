@@ -207,3 +207,32 @@ def test_a_period_no_transmitter_spins_at_moves_nothing_until_it_persists() -> N
         trk.observe(k, 20 * PERIOD + (k - 20) * slower, slower)
     assert trk.period_ticks == slower
     assert trk.plausible(slower)
+
+
+def test_a_strobe_far_ahead_during_the_warm_up_is_given_up_with_it() -> None:
+    """The wild strobe in the object's first sweeps, before any reference is chosen: it
+    is taken as the newest, so no transmitter seems recent and the warm-up could never
+    end. After `resync_after` sweeps spanning ten warm-ups it starts over without it
+    (`grid_resets`), and the run loses only those cycles (5 of 86 here); without that
+    give-up it would have published nothing."""
+    scenario = Scenario.load(SCENARIOS / "liu2013.toml")
+    config = demo_config(scenario, ("127.0.0.1", 1883), 5005)
+    datagrams = list(Emulator(scenario).datagrams(3.0))
+    clean_pipeline, clean_cycles, _ = offline_pipeline(config, datagrams)
+    i = next(i for i, d in enumerate(datagrams) if isinstance(decode_frame(d.frames[0]), Sweep))
+    d = datagrams[i]
+    sweep = decode_frame(d.frames[0])
+    assert isinstance(sweep, Sweep)
+    wild = replace(sweep, revolution=sweep.revolution + 1000, t_sync=sweep.t_sync + (1 << 40))
+    seq = int.from_bytes(d.frames[-1][6:8], "little")
+    forged = Datagram(d.host_time_s, d.processor_id, [*d.frames, encode_message(wild, seq)])
+    pipeline, cycles, _ = offline_pipeline(config, [*datagrams[:i], forged, *datagrams[i + 1 :]])
+    assert len(clean_cycles) > 80
+    assert len(clean_cycles) - 10 <= len(cycles) < len(clean_cycles)
+    assert pipeline.assembler.stats.grid_resets == 1
+    # after the warm-up's restart the poses are the clean run's (numbered on from it)
+    clean = {p.t: p.position_mm for p in clean_pipeline.solve(clean_cycles).poses}
+    later = pipeline.solve(cycles).poses[-40:]
+    assert [p.position_mm for p in later] == [
+        pytest.approx(clean[p.t], abs=1e-6) for p in later  # the track's own rounding
+    ]
