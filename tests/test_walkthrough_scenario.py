@@ -95,6 +95,36 @@ def test_a_bar_session_cut_short_by_its_duration_is_noted(
     )
 
 
-def test_a_session_that_fits_its_duration_says_nothing(capsys: pytest.CaptureFixture[str]) -> None:
-    assert main(["sim", str(SEED.with_name("scale-bar.toml")), "--fast"]) == 0
+@pytest.mark.parametrize("shipped", ["scale-bar.toml", "moving-robot.toml"])
+def test_a_motion_that_fits_its_duration_says_nothing(
+    shipped: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(["sim", str(SEED.with_name(shipped)), "--fast"]) == 0
     assert "note:" not in capsys.readouterr().err
+
+
+def test_a_robot_cut_short_before_its_last_waypoint_is_noted(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """The shipped robot's tour ends back at its first waypoint; written with 8 s of its
+    40 the run ended mid-tour, with nothing said: the truth's last pose is not the last
+    waypoint's, and the note says when it would have been reached."""
+    shipped = SEED.with_name("moving-robot.toml")
+    scenario = tomllib.loads(shipped.read_text(encoding="utf-8"))
+    [robot] = [o for o in scenario["objects"] if o["motion"]["type"] == "waypoints"]
+    path = tmp_path / "robot.toml"
+    path.write_text(
+        shipped.read_text(encoding="utf-8").replace("duration_s = 40.0", "duration_s = 8.0"),
+        encoding="utf-8",
+    )
+    truth = tmp_path / "truth.jsonl"
+    assert main(["sim", str(path), "--fast", "--truth", str(truth)]) == 0
+    last = [json.loads(line) for line in truth.read_text().splitlines()[1:]][-1]
+    goal = robot["motion"]["waypoints"][-1]["position_mm"]
+    assert max(abs(a - b) for a, b in zip(last["position_mm"], goal, strict=True)) > 10.0
+    notes = [line for line in capsys.readouterr().err.splitlines() if "note:" in line]
+    assert len(notes) == 1
+    assert notes[0].startswith(
+        f"wmps-acq sim: note: {robot['name']}: the run's 8 s end before its last waypoint is "
+        "reached (at "
+    )

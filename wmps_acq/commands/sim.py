@@ -114,22 +114,34 @@ def _write_config(args: argparse.Namespace, emulator: Emulator, serial: str | No
         raise ConfigError(f"--write-config {args.write_config}: {exc}") from exc
 
 
-def _unheld_bar_positions(emulator: Emulator, duration_s: float) -> list[str]:
-    """A scale-bar session the run ends before its last position is held, one line per
-    bar: the moves take as long as the speed limits make them (40 positions in a 4 m
-    box at the default 250 mm/s and 30 deg/s: some 750 s), and a ``duration_s`` written
-    for the dwells alone recorded 4 of 40, which `calibrate` then refused as too few."""
+def _unfinished_motions(emulator: Emulator, duration_s: float) -> list[str]:
+    """The objects whose motion the run ends before it is through, one line each: the
+    moves take as long as the speed limits make them, and a ``duration_s`` written for the
+    dwells alone cuts the motion short without a word.
+
+    A scale-bar session: its positions held to the end of their dwell within the run (40
+    positions in a 4 m box at the default 250 mm/s and 30 deg/s take some 750 s; one
+    written for its dwells recorded 4 of 40, which `calibrate` then refused as too few).
+    Waypoints: the last one reached within the run."""
     notes = []
     for o in emulator.scenario.objects:
-        if o.motion.type != "scale_bar":
+        motion = o.motion
+        if motion.type == "static":
             continue
         windows = emulator.truth.static_windows(o.name)
-        held = sum(1 for t0, t1 in windows if min(t1, t0 + o.motion.dwell_s) <= duration_s)
-        if held < o.motion.count:
+        if motion.type == "scale_bar":
+            held = sum(1 for t0, t1 in windows if min(t1, t0 + motion.dwell_s) <= duration_s)
+            if held < motion.count:
+                notes.append(
+                    f"{o.name}: {held} of its {motion.count} positions are held within the "
+                    f"run's {duration_s:g} s (the last from {windows[-1][0]:.0f} s at its speed "
+                    "limits): give duration_s (or --seconds) that, or raise the limits"
+                )
+        elif windows[-1][0] > duration_s:  # the last waypoint's hold is the final, open one
             notes.append(
-                f"{o.name}: {held} of its {o.motion.count} positions are held within the "
-                f"run's {duration_s:g} s (the last from {windows[-1][0]:.0f} s at its speed "
-                "limits): give duration_s (or --seconds) that, or raise the limits"
+                f"{o.name}: the run's {duration_s:g} s end before its last waypoint is reached "
+                f"(at {windows[-1][0]:.1f} s at its speed limits): give duration_s (or "
+                "--seconds) that, or raise the limits"
             )
     return notes
 
@@ -145,7 +157,7 @@ def run(args: argparse.Namespace) -> int:
     scenario = Scenario.load(args.scenario)
     emulator = Emulator(scenario, seed=args.seed)
     duration = scenario.duration_s if args.seconds is None else args.seconds
-    for note in _unheld_bar_positions(emulator, duration):
+    for note in _unfinished_motions(emulator, duration):
         print(f"wmps-acq sim: note: {note}", file=sys.stderr)
     if args.truth:
         try:
