@@ -24,7 +24,7 @@ from typing import Any
 
 from drivers.base import Arrival, Transport
 from wmps_acq.protocol.datagram import decode_datagrams
-from wmps_acq.protocol.messages import Message
+from wmps_acq.protocol.messages import Heartbeat, Message
 from wmps_acq.protocol.stats import ClaimEvent, InputStats
 from wmps_acq.protocol.stream import StreamFramer
 
@@ -36,7 +36,10 @@ DRAIN_LIMIT = 4096
 MAX_PEERS = 256
 #: Datagrams of one sender that were queued together within this many seconds of the first
 #: form one `Arrival` (its host time is the first one's): per-arrival overhead is what limits
-#: throughput, and a millisecond is far below any deadline that uses host time.
+#: throughput, and a millisecond is far below any deadline that uses host time. A datagram
+#: holding a HEARTBEAT starts an arrival of its own: its receive time is a sample of the
+#: processor's clock against the host's (`assembler.host_clock`), which the first one's
+#: would have made up to this much early.
 COALESCE_S = 1e-3
 
 
@@ -186,7 +189,11 @@ class QueuedTransport(Transport):
             run: Arrival | None = None
             for i, (frames, messages) in zip(indices, decoded, strict=True):
                 host_time_s = items[i][0]
-                if run is not None and host_time_s - run.host_time_s <= COALESCE_S:
+                if (
+                    run is not None
+                    and host_time_s - run.host_time_s <= COALESCE_S
+                    and not any(isinstance(m, Heartbeat) for m in messages)
+                ):
                     run.frames.extend(frames)
                     run.messages.extend(messages)
                 elif frames:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import threading
+from types import SimpleNamespace
 
 import pytest
 
@@ -11,7 +12,7 @@ from drivers import queued, virtual
 from drivers.base import Arrival, LinkState, Transport, register_transport, transport_class
 from drivers.virtual import VirtualTransport
 from wmps_acq.errors import ConfigError
-from wmps_acq.protocol import Sweep, encode_message
+from wmps_acq.protocol import Heartbeat, Sweep, encode_message
 
 TIMEOUT_S = 5.0
 
@@ -62,6 +63,29 @@ async def test_datagrams_queued_together_form_one_arrival() -> None:
     assert first is not None
     assert second is not None
     assert (first.peer, len(first.frames), second.peer, len(second.frames)) == ("a", 3, "b", 1)
+
+
+async def test_a_heartbeat_starts_an_arrival_of_its_own_with_its_own_receive_time(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """A HEARTBEAT's receive time is a sample of its processor's clock against the host's
+    (`assembler.host_clock`): merged into the arrival of a datagram queued before it, it
+    took that one's time, up to a millisecond early (t_unix measured 0.76 ms early under
+    load). The sweeps around it are still merged."""
+    readings = iter([10.0, 10.0003, 10.0006, 10.0009])
+    # the driver's receive stamps only (the event loop keeps the real clock)
+    monkeypatch.setattr(queued, "time", SimpleNamespace(monotonic=lambda: next(readings)))
+    beat = encode_message(Heartbeat(1, 123_456, 0, 0), 7)
+    async with VirtualTransport("v-beat") as t:
+        for data in (frame(0), frame(1), beat, frame(2)):
+            t.inject(data, peer="a")
+        async with asyncio.timeout(TIMEOUT_S):
+            arrivals = [await t.recv(), await t.recv()]
+        monkeypatch.undo()
+    assert [(a.host_time_s, len(a.frames)) for a in arrivals if a is not None] == [
+        (10.0, 2), (10.0006, 2)
+    ]
+    assert isinstance(arrivals[1].messages[0], Heartbeat)  # type: ignore[union-attr]
 
 
 async def test_full_queue_drops_and_counts() -> None:

@@ -11,7 +11,13 @@ What t_unix cannot see is the heartbeats' own delay beyond that: the event loop'
 for the sleep before a send (epoll waits in whole milliseconds, rounded up: 0-1 ms
 late), the loopback send and the service's receive stamp. The fit keeps the fastest
 heartbeats, so t_unix is late by their delay, under a millisecond here; 3 ms leaves room
-for a loaded machine. It is not early by more than the fit's error (0.5 ms allowed).
+for a loaded machine. It is early only by the fit's error: 12 heartbeats here, and the
+hull edge that sets the drift joins two of them ~5-10 s apart, so their delays'
+difference (the loop's wake-up, up to ~1 ms on a loaded machine) tilts it by up to
+100-200 ppm, moving the line by up to about that difference at the poses' instants: 1 ms
+allowed. (A heartbeat merged into an earlier datagram's arrival also took that one's
+receive time: 0.76 ms early was measured in a full suite run before each heartbeat got
+an arrival of its own.)
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ from wmps_acq.service.runner import Service
 #: Simulated seconds played: 12 heartbeats, so the fit's last ones span 10 s (drift fitted).
 PLAYED_S = 12.5
 #: Allowed t_unix - truth (s): late by the heartbeats' unseen delay, hardly early.
-LATE_S, EARLY_S = 3e-3, 0.5e-3
+LATE_S, EARLY_S = 3e-3, 1e-3
 
 
 def _scenario() -> Scenario:
