@@ -62,20 +62,27 @@ def test_the_command_prints_each_problem_on_a_line_of_its_own(
     ]
 
 
+def _simulated_for(tmp_path: Path, shipped: str, duration_s: float, instead_s: float) -> Path:
+    """`wmps-acq sim` (fast) of a shipped scenario whose ``duration_s`` is ``instead_s``;
+    its truth file."""
+    text = SEED.with_name(shipped).read_text(encoding="utf-8")
+    assert f"duration_s = {duration_s}" in text
+    path = tmp_path / shipped
+    path.write_text(
+        text.replace(f"duration_s = {duration_s}", f"duration_s = {instead_s}"), encoding="utf-8"
+    )
+    truth = tmp_path / "truth.jsonl"
+    assert main(["sim", str(path), "--fast", "--truth", str(truth)]) == 0
+    return truth
+
+
 def test_a_bar_session_cut_short_by_its_duration_is_noted(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     """The shipped session's 30 positions need 168 s; written with 20 s (the dwells alone,
     30 x 1.5 s, would take 45) it recorded a handful, which `calibrate` then refused as
     too few, with nothing said while recording."""
-    shipped = SEED.with_name("scale-bar.toml")
-    path = tmp_path / "bar.toml"
-    path.write_text(
-        shipped.read_text(encoding="utf-8").replace("duration_s = 168.0", "duration_s = 20.0"),
-        encoding="utf-8",
-    )
-    truth = tmp_path / "truth.jsonl"
-    assert main(["sim", str(path), "--fast", "--truth", str(truth)]) == 0
+    truth = _simulated_for(tmp_path, "scale-bar.toml", 168.0, 20.0)
     # the positions held to the end of their 1.5 s dwell, counted from the truth samples
     # (50 Hz): runs of unchanged bar positions a dwell long (to 1.5 samples), by 20 s
     rows = [json.loads(line) for line in truth.read_text().splitlines()[1:]]
@@ -109,16 +116,9 @@ def test_a_robot_cut_short_before_its_last_waypoint_is_noted(
     """The shipped robot's tour ends back at its first waypoint; written with 8 s of its
     40 the run ended mid-tour, with nothing said: the truth's last pose is not the last
     waypoint's, and the note says when it would have been reached."""
-    shipped = SEED.with_name("moving-robot.toml")
-    scenario = tomllib.loads(shipped.read_text(encoding="utf-8"))
+    scenario = tomllib.loads(SEED.with_name("moving-robot.toml").read_text(encoding="utf-8"))
     [robot] = [o for o in scenario["objects"] if o["motion"]["type"] == "waypoints"]
-    path = tmp_path / "robot.toml"
-    path.write_text(
-        shipped.read_text(encoding="utf-8").replace("duration_s = 40.0", "duration_s = 8.0"),
-        encoding="utf-8",
-    )
-    truth = tmp_path / "truth.jsonl"
-    assert main(["sim", str(path), "--fast", "--truth", str(truth)]) == 0
+    truth = _simulated_for(tmp_path, "moving-robot.toml", 40.0, 8.0)
     last = [json.loads(line) for line in truth.read_text().splitlines()[1:]][-1]
     goal = robot["motion"]["waypoints"][-1]["position_mm"]
     assert max(abs(a - b) for a, b in zip(last["position_mm"], goal, strict=True)) > 10.0
