@@ -21,7 +21,7 @@ cdef class ObjectCycles:
     cdef readonly long long reference_processor
     cdef readonly double next_due
     cdef readonly long long sweeps_accepted
-    cdef object _cfg, _stats
+    cdef object _cfg, _stats, _host_clock
     cdef long long _max_rows, _max_open_cycles, _max_cycles_ahead, _resync_after
     cdef double _deadline_s, _warmup_s, _reference_lost_periods
     cdef dict _phase, _open, _per_tx

@@ -2,6 +2,7 @@
 
 from collections.abc import Sequence
 
+from wmps_acq.assembler.host_clock import HostClockFit
 from wmps_acq.assembler.model import AssemblerConfig, AssemblerStats, CycleFrame, ReceiverId
 
 class ObjectCycles:
@@ -26,6 +27,7 @@ class ObjectCycles:
         receivers: Sequence[ReceiverId],
         config: AssemblerConfig,
         stats: AssemblerStats,
+        host_clock: HostClockFit | None = None,
     ) -> None: ...
     def poll(self, host: float) -> list[CycleFrame]: ...
     def reset(self) -> list[CycleFrame]: ...

@@ -26,6 +26,7 @@ from libc.math cimport ceil, floor, fabs
 
 from wmps_acq.assembler.open_cycle cimport OpenCycle
 
+from wmps_acq.assembler.host_clock import HostClockFit
 from wmps_acq.assembler.model import AssemblerConfig, AssemblerStats, CycleFrame, ReceiverId
 from wmps_acq.errors import ConfigError
 
@@ -115,13 +116,17 @@ cdef class ObjectCycles:
         receivers: Sequence[ReceiverId],
         config: AssemblerConfig,
         stats: AssemblerStats,
+        host_clock: HostClockFit | None = None,
     ) -> None:
+        """``host_clock``: the fit of the reference processor's clock against the host's,
+        whose mapping each frame carries (None: frames carry none)."""
         self.name = name
         self.kind = kind
         self.receivers = tuple(receivers)
         if not 0 < len(self.receivers) <= MAX_RECEIVERS:
             raise ConfigError(f"assembler: {name!r} needs 1..{MAX_RECEIVERS} receivers")
         self.reference_processor = self.receivers[0][0]
+        self._host_clock = host_clock
         self._cfg = config
         self._max_rows = config.max_sweeps_per_receiver * len(self.receivers)
         self._max_open_cycles = config.max_open_cycles
@@ -543,8 +548,9 @@ cdef class ObjectCycles:
 
     cdef object _frame(self, OpenCycle cyc):
         frame, seen, n_invalid = cyc.to_frame(
-            self.name, self.kind, self.receivers, self.reference_processor
-        )
+            self.name, self.kind, self.receivers, self.reference_processor,
+            None if self._host_clock is None else self._host_clock.mapping,
+        )  # fmt: skip
         self._stats.invalid_planes += n_invalid
         self._learn(seen)
         return frame

@@ -13,9 +13,9 @@ the clock alignment (per new revolution of a multi-processor object, and its fit
 three attributes per sweep), HEARTBEAT, HELLO, restarts and the health snapshot
 remain Python-level work. The sweep counter is a C counter, put into the snapshot.
 
-Each HEARTBEAT also feeds its processor's host-clock fit (`host_clock.py`), and every
-frame released carries its reference processor's mapping then (`CycleFrame.host_clock`):
-one attribute set per frame, on the way out of the public feed and poll calls.
+Each HEARTBEAT also feeds its processor's host-clock fit (`host_clock.py`); each object
+holds its reference processor's fit, and every frame it closes carries the fit's mapping
+then (`CycleFrame.host_clock`).
 """
 
 import bisect
@@ -133,10 +133,15 @@ cdef class FrameAssembler:
         self._procs: dict[int, _Processor] = {}
         self._objects: list[ObjectCycles] = []
         self._routes: dict[int, _Route] = {}  # key: processor << 8 | channel
+        self._host_clocks: dict[int, HostClockFit] = {
+            p: HostClockFit(p) for _, _, receivers in groups for p, _ in receivers
+        }
         cdef ObjectCycles obj
         cdef _Processor proc
         for name, kind, receivers in groups:
-            obj = ObjectCycles(name, kind, receivers, config, self._stats)
+            obj = ObjectCycles(
+                name, kind, receivers, config, self._stats, self._host_clocks[receivers[0][0]]
+            )
             self._objects.append(obj)
             for r, (p, ch) in enumerate(receivers):
                 if (p << 8) | ch in self._routes:
@@ -146,14 +151,12 @@ cdef class FrameAssembler:
                     proc = self._procs[p] = _Processor(p, config.tick_hz.get(p))
                 aligner = self._sync.aligners.get((p, obj.reference_processor))
                 self._routes[(p << 8) | ch] = _Route(obj, r, proc, aligner)
-        self._host_clocks: dict[int, HostClockFit] = {p: HostClockFit(p) for p in self._procs}
 
     # ------------------------------------------------------------------ inputs
     def feed_sweep(self, sweep: Sweep, host_time_s: float) -> list[CycleFrame]:
         """One decoded SWEEP and its host receive time (s)."""
         cdef list out = []
         self._feed_one(out, sweep, host_time_s)
-        self._stamp(out)
         return out
 
     def feed_messages(self, messages: Sequence[Message], host_time_s: float) -> list[CycleFrame]:
@@ -171,7 +174,6 @@ cdef class FrameAssembler:
                 self.feed_heartbeat(m, host_time_s)  # (it closes no frames)
             elif isinstance(m, Hello):
                 self._hello(out, m)
-        self._stamp(out)
         return out
 
     def feed_sweeps(
@@ -188,7 +190,6 @@ cdef class FrameAssembler:
         for row, host in zip(rows, hosts, strict=True):
             self._feed_fields(out, row[0], row[1], row[2], row[3], row[4], row[5], row[6],
                               row[7], row[8], row[9], host)  # fmt: skip
-        self._stamp(out)
         return out
 
     def feed_heartbeat(self, hb: Heartbeat, host_time_s: float) -> list[CycleFrame]:
@@ -219,11 +220,10 @@ cdef class FrameAssembler:
         """
         cdef list out = []
         self._hello(out, hello)
-        self._stamp(out)
         return out
 
     cdef void _hello(self, list out, hello: Hello) except *:
-        """`feed_hello`'s work, the frames it closes added to ``out`` (not yet stamped)."""
+        """`feed_hello`'s work, the frames it closes added to ``out``."""
         cdef _Processor proc = self._procs.get(hello.processor_id)
         cdef RevolutionTracker trk
         if proc is None or hello.tick_hz <= 0:
@@ -254,18 +254,7 @@ cdef class FrameAssembler:
             if obj.next_due < due:
                 due = obj.next_due
         self._next_due = due
-        self._stamp(out)
         return out
-
-    cdef void _stamp(self, list out) except *:
-        """Give each frame about to be released its reference processor's host-clock
-        mapping. The frame is frozen for its consumers; it is completed here, before
-        any of them holds it (set in place, 0.1-0.2 us: a copy by `dataclasses.replace`
-        measured 6-10 us per frame, on the event loop)."""
-        for frame in out:
-            object.__setattr__(
-                frame, "host_clock", self._host_clocks[frame.reference_processor].mapping
-            )
 
     # ------------------------------------------------------------------ hot path
     cdef int _feed_one(self, list out, Sweep s, double host) except -1:

@@ -111,8 +111,8 @@ class CycleFrame:
     #: Host clock: first sweep arrival and the moment the cycle closed (latency accounting).
     host_first_s: float = 0.0
     host_closed_s: float = 0.0
-    #: The reference processor's clock on the host's monotonic clock when the cycle was
-    #: released: host_monotonic_s ~= a + b * t as (a, b), from its HEARTBEATs
+    #: The reference processor's clock on the host's monotonic clock when the cycle
+    #: closed: host_monotonic_s ~= a + b * t as (a, b), from its HEARTBEATs
     #: (`host_clock.HostClockFit`), or None while it has none (too few heartbeats since
     #: start, a restart or an unlocked clock).
     host_clock: tuple[float, float] | None = None

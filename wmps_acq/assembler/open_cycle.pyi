@@ -23,5 +23,10 @@ class OpenCycle:
     def __init__(self, index: int, ref: int, t_start: float, t_end: float, host: float) -> None: ...
     def set_rows(self, rows: list[tuple[object, ...]]) -> None: ...
     def to_frame(
-        self, name: str, kind: str, receivers: tuple[ReceiverId, ...], reference_processor: int
+        self,
+        name: str,
+        kind: str,
+        receivers: tuple[ReceiverId, ...],
+        reference_processor: int,
+        host_clock: tuple[float, float] | None = None,
     ) -> tuple[CycleFrame, frozenset[int], int]: ...

@@ -169,9 +169,11 @@ cdef class OpenCycle:
             self.append(v[0], v[1], v[2], v[3], v[4], v[5], v[6], v[7], v[8], v[9])
 
     def to_frame(
-        self, str name, str kind, tuple receivers, long long reference_processor
+        self, str name, str kind, tuple receivers, long long reference_processor,
+        host_clock: tuple[float, float] | None = None,
     ) -> tuple[CycleFrame, frozenset[int], int]:
-        """(the frame, the (receiver << 8 | transmitter) pairs it holds, planes made invalid).
+        """(the frame, the (receiver << 8 | transmitter) pairs it holds, planes made invalid);
+        ``host_clock``: the reference processor's mapping now (`CycleFrame.host_clock`).
 
         Rows are sorted by (receiver, transmitter, t_sync); a plane whose delay is a full
         period or more is marked invalid (spec 1).
@@ -278,5 +280,6 @@ cdef class OpenCycle:
             reference_processor=reference_processor,
             host_first_s=self.host_first,
             host_closed_s=self.host_closed,
+            host_clock=host_clock,
         )
         return frame, seen, n_invalid
